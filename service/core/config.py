@@ -1,0 +1,59 @@
+"""Process configuration, read from ``CLARE_*`` environment variables (and an optional ``.env``)."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+LogLevel = Literal["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"]
+
+
+class Settings(BaseSettings):
+    """Everything a service or worker process needs to find its database, broker and artifacts.
+
+    The defaults form the embedded configuration: every piece of state lives in files under
+    ``data_dir``, so one machine with no servers installed runs the whole system.
+    """
+
+    model_config = SettingsConfigDict(env_prefix="CLARE_", env_file=".env", extra="ignore")
+
+    data_dir: Path = Field(default=Path(".clare"), description="Root of all embedded state.")
+    database_url: str = Field(default="", description="SQLAlchemy URL of the registry database.")
+    broker_url: str = Field(default="", description="Celery broker URL.")
+    result_backend: str = Field(default="", description="Celery result backend URL.")
+    artifact_root: Path | None = Field(default=None, description="Directory of the artifact store.")
+    log_level: LogLevel = Field(default="INFO", description="Log level of every CLARE logger.")
+
+    @model_validator(mode="after")
+    def _fill_embedded_defaults(self) -> Settings:
+        data_dir = self.data_dir.expanduser()
+        if not self.database_url:
+            self.database_url = f"sqlite:///{data_dir / 'registry.db'}"
+        if not self.broker_url:
+            self.broker_url = f"sqla+sqlite:///{data_dir / 'broker.db'}"
+        if not self.result_backend:
+            self.result_backend = f"db+sqlite:///{data_dir / 'results.db'}"
+        if self.artifact_root is None:
+            self.artifact_root = data_dir / "artifacts"
+        return self
+
+    @property
+    def is_embedded(self) -> bool:
+        """True when the broker is the SQLite transport, so the API process should start a worker."""
+        return self.broker_url.startswith("sqla+sqlite")
+
+    def ensure_dirs(self) -> None:
+        """Create the directories the embedded defaults point into."""
+        self.data_dir.expanduser().mkdir(parents=True, exist_ok=True)
+        assert self.artifact_root is not None
+        self.artifact_root.mkdir(parents=True, exist_ok=True)
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    """The process-wide settings, read once; tests call ``get_settings.cache_clear()`` to re-read."""
+    return Settings()
