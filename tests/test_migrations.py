@@ -8,8 +8,10 @@ from alembic.migration import MigrationContext
 from sqlalchemy import create_engine, inspect
 
 from service.core.config import Settings
-from service.registry import migrate
-from service.registry import models  # noqa: F401
+from service.registry import (
+    migrate,
+    models,  # noqa: F401
+)
 from service.registry.base import Base
 
 
