@@ -1,0 +1,1 @@
+"""Background jobs (Celery): the stage pipeline and evaluation runs."""

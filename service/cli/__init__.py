@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import typer
 
-from service.cli import db, demo
+from service.cli import db, demo, worker
 
 app = typer.Typer(
     name="clare",
@@ -15,3 +15,4 @@ app = typer.Typer(
 )
 app.add_typer(db.app, name="db")
 app.command("demo")(demo.demo)
+app.command("worker")(worker.worker)

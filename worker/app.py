@@ -1,0 +1,41 @@
+"""The Celery application, configured from CLARE_* settings for either transport.
+
+Embedded default: kombu's SQLite-backed transport and a database result backend, so one machine
+with no servers runs everything. Production: Redis, any number of workers.
+"""
+
+from __future__ import annotations
+
+from celery import Celery
+
+from service.core.config import Settings, get_settings
+
+# Longer than any stage is allowed to train, so Redis never redelivers a stage that is still running.
+VISIBILITY_TIMEOUT_S = 12 * 3600
+
+
+def make_celery(settings: Settings) -> Celery:
+    settings.ensure_dirs()
+    app = Celery(
+        "clare", broker=settings.broker_url, backend=settings.result_backend, include=["worker.tasks"]
+    )
+    app.conf.update(
+        task_serializer="json",
+        result_serializer="json",
+        accept_content=["json"],
+        # A stage is acknowledged only once it has finished; a worker that dies mid-stage gives it back.
+        task_acks_late=True,
+        task_reject_on_worker_lost=True,
+        worker_prefetch_multiplier=1,
+        task_track_started=True,
+        broker_connection_retry_on_startup=True,
+        result_extended=True,
+        worker_hijack_root_logger=False,
+    )
+    if settings.broker_url.startswith(("redis://", "rediss://")):
+        # The SQLite transport hands its options to create_engine, so this is for Redis only.
+        app.conf.broker_transport_options = {"visibility_timeout": VISIBILITY_TIMEOUT_S}
+    return app
+
+
+app = make_celery(get_settings())
