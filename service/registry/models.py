@@ -1,13 +1,34 @@
-"""Registry tables. Every change here needs an Alembic revision in ``migrations/versions``."""
+"""Registry tables. Every change here needs an Alembic revision in ``migrations/versions``.
+
+Old stages, adapters and discriminators are immutable once their stage is ready; the uniqueness
+constraints below make a second row for the same (policy, stage), (policy, layer, stage), ... impossible.
+"""
 
 from __future__ import annotations
 
+from datetime import datetime
 from typing import Any
 
-from sqlalchemy import JSON, Integer, String, Text
-from sqlalchemy.orm import Mapped, mapped_column
+from sqlalchemy import (
+    JSON,
+    Boolean,
+    CheckConstraint,
+    DateTime,
+    Float,
+    ForeignKey,
+    Integer,
+    String,
+    Text,
+    UniqueConstraint,
+    text,
+)
+from sqlalchemy.orm import Mapped, mapped_column, relationship
 
 from service.registry.base import Base, TimestampMixin
+
+STAGE_STATUSES = ("queued", "running", "ready", "failed", "cancelled")
+ROLES = ("robot", "operator", "admin", "viewer")
+DATASET_FORMATS = ("lerobot", "hdf5")
 
 
 class Policy(TimestampMixin, Base):
@@ -19,3 +40,165 @@ class Policy(TimestampMixin, Base):
     name: Mapped[str] = mapped_column(String(128), unique=True, nullable=False)
     description: Mapped[str] = mapped_column(Text, default="", nullable=False)
     feature_schema: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict, nullable=False)
+    policy_config: Mapped[dict[str, Any]] = mapped_column(
+        JSON, default=dict, server_default=text("'{}'"), nullable=False
+    )
+    # Content address of the base checkpoint's directory manifest in the artifact store.
+    base_artifact: Mapped[str] = mapped_column(String(64), default="", server_default="", nullable=False)
+    # The newest ready stage (0 = only the base checkpoint); version n = base + stages 1..n.
+    current_version: Mapped[int] = mapped_column(Integer, default=0, server_default="0", nullable=False)
+
+    stages: Mapped[list[Stage]] = relationship(back_populates="policy", order_by="Stage.index")
+
+
+class Dataset(TimestampMixin, Base):
+    """An uploaded demonstration set, stored only after it validated against the policy's schema."""
+
+    __tablename__ = "datasets"
+    __table_args__ = (
+        UniqueConstraint("policy_id", "sha256", name="uq_datasets_policy_sha256"),
+        CheckConstraint("format IN ('lerobot', 'hdf5')", name="format"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    policy_id: Mapped[int] = mapped_column(ForeignKey("policies.id", ondelete="CASCADE"), nullable=False)
+    sha256: Mapped[str] = mapped_column(String(64), nullable=False)
+    format: Mapped[str] = mapped_column(String(16), nullable=False)
+    filename: Mapped[str] = mapped_column(String(256), default="", nullable=False)
+    tasks: Mapped[list[str]] = mapped_column(JSON, default=list, nullable=False)
+    num_episodes: Mapped[int] = mapped_column(Integer, nullable=False)
+    num_frames: Mapped[int] = mapped_column(Integer, nullable=False)
+    size_bytes: Mapped[int] = mapped_column(Integer, nullable=False)
+    fps: Mapped[int] = mapped_column(Integer, nullable=False)
+    artifact_key: Mapped[str] = mapped_column(String(64), nullable=False)
+    status: Mapped[str] = mapped_column(String(16), default="ready", nullable=False)
+
+
+class Stage(TimestampMixin, Base):
+    """One continual-learning stage n of a policy; ``record`` is clare's StageRecord once it is ready."""
+
+    __tablename__ = "stages"
+    __table_args__ = (
+        UniqueConstraint("policy_id", "index", name="uq_stages_policy_index"),
+        CheckConstraint(
+            "status IN ('queued', 'running', 'ready', 'failed', 'cancelled')",
+            name="status",
+        ),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    policy_id: Mapped[int] = mapped_column(ForeignKey("policies.id", ondelete="CASCADE"), nullable=False)
+    index: Mapped[int] = mapped_column(Integer, nullable=False)
+    status: Mapped[str] = mapped_column(String(16), default="queued", nullable=False)
+    progress: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict, nullable=False)
+    hyperparameters: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict, nullable=False)
+    dataset_id: Mapped[int] = mapped_column(ForeignKey("datasets.id"), nullable=False)
+    record: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+    error: Mapped[str | None] = mapped_column(Text, nullable=True)
+    timings: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict, nullable=False)
+    # Manifest of this stage's new tensors in the artifact store, written before status flips to ready.
+    artifact_key: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    started_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+    finished_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+
+    policy: Mapped[Policy] = relationship(back_populates="stages")
+    dataset: Mapped[Dataset] = relationship()
+
+
+class Adapter(TimestampMixin, Base):
+    """An adapter added to one expandable layer at one stage (Eq. 3)."""
+
+    __tablename__ = "adapters"
+    __table_args__ = (UniqueConstraint("policy_id", "layer", "index", name="uq_adapters_policy_layer_index"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    policy_id: Mapped[int] = mapped_column(ForeignKey("policies.id", ondelete="CASCADE"), nullable=False)
+    layer: Mapped[str] = mapped_column(String(256), nullable=False)
+    index: Mapped[int] = mapped_column(Integer, nullable=False)
+    stage_id: Mapped[int] = mapped_column(ForeignKey("stages.id", ondelete="CASCADE"), nullable=False)
+    num_params: Mapped[int] = mapped_column(Integer, nullable=False)
+
+    stage: Mapped[Stage] = relationship()
+
+
+class Discriminator(TimestampMixin, Base):
+    """The autoencoder of one (layer, stage), its error statistics and the adapter it routes to."""
+
+    __tablename__ = "discriminators"
+    __table_args__ = (
+        UniqueConstraint("policy_id", "layer", "stage_id", name="uq_discriminators_policy_layer_stage"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    policy_id: Mapped[int] = mapped_column(ForeignKey("policies.id", ondelete="CASCADE"), nullable=False)
+    layer: Mapped[str] = mapped_column(String(256), nullable=False)
+    stage_id: Mapped[int] = mapped_column(ForeignKey("stages.id", ondelete="CASCADE"), nullable=False)
+    running_mean: Mapped[float] = mapped_column(Float, nullable=False)
+    running_std: Mapped[float] = mapped_column(Float, nullable=False)
+    adapter_id: Mapped[int] = mapped_column(ForeignKey("adapters.id"), nullable=False)
+    auxiliary: Mapped[bool] = mapped_column(Boolean, nullable=False)
+
+    stage: Mapped[Stage] = relationship()
+    adapter: Mapped[Adapter] = relationship()
+
+
+class StageZScore(Base):
+    """The z-score (Eq. 6) of a stage's data under one existing discriminator, which decided expansion."""
+
+    __tablename__ = "stage_zscores"
+    __table_args__ = (
+        UniqueConstraint("stage_id", "discriminator_id", name="uq_stage_zscores_stage_discriminator"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    stage_id: Mapped[int] = mapped_column(ForeignKey("stages.id", ondelete="CASCADE"), nullable=False)
+    layer: Mapped[str] = mapped_column(String(256), nullable=False)
+    discriminator_id: Mapped[int] = mapped_column(
+        ForeignKey("discriminators.id", ondelete="CASCADE"), nullable=False
+    )
+    z: Mapped[float] = mapped_column(Float, nullable=False)
+    mean_error: Mapped[float] = mapped_column(Float, nullable=False)
+
+
+class Evaluation(TimestampMixin, Base):
+    """r[n][m]: the success rate on task n (learned at stage n) after stage m."""
+
+    __tablename__ = "evaluations"
+    __table_args__ = (
+        UniqueConstraint("policy_id", "task_index", "stage_index", name="uq_evaluations_policy_task_stage"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    policy_id: Mapped[int] = mapped_column(ForeignKey("policies.id", ondelete="CASCADE"), nullable=False)
+    task: Mapped[str] = mapped_column(String(256), nullable=False)
+    task_index: Mapped[int] = mapped_column(Integer, nullable=False)
+    stage_index: Mapped[int] = mapped_column(Integer, nullable=False)
+    success_rate: Mapped[float] = mapped_column(Float, nullable=False)
+    rollouts: Mapped[int] = mapped_column(Integer, nullable=False)
+
+
+class ApiKey(TimestampMixin, Base):
+    """A bearer key; only its sha256 is stored, the prefix lets people tell keys apart."""
+
+    __tablename__ = "api_keys"
+    __table_args__ = (CheckConstraint("role IN ('robot', 'operator', 'admin', 'viewer')", name="role"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    key_hash: Mapped[str] = mapped_column(String(64), unique=True, nullable=False)
+    prefix: Mapped[str] = mapped_column(String(16), nullable=False)
+    role: Mapped[str] = mapped_column(String(16), nullable=False)
+    name: Mapped[str] = mapped_column(String(128), default="", nullable=False)
+    revoked_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+
+
+class AuditEntry(TimestampMixin, Base):
+    """Who changed what: one row per state-changing request."""
+
+    __tablename__ = "audit_log"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    actor_key_id: Mapped[int | None] = mapped_column(ForeignKey("api_keys.id"), nullable=True)
+    actor: Mapped[str] = mapped_column(String(128), nullable=False)
+    action: Mapped[str] = mapped_column(String(64), nullable=False)
+    target: Mapped[str] = mapped_column(String(256), nullable=False)
+    details: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict, nullable=False)
