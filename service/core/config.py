@@ -27,6 +27,17 @@ class Settings(BaseSettings):
     result_backend: str = Field(default="", description="Celery result backend URL.")
     artifact_root: Path | None = Field(default=None, description="Directory of the artifact store.")
     log_level: LogLevel = Field(default="INFO", description="Log level of every CLARE logger.")
+    artifact_backend: Literal["local", "s3"] = Field(default="local", description="Artifact store kind.")
+    s3_bucket: str = Field(default="", description="Bucket of the S3 artifact store.")
+    s3_prefix: str = Field(default="", description="Key prefix inside the S3 bucket.")
+    s3_endpoint_url: str = Field(default="", description="S3-compatible endpoint; empty means AWS.")
+    s3_region: str = Field(default="us-east-1", description="Region of the S3 artifact store.")
+    max_request_bytes: int = Field(default=16 << 20, gt=0, description="Body limit except uploads.")
+    max_upload_bytes: int = Field(default=4 << 30, gt=0, description="Body limit of dataset uploads.")
+    dev_no_auth: bool = Field(default=False, description="Serve without API keys (development only).")
+    serving_refresh_s: float = Field(
+        default=1.0, ge=0, description="How often act re-reads a policy's current version from the registry."
+    )
 
     @model_validator(mode="after")
     def _fill_embedded_defaults(self) -> Settings:
