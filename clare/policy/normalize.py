@@ -1,0 +1,82 @@
+"""Mean/std normalisation of state and action, computed from a dataset and stored with the checkpoint."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from clare.data.episodes import EpisodeDataset
+
+
+@dataclass
+class NormalizationStats:
+    """Per-dimension mean and std of the state and the action (float32 vectors)."""
+
+    state_mean: np.ndarray
+    state_std: np.ndarray
+    action_mean: np.ndarray
+    action_std: np.ndarray
+
+    @classmethod
+    def from_dataset(cls, dataset: EpisodeDataset | list[EpisodeDataset]) -> NormalizationStats:
+        datasets = dataset if isinstance(dataset, list) else [dataset]
+        episodes = [e for d in datasets for e in d.episodes]
+        if not episodes:
+            raise ValueError("cannot compute normalisation statistics of a dataset with no episodes")
+        state = np.concatenate([e.state for e in episodes]).astype(np.float64)
+        action = np.concatenate([e.action for e in episodes]).astype(np.float64)
+        return cls(
+            state_mean=state.mean(0).astype(np.float32),
+            state_std=state.std(0).astype(np.float32),
+            action_mean=action.mean(0).astype(np.float32),
+            action_std=action.std(0).astype(np.float32),
+        )
+
+    @classmethod
+    def identity(cls, state_dim: int, action_dim: int) -> NormalizationStats:
+        return cls(
+            state_mean=np.zeros(state_dim, np.float32),
+            state_std=np.ones(state_dim, np.float32),
+            action_mean=np.zeros(action_dim, np.float32),
+            action_std=np.ones(action_dim, np.float32),
+        )
+
+    def to_dict(self) -> dict[str, list[float]]:
+        return {name: [float(v) for v in getattr(self, name)] for name in self._names()}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> NormalizationStats:
+        missing = [name for name in cls._names() if name not in data]
+        if missing:
+            raise ValueError(f"normalisation statistics are missing {missing}")
+        return cls(**{name: np.asarray(data[name], dtype=np.float32) for name in cls._names()})
+
+    @staticmethod
+    def _names() -> tuple[str, ...]:
+        return ("state_mean", "state_std", "action_mean", "action_std")
+
+
+class Normalizer(nn.Module):
+    """Applies NormalizationStats as tensors; a floor on std keeps constant dimensions finite."""
+
+    def __init__(self, stats: NormalizationStats, std_floor: float) -> None:
+        super().__init__()
+        self.stats = stats
+        for name in NormalizationStats._names():
+            value = torch.as_tensor(getattr(stats, name), dtype=torch.float32)
+            if name.endswith("_std"):
+                value = value.clamp_min(std_floor)
+            self.register_buffer(name, value, persistent=False)
+
+    def state(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.state_mean) / self.state_std
+
+    def action(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.action_mean) / self.action_std
+
+    def unaction(self, x: torch.Tensor) -> torch.Tensor:
+        return x * self.action_std + self.action_mean
