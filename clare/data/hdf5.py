@@ -1,0 +1,357 @@
+"""HDF5 demonstrations in the LIBERO / robomimic layout, read with validation and written back.
+
+The layout: ``data/demo_N/actions`` (T, A), ``data/demo_N/obs/<key>`` per observation, and file
+metadata in ``data.attrs``. LIBERO writes ``problem_info`` (JSON with ``language_instruction``) and
+``env_args``; robomimic writes only ``env_args`` (JSON with ``env_name`` and ``env_kwargs``).
+
+Observation keys map to the feature schema: uint8 (T, H, W, 3) keys named ``<cam>_rgb`` (LIBERO)
+or ``<cam>_image`` (robomimic) become camera ``<cam>``; the low-dimensional keys are concatenated
+into ``observation.state``, in the order stored by :func:`write_hdf5` (``clare_state_keys``), in a
+caller's declared order, or else sorted by name. Images are taken as stored (LIBERO's are rendered
+upside down; a policy trained on them sees them that way).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+from tqdm import tqdm
+
+from clare.data.episodes import Episode, EpisodeDataset
+from clare.data.errors import DatasetError
+from clare.data.schema import FeatureSchema
+
+DEFAULT_FPS = 20
+DEFAULT_MAX_BYTES = 8 << 30
+STATE_KEYS_ATTR = "clare_state_keys"
+_CAMERA_SUFFIXES = ("_rgb", "_image")
+_DEMO = re.compile(r"demo_(\d+)")
+
+
+def write_hdf5(
+    dataset: EpisodeDataset,
+    path: Path,
+    *,
+    state_keys: dict[str, int] | None = None,
+    progress: bool = False,
+) -> Path:
+    """Write ``dataset`` as a LIBERO-style HDF5 file, atomically (temporary file, then rename).
+
+    ``state_keys`` splits ``observation.state`` into named obs keys (for example
+    ``{"ee_pos": 3, "gripper_states": 2}``); by default the whole state is one key, ``state``.
+    """
+    dataset.validate()
+    path = Path(path)
+    keys = state_keys or {"state": dataset.schema.state_dim}
+    if sum(keys.values()) != dataset.schema.state_dim or min(keys.values()) <= 0:
+        raise ValueError(f"state_keys {keys} do not split a state of {dataset.schema.state_dim} values")
+    overlap = {f"{cam}_rgb" for cam in dataset.schema.camera_names} & set(keys)
+    if overlap:
+        raise ValueError(f"state_keys {sorted(overlap)} collide with camera keys")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, staging = tempfile.mkstemp(prefix=f".{path.name}.partial-", dir=path.parent)
+    os.close(handle)
+    try:
+        with h5py.File(staging, "w") as file:
+            data = file.create_group("data")
+            tasks = dataset.tasks
+            if len(tasks) == 1:
+                data.attrs["problem_info"] = json.dumps({"language_instruction": tasks[0]})
+            data.attrs["env_args"] = json.dumps(
+                {"env_name": "clare", "env_kwargs": {"control_freq": dataset.fps}}
+            )
+            data.attrs[STATE_KEYS_ATTR] = json.dumps(list(keys))
+            data.attrs["total"] = dataset.num_frames
+            data.attrs["num_demos"] = len(dataset.episodes)
+            for index, episode in enumerate(
+                tqdm(dataset.episodes, desc="write HDF5", unit="demo", disable=not progress)
+            ):
+                demo = data.create_group(f"demo_{index}")
+                demo.attrs["num_samples"] = episode.length
+                demo.attrs["language_instruction"] = episode.task
+                demo.create_dataset("actions", data=episode.action)
+                obs = demo.create_group("obs")
+                offset = 0
+                for key, width in keys.items():
+                    obs.create_dataset(key, data=episode.state[:, offset : offset + width])
+                    offset += width
+                for cam in dataset.schema.camera_names:
+                    obs.create_dataset(f"{cam}_rgb", data=episode.images[cam])
+        os.replace(staging, path)
+    except BaseException:
+        Path(staging).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def read_hdf5(
+    path: Path,
+    *,
+    task: str | None = None,
+    state_keys: Sequence[str] | None = None,
+    cameras: Sequence[str] | None = None,
+    progress: bool = False,
+    max_bytes: int = DEFAULT_MAX_BYTES,
+) -> EpisodeDataset:
+    """Read and validate a LIBERO / robomimic HDF5 file.
+
+    The instruction is ``task`` if given, else the demo's ``language_instruction`` attribute, else
+    LIBERO's ``problem_info``, else robomimic's ``env_args`` environment name (robomimic files
+    carry no language). ``cameras`` selects cameras by name; ``max_bytes`` bounds what is loaded,
+    checked from the declared dataset shapes before anything is read.
+    """
+    path = Path(path)
+    try:
+        file = h5py.File(path, "r")
+    except OSError as error:
+        raise DatasetError("corrupt_file", f"{path.name} is not a readable HDF5 file: {error}") from None
+    try:
+        with file:
+            return _read(file, path.name, task, state_keys, cameras, progress, max_bytes)
+    except (OSError, KeyError, RuntimeError) as error:
+        raise DatasetError("corrupt_file", f"{path.name} cannot be read: {error}") from None
+
+
+def _read(
+    file: h5py.File,
+    name: str,
+    task: str | None,
+    state_keys: Sequence[str] | None,
+    cameras: Sequence[str] | None,
+    progress: bool,
+    max_bytes: int,
+) -> EpisodeDataset:
+    data = _child(file, "data", name, h5py.Group)
+    demos = sorted(
+        (key for key in data if _DEMO.fullmatch(key)), key=lambda key: int(_DEMO.fullmatch(key).group(1))
+    )
+    if not demos:
+        raise DatasetError("empty", f"{name} has no data/demo_N groups")
+    attrs = data.attrs
+    env_args = _json_attr(attrs, "env_args")
+    problem_info = _json_attr(attrs, "problem_info")
+    fps = _fps(env_args)
+    first = _child(_child(data, demos[0], name, h5py.Group), "obs", f"{demos[0]}", h5py.Group)
+    low_dim, camera_keys = _classify(first, demos[0])
+    state_order = _state_order(attrs, low_dim, state_keys, demos[0])
+    camera_map = _select_cameras(camera_keys, cameras, demos[0])
+    total = 0
+    for demo_name in demos:
+        demo = _child(data, demo_name, name, h5py.Group)
+        for dataset in _datasets(demo, demo_name):
+            total += dataset.size * dataset.dtype.itemsize
+        if total > max_bytes:
+            raise DatasetError("too_large", f"{name} holds more than {max_bytes} bytes of demonstrations")
+
+    state_dim = 0
+    episodes = []
+    image_sizes: dict[str, tuple[int, int]] = {}
+    for demo_name in tqdm(demos, desc="read HDF5", unit="demo", disable=not progress):
+        demo = data[demo_name]
+        actions = _array(_child(demo, "actions", demo_name, h5py.Dataset), f"{demo_name}/actions", 2)
+        length = actions.shape[0]
+        if length == 0:
+            raise DatasetError("empty", f"{demo_name} has no frames")
+        num_samples = demo.attrs.get("num_samples")
+        if num_samples is not None and int(num_samples) != length:
+            raise DatasetError(
+                "corrupt_file",
+                f"{demo_name}: num_samples is {int(num_samples)} but actions has {length} rows",
+            )
+        obs = _child(demo, "obs", demo_name, h5py.Group)
+        parts = []
+        for key in state_order:
+            part = _array(_child(obs, key, f"{demo_name}/obs", h5py.Dataset), f"{demo_name}/obs/{key}", 2)
+            parts.append(_same_length(part, length, f"{demo_name}/obs/{key}").astype(np.float32))
+        state = np.concatenate(parts, axis=1)
+        if episodes and state.shape[1] != state_dim:
+            raise DatasetError(
+                "schema_mismatch", f"{demo_name}: state has {state.shape[1]} values, demo 0 has {state_dim}"
+            )
+        state_dim = state.shape[1]
+        images = {}
+        for cam, key in camera_map.items():
+            frames = _child(obs, key, f"{demo_name}/obs", h5py.Dataset)
+            if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3:
+                raise DatasetError(
+                    "schema_mismatch",
+                    f"{demo_name}/obs/{key} has shape {frames.shape} and dtype {frames.dtype}, "
+                    "expected (T, H, W, 3) uint8",
+                )
+            images[cam] = _same_length(frames[()], length, f"{demo_name}/obs/{key}")
+            size = (images[cam].shape[1], images[cam].shape[2])
+            if image_sizes.setdefault(cam, size) != size:
+                raise DatasetError(
+                    "schema_mismatch",
+                    f"{demo_name}/obs/{key} is {size}, earlier demos are {image_sizes[cam]}",
+                )
+        instruction = task or _instruction(demo.attrs, problem_info, env_args)
+        if not instruction:
+            raise DatasetError(
+                "schema_mismatch",
+                f"{demo_name} has no task instruction (no language_instruction, problem_info or env_args)",
+            )
+        episodes.append(
+            Episode(task=instruction, state=state, action=actions.astype(np.float32), images=images)
+        )
+    schema = FeatureSchema(state_dim=state_dim, action_dim=episodes[0].action.shape[1], cameras=image_sizes)
+    for demo_name, episode in zip(demos, episodes, strict=True):
+        if episode.action.shape[1] != schema.action_dim:
+            raise DatasetError(
+                "schema_mismatch",
+                f"{demo_name}/actions has {episode.action.shape[1]} values, demo 0 has {schema.action_dim}",
+            )
+    dataset = EpisodeDataset(schema=schema, episodes=episodes, fps=fps)
+    dataset.validate()
+    return dataset
+
+
+def _child(group: h5py.Group, key: str, where: str, kind: type | tuple[type, ...]) -> Any:
+    """The member ``key`` of ``group``, refusing links that could reach outside the file."""
+    link = group.get(key, getlink=True)
+    if link is None:
+        raise DatasetError("corrupt_file", f"{where} has no {key!r}")
+    if not isinstance(link, h5py.HardLink):
+        raise DatasetError(
+            "unsafe_archive", f"{where}/{key} is a {type(link).__name__}; links are not accepted"
+        )
+    member = group[key]
+    if not isinstance(member, kind):
+        expected = "group" if kind is h5py.Group else "dataset"
+        raise DatasetError("corrupt_file", f"{where}/{key} is not an HDF5 {expected}")
+    if isinstance(member, h5py.Dataset) and (member.is_virtual or member.external):
+        raise DatasetError("unsafe_archive", f"{where}/{key} stores its data outside the file")
+    return member
+
+
+def _datasets(group: h5py.Group, where: str) -> list[h5py.Dataset]:
+    found = []
+    for key in group:
+        member = _child(group, key, where, (h5py.Group, h5py.Dataset))
+        found.extend(_datasets(member, f"{where}/{key}") if isinstance(member, h5py.Group) else [member])
+    return found
+
+
+def _json_attr(attrs: h5py.AttributeManager, key: str) -> dict[str, Any]:
+    raw = attrs.get(key)
+    if raw is None:
+        return {}
+    if isinstance(raw, bytes):
+        raw = raw.decode("utf-8", errors="replace")
+    try:
+        value = json.loads(str(raw))
+    except json.JSONDecodeError as error:
+        raise DatasetError("corrupt_file", f"data.attrs[{key!r}] is not valid JSON: {error}") from None
+    if not isinstance(value, dict):
+        raise DatasetError("corrupt_file", f"data.attrs[{key!r}] is not a JSON object")
+    return value
+
+
+def _fps(env_args: dict[str, Any]) -> int:
+    kwargs = env_args.get("env_kwargs")
+    value = kwargs.get("control_freq") if isinstance(kwargs, dict) else None
+    if value is None:
+        return DEFAULT_FPS
+    if not isinstance(value, int | float) or value <= 0 or int(value) != value:
+        raise DatasetError("corrupt_file", f"env_args control_freq {value!r} is not a positive integer")
+    return int(value)
+
+
+def _classify(obs: h5py.Group, where: str) -> tuple[list[str], dict[str, str]]:
+    """Split obs keys into low-dimensional keys and cameras (camera name -> key)."""
+    low_dim, cameras = [], {}
+    for key in obs:
+        member = _child(obs, key, f"{where}/obs", h5py.Dataset)
+        camera = next((key.removesuffix(s) for s in _CAMERA_SUFFIXES if key.endswith(s) and key != s), None)
+        if camera and member.ndim == 4:
+            cameras[camera] = key
+        elif member.ndim in (1, 2) and np.issubdtype(member.dtype, np.number):
+            low_dim.append(key)
+    return sorted(low_dim), cameras
+
+
+def _state_order(
+    attrs: h5py.AttributeManager, low_dim: list[str], declared: Sequence[str] | None, where: str
+) -> list[str]:
+    if declared is not None:
+        order = list(declared)
+    elif STATE_KEYS_ATTR in attrs:
+        order = _json_list(attrs[STATE_KEYS_ATTR])
+    else:
+        order = low_dim
+    missing = [key for key in order if key not in low_dim]
+    if missing:
+        raise DatasetError(
+            "schema_mismatch", f"{where}/obs has no low-dimensional key {missing[0]!r} (has {low_dim})"
+        )
+    if not order:
+        raise DatasetError(
+            "schema_mismatch", f"{where}/obs has no low-dimensional keys for observation.state"
+        )
+    return order
+
+
+def _json_list(raw: Any) -> list[str]:
+    try:
+        value = json.loads(raw.decode() if isinstance(raw, bytes) else str(raw))
+    except json.JSONDecodeError:
+        value = None
+    if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+        raise DatasetError("corrupt_file", f"data.attrs[{STATE_KEYS_ATTR!r}] is not a JSON list of names")
+    return value
+
+
+def _select_cameras(available: dict[str, str], wanted: Sequence[str] | None, where: str) -> dict[str, str]:
+    if wanted is None:
+        return dict(sorted(available.items()))
+    missing = [cam for cam in wanted if cam not in available]
+    if missing:
+        raise DatasetError(
+            "schema_mismatch", f"{where}/obs has no camera {missing[0]!r} (has {sorted(available)})"
+        )
+    return {cam: available[cam] for cam in wanted}
+
+
+def _array(dataset: h5py.Dataset, where: str, ndim: int) -> np.ndarray:
+    array = dataset[()]
+    if array.ndim == 1 and ndim == 2:
+        array = array[:, None]
+    if array.ndim != ndim or not np.issubdtype(array.dtype, np.number):
+        raise DatasetError(
+            "schema_mismatch",
+            f"{where} has shape {array.shape} and dtype {array.dtype}, expected a (T, D) number array",
+        )
+    if np.issubdtype(array.dtype, np.floating) and not np.isfinite(array).all():
+        raise DatasetError("non_finite", f"{where} contains NaN or inf")
+    return array
+
+
+def _same_length(array: np.ndarray, length: int, where: str) -> np.ndarray:
+    if array.shape[0] != length:
+        raise DatasetError("corrupt_file", f"{where} has {array.shape[0]} frames, actions has {length}")
+    return array
+
+
+def _instruction(
+    demo_attrs: h5py.AttributeManager, problem_info: dict[str, Any], env_args: dict[str, Any]
+) -> str:
+    for value in (
+        demo_attrs.get("language_instruction"),
+        problem_info.get("language_instruction"),
+        env_args.get("env_name"),
+    ):
+        if isinstance(value, bytes):
+            value = value.decode("utf-8", errors="replace")
+        if isinstance(value, list | np.ndarray):
+            value = " ".join(str(v) for v in value)
+        if isinstance(value, str) and value.strip():
+            return value.strip()
+    return ""

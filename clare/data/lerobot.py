@@ -1,0 +1,648 @@
+"""LeRobot v3 datasets on disk, read with full validation and written in the same layout.
+
+The layout is LeRobot's ``codebase_version`` v3.0: ``meta/info.json`` (fps, features, totals, path
+templates), ``meta/tasks.parquet`` (task strings as the pandas index, ``task_index`` column),
+``meta/episodes/chunk-000/file-000.parquet`` (one row per episode: length, tasks, where its frames
+are), ``meta/stats.json`` and ``data/chunk-000/file-000.parquet`` with one row per frame.
+
+Camera streams are stored the way LeRobot stores ``dtype: "image"`` features: a struct
+``{"bytes": PNG, "path": null}`` per frame inside the parquet. LeRobot's default, ``dtype: "video"``
+(mp4 files under ``videos/``), needs a video decoder we do not depend on: such datasets are
+rejected with a DatasetError naming the video feature, so re-export them with images.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from io import BytesIO
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+from PIL import Image
+from tqdm import tqdm
+
+from clare.data.episodes import Episode, EpisodeDataset
+from clare.data.errors import DatasetError
+from clare.data.schema import ACTION, IMAGE_PREFIX, STATE, FeatureSchema
+
+CODEBASE_VERSION = "v3.0"
+CHUNKS_SIZE = 1000
+INFO_PATH = "meta/info.json"
+STATS_PATH = "meta/stats.json"
+TASKS_PATH = "meta/tasks.parquet"
+DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+DEFAULT_MAX_BYTES = 8 << 30
+
+_INDEX_FEATURES = {
+    "timestamp": {"dtype": "float32", "shape": [1], "names": None},
+    "frame_index": {"dtype": "int64", "shape": [1], "names": None},
+    "episode_index": {"dtype": "int64", "shape": [1], "names": None},
+    "index": {"dtype": "int64", "shape": [1], "names": None},
+    "task_index": {"dtype": "int64", "shape": [1], "names": None},
+}
+_FLOAT_TYPES = {"float32": pa.float32(), "float64": pa.float64()}
+_IMAGE_FORMATS = {"PNG", "JPEG"}
+
+
+# ----------------------------------------------------------------------------------------------- writing
+
+
+def write_lerobot(dataset: EpisodeDataset, root: Path, *, progress: bool = False) -> Path:
+    """Write ``dataset`` as a LeRobot v3 dataset at ``root`` (a new or empty directory).
+
+    Files are written to a temporary directory beside ``root`` and moved into place at the end, so
+    a failure leaves nothing behind.
+    """
+    dataset.validate()
+    root = Path(root)
+    if root.exists() and (not root.is_dir() or any(root.iterdir())):
+        raise FileExistsError(f"{root} exists and is not an empty directory")
+    root.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{root.name}.partial-", dir=root.parent))
+    try:
+        _write_into(dataset, staging, progress)
+        if root.exists():
+            root.rmdir()
+        os.rename(staging, root)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return root
+
+
+def _write_into(dataset: EpisodeDataset, root: Path, progress: bool) -> None:
+    schema = dataset.schema
+    tasks = list(dict.fromkeys(episode.task for episode in dataset.episodes))
+    task_index = {task: i for i, task in enumerate(tasks)}
+    stats = _StatsAccumulator(schema)
+    columns: dict[str, list[pa.Array]] = {}
+    episode_rows: list[dict[str, Any]] = []
+    start = 0
+    for index, episode in enumerate(
+        tqdm(dataset.episodes, desc="write LeRobot v3", unit="episode", disable=not progress)
+    ):
+        length = episode.length
+        frame_index = np.arange(length, dtype=np.int64)
+        arrays: dict[str, pa.Array] = {
+            STATE: _fixed_list(episode.state),
+            **{schema.image_key(cam): _png_structs(episode.images[cam]) for cam in schema.camera_names},
+            ACTION: _fixed_list(episode.action),
+            "timestamp": pa.array((frame_index / dataset.fps).astype(np.float32)),
+            "frame_index": pa.array(frame_index),
+            "episode_index": pa.array(np.full(length, index, dtype=np.int64)),
+            "index": pa.array(start + frame_index),
+            "task_index": pa.array(np.full(length, task_index[episode.task], dtype=np.int64)),
+        }
+        for name, array in arrays.items():
+            columns.setdefault(name, []).append(array)
+        row: dict[str, Any] = {
+            "episode_index": index,
+            "tasks": [episode.task],
+            "length": length,
+            "data/chunk_index": 0,
+            "data/file_index": 0,
+            "dataset_from_index": start,
+            "dataset_to_index": start + length,
+            "meta/episodes/chunk_index": 0,
+            "meta/episodes/file_index": 0,
+        }
+        for name, values in (("observation.state", episode.state), (ACTION, episode.action)):
+            for stat, value in _vector_stats(values).items():
+                row[f"stats/{name}/{stat}"] = value
+        episode_rows.append(row)
+        stats.add(episode)
+        start += length
+
+    features = _info_features(schema)
+    data = pa.table({name: pa.concat_arrays(parts) for name, parts in columns.items()})
+    data = data.replace_schema_metadata(
+        {"huggingface": json.dumps({"info": {"features": _hf_features(schema)}})}
+    )
+    _write_parquet(data, root / DATA_PATH.format(chunk_index=0, file_index=0))
+    _write_parquet(
+        pa.Table.from_pylist(episode_rows), root / EPISODES_PATH.format(chunk_index=0, file_index=0)
+    )
+    _write_parquet(_tasks_table(tasks), root / TASKS_PATH)
+    _write_json(root / STATS_PATH, stats.result())
+    info = {
+        "codebase_version": CODEBASE_VERSION,
+        "robot_type": None,
+        "total_episodes": len(dataset.episodes),
+        "total_frames": start,
+        "total_tasks": len(tasks),
+        "chunks_size": CHUNKS_SIZE,
+        "data_files_size_in_mb": 100,
+        "video_files_size_in_mb": 500,
+        "fps": dataset.fps,
+        "splits": {"train": f"0:{len(dataset.episodes)}"},
+        "data_path": DATA_PATH,
+        "video_path": None,
+        "features": features,
+    }
+    _write_json(root / INFO_PATH, info)
+
+
+def _fixed_list(values: np.ndarray) -> pa.Array:
+    values = np.ascontiguousarray(values, dtype=np.float32)
+    return pa.FixedSizeListArray.from_arrays(pa.array(values.reshape(-1)), values.shape[1])
+
+
+def _png_structs(frames: np.ndarray) -> pa.Array:
+    encoded = []
+    for frame in frames:
+        buffer = BytesIO()
+        Image.fromarray(frame, mode="RGB").save(buffer, format="PNG", compress_level=1)
+        encoded.append(buffer.getvalue())
+    return pa.StructArray.from_arrays(
+        [pa.array(encoded, pa.binary()), pa.nulls(len(encoded), pa.string())], names=["bytes", "path"]
+    )
+
+
+def _info_features(schema: FeatureSchema) -> dict[str, Any]:
+    features: dict[str, Any] = {
+        STATE: {
+            "dtype": "float32",
+            "shape": [schema.state_dim],
+            "names": [f"state_{i}" for i in range(schema.state_dim)],
+        }
+    }
+    for cam in schema.camera_names:
+        h, w = schema.cameras[cam]
+        features[schema.image_key(cam)] = {
+            "dtype": "image",
+            "shape": [h, w, 3],
+            "names": ["height", "width", "channels"],
+        }
+    features[ACTION] = {
+        "dtype": "float32",
+        "shape": [schema.action_dim],
+        "names": [f"action_{i}" for i in range(schema.action_dim)],
+    }
+    features.update(_INDEX_FEATURES)
+    return features
+
+
+def _hf_features(schema: FeatureSchema) -> dict[str, Any]:
+    """The Hugging Face ``datasets`` feature description, so ``datasets`` decodes the image structs."""
+
+    def sequence(length: int) -> dict[str, Any]:
+        return {"feature": {"dtype": "float32", "_type": "Value"}, "length": length, "_type": "Sequence"}
+
+    features: dict[str, Any] = {STATE: sequence(schema.state_dim)}
+    features.update({schema.image_key(cam): {"_type": "Image"} for cam in schema.camera_names})
+    features[ACTION] = sequence(schema.action_dim)
+    features.update(
+        {name: {"dtype": spec["dtype"], "_type": "Value"} for name, spec in _INDEX_FEATURES.items()}
+    )
+    return features
+
+
+def _tasks_table(tasks: list[str]) -> pa.Table:
+    """Tasks with pandas metadata making ``task`` the index, as ``pandas.read_parquet`` expects."""
+    table = pa.table({"task_index": pa.array(np.arange(len(tasks), dtype=np.int64)), "task": pa.array(tasks)})
+    pandas_meta = {
+        "index_columns": ["task"],
+        "column_indexes": [],
+        "columns": [
+            {
+                "name": "task_index",
+                "field_name": "task_index",
+                "pandas_type": "int64",
+                "numpy_type": "int64",
+                "metadata": None,
+            },
+            {
+                "name": "task",
+                "field_name": "task",
+                "pandas_type": "unicode",
+                "numpy_type": "object",
+                "metadata": None,
+            },
+        ],
+        "creator": {"library": "pyarrow", "version": pa.__version__},
+        "pandas_version": "2.2.0",
+    }
+    return table.replace_schema_metadata({"pandas": json.dumps(pandas_meta)})
+
+
+def _vector_stats(values: np.ndarray) -> dict[str, list[float] | list[int]]:
+    values = values.astype(np.float64)
+    return {
+        "min": values.min(axis=0).tolist(),
+        "max": values.max(axis=0).tolist(),
+        "mean": values.mean(axis=0).tolist(),
+        "std": values.std(axis=0).tolist(),
+        "count": [int(values.shape[0])],
+    }
+
+
+class _StatsAccumulator:
+    """Dataset-wide statistics in LeRobot's stats.json form, gathered one episode at a time."""
+
+    def __init__(self, schema: FeatureSchema) -> None:
+        self.schema = schema
+        self.vectors: dict[str, list[np.ndarray]] = {STATE: [], ACTION: []}
+        self.images: dict[str, dict[str, Any]] = {}
+
+    def add(self, episode: Episode) -> None:
+        self.vectors[STATE].append(episode.state)
+        self.vectors[ACTION].append(episode.action)
+        for cam, frames in episode.images.items():
+            pixels = frames.reshape(-1, 3).astype(np.float64) / 255.0
+            entry = self.images.setdefault(
+                cam, {"sum": np.zeros(3), "sq": np.zeros(3), "min": np.ones(3), "max": np.zeros(3), "n": 0}
+            )
+            entry["sum"] += pixels.sum(axis=0)
+            entry["sq"] += (pixels**2).sum(axis=0)
+            entry["min"] = np.minimum(entry["min"], pixels.min(axis=0))
+            entry["max"] = np.maximum(entry["max"], pixels.max(axis=0))
+            entry["n"] += pixels.shape[0]
+
+    def result(self) -> dict[str, Any]:
+        stats: dict[str, Any] = {
+            name: _vector_stats(np.concatenate(parts)) for name, parts in self.vectors.items()
+        }
+        for cam, entry in self.images.items():
+            mean = entry["sum"] / entry["n"]
+            std = np.sqrt(np.maximum(entry["sq"] / entry["n"] - mean**2, 0.0))
+            frames = entry["n"] // (self.schema.cameras[cam][0] * self.schema.cameras[cam][1])
+
+            def per_channel(value: np.ndarray) -> list[list[list[float]]]:
+                return value.reshape(3, 1, 1).tolist()
+
+            stats[self.schema.image_key(cam)] = {
+                "min": per_channel(entry["min"]),
+                "max": per_channel(entry["max"]),
+                "mean": per_channel(mean),
+                "std": per_channel(std),
+                "count": [int(frames)],
+            }
+        return stats
+
+
+def _write_parquet(table: pa.Table, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pq.write_table(table, path)
+
+
+def _write_json(path: Path, data: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=4, ensure_ascii=False))
+
+
+# ----------------------------------------------------------------------------------------------- reading
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """What info.json promises: the feature schema, the dtypes on disk and the totals."""
+
+    schema: FeatureSchema
+    fps: int
+    dtypes: dict[str, str]
+    total_episodes: int | None
+    total_frames: int | None
+
+
+def read_lerobot(root: Path, *, progress: bool = False, max_bytes: int = DEFAULT_MAX_BYTES) -> EpisodeDataset:
+    """Read and validate a LeRobot v3 dataset directory.
+
+    Checks that info.json exists and parses, that ``observation.state`` and ``action`` are present
+    with the declared shapes and float dtypes, that every camera is an ``image`` feature (``video``
+    is rejected), that values are finite and that episode lengths agree with ``meta/episodes``.
+    ``max_bytes`` bounds the unpacked size of the parquet data, read from its metadata first.
+    """
+    root = Path(root)
+    layout = _read_info(root)
+    tasks = _read_tasks(root)
+    episodes_meta = _read_episodes_meta(root)
+    table = _read_data(root, layout, max_bytes)
+    columns = _frame_columns(table, layout)
+    order = np.lexsort((columns["frame_index"], columns["episode_index"]))
+    episode_of_row = columns["episode_index"][order]
+    found, starts, counts = np.unique(episode_of_row, return_index=True, return_counts=True)
+    found_lengths = dict(zip(found.tolist(), zip(starts.tolist(), counts.tolist(), strict=True), strict=True))
+
+    listed = [int(i) for i in episodes_meta["episode_index"]]
+    if len(set(listed)) != len(listed):
+        raise DatasetError("corrupt_file", "meta/episodes lists an episode_index more than once")
+    unlisted = sorted(set(found_lengths) - set(listed))
+    if unlisted:
+        raise DatasetError(
+            "corrupt_file", f"data/ has frames of episodes {unlisted[:5]} missing from meta/episodes"
+        )
+    if layout.total_episodes is not None and layout.total_episodes != len(listed):
+        raise DatasetError(
+            "corrupt_file",
+            f"info.json says total_episodes={layout.total_episodes}, meta/episodes lists {len(listed)}",
+        )
+    if layout.total_frames is not None and layout.total_frames != table.num_rows:
+        raise DatasetError(
+            "corrupt_file", f"info.json says total_frames={layout.total_frames}, data/ holds {table.num_rows}"
+        )
+
+    episodes = []
+    for position, episode_index in enumerate(
+        tqdm(listed, desc="read LeRobot v3", unit="episode", disable=not progress)
+    ):
+        where = f"episode {episode_index}"
+        length = int(episodes_meta["length"][position])
+        if length == 0:
+            raise DatasetError("empty", f"{where} has no frames (meta/episodes length 0)")
+        start, count = found_lengths.get(episode_index, (0, 0))
+        if count != length:
+            raise DatasetError(
+                "corrupt_file", f"{where}: meta/episodes says {length} frames, data/ holds {count}"
+            )
+        rows = order[start : start + count]
+        if not np.array_equal(columns["frame_index"][rows], np.arange(length)):
+            raise DatasetError("corrupt_file", f"{where}: frame_index is not 0..{length - 1}")
+        task_ids = np.unique(columns["task_index"][rows])
+        if task_ids.size != 1:
+            raise DatasetError(
+                "schema_mismatch",
+                f"{where} has {task_ids.size} task indices; CLARE needs one instruction per episode",
+            )
+        task_id = int(task_ids[0])
+        if task_id not in tasks:
+            raise DatasetError("corrupt_file", f"{where}: task_index {task_id} is not in meta/tasks.parquet")
+        images = {
+            cam: _decode_images(table.column(layout.schema.image_key(cam)), rows, layout, cam, where)
+            for cam in layout.schema.camera_names
+        }
+        episodes.append(
+            Episode(
+                task=tasks[task_id],
+                state=columns[STATE][rows].astype(np.float32),
+                action=columns[ACTION][rows].astype(np.float32),
+                images=images,
+            )
+        )
+    dataset = EpisodeDataset(schema=layout.schema, episodes=episodes, fps=layout.fps)
+    dataset.validate()
+    return dataset
+
+
+def _read_json(path: Path, what: str) -> Any:
+    if not path.is_file():
+        raise DatasetError("corrupt_file", f"{what} is missing: not a LeRobot v3 dataset")
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise DatasetError("corrupt_file", f"{what} is not valid JSON: {error}") from None
+
+
+def _read_info(root: Path) -> _Layout:
+    info = _read_json(root / INFO_PATH, INFO_PATH)
+    if not isinstance(info, dict) or not isinstance(info.get("features"), dict):
+        raise DatasetError("corrupt_file", f"{INFO_PATH} has no 'features' object")
+    version = str(info.get("codebase_version", ""))
+    if not version.startswith("v3."):
+        raise DatasetError(
+            "corrupt_file",
+            f"{INFO_PATH} has codebase_version {version!r}; only LeRobot v3.x datasets are read",
+        )
+    fps = info.get("fps")
+    if isinstance(fps, float) and fps.is_integer():
+        fps = int(fps)
+    if not isinstance(fps, int) or isinstance(fps, bool) or fps <= 0:
+        raise DatasetError("corrupt_file", f"{INFO_PATH} has no positive integer 'fps' (got {fps!r})")
+    features: dict[str, Any] = info["features"]
+    dims: dict[str, int] = {}
+    dtypes: dict[str, str] = {}
+    for name in (STATE, ACTION):
+        spec = features.get(name)
+        if not isinstance(spec, dict):
+            raise DatasetError("schema_mismatch", f"{INFO_PATH} has no feature {name!r}")
+        dtype = spec.get("dtype")
+        if dtype not in _FLOAT_TYPES:
+            raise DatasetError(
+                "schema_mismatch", f"feature {name!r} has dtype {dtype!r}, expected float32 or float64"
+            )
+        shape = _shape(spec, name)
+        if len(shape) != 1:
+            raise DatasetError(
+                "schema_mismatch", f"feature {name!r} has shape {shape}, expected one dimension"
+            )
+        dims[name] = shape[0]
+        dtypes[name] = dtype
+    cameras: dict[str, tuple[int, int]] = {}
+    for name, spec in features.items():
+        if not name.startswith(IMAGE_PREFIX):
+            continue
+        dtype = spec.get("dtype") if isinstance(spec, dict) else None
+        if dtype == "video":
+            raise DatasetError(
+                "schema_mismatch",
+                f"feature {name!r} is video-encoded (dtype 'video'); only 'image' features stored in the "
+                "parquet files can be read: re-export the dataset without videos",
+            )
+        if dtype != "image":
+            raise DatasetError("schema_mismatch", f"feature {name!r} has dtype {dtype!r}, expected 'image'")
+        shape = _shape(spec, name)
+        names = spec.get("names") or []
+        channel_first = len(names) == 3 and str(names[0]).startswith("channel")
+        hwc = (shape[1], shape[2], shape[0]) if channel_first and len(shape) == 3 else shape
+        if len(hwc) != 3 or hwc[2] != 3:
+            raise DatasetError(
+                "schema_mismatch", f"feature {name!r} has shape {shape}, expected (height, width, 3)"
+            )
+        cameras[name.removeprefix(IMAGE_PREFIX)] = (hwc[0], hwc[1])
+    schema = FeatureSchema(state_dim=dims[STATE], action_dim=dims[ACTION], cameras=cameras)
+    return _Layout(
+        schema=schema,
+        fps=fps,
+        dtypes=dtypes,
+        total_episodes=_optional_int(info, "total_episodes"),
+        total_frames=_optional_int(info, "total_frames"),
+    )
+
+
+def _shape(spec: dict[str, Any], name: str) -> tuple[int, ...]:
+    shape = spec.get("shape")
+    if not isinstance(shape, list | tuple) or not all(isinstance(d, int) and d > 0 for d in shape):
+        raise DatasetError("schema_mismatch", f"feature {name!r} has an invalid shape {shape!r}")
+    return tuple(shape)
+
+
+def _optional_int(info: dict[str, Any], key: str) -> int | None:
+    value = info.get(key)
+    if value is None:
+        return None
+    if not isinstance(value, int) or value < 0:
+        raise DatasetError("corrupt_file", f"{INFO_PATH} has an invalid {key!r}: {value!r}")
+    return value
+
+
+def _read_parquet(path: Path, what: str, columns: list[str] | None = None) -> pa.Table:
+    if not path.is_file():
+        raise DatasetError("corrupt_file", f"{what} is missing")
+    try:
+        return pq.read_table(path, columns=columns)
+    except (pa.ArrowException, OSError) as error:
+        raise DatasetError("corrupt_file", f"{what} cannot be read: {error}") from None
+
+
+def _read_tasks(root: Path) -> dict[int, str]:
+    table = _read_parquet(root / TASKS_PATH, TASKS_PATH)
+    text_column = next((c for c in ("task", "__index_level_0__") if c in table.column_names), None)
+    if text_column is None or "task_index" not in table.column_names:
+        raise DatasetError("corrupt_file", f"{TASKS_PATH} needs a 'task' index and a 'task_index' column")
+    indices = table.column("task_index").to_pylist()
+    texts = table.column(text_column).to_pylist()
+    if not all(isinstance(i, int) for i in indices) or not all(isinstance(t, str) for t in texts):
+        raise DatasetError("corrupt_file", f"{TASKS_PATH} holds non-integer indices or non-text tasks")
+    return dict(zip(indices, texts, strict=True))
+
+
+def _read_episodes_meta(root: Path) -> dict[str, list[Any]]:
+    paths = sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+    if not paths:
+        raise DatasetError("corrupt_file", "meta/episodes/ has no parquet files")
+    listed: dict[str, list[Any]] = {"episode_index": [], "length": []}
+    for path in paths:
+        what = str(path.relative_to(root))
+        table = _read_parquet(path, what)
+        for column in listed:
+            if column not in table.column_names:
+                raise DatasetError("corrupt_file", f"{what} has no {column!r} column")
+            values = table.column(column).to_pylist()
+            if not all(isinstance(v, int) and v >= 0 for v in values):
+                raise DatasetError("corrupt_file", f"{what}: {column!r} must hold non-negative integers")
+            listed[column].extend(values)
+    return listed
+
+
+def _read_data(root: Path, layout: _Layout, max_bytes: int) -> pa.Table:
+    paths = sorted((root / "data").glob("chunk-*/file-*.parquet"))
+    if not paths:
+        raise DatasetError("corrupt_file", "data/ has no parquet files")
+    resolved_root = root.resolve()
+    names = [STATE, *(layout.schema.image_key(c) for c in layout.schema.camera_names), ACTION]
+    names += ["episode_index", "frame_index", "task_index"]
+    tables = []
+    total = 0
+    for path in paths:
+        what = str(path.relative_to(root))
+        if not path.resolve().is_relative_to(resolved_root):
+            raise DatasetError("unsafe_archive", f"{what} links outside the dataset directory")
+        try:
+            metadata = pq.read_metadata(path)
+        except (pa.ArrowException, OSError) as error:
+            raise DatasetError("corrupt_file", f"{what} cannot be read: {error}") from None
+        for group in range(metadata.num_row_groups):
+            row_group = metadata.row_group(group)
+            total += sum(row_group.column(c).total_uncompressed_size for c in range(row_group.num_columns))
+        if total > max_bytes:
+            raise DatasetError("too_large", f"data/ unpacks to more than {max_bytes} bytes")
+        present = set(metadata.schema.to_arrow_schema().names)
+        missing = [name for name in names if name not in present]
+        if missing:
+            raise DatasetError("schema_mismatch", f"{what} has no column {missing[0]!r}")
+        tables.append(_read_parquet(path, what, columns=names))
+    try:
+        table = pa.concat_tables(tables)
+    except pa.ArrowInvalid as error:
+        raise DatasetError("schema_mismatch", f"data files disagree on their columns: {error}") from None
+    schema = layout.schema
+    frame_bytes = 4 * (schema.state_dim + schema.action_dim) + sum(
+        h * w * 3 for h, w in schema.cameras.values()
+    )
+    if table.num_rows * frame_bytes > max_bytes:
+        raise DatasetError(
+            "too_large",
+            f"{table.num_rows} frames of {frame_bytes} bytes each exceed the {max_bytes}-byte limit",
+        )
+    return table
+
+
+def _frame_columns(table: pa.Table, layout: _Layout) -> dict[str, np.ndarray]:
+    columns = {name: _integer_column(table, name) for name in ("episode_index", "frame_index", "task_index")}
+    for name in (STATE, ACTION):
+        dim = layout.schema.state_dim if name == STATE else layout.schema.action_dim
+        columns[name] = _vector_column(table, name, dim, layout.dtypes[name])
+    return columns
+
+
+def _integer_column(table: pa.Table, name: str) -> np.ndarray:
+    column = table.column(name)
+    if not pa.types.is_integer(column.type) or column.null_count:
+        raise DatasetError(
+            "schema_mismatch", f"column {name!r} must hold integers without nulls, got {column.type}"
+        )
+    return column.to_numpy().astype(np.int64)
+
+
+def _vector_column(table: pa.Table, name: str, dim: int, dtype: str) -> np.ndarray:
+    column = table.column(name).combine_chunks()
+    kind = column.type
+    if not (pa.types.is_fixed_size_list(kind) or pa.types.is_list(kind) or pa.types.is_large_list(kind)):
+        raise DatasetError("schema_mismatch", f"column {name!r} has type {kind}, expected a list of {dtype}")
+    if kind.value_type != _FLOAT_TYPES[dtype]:
+        raise DatasetError(
+            "schema_mismatch",
+            f"column {name!r} holds {kind.value_type}, but info.json declares dtype {dtype}",
+        )
+    if column.null_count:
+        raise DatasetError("schema_mismatch", f"column {name!r} has missing rows")
+    lengths = pc.list_value_length(column).to_numpy(zero_copy_only=False)
+    bad = np.flatnonzero(lengths != dim)
+    if bad.size:
+        raise DatasetError(
+            "schema_mismatch",
+            f"column {name!r} row {int(bad[0])} has shape ({int(lengths[bad[0]])},), "
+            f"info.json declares ({dim},)",
+        )
+    values = column.flatten()
+    if values.null_count:
+        raise DatasetError("schema_mismatch", f"column {name!r} has missing values")
+    return values.to_numpy(zero_copy_only=False).reshape(len(column), dim)
+
+
+def _decode_images(
+    column: pa.ChunkedArray, rows: np.ndarray, layout: _Layout, cam: str, where: str
+) -> np.ndarray:
+    name = layout.schema.image_key(cam)
+    if not pa.types.is_struct(column.type) or column.type.get_field_index("bytes") < 0:
+        raise DatasetError(
+            "schema_mismatch", f"column {name!r} has type {column.type}, expected an image struct"
+        )
+    height, width = layout.schema.cameras[cam]
+    encoded = column.take(pa.array(rows)).combine_chunks().field("bytes").to_pylist()
+    frames = np.empty((len(rows), height, width, 3), dtype=np.uint8)
+    for i, data in enumerate(encoded):
+        if data is None:
+            raise DatasetError("corrupt_file", f"{where}: {name} frame {i} has no embedded image bytes")
+        try:
+            image = Image.open(BytesIO(data))
+        except (OSError, Image.DecompressionBombError) as error:
+            raise DatasetError(
+                "corrupt_file", f"{where}: {name} frame {i} is not a readable image: {error}"
+            ) from None
+        with image:
+            if image.format not in _IMAGE_FORMATS:
+                raise DatasetError(
+                    "corrupt_file", f"{where}: {name} frame {i} is {image.format}, not PNG or JPEG"
+                )
+            if image.size != (width, height):
+                raise DatasetError(
+                    "schema_mismatch",
+                    f"{where}: {name} frame {i} is {image.size[1]}x{image.size[0]}, "
+                    f"info.json declares {height}x{width}",
+                )
+            try:
+                frames[i] = np.asarray(image.convert("RGB"))
+            except (OSError, ValueError) as error:
+                raise DatasetError(
+                    "corrupt_file", f"{where}: {name} frame {i} cannot be decoded: {error}"
+                ) from None
+    return frames
