@@ -1,0 +1,109 @@
+"""CLARE's hyper-parameters: what grows (adapters, discriminators), when (gamma) and how it is trained."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+ADAPTER_TYPES = ("mlp", "lora")
+
+
+@dataclass
+class ClareConfig:
+    """Settings of one continual-learning run, stored with the base checkpoint.
+
+    The defaults are small enough for a CPU; ``ClareConfig.preset("paper")`` gives the paper's sizes
+    (Table I, simulation column, and the reference implementation's module shapes).
+    """
+
+    layer_kind: str = "default"
+    adapter: str = "mlp"
+    adapter_width: int = 64
+    lora_alpha: float = 16.0
+    discriminator_hidden: tuple[int, ...] = (32, 8, 32)
+    gamma: float = 2.5
+    adapter_steps: int = 300
+    adapter_lr: float = 1e-3
+    adapter_batch: int = 32
+    discriminator_steps: int = 300
+    discriminator_lr: float = 2e-3
+    discriminator_batch: int = 64
+    ema_momentum: float = 0.1
+    max_feature_frames: int = 4096
+    feature_batch: int = 256
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        self.discriminator_hidden = tuple(int(h) for h in self.discriminator_hidden)
+        problems = []
+        if self.adapter not in ADAPTER_TYPES:
+            problems.append(f"adapter must be one of {ADAPTER_TYPES}, got {self.adapter!r}")
+        positive = (
+            "adapter_width",
+            "adapter_steps",
+            "adapter_batch",
+            "discriminator_steps",
+            "discriminator_batch",
+            "max_feature_frames",
+            "feature_batch",
+        )
+        problems += [
+            f"{name} must be positive, got {getattr(self, name)}"
+            for name in positive
+            if getattr(self, name) <= 0
+        ]
+        problems += [
+            f"{name} must be a positive finite number, got {getattr(self, name)}"
+            for name in ("adapter_lr", "discriminator_lr", "lora_alpha")
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0)
+        ]
+        if not self.discriminator_hidden or min(self.discriminator_hidden) <= 0:
+            problems.append(f"discriminator_hidden needs positive sizes, got {self.discriminator_hidden}")
+        if not math.isfinite(self.gamma):
+            problems.append(f"gamma must be finite, got {self.gamma}")
+        if not 0.0 < self.ema_momentum <= 1.0:
+            problems.append(f"ema_momentum must be in (0, 1], got {self.ema_momentum}")
+        if problems:
+            raise ValueError("invalid ClareConfig: " + "; ".join(problems))
+
+    @classmethod
+    def preset(cls, name: str, **overrides: Any) -> ClareConfig:
+        """``small`` (the CPU defaults) or ``paper`` (1024-wide adapters, D-256-128-256-D discriminators)."""
+        if name not in PRESETS:
+            raise ValueError(f"unknown CLARE preset {name!r}; choose one of {sorted(PRESETS)}")
+        return cls(**{**PRESETS[name], **overrides})
+
+    def replace(self, **changes: Any) -> ClareConfig:
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        data = dataclasses.asdict(self)
+        data["discriminator_hidden"] = list(self.discriminator_hidden)
+        return data
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ClareConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"unknown ClareConfig fields: {sorted(unknown)}")
+        return cls(**data)
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "small": {},
+    "paper": {
+        "adapter_width": 1024,
+        "discriminator_hidden": (256, 128, 256),
+        "gamma": 2.5,
+        "adapter_steps": 20_000,
+        "adapter_lr": 1e-4,
+        "adapter_batch": 32,
+        "discriminator_steps": 2_000,
+        "discriminator_lr": 5e-4,
+        "discriminator_batch": 32,
+        "max_feature_frames": 50_000,
+    },
+}

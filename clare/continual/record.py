@@ -1,0 +1,63 @@
+"""The stage record: plain data about what one stage saw, decided and added, for the registry."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+
+@dataclass
+class LayerRecord:
+    """One expandable layer's part of a stage."""
+
+    name: str
+    z_scores: list[float]  # Eq. 6, one per discriminator that existed before the stage
+    mean_errors: list[float]
+    expanded: bool
+    reason: str
+    adapter: int  # the adapter the new discriminator links to (new if expanded)
+    discriminator: int  # index of the new discriminator
+    links: list[int]  # the layer's full link table after the stage
+    adapter_parameters: int
+    discriminator_parameters: int
+    discriminator_loss: float
+    error_mean: float  # the new discriminator's running statistics
+    error_std: float
+
+
+@dataclass
+class StageRecord:
+    """Stage ``stage`` (1-based): its tasks, per-layer evidence and decisions, sizes and timings."""
+
+    stage: int
+    tasks: list[str]
+    num_frames: int
+    layers: list[LayerRecord]
+    timings: dict[str, float] = field(default_factory=dict)  # seconds per phase
+    adapter_loss: float = float("nan")  # final flow-matching loss (mean of the last steps)
+
+    @property
+    def adapters_added(self) -> int:
+        return sum(layer.expanded for layer in self.layers)
+
+    @property
+    def parameters_added(self) -> int:
+        return sum(layer.adapter_parameters + layer.discriminator_parameters for layer in self.layers)
+
+    def to_dict(self) -> dict[str, Any]:
+        data = dataclasses.asdict(self)
+        data["adapters_added"] = self.adapters_added
+        data["discriminators_added"] = len(self.layers)
+        data["parameters_added"] = self.parameters_added
+        return data
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> StageRecord:
+        fields = {f.name for f in dataclasses.fields(cls)}
+        missing = fields - set(data) - {"timings", "adapter_loss"}
+        if missing:
+            raise ValueError(f"stage record is missing {sorted(missing)}")
+        values = {key: data[key] for key in fields if key in data}
+        values["layers"] = [LayerRecord(**layer) for layer in data["layers"]]
+        return cls(**values)
