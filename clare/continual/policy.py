@@ -1,0 +1,199 @@
+"""ClarePolicy: a frozen base policy whose expandable layers carry CLARE's adapters and discriminators."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from typing import Any
+
+import torch
+from torch import nn
+
+from clare.continual.config import ClareConfig
+from clare.continual.expansion import LayerDecisionPlan
+from clare.continual.layer import ClareLayer, _Session
+from clare.continual.report import RoutingReport
+
+Batch = Mapping[str, Any]
+
+
+def _key(name: str) -> str:
+    return name.replace(".", "__")
+
+
+class ClarePolicy(nn.Module):
+    """The base policy plus side branches; it learns stage by stage and routes without task labels.
+
+    The base is frozen at construction and never trained again. Each expandable layer (a
+    ``ClareLayer``) holds the adapters and discriminators added so far. Inference opens a routing
+    session so every layer picks its adapter once per observation (Alg. 2) and keeps it for all
+    integration steps.
+    """
+
+    def __init__(self, base: nn.Module, config: ClareConfig) -> None:
+        super().__init__()
+        self.base = base
+        self.config = config
+        base.requires_grad_(False)
+        modules = base.expandable_layers(config.layer_kind)
+        if not modules:
+            raise ValueError(f"the base policy has no expandable layers of kind {config.layer_kind!r}")
+        self.layers = nn.ModuleDict({_key(name): ClareLayer(name, m, config) for name, m in modules.items()})
+        self.num_stages = 0
+
+    # structure -----------------------------------------------------------------------------------
+    @property
+    def layer_names(self) -> list[str]:
+        return [layer.name for layer in self.expandable()]
+
+    def expandable(self) -> list[ClareLayer]:
+        """The wrapped layers, shallow to deep."""
+        return list(self.layers.values())  # type: ignore[arg-type]
+
+    def layer(self, name: str) -> ClareLayer:
+        return self.layers[_key(name)]  # type: ignore[return-value]
+
+    def stage_links(self, stage: int) -> dict[str, int]:
+        """Per layer, the adapter linked to stage ``stage``'s discriminator (the stage's own route)."""
+        if not 1 <= stage <= self.num_stages:
+            raise ValueError(f"stage {stage} does not exist (the model has {self.num_stages} stages)")
+        return {layer.name: layer.links[stage - 1] for layer in self.expandable()}
+
+    def grow(self, stage: int, plans: Mapping[str, LayerDecisionPlan]) -> None:
+        """Add stage ``stage``'s adapters and discriminators as ``plans`` say (see plan_expansion)."""
+        if stage != self.num_stages + 1:
+            raise ValueError(f"the next stage is {self.num_stages + 1}, not {stage}")
+        if set(plans) != set(self.layer_names):
+            raise ValueError(f"a plan is needed for exactly the layers {self.layer_names}")
+        for layer in self.expandable():
+            plan = plans[layer.name]
+            link = layer.add_adapter(stage) if plan.expand else plan.link
+            if plan.expand and link != plan.link:
+                raise ValueError(f"layer {layer.name!r}: planned adapter {plan.link}, got {link}")
+            layer.add_discriminator(link)
+        self.num_stages = stage
+
+    def shrink(self, stage: int) -> None:
+        """Remove the last stage again (after a failed stage), leaving the model as it was."""
+        if stage != self.num_stages or stage < 1:
+            raise ValueError(f"only the last stage ({self.num_stages}) can be removed, not {stage}")
+        for layer in self.expandable():
+            for index in reversed(layer.adapters_of_stage(stage)):
+                del layer.adapters[index]
+                del layer.adapter_stages[index]
+            del layer.discriminators[stage - 1]
+            del layer.links[stage - 1]
+            layer.invalidate()
+        self.num_stages = stage - 1
+
+    # routing modes -------------------------------------------------------------------------------
+    @contextmanager
+    def forced_routing(self, links: Mapping[str, int]) -> Iterator[None]:
+        """Every sample uses ``links[layer]`` at each layer (training under a stage's links)."""
+        if set(links) != set(self.layer_names):
+            raise ValueError(f"forced routing needs an adapter for exactly the layers {self.layer_names}")
+        for layer in self.expandable():
+            if not 0 <= links[layer.name] < len(layer.adapters):
+                raise ValueError(f"layer {layer.name!r} has no adapter {links[layer.name]}")
+            layer.forced = links[layer.name]
+        try:
+            yield
+        finally:
+            for layer in self.expandable():
+                layer.forced = None
+
+    @contextmanager
+    def oracle_routing(self, stages: torch.Tensor) -> Iterator[None]:
+        """Each sample uses the adapters of the stage (1-based, (B,)) it came from; diagnosis only."""
+        for layer in self.expandable():
+            layer.oracle_stages = stages
+        try:
+            yield
+        finally:
+            for layer in self.expandable():
+                layer.oracle_stages = None
+
+    @contextmanager
+    def routing_session(self) -> Iterator[dict[str, _Session]]:
+        """Within it each layer routes on its first call and reuses that choice afterwards."""
+        layers = self.expandable()
+        if any(layer.session is not None for layer in layers):
+            raise RuntimeError("a routing session is already open")
+        sessions = {layer.name: _Session() for layer in layers}
+        for layer in layers:
+            layer.session = sessions[layer.name]
+        try:
+            yield sessions
+        finally:
+            for layer in layers:
+                layer.session = None
+
+    @contextmanager
+    def capturing(self) -> Iterator[dict[str, list[torch.Tensor]]]:
+        """Record each layer's input on its routing call (the features its discriminators see)."""
+        captured: dict[str, list[torch.Tensor]] = {name: [] for name in self.layer_names}
+        for layer in self.expandable():
+            layer.capture = captured[layer.name]
+        try:
+            yield captured
+        finally:
+            for layer in self.expandable():
+                layer.capture = None
+
+    # policy API ----------------------------------------------------------------------------------
+    def forward(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
+        """The base's flow-matching loss with the adapters of the current routing mode."""
+        return self.base(batch)
+
+    @torch.no_grad()
+    def predict_with_routing(
+        self,
+        batch: Batch,
+        *,
+        seed: int | None = None,
+        generator: torch.Generator | None = None,
+        num_inference_steps: int | None = None,
+    ) -> tuple[torch.Tensor, RoutingReport]:
+        """An action chunk (B, H, A) and, per layer, which discriminator and adapter each sample used."""
+        options: dict[str, Any] = {"seed": seed, "generator": generator}
+        if num_inference_steps is not None:
+            options["num_inference_steps"] = num_inference_steps
+        with self.routing_session() as sessions:
+            chunk = self.base.predict_action_chunk(batch, **options)
+        decisions = {name: s.decision for name, s in sessions.items() if s.decision is not None}
+        return chunk, RoutingReport(decisions)
+
+    @torch.no_grad()
+    def predict_action_chunk(
+        self,
+        batch: Batch,
+        *,
+        seed: int | None = None,
+        generator: torch.Generator | None = None,
+        num_inference_steps: int | None = None,
+    ) -> torch.Tensor:
+        chunk, _ = self.predict_with_routing(
+            batch, seed=seed, generator=generator, num_inference_steps=num_inference_steps
+        )
+        return chunk
+
+    @torch.no_grad()
+    def select_action(self, batch: Batch) -> torch.Tensor:
+        """The next action from the base's queue; a refill routes once for its whole chunk."""
+        with self.routing_session():
+            return self.base.select_action(batch)
+
+    def reset(self) -> None:
+        self.base.reset()
+
+    # sizes ---------------------------------------------------------------------------------------
+    def stage_parameters(self, stage: int) -> dict[str, tuple[int, int]]:
+        """Per layer, (adapter, discriminator) parameter counts added at ``stage``."""
+        counts = {}
+        for layer in self.expandable():
+            adapters = sum(
+                p.numel() for k in layer.adapters_of_stage(stage) for p in layer.adapters[k].parameters()
+            )
+            discriminator = sum(p.numel() for p in layer.discriminators[stage - 1].parameters())
+            counts[layer.name] = (adapters, discriminator)
+        return counts

@@ -1,0 +1,47 @@
+"""What the router decided for one call: per layer and sample, the discriminator, adapter and errors."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+from clare.continual.layer import NO_ADAPTER, LayerDecision
+
+
+@dataclass
+class RoutingReport:
+    """Decisions of every layer that ran in one routing session, shallow to deep."""
+
+    layers: dict[str, LayerDecision]
+
+    @property
+    def batch_size(self) -> int:
+        return next(iter(self.layers.values())).adapter.shape[0] if self.layers else 0
+
+    def adapters(self) -> dict[str, torch.Tensor]:
+        """The adapter index per sample (B,) for each layer; NO_ADAPTER (-1) where none ran."""
+        return {name: decision.adapter for name, decision in self.layers.items()}
+
+    def novelty(self) -> torch.Tensor | None:
+        """Per sample, the mean over layers of the smallest z-score: high when no learned task fits."""
+        smallest = [d.z_scores.min(0).values for d in self.layers.values() if d.z_scores is not None]
+        return torch.stack(smallest).mean(0) if smallest else None
+
+    def sample(self, index: int) -> dict[str, Any]:
+        """JSON-ready decision for sample ``index``."""
+        if not 0 <= index < self.batch_size:
+            raise IndexError(f"sample {index} is outside a batch of {self.batch_size}")
+        layers: dict[str, Any] = {}
+        for name, decision in self.layers.items():
+            adapter = int(decision.adapter[index])
+            layers[name] = {
+                "discriminator": None
+                if decision.discriminator is None
+                else int(decision.discriminator[index]),
+                "adapter": None if adapter == NO_ADAPTER else adapter,
+                "errors": [] if decision.errors is None else [float(e) for e in decision.errors[:, index]],
+            }
+        novelty = self.novelty()
+        return {"layers": layers, "novelty": None if novelty is None else float(novelty[index])}

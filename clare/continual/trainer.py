@@ -1,0 +1,260 @@
+"""One CLARE stage (paper Algorithm 1): evidence, expansion, adapters on the flow loss, then discriminators.
+
+The base policy's normalisation statistics stay as pre-training set them: every stage sees its data
+through the same fixed normaliser, so features of old and new tasks live in one space and old
+adapters keep receiving the inputs they were trained on.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping
+from contextlib import nullcontext
+
+import numpy as np
+import torch
+
+from clare.continual.config import ClareConfig
+from clare.continual.expansion import LayerEvidence, plan_expansion
+from clare.continual.policy import ClarePolicy
+from clare.continual.record import LayerRecord, StageRecord
+from clare.data.episodes import EpisodeDataset
+from clare.data.frames import ActionChunkFrames
+
+ProgressFn = Callable[[str, int, int, float], None]
+STRUCTURAL_FIELDS = ("layer_kind", "adapter", "adapter_width", "lora_alpha", "discriminator_hidden")
+LOSS_WINDOW = 20
+
+
+def _device(model: ClarePolicy) -> torch.device:
+    return next(model.base.parameters()).device
+
+
+def _to_device(batch: dict, device: torch.device) -> dict:
+    return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+
+
+def _report(progress: ProgressFn | None, phase: str, step: int, total: int, loss: float) -> None:
+    if progress is not None:
+        progress(phase, step, total, loss)
+
+
+@torch.no_grad()
+def collect_features(
+    model: ClarePolicy,
+    frames: ActionChunkFrames,
+    indices: np.ndarray,
+    config: ClareConfig,
+    links: Mapping[str, int] | None = None,
+    progress: ProgressFn | None = None,
+    phase: str = "features",
+) -> dict[str, torch.Tensor]:
+    """Each layer's input on its routing call, for the given frames, under ``links`` (or autonomous routing).
+
+    One integration step suffices: the routing call is the first, and its input does not depend on
+    how many steps follow.
+    """
+    routing = model.forced_routing(links) if links is not None else nullcontext()
+    device = _device(model)
+    starts = range(0, len(indices), config.feature_batch)
+    with routing, model.capturing() as captured:
+        for step, start in enumerate(starts, 1):
+            batch = _to_device(frames.batch(indices[start : start + config.feature_batch]), device)
+            with model.routing_session():
+                model.base.predict_action_chunk(batch, seed=config.seed, num_inference_steps=1)
+            _report(progress, phase, step, len(starts), float("nan"))
+    missing = [name for name, parts in captured.items() if not parts]
+    if missing:
+        raise RuntimeError(f"expandable layers never ran during feature capture: {missing}")
+    return {name: torch.cat(parts) for name, parts in captured.items()}
+
+
+@torch.no_grad()
+def _evidence(
+    model: ClarePolicy, features: dict[str, torch.Tensor], config: ClareConfig
+) -> dict[str, LayerEvidence]:
+    evidence = {}
+    for layer in model.expandable():
+        if not layer.discriminators:
+            evidence[layer.name] = LayerEvidence([], [], [], len(layer.adapters))
+            continue
+        stack = layer.stacked()
+        x = features[layer.name]
+        errors = torch.cat(
+            [stack.errors(x[i : i + config.feature_batch]) for i in range(0, len(x), config.feature_batch)], 1
+        )
+        evidence[layer.name] = LayerEvidence(
+            z_scores=stack.z_scores(errors).mean(1).tolist(),
+            mean_errors=errors.mean(1).tolist(),
+            links=list(layer.links),
+            num_adapters=len(layer.adapters),
+        )
+    return evidence
+
+
+def _train_adapters(
+    model: ClarePolicy,
+    frames: ActionChunkFrames,
+    stage: int,
+    config: ClareConfig,
+    progress: ProgressFn | None,
+) -> float:
+    """Phase 1: only the stage's new adapters learn, on the flow loss, under the stage's links."""
+    params = [
+        p
+        for layer in model.expandable()
+        for k in layer.adapters_of_stage(stage)
+        for p in layer.adapters[k].parameters()
+    ]
+    for p in params:
+        p.requires_grad_(True)
+    optimizer = torch.optim.AdamW(params, lr=config.adapter_lr, weight_decay=0.0)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=config.adapter_steps)
+    rng = np.random.default_rng([config.seed, stage, 1])
+    device = _device(model)
+    losses: list[float] = []
+    try:
+        with model.forced_routing(model.stage_links(stage)), torch.random.fork_rng(devices=[]):
+            torch.manual_seed(config.seed + stage)
+            for step in range(1, config.adapter_steps + 1):
+                batch = _to_device(
+                    frames.batch(rng.integers(0, len(frames), size=config.adapter_batch)), device
+                )
+                loss, _ = model(batch)
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+                schedule.step()
+                losses.append(float(loss.detach()))
+                _report(progress, "adapters", step, config.adapter_steps, losses[-1])
+    finally:
+        for p in params:
+            p.requires_grad_(False)
+    return float(np.mean(losses[-LOSS_WINDOW:]))
+
+
+def _train_discriminators(
+    model: ClarePolicy,
+    features: dict[str, torch.Tensor],
+    stage: int,
+    config: ClareConfig,
+    progress: ProgressFn | None,
+) -> dict[str, float]:
+    """Phase 2: only the new discriminators learn, on reconstruction of the stage's own features;
+    then a pass over all features settles their running statistics on the final weights."""
+    discriminators = {layer.name: layer.discriminators[stage - 1] for layer in model.expandable()}
+    params = [p for d in discriminators.values() for p in d.parameters()]
+    for p in params:
+        p.requires_grad_(True)
+    optimizer = torch.optim.Adam(params, lr=config.discriminator_lr)
+    rng = np.random.default_rng([config.seed, stage, 2])
+    num = len(next(iter(features.values())))
+    history: dict[str, list[float]] = {name: [] for name in discriminators}
+    try:
+        for step in range(1, config.discriminator_steps + 1):
+            index = torch.from_numpy(rng.integers(0, num, size=config.discriminator_batch))
+            total = 0.0
+            optimizer.zero_grad(set_to_none=True)
+            for name, discriminator in discriminators.items():
+                errors = discriminator.error(features[name][index.to(features[name].device)])
+                loss = errors.mean()
+                loss.backward()
+                discriminator.update_statistics(errors, config.ema_momentum)
+                history[name].append(float(loss.detach()))
+                total += history[name][-1]
+            optimizer.step()
+            _report(progress, "discriminators", step, config.discriminator_steps, total / len(discriminators))
+    finally:
+        for p in params:
+            p.requires_grad_(False)
+    with torch.no_grad():
+        order = torch.from_numpy(rng.permutation(num))
+        for start in range(0, num, config.discriminator_batch):
+            index = order[start : start + config.discriminator_batch]
+            for name, discriminator in discriminators.items():
+                x = features[name][index.to(features[name].device)]
+                discriminator.update_statistics(discriminator.error(x), config.ema_momentum)
+    for layer in model.expandable():
+        layer.invalidate()
+    return {name: float(np.mean(values[-LOSS_WINDOW:])) for name, values in history.items()}
+
+
+def run_stage(
+    model: ClarePolicy,
+    dataset: EpisodeDataset,
+    config: ClareConfig | None = None,
+    progress: ProgressFn | None = None,
+) -> StageRecord:
+    """Learn ``dataset`` as the model's next stage; everything that existed before stays bit-identical.
+
+    ``config`` may change training settings (steps, rates, gamma) but not the modules' shapes. On
+    any failure the stage's new modules are removed again, so the model is as it was.
+    """
+    config = config or model.config
+    changed = [f for f in STRUCTURAL_FIELDS if getattr(config, f) != getattr(model.config, f)]
+    if changed:
+        raise ValueError(f"run_stage config differs from the model's in structural fields {changed}")
+    dataset.validate()
+    if dataset.schema != model.base.config.schema:
+        raise ValueError(
+            f"dataset schema {dataset.schema} does not match the policy's {model.base.config.schema}"
+        )
+    frames = ActionChunkFrames(dataset, model.base.config.chunk_size)
+    stage = model.num_stages + 1
+    rng = np.random.default_rng([config.seed, stage, 0])
+    count = min(len(frames), config.max_feature_frames)
+    indices = np.sort(rng.choice(len(frames), size=count, replace=False))
+    timings: dict[str, float] = {}
+    was_training = model.training
+    model.eval()
+    began = clock = time.perf_counter()
+
+    def lap(name: str) -> None:
+        nonlocal clock
+        now = time.perf_counter()
+        timings[name] = now - clock
+        clock = now
+
+    evidence = (
+        _evidence(model, collect_features(model, frames, indices, config, None, progress, "evidence"), config)
+        if stage > 1
+        else {layer.name: LayerEvidence([], [], [], 0) for layer in model.expandable()}
+    )
+    plans = plan_expansion(stage, evidence, config.gamma)
+    lap("evidence")
+    model.grow(stage, plans)
+    try:
+        adapter_loss = _train_adapters(model, frames, stage, config, progress)
+        lap("adapters")
+        features = collect_features(model, frames, indices, config, model.stage_links(stage), progress)
+        lap("features")
+        discriminator_losses = _train_discriminators(model, features, stage, config, progress)
+        lap("discriminators")
+    except BaseException:
+        model.shrink(stage)
+        raise
+    finally:
+        model.train(was_training)
+    timings["total"] = time.perf_counter() - began
+    sizes = model.stage_parameters(stage)
+    layers = []
+    for layer in model.expandable():
+        discriminator = layer.discriminators[stage - 1]
+        layers.append(
+            LayerRecord(
+                name=layer.name,
+                z_scores=list(evidence[layer.name].z_scores),
+                mean_errors=list(evidence[layer.name].mean_errors),
+                expanded=plans[layer.name].expand,
+                reason=plans[layer.name].reason,
+                adapter=layer.links[stage - 1],
+                discriminator=stage - 1,
+                links=list(layer.links),
+                adapter_parameters=sizes[layer.name][0],
+                discriminator_parameters=sizes[layer.name][1],
+                discriminator_loss=discriminator_losses[layer.name],
+                error_mean=float(discriminator.error_mean),
+                error_std=float(discriminator.error_std),
+            )
+        )
+    return StageRecord(stage, dataset.tasks, len(frames), layers, timings, adapter_loss)
