@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import typer
 
+from clare.cli import bench
 from service.cli import db, demo, worker
 
 app = typer.Typer(
@@ -16,3 +17,4 @@ app = typer.Typer(
 app.add_typer(db.app, name="db")
 app.command("demo")(demo.demo)
 app.command("worker")(worker.worker)
+app.add_typer(bench.app, name="bench")

@@ -1,0 +1,91 @@
+"""``clare bench``: scripted demonstrations, continual-learning metrics and benchmark reports.
+
+Heavy imports (the simulator, matplotlib) happen inside each command so ``clare --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import typer
+
+app = typer.Typer(
+    help="Meta-World benchmark: demonstrations, metrics (AUC/FWT/NBT) and reports.", no_args_is_help=True
+)
+
+
+def _fail(message: str) -> None:
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(code=1)
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        _fail(f"{path} does not exist")
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        _fail(f"{path} is not readable JSON: {error}")
+
+
+@app.command()
+def demos(
+    task: str = typer.Option(..., help="Meta-World task, e.g. hammer (see clare.sim.tasks)"),
+    episodes: int = typer.Option(50, min=1, help="successful episodes to keep"),
+    obs: str = typer.Option("state", help="observation mode: state or rgb"),
+    out: Path = typer.Option(..., help="output directory (LeRobot v3 layout); must not exist or be empty"),
+    seed: int = typer.Option(0, min=0, max=999, help="demonstration seed (evaluation seeds never overlap)"),
+    action_noise: float = typer.Option(0.1, min=0.0, help="std of the noise on executed actions"),
+    cameras: str = typer.Option("corner3", help="rgb mode: comma-separated Meta-World camera names"),
+    image_size: int = typer.Option(64, min=8, help="rgb mode: square image size in pixels"),
+) -> None:
+    """Generate successful scripted demonstrations of one task and write them as a LeRobot v3 dataset."""
+    from clare.data.lerobot import write_lerobot
+    from clare.sim.demos import generate_demos
+    from clare.sim.tasks import ObsConfig
+
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        _fail(f"{out} exists and is not an empty directory")
+    try:
+        obs_config = ObsConfig(
+            mode=obs,  # type: ignore[arg-type]
+            cameras=tuple(c.strip() for c in cameras.split(",") if c.strip()),
+            image_size=(image_size, image_size),
+        )
+        dataset = generate_demos(task, episodes, obs_config, seed=seed, action_noise=action_noise)
+    except ValueError as error:
+        _fail(str(error))
+    path = write_lerobot(dataset, out, progress=True)
+    lengths = [episode.length for episode in dataset.episodes]
+    typer.echo(
+        json.dumps(
+            {
+                "path": str(path),
+                "task": dataset.episodes[0].task,
+                "episodes": len(lengths),
+                "frames": sum(lengths),
+                "schema": dataset.schema.to_dict(),
+            }
+        )
+    )
+
+
+@app.command()
+def metrics(
+    matrix: Path = typer.Argument(..., help="JSON file: a matrix r[n][m] or a results file with a 'matrix'"),
+) -> None:
+    """Print AUC, FWT and NBT (paper Sec. V-A.3) of a success matrix as JSON."""
+    from clare.bench.metrics import MatrixError, compute
+
+    data = _read_json(matrix)
+    if isinstance(data, dict):
+        if "matrix" not in data:
+            _fail(f"{matrix} is a JSON object without a 'matrix' field")
+        data = data["matrix"]
+    try:
+        result = compute(data)
+    except MatrixError as error:
+        _fail(f"{matrix}: {error}")
+    typer.echo(json.dumps(result.to_dict()))

@@ -1,0 +1,223 @@
+"""Closed-loop evaluation of any action-chunk provider on fixed, seeded Meta-World configurations.
+
+Rollouts are stepped in lock-step batches: every round, one provider call returns a chunk for every
+running rollout (of every task being evaluated), and the first ``n_action_steps`` actions of each
+chunk are executed (receding horizon). The simulators live in ``workers`` spawned processes (or in
+this process when ``workers`` is 1), so the provider never has to be pickled and a policy is called
+once per round for all rollouts, not once per rollout.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import zlib
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from clare.data.schema import STATE, TASK
+from clare.sim.env import Observation
+from clare.sim.tasks import ACTION_DIM, MAX_EPISODE_STEPS, ObsConfig, TaskSpec, get_task
+from clare.sim.workers import Job, LocalGroup, RemoteGroup
+
+ChunkProvider = Callable[[dict[str, Any]], Any]  # batch -> (B, H, A) array or tensor
+EVAL_SEED_BASE = 1_000_000_000  # evaluation seeds lie above every demonstration seed
+MAX_ROLLOUTS_PER_TASK = 1000
+
+
+def evaluation_seeds(task: TaskSpec | str, n: int) -> list[int]:
+    """The fixed evaluation seeds of a task: the same every run, distinct per task and from demo seeds."""
+    spec = task if isinstance(task, TaskSpec) else get_task(task)
+    if not 1 <= n <= MAX_ROLLOUTS_PER_TASK:
+        raise ValueError(f"number of rollouts must be in [1, {MAX_ROLLOUTS_PER_TASK}], got {n}")
+    offset = (zlib.crc32(spec.name.encode()) % 1_000_000) * MAX_ROLLOUTS_PER_TASK
+    return [EVAL_SEED_BASE + offset + i for i in range(n)]
+
+
+@dataclass
+class EpisodeResult:
+    seed: int
+    success: bool
+    steps: int
+
+
+@dataclass
+class TaskResult:
+    """The rollouts of one task; ``success_rate`` is in [0, 1]."""
+
+    task: str
+    success_rate: float
+    episodes: list[EpisodeResult]
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+class Evaluator:
+    """Keeps simulator processes (and their cached environments) alive across evaluations.
+
+    ``max_envs`` bounds the rollouts stepped at once, which bounds the provider's batch size and the
+    memory held by simulators (about 25 MB each).
+    """
+
+    def __init__(
+        self,
+        obs: ObsConfig | str = "state",
+        workers: int = 1,
+        max_envs: int = 64,
+        max_steps: int = MAX_EPISODE_STEPS,
+    ) -> None:
+        self.obs = obs if isinstance(obs, ObsConfig) else ObsConfig(mode=obs)  # type: ignore[arg-type]
+        if workers < 1:
+            raise ValueError(f"workers must be at least 1, got {workers}")
+        if max_envs < workers:
+            raise ValueError(f"max_envs ({max_envs}) must be at least workers ({workers})")
+        if not 1 <= max_steps <= MAX_EPISODE_STEPS:
+            raise ValueError(f"max_steps must be in [1, {MAX_EPISODE_STEPS}], got {max_steps}")
+        self.max_steps = max_steps
+        self.per_group = max_envs // workers
+        if workers == 1:
+            self._groups: list[Any] = [LocalGroup(self.obs, max_steps, self.per_group)]
+        else:
+            context = mp.get_context("spawn")
+            self._groups = [RemoteGroup(context, self.obs, max_steps, self.per_group) for _ in range(workers)]
+
+    def __enter__(self) -> Evaluator:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        for group in self._groups:
+            group.close()
+        self._groups = []
+
+    def evaluate(
+        self,
+        chunk_provider: ChunkProvider,
+        tasks: Sequence[TaskSpec | str],
+        n_rollouts: int = 20,
+        seeds: Sequence[int] | None = None,
+        n_action_steps: int = 8,
+        progress: bool = True,
+    ) -> dict[str, TaskResult]:
+        """Roll out ``chunk_provider`` on every task; each task on ``seeds`` or its evaluation seeds."""
+        if not self._groups:
+            raise RuntimeError("this Evaluator is closed")
+        if n_action_steps < 1:
+            raise ValueError(f"n_action_steps must be at least 1, got {n_action_steps}")
+        specs = [task if isinstance(task, TaskSpec) else get_task(task) for task in tasks]
+        if not specs:
+            raise ValueError("no tasks to evaluate")
+        if len({spec.name for spec in specs}) != len(specs):
+            raise ValueError("a task is listed twice")
+        jobs: list[Job] = []
+        for spec in specs:
+            task_seeds = list(seeds) if seeds is not None else evaluation_seeds(spec, n_rollouts)
+            if not task_seeds:
+                raise ValueError("no evaluation seeds given")
+            first = len(jobs)
+            jobs.extend(Job(first + i, spec.name, int(seed)) for i, seed in enumerate(task_seeds))
+        pending = [deque(jobs[g :: len(self._groups)]) for g in range(len(self._groups))]
+        results: dict[int, EpisodeResult] = {}
+        running: dict[int, Observation] = {}
+        owner: dict[int, int] = {}
+        actions: list[dict[int, np.ndarray]] = [{} for _ in self._groups]
+        job_by_id = {job.job_id: job for job in jobs}
+        instruction = {spec.name: spec.instruction for spec in specs}
+        bar = tqdm(total=len(jobs), desc="rollouts", unit="ep", disable=not progress)
+        try:
+            while True:
+                for g, group in enumerate(self._groups):
+                    starts = []
+                    busy = sum(1 for job_id in running if owner[job_id] == g)
+                    while pending[g] and busy + len(starts) < self.per_group:
+                        starts.append(pending[g].popleft())
+                    for job in starts:
+                        owner[job.job_id] = g
+                    group.send(starts, actions[g])
+                for group in self._groups:
+                    for job_id, outcome in group.receive().items():
+                        if outcome.observation is None:
+                            running.pop(job_id, None)
+                            results[job_id] = EpisodeResult(
+                                job_by_id[job_id].seed, outcome.success, outcome.steps
+                            )
+                            bar.set_postfix(success=sum(r.success for r in results.values()), refresh=False)
+                            bar.update(1)
+                        else:
+                            running[job_id] = outcome.observation
+                if not running:
+                    break
+                order = sorted(running)
+                batch = _batch(
+                    [running[j] for j in order], [instruction[job_by_id[j].task] for j in order], self.obs
+                )
+                chunk = _check_chunk(chunk_provider(batch), len(order))[:, :n_action_steps]
+                actions = [{} for _ in self._groups]
+                for row, job_id in enumerate(order):
+                    actions[owner[job_id]][job_id] = chunk[row]
+        except BaseException:
+            self.close()  # workers may be mid-round; they cannot be reused
+            raise
+        finally:
+            bar.close()
+        by_task: dict[str, TaskResult] = {}
+        for spec in specs:
+            episodes = [results[job.job_id] for job in jobs if job.task == spec.name]
+            rate = float(np.mean([episode.success for episode in episodes]))
+            by_task[spec.name] = TaskResult(spec.name, rate, episodes)
+        return by_task
+
+
+def evaluate(
+    chunk_provider: ChunkProvider,
+    task: TaskSpec | str,
+    n_rollouts: int = 20,
+    obs_mode: ObsConfig | str = "state",
+    seeds: Sequence[int] | None = None,
+    n_action_steps: int = 8,
+    workers: int = 1,
+    max_envs: int = 64,
+    max_steps: int = MAX_EPISODE_STEPS,
+    progress: bool = True,
+) -> TaskResult:
+    """Success rate of ``chunk_provider`` on one task (see Evaluator to evaluate several at once)."""
+    with Evaluator(obs_mode, workers=workers, max_envs=max_envs, max_steps=max_steps) as evaluator:
+        results = evaluator.evaluate(chunk_provider, [task], n_rollouts, seeds, n_action_steps, progress)
+    return next(iter(results.values()))
+
+
+def _batch(observations: list[Observation], instructions: list[str], obs: ObsConfig) -> dict[str, Any]:
+    """The policy batch format of docs/architecture.md, as CPU tensors."""
+    batch: dict[str, Any] = {
+        STATE: torch.from_numpy(np.stack([o.state for o in observations]).astype(np.float32)),
+        TASK: instructions,
+    }
+    if obs.mode == "rgb":
+        schema = obs.schema
+        for cam in obs.cameras:
+            batch[schema.image_key(cam)] = torch.from_numpy(np.stack([o.images[cam] for o in observations]))
+    return batch
+
+
+def _check_chunk(chunk: Any, batch_size: int) -> np.ndarray:
+    if isinstance(chunk, torch.Tensor):
+        chunk = chunk.detach().cpu().numpy()
+    array = np.asarray(chunk, dtype=np.float64)
+    if array.ndim != 3 or array.shape[0] != batch_size or array.shape[2] != ACTION_DIM:
+        raise ValueError(
+            f"the chunk provider must return shape (batch={batch_size}, horizon, {ACTION_DIM}), "
+            f"got {tuple(array.shape)}"
+        )
+    if array.shape[1] < 1:
+        raise ValueError("the chunk provider returned an empty action chunk (horizon 0)")
+    if not np.isfinite(array).all():
+        raise ValueError("the chunk provider returned NaN or inf actions")
+    return array
