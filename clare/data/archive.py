@@ -173,7 +173,7 @@ def _extract_zip(archive_path: Path, root: Path, budget: _Budget) -> None:
                     raise DatasetError(
                         "unsafe_archive", f"archive member {info.filename!r} is a symbolic link"
                     )
-                if mode and not (stat.S_ISREG(mode) or stat.S_ISDIR(mode)):
+                if stat.S_IFMT(mode) not in (0, stat.S_IFREG, stat.S_IFDIR):
                     raise DatasetError(
                         "unsafe_archive", f"archive member {info.filename!r} is a special file"
                     )
