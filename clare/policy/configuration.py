@@ -77,10 +77,9 @@ class PolicyConfig:
         """``tiny`` (tests, one task in minutes on a CPU), ``small`` (CPU benchmark), ``paper`` (GPU)."""
         if name not in PRESETS:
             raise ValueError(f"unknown policy preset {name!r}; choose one of {sorted(PRESETS)}")
-        values = dict(PRESETS[name])
-        if overrides.get("architecture") == "dit_encdec" and "num_encoder_layers" not in overrides:
+        values = {**PRESETS[name], **overrides}
+        if values.get("architecture") == "dit_encdec" and "num_encoder_layers" not in overrides:
             values["num_encoder_layers"] = values["num_layers"]
-        values.update(overrides)
         return cls(schema=schema, preset_name=name, **values)
 
     def replace(self, **changes: Any) -> PolicyConfig:

@@ -44,6 +44,29 @@ class ObservationEncoding:
     memory: torch.Tensor | None = None  # (B, N, d) encoder output, DiT-EncDec only
 
 
+class Attention(nn.Module):
+    """Multi-head attention on scaled_dot_product_attention: one code path in train and eval mode,
+    unlike nn.MultiheadAttention's fast path, so a reloaded model computes bit-identical outputs."""
+
+    def __init__(self, dim: int, heads: int, dropout: float) -> None:
+        super().__init__()
+        self.heads = heads
+        self.dropout = dropout
+        self.q = nn.Linear(dim, dim)
+        self.kv = nn.Linear(dim, 2 * dim)
+        self.out = nn.Linear(dim, dim)
+
+    def forward(self, x: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        b, n, d = x.shape
+        q = self.q(x).view(b, n, self.heads, d // self.heads).transpose(1, 2)
+        k, v = (
+            self.kv(context).view(b, context.shape[1], 2, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+        )
+        p = self.dropout if self.training else 0.0
+        y = F.scaled_dot_product_attention(q, k, v, dropout_p=p)
+        return self.out(y.transpose(1, 2).reshape(b, n, d))
+
+
 class FeedForward(nn.Module):
     def __init__(self, dim: int, hidden: int, dropout: float) -> None:
         super().__init__()
@@ -61,13 +84,13 @@ class EncoderLayer(nn.Module):
     def __init__(self, dim: int, heads: int, mlp_ratio: float, dropout: float) -> None:
         super().__init__()
         self.norm1 = nn.LayerNorm(dim)
-        self.attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
+        self.attn = Attention(dim, heads, dropout)
         self.norm2 = nn.LayerNorm(dim)
         self.ffn = FeedForward(dim, int(dim * mlp_ratio), dropout)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         h = self.norm1(x)
-        x = x + self.attn(h, h, h, need_weights=False)[0]
+        x = x + self.attn(h, h)
         return x + self.ffn(self.norm2(x))
 
 
@@ -80,7 +103,7 @@ class DiTBlock(nn.Module):
     def __init__(self, dim: int, heads: int, mlp_ratio: float, dropout: float, cross_attention: bool) -> None:
         super().__init__()
         self.norm1 = nn.LayerNorm(dim, elementwise_affine=False)
-        self.attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
+        self.attn = Attention(dim, heads, dropout)
         self.norm2 = nn.LayerNorm(dim, elementwise_affine=False)
         self.ffn = FeedForward(dim, int(dim * mlp_ratio), dropout)
         self.adaln = nn.Linear(dim, 6 * dim)
@@ -88,14 +111,14 @@ class DiTBlock(nn.Module):
         nn.init.zeros_(self.adaln.bias)
         if cross_attention:
             self.norm_cross = nn.LayerNorm(dim)
-            self.cross_attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
+            self.cross_attn = Attention(dim, heads, dropout)
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor, memory: torch.Tensor | None) -> torch.Tensor:
         shift1, scale1, gate1, shift2, scale2, gate2 = self.adaln(F.silu(cond)).unsqueeze(1).chunk(6, dim=-1)
         h = self.norm1(x) * (1 + scale1) + shift1
-        x = x + gate1 * self.attn(h, h, h, need_weights=False)[0]
+        x = x + gate1 * self.attn(h, h)
         if memory is not None:
-            x = x + self.cross_attn(self.norm_cross(x), memory, memory, need_weights=False)[0]
+            x = x + self.cross_attn(self.norm_cross(x), memory)
         h = self.norm2(x) * (1 + scale2) + shift2
         return x + gate2 * self.ffn(h)
 
@@ -399,7 +422,7 @@ class FlowMatchingPolicy(nn.Module):
                 f"unexpected {sorted(unexpected)[:5]}"
             )
         policy.load_state_dict(state, strict=config.vision_encoder != "pretrained")
-        return policy.to(map_location)
+        return policy.to(map_location).eval()
 
     def num_parameters(self, trainable_only: bool = False) -> int:
         return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable_only)

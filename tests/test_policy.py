@@ -1,0 +1,250 @@
+"""FlowMatchingPolicy: fitting, seeded sampling, checkpoints, the action queue, expandable layers."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from clare.data import Episode, EpisodeDataset, FeatureSchema
+from clare.data.frames import ActionChunkFrames
+from clare.policy import FlowMatchingPolicy, NormalizationStats, PolicyConfig
+from clare.policy.training import TrainConfig, Trainer
+
+HORIZON = 8
+
+
+def make_dataset(cameras: dict[str, tuple[int, int]] | None = None, episodes: int = 4, length: int = 30):
+    """Actions are a fixed smooth function of the state, so a policy can fit them exactly."""
+    rng = np.random.default_rng(0)
+    weights = rng.normal(size=(4, 2)).astype(np.float32)
+    schema = FeatureSchema(4, 2, cameras or {})
+    out = []
+    for e in range(episodes):
+        t = np.arange(length, dtype=np.float32)[:, None] / length
+        offset = rng.normal(size=4).astype(np.float32)
+        state = (offset + np.concatenate([np.sin(3 * t + e), np.cos(2 * t), t, -t], 1)).astype(np.float32)
+        action = (np.tanh(state @ weights) * 2 + 1).astype(np.float32)
+        images = {
+            cam: rng.integers(0, 256, size=(length, h, w, 3), dtype=np.uint8)
+            for cam, (h, w) in schema.cameras.items()
+        }
+        out.append(Episode(["reach the button", "push the block"][e % 2], state, action, images))
+    dataset = EpisodeDataset(schema, out)
+    dataset.validate()
+    return dataset
+
+
+def make_policy(dataset: EpisodeDataset, **overrides) -> FlowMatchingPolicy:
+    values = {
+        "text_encoder": "hashed",
+        "dim": 64,
+        "num_layers": 2,
+        "chunk_size": HORIZON,
+        "n_action_steps": 4,
+    }
+    values.update(overrides)
+    config = PolicyConfig.preset("tiny", dataset.schema, **values)
+    return FlowMatchingPolicy(config, NormalizationStats.from_dataset(dataset))
+
+
+def masked_error(policy: FlowMatchingPolicy, frames: ActionChunkFrames) -> float:
+    batch = frames.batch(np.arange(len(frames)))
+    chunk = policy.predict_action_chunk(batch, seed=0)
+    keep = ~batch["action_is_pad"]
+    return float((chunk - batch["action"]).abs()[keep].mean())
+
+
+@pytest.fixture(scope="module")
+def trained() -> tuple[FlowMatchingPolicy, ActionChunkFrames, list[float]]:
+    torch.manual_seed(0)
+    dataset = make_dataset()
+    policy = make_policy(dataset)
+    frames = ActionChunkFrames(dataset, HORIZON)
+    result = Trainer(policy, frames, TrainConfig(steps=500, batch_size=32, lr=1e-3, warmup_steps=20)).run(
+        progress=False
+    )
+    return policy, frames, result.losses
+
+
+def test_loss_falls_and_tiny_policy_fits_training_frames(trained) -> None:
+    policy, frames, losses = trained
+    assert np.mean(losses[-20:]) < 0.3 * np.mean(losses[:20])
+    batch = frames.batch(np.arange(len(frames)))
+    keep = ~batch["action_is_pad"]
+    mean_guess = (batch["action"] - batch["action"][keep].mean(0)).abs()[keep].mean()
+    error = masked_error(policy, frames)
+    # Predicting the mean action is off by ~0.5 here; the trained policy must be within 0.15.
+    assert mean_guess > 0.4
+    assert error < 0.15
+
+
+def test_same_seed_same_chunk_and_different_seeds_differ(trained) -> None:
+    policy, frames, _ = trained
+    batch = frames.batch([0, 5, 17])
+    first = policy.predict_action_chunk(batch, seed=7)
+    assert first.shape == (3, HORIZON, 2) and first.dtype == torch.float32
+    assert torch.equal(first, policy.predict_action_chunk(batch, seed=7))
+    assert torch.equal(first, policy.predict_action_chunk(batch, generator=torch.Generator().manual_seed(7)))
+    # An untrained policy ignores the noise less, so compare on a fresh one where noise matters.
+    fresh = make_policy(make_dataset())
+    assert not torch.equal(
+        fresh.predict_action_chunk(batch, seed=7), fresh.predict_action_chunk(batch, seed=8)
+    )
+    assert not torch.equal(
+        policy.predict_action_chunk(batch, seed=7, num_inference_steps=1),
+        policy.predict_action_chunk(batch, seed=8),
+    )
+
+
+def test_checkpoint_round_trip_is_bit_identical(trained, tmp_path: Path) -> None:
+    policy, frames, _ = trained
+    policy.save_pretrained(tmp_path / "policy")
+    assert sorted(p.name for p in (tmp_path / "policy").iterdir()) == ["config.json", "model.safetensors"]
+    manifest = json.loads((tmp_path / "policy" / "config.json").read_text())
+    assert manifest["schema"] == policy.config.schema.to_dict()
+    assert np.allclose(manifest["normalization"]["action_mean"], policy.normalizer.stats.action_mean)
+    loaded = FlowMatchingPolicy.from_pretrained(tmp_path / "policy")
+    batch = frames.batch(np.arange(20))
+    assert torch.equal(policy.predict_action_chunk(batch, seed=3), loaded.predict_action_chunk(batch, seed=3))
+    assert loaded.config.to_dict() == policy.config.to_dict()
+
+
+def test_from_pretrained_names_missing_and_mismatched_files(trained, tmp_path: Path) -> None:
+    policy, _, _ = trained
+    with pytest.raises(FileNotFoundError, match="config.json"):
+        FlowMatchingPolicy.from_pretrained(tmp_path)
+    policy.save_pretrained(tmp_path)
+    other = make_policy(make_dataset(), dim=32)
+    other.save_pretrained(tmp_path / "other")
+    (tmp_path / "other" / "config.json").replace(tmp_path / "other" / "kept.json")
+    (tmp_path / "config.json").replace(tmp_path / "other" / "config.json")
+    with pytest.raises(Exception, match="size mismatch|does not match"):
+        FlowMatchingPolicy.from_pretrained(tmp_path / "other")
+
+
+def test_select_action_queue_and_reset(trained) -> None:
+    policy, frames, _ = trained
+    policy.reset()
+    batch = frames.batch([0, 1])
+    chunk = policy.predict_action_chunk(batch, seed=11)
+    actions = [policy.select_action(batch, seed=11) for _ in range(4)]
+    for i, action in enumerate(actions):
+        assert torch.equal(action, chunk[:, i])
+    # The fifth call starts a new chunk from the (new) observation.
+    later = frames.batch([40, 41])
+    assert torch.equal(policy.select_action(later, seed=5), policy.predict_action_chunk(later, seed=5)[:, 0])
+    policy.reset()
+    assert torch.equal(policy.select_action(batch, seed=11), chunk[:, 0])
+    policy.reset()
+
+
+def test_bad_batches_are_named() -> None:
+    dataset = make_dataset({"front": (16, 16)})
+    policy = make_policy(dataset)
+    batch = ActionChunkFrames(dataset, HORIZON).batch([0, 1])
+    with pytest.raises(ValueError, match="observation.images.front"):
+        policy.predict_action_chunk({k: v for k, v in batch.items() if k != "observation.images.front"})
+    with pytest.raises(ValueError, match="observation.state"):
+        policy.predict_action_chunk({**batch, "observation.state": torch.zeros(2, 3)})
+    with pytest.raises(ValueError, match="task"):
+        policy.predict_action_chunk({**batch, "task": "one string"})
+    with pytest.raises(ValueError, match="action"):
+        policy({**batch, "action": torch.zeros(2, 3, 2)})
+
+
+def test_rgb_policy_trains_and_encodes_observation_once_per_chunk() -> None:
+    dataset = make_dataset({"front": (16, 16), "wrist": (12, 12)})
+    policy = make_policy(dataset)
+    frames = ActionChunkFrames(dataset, HORIZON)
+    result = Trainer(policy, frames, TrainConfig(steps=30, batch_size=16, lr=1e-3, warmup_steps=5)).run(
+        progress=False
+    )
+    assert np.isfinite(result.losses).all()
+    calls: dict[str, int] = {}
+    for name, layer in policy.expandable_layers().items():
+        layer.register_forward_hook(lambda *_, n=name: calls.__setitem__(n, calls.get(n, 0) + 1))
+    policy.predict_action_chunk(frames.batch([0, 1, 2]), seed=0, num_inference_steps=5)
+    projections = ["proj_images.front", "proj_images.wrist", "proj_text", "proj_state", "proj_cond"]
+    assert {n: calls[n] for n in projections} == dict.fromkeys(projections, 1)
+    assert {n: c for n, c in calls.items() if n not in projections} == {
+        "decoder.blocks.0.adaln": 5,
+        "decoder.blocks.1.adaln": 5,
+    }
+
+
+class Doubling(torch.nn.Module):
+    """A stand-in for a CLARE adapter wrapper: the frozen layer plus a side branch."""
+
+    def __init__(self, layer: torch.nn.Linear) -> None:
+        super().__init__()
+        self.layer = layer
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return 2 * self.layer(x)
+
+
+def test_expandable_layers_are_ordered_paths_that_accept_wrappers(trained) -> None:
+    policy, frames, _ = trained
+    layers = policy.expandable_layers()
+    assert list(layers) == [
+        "proj_text",
+        "proj_state",
+        "proj_cond",
+        "decoder.blocks.0.adaln",
+        "decoder.blocks.1.adaln",
+    ]
+    assert all(isinstance(layer, torch.nn.Linear) for layer in layers.values())
+    assert list(policy.expandable_layers("projections")) + list(policy.expandable_layers("adaln")) == list(
+        layers
+    )
+    assert len(policy.expandable_layers("decoder")) == 4
+    with pytest.raises(ValueError, match="encoder"):
+        policy.expandable_layers("encoder")
+    batch = frames.batch([0, 1])
+    before = policy.predict_action_chunk(batch, seed=1)
+    copy = make_policy(make_dataset())
+    copy.load_state_dict(policy.state_dict())
+    copy.set_submodule("proj_state", Doubling(copy.get_submodule("proj_state")))
+    assert not torch.equal(before, copy.predict_action_chunk(batch, seed=1))
+    copy.set_submodule("proj_state", copy.get_submodule("proj_state").layer)
+    assert torch.equal(before, copy.predict_action_chunk(batch, seed=1))
+
+
+def test_dit_encdec_trains_and_exposes_encoder_layers() -> None:
+    torch.manual_seed(0)
+    dataset = make_dataset()
+    policy = make_policy(dataset, architecture="dit_encdec")
+    assert policy.config.num_encoder_layers == 2
+    frames = ActionChunkFrames(dataset, HORIZON)
+    result = Trainer(policy, frames, TrainConfig(steps=300, batch_size=32, lr=1e-3, warmup_steps=20)).run(
+        progress=False
+    )
+    assert np.mean(result.losses[-20:]) < 0.3 * np.mean(result.losses[:20])
+    assert masked_error(policy, frames) < 0.25
+    assert list(policy.expandable_layers("encoder")) == [
+        f"encoder.layers.{i}.ffn.{fc}" for i in range(2) for fc in ("fc1", "fc2")
+    ]
+    both = policy.expandable_layers("encoder_decoder")
+    assert list(both)[:4] == list(policy.expandable_layers("encoder")) and len(both) == 8
+
+
+def test_presets_and_config_validation() -> None:
+    schema = FeatureSchema(39, 4, {"corner": (64, 64)})
+    sizes = {name: PolicyConfig.preset(name, schema).dim for name in ("tiny", "small", "paper")}
+    assert sizes["tiny"] < sizes["small"] < sizes["paper"] == 512
+    paper = PolicyConfig.preset("paper", schema)
+    assert (paper.num_layers, paper.num_heads, paper.chunk_size, paper.n_action_steps) == (6, 16, 16, 8)
+    assert paper.num_inference_steps == 10
+    assert PolicyConfig.from_dict(paper.to_dict()) == paper
+    with pytest.raises(ValueError, match="unknown policy preset 'huge'"):
+        PolicyConfig.preset("huge", schema)
+    with pytest.raises(ValueError, match="multiple of num_heads"):
+        PolicyConfig.preset("tiny", schema, dim=100, num_heads=3)
+    with pytest.raises(ValueError, match="vision_backbone_path"):
+        PolicyConfig.preset("tiny", schema, vision_encoder="pretrained")
+    with pytest.raises(ValueError, match="unknown PolicyConfig fields"):
+        PolicyConfig.from_dict({**paper.to_dict(), "bogus": 1})
