@@ -200,6 +200,9 @@ def test_episode_length_must_match_metadata(written: Path) -> None:
     rows = pq.read_table(written / EPISODES).to_pylist()
     rows[1]["length"] = 6
     pq.write_table(pa.Table.from_pylist(rows), written / EPISODES)
+    _raises(written, "corrupt_file", "episode 1", "spans frames 3..8", "length 6")
+    rows[1]["dataset_to_index"] = 9
+    pq.write_table(pa.Table.from_pylist(rows), written / EPISODES)
     _raises(written, "corrupt_file", "episode 1", "6 frames", "holds 5")
 
 
@@ -234,3 +237,16 @@ def test_decoded_size_limit(written: Path) -> None:
     with pytest.raises(DatasetError) as caught:
         read_lerobot(written, max_bytes=1000)
     assert caught.value.code == "too_large"
+
+
+def test_episodes_spread_over_several_data_files(tmp_path: Path) -> None:
+    original = tiny_dataset()
+    root = write_lerobot(original, tmp_path / "split", file_size_mb=0)
+    files = sorted(p.relative_to(root).as_posix() for p in (root / "data").rglob("*.parquet"))
+    assert files == [f"data/chunk-000/file-00{i}.parquet" for i in range(3)]
+    episodes = pq.read_table(root / EPISODES).to_pylist()
+    assert [e["data/file_index"] for e in episodes] == [0, 1, 2]
+    loaded = read_lerobot(root)
+    for ours, theirs in zip(original.episodes, loaded.episodes, strict=True):
+        np.testing.assert_array_equal(ours.state, theirs.state)
+        np.testing.assert_array_equal(ours.images["front"], theirs.images["front"])

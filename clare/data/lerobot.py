@@ -41,6 +41,7 @@ TASKS_PATH = "meta/tasks.parquet"
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 DEFAULT_MAX_BYTES = 8 << 30
+DATA_FILE_SIZE_MB = 100
 
 _INDEX_FEATURES = {
     "timestamp": {"dtype": "float32", "shape": [1], "names": None},
@@ -56,11 +57,14 @@ _IMAGE_FORMATS = {"PNG", "JPEG"}
 # ----------------------------------------------------------------------------------------------- writing
 
 
-def write_lerobot(dataset: EpisodeDataset, root: Path, *, progress: bool = False) -> Path:
+def write_lerobot(
+    dataset: EpisodeDataset, root: Path, *, progress: bool = False, file_size_mb: int = DATA_FILE_SIZE_MB
+) -> Path:
     """Write ``dataset`` as a LeRobot v3 dataset at ``root`` (a new or empty directory).
 
-    Files are written to a temporary directory beside ``root`` and moved into place at the end, so
-    a failure leaves nothing behind.
+    Frames go to ``data/chunk-XXX/file-YYY.parquet``, a new file once one holds ``file_size_mb``
+    (whole episodes per file, as LeRobot does). Files are written to a temporary directory beside
+    ``root`` and moved into place at the end, so a failure leaves nothing behind.
     """
     dataset.validate()
     root = Path(root)
@@ -69,7 +73,7 @@ def write_lerobot(dataset: EpisodeDataset, root: Path, *, progress: bool = False
     root.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{root.name}.partial-", dir=root.parent))
     try:
-        _write_into(dataset, staging, progress)
+        _write_into(dataset, staging, progress, file_size_mb << 20)
         if root.exists():
             root.rmdir()
         os.rename(staging, root)
@@ -79,12 +83,47 @@ def write_lerobot(dataset: EpisodeDataset, root: Path, *, progress: bool = False
     return root
 
 
-def _write_into(dataset: EpisodeDataset, root: Path, progress: bool) -> None:
+class _DataFiles:
+    """Episode tables gathered into data files of about ``max_bytes`` each."""
+
+    def __init__(self, root: Path, schema: FeatureSchema, max_bytes: int) -> None:
+        self.root = root
+        self.max_bytes = max_bytes
+        self.metadata = {"huggingface": json.dumps({"info": {"features": _hf_features(schema)}})}
+        self.pending: list[pa.Table] = []
+        self.pending_bytes = 0
+        self.file_number = 0
+
+    @property
+    def location(self) -> tuple[int, int]:
+        """(chunk_index, file_index) of the file the next episode goes to."""
+        return divmod(self.file_number, CHUNKS_SIZE)
+
+    def reserve(self, nbytes: int) -> None:
+        """Start a new file if ``nbytes`` more would overflow a non-empty one."""
+        if self.pending and self.pending_bytes + nbytes > self.max_bytes:
+            self.flush()
+
+    def add(self, table: pa.Table) -> None:
+        self.pending.append(table)
+        self.pending_bytes += table.nbytes
+
+    def flush(self) -> None:
+        if not self.pending:
+            return
+        chunk_index, file_index = self.location
+        table = pa.concat_tables(self.pending).replace_schema_metadata(self.metadata)
+        _write_parquet(table, self.root / DATA_PATH.format(chunk_index=chunk_index, file_index=file_index))
+        self.pending, self.pending_bytes = [], 0
+        self.file_number += 1
+
+
+def _write_into(dataset: EpisodeDataset, root: Path, progress: bool, max_file_bytes: int) -> None:
     schema = dataset.schema
     tasks = list(dict.fromkeys(episode.task for episode in dataset.episodes))
     task_index = {task: i for i, task in enumerate(tasks)}
     stats = _StatsAccumulator(schema)
-    columns: dict[str, list[pa.Array]] = {}
+    files = _DataFiles(root, schema, max_file_bytes)
     episode_rows: list[dict[str, Any]] = []
     start = 0
     for index, episode in enumerate(
@@ -92,42 +131,40 @@ def _write_into(dataset: EpisodeDataset, root: Path, progress: bool) -> None:
     ):
         length = episode.length
         frame_index = np.arange(length, dtype=np.int64)
-        arrays: dict[str, pa.Array] = {
-            STATE: _fixed_list(episode.state),
-            **{schema.image_key(cam): _png_structs(episode.images[cam]) for cam in schema.camera_names},
-            ACTION: _fixed_list(episode.action),
-            "timestamp": pa.array((frame_index / dataset.fps).astype(np.float32)),
-            "frame_index": pa.array(frame_index),
-            "episode_index": pa.array(np.full(length, index, dtype=np.int64)),
-            "index": pa.array(start + frame_index),
-            "task_index": pa.array(np.full(length, task_index[episode.task], dtype=np.int64)),
-        }
-        for name, array in arrays.items():
-            columns.setdefault(name, []).append(array)
+        table = pa.table(
+            {
+                STATE: _fixed_list(episode.state),
+                **{schema.image_key(cam): _png_structs(episode.images[cam]) for cam in schema.camera_names},
+                ACTION: _fixed_list(episode.action),
+                "timestamp": pa.array((frame_index / dataset.fps).astype(np.float32)),
+                "frame_index": pa.array(frame_index),
+                "episode_index": pa.array(np.full(length, index, dtype=np.int64)),
+                "index": pa.array(start + frame_index),
+                "task_index": pa.array(np.full(length, task_index[episode.task], dtype=np.int64)),
+            }
+        )
+        files.reserve(table.nbytes)
+        chunk_index, file_index = files.location
+        files.add(table)
         row: dict[str, Any] = {
             "episode_index": index,
             "tasks": [episode.task],
             "length": length,
-            "data/chunk_index": 0,
-            "data/file_index": 0,
+            "data/chunk_index": chunk_index,
+            "data/file_index": file_index,
             "dataset_from_index": start,
             "dataset_to_index": start + length,
             "meta/episodes/chunk_index": 0,
             "meta/episodes/file_index": 0,
         }
-        for name, values in (("observation.state", episode.state), (ACTION, episode.action)):
+        for name, values in ((STATE, episode.state), (ACTION, episode.action)):
             for stat, value in _vector_stats(values).items():
                 row[f"stats/{name}/{stat}"] = value
         episode_rows.append(row)
         stats.add(episode)
         start += length
+    files.flush()
 
-    features = _info_features(schema)
-    data = pa.table({name: pa.concat_arrays(parts) for name, parts in columns.items()})
-    data = data.replace_schema_metadata(
-        {"huggingface": json.dumps({"info": {"features": _hf_features(schema)}})}
-    )
-    _write_parquet(data, root / DATA_PATH.format(chunk_index=0, file_index=0))
     _write_parquet(
         pa.Table.from_pylist(episode_rows), root / EPISODES_PATH.format(chunk_index=0, file_index=0)
     )
@@ -140,13 +177,13 @@ def _write_into(dataset: EpisodeDataset, root: Path, progress: bool) -> None:
         "total_frames": start,
         "total_tasks": len(tasks),
         "chunks_size": CHUNKS_SIZE,
-        "data_files_size_in_mb": 100,
+        "data_files_size_in_mb": max_file_bytes >> 20,
         "video_files_size_in_mb": 500,
         "fps": dataset.fps,
         "splits": {"train": f"0:{len(dataset.episodes)}"},
         "data_path": DATA_PATH,
         "video_path": None,
-        "features": features,
+        "features": _info_features(schema),
     }
     _write_json(root / INFO_PATH, info)
 
@@ -504,21 +541,37 @@ def _read_tasks(root: Path) -> dict[int, str]:
     return dict(zip(indices, texts, strict=True))
 
 
-def _read_episodes_meta(root: Path) -> dict[str, list[Any]]:
+def _read_episodes_meta(root: Path) -> dict[str, list[int]]:
+    """Episode indices and lengths from meta/episodes, checked against their frame spans if given."""
     paths = sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
     if not paths:
         raise DatasetError("corrupt_file", "meta/episodes/ has no parquet files")
-    listed: dict[str, list[Any]] = {"episode_index": [], "length": []}
+    listed: dict[str, list[int]] = {"episode_index": [], "length": []}
+    span = ("dataset_from_index", "dataset_to_index")
     for path in paths:
         what = str(path.relative_to(root))
         table = _read_parquet(path, what)
-        for column in listed:
+        values = {}
+        for column in (*listed, *span):
             if column not in table.column_names:
+                if column in span:
+                    continue
                 raise DatasetError("corrupt_file", f"{what} has no {column!r} column")
-            values = table.column(column).to_pylist()
-            if not all(isinstance(v, int) and v >= 0 for v in values):
+            values[column] = table.column(column).to_pylist()
+            if not all(isinstance(v, int) and v >= 0 for v in values[column]):
                 raise DatasetError("corrupt_file", f"{what}: {column!r} must hold non-negative integers")
-            listed[column].extend(values)
+        if all(column in values for column in span):
+            for episode, length, low, high in zip(
+                values["episode_index"], values["length"], *(values[c] for c in span), strict=True
+            ):
+                if high - low != length:
+                    raise DatasetError(
+                        "corrupt_file",
+                        f"episode {episode}: meta/episodes spans frames {low}..{high} "
+                        f"but gives length {length}",
+                    )
+        for column in listed:
+            listed[column].extend(values[column])
     return listed
 
 
