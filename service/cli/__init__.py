@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import typer
 
-from clare.cli import bench
-from service.cli import db, demo, worker
+from clare.cli import bench, pretrain
+from service.cli import db, demo, keys, serve, worker
 
 app = typer.Typer(
     name="clare",
@@ -17,4 +17,7 @@ app = typer.Typer(
 app.add_typer(db.app, name="db")
 app.command("demo")(demo.demo)
 app.command("worker")(worker.worker)
+app.command("serve")(serve.serve)
+app.add_typer(keys.app, name="keys")
 app.add_typer(bench.app, name="bench")
+app.command("pretrain")(pretrain.pretrain)
