@@ -74,12 +74,16 @@ def test_loads_a_directory_an_hdf5_file_and_archives(tmp_path: Path, lerobot_dir
     _same(load_dataset(hdf5_zip), original)
 
 
-def test_archive_extraction_is_cleaned_up(tmp_path: Path, lerobot_dir: Path, monkeypatch) -> None:
+def test_archive_extraction_is_cleaned_up(tmp_path: Path, lerobot_dir: Path) -> None:
     scratch = tmp_path / "scratch"
     scratch.mkdir()
-    monkeypatch.setenv("TMPDIR", str(scratch))
-    monkeypatch.setattr("tempfile.tempdir", None)
-    load_dataset(_tar(lerobot_dir, tmp_path / "up.tar.gz", "mydataset"))
+    archive = _tar(lerobot_dir, tmp_path / "up.tar.gz", "mydataset")
+    assert len(load_dataset(archive, workdir=scratch).episodes) == 2
+    assert not any(scratch.iterdir())
+    with zipfile.ZipFile(tmp_path / "bad.zip", "w") as zf:
+        zf.writestr("mydataset/meta/info.json", "{broken")
+    with pytest.raises(DatasetError):
+        load_dataset(tmp_path / "bad.zip", workdir=scratch)
     assert not any(scratch.iterdir())
 
 

@@ -29,11 +29,13 @@ def load_dataset(
     *,
     limits: ArchiveLimits | None = None,
     progress: bool = False,
+    workdir: Path | None = None,
 ) -> EpisodeDataset:
     """Read, validate and (given ``schema``) schema-check the dataset at ``path``.
 
-    Archives are extracted with :func:`safe_extract` into a temporary directory that is removed
-    afterwards; their content may sit at the top level or inside one top-level folder.
+    Archives are extracted with :func:`safe_extract` into a temporary directory under ``workdir``
+    (the system's temporary directory by default) that is removed afterwards; their content may sit
+    at the top level or inside one top-level folder.
     """
     path = Path(path)
     if not path.exists():
@@ -43,7 +45,7 @@ def load_dataset(
     elif path.name.lower().endswith(HDF5_SUFFIXES):
         dataset = read_hdf5(path, progress=progress)
     elif archive_kind(path) is not None:
-        with tempfile.TemporaryDirectory(prefix="clare-dataset-") as scratch:
+        with tempfile.TemporaryDirectory(prefix="clare-dataset-", dir=workdir) as scratch:
             root = safe_extract(path, Path(scratch) / "content", limits)
             dataset = _load_extracted(root, progress)
     else:
