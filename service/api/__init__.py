@@ -1,0 +1,1 @@
+"""The HTTP layer: middleware, dependencies and one route module per resource."""

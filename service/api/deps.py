@@ -1,0 +1,100 @@
+"""What routes depend on: the app's services, a database session, the caller's role, a policy row."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Coroutine, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from fastapi import Depends, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from sqlalchemy import select
+from sqlalchemy.orm import Session, sessionmaker
+
+from service.core.config import Settings
+from service.core.errors import ApiError
+from service.core.security import DEV_PRINCIPAL, KeyCache, Principal, Role, allows
+from service.jobs import StageQueue
+from service.metrics import Metrics
+from service.registry.models import AuditEntry, Policy
+from service.serving import ServingPool
+from service.store import ArtifactStore
+
+
+@dataclass
+class Services:
+    """Everything one app instance holds; stored on ``app.state.services``."""
+
+    settings: Settings
+    session_factory: sessionmaker[Session]
+    store: ArtifactStore
+    queue: StageQueue
+    pool: ServingPool
+    metrics: Metrics
+    keys: KeyCache
+    auth_enabled: bool
+
+    @property
+    def scratch_dir(self) -> Path:
+        """Temporary area for uploads and checkpoints being built; cleaned by whoever made the entry."""
+        path = self.settings.data_dir.expanduser() / "tmp"
+        path.mkdir(parents=True, exist_ok=True)
+        return path
+
+
+def services(request: Request) -> Services:
+    return request.app.state.services
+
+
+def get_session(svc: Services = Depends(services)) -> Iterator[Session]:
+    with svc.session_factory() as session:
+        yield session
+
+
+_bearer = HTTPBearer(auto_error=False, description="An API key from `clare keys create --role R`.")
+
+
+def require(role: Role) -> Callable[..., Coroutine[Any, Any, Principal]]:
+    """A dependency that admits callers whose key's role grants ``role`` (admin grants everything)."""
+
+    async def check(
+        request: Request, credentials: HTTPAuthorizationCredentials | None = Depends(_bearer)
+    ) -> Principal:
+        svc: Services = request.app.state.services
+        if not svc.auth_enabled:
+            return DEV_PRINCIPAL
+        if credentials is None or credentials.scheme.lower() != "bearer" or not credentials.credentials:
+            raise ApiError(401, "missing_key", "send the API key as 'Authorization: Bearer <key>'")
+        principal = svc.keys.cached(credentials.credentials)
+        if principal is KeyCache.MISS:
+            principal = await run_in_threadpool(svc.keys.lookup, svc.session_factory, credentials.credentials)
+        if principal is None:
+            raise ApiError(401, "invalid_key", "the API key is unknown or revoked")
+        if not allows(principal.role, role):
+            raise ApiError(
+                403,
+                "forbidden",
+                f"a {principal.role.value} key may not do this; it needs the {role.value} role",
+            )
+        return principal
+
+    check.__name__ = f"require_{role.value}"
+    return check
+
+
+def policy_by_name(session: Session, name: str) -> Policy:
+    policy = session.scalars(select(Policy).where(Policy.name == name)).first()
+    if policy is None:
+        raise ApiError(404, "unknown_policy", f"no policy named {name!r}")
+    return policy
+
+
+def audit(session: Session, principal: Principal, action: str, target: str, **details: Any) -> None:
+    """Record who changed what, in the same transaction as the change."""
+    session.add(
+        AuditEntry(
+            actor_key_id=principal.key_id, actor=principal.name, action=action, target=target, details=details
+        )
+    )

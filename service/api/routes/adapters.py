@@ -1,0 +1,34 @@
+"""Adapters added by each stage (read-only: the worker writes them)."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from service.api.deps import get_session, policy_by_name, require
+from service.core.security import Principal, Role
+from service.registry.models import Adapter, Stage
+from service.schemas.common import error_responses
+from service.schemas.modules import AdapterOut
+
+router = APIRouter(prefix="/policies/{policy}/adapters", tags=["adapters"])
+
+
+@router.get(
+    "", response_model=list[AdapterOut], summary="List adapters", responses=error_responses(401, 403, 404)
+)
+def list_adapters(
+    policy: str, session: Session = Depends(get_session), _: Principal = Depends(require(Role.viewer))
+) -> list[AdapterOut]:
+    row = policy_by_name(session, policy)
+    rows = session.execute(
+        select(Adapter, Stage.index)
+        .join(Stage, Adapter.stage_id == Stage.id)
+        .where(Adapter.policy_id == row.id)
+        .order_by(Adapter.layer, Adapter.index)
+    )
+    return [
+        AdapterOut(id=a.id, layer=a.layer, index=a.index, stage=stage, num_params=a.num_params)
+        for a, stage in rows
+    ]

@@ -1,0 +1,173 @@
+"""Dataset uploads: streamed to a temp area, validated completely against the policy's schema, then
+stored and recorded in one step; anything that fails leaves no file and no row behind."""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import re
+import shutil
+import tempfile
+from pathlib import Path
+
+from fastapi import APIRouter, Depends, File, Response, UploadFile, status
+from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from clare.data import DatasetError, FeatureSchema, load_dataset
+from clare.data.archive import archive_kind
+from service.api.deps import Services, audit, get_session, policy_by_name, require, services
+from service.core.errors import ApiError
+from service.core.security import Principal, Role
+from service.registry.models import Dataset
+from service.schemas.common import error_responses
+from service.schemas.datasets import DatasetOut
+
+router = APIRouter(prefix="/policies/{policy}/datasets", tags=["datasets"])
+log = logging.getLogger("clare.service.datasets")
+
+HDF5_SUFFIXES = (".hdf5", ".h5")
+
+
+def dataset_format(filename: str) -> str:
+    name = filename.lower()
+    if name.endswith(HDF5_SUFFIXES):
+        return "hdf5"
+    if archive_kind(Path(name)) is not None:
+        return "lerobot"
+    raise ApiError(
+        415,
+        "unsupported_format",
+        f"{filename!r}: upload a LeRobot v3 dataset as .tar, .tar.gz or .zip, or an .hdf5 file",
+    )
+
+
+def _safe_name(filename: str) -> str:
+    """The upload's base name with nothing that could climb out of the temp directory."""
+    base = re.sub(r"[^A-Za-z0-9._-]", "_", Path(filename.replace("\\", "/")).name).lstrip(".")
+    return base[-200:] or "upload"
+
+
+def _out(dataset: Dataset, duplicate: bool) -> DatasetOut:
+    return DatasetOut.model_validate(dataset).model_copy(update={"duplicate": duplicate})
+
+
+@router.post(
+    "",
+    status_code=status.HTTP_201_CREATED,
+    response_model=DatasetOut,
+    summary="Upload a demonstration dataset",
+    description="Multipart field `file`: a LeRobot v3 dataset as .tar/.tar.gz/.zip, or an HDF5 file in the "
+    "LIBERO/robomimic layout. It is validated completely before it is recorded. The same file uploaded "
+    "again is answered (200) with the existing dataset.",
+    responses={
+        200: {"model": DatasetOut, "description": "Already uploaded"},
+        **error_responses(401, 403, 404, 413, 415, 422),
+    },
+)
+def upload_dataset(
+    policy: str,
+    response: Response,
+    file: UploadFile = File(description="The dataset file."),
+    session: Session = Depends(get_session),
+    svc: Services = Depends(services),
+    principal: Principal = Depends(require(Role.operator)),
+) -> DatasetOut:
+    row = policy_by_name(session, policy)
+    filename = file.filename or "upload"
+    kind = dataset_format(filename)
+    scratch = Path(tempfile.mkdtemp(prefix="upload-", dir=svc.scratch_dir))
+    try:
+        path = scratch / _safe_name(filename)
+        digest, size = hashlib.sha256(), 0
+        with path.open("wb") as out:
+            for chunk in iter(lambda: file.file.read(1 << 20), b""):
+                digest.update(chunk)
+                size += len(chunk)
+                out.write(chunk)
+        sha256 = digest.hexdigest()
+        existing = _existing(session, row.id, sha256)
+        if existing is not None:
+            response.status_code = status.HTTP_200_OK
+            return _out(existing, duplicate=True)
+        dataset = load_dataset(path, schema=FeatureSchema.from_dict(row.feature_schema))
+        key = svc.store.put_file(path)
+        record = Dataset(
+            policy_id=row.id,
+            sha256=sha256,
+            format=kind,
+            filename=filename[:256],
+            tasks=dataset.tasks,
+            num_episodes=len(dataset.episodes),
+            num_frames=dataset.num_frames,
+            size_bytes=size,
+            fps=dataset.fps,
+            artifact_key=key,
+            status="ready",
+        )
+        try:
+            session.add(record)
+            session.flush()
+            audit(session, principal, "dataset.upload", f"{policy}/datasets/{record.id}", sha256=sha256)
+            session.commit()
+        except IntegrityError:
+            session.rollback()
+            existing = _existing(session, row.id, sha256)
+            if existing is None:
+                raise
+            response.status_code = status.HTTP_200_OK
+            return _out(existing, duplicate=True)
+        except BaseException:
+            session.rollback()
+            _forget_blob(session, svc, key)
+            raise
+        return _out(record, duplicate=False)
+    except DatasetError as error:
+        log.info("rejected upload %r for %s: %s (%s)", filename, policy, error.message, error.code)
+        raise
+    finally:
+        file.file.close()
+        shutil.rmtree(scratch, ignore_errors=True)
+
+
+def _existing(session: Session, policy_id: int, sha256: str) -> Dataset | None:
+    return session.scalars(
+        select(Dataset).where(Dataset.policy_id == policy_id, Dataset.sha256 == sha256)
+    ).first()
+
+
+def _forget_blob(session: Session, svc: Services, key: str) -> None:
+    """Remove a just-stored blob that no recorded dataset uses (another policy may share it)."""
+    if session.scalars(select(Dataset.id).where(Dataset.artifact_key == key)).first() is None:
+        svc.store.delete(key)
+
+
+@router.get(
+    "", response_model=list[DatasetOut], summary="List datasets", responses=error_responses(401, 403, 404)
+)
+def list_datasets(
+    policy: str, session: Session = Depends(get_session), _: Principal = Depends(require(Role.viewer))
+) -> list[DatasetOut]:
+    row = policy_by_name(session, policy)
+    datasets = session.scalars(select(Dataset).where(Dataset.policy_id == row.id).order_by(Dataset.id))
+    return [_out(d, duplicate=False) for d in datasets]
+
+
+@router.get(
+    "/{dataset_id}",
+    response_model=DatasetOut,
+    summary="Read one dataset",
+    responses=error_responses(401, 403, 404),
+)
+def get_dataset(
+    policy: str,
+    dataset_id: int,
+    session: Session = Depends(get_session),
+    _: Principal = Depends(require(Role.viewer)),
+) -> DatasetOut:
+    row = policy_by_name(session, policy)
+    dataset = session.get(Dataset, dataset_id)
+    if dataset is None or dataset.policy_id != row.id:
+        raise ApiError(404, "unknown_dataset", f"policy {policy!r} has no dataset {dataset_id}")
+    return _out(dataset, duplicate=False)

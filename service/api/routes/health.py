@@ -1,0 +1,58 @@
+"""Liveness, readiness and metrics."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends, Response
+from fastapi.responses import JSONResponse
+from prometheus_client import CONTENT_TYPE_LATEST
+from sqlalchemy import select, text
+
+from service.api.deps import Services, require, services
+from service.core.errors import error_response
+from service.core.security import Role
+from service.registry.models import Policy
+from service.schemas.common import error_responses
+
+router = APIRouter(tags=["health"])
+
+
+@router.get("/healthz", summary="The process is up")
+def healthz() -> dict[str, str]:
+    return {"status": "ok"}
+
+
+@router.get(
+    "/readyz", summary="Database and store reachable, models loadable", responses=error_responses(503)
+)
+def readyz(svc: Services = Depends(services)) -> JSONResponse:
+    problems: list[str] = []
+    base_keys: list[tuple[str, str]] = []
+    try:
+        with svc.session_factory() as session:
+            session.execute(text("SELECT 1"))
+            base_keys = [(p.name, p.base_artifact) for p in session.scalars(select(Policy))]
+    except Exception as error:  # noqa: BLE001 - any failure means "not ready"
+        problems.append(f"database: {error}")
+    try:
+        svc.store.ping()
+        problems += [
+            f"policy {name!r}: base checkpoint missing"
+            for name, key in base_keys
+            if not svc.store.exists(key)
+        ]
+    except Exception as error:  # noqa: BLE001
+        problems.append(f"artifact store: {error}")
+    problems += [f"policy {pid}: {message}" for pid, message in svc.pool.errors().items()]
+    if problems:
+        return error_response(503, "not_ready", "; ".join(problems))
+    return JSONResponse({"status": "ready", "policies": len(base_keys)})
+
+
+@router.get(
+    "/metrics",
+    summary="Prometheus metrics",
+    response_class=Response,
+    dependencies=[Depends(require(Role.viewer))],
+)
+def metrics(svc: Services = Depends(services)) -> Response:
+    return Response(svc.metrics.render(), media_type=CONTENT_TYPE_LATEST)

@@ -1,0 +1,100 @@
+"""Stages: ask for one (202, queued, handed to the worker), follow its progress, read its record."""
+
+from __future__ import annotations
+
+import logging
+
+from fastapi import APIRouter, Depends, status
+from sqlalchemy import func, select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from service.api.deps import Services, audit, get_session, policy_by_name, require, services
+from service.core.errors import ApiError
+from service.core.security import Principal, Role
+from service.registry.models import Dataset, Stage
+from service.schemas.common import error_responses
+from service.schemas.stages import StageCreate, StageOut
+
+router = APIRouter(prefix="/policies/{policy}/stages", tags=["stages"])
+log = logging.getLogger("clare.service.stages")
+
+
+def check_hyperparameters(hyperparameters: dict[str, object]) -> None:
+    """Reject unknown or invalid ClareConfig fields now, not minutes later in the worker."""
+    from clare.continual.config import ClareConfig
+
+    values = dict(hyperparameters)
+    preset = values.pop("preset", "small")
+    try:
+        ClareConfig.preset(str(preset), **values)
+    except (ValueError, TypeError) as error:
+        raise ApiError(422, "invalid_hyperparameters", str(error)) from error
+
+
+@router.post(
+    "",
+    status_code=status.HTTP_202_ACCEPTED,
+    response_model=StageOut,
+    summary="Learn a dataset as the next stage",
+    responses=error_responses(401, 403, 404, 409, 422, 503),
+)
+def create_stage(
+    policy: str,
+    body: StageCreate,
+    session: Session = Depends(get_session),
+    svc: Services = Depends(services),
+    principal: Principal = Depends(require(Role.operator)),
+) -> Stage:
+    row = policy_by_name(session, policy)
+    dataset = session.get(Dataset, body.dataset_id)
+    if dataset is None or dataset.policy_id != row.id or dataset.status != "ready":
+        raise ApiError(404, "unknown_dataset", f"policy {policy!r} has no ready dataset {body.dataset_id}")
+    check_hyperparameters(body.hyperparameters)
+    last = session.scalar(select(func.max(Stage.index)).where(Stage.policy_id == row.id)) or 0
+    stage = Stage(
+        policy_id=row.id,
+        index=last + 1,
+        status="queued",
+        progress={"phase": "queued", "step": 0, "total": 0, "loss": None, "eta_s": None},
+        hyperparameters=body.hyperparameters,
+        dataset_id=dataset.id,
+        timings={},
+    )
+    session.add(stage)
+    try:
+        session.flush()
+        audit(session, principal, "stage.create", f"{policy}/stages/{stage.index}", dataset_id=dataset.id)
+        session.commit()
+    except IntegrityError as error:
+        session.rollback()
+        raise ApiError(409, "stage_conflict", "another stage was created at the same time; retry") from error
+    try:
+        svc.queue.enqueue(stage.id)
+    except Exception as error:
+        log.error("could not hand stage %s to the worker: %s", stage.id, error)
+        session.delete(stage)
+        session.commit()
+        raise ApiError(503, "queue_unavailable", f"the job queue is unreachable: {error}") from error
+    return stage
+
+
+@router.get(
+    "", response_model=list[StageOut], summary="List stages", responses=error_responses(401, 403, 404)
+)
+def list_stages(
+    policy: str, session: Session = Depends(get_session), _: Principal = Depends(require(Role.viewer))
+) -> list[Stage]:
+    row = policy_by_name(session, policy)
+    return list(session.scalars(select(Stage).where(Stage.policy_id == row.id).order_by(Stage.index)))
+
+
+@router.get("/{n}", response_model=StageOut, summary="Read stage n", responses=error_responses(401, 403, 404))
+def get_stage(
+    policy: str, n: int, session: Session = Depends(get_session), _: Principal = Depends(require(Role.viewer))
+) -> Stage:
+    row = policy_by_name(session, policy)
+    stage = session.scalars(select(Stage).where(Stage.policy_id == row.id, Stage.index == n)).first()
+    if stage is None:
+        raise ApiError(404, "unknown_stage", f"policy {policy!r} has no stage {n}")
+    return stage

@@ -1,0 +1,104 @@
+"""The FastAPI application factory: one call wires settings, registry, store, queue, models, metrics."""
+
+from __future__ import annotations
+
+import logging
+
+from fastapi import FastAPI
+from sqlalchemy import func, select
+from starlette.types import Scope
+
+from service.api.deps import Services
+from service.api.middleware import BodyLimitMiddleware, LatencyMiddleware
+from service.api.routes import (
+    act,
+    adapters,
+    datasets,
+    discriminators,
+    evaluations,
+    health,
+    keys,
+    policies,
+    stages,
+)
+from service.core.config import Settings
+from service.core.errors import install_error_handlers
+from service.core.logging import configure_logging
+from service.core.security import KeyCache
+from service.jobs import InProcessStageQueue, StageQueue
+from service.metrics import Metrics
+from service.registry import migrate
+from service.registry.models import Stage
+from service.registry.session import session_factory
+from service.serving import ServingPool
+from service.store import ArtifactStore, make_store
+
+log = logging.getLogger("clare.service")
+
+API_PREFIX = "/v1"
+
+DEV_MODE_BANNER = """
+################################################################################
+#  DEVELOPMENT MODE: authentication is OFF (--dev-no-auth).                    #
+#  Every request is treated as an admin. Never expose this server to a network. #
+################################################################################"""
+
+
+def create_app(
+    settings: Settings,
+    *,
+    store: ArtifactStore | None = None,
+    queue: StageQueue | None = None,
+    migrate_db: bool = True,
+) -> FastAPI:
+    """Build the API. ``queue`` defaults to an in-process one (no worker); ``migrate_db`` brings the
+    registry to the newest schema first (a no-op when it is there already)."""
+    configure_logging(settings.log_level)
+    settings.ensure_dirs()
+    if migrate_db:
+        migrate.upgrade(settings.database_url)
+    sessions = session_factory(settings.database_url)
+    store = store if store is not None else make_store(settings)
+    pool = ServingPool(sessions, store, settings.data_dir.expanduser() / "models", settings.serving_refresh_s)
+
+    def queue_depth() -> int:
+        with sessions() as session:
+            return int(session.scalar(select(func.count()).where(Stage.status == "queued")) or 0)
+
+    metrics = Metrics(queue_depth=queue_depth, served_versions=pool.served_versions)
+    services = Services(
+        settings=settings,
+        session_factory=sessions,
+        store=store,
+        queue=queue if queue is not None else InProcessStageQueue(),
+        pool=pool,
+        metrics=metrics,
+        keys=KeyCache(),
+        auth_enabled=not settings.dev_no_auth,
+    )
+    if settings.dev_no_auth:
+        log.warning(DEV_MODE_BANNER)
+
+    app = FastAPI(
+        title="CLARE",
+        version="1",
+        summary="A robot policy that keeps learning new tasks without forgetting old ones.",
+        description="Upload demonstrations, teach stages, and act. Every request but /healthz and /readyz "
+        "needs `Authorization: Bearer <key>`; roles: robot (act), operator (datasets, stages), "
+        "admin (policies, keys, everything), viewer (read). Errors are "
+        '`{"error": {"code": ..., "message": ...}}`.',
+    )
+    app.state.services = services
+    install_error_handlers(app)
+
+    def body_limit(scope: Scope) -> int:
+        upload = scope.get("method") == "POST" and scope.get("path", "").endswith("/datasets")
+        return settings.max_upload_bytes if upload else settings.max_request_bytes
+
+    app.add_middleware(BodyLimitMiddleware, limit_for=body_limit)
+    app.add_middleware(LatencyMiddleware, metrics=metrics)
+
+    app.include_router(health.router)
+    for module in (policies, datasets, stages, adapters, discriminators, evaluations, act, keys):
+        app.include_router(module.router, prefix=API_PREFIX)
+    return app

@@ -1,0 +1,113 @@
+"""Bearer API keys: random secrets shown once, stored only as sha256 hashes, each with one role."""
+
+from __future__ import annotations
+
+import hashlib
+import secrets
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from service.registry.base import utcnow
+from service.registry.models import ApiKey
+
+KEY_PREFIX = "clare_"
+
+
+class Role(StrEnum):
+    robot = "robot"
+    operator = "operator"
+    admin = "admin"
+    viewer = "viewer"
+
+
+# What each role may do; admin implies everything, operators may also read.
+GRANTS: dict[Role, frozenset[Role]] = {
+    Role.admin: frozenset(Role),
+    Role.operator: frozenset({Role.operator, Role.viewer}),
+    Role.viewer: frozenset({Role.viewer}),
+    Role.robot: frozenset({Role.robot}),
+}
+
+
+def allows(role: Role, needed: Role) -> bool:
+    return needed in GRANTS[role]
+
+
+@dataclass(frozen=True)
+class Principal:
+    """Who is calling: the key's id (None in development mode), its role and a printable name."""
+
+    key_id: int | None
+    role: Role
+    name: str
+
+
+DEV_PRINCIPAL = Principal(key_id=None, role=Role.admin, name="dev-no-auth")
+
+
+def hash_key(key: str) -> str:
+    return hashlib.sha256(key.encode()).hexdigest()
+
+
+def create_api_key(session: Session, role: Role | str, name: str = "") -> tuple[ApiKey, str]:
+    """A new key row (flushed, not committed) and the plaintext key, which is never stored."""
+    role = Role(role)
+    plaintext = KEY_PREFIX + secrets.token_urlsafe(32)
+    row = ApiKey(key_hash=hash_key(plaintext), prefix=plaintext[:12], role=role.value, name=name)
+    session.add(row)
+    session.flush()
+    return row, plaintext
+
+
+def revoke_api_key(session: Session, key_id: int) -> ApiKey | None:
+    row = session.get(ApiKey, key_id)
+    if row is not None and row.revoked_at is None:
+        row.revoked_at = utcnow()
+    return row
+
+
+class KeyCache:
+    """Remembers recent key lookups for ``ttl_s`` so each act request skips a database round trip;
+    a revocation through this process clears it, one elsewhere takes effect within ``ttl_s``."""
+
+    MISS: Any = object()
+
+    def __init__(self, ttl_s: float = 5.0) -> None:
+        self.ttl_s = ttl_s
+        self._entries: dict[str, tuple[float, Principal | None]] = {}
+        self._lock = threading.Lock()
+
+    def cached(self, key: str) -> Principal | None | Any:
+        """The remembered answer for ``key``, or ``MISS`` when the database must be asked."""
+        with self._lock:
+            hit = self._entries.get(hash_key(key))
+        if hit is not None and time.monotonic() - hit[0] < self.ttl_s:
+            return hit[1]
+        return self.MISS
+
+    def lookup(self, session_factory: Callable[[], Session], key: str) -> Principal | None:
+        digest = hash_key(key)
+        now = time.monotonic()
+        with session_factory() as session:
+            row = session.scalars(select(ApiKey).where(ApiKey.key_hash == digest)).first()
+            principal = (
+                Principal(key_id=row.id, role=Role(row.role), name=row.name or row.prefix)
+                if row is not None and row.revoked_at is None
+                else None
+            )
+        with self._lock:
+            if len(self._entries) > 10_000:
+                self._entries.clear()
+            self._entries[digest] = (now, principal)
+        return principal
+
+    def clear(self) -> None:
+        with self._lock:
+            self._entries.clear()

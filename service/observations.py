@@ -1,0 +1,174 @@
+"""Turn an act request body (JSON or msgpack-numpy) into the policy batch format, checking every
+feature against the policy's schema so a bad observation is a 422 that names the problem, never a
+torch error deep inside the model."""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import io
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from PIL import Image, UnidentifiedImageError
+from pydantic import ValidationError
+
+from clare.data.schema import STATE, TASK, FeatureSchema
+from service import msgpack_numpy
+from service.core.errors import ApiError
+from service.schemas.act import ActRequest
+
+JSON = "application/json"
+MSGPACK = "application/msgpack"
+MSGPACK_TYPES = frozenset({MSGPACK, "application/x-msgpack", "application/vnd.msgpack"})
+
+
+@dataclass
+class Observation:
+    state: np.ndarray  # (S,) float32
+    task: str
+    images: dict[str, np.ndarray] = field(default_factory=dict)  # camera -> (H, W, 3) uint8
+    version: int | None = None
+    seed: int | None = None
+
+    def batch(self, schema: FeatureSchema) -> dict[str, Any]:
+        """A batch of one, as ``predict_action_chunk`` takes it."""
+        batch: dict[str, Any] = {STATE: torch.from_numpy(self.state[None]), TASK: [self.task]}
+        for cam, image in self.images.items():
+            batch[schema.image_key(cam)] = torch.from_numpy(np.ascontiguousarray(image)[None])
+        return batch
+
+
+def _invalid(code: str, message: str) -> ApiError:
+    return ApiError(422, code, message)
+
+
+def media_type(content_type: str | None) -> str:
+    kind = (content_type or JSON).split(";")[0].strip().lower()
+    if kind in MSGPACK_TYPES:
+        return MSGPACK
+    if kind == JSON:
+        return JSON
+    raise ApiError(415, "unsupported_media_type", f"send {JSON} or {MSGPACK}, not {kind!r}")
+
+
+def decode(body: bytes, content_type: str | None, schema: FeatureSchema) -> Observation:
+    kind = media_type(content_type)
+    if kind == MSGPACK:
+        try:
+            raw = msgpack_numpy.unpackb(body)
+        except ValueError as error:
+            raise _invalid("malformed_body", str(error)) from error
+    else:
+        try:
+            raw = json.loads(body)
+        except (json.JSONDecodeError, UnicodeDecodeError) as error:
+            raise _invalid("malformed_body", f"body is not valid JSON: {error}") from error
+    if not isinstance(raw, dict):
+        raise _invalid("malformed_body", "the body must be an object with 'observation' and 'task'")
+    arrays = raw.get("observation")
+    try:
+        # Validate everything except the arrays with the HTTP model; arrays are checked below.
+        meta = ActRequest.model_validate({**raw, "observation": {}})
+    except ValidationError as error:
+        where = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in error.errors()[:5])
+        raise _invalid("validation_error", where) from error
+    if not isinstance(arrays, dict):
+        raise _invalid("validation_error", "observation must be an object of features")
+    return Observation(
+        state=_state(arrays, schema),
+        task=meta.task,
+        images=_images(arrays, schema),
+        version=meta.version,
+        seed=meta.seed,
+    )
+
+
+def _state(arrays: dict[str, Any], schema: FeatureSchema) -> np.ndarray:
+    expected = {STATE} | {schema.image_key(cam) for cam in schema.camera_names}
+    unknown = sorted(set(arrays) - expected)
+    if unknown:
+        raise _invalid("unknown_feature", f"features not in the policy's schema: {unknown}")
+    if STATE not in arrays:
+        raise _invalid("missing_feature", f"observation is missing {STATE!r}")
+    value = arrays[STATE]
+    if isinstance(value, np.ndarray):
+        if value.dtype.kind != "f":
+            raise _invalid("bad_dtype", f"{STATE} must be floating point, got dtype {value.dtype}")
+        state = value
+    else:
+        if not isinstance(value, list) or not all(
+            isinstance(x, int | float) and not isinstance(x, bool) for x in _flat(value)
+        ):
+            raise _invalid("bad_dtype", f"{STATE} must be a list of numbers")
+        state = np.asarray(value, dtype=np.float64)
+    if state.shape != (schema.state_dim,):
+        raise _invalid("bad_shape", f"{STATE} has shape {state.shape}, expected ({schema.state_dim},)")
+    if not np.isfinite(state).all():
+        raise _invalid("non_finite", f"{STATE} contains NaN or inf")
+    return state.astype(np.float32)
+
+
+def _flat(value: list[Any]) -> list[Any]:
+    out: list[Any] = []
+    stack = [value]
+    while stack:
+        item = stack.pop()
+        if isinstance(item, list):
+            stack.extend(item)
+        else:
+            out.append(item)
+    return out
+
+
+def _images(arrays: dict[str, Any], schema: FeatureSchema) -> dict[str, np.ndarray]:
+    images = {}
+    for cam in schema.camera_names:
+        key = schema.image_key(cam)
+        if key not in arrays:
+            raise _invalid("missing_feature", f"observation is missing camera {key!r}")
+        height, width = schema.cameras[cam]
+        images[cam] = _image(key, arrays[key], height, width)
+    return images
+
+
+def _image(key: str, value: Any, height: int, width: int) -> np.ndarray:
+    expected = (height, width, 3)
+    if isinstance(value, str):
+        try:
+            value = base64.b64decode(value, validate=True)
+        except (binascii.Error, ValueError) as error:
+            raise _invalid("bad_image", f"{key} is not valid base64: {error}") from error
+    if isinstance(value, bytes | bytearray):
+        return _decode_image(key, bytes(value), height, width)
+    if isinstance(value, list):
+        items = _flat(value)
+        if not all(isinstance(x, int) and not isinstance(x, bool) and 0 <= x <= 255 for x in items):
+            raise _invalid("bad_dtype", f"{key} as nested lists must hold integers 0..255")
+        value = np.asarray(value, dtype=np.uint8) if items else np.zeros((0,), np.uint8)
+    elif isinstance(value, np.ndarray):
+        if value.dtype != np.uint8:
+            raise _invalid("bad_dtype", f"{key} must be uint8, got dtype {value.dtype}")
+    else:
+        raise _invalid("bad_image", f"{key} must be a base64 PNG/JPEG, image bytes or an array")
+    if value.shape != expected:
+        raise _invalid("bad_shape", f"{key} has shape {value.shape}, expected {expected}")
+    return value
+
+
+def _decode_image(key: str, data: bytes, height: int, width: int) -> np.ndarray:
+    try:
+        with Image.open(io.BytesIO(data)) as image:
+            # Check the header's size before decoding any pixels: no decompression bombs.
+            if image.size != (width, height):
+                raise _invalid(
+                    "bad_shape", f"{key} is {image.size[0]}x{image.size[1]}, expected {width}x{height} (WxH)"
+                )
+            if image.format not in ("PNG", "JPEG"):
+                raise _invalid("bad_image", f"{key} is {image.format}; send PNG or JPEG")
+            return np.asarray(image.convert("RGB"), dtype=np.uint8)
+    except (UnidentifiedImageError, OSError, Image.DecompressionBombError, SyntaxError) as error:
+        raise _invalid("bad_image", f"{key} could not be decoded as PNG or JPEG: {error}") from error

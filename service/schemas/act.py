@@ -1,0 +1,62 @@
+"""The act endpoint: one observation in, one action chunk out."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class ActRequest(BaseModel):
+    """The JSON form. ``observation`` uses the policy batch names: ``observation.state`` (a list of
+    floats) and ``observation.images.<cam>`` (base64 PNG/JPEG, or H x W x 3 nested lists of 0..255).
+    The same keys in a msgpack-numpy body (Content-Type application/msgpack) carry numpy arrays."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {
+                    "observation": {"observation.state": [0.1, -0.2, 0.05, 0.0]},
+                    "task": "push the puck to the goal",
+                    "version": None,
+                    "seed": 0,
+                }
+            ]
+        },
+    )
+
+    observation: dict[str, Any]
+    task: str = Field(min_length=1, max_length=1000)
+    version: int | None = Field(default=None, ge=0, description="Pin a model version; default: newest.")
+    seed: int | None = Field(default=None, ge=0, description="Seeds the noise: same seed, same chunk.")
+
+
+class Timing(BaseModel):
+    decode_ms: float
+    inference_ms: float
+    total_ms: float
+
+
+class ActResponse(BaseModel):
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "policy": "arm-1",
+                    "model_version": 2,
+                    "actions": [[0.1, 0.0, -0.3, 1.0]],
+                    "routing": {"proj_state": {"discriminator": 1, "adapter": 1}},
+                    "novelty": 0.4,
+                    "timing": {"decode_ms": 0.1, "inference_ms": 4.2, "total_ms": 4.6},
+                }
+            ]
+        }
+    )
+
+    policy: str
+    model_version: int
+    actions: list[list[float]] = Field(description="The chunk, H x action_dim, in dataset units.")
+    routing: dict[str, Any] = Field(description="Per expandable layer: the chosen discriminator and adapter.")
+    novelty: float | None = Field(description="How unfamiliar the observation looked; None for a base model.")
+    timing: Timing

@@ -1,0 +1,46 @@
+"""Uploaded demonstration datasets."""
+
+from __future__ import annotations
+
+from datetime import datetime
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class DatasetOut(BaseModel):
+    model_config = ConfigDict(
+        from_attributes=True,
+        json_schema_extra={
+            "examples": [
+                {
+                    "id": 3,
+                    "sha256": "2c26b46b68ffc68ff99b453c1d30413413422d706483bfa0f98a5e886266e7ae",
+                    "format": "lerobot",
+                    "filename": "hammer.tar.gz",
+                    "tasks": ["hammer a nail"],
+                    "num_episodes": 50,
+                    "num_frames": 7500,
+                    "fps": 20,
+                    "size_bytes": 1048576,
+                    "artifact_key": "2c26b46b68ffc68ff99b453c1d30413413422d706483bfa0f98a5e886266e7ae",
+                    "status": "ready",
+                    "created_at": "2026-12-12T06:00:00Z",
+                    "duplicate": False,
+                }
+            ]
+        },
+    )
+
+    id: int
+    sha256: str
+    format: str
+    filename: str
+    tasks: list[str]
+    num_episodes: int
+    num_frames: int
+    fps: int
+    size_bytes: int
+    artifact_key: str
+    status: str
+    created_at: datetime
+    duplicate: bool = Field(default=False, description="True when this exact file was uploaded before.")

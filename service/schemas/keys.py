@@ -1,0 +1,33 @@
+"""API keys as the admin sees them; the secret itself is returned once, at creation."""
+
+from __future__ import annotations
+
+from datetime import datetime
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from service.core.security import Role
+
+
+class KeyCreate(BaseModel):
+    model_config = ConfigDict(
+        extra="forbid", json_schema_extra={"examples": [{"role": "robot", "name": "arm-1"}]}
+    )
+
+    role: Role
+    name: str = Field(default="", max_length=128)
+
+
+class KeyOut(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    prefix: str
+    role: str
+    name: str
+    created_at: datetime
+    revoked_at: datetime | None
+
+
+class KeyCreated(KeyOut):
+    key: str = Field(description="The bearer secret; shown only in this response.")

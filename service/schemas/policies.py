@@ -1,0 +1,78 @@
+"""Policies: a base checkpoint, its feature schema and configuration, and how far it has learned."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+NAME_PATTERN = r"^[a-z0-9][a-z0-9._-]{0,127}$"
+
+
+class FeatureSchemaIn(BaseModel):
+    state_dim: int = Field(gt=0, le=4096)
+    action_dim: int = Field(gt=0, le=1024)
+    cameras: dict[str, tuple[int, int]] = Field(
+        default_factory=dict, description="Camera name -> (height, width) of its RGB images."
+    )
+
+
+class PolicyCreate(BaseModel):
+    """A new policy with a freshly initialised base model built from a preset of clare.policy."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {
+                    "name": "arm-1",
+                    "description": "bench arm, wrist camera",
+                    "feature_schema": {"state_dim": 39, "action_dim": 4, "cameras": {"wrist": [64, 64]}},
+                    "preset": "tiny",
+                    "overrides": {"chunk_size": 16},
+                    "clare_preset": "small",
+                    "clare_overrides": {"gamma": 1.0},
+                    "seed": 0,
+                }
+            ]
+        },
+    )
+
+    name: str = Field(pattern=NAME_PATTERN, description="URL-safe, unique.")
+    description: str = Field(default="", max_length=2000)
+    feature_schema: FeatureSchemaIn
+    preset: Literal["tiny", "small", "paper"] = "tiny"
+    overrides: dict[str, Any] = Field(default_factory=dict, description="PolicyConfig fields to change.")
+    clare_preset: Literal["small", "paper"] = "small"
+    clare_overrides: dict[str, Any] = Field(default_factory=dict, description="ClareConfig fields to change.")
+    seed: int = Field(default=0, description="Seed of the base model's initialisation.")
+
+
+class PolicyOut(BaseModel):
+    model_config = ConfigDict(
+        from_attributes=True,
+        json_schema_extra={
+            "examples": [
+                {
+                    "id": 1,
+                    "name": "arm-1",
+                    "description": "",
+                    "feature_schema": {"state_dim": 39, "action_dim": 4, "cameras": {}},
+                    "policy_config": {"policy": {"preset_name": "tiny", "dim": 128}, "clare": {"gamma": 1.0}},
+                    "base_artifact": "9f86d081884c7d659a2feaa0c55ad015a3bf4f1b2b0b822cd15d6c15b0f00a08",
+                    "current_version": 2,
+                    "created_at": "2026-12-12T06:00:00Z",
+                }
+            ]
+        },
+    )
+
+    id: int
+    name: str
+    description: str
+    feature_schema: dict[str, Any]
+    policy_config: dict[str, Any] = Field(description="{'policy': PolicyConfig, 'clare': ClareConfig}")
+    base_artifact: str
+    current_version: int = Field(description="Newest ready stage; 0 means only the base checkpoint.")
+    created_at: datetime

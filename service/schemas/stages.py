@@ -1,0 +1,57 @@
+"""Continual-learning stages: requests to learn a dataset, and their progress and records."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class StageCreate(BaseModel):
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"examples": [{"dataset_id": 3, "hyperparameters": {"adapter_steps": 2000}}]},
+    )
+
+    dataset_id: int = Field(description="A ready dataset of this policy.")
+    hyperparameters: dict[str, Any] = Field(default_factory=dict, description="ClareConfig overrides.")
+
+
+class StageOut(BaseModel):
+    model_config = ConfigDict(
+        from_attributes=True,
+        json_schema_extra={
+            "examples": [
+                {
+                    "id": 7,
+                    "index": 2,
+                    "status": "running",
+                    "progress": {"phase": "adapters", "step": 400, "total": 2000, "loss": 0.31, "eta_s": 95},
+                    "hyperparameters": {},
+                    "dataset_id": 3,
+                    "record": None,
+                    "error": None,
+                    "timings": {},
+                    "artifact_key": None,
+                    "created_at": "2026-12-12T06:00:00Z",
+                    "started_at": "2026-12-12T06:00:02Z",
+                    "finished_at": None,
+                }
+            ]
+        },
+    )
+
+    id: int
+    index: int = Field(description="Stage number n; version n = base + stages 1..n.")
+    status: str = Field(description="queued | running | ready | failed | cancelled")
+    progress: dict[str, Any]
+    hyperparameters: dict[str, Any]
+    dataset_id: int
+    record: dict[str, Any] | None = Field(description="clare's StageRecord once the stage is ready.")
+    error: str | None
+    timings: dict[str, Any]
+    artifact_key: str | None
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None

@@ -1,0 +1,265 @@
+"""Models in memory, one holder per policy. A new version is loaded completely before a pointer swap
+makes it current; a failed load is logged and the old version keeps serving."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from sqlalchemy import select
+from sqlalchemy.orm import Session, sessionmaker
+
+from clare.data.schema import FeatureSchema
+from service.core.errors import ApiError
+from service.registry.models import Policy, Stage
+from service.store import ArtifactStore, materialize
+
+log = logging.getLogger("clare.service.serving")
+
+
+@dataclass(frozen=True)
+class PolicyInfo:
+    """What act needs to know about a policy, cached for ``refresh_s`` between registry reads."""
+
+    id: int
+    name: str
+    schema: FeatureSchema
+    current_version: int
+    read_at: float
+
+
+@dataclass
+class LoadedModel:
+    version: int
+    model: Any  # FlowMatchingPolicy or clare.continual.ClarePolicy
+    loaded_at: float = field(default_factory=time.time)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+
+@dataclass(frozen=True)
+class Prediction:
+    version: int
+    actions: np.ndarray  # (H, A)
+    routing: dict[str, Any]
+    novelty: float | None
+    inference_ms: float
+
+
+class VersionLoader:
+    """Builds version n of a policy from the store: the base checkpoint plus stages 1..n."""
+
+    def __init__(self, session_factory: sessionmaker[Session], store: ArtifactStore, cache_dir: Path) -> None:
+        self.session_factory = session_factory
+        self.store = store
+        self.cache_dir = cache_dir
+
+    def artifacts(self, policy_id: int, version: int) -> tuple[str, list[str]]:
+        """The base manifest key and the stage manifest keys of ``version``; 404 if it is not ready."""
+        with self.session_factory() as session:
+            policy = session.get(Policy, policy_id)
+            if policy is None:
+                raise ApiError(404, "unknown_policy", f"policy {policy_id} no longer exists")
+            stages = session.scalars(
+                select(Stage)
+                .where(Stage.policy_id == policy_id, Stage.index <= version, Stage.status == "ready")
+                .order_by(Stage.index)
+            ).all()
+            if version > policy.current_version or len(stages) != version:
+                raise ApiError(
+                    404,
+                    "unknown_version",
+                    f"policy {policy.name!r} has no ready version {version} "
+                    f"(newest: {policy.current_version})",
+                )
+            missing = [s.index for s in stages if not s.artifact_key]
+            if missing:
+                raise RuntimeError(f"stages {missing} are ready but have no artifacts")
+            return policy.base_artifact, [s.artifact_key for s in stages if s.artifact_key]
+
+    def load(self, policy_id: int, version: int) -> Any:
+        base_key, stage_keys = self.artifacts(policy_id, version)
+        base_dir = materialize(self.store, base_key, self.cache_dir)
+        stage_dirs = [materialize(self.store, key, self.cache_dir) for key in stage_keys]
+        model = load_model(base_dir, stage_dirs)
+        model.eval()
+        return model
+
+
+def load_model(base_dir: Path, stage_dirs: list[Path]) -> Any:
+    """Version n = the base checkpoint plus stages 1..n, as a ClarePolicy."""
+    from clare.continual import load_version
+
+    return load_version(base_dir, stage_dirs)
+
+
+class ModelHolder:
+    """The current version of one policy plus a few pinned older ones."""
+
+    def __init__(
+        self,
+        policy_id: int,
+        loader: Callable[[int, int], Any],
+        pinned_capacity: int = 2,
+        retry_s: float = 30.0,
+    ) -> None:
+        self.policy_id = policy_id
+        self.retry_s = retry_s
+        self._failed_at: dict[int, float] = {}
+        self._loader = loader
+        self._lock = threading.Lock()
+        self.current: LoadedModel | None = None
+        self.last_error: str | None = None
+        self._pinned: OrderedDict[int, LoadedModel] = OrderedDict()
+        self._pinned_capacity = pinned_capacity
+
+    def ensure_current(self, version: int) -> LoadedModel:
+        """Serve ``version``: load it fully and swap it in, or keep the old one if loading fails."""
+        current = self.current
+        if current is not None and current.version == version:
+            return current
+        with self._lock:
+            current = self.current
+            if current is not None and current.version == version:
+                return current
+            failed_at = self._failed_at.get(version)
+            if current is not None and failed_at is not None and time.monotonic() - failed_at < self.retry_s:
+                return current  # do not retry a broken version on every request
+            try:
+                loaded = LoadedModel(version, self._loader(self.policy_id, version))
+            except ApiError:
+                raise
+            except Exception as error:
+                self._failed_at[version] = time.monotonic()
+                self.last_error = f"loading version {version} failed: {error}"
+                if current is None:
+                    log.error("policy %s: %s; nothing to serve", self.policy_id, self.last_error)
+                    raise ApiError(503, "model_unavailable", self.last_error) from error
+                log.error(
+                    "policy %s: %s; still serving version %s",
+                    self.policy_id,
+                    self.last_error,
+                    current.version,
+                )
+                return current
+            self.current = loaded
+            self.last_error = None
+            self._failed_at.pop(version, None)
+            log.info("policy %s: now serving version %s", self.policy_id, version)
+            return loaded
+
+    def pinned(self, version: int) -> LoadedModel:
+        """An explicitly requested version, loaded beside the current one without replacing it."""
+        current = self.current
+        if current is not None and current.version == version:
+            return current
+        with self._lock:
+            if version in self._pinned:
+                self._pinned.move_to_end(version)
+                return self._pinned[version]
+            try:
+                loaded = LoadedModel(version, self._loader(self.policy_id, version))
+            except ApiError:
+                raise
+            except Exception as error:
+                log.error("policy %s: loading pinned version %s failed: %s", self.policy_id, version, error)
+                raise ApiError(
+                    503, "model_unavailable", f"version {version} could not be loaded: {error}"
+                ) from error
+            self._pinned[version] = loaded
+            while len(self._pinned) > self._pinned_capacity:
+                self._pinned.popitem(last=False)
+            return loaded
+
+
+def predict(loaded: LoadedModel, batch: dict[str, Any], seed: int | None) -> Prediction:
+    """One chunk, with routing when the model is a continual one. Calls on one model are serialised:
+    on a few CPU cores parallel torch calls only fight over threads."""
+    model = loaded.model
+    with loaded.lock, torch.inference_mode():
+        start = time.perf_counter()
+        if hasattr(model, "predict_with_routing"):
+            chunk, report = model.predict_with_routing(batch, seed=seed)
+            sample = report.sample(0)
+        else:
+            chunk, sample = model.predict_action_chunk(batch, seed=seed), {}
+        inference_ms = (time.perf_counter() - start) * 1000
+    actions = chunk[0].detach().cpu().numpy()
+    novelty = sample.get("novelty") if isinstance(sample, dict) else None
+    routing = sample.get("layers", sample) if isinstance(sample, dict) else {}
+    return Prediction(loaded.version, actions, routing, novelty, inference_ms)
+
+
+class ServingPool:
+    """Every policy this process serves, by name."""
+
+    def __init__(
+        self,
+        session_factory: sessionmaker[Session],
+        store: ArtifactStore,
+        cache_dir: Path,
+        refresh_s: float = 1.0,
+    ) -> None:
+        self.session_factory = session_factory
+        self.loader = VersionLoader(session_factory, store, cache_dir)
+        self.refresh_s = refresh_s
+        self._lock = threading.Lock()
+        self._info: dict[str, PolicyInfo] = {}
+        self._holders: dict[int, ModelHolder] = {}
+
+    def info(self, name: str) -> PolicyInfo:
+        cached = self._info.get(name)
+        now = time.monotonic()
+        if cached is not None and now - cached.read_at < self.refresh_s:
+            return cached
+        with self.session_factory() as session:
+            policy = session.scalars(select(Policy).where(Policy.name == name)).first()
+            if policy is None:
+                self._info.pop(name, None)
+                raise ApiError(404, "unknown_policy", f"no policy named {name!r}")
+            info = PolicyInfo(
+                policy.id,
+                policy.name,
+                FeatureSchema.from_dict(policy.feature_schema),
+                policy.current_version,
+                now,
+            )
+        self._info[name] = info
+        return info
+
+    def holder(self, policy_id: int) -> ModelHolder:
+        with self._lock:
+            if policy_id not in self._holders:
+                self._holders[policy_id] = ModelHolder(policy_id, self.loader.load)
+            return self._holders[policy_id]
+
+    def model_for(self, info: PolicyInfo, version: int | None) -> LoadedModel:
+        holder = self.holder(info.id)
+        if version is None or version == info.current_version:
+            return holder.ensure_current(info.current_version)
+        if version > info.current_version:
+            raise ApiError(
+                404,
+                "unknown_version",
+                f"policy {info.name!r} has no ready version {version} (newest: {info.current_version})",
+            )
+        return holder.pinned(version)
+
+    def served_versions(self) -> dict[str, int]:
+        """Policy name -> version currently served (for /metrics)."""
+        names = {info.id: name for name, info in self._info.items()}
+        return {
+            names.get(pid, str(pid)): holder.current.version
+            for pid, holder in self._holders.items()
+            if holder.current is not None
+        }
+
+    def errors(self) -> dict[int, str]:
+        return {pid: holder.last_error for pid, holder in self._holders.items() if holder.last_error}
