@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from typing import Any
 
 ADAPTER_TYPES = ("mlp", "lora")
+STRUCTURAL_FIELDS = ("layer_kind", "adapter", "adapter_width", "lora_alpha", "discriminator_hidden")
 
 
 @dataclass
@@ -74,6 +75,10 @@ class ClareConfig:
         if name not in PRESETS:
             raise ValueError(f"unknown CLARE preset {name!r}; choose one of {sorted(PRESETS)}")
         return cls(**{**PRESETS[name], **overrides})
+
+    def structure(self) -> dict[str, Any]:
+        """The fields that fix module shapes; stages and checkpoints of one model must agree on them."""
+        return {name: getattr(self, name) for name in STRUCTURAL_FIELDS}
 
     def replace(self, **changes: Any) -> ClareConfig:
         return dataclasses.replace(self, **changes)

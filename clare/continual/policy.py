@@ -178,10 +178,10 @@ class ClarePolicy(nn.Module):
         return chunk
 
     @torch.no_grad()
-    def select_action(self, batch: Batch) -> torch.Tensor:
+    def select_action(self, batch: Batch, *, seed: int | None = None) -> torch.Tensor:
         """The next action from the base's queue; a refill routes once for its whole chunk."""
         with self.routing_session():
-            return self.base.select_action(batch)
+            return self.base.select_action(batch, seed=seed)
 
     def reset(self) -> None:
         self.base.reset()

@@ -22,7 +22,6 @@ from clare.data.episodes import EpisodeDataset
 from clare.data.frames import ActionChunkFrames
 
 ProgressFn = Callable[[str, int, int, float], None]
-STRUCTURAL_FIELDS = ("layer_kind", "adapter", "adapter_width", "lora_alpha", "discriminator_hidden")
 LOSS_WINDOW = 20
 
 
@@ -191,7 +190,7 @@ def run_stage(
     any failure the stage's new modules are removed again, so the model is as it was.
     """
     config = config or model.config
-    changed = [f for f in STRUCTURAL_FIELDS if getattr(config, f) != getattr(model.config, f)]
+    changed = [k for k, v in config.structure().items() if model.config.structure()[k] != v]
     if changed:
         raise ValueError(f"run_stage config differs from the model's in structural fields {changed}")
     dataset.validate()

@@ -1,0 +1,181 @@
+"""Checkpoints: the base once, then each stage's new tensors only; version n = base + stages 1..n.
+
+A stage directory holds ``stage.safetensors`` (its new adapters, its discriminators with their
+running statistics, under the names ClarePolicy's state dict gives them) and ``manifest.json``
+(which layers expanded and the link of each new discriminator). Directories are written beside
+their target and renamed into place, so a reader never sees half a checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import tempfile
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from clare.continual.config import ClareConfig
+from clare.continual.expansion import LayerDecisionPlan
+from clare.continual.policy import ClarePolicy
+
+FORMAT_VERSION = 1
+CLARE_NAME = "clare.json"
+STAGE_WEIGHTS = "stage.safetensors"
+STAGE_MANIFEST = "manifest.json"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint directory that is missing, incomplete or does not fit the model."""
+
+
+def _write_directory(target: Path, write: Callable[[Path], None]) -> Path:
+    target = Path(target)
+    if target.exists() and (not target.is_dir() or any(target.iterdir())):
+        raise CheckpointError(f"{target} already exists and is not empty; checkpoints are never overwritten")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
+    try:
+        write(staging)
+        if target.exists():
+            target.rmdir()
+        staging.rename(target)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return target
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise CheckpointError(f"not a CLARE checkpoint: {path} is missing")
+    data = json.loads(path.read_text())
+    if data.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(f"{path}: unsupported format_version {data.get('format_version')!r}")
+    return data
+
+
+def save_base(model: ClarePolicy, directory: str | Path) -> Path:
+    """The frozen base (its own save_pretrained format) plus the CLARE configuration and layer list."""
+    if model.num_stages:
+        raise CheckpointError("save_base takes the model before its first stage; save stages with save_stage")
+
+    def write(staging: Path) -> None:
+        model.base.save_pretrained(staging)
+        manifest = {
+            "format_version": FORMAT_VERSION,
+            "config": model.config.to_dict(),
+            "layers": model.layer_names,
+        }
+        (staging / CLARE_NAME).write_text(json.dumps(manifest, indent=2))
+
+    return _write_directory(Path(directory), write)
+
+
+def _stage_prefixes(model: ClarePolicy, stage: int) -> dict[str, list[str]]:
+    """State-dict key prefixes of the modules stage ``stage`` added, per layer."""
+    prefixes = {}
+    for key, layer in model.layers.items():
+        own = [f"layers.{key}.adapters.{k}." for k in layer.adapters_of_stage(stage)]  # type: ignore[union-attr]
+        own.append(f"layers.{key}.discriminators.{stage - 1}.")
+        prefixes[layer.name] = own  # type: ignore[union-attr]
+    return prefixes
+
+
+def save_stage(model: ClarePolicy, stage: int, directory: str | Path) -> Path:
+    """Only stage ``stage``'s new tensors and its manifest."""
+    if not 1 <= stage <= model.num_stages:
+        raise CheckpointError(f"stage {stage} does not exist (the model has {model.num_stages} stages)")
+    prefixes = tuple(p for group in _stage_prefixes(model, stage).values() for p in group)
+    tensors = {
+        k: v.detach().cpu().contiguous() for k, v in model.state_dict().items() if k.startswith(prefixes)
+    }
+    layers = {}
+    for layer in model.expandable():
+        new = layer.adapters_of_stage(stage)
+        layers[layer.name] = {
+            "expanded": bool(new),
+            "link": layer.links[stage - 1],
+            "discriminator": stage - 1,
+        }
+    manifest = {
+        "format_version": FORMAT_VERSION,
+        "stage": stage,
+        "config": model.config.to_dict(),
+        "layers": layers,
+    }
+
+    def write(staging: Path) -> None:
+        save_file(tensors, str(staging / STAGE_WEIGHTS))
+        (staging / STAGE_MANIFEST).write_text(json.dumps(manifest, indent=2))
+
+    return _write_directory(Path(directory), write)
+
+
+def _load_stage(model: ClarePolicy, directory: Path) -> None:
+    manifest = _read_json(directory / STAGE_MANIFEST)
+    stage = model.num_stages + 1
+    if manifest.get("stage") != stage:
+        raise CheckpointError(
+            f"{directory} holds stage {manifest.get('stage')}, but stage {stage} comes next"
+        )
+    structure = ClareConfig.from_dict(manifest["config"]).structure()
+    if structure != model.config.structure():
+        raise CheckpointError(
+            f"{directory} was made with modules {structure}, the model has {model.config.structure()}"
+        )
+    layers = manifest.get("layers", {})
+    if list(layers) != model.layer_names:
+        raise CheckpointError(f"{directory} is for layers {list(layers)}, the model has {model.layer_names}")
+    weights = directory / STAGE_WEIGHTS
+    if not weights.is_file():
+        raise CheckpointError(f"not a CLARE stage: {weights} is missing")
+    plans = {
+        name: LayerDecisionPlan(bool(v["expanded"]), int(v["link"]), "checkpoint")
+        for name, v in layers.items()
+    }
+    model.grow(stage, plans)
+    try:
+        tensors = load_file(str(weights))
+        prefixes = tuple(p for group in _stage_prefixes(model, stage).values() for p in group)
+        expected = {k for k in model.state_dict() if k.startswith(prefixes)}
+        missing, unexpected = expected - set(tensors), set(tensors) - expected
+        if missing or unexpected:
+            raise CheckpointError(
+                f"{weights} does not match its manifest: missing {sorted(missing)[:5]}, "
+                f"unexpected {sorted(unexpected)[:5]}"
+            )
+        model.load_state_dict(tensors, strict=False)
+    except BaseException:
+        model.shrink(stage)
+        raise
+    for layer in model.expandable():
+        layer.invalidate()
+
+
+def _default_base_loader(directory: Path) -> nn.Module:
+    from clare.policy.modeling import FlowMatchingPolicy
+
+    return FlowMatchingPolicy.from_pretrained(directory)
+
+
+def load_version(
+    base_dir: str | Path,
+    stage_dirs: Sequence[str | Path],
+    base_loader: Callable[[Path], nn.Module] | None = None,
+) -> ClarePolicy:
+    """Model version n: the base from ``base_dir`` plus stages 1..n from ``stage_dirs``, in order."""
+    base_dir = Path(base_dir)
+    manifest = _read_json(base_dir / CLARE_NAME)
+    base = (base_loader or _default_base_loader)(base_dir)
+    model = ClarePolicy(base, ClareConfig.from_dict(manifest["config"]))
+    if model.layer_names != manifest.get("layers"):
+        raise CheckpointError(
+            f"{base_dir}: the base's expandable layers differ from {manifest.get('layers')}"
+        )
+    for directory in stage_dirs:
+        _load_stage(model, Path(directory))
+    return model.eval()

@@ -1,0 +1,312 @@
+"""clare.continual without training: configuration, modules, the expansion rule, routing mechanics."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from clare.continual import (
+    ClareConfig,
+    ClarePolicy,
+    LayerEvidence,
+    StageRecord,
+    plan_expansion,
+    run_stage,
+)
+from clare.continual.adapters import LoRAAdapter, MLPAdapter
+from clare.continual.discriminators import Discriminator, StackedDiscriminators
+from clare.data import EpisodeDataset, FeatureSchema
+from tests.test_continual_support import (
+    held_out_batch,
+    small_config,
+    synthesize_stage,
+    task_dataset,
+    tiny_base,
+)
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def grown_model(stages: int, seed: int = 0) -> ClarePolicy:
+    model = ClarePolicy(tiny_base(), small_config())
+    generator = torch.Generator().manual_seed(seed)
+    names = model.layer_names
+    for stage in range(stages):
+        synthesize_stage(model, {names[0]: True, names[stage % len(names)]: True}, generator)
+    return model
+
+
+def mixed_batch(size: int = 12) -> dict:
+    parts = [held_out_batch(task, size // 4) for task in range(4)]
+    return {
+        "observation.state": torch.cat([p["observation.state"] for p in parts]),
+        "task": [t for p in parts for t in p["task"]],
+    }
+
+
+# configuration -----------------------------------------------------------------------------------
+def test_config_round_trip_and_presets() -> None:
+    paper = ClareConfig.preset("paper")
+    assert paper.adapter_width == 1024 and paper.discriminator_hidden == (256, 128, 256)
+    assert paper.adapter_steps == 20_000 and paper.discriminator_steps == 2_000 and paper.gamma == 2.5
+    restored = ClareConfig.from_dict(json.loads(json.dumps(paper.to_dict())))
+    assert restored == paper
+    with pytest.raises(ValueError, match="unknown ClareConfig fields"):
+        ClareConfig.from_dict({**paper.to_dict(), "typo": 1})
+    with pytest.raises(ValueError, match="unknown CLARE preset"):
+        ClareConfig.preset("huge")
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [
+        ("adapter", "moe", "adapter must be one of"),
+        ("adapter_width", 0, "adapter_width must be positive"),
+        ("ema_momentum", 0.0, "ema_momentum"),
+        ("gamma", math.nan, "gamma must be finite"),
+        ("discriminator_hidden", (), "discriminator_hidden"),
+        ("adapter_lr", -1.0, "adapter_lr"),
+    ],
+)
+def test_config_rejects_bad_values(field: str, value: object, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        ClareConfig(**{field: value})
+
+
+# modules -----------------------------------------------------------------------------------------
+def test_new_adapters_start_as_zero_delta_and_can_learn() -> None:
+    x = torch.randn(5, 7)
+    for adapter in (MLPAdapter(7, 3, 16), LoRAAdapter(7, 3, 4, alpha=8.0)):
+        assert torch.equal(adapter(x), torch.zeros(5, 3))
+        loss = (adapter(x) - torch.ones(5, 3)).pow(2).mean()
+        loss.backward()
+        assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in adapter.parameters())
+
+
+def test_stacked_errors_equal_each_discriminator_alone() -> None:
+    torch.manual_seed(0)
+    discriminators = [Discriminator(6, (8, 3, 8)) for _ in range(5)]
+    for d in discriminators:
+        d.error_mean.fill_(torch.rand(()).item())
+        d.error_std.fill_(0.5)
+    stack = StackedDiscriminators.build(discriminators)
+    for x in (torch.randn(9, 6), torch.randn(9, 4, 6)):
+        errors = stack.errors(x)
+        expected = torch.stack([d.error(x) for d in discriminators])
+        assert errors.shape == (5, 9)
+        torch.testing.assert_close(errors, expected, rtol=1e-5, atol=1e-6)
+    z = stack.z_scores(errors)
+    torch.testing.assert_close(z[2], (errors[2] - discriminators[2].error_mean) / 0.5)
+
+
+def test_error_statistics_follow_an_ema() -> None:
+    d = Discriminator(3, (4,))
+    d.update_statistics(torch.tensor([1.0, 3.0]), momentum=0.1)
+    assert float(d.error_mean) == pytest.approx(2.0) and float(d.error_std) == pytest.approx(1.0)
+    d.update_statistics(torch.tensor([5.0, 5.0]), momentum=0.1)
+    assert float(d.error_mean) == pytest.approx(0.9 * 2.0 + 0.1 * 5.0)
+    assert float(d.error_std) == pytest.approx(math.sqrt(0.9 * 1.0))
+
+
+# expansion rule ----------------------------------------------------------------------------------
+def evidence(z: list[float], errors: list[float], links: list[int], adapters: int) -> LayerEvidence:
+    return LayerEvidence(z, errors, links, adapters)
+
+
+def test_first_stage_expands_every_layer() -> None:
+    plans = plan_expansion(1, {n: evidence([], [], [], 0) for n in ("a", "b", "c")}, gamma=2.5)
+    assert all(p.expand and p.link == 0 for p in plans.values())
+
+
+def test_all_z_scores_above_gamma_gives_a_new_adapter() -> None:
+    plans = plan_expansion(3, {"a": evidence([3.0, 9.0], [1.0, 0.5], [0, 1], 2)}, gamma=2.5)
+    assert plans["a"].expand and plans["a"].link == 2
+
+
+def test_one_z_score_below_gamma_links_to_lowest_error_discriminator() -> None:
+    # discriminator 1 has the low z-score, discriminator 2 the lowest mean error (Eq. 7 uses errors)
+    layers = {
+        "shallow": evidence([5.0, 5.0, 5.0], [2.0, 2.0, 2.0], [0, 1, 1], 2),
+        "deep": evidence([4.0, 1.0, 3.0], [0.9, 0.8, 0.3], [0, 0, 2], 3),
+    }
+    plans = plan_expansion(4, layers, gamma=2.5)
+    assert plans["shallow"].expand and plans["shallow"].link == 2
+    assert not plans["deep"].expand and plans["deep"].link == 2
+
+
+def test_nothing_expanded_expands_the_shallowest_layer() -> None:
+    layers = {
+        "first": evidence([0.1, 4.0], [0.2, 0.1], [0, 1], 2),
+        "second": evidence([-1.0, 0.0], [0.5, 0.4], [0, 0], 1),
+    }
+    plans = plan_expansion(3, layers, gamma=2.5)
+    assert plans["first"].expand and plans["first"].link == 2  # re-linked to the new adapter
+    assert not plans["second"].expand and plans["second"].link == 0
+
+
+def test_expansion_rejects_inconsistent_evidence() -> None:
+    with pytest.raises(ValueError, match="differ in length"):
+        plan_expansion(2, {"a": evidence([1.0], [1.0, 2.0], [0], 1)}, gamma=1.0)
+
+
+# stage record ------------------------------------------------------------------------------------
+def test_stage_record_round_trip_is_json() -> None:
+    from clare.continual import LayerRecord
+
+    layer = LayerRecord("proj_state", [3.1], [0.4], True, "all", 1, 1, [0, 1], 100, 50, 0.2, 0.3, 0.05)
+    record = StageRecord(2, ["task 1"], 160, [layer], {"adapters": 1.5}, 0.7)
+    data = json.loads(json.dumps(record.to_dict()))
+    assert data["adapters_added"] == 1 and data["parameters_added"] == 150
+    assert StageRecord.from_dict(data) == record
+    with pytest.raises(ValueError, match="missing"):
+        StageRecord.from_dict({"stage": 1})
+
+
+# routing -----------------------------------------------------------------------------------------
+def test_without_stages_the_model_is_the_base() -> None:
+    model = ClarePolicy(tiny_base(), small_config())
+    batch = mixed_batch()
+    chunk, report = model.predict_with_routing(batch, seed=3)
+    assert torch.equal(chunk, tiny_base().predict_action_chunk(batch, seed=3))
+    assert report.sample(0)["novelty"] is None
+    assert all(v["adapter"] is None for v in report.sample(0)["layers"].values())
+
+
+def test_batched_routing_equals_a_per_sample_loop() -> None:
+    model = grown_model(6)
+    batch = mixed_batch(16)
+    chunk, report = model.predict_with_routing(batch, seed=5)
+    chosen = report.adapters()
+    assert any(len(torch.unique(a)) > 1 for a in chosen.values()), "the test needs mixed choices"
+    for i in range(16):
+        single = {
+            "observation.state": batch["observation.state"][i : i + 1],
+            "task": batch["task"][i : i + 1],
+        }
+        _, alone = model.predict_with_routing(single, seed=5)
+        assert {n: int(a[0]) for n, a in alone.adapters().items()} == {
+            n: int(a[i]) for n, a in chosen.items()
+        }
+        # the grouped adapters give what this sample's adapters give when run on the whole batch
+        with model.forced_routing({n: int(a[i]) for n, a in chosen.items()}):
+            forced = model.predict_action_chunk(batch, seed=5)
+        torch.testing.assert_close(chunk[i], forced[i], rtol=1e-5, atol=1e-5)
+
+
+def test_routing_is_decided_once_per_observation(monkeypatch: pytest.MonkeyPatch) -> None:
+    model = grown_model(3)
+    calls = {"n": 0}
+    original = StackedDiscriminators.errors
+
+    def counting(self, x):
+        calls["n"] += 1
+        return original(self, x)
+
+    monkeypatch.setattr(StackedDiscriminators, "errors", counting)
+    batch = mixed_batch(8)
+    model.predict_action_chunk(batch, seed=0, num_inference_steps=7)
+    assert calls["n"] == len(model.layer_names)
+    calls["n"] = 0
+    model.base.predict_action_chunk(batch, seed=0, num_inference_steps=7)  # no session: every call routes
+    adaln = sum("adaln" in name for name in model.layer_names)
+    assert calls["n"] == len(model.layer_names) - adaln + 7 * adaln
+
+
+def test_report_sample_is_json_ready_with_consistent_choices() -> None:
+    model = grown_model(4)
+    _, report = model.predict_with_routing(mixed_batch(8), seed=0)
+    sample = json.loads(json.dumps(report.sample(3)))
+    assert set(sample["layers"]) == set(model.layer_names)
+    for name, entry in sample["layers"].items():
+        layer = model.layer(name)
+        assert len(entry["errors"]) == 4
+        assert entry["discriminator"] == int(np.argmin(entry["errors"]))
+        assert entry["adapter"] == layer.links[entry["discriminator"]]
+    stack_min = [
+        min(
+            (e - float(d.error_mean)) / float(d.error_std)
+            for e, d in zip(v["errors"], model.layer(n).discriminators, strict=True)
+        )
+        for n, v in sample["layers"].items()
+    ]
+    assert sample["novelty"] == pytest.approx(float(np.mean(stack_min)), rel=1e-4)
+    with pytest.raises(IndexError):
+        report.sample(8)
+
+
+def test_oracle_routing_uses_each_samples_stage_links() -> None:
+    model = grown_model(4)
+    stages = torch.tensor([1, 2, 3, 4, 4, 3, 2, 1])
+    with model.oracle_routing(stages):
+        _, report = model.predict_with_routing(mixed_batch(8), seed=0)
+    for name, adapters in report.adapters().items():
+        assert adapters.tolist() == [model.layer(name).links[s - 1] for s in stages.tolist()]
+    with model.oracle_routing(torch.tensor([9] * 8)), pytest.raises(ValueError, match="oracle routing"):
+        model.predict_action_chunk(mixed_batch(8))
+
+
+def test_forced_routing_checks_its_links() -> None:
+    model = grown_model(2)
+    with pytest.raises(ValueError, match="exactly the layers"), model.forced_routing({"proj_state": 0}):
+        pass
+    links = {name: 7 for name in model.layer_names}
+    with pytest.raises(ValueError, match="has no adapter 7"), model.forced_routing(links):
+        pass
+
+
+def test_select_action_replays_one_routed_chunk() -> None:
+    model = grown_model(3)
+    batch = mixed_batch(4)
+    model.reset()
+    actions = torch.stack([model.select_action(batch, seed=4) for _ in range(4)], 1)
+    torch.testing.assert_close(actions, model.predict_action_chunk(batch, seed=4)[:, :4], rtol=0, atol=0)
+
+
+def test_shrink_removes_exactly_the_last_stage() -> None:
+    model = grown_model(3)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    links = [list(layer.links) for layer in model.expandable()]
+    synthesize_stage(model, {model.layer_names[0]: True}, torch.Generator().manual_seed(9))
+    model.shrink(4)
+    after = model.state_dict()
+    assert set(after) == set(before) and all(torch.equal(after[k], v) for k, v in before.items())
+    assert [layer.links for layer in model.expandable()] == links and model.num_stages == 3
+    with pytest.raises(ValueError, match="only the last stage"):
+        model.shrink(1)
+
+
+# run_stage input checks --------------------------------------------------------------------------
+def test_run_stage_rejects_a_foreign_schema_and_structural_changes() -> None:
+    model = ClarePolicy(tiny_base(), small_config())
+    other = task_dataset(0)
+    foreign = EpisodeDataset(FeatureSchema(state_dim=4, action_dim=3), other.episodes)
+    with pytest.raises(Exception, match="action has shape"):
+        run_stage(model, foreign)
+    with pytest.raises(ValueError, match="structural fields"):
+        run_stage(model, other, small_config(adapter_width=8))
+    assert model.num_stages == 0
+
+
+def test_a_failed_stage_leaves_the_model_as_it_was() -> None:
+    model = grown_model(1)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+
+    def fail(phase: str, step: int, total: int, loss: float) -> None:
+        if phase == "adapters" and step == 3:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_stage(model, task_dataset(1), small_config(adapter_steps=5), progress=fail)
+    after = model.state_dict()
+    assert model.num_stages == 1 and set(after) == set(before)
+    assert all(torch.equal(after[k], v) for k, v in before.items())
