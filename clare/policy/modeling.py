@@ -248,6 +248,8 @@ class FlowMatchingPolicy(nn.Module):
         """End of pre-training: the CNN stops learning and the saved config says so."""
         if self.vision_encoder is not None:
             self.vision_encoder.requires_grad_(False)
+            for parameter in self.vision_encoder.parameters():
+                parameter.grad = None
         self.config = self.config.replace(vision_frozen=True)
 
     # ----------------------------------------------------------------- observation
