@@ -89,3 +89,18 @@ def metrics(
     except MatrixError as error:
         _fail(f"{matrix}: {error}")
     typer.echo(json.dumps(result.to_dict()))
+
+
+@app.command()
+def report(
+    results: list[Path] = typer.Argument(..., help="results JSON files (one per method and seed)"),
+    out: Path = typer.Option(..., help="directory for report.md and the PNG plots"),
+) -> None:
+    """Write a Table II-style Markdown report (mean ± std over seeds) and PNG plots of results files."""
+    from clare.bench.report import ReportError, write_report
+
+    try:
+        path = write_report(results, out)
+    except ReportError as error:
+        _fail(str(error))
+    typer.echo(str(path))

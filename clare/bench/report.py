@@ -1,0 +1,353 @@
+"""Benchmark reports: results files of several methods and seeds -> a Table II-style Markdown table
+(mean ± standard deviation over seeds) and PNG plots of the success matrices, per-task success over
+stages, and parameters over stages.
+
+A results file is the JSON that one benchmark run writes: ``method``, ``config``, ``seed``, ``tasks``,
+``matrix`` (r[n][m] in [0, 1]: row = task n, column = stage m, null where m < n), ``auc``, ``fwt``,
+``nbt`` (same units as the matrix), optionally ``routing_accuracy``, and ``params_base``,
+``params_added_per_stage``, ``wall_time_per_stage`` (seconds).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from clare.bench.metrics import MatrixError, compute, validate_matrix
+
+REPORT_NAME = "report.md"
+PLOT_NAMES = ("success_matrix.png", "success_over_stages.png", "parameters.png")
+METRIC_TOLERANCE = 1e-6
+
+
+class ReportError(ValueError):
+    """A results file that cannot be reported, with the file and field named."""
+
+
+@dataclass
+class RunResult:
+    """One benchmark run: one method, one seed, one task sequence."""
+
+    method: str
+    seed: int
+    tasks: list[str]
+    matrix: list[list[float | None]]
+    auc: float
+    fwt: float
+    nbt: float
+    params_base: int
+    params_added_per_stage: list[int]
+    wall_time_per_stage: list[float]
+    config: Any = None
+    routing_accuracy: float | None = None
+    source: str = ""
+
+    @property
+    def stages(self) -> int:
+        return len(self.tasks)
+
+
+@dataclass
+class MethodSummary:
+    """All seeds of one method on one task sequence."""
+
+    method: str
+    runs: list[RunResult] = field(default_factory=list)
+
+    def stat(self, name: str) -> tuple[float, float]:
+        values = [getattr(run, name) for run in self.runs]
+        if any(value is None for value in values):
+            return math.nan, math.nan
+        return float(np.mean(values)), float(np.std(values))
+
+    def mean_matrix(self) -> np.ndarray:
+        """(tasks, stages) mean over seeds; NaN where a task is not learned yet."""
+        stacked = np.array(
+            [[[math.nan if v is None else v for v in row] for row in r.matrix] for r in self.runs]
+        )
+        return stacked.mean(axis=0)
+
+    def std_matrix(self) -> np.ndarray:
+        stacked = np.array(
+            [[[math.nan if v is None else v for v in row] for row in r.matrix] for r in self.runs]
+        )
+        return stacked.std(axis=0)
+
+    def parameters(self) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and std over seeds of the total parameter count after each stage."""
+        totals = np.array(
+            [r.params_base + np.cumsum(r.params_added_per_stage) for r in self.runs], dtype=np.float64
+        )
+        return totals.mean(axis=0), totals.std(axis=0)
+
+
+def load_result(path: Path) -> RunResult:
+    """Read and check one results file; ReportError names the file and the problem."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise ReportError(f"{path}: no such results file") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise ReportError(f"{path}: not readable JSON ({error})") from None
+    return parse_result(data, str(path))
+
+
+def parse_result(data: Any, source: str = "results") -> RunResult:
+    if not isinstance(data, dict):
+        raise ReportError(f"{source}: a results file must hold a JSON object")
+    required = (
+        "method",
+        "seed",
+        "tasks",
+        "matrix",
+        "auc",
+        "fwt",
+        "nbt",
+        "params_base",
+        "params_added_per_stage",
+    )
+    missing = [name for name in (*required, "wall_time_per_stage") if name not in data]
+    if missing:
+        raise ReportError(f"{source}: missing field(s) {', '.join(missing)}")
+    method, tasks = data["method"], data["tasks"]
+    if not isinstance(method, str) or not method:
+        raise ReportError(f"{source}: 'method' must be a non-empty string")
+    if not isinstance(tasks, list) or not tasks or not all(isinstance(t, str) for t in tasks):
+        raise ReportError(f"{source}: 'tasks' must be a non-empty list of task names")
+    try:
+        matrix = validate_matrix(data["matrix"])
+    except MatrixError as error:
+        raise ReportError(f"{source}: matrix: {error}") from None
+    if len(matrix) != len(tasks):
+        raise ReportError(f"{source}: the matrix has {len(matrix)} rows for {len(tasks)} tasks")
+    if any(v is not None and not 0.0 <= v <= 1.0 for row in matrix for v in row):
+        raise ReportError(f"{source}: matrix entries must be success rates in [0, 1]")
+    recomputed = compute(matrix)
+    for name in ("auc", "fwt", "nbt"):
+        value = data[name]
+        if not isinstance(value, int | float) or isinstance(value, bool):
+            raise ReportError(f"{source}: '{name}' must be a number")
+        expected = getattr(recomputed, name)
+        if abs(value - expected) > METRIC_TOLERANCE:
+            raise ReportError(f"{source}: recorded {name} {value} does not match its matrix ({expected:.6f})")
+    stages = len(tasks)
+    added = _numbers(
+        data["params_added_per_stage"], stages, f"{source}: params_added_per_stage", integer=True
+    )
+    wall = _numbers(data["wall_time_per_stage"], stages, f"{source}: wall_time_per_stage", integer=False)
+    if not isinstance(data["params_base"], int) or data["params_base"] < 0:
+        raise ReportError(f"{source}: 'params_base' must be a non-negative integer")
+    routing = data.get("routing_accuracy")
+    if routing is not None and (not isinstance(routing, int | float) or not 0.0 <= routing <= 1.0):
+        raise ReportError(f"{source}: 'routing_accuracy' must be null or a number in [0, 1]")
+    if not isinstance(data["seed"], int):
+        raise ReportError(f"{source}: 'seed' must be an integer")
+    return RunResult(
+        method=method,
+        seed=data["seed"],
+        tasks=list(tasks),
+        matrix=matrix,
+        auc=float(data["auc"]),
+        fwt=float(data["fwt"]),
+        nbt=float(data["nbt"]),
+        params_base=data["params_base"],
+        params_added_per_stage=[int(v) for v in added],
+        wall_time_per_stage=[float(v) for v in wall],
+        config=data.get("config"),
+        routing_accuracy=None if routing is None else float(routing),
+        source=source,
+    )
+
+
+def _numbers(values: Any, length: int, where: str, integer: bool) -> list[float]:
+    kind = int if integer else int | float
+    if not isinstance(values, list) or len(values) != length:
+        raise ReportError(f"{where} must be a list with one entry per stage ({length})")
+    if not all(isinstance(v, kind) and not isinstance(v, bool) and v >= 0 for v in values):
+        raise ReportError(f"{where} must hold non-negative {'integers' if integer else 'numbers'}")
+    return list(values)
+
+
+def summarize(runs: Sequence[RunResult]) -> list[MethodSummary]:
+    """Runs grouped by method, in first-seen order; all must share one task sequence, seeds unique."""
+    if not runs:
+        raise ReportError("no results to report")
+    tasks = runs[0].tasks
+    groups: dict[str, MethodSummary] = {}
+    for run in runs:
+        if run.tasks != tasks:
+            raise ReportError(
+                f"{run.source}: task sequence {run.tasks} differs from {runs[0].source}'s {tasks}"
+            )
+        group = groups.setdefault(run.method, MethodSummary(run.method))
+        if any(other.seed == run.seed for other in group.runs):
+            raise ReportError(f"{run.source}: a second {run.method} run with seed {run.seed}")
+        group.runs.append(run)
+    return list(groups.values())
+
+
+def _pm(mean: float, std: float, scale: float = 100.0, digits: int = 1) -> str:
+    if math.isnan(mean):
+        return "NA"
+    return f"{mean * scale:.{digits}f} ± {std * scale:.{digits}f}"
+
+
+def markdown(summaries: Sequence[MethodSummary], plots: Sequence[str] = PLOT_NAMES) -> str:
+    """The report: Table II's columns per method, then each method's mean success matrix."""
+    tasks = summaries[0].runs[0].tasks
+    lines = [
+        "# Continual-learning benchmark",
+        "",
+        f"Sequence ({len(tasks)} tasks, learned in this order): {', '.join(tasks)}.",
+        "",
+        "Mean ± standard deviation over seeds (population std); success rates in %. AUC and FWT: higher is",
+        "better; NBT (negative backward transfer, not clipped at zero): lower is better.",
+        "",
+        "| Method | Seeds | AUC ↑ | FWT ↑ | NBT ↓ | Routing acc. | Params added (M) | Time / stage (s) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for summary in summaries:
+        added = [sum(run.params_added_per_stage) / 1e6 for run in summary.runs]
+        wall = [float(np.mean(run.wall_time_per_stage)) for run in summary.runs]
+        cells = [
+            summary.method,
+            ", ".join(str(run.seed) for run in summary.runs),
+            _pm(*summary.stat("auc")),
+            _pm(*summary.stat("fwt")),
+            _pm(*summary.stat("nbt")),
+            _pm(*summary.stat("routing_accuracy")),
+            _pm(float(np.mean(added)), float(np.std(added)), scale=1.0, digits=3),
+            _pm(float(np.mean(wall)), float(np.std(wall)), scale=1.0, digits=0),
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    for summary in summaries:
+        mean = summary.mean_matrix()
+        lines += [
+            "",
+            f"## {summary.method}: success per task (row) after each stage (column), %",
+            "",
+            "| Task | " + " | ".join(str(m + 1) for m in range(len(tasks))) + " |",
+            "|---|" + "---|" * len(tasks),
+        ]
+        for n, task in enumerate(tasks):
+            cells = ["–" if math.isnan(v) else f"{100 * v:.0f}" for v in mean[n]]
+            lines.append(f"| {n + 1}. {task} | " + " | ".join(cells) + " |")
+    lines += ["", "## Plots", ""]
+    lines += [f"![{Path(name).stem}]({name})" for name in plots]
+    return "\n".join(lines) + "\n"
+
+
+def plot_matrices(summaries: Sequence[MethodSummary], path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    tasks = summaries[0].runs[0].tasks
+    size = len(tasks)
+    cell = max(0.45, 4.0 / size)
+    fig, axes = plt.subplots(
+        1, len(summaries), figsize=(len(summaries) * (size * cell + 2.6), size * cell + 1.6), squeeze=False
+    )
+    image = None
+    for ax, summary in zip(axes[0], summaries, strict=True):
+        mean = summary.mean_matrix() * 100
+        image = ax.imshow(np.ma.masked_invalid(mean), vmin=0, vmax=100, cmap="viridis")
+        for n in range(size):
+            for m in range(size):
+                if not math.isnan(mean[n, m]):
+                    color = "black" if mean[n, m] > 60 else "white"
+                    ax.text(m, n, f"{mean[n, m]:.0f}", ha="center", va="center", fontsize=7, color=color)
+        ax.set_title(f"{summary.method} ({len(summary.runs)} seeds)")
+        ax.set_xticks(range(size), [str(m + 1) for m in range(size)])
+        ax.set_yticks(range(size), tasks if ax is axes[0][0] else [""] * size)
+        ax.set_xlabel("after stage")
+    axes[0][0].set_ylabel("task")
+    fig.colorbar(image, ax=axes[0].tolist(), label="success rate (%)", shrink=0.8)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    plt.close(fig)
+
+
+def plot_over_stages(summaries: Sequence[MethodSummary], path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    tasks = summaries[0].runs[0].tasks
+    size = len(tasks)
+    columns = min(5, size)
+    rows = math.ceil(size / columns)
+    fig, axes = plt.subplots(rows, columns, figsize=(3.0 * columns, 2.4 * rows), squeeze=False, sharey=True)
+    stages = np.arange(1, size + 1)
+    for n, task in enumerate(tasks):
+        ax = axes[n // columns][n % columns]
+        for summary in summaries:
+            mean, std = summary.mean_matrix()[n] * 100, summary.std_matrix()[n] * 100
+            (line,) = ax.plot(stages[n:], mean[n:], marker="o", markersize=3, label=summary.method)
+            ax.fill_between(
+                stages[n:], (mean - std)[n:], (mean + std)[n:], color=line.get_color(), alpha=0.15
+            )
+        ax.set_title(f"{n + 1}. {task}", fontsize=9)
+        ax.set_xlim(0.5, size + 0.5)
+        ax.set_ylim(-5, 105)
+        ax.set_xticks(stages)
+        ax.grid(alpha=0.3)
+    for n in range(size, rows * columns):
+        axes[n // columns][n % columns].axis("off")
+    for row in axes:
+        row[0].set_ylabel("success (%)")
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="upper center", ncol=len(summaries), bbox_to_anchor=(0.5, 1.02))
+    fig.supxlabel("after stage")
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    plt.close(fig)
+
+
+def plot_parameters(summaries: Sequence[MethodSummary], path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    size = summaries[0].runs[0].stages
+    stages = np.arange(0, size + 1)
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    for summary in summaries:
+        mean, std = summary.parameters()
+        base = float(np.mean([run.params_base for run in summary.runs]))
+        values = np.concatenate([[base], mean]) / 1e6
+        spread = np.concatenate([[0.0], std]) / 1e6
+        (line,) = ax.plot(stages, values, marker="o", markersize=3, label=summary.method)
+        ax.fill_between(stages, values - spread, values + spread, color=line.get_color(), alpha=0.15)
+    ax.set_xlabel("stage (0 = pre-trained base)")
+    ax.set_ylabel("parameters (M)")
+    ax.set_xticks(stages)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    ax.set_title("Model size over stages")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def write_report(paths: Sequence[Path], out: Path) -> Path:
+    """Write report.md and the PNG plots to ``out``.
+
+    Every input is checked before anything is written, and the files are made in a staging folder
+    and moved in at the end, so a failure leaves no partial report.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    summaries = summarize([load_result(Path(p)) for p in paths])
+    out.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=out, prefix=".report-") as staging:
+        stage = Path(staging)
+        plot_matrices(summaries, stage / PLOT_NAMES[0])
+        plot_over_stages(summaries, stage / PLOT_NAMES[1])
+        plot_parameters(summaries, stage / PLOT_NAMES[2])
+        (stage / REPORT_NAME).write_text(markdown(summaries))
+        for name in (*PLOT_NAMES, REPORT_NAME):
+            os.replace(stage / name, out / name)
+    return out / REPORT_NAME

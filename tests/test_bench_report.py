@@ -1,0 +1,140 @@
+"""Benchmark reports from results files: the Table II Markdown, the PNG plots, and bad inputs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+from typer.testing import CliRunner
+
+from clare.bench.metrics import compute
+from clare.bench.report import PLOT_NAMES, REPORT_NAME, ReportError, write_report
+
+TASKS = ["hammer", "push-wall", "faucet-close"]
+
+
+def results_file(
+    tmp: Path, method: str, seed: int, matrix: list[list[float | None]], **extra: object
+) -> Path:
+    metrics = compute(matrix)
+    data = {
+        "method": method,
+        "config": {"preset": "small", "obs": "state"},
+        "seed": seed,
+        "tasks": TASKS,
+        "matrix": matrix,
+        "auc": metrics.auc,
+        "fwt": metrics.fwt,
+        "nbt": metrics.nbt,
+        "routing_accuracy": None,
+        "params_base": 1_000_000,
+        "params_added_per_stage": [50_000, 20_000, 0],
+        "wall_time_per_stage": [12.0, 11.0, 13.0],
+    }
+    data.update(extra)
+    path = tmp / f"{method}-{seed}.json"
+    path.write_text(json.dumps(data))
+    return path
+
+
+def clare_and_er(tmp: Path) -> list[Path]:
+    return [
+        results_file(
+            tmp, "clare", 0, [[0.8, 0.8, 0.8], [None, 0.6, 0.7], [None, None, 0.9]], routing_accuracy=0.9
+        ),
+        results_file(
+            tmp, "clare", 1, [[0.6, 0.6, 0.6], [None, 0.4, 0.5], [None, None, 0.7]], routing_accuracy=0.8
+        ),
+        results_file(tmp, "er", 0, [[0.9, 0.5, 0.3], [None, 0.8, 0.4], [None, None, 0.9]]),
+        results_file(tmp, "er", 1, [[0.9, 0.3, 0.1], [None, 0.8, 0.6], [None, None, 0.7]]),
+    ]
+
+
+def test_report_table_has_mean_and_std_over_seeds(tmp_path: Path) -> None:
+    out = tmp_path / "report"
+    path = write_report(clare_and_er(tmp_path), out)
+    assert path == out / REPORT_NAME
+    text = path.read_text()
+    rows = {
+        line.split("|")[1].strip(): line
+        for line in text.splitlines()
+        if line.startswith("| clare") or line.startswith("| er")
+    }
+    clare = [cell.strip() for cell in rows["clare"].split("|")[1:-1]]
+    er = [cell.strip() for cell in rows["er"].split("|")[1:-1]]
+    # clare seed 0: auc (0.8 + 0.65 + 0.9)/3 = 78.3, seed 1: 58.3 -> 68.3 ± 10.0; fwt 76.7/56.7 -> 66.7 ± 10.0
+    assert clare[:5] == ["clare", "0, 1", "68.3 ± 10.0", "66.7 ± 10.0", "-5.0 ± 0.0"]
+    assert clare[5] == "85.0 ± 5.0"
+    assert er[5] == "NA"
+    # er nbt seed 0: ((0.9-0.5 + 0.9-0.3)/2 + 0.4)/2 = 45.0; seed 1: ((0.6+0.8)/2 + 0.2)/2 = 45.0
+    assert er[4] == "45.0 ± 0.0"
+    assert clare[6] == "0.070 ± 0.000"
+    assert "| 2. push-wall | – | 50 | 60 |" in text
+    for name in PLOT_NAMES:
+        assert f"]({name})" in text
+
+
+def test_report_writes_readable_pngs(tmp_path: Path) -> None:
+    out = tmp_path / "report"
+    write_report(clare_and_er(tmp_path), out)
+    for name in PLOT_NAMES:
+        with Image.open(out / name) as image:
+            assert image.format == "PNG"
+            assert image.width > 300 and image.height > 200
+            assert len(np.unique(np.asarray(image.convert("L")))) > 10  # something was drawn
+    assert not [p for p in out.iterdir() if p.name.startswith(".report-")]
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"auc": 0.99}, "recorded auc 0.99 does not match its matrix"),
+        ({"matrix": [[80, 80, 80], [None, 60, 70], [None, None, 90]]}, r"success rates in \[0, 1\]"),
+        ({"matrix": [[0.5, 0.5], [None, 0.5]]}, "2 rows for 3 tasks"),
+        ({"params_added_per_stage": [1, 2]}, "one entry per stage"),
+        ({"method": ""}, "'method' must be a non-empty string"),
+    ],
+)
+def test_bad_results_are_named_and_nothing_is_written(tmp_path: Path, change: dict, message: str) -> None:
+    good = results_file(tmp_path, "er", 0, [[0.9, 0.5, 0.3], [None, 0.8, 0.4], [None, None, 0.9]])
+    data = json.loads(good.read_text())
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({**data, **change}))
+    out = tmp_path / "report"
+    with pytest.raises(ReportError, match=message) as error:
+        write_report([good, bad], out)
+    assert "bad.json" in str(error.value)
+    assert not out.exists()
+
+
+def test_missing_fields_and_mixed_sequences(tmp_path: Path) -> None:
+    broken = tmp_path / "broken.json"
+    broken.write_text(json.dumps({"method": "er"}))
+    with pytest.raises(ReportError, match="missing field"):
+        write_report([broken], tmp_path / "out")
+    first = results_file(tmp_path, "er", 0, [[0.9, 0.5, 0.3], [None, 0.8, 0.4], [None, None, 0.9]])
+    other = results_file(tmp_path, "er", 1, [[0.9, 0.5, 0.3], [None, 0.8, 0.4], [None, None, 0.9]])
+    data = json.loads(other.read_text())
+    data["tasks"] = ["push", "reach", "hammer"]
+    other.write_text(json.dumps(data))
+    with pytest.raises(ReportError, match="differs"):
+        write_report([first, other], tmp_path / "out")
+    with pytest.raises(ReportError, match="second er run with seed 0"):
+        write_report([first, first], tmp_path / "out")
+
+
+def test_cli_report(tmp_path: Path) -> None:
+    from service.cli import app
+
+    out = tmp_path / "cli-report"
+    result = CliRunner().invoke(
+        app, ["bench", "report", *map(str, clare_and_er(tmp_path)), "--out", str(out)]
+    )
+    assert result.exit_code == 0, result.output
+    assert (out / REPORT_NAME).is_file()
+    failed = CliRunner().invoke(app, ["bench", "report", str(tmp_path / "nope.json"), "--out", str(out)])
+    assert failed.exit_code == 1
+    assert "no such results file" in failed.output
