@@ -4,6 +4,7 @@ import io
 import stat
 import tarfile
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -11,6 +12,7 @@ import pytest
 from clare.data import DatasetError
 from clare.data.archive import ArchiveLimits, safe_extract
 
+Maker = Callable[[Path, list[tuple[str, bytes]]], Path]
 FILES = {"dataset/meta/info.json": b'{"fps": 10}', "dataset/data/chunk-000/file-000.parquet": b"x" * 3000}
 
 
@@ -142,14 +144,14 @@ def test_gzip_bomb_is_stopped_while_streaming(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("maker", [make_tar, make_zip])
-def test_total_size_limit(tmp_path: Path, maker) -> None:
+def test_total_size_limit(tmp_path: Path, maker: Maker) -> None:
     suffix = ".tar.gz" if maker is make_tar else ".zip"
     archive = maker(tmp_path / f"big{suffix}", [("dataset/a", b"1" * 600), ("dataset/b", b"2" * 600)])
     _fails(archive, tmp_path, "too_large", "1000", limits=ArchiveLimits(max_total_bytes=1000))
 
 
 @pytest.mark.parametrize("maker", [make_tar, make_zip])
-def test_member_count_limit(tmp_path: Path, maker) -> None:
+def test_member_count_limit(tmp_path: Path, maker: Maker) -> None:
     suffix = ".tar.gz" if maker is make_tar else ".zip"
     archive = maker(tmp_path / f"many{suffix}", [(f"dataset/{i}", b"x") for i in range(5)])
     _fails(archive, tmp_path, "too_large", "more than 3 members", limits=ArchiveLimits(max_members=3))

@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import h5py
 import numpy as np
@@ -61,7 +62,7 @@ def libero_file(
     return path
 
 
-def _raises(path: Path, code: str, *fragments: str, **kwargs) -> None:
+def _raises(path: Path, code: str, *fragments: str, **kwargs: Any) -> None:
     with pytest.raises(DatasetError) as caught:
         read_hdf5(path, **kwargs)
     assert caught.value.code == code, caught.value
@@ -219,3 +220,11 @@ def test_external_links_are_refused(tmp_path: Path) -> None:
 
 def test_declared_size_limit(tmp_path: Path) -> None:
     _raises(libero_file(tmp_path / "x.hdf5", demos=2), "too_large", "1000 bytes", max_bytes=1000)
+
+
+def test_inconsistent_image_size_across_demos(tmp_path: Path) -> None:
+    path = libero_file(tmp_path / "x.hdf5", demos=2)
+    with h5py.File(path, "a") as file:
+        del file["data/demo_1/obs/agentview_rgb"]
+        file["data/demo_1/obs"].create_dataset("agentview_rgb", data=np.zeros((4, 6, 8, 3), np.uint8))
+    _raises(path, "schema_mismatch", "demo_1", "camera agentview", "(6, 8, 3)", "(8, 8, 3)")

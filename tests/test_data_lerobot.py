@@ -1,7 +1,9 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -38,7 +40,7 @@ def written(tmp_path: Path) -> Path:
     return write_lerobot(tiny_dataset(), tmp_path / "dataset")
 
 
-def _edit_info(root: Path, edit) -> None:
+def _edit_info(root: Path, edit: Callable[[dict[str, Any]], object]) -> None:
     path = root / "meta/info.json"
     info = json.loads(path.read_text())
     edit(info)

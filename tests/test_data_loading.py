@@ -148,7 +148,7 @@ def test_missing_path_and_unknown_file_type(tmp_path: Path) -> None:
     ],
 )
 def test_schema_mismatch_names_the_feature(
-    lerobot_dir: Path, policy_schema: FeatureSchema, fragments
+    lerobot_dir: Path, policy_schema: FeatureSchema, fragments: tuple[str, ...]
 ) -> None:
     with pytest.raises(DatasetError) as caught:
         load_dataset(lerobot_dir, schema=policy_schema)

@@ -151,67 +151,82 @@ def _read(
         if total > max_bytes:
             raise DatasetError("too_large", f"{name} holds more than {max_bytes} bytes of demonstrations")
 
-    state_dim = 0
-    episodes = []
-    image_sizes: dict[str, tuple[int, int]] = {}
-    for demo_name in tqdm(demos, desc="read HDF5", unit="demo", disable=not progress):
-        demo = data[demo_name]
-        actions = _array(_child(demo, "actions", demo_name, h5py.Dataset), f"{demo_name}/actions", 2)
-        length = actions.shape[0]
-        if length == 0:
-            raise DatasetError("empty", f"{demo_name} has no frames")
-        num_samples = demo.attrs.get("num_samples")
-        if num_samples is not None and int(num_samples) != length:
-            raise DatasetError(
-                "corrupt_file",
-                f"{demo_name}: num_samples is {int(num_samples)} but actions has {length} rows",
-            )
-        obs = _child(demo, "obs", demo_name, h5py.Group)
-        parts = []
-        for key in state_order:
-            part = _array(_child(obs, key, f"{demo_name}/obs", h5py.Dataset), f"{demo_name}/obs/{key}", 2)
-            parts.append(_same_length(part, length, f"{demo_name}/obs/{key}").astype(np.float32))
-        state = np.concatenate(parts, axis=1)
-        if episodes and state.shape[1] != state_dim:
-            raise DatasetError(
-                "schema_mismatch", f"{demo_name}: state has {state.shape[1]} values, demo 0 has {state_dim}"
-            )
-        state_dim = state.shape[1]
-        images = {}
-        for cam, key in camera_map.items():
-            frames = _child(obs, key, f"{demo_name}/obs", h5py.Dataset)
-            if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3:
-                raise DatasetError(
-                    "schema_mismatch",
-                    f"{demo_name}/obs/{key} has shape {frames.shape} and dtype {frames.dtype}, "
-                    "expected (T, H, W, 3) uint8",
-                )
-            images[cam] = _same_length(frames[()], length, f"{demo_name}/obs/{key}")
-            size = (images[cam].shape[1], images[cam].shape[2])
-            if image_sizes.setdefault(cam, size) != size:
-                raise DatasetError(
-                    "schema_mismatch",
-                    f"{demo_name}/obs/{key} is {size}, earlier demos are {image_sizes[cam]}",
-                )
-        instruction = task or _instruction(demo.attrs, problem_info, env_args)
-        if not instruction:
-            raise DatasetError(
-                "schema_mismatch",
-                f"{demo_name} has no task instruction (no language_instruction, problem_info or env_args)",
-            )
-        episodes.append(
-            Episode(task=instruction, state=state, action=actions.astype(np.float32), images=images)
-        )
-    schema = FeatureSchema(state_dim=state_dim, action_dim=episodes[0].action.shape[1], cameras=image_sizes)
+    episodes = [
+        _read_demo(data[demo_name], demo_name, state_order, camera_map, task, problem_info, env_args)
+        for demo_name in tqdm(demos, desc="read HDF5", unit="demo", disable=not progress)
+    ]
+    first_episode = episodes[0]
+    schema = FeatureSchema(
+        state_dim=first_episode.state.shape[1],
+        action_dim=first_episode.action.shape[1],
+        cameras={cam: frames.shape[1:3] for cam, frames in first_episode.images.items()},
+    )
+    reference = _frame_shapes(first_episode)
     for demo_name, episode in zip(demos, episodes, strict=True):
-        if episode.action.shape[1] != schema.action_dim:
-            raise DatasetError(
-                "schema_mismatch",
-                f"{demo_name}/actions has {episode.action.shape[1]} values, demo 0 has {schema.action_dim}",
-            )
+        for what, shape in _frame_shapes(episode).items():
+            if shape != reference[what]:
+                raise DatasetError(
+                    "schema_mismatch",
+                    f"{demo_name}: {what} has per-frame shape {shape}, {demos[0]} has {reference[what]}",
+                )
     dataset = EpisodeDataset(schema=schema, episodes=episodes, fps=fps)
     dataset.validate()
     return dataset
+
+
+def _frame_shapes(episode: Episode) -> dict[str, tuple[int, ...]]:
+    shapes = {"observation.state": episode.state.shape[1:], "actions": episode.action.shape[1:]}
+    shapes.update({f"camera {cam}": frames.shape[1:] for cam, frames in episode.images.items()})
+    return shapes
+
+
+def _read_demo(
+    demo: h5py.Group,
+    name: str,
+    state_order: list[str],
+    camera_map: dict[str, str],
+    task: str | None,
+    problem_info: dict[str, Any],
+    env_args: dict[str, Any],
+) -> Episode:
+    """One demo as an Episode, its arrays checked for shape, dtype, length and finiteness."""
+    actions = _array(_child(demo, "actions", name, h5py.Dataset), f"{name}/actions", 2)
+    length = actions.shape[0]
+    if length == 0:
+        raise DatasetError("empty", f"{name} has no frames")
+    num_samples = demo.attrs.get("num_samples")
+    if num_samples is not None and int(num_samples) != length:
+        raise DatasetError(
+            "corrupt_file", f"{name}: num_samples is {int(num_samples)} but actions has {length} rows"
+        )
+    obs = _child(demo, "obs", name, h5py.Group)
+    parts = []
+    for key in state_order:
+        where = f"{name}/obs/{key}"
+        part = _array(_child(obs, key, f"{name}/obs", h5py.Dataset), where, 2)
+        parts.append(_same_length(part, length, where).astype(np.float32))
+    images = {}
+    for cam, key in camera_map.items():
+        where = f"{name}/obs/{key}"
+        frames = _child(obs, key, f"{name}/obs", h5py.Dataset)
+        if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3:
+            raise DatasetError(
+                "schema_mismatch",
+                f"{where} has shape {frames.shape} and dtype {frames.dtype}, expected (T, H, W, 3) uint8",
+            )
+        images[cam] = _same_length(frames[()], length, where)
+    instruction = task or _instruction(demo.attrs, problem_info, env_args)
+    if not instruction:
+        raise DatasetError(
+            "schema_mismatch",
+            f"{name} has no task instruction (no language_instruction, problem_info or env_args)",
+        )
+    return Episode(
+        task=instruction,
+        state=np.concatenate(parts, axis=1),
+        action=actions.astype(np.float32),
+        images=images,
+    )
 
 
 def _child(group: h5py.Group, key: str, where: str, kind: type | tuple[type, ...]) -> Any:
