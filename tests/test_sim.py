@@ -207,3 +207,48 @@ def test_worker_processes_match_in_process_results() -> None:
     assert {k: v.to_dict() for k, v in got.items()} == {k: v.to_dict() for k, v in expected.items()}
     assert {k: v.to_dict() for k, v in reused.items()} == {k: v.to_dict() for k, v in expected.items()}
     assert all(result.success_rate == 1.0 for result in expected.values())
+
+
+class NoisyPolicy:
+    """A stand-in policy whose chunks depend on the seed it is given, as a flow-matching policy's do."""
+
+    def predict_action_chunk(self, batch: dict, *, seed: int) -> np.ndarray:
+        rng = np.random.default_rng(seed)
+        return rng.uniform(-1, 1, size=(len(batch["task"]), 16, 4))
+
+
+@sim
+def test_seeded_policy_rollouts_are_reproducible() -> None:
+    needs_simulator()
+    from clare.sim.rollout import Evaluator, PolicyChunks
+
+    with Evaluator("state", max_steps=40) as evaluator:
+        provider = PolicyChunks(NoisyPolicy(), seed=7)
+        first = evaluator.evaluate(provider, ["reach", "push"], n_rollouts=2, progress=False)
+        again = evaluator.evaluate(provider, ["reach", "push"], n_rollouts=2, progress=False)
+        other = evaluator.evaluate(
+            PolicyChunks(NoisyPolicy(), seed=8), ["reach", "push"], n_rollouts=2, progress=False
+        )
+    assert {k: v.to_dict() for k, v in again.items()} == {k: v.to_dict() for k, v in first.items()}
+    returns = [e.episode_return for result in first.values() for e in result.episodes]
+    assert len(set(returns)) == len(returns)  # every seed is a different configuration
+    assert returns != [e.episode_return for result in other.values() for e in result.episodes]
+
+
+@sim
+@pytest.mark.slow
+def test_flow_matching_policy_runs_in_closed_loop() -> None:
+    needs_simulator()
+    from clare.policy.configuration import PolicyConfig
+    from clare.policy.modeling import FlowMatchingPolicy
+    from clare.sim.rollout import PolicyChunks, evaluate
+
+    torch = pytest.importorskip("torch")
+    torch.manual_seed(0)
+    policy = FlowMatchingPolicy(PolicyConfig.preset("tiny", feature_schema("state"))).eval()
+    results = [
+        evaluate(PolicyChunks(policy, seed=1), "reach", n_rollouts=2, max_steps=24, progress=False).to_dict()
+        for _ in range(2)
+    ]
+    assert results[0] == results[1]
+    assert [e["steps"] for e in results[0]["episodes"]] == [24, 24]

@@ -23,6 +23,7 @@ class Observation:
 @dataclass
 class Step:
     observation: Observation
+    reward: float
     success: bool
     truncated: bool
 
@@ -57,11 +58,13 @@ class SimEnv:
         self._expert: Any = None
         self._last: np.ndarray | None = None
         self.steps = 0
+        self.episode_return = 0.0  # Meta-World's dense reward summed: progress even without success
 
     def reset(self, seed: int) -> Observation:
         self._env.seed(int(seed))
         full, _ = self._env.reset()
         self.steps = 0
+        self.episode_return = 0.0
         return self._observe(full)
 
     def step(self, action: np.ndarray) -> Step:
@@ -72,9 +75,10 @@ class SimEnv:
         action = np.clip(np.asarray(action, dtype=np.float64).reshape(-1), -1.0, 1.0)
         if action.shape != (4,):
             raise ValueError(f"a Meta-World action has 4 values (dx, dy, dz, grip), got shape {action.shape}")
-        full, _, _, _, info = self._env.step(action)
+        full, reward, _, _, info = self._env.step(action)
         self.steps += 1
-        return Step(self._observe(full), bool(info["success"]), self.steps >= self.max_steps)
+        self.episode_return += float(reward)
+        return Step(self._observe(full), float(reward), bool(info["success"]), self.steps >= self.max_steps)
 
     def expert_action(self) -> np.ndarray:
         """The scripted expert's action for the current state, clipped to the action space."""

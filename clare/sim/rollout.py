@@ -44,6 +44,7 @@ class EpisodeResult:
     seed: int
     success: bool
     steps: int
+    episode_return: float
 
 
 @dataclass
@@ -54,8 +55,33 @@ class TaskResult:
     success_rate: float
     episodes: list[EpisodeResult]
 
+    @property
+    def mean_return(self) -> float:
+        return float(np.mean([episode.episode_return for episode in self.episodes]))
+
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        return {**asdict(self), "mean_return": self.mean_return}
+
+
+class PolicyChunks:
+    """A policy's ``predict_action_chunk(batch, seed=...)`` as a reproducible chunk provider.
+
+    Round k of an evaluation draws its noise from ``seed + k``, so one policy, seed set and task list
+    always give the same rollouts; evaluators call ``reset()`` when an evaluation starts.
+    """
+
+    def __init__(self, policy: Any, seed: int = 0) -> None:
+        self.policy = policy
+        self.seed = seed
+        self.calls = 0
+
+    def reset(self) -> None:
+        self.calls = 0
+
+    def __call__(self, batch: dict[str, Any]) -> Any:
+        chunk = self.policy.predict_action_chunk(batch, seed=self.seed + self.calls)
+        self.calls += 1
+        return chunk
 
 
 class Evaluator:
@@ -107,7 +133,11 @@ class Evaluator:
         n_action_steps: int = 8,
         progress: bool = True,
     ) -> dict[str, TaskResult]:
-        """Roll out ``chunk_provider`` on every task; each task on ``seeds`` or its evaluation seeds."""
+        """Roll out ``chunk_provider`` on every task; each task on ``seeds`` or its evaluation seeds.
+
+        A provider with a ``reset()`` method (a policy's action queue, PolicyChunks' noise seeds) is
+        reset first, so repeated evaluations of one provider are alike.
+        """
         if not self._groups:
             raise RuntimeError("this Evaluator is closed")
         if n_action_steps < 1:
@@ -131,6 +161,8 @@ class Evaluator:
         actions: list[dict[int, np.ndarray]] = [{} for _ in self._groups]
         job_by_id = {job.job_id: job for job in jobs}
         instruction = {spec.name: spec.instruction for spec in specs}
+        if callable(getattr(chunk_provider, "reset", None)):
+            chunk_provider.reset()  # type: ignore[attr-defined]
         bar = tqdm(total=len(jobs), desc="rollouts", unit="ep", disable=not progress)
         try:
             while True:
@@ -147,7 +179,7 @@ class Evaluator:
                         if outcome.observation is None:
                             running.pop(job_id, None)
                             results[job_id] = EpisodeResult(
-                                job_by_id[job_id].seed, outcome.success, outcome.steps
+                                job_by_id[job_id].seed, outcome.success, outcome.steps, outcome.episode_return
                             )
                             bar.set_postfix(success=sum(r.success for r in results.values()), refresh=False)
                             bar.update(1)

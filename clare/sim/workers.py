@@ -28,6 +28,7 @@ class _Outcome:
     observation: Observation | None  # None once the rollout has ended
     success: bool
     steps: int
+    episode_return: float
 
 
 class _EnvGroup:
@@ -45,10 +46,10 @@ class _EnvGroup:
         outcomes: dict[int, _Outcome] = {}
         for job_id, chunk in actions.items():
             env = self.running[job_id]
-            outcome = _Outcome(None, False, env.steps)
+            outcome = _Outcome(None, False, env.steps, env.episode_return)
             for action in chunk:
                 step = env.step(action)
-                outcome = _Outcome(step.observation, step.success, env.steps)
+                outcome = _Outcome(step.observation, step.success, env.steps, env.episode_return)
                 if step.success or step.truncated:
                     outcome.observation = None
                     break
@@ -58,7 +59,7 @@ class _EnvGroup:
         for job in starts:
             env = self._acquire(job.task)
             self.running[job.job_id] = env
-            outcomes[job.job_id] = _Outcome(env.reset(job.seed), False, 0)
+            outcomes[job.job_id] = _Outcome(env.reset(job.seed), False, 0, 0.0)
         return outcomes
 
     def _acquire(self, task: str) -> SimEnv:
