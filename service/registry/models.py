@@ -98,11 +98,27 @@ class Stage(TimestampMixin, Base):
     timings: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict, nullable=False)
     # Manifest of this stage's new tensors in the artifact store, written before status flips to ready.
     artifact_key: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    # How many times a worker began training this stage; a stage whose workers keep dying fails.
+    attempts: Mapped[int] = mapped_column(Integer, default=0, server_default="0", nullable=False)
     started_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
     finished_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
 
     policy: Mapped[Policy] = relationship(back_populates="stages")
     dataset: Mapped[Dataset] = relationship()
+
+
+class PolicyLease(Base):
+    """Which worker may train a policy now: held until ``expires_at`` (unix seconds) unless renewed, so a
+    dead worker's claim lapses by itself. One row per policy, taken with a conditional UPDATE."""
+
+    __tablename__ = "policy_leases"
+
+    policy_id: Mapped[int] = mapped_column(
+        ForeignKey("policies.id", ondelete="CASCADE"), primary_key=True, autoincrement=False
+    )
+    owner: Mapped[str | None] = mapped_column(String(128), nullable=True)
+    stage_id: Mapped[int | None] = mapped_column(ForeignKey("stages.id", ondelete="SET NULL"), nullable=True)
+    expires_at: Mapped[float] = mapped_column(Float, default=0.0, server_default="0", nullable=False)
 
 
 class Adapter(TimestampMixin, Base):
