@@ -35,8 +35,6 @@ from service.store import ArtifactStore, make_store
 
 log = logging.getLogger("clare.service")
 
-API_PREFIX = "/v1"
-
 DEV_MODE_BANNER = """
 ################################################################################
 #  DEVELOPMENT MODE: authentication is OFF (--dev-no-auth).                    #
@@ -100,5 +98,5 @@ def create_app(
 
     app.include_router(health.router)
     for module in (policies, datasets, stages, adapters, discriminators, evaluations, act, keys):
-        app.include_router(module.router, prefix=API_PREFIX)
+        app.include_router(module.router)
     return app

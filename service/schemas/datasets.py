@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from datetime import datetime
-
 from pydantic import BaseModel, ConfigDict, Field
+
+from service.schemas.common import UtcDatetime
 
 
 class DatasetOut(BaseModel):
@@ -42,5 +42,5 @@ class DatasetOut(BaseModel):
     size_bytes: int
     artifact_key: str
     status: str
-    created_at: datetime
+    created_at: UtcDatetime
     duplicate: bool = Field(default=False, description="True when this exact file was uploaded before.")

@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-from datetime import datetime
-
 from pydantic import BaseModel, ConfigDict, Field
 
 from service.core.security import Role
+from service.schemas.common import UtcDatetime
 
 
 class KeyCreate(BaseModel):
@@ -25,8 +24,8 @@ class KeyOut(BaseModel):
     prefix: str
     role: str
     name: str
-    created_at: datetime
-    revoked_at: datetime | None
+    created_at: UtcDatetime
+    revoked_at: UtcDatetime | None
 
 
 class KeyCreated(KeyOut):

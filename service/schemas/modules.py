@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from datetime import datetime
-
 from pydantic import BaseModel, ConfigDict, Field
+
+from service.schemas.common import UtcDatetime
 
 
 class AdapterOut(BaseModel):
@@ -71,4 +71,4 @@ class EvaluationOut(BaseModel):
     stage_index: int = Field(description="m: the stage after which it was evaluated.")
     success_rate: float
     rollouts: int
-    created_at: datetime
+    created_at: UtcDatetime

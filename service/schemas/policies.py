@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-from datetime import datetime
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
+
+from service.schemas.common import UtcDatetime
 
 NAME_PATTERN = r"^[a-z0-9][a-z0-9._-]{0,127}$"
 
@@ -75,4 +76,4 @@ class PolicyOut(BaseModel):
     policy_config: dict[str, Any] = Field(description="{'policy': PolicyConfig, 'clare': ClareConfig}")
     base_artifact: str
     current_version: int = Field(description="Newest ready stage; 0 means only the base checkpoint.")
-    created_at: datetime
+    created_at: UtcDatetime

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-from datetime import datetime
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
+
+from service.schemas.common import UtcDatetime
 
 
 class StageCreate(BaseModel):
@@ -52,6 +53,6 @@ class StageOut(BaseModel):
     error: str | None
     timings: dict[str, Any]
     artifact_key: str | None
-    created_at: datetime
-    started_at: datetime | None
-    finished_at: datetime | None
+    created_at: UtcDatetime
+    started_at: UtcDatetime | None
+    finished_at: UtcDatetime | None

@@ -19,7 +19,7 @@ from service.schemas.act import ActRequest, ActResponse
 from service.schemas.common import error_responses
 from service.serving import predict
 
-router = APIRouter(prefix="/policies/{policy}", tags=["act"])
+router = APIRouter(prefix="/v1/policies/{policy}", tags=["act"])
 
 _MSGPACK_SCHEMA = {
     "type": "string",

@@ -12,7 +12,7 @@ from service.registry.models import Adapter, Stage
 from service.schemas.common import error_responses
 from service.schemas.modules import AdapterOut
 
-router = APIRouter(prefix="/policies/{policy}/adapters", tags=["adapters"])
+router = APIRouter(prefix="/v1/policies/{policy}/adapters", tags=["adapters"])
 
 
 @router.get(

@@ -24,7 +24,7 @@ from service.registry.models import Dataset
 from service.schemas.common import error_responses
 from service.schemas.datasets import DatasetOut
 
-router = APIRouter(prefix="/policies/{policy}/datasets", tags=["datasets"])
+router = APIRouter(prefix="/v1/policies/{policy}/datasets", tags=["datasets"])
 log = logging.getLogger("clare.service.datasets")
 
 HDF5_SUFFIXES = (".hdf5", ".h5")
@@ -91,7 +91,7 @@ def upload_dataset(
         if existing is not None:
             response.status_code = status.HTTP_200_OK
             return _out(existing, duplicate=True)
-        dataset = load_dataset(path, schema=FeatureSchema.from_dict(row.feature_schema))
+        dataset = load_dataset(path, schema=FeatureSchema.from_dict(row.feature_schema), workdir=scratch)
         key = svc.store.put_file(path)
         record = Dataset(
             policy_id=row.id,

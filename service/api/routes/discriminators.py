@@ -12,7 +12,7 @@ from service.registry.models import Adapter, Discriminator, Stage
 from service.schemas.common import error_responses
 from service.schemas.modules import DiscriminatorOut
 
-router = APIRouter(prefix="/policies/{policy}/discriminators", tags=["discriminators"])
+router = APIRouter(prefix="/v1/policies/{policy}/discriminators", tags=["discriminators"])
 
 
 @router.get(

@@ -12,7 +12,7 @@ from service.registry.models import Evaluation
 from service.schemas.common import error_responses
 from service.schemas.modules import EvaluationOut
 
-router = APIRouter(prefix="/policies/{policy}/evaluations", tags=["evaluations"])
+router = APIRouter(prefix="/v1/policies/{policy}/evaluations", tags=["evaluations"])
 
 
 @router.get(

@@ -13,7 +13,7 @@ from service.registry.models import ApiKey
 from service.schemas.common import error_responses
 from service.schemas.keys import KeyCreate, KeyCreated, KeyOut
 
-router = APIRouter(prefix="/keys", tags=["keys"])
+router = APIRouter(prefix="/v1/keys", tags=["keys"])
 
 
 @router.post(

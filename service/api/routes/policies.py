@@ -21,7 +21,7 @@ from service.schemas.common import error_responses
 from service.schemas.policies import PolicyCreate, PolicyOut
 from service.store import put_directory
 
-router = APIRouter(prefix="/policies", tags=["policies"])
+router = APIRouter(prefix="/v1/policies", tags=["policies"])
 
 
 def build_base_checkpoint(body: PolicyCreate, directory: Path) -> dict[str, object]:
@@ -38,11 +38,11 @@ def build_base_checkpoint(body: PolicyCreate, directory: Path) -> dict[str, obje
         )
         config = PolicyConfig.preset(body.preset, schema, **body.overrides)
         clare_config = ClareConfig.preset(body.clare_preset, **body.clare_overrides)
-    except (ValueError, TypeError) as error:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(body.seed)
+            model = ClarePolicy(FlowMatchingPolicy(config), clare_config)
+    except (ValueError, TypeError) as error:  # the model's own checks name the bad setting
         raise ApiError(422, "invalid_policy_config", str(error)) from error
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(body.seed)
-        model = ClarePolicy(FlowMatchingPolicy(config), clare_config)
     save_base(model, directory)
     return {"policy": model.base.config.to_dict(), "clare": clare_config.to_dict()}
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+from typing import Any
 
 from fastapi import APIRouter, Depends, status
 from sqlalchemy import func, select
@@ -16,20 +17,21 @@ from service.registry.models import Dataset, Stage
 from service.schemas.common import error_responses
 from service.schemas.stages import StageCreate, StageOut
 
-router = APIRouter(prefix="/policies/{policy}/stages", tags=["stages"])
+router = APIRouter(prefix="/v1/policies/{policy}/stages", tags=["stages"])
 log = logging.getLogger("clare.service.stages")
 
 
-def check_hyperparameters(hyperparameters: dict[str, object]) -> None:
-    """Reject unknown or invalid ClareConfig fields now, not minutes later in the worker."""
-    from clare.continual.config import ClareConfig
+def check_hyperparameters(policy_config: dict[str, Any], hyperparameters: dict[str, Any]) -> None:
+    """Reject unknown or invalid ClareConfig fields now, not minutes later in the worker: the stage runs
+    with the policy's CLARE configuration updated by these values."""
+    from clare.continual import ClareConfig
 
-    values = dict(hyperparameters)
-    preset = values.pop("preset", "small")
     try:
-        ClareConfig.preset(str(preset), **values)
+        ClareConfig.from_dict({**policy_config.get("clare", {}), **hyperparameters})
     except (ValueError, TypeError) as error:
-        raise ApiError(422, "invalid_hyperparameters", str(error)) from error
+        raise ApiError(
+            422, "invalid_hyperparameters", f"hyperparameters {hyperparameters}: {error}"
+        ) from error
 
 
 @router.post(
@@ -50,7 +52,7 @@ def create_stage(
     dataset = session.get(Dataset, body.dataset_id)
     if dataset is None or dataset.policy_id != row.id or dataset.status != "ready":
         raise ApiError(404, "unknown_dataset", f"policy {policy!r} has no ready dataset {body.dataset_id}")
-    check_hyperparameters(body.hyperparameters)
+    check_hyperparameters(row.policy_config, body.hyperparameters)
     last = session.scalar(select(func.max(Stage.index)).where(Stage.policy_id == row.id)) or 0
     stage = Stage(
         policy_id=row.id,
