@@ -35,6 +35,12 @@ class Settings(BaseSettings):
     max_request_bytes: int = Field(default=16 << 20, gt=0, description="Body limit except uploads.")
     max_upload_bytes: int = Field(default=4 << 30, gt=0, description="Body limit of dataset uploads.")
     dev_no_auth: bool = Field(default=False, description="Serve without API keys (development only).")
+    stage_lease_s: float = Field(
+        default=30.0, gt=0, description="How long a worker's claim on a policy lasts unless it renews it."
+    )
+    stage_max_attempts: int = Field(
+        default=3, ge=1, description="Times a stage is started before a stage whose workers keep dying fails."
+    )
     serving_refresh_s: float = Field(
         default=1.0, ge=0, description="How often act re-reads a policy's current version from the registry."
     )
