@@ -38,7 +38,9 @@ class Observation:
         """A batch of one, as ``predict_action_chunk`` takes it."""
         batch: dict[str, Any] = {STATE: torch.from_numpy(self.state[None]), TASK: [self.task]}
         for cam, image in self.images.items():
-            batch[schema.image_key(cam)] = torch.from_numpy(np.ascontiguousarray(image)[None])
+            # msgpack arrays are read-only views of the body; torch wants memory it may own.
+            writable = image if image.flags.writeable and image.flags.c_contiguous else image.copy()
+            batch[schema.image_key(cam)] = torch.from_numpy(writable[None])
         return batch
 
 
