@@ -273,3 +273,70 @@ def test_a_broken_base_checkpoint_is_a_503_not_a_crash(api: Api) -> None:
     api.store.delete(policy["base_artifact"])
     response = _act(api, {"observation": {"observation.state": STATE}, "task": "t"})
     assert response.status_code == 503 and response.json()["error"]["code"] == "model_unavailable"
+
+
+# ---------------------------------------------------------------- versions published by the worker
+def _publish_stage(api: Api, policy: dict, tmp_path, index: int, artifact_key: str) -> None:  # type: ignore[no-untyped-def]
+    """What the worker does when a stage is complete: artifacts first, then one transaction."""
+    from sqlalchemy import select
+
+    from service.registry.models import Dataset, Policy, Stage
+    from service.registry.session import session_scope
+
+    with session_scope(api.settings.database_url) as session:
+        dataset = session.scalars(select(Dataset)).first()
+        session.add(
+            Stage(
+                policy_id=policy["id"],
+                index=index,
+                status="ready",
+                dataset_id=dataset.id,
+                progress={},
+                timings={},
+                artifact_key=artifact_key,
+            )
+        )
+        session.get(Policy, policy["id"]).current_version = index
+
+
+def test_a_new_ready_version_is_swapped_in_and_a_broken_one_is_not(settings, tmp_path, caplog) -> None:  # type: ignore[no-untyped-def]
+    from clare.continual import ClareConfig, load_version, run_stage, save_stage
+    from service.store import materialize, put_directory
+    from tests.test_service_support import episodes, hdf5_file, make_api
+
+    for api in make_api(settings.model_copy(update={"serving_refresh_s": 0.0})):
+        policy = api.create_policy("arm", STATE_SCHEMA, clare_overrides={"adapter_width": 8})
+        demos = episodes(STATE_SCHEMA, count=2, length=20, task="push")
+        assert api.upload("arm", hdf5_file(demos, tmp_path)).status_code == 201
+        body = {"observation": {"observation.state": STATE}, "task": "push", "seed": 5}
+        before = _act(api, body).json()
+        assert before["model_version"] == 0
+
+        model = load_version(materialize(api.store, policy["base_artifact"], tmp_path / "cache"), [])
+        config = ClareConfig.from_dict(
+            {**policy["policy_config"]["clare"], "adapter_steps": 2, "discriminator_steps": 2}
+        )
+        run_stage(model, demos, config)
+        key = put_directory(api.store, save_stage(model, 1, tmp_path / "stage1"))
+        _publish_stage(api, policy, tmp_path, 1, key)
+
+        after = _act(api, body).json()
+        assert after["model_version"] == 1
+        assert any(layer["adapter"] == 0 for layer in after["routing"].values()), after["routing"]
+        assert isinstance(after["novelty"], float)
+        pinned = _act(api, {**body, "version": 0}).json()
+        assert pinned["model_version"] == 0 and pinned["actions"] == before["actions"]
+
+        broken = api.store.put_bytes(b'{"format": "clare.directory/1", "files": {}}')
+        _publish_stage(api, policy, tmp_path, 2, broken)
+        with caplog.at_level(logging.ERROR, logger="clare.service.serving"):
+            still = _act(api, body)
+        assert still.status_code == 200 and still.json()["model_version"] == 1
+        assert still.json()["actions"] == after["actions"]
+        assert "loading version 2 failed" in caplog.text
+        assert "version 2" in _code_message(api.client.get("/readyz"))
+
+
+def _code_message(response) -> str:  # type: ignore[no-untyped-def]
+    assert response.status_code == 503
+    return response.json()["error"]["message"]

@@ -128,6 +128,7 @@ def _free_port() -> int:
         return int(sock.getsockname()[1])
 
 
+@pytest.mark.slow
 def test_clare_serve_runs_uvicorn_and_warns_in_dev_mode(tmp_path: Path) -> None:
     port = _free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("CLARE_")}
