@@ -73,7 +73,6 @@ def synthesize_stage(model: ClarePolicy, expand: dict[str, bool], generator: tor
             discriminator.error_mean.fill_(float(torch.rand((), generator=generator)) * 3)
             discriminator.error_std.fill_(0.5 + float(torch.rand((), generator=generator)))
             discriminator.num_updates.fill_(1)
-            layer.invalidate()
 
 
 def small_config(**overrides: object) -> ClareConfig:

@@ -99,14 +99,27 @@ def test_stacked_errors_equal_each_discriminator_alone() -> None:
     for d in discriminators:
         d.error_mean.fill_(torch.rand(()).item())
         d.error_std.fill_(0.5)
-    stack = StackedDiscriminators.build(discriminators)
-    for x in (torch.randn(9, 6), torch.randn(9, 4, 6)):
+    x_flat, x_tokens = torch.randn(9, 6), torch.randn(9, 4, 6)
+    alone = [torch.stack([d.error(x) for d in discriminators]) for x in (x_flat, x_tokens)]
+    stack = StackedDiscriminators.adopt(discriminators)
+    for x, expected in zip((x_flat, x_tokens), alone, strict=True):
         errors = stack.errors(x)
-        expected = torch.stack([d.error(x) for d in discriminators])
         assert errors.shape == (5, 9)
         torch.testing.assert_close(errors, expected, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(torch.stack([d.error(x) for d in discriminators]), expected)
     z = stack.z_scores(errors)
     torch.testing.assert_close(z[2], (errors[2] - discriminators[2].error_mean) / 0.5)
+
+
+def test_stacks_are_the_storage_of_the_discriminators() -> None:
+    discriminators = [Discriminator(6, (8, 3, 8)) for _ in range(3)]
+    stack = StackedDiscriminators.adopt(discriminators)
+    x = torch.randn(4, 6)
+    with torch.no_grad():
+        discriminators[1].linears[0].weight.add_(1.0)
+    discriminators[2].update_statistics(torch.tensor([7.0, 9.0]), momentum=0.1)
+    torch.testing.assert_close(stack.errors(x)[1], discriminators[1].error(x))
+    assert float(stack.error_mean[2]) == 8.0 and float(stack.error_std[2]) == 1.0
 
 
 def test_error_statistics_follow_an_ema() -> None:

@@ -152,8 +152,6 @@ def _load_stage(model: ClarePolicy, directory: Path) -> None:
     except BaseException:
         model.shrink(stage)
         raise
-    for layer in model.expandable():
-        layer.invalidate()
 
 
 def _default_base_loader(directory: Path) -> nn.Module:

@@ -58,7 +58,12 @@ class Discriminator(nn.Module):
 
 @dataclass
 class StackedDiscriminators:
-    """All discriminators of one layer as stacked tensors, so one batched matmul chain scores them all."""
+    """All discriminators of one layer in stacked tensors, so one batched matmul chain scores them all.
+
+    The stacks are the storage: ``adopt`` re-points every discriminator's parameters and statistics
+    to views of them, so nothing is held twice and in-place updates (training, loading, statistics)
+    show in both at once.
+    """
 
     weights: list[torch.Tensor]  # (J, in, out) per linear
     biases: list[torch.Tensor]  # (J, 1, out) per linear
@@ -66,16 +71,19 @@ class StackedDiscriminators:
     error_std: torch.Tensor  # (J,)
 
     @classmethod
-    def build(cls, discriminators: Sequence[Discriminator]) -> StackedDiscriminators:
+    @torch.no_grad()
+    def adopt(cls, discriminators: Sequence[Discriminator]) -> StackedDiscriminators:
         depth = len(discriminators[0].linears)
-        weights = [
-            torch.stack([d.linears[i].weight.detach().t() for d in discriminators]) for i in range(depth)
-        ]
-        biases = [
-            torch.stack([d.linears[i].bias.detach() for d in discriminators])[:, None] for i in range(depth)
-        ]
-        mean = torch.stack([d.error_mean.detach() for d in discriminators])
-        std = torch.stack([d.error_std.detach() for d in discriminators]).clamp_min(STD_FLOOR)
+        weights = [torch.stack([d.linears[i].weight.t() for d in discriminators]) for i in range(depth)]
+        biases = [torch.stack([d.linears[i].bias for d in discriminators])[:, None] for i in range(depth)]
+        mean = torch.stack([d.error_mean for d in discriminators])
+        std = torch.stack([d.error_std for d in discriminators])
+        for j, d in enumerate(discriminators):
+            for i, linear in enumerate(d.linears):
+                linear.weight.data = weights[i][j].t()
+                linear.bias.data = biases[i][j, 0]
+            d.error_mean = mean[j]
+            d.error_std = std[j]
         return cls(weights, biases, mean, std)
 
     def errors(self, x: torch.Tensor) -> torch.Tensor:
@@ -91,4 +99,4 @@ class StackedDiscriminators:
 
     def z_scores(self, errors: torch.Tensor) -> torch.Tensor:
         """Per-sample ``(e - mu) / sigma`` (J, B); Eq. 6 is its mean over the data."""
-        return (errors - self.error_mean[:, None]) / self.error_std[:, None]
+        return (errors - self.error_mean[:, None]) / self.error_std.clamp_min(STD_FLOOR)[:, None]

@@ -97,7 +97,7 @@ class ClareLayer(nn.Module):
         return len(self.discriminators) - 1
 
     def invalidate(self) -> None:
-        """Drop the stacked view of the discriminators; call after changing any of their tensors."""
+        """Drop the stacks; the next routing call rebuilds them from the current discriminators."""
         self._stack = None
         self._links_tensor = None
 
@@ -111,7 +111,7 @@ class ClareLayer(nn.Module):
     # routing -------------------------------------------------------------------------------------
     def stacked(self) -> StackedDiscriminators:
         if self._stack is None:
-            self._stack = StackedDiscriminators.build(list(self.discriminators))
+            self._stack = StackedDiscriminators.adopt(list(self.discriminators))
         return self._stack
 
     def links_tensor(self, device: torch.device) -> torch.Tensor:

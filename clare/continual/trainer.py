@@ -173,8 +173,6 @@ def _train_discriminators(
             for name, discriminator in discriminators.items():
                 x = features[name][index.to(features[name].device)]
                 discriminator.update_statistics(discriminator.error(x), config.ema_momentum)
-    for layer in model.expandable():
-        layer.invalidate()
     return {name: float(np.mean(values[-LOSS_WINDOW:])) for name, values in history.items()}
 
 
