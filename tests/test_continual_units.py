@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import copy
 import json
 import math
+import threading
 
 import numpy as np
 import pytest
@@ -37,8 +39,8 @@ def one_thread():
     torch.set_num_threads(threads)
 
 
-def grown_model(stages: int, seed: int = 0) -> ClarePolicy:
-    model = ClarePolicy(tiny_base(), small_config())
+def grown_model(stages: int, seed: int = 0, kind: str = "default") -> ClarePolicy:
+    model = ClarePolicy(tiny_base(), small_config(layer_kind=kind))
     generator = torch.Generator().manual_seed(seed)
     names = model.layer_names
     for stage in range(stages):
@@ -195,25 +197,31 @@ def test_without_stages_the_model_is_the_base() -> None:
     assert all(v["adapter"] is None for v in report.sample(0)["layers"].values())
 
 
-def test_batched_routing_equals_a_per_sample_loop() -> None:
-    model = grown_model(6)
+@pytest.mark.parametrize("kind", ["default", "decoder"])  # decoder: token inputs (B, H, d)
+def test_batched_routing_equals_a_per_sample_loop(kind: str) -> None:
+    model = grown_model(6, kind=kind)
     batch = mixed_batch(16)
-    chunk, report = model.predict_with_routing(batch, seed=5)
+    with model.capturing() as captured:
+        chunk, report = model.predict_with_routing(batch, seed=5)
     chosen = report.adapters()
     assert any(len(torch.unique(a)) > 1 for a in chosen.values()), "the test needs mixed choices"
     for i in range(16):
-        single = {
-            "observation.state": batch["observation.state"][i : i + 1],
-            "task": batch["task"][i : i + 1],
-        }
-        _, alone = model.predict_with_routing(single, seed=5)
-        assert {n: int(a[0]) for n, a in alone.adapters().items()} == {
-            n: int(a[i]) for n, a in chosen.items()
-        }
+        route = {name: int(a[i]) for name, a in chosen.items()}
+        # each layer alone, on this sample's input, picks what the batch picked for it
+        assert {
+            name: int(model.layer(name).decide(x[0][i : i + 1]).adapter[0]) for name, x in captured.items()
+        } == route
         # the grouped adapters give what this sample's adapters give when run on the whole batch
-        with model.forced_routing({n: int(a[i]) for n, a in chosen.items()}):
+        with model.forced_routing(route):
             forced = model.predict_action_chunk(batch, seed=5)
         torch.testing.assert_close(chunk[i], forced[i], rtol=1e-5, atol=1e-5)
+        if kind == "default":  # these layers do not see the noise, so the whole model runs alone too
+            single = {
+                "observation.state": batch["observation.state"][i : i + 1],
+                "task": batch["task"][i : i + 1],
+            }
+            _, alone = model.predict_with_routing(single, seed=5)
+            assert {name: int(a[0]) for name, a in alone.adapters().items()} == route
 
 
 def test_routing_is_decided_once_per_observation(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -275,6 +283,34 @@ def test_forced_routing_checks_its_links() -> None:
     links = {name: 7 for name in model.layer_names}
     with pytest.raises(ValueError, match="has no adapter 7"), model.forced_routing(links):
         pass
+
+
+def test_routing_modes_and_sessions_are_per_thread() -> None:
+    model = grown_model(4)
+    batch = mixed_batch(8)
+    expected_chunk, expected = model.predict_with_routing(batch, seed=2)
+    results: dict = {}
+
+    def other_thread() -> None:  # neither the forced mode nor the open session here reach it
+        results["chunk"], results["report"] = model.predict_with_routing(batch, seed=2)
+
+    links = {name: 0 for name in model.layer_names}
+    with model.forced_routing(links), model.routing_session():
+        worker = threading.Thread(target=other_thread)
+        worker.start()
+        worker.join()
+    assert torch.equal(results["chunk"], expected_chunk)
+    assert all(torch.equal(results["report"].adapters()[k], v) for k, v in expected.adapters().items())
+
+
+def test_a_deep_copy_routes_and_grows_on_its_own() -> None:
+    model = grown_model(3)
+    twin = copy.deepcopy(model)
+    batch = mixed_batch(8)
+    assert torch.equal(twin.predict_action_chunk(batch, seed=1), model.predict_action_chunk(batch, seed=1))
+    synthesize_stage(twin, {twin.layer_names[0]: True}, torch.Generator().manual_seed(5))
+    assert twin.num_stages == 4 and model.num_stages == 3
+    assert len(model.layer(model.layer_names[0]).discriminators) == 3
 
 
 def test_select_action_replays_one_routed_chunk() -> None:

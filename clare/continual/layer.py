@@ -7,6 +7,7 @@ forward hook adds the chosen adapter's output to it (Eq. 3).
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 
 import torch
@@ -48,13 +49,27 @@ class _Session:
     decision: LayerDecision | None = None
 
 
+class RoutingState(threading.local):
+    """A layer's routing mode and open session, per thread, so concurrent requests do not mix."""
+
+    def __init__(self) -> None:
+        self.forced: int | None = None
+        self.oracle_stages: torch.Tensor | None = None
+        self.session: _Session | None = None
+        self.capture: list[torch.Tensor] | None = None
+
+    def __reduce__(self) -> tuple:
+        return (RoutingState, ())
+
+
 class ClareLayer(nn.Module):
     """Adapters and discriminators of one expandable ``nn.Linear`` (PEFT style, as a side branch).
 
-    Routing modes, set by ClarePolicy: ``forced`` (one adapter for every sample: training under a
-    stage's links), ``oracle_stages`` (each sample routed by the stage it came from; diagnosis
-    only), or neither (autonomous, Alg. 2). Inside a routing session the layer decides on its first
-    call and reuses that decision, so a chunk is integrated with one consistent set of adapters.
+    Routing modes (per thread, in ``routing``), set by ClarePolicy: ``forced`` (one adapter for
+    every sample: training under a stage's links), ``oracle_stages`` (each sample routed by the stage
+    it came from; diagnosis only), or neither (autonomous, Alg. 2). Inside a routing session the
+    layer decides on its first call and reuses that decision, so a chunk is integrated with one
+    consistent set of adapters.
     """
 
     def __init__(self, name: str, module: nn.Linear, config: ClareConfig) -> None:
@@ -70,10 +85,7 @@ class ClareLayer(nn.Module):
         self.discriminators = nn.ModuleList()
         self.adapter_stages: list[int] = []
         self.links: list[int] = []
-        self.forced: int | None = None
-        self.oracle_stages: torch.Tensor | None = None
-        self.session: _Session | None = None
-        self.capture: list[torch.Tensor] | None = None
+        self.__dict__["routing"] = RoutingState()
         self._stack: StackedDiscriminators | None = None
         self._links_tensor: torch.Tensor | None = None
         self._hook = module.register_forward_hook(self._add_adapter_output)
@@ -123,9 +135,10 @@ class ClareLayer(nn.Module):
     def decide(self, x: torch.Tensor) -> LayerDecision:
         """Which adapter each sample of x (B, ..., D) uses, per the current routing mode."""
         batch = x.shape[0]
-        if self.forced is not None:
-            adapter = torch.full((batch,), self.forced, dtype=torch.long, device=x.device)
-            return LayerDecision(adapter, self.forced)
+        state = self.routing
+        if state.forced is not None:
+            adapter = torch.full((batch,), state.forced, dtype=torch.long, device=x.device)
+            return LayerDecision(adapter, state.forced)
         if not self.discriminators:
             return LayerDecision(
                 torch.full((batch,), NO_ADAPTER, dtype=torch.long, device=x.device), NO_ADAPTER
@@ -134,8 +147,8 @@ class ClareLayer(nn.Module):
         errors = stack.errors(x)
         chosen = errors.argmin(0)
         links = self.links_tensor(x.device)
-        if self.oracle_stages is not None:
-            stages = self.oracle_stages.to(x.device)
+        if state.oracle_stages is not None:
+            stages = state.oracle_stages.to(x.device)
             if stages.shape != (batch,) or int(stages.min()) < 1 or int(stages.max()) > len(self.links):
                 raise ValueError(f"oracle routing needs one stage in 1..{len(self.links)} per sample")
             adapter = links[stages - 1]
@@ -146,13 +159,15 @@ class ClareLayer(nn.Module):
         )
 
     def _decision_for(self, x: torch.Tensor) -> LayerDecision:
-        if self.session is None:
+        state = self.routing
+        session = state.session
+        if session is None:
             return self.decide(x)
-        if self.session.decision is None:
-            if self.capture is not None:
-                self.capture.append(x.detach())
-            self.session.decision = self.decide(x)
-        decision = self.session.decision
+        if session.decision is None:
+            if state.capture is not None:
+                state.capture.append(x.detach())
+            session.decision = self.decide(x)
+        decision = session.decision
         if decision.adapter.shape[0] != x.shape[0]:
             raise RuntimeError(
                 f"layer {self.name!r} routed a batch of {decision.adapter.shape[0]} in this session, "

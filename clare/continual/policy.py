@@ -95,50 +95,50 @@ class ClarePolicy(nn.Module):
         for layer in self.expandable():
             if not 0 <= links[layer.name] < len(layer.adapters):
                 raise ValueError(f"layer {layer.name!r} has no adapter {links[layer.name]}")
-            layer.forced = links[layer.name]
+            layer.routing.forced = links[layer.name]
         try:
             yield
         finally:
             for layer in self.expandable():
-                layer.forced = None
+                layer.routing.forced = None
 
     @contextmanager
     def oracle_routing(self, stages: torch.Tensor) -> Iterator[None]:
         """Each sample uses the adapters of the stage (1-based, (B,)) it came from; diagnosis only."""
         for layer in self.expandable():
-            layer.oracle_stages = stages
+            layer.routing.oracle_stages = stages
         try:
             yield
         finally:
             for layer in self.expandable():
-                layer.oracle_stages = None
+                layer.routing.oracle_stages = None
 
     @contextmanager
     def routing_session(self) -> Iterator[dict[str, _Session]]:
         """Within it each layer routes on its first call and reuses that choice afterwards."""
         layers = self.expandable()
-        if any(layer.session is not None for layer in layers):
+        if any(layer.routing.session is not None for layer in layers):
             raise RuntimeError("a routing session is already open")
         sessions = {layer.name: _Session() for layer in layers}
         for layer in layers:
-            layer.session = sessions[layer.name]
+            layer.routing.session = sessions[layer.name]
         try:
             yield sessions
         finally:
             for layer in layers:
-                layer.session = None
+                layer.routing.session = None
 
     @contextmanager
     def capturing(self) -> Iterator[dict[str, list[torch.Tensor]]]:
         """Record each layer's input on its routing call (the features its discriminators see)."""
         captured: dict[str, list[torch.Tensor]] = {name: [] for name in self.layer_names}
         for layer in self.expandable():
-            layer.capture = captured[layer.name]
+            layer.routing.capture = captured[layer.name]
         try:
             yield captured
         finally:
             for layer in self.expandable():
-                layer.capture = None
+                layer.routing.capture = None
 
     # policy API ----------------------------------------------------------------------------------
     def forward(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
