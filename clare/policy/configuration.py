@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 from clare.data.schema import FeatureSchema
@@ -40,7 +40,6 @@ class PolicyConfig:
     text_encoder: str = "auto"
     text_dim: int = 256
     std_floor: float = 1e-3
-    extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.cnn_channels = tuple(int(c) for c in self.cnn_channels)
@@ -89,7 +88,6 @@ class PolicyConfig:
         data = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         data["schema"] = self.schema.to_dict()
         data["cnn_channels"] = list(self.cnn_channels)
-        data["extra"] = dict(self.extra)
         return data
 
     @classmethod
