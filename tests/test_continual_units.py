@@ -359,3 +359,17 @@ def test_a_failed_stage_leaves_the_model_as_it_was() -> None:
     after = model.state_dict()
     assert model.num_stages == 1 and set(after) == set(before)
     assert all(torch.equal(after[k], v) for k, v in before.items())
+
+
+def test_tqdm_progress_follows_the_phases(capsys: pytest.CaptureFixture[str]) -> None:
+    from clare.continual import TqdmProgress
+
+    progress = TqdmProgress("stage 1")
+    for step in range(1, 4):
+        progress("adapters", step, 3, 0.5 / step)
+    progress("discriminators", 1, 2, float("nan"))
+    assert progress._phase == "discriminators"
+    progress("discriminators", 2, 2, 0.1)
+    assert progress._bar is None
+    err = capsys.readouterr().err
+    assert "stage 1 adapters" in err and "3/3" in err and "stage 1 discriminators" in err

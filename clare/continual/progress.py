@@ -17,14 +17,14 @@ class TqdmProgress:
         self._bar: tqdm | None = None
 
     def __call__(self, phase: str, step: int, total: int, loss: float) -> None:
-        if phase != self._phase:
+        bar = self._bar
+        if bar is None or phase != self._phase:
             self.close()
             self._phase = phase
-            self._bar = tqdm(total=total, desc=f"{self.description} {phase}", disable=self.disable)
-        assert self._bar is not None
-        self._bar.update(step - self._bar.n)
+            bar = self._bar = tqdm(total=total, desc=f"{self.description} {phase}", disable=self.disable)
+        bar.update(step - bar.n)
         if not math.isnan(loss):
-            self._bar.set_postfix(loss=f"{loss:.4f}", refresh=False)
+            bar.set_postfix(loss=f"{loss:.4f}", refresh=False)
         if step >= total:
             self.close()
 
