@@ -252,3 +252,27 @@ def test_flow_matching_policy_runs_in_closed_loop() -> None:
     ]
     assert results[0] == results[1]
     assert [e["steps"] for e in results[0]["episodes"]] == [24, 24]
+
+
+@sim
+def test_rgb_rollouts_give_the_policy_fresh_frames_and_no_object_state() -> None:
+    needs_simulator()
+    from clare.sim.rollout import evaluate
+
+    obs = ObsConfig("rgb", cameras=("corner3",), image_size=(32, 32))
+    frames: list[np.ndarray] = []
+
+    def provider(batch: dict) -> np.ndarray:
+        assert batch["observation.state"].shape == (2, 4)
+        images = batch["observation.images.corner3"].numpy()
+        assert images.shape == (2, 32, 32, 3) and images.dtype == np.uint8
+        frames.append(images)
+        return np.tile(np.array([0.0, 0.0, 1.0, 0.0]), (2, 16, 1))  # lift the hand: the view changes
+
+    result = evaluate(
+        provider, "reach", n_rollouts=2, obs_mode=obs, n_action_steps=8, max_steps=24, progress=False
+    )
+    assert [e.steps for e in result.episodes] == [24, 24]
+    assert len(frames) == 3
+    assert all(f.std() > 5 for f in frames)
+    assert not np.array_equal(frames[0], frames[1])

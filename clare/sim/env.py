@@ -67,7 +67,9 @@ class SimEnv:
         self.episode_return = 0.0
         return self._observe(full)
 
-    def step(self, action: np.ndarray) -> Step:
+    def step(self, action: np.ndarray, render: bool = True) -> Step:
+        """One control step. ``render=False`` skips the cameras (the observation then has no images):
+        a receding-horizon rollout only looks at the frame after its last executed action."""
         if self._last is None:
             raise RuntimeError("reset() the environment before stepping it")
         if self.steps >= self.max_steps:
@@ -75,10 +77,13 @@ class SimEnv:
         action = np.clip(np.asarray(action, dtype=np.float64).reshape(-1), -1.0, 1.0)
         if action.shape != (4,):
             raise ValueError(f"a Meta-World action has 4 values (dx, dy, dz, grip), got shape {action.shape}")
+        if not np.isfinite(action).all():
+            raise ValueError(f"action is not finite: {action}")
         full, reward, _, _, info = self._env.step(action)
         self.steps += 1
         self.episode_return += float(reward)
-        return Step(self._observe(full), float(reward), bool(info["success"]), self.steps >= self.max_steps)
+        observation = self._observe(full, render)
+        return Step(observation, float(reward), bool(info["success"]), self.steps >= self.max_steps)
 
     def expert_action(self) -> np.ndarray:
         """The scripted expert's action for the current state, clipped to the action space."""
@@ -93,11 +98,13 @@ class SimEnv:
             action = self._expert.get_action(self._last)
         return np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0)
 
-    def _observe(self, full: np.ndarray) -> Observation:
+    def _observe(self, full: np.ndarray, render: bool = True) -> Observation:
         self._last = np.asarray(full, dtype=np.float64)
         if self._renderer is None:
             return Observation(self._last.astype(np.float32), {}, self._last)
-        images = {cam: self._renderer.render(self._env.data, cam) for cam in self.obs.cameras}
+        images = (
+            {cam: self._renderer.render(self._env.data, cam) for cam in self.obs.cameras} if render else {}
+        )
         return Observation(self._last[:PROPRIO_DIM].astype(np.float32), images, self._last)
 
     def close(self) -> None:

@@ -47,8 +47,8 @@ class _EnvGroup:
         for job_id, chunk in actions.items():
             env = self.running[job_id]
             outcome = _Outcome(None, False, env.steps, env.episode_return)
-            for action in chunk:
-                step = env.step(action)
+            for index, action in enumerate(chunk):
+                step = env.step(action, render=index == len(chunk) - 1)
                 outcome = _Outcome(step.observation, step.success, env.steps, env.episode_return)
                 if step.success or step.truncated:
                     outcome.observation = None
