@@ -54,6 +54,8 @@ def generate_demos(
     if label not in ("expert", "executed"):
         raise ValueError(f"label must be 'expert' or 'executed', got {label!r}")
     attempts_allowed = max_attempts if max_attempts is not None else 3 * n_episodes + 10
+    if not 1 <= attempts_allowed <= DEMO_SEED_STRIDE:
+        raise ValueError(f"max_attempts must be in [1, {DEMO_SEED_STRIDE}], got {attempts_allowed}")
     rng = np.random.default_rng([seed, 0xDE40])
     episodes: list[Episode] = []
     env = SimEnv(spec, obs, max_steps=max_steps)

@@ -172,6 +172,8 @@ class ObsConfig:
     image_size: tuple[int, int] = (64, 64)
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "cameras", tuple(self.cameras))
+        object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
         if self.mode not in OBS_MODES:
             raise ValueError(f"observation mode must be one of {OBS_MODES}, got {self.mode!r}")
         if self.mode == "rgb":
