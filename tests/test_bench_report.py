@@ -58,11 +58,10 @@ def test_report_table_has_mean_and_std_over_seeds(tmp_path: Path) -> None:
     path = write_report(clare_and_er(tmp_path), out)
     assert path == out / REPORT_NAME
     text = path.read_text()
-    rows = {
-        line.split("|")[1].strip(): line
-        for line in text.splitlines()
-        if line.startswith("| clare") or line.startswith("| er")
-    }
+    rows: dict[str, str] = {}
+    for line in text.splitlines():  # the first row of each method is its Table II row
+        if line.startswith(("| clare |", "| er |")):
+            rows.setdefault(line.split("|")[1].strip(), line)
     clare = [cell.strip() for cell in rows["clare"].split("|")[1:-1]]
     er = [cell.strip() for cell in rows["er"].split("|")[1:-1]]
     # clare seed 0: auc (0.8 + 0.65 + 0.9)/3 = 78.3, seed 1: 58.3 -> 68.3 ± 10.0; fwt 76.7/56.7 -> 66.7 ± 10.0
@@ -75,6 +74,8 @@ def test_report_table_has_mean_and_std_over_seeds(tmp_path: Path) -> None:
     assert "| 2. push-wall | – | 50 | 60 |" in text
     for name in PLOT_NAMES:
         assert f"]({name})" in text
+    assert "| er | 1 | er-1.json | 0.6 |" in text  # 36 s over three stages
+    assert '{"obs": "state", "preset": "small"}' in text
 
 
 def test_report_writes_readable_pngs(tmp_path: Path) -> None:

@@ -242,6 +242,18 @@ def markdown(summaries: Sequence[MethodSummary], plots: Sequence[str] = PLOT_NAM
             lines.append(f"| {n + 1}. {task} | " + " | ".join(cells) + " |")
     lines += ["", "## Plots", ""]
     lines += [f"![{Path(name).stem}]({name})" for name in plots]
+    lines += ["", "## Runs", "", "| Method | Seed | Results file | Total time (min) |", "|---|---|---|---|"]
+    for summary in summaries:
+        for run in summary.runs:
+            minutes = sum(run.wall_time_per_stage) / 60
+            lines.append(f"| {summary.method} | {run.seed} | {Path(run.source).name} | {minutes:.1f} |")
+    for summary in summaries:
+        configs = {json.dumps(run.config, sort_keys=True) for run in summary.runs}
+        lines += [
+            "",
+            f"Configuration of {summary.method}" + (" (differs between seeds)" if len(configs) > 1 else ""),
+        ]
+        lines += ["", "```json", *sorted(configs), "```"]
     return "\n".join(lines) + "\n"
 
 
