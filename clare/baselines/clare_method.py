@@ -1,0 +1,89 @@
+"""CLARE behind the shared stage interface: ClarePolicy plus run_stage, evaluated with autonomous routing.
+
+Its chunk provider also scores the router: an evaluation observation counts as correctly routed when
+every expandable layer picked the adapter the oracle (the observation's own stage links) would pick.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+from clare.baselines.base import ProgressFn
+from clare.continual import ClareConfig, ClarePolicy, run_stage
+from clare.data.episodes import EpisodeDataset
+from clare.data.schema import TASK
+from clare.policy.modeling import FlowMatchingPolicy
+
+
+class RoutedChunks:
+    """Seeded chunks from autonomous routing, counting how often the routing matches the oracle's.
+
+    Observations of instructions no stage has learned are not counted.
+    """
+
+    def __init__(self, model: ClarePolicy, stage_of: dict[str, int], seed: int = 0) -> None:
+        self.model = model
+        self.stage_of = stage_of
+        self.seed = seed
+        self.calls = 0
+        self.correct = 0
+        self.total = 0
+
+    def reset(self) -> None:
+        self.calls = 0
+
+    @property
+    def routing_accuracy(self) -> float | None:
+        return self.correct / self.total if self.total else None
+
+    def __call__(self, batch: dict[str, Any]) -> torch.Tensor:
+        chunk, report = self.model.predict_with_routing(batch, seed=self.seed + self.calls)
+        self.calls += 1
+        known = [i for i, task in enumerate(batch[TASK]) if task in self.stage_of]
+        if known:
+            index = torch.tensor(known)
+            stages = [self.stage_of[batch[TASK][i]] for i in known]
+            match = torch.ones(len(known), dtype=torch.bool)
+            for name, adapters in report.adapters().items():
+                links = self.model.layer(name).links
+                oracle = torch.tensor([links[s - 1] for s in stages])
+                match &= adapters.cpu().index_select(0, index) == oracle
+            self.correct += int(match.sum())
+            self.total += len(known)
+        return chunk
+
+
+class ClareMethod:
+    """The frozen base grows adapters and discriminators per stage (paper Alg. 1)."""
+
+    name = "clare"
+
+    def __init__(self, base: FlowMatchingPolicy, config: ClareConfig) -> None:
+        self._base_parameters = base.num_parameters()
+        self.model = ClarePolicy(base, config).eval()
+        self.config = config
+        self.stage_of: dict[str, int] = {}
+
+    def base_parameters(self) -> int:
+        return self._base_parameters
+
+    def learn_stage(
+        self, dataset: EpisodeDataset, stage_index: int, progress: ProgressFn | None = None
+    ) -> dict[str, Any]:
+        if stage_index != self.model.num_stages + 1:
+            raise ValueError(f"the next CLARE stage is {self.model.num_stages + 1}, not {stage_index}")
+        record = run_stage(self.model, dataset, self.config, progress)
+        for task in dataset.tasks:
+            self.stage_of.setdefault(task, stage_index)
+        return {
+            "loss": record.adapter_loss,
+            "params_added": record.parameters_added,
+            "adapters_added": record.adapters_added,
+            "expanded_layers": [layer.name for layer in record.layers if layer.expanded],
+            "timings": record.timings,
+        }
+
+    def chunk_provider(self, seed: int = 0) -> RoutedChunks:
+        return RoutedChunks(self.model, dict(self.stage_of), seed)
