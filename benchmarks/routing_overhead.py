@@ -1,0 +1,204 @@
+"""Latency of CLARE's routing as stages accumulate, relative to the base policy (``make bench``).
+
+For 1, 10 and 40 synthesised stages (adapters and discriminators of the paper's sizes, random
+weights, no training) it times ``predict_action_chunk`` at batch 1 and 64 and divides by the base
+policy's latency measured in the same run. Beside it runs the reference implementation's scheme:
+samples one by one, re-routed at every integration step. Target: <= 1.10x at 40 stages, batch 1.
+
+    python benchmarks/routing_overhead.py [--preset small] [--camera 96] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from clare.continual import ClareConfig, ClarePolicy, LayerDecisionPlan
+from clare.data import FeatureSchema
+from clare.policy import FlowMatchingPolicy, PolicyConfig
+
+STAGES = (1, 10, 40)
+BATCHES = (1, 64)
+TARGET = 1.10
+
+
+def make_base(preset: str, camera: int) -> FlowMatchingPolicy:
+    cameras = {"front": (camera, camera)} if camera else {}
+    schema = FeatureSchema(state_dim=8, action_dim=4, cameras=cameras)
+    config = PolicyConfig.preset(preset, schema, text_encoder="hashed")
+    return FlowMatchingPolicy(config).eval()
+
+
+def make_batch(base: FlowMatchingPolicy, size: int, seed: int) -> dict:
+    rng = np.random.default_rng(seed)
+    schema = base.config.schema
+    batch: dict = {
+        "observation.state": torch.from_numpy(rng.normal(size=(size, schema.state_dim)).astype(np.float32)),
+        "task": [f"task {i % 7}" for i in range(size)],
+    }
+    for cam, (h, w) in schema.cameras.items():
+        batch[schema.image_key(cam)] = torch.from_numpy(rng.integers(0, 256, (size, h, w, 3), dtype=np.uint8))
+    return batch
+
+
+def synthesize_stages(model: ClarePolicy, stages: int, seed: int) -> None:
+    """Grow ``stages`` stages: the shallowest layer always expands, each other layer with p=0.3."""
+    rng = np.random.default_rng(seed)
+    with torch.no_grad():
+        for _ in range(stages):
+            stage = model.num_stages + 1
+            plans = {}
+            for index, layer in enumerate(model.expandable()):
+                if index == 0 or not layer.adapters or rng.random() < 0.3:
+                    plans[layer.name] = LayerDecisionPlan(True, len(layer.adapters), "synthetic")
+                else:
+                    plans[layer.name] = LayerDecisionPlan(
+                        False, int(rng.integers(len(layer.adapters))), "synthetic"
+                    )
+            model.grow(stage, plans)
+            for layer in model.expandable():
+                for k in layer.adapters_of_stage(stage):
+                    for p in layer.adapters[k].parameters():
+                        p.normal_(0.0, 0.02)
+                discriminator = layer.discriminators[stage - 1]
+                discriminator.error_mean.fill_(float(rng.uniform(1, 3)))
+                discriminator.error_std.fill_(float(rng.uniform(0.5, 1)))
+
+
+def paired_times(runs: list[Callable[[], object]], repeats: int) -> list[tuple[float, float]]:
+    """(fastest, median) seconds of each run, measured in turns so a busy machine slows them alike.
+
+    The fastest run is the headline: on a shared machine it is the best estimate of the latency
+    without interference; the median is reported beside it.
+    """
+    for run in runs:
+        run()
+    times: list[list[float]] = [[] for _ in runs]
+    for _ in range(repeats):
+        for run, samples in zip(runs, times, strict=True):
+            began = time.perf_counter()
+            run()
+            samples.append(time.perf_counter() - began)
+    return [(min(samples), statistics.median(samples)) for samples in times]
+
+
+def reference_scheme(model: ClarePolicy, batch: dict, seed: int) -> torch.Tensor:
+    """One sample at a time, with no routing session: every layer re-routes at every call."""
+    size = batch["observation.state"].shape[0]
+    chunks = []
+    for i in range(size):
+        single = {k: v[i : i + 1] for k, v in batch.items()}
+        chunks.append(model.base.predict_action_chunk(single, seed=seed))
+    return torch.cat(chunks)
+
+
+def measure(preset: str, camera: int, clare: str, repeats: int) -> list[dict]:
+    base = make_base(preset, camera)
+    plain = make_base(preset, camera)  # an unwrapped copy with the same weights: the baseline
+    plain.load_state_dict(base.state_dict())
+    model = ClarePolicy(base, ClareConfig.preset(clare))
+    batches = {size: make_batch(base, size, seed=size) for size in BATCHES}
+    counts = {1: repeats, 64: max(3, repeats // 8)}
+    rows = []
+    grown = 0
+    for stages in tqdm(STAGES, desc=f"clare={clare}"):
+        synthesize_stages(model, stages - grown, seed=stages)
+        grown = stages
+        for size, batch in batches.items():
+            (base_s, base_med), (clare_s, clare_med) = paired_times(
+                [
+                    lambda b=batch: plain.predict_action_chunk(b, seed=0),
+                    lambda b=batch: model.predict_action_chunk(b, seed=0),
+                ],
+                counts[size],
+            )
+            ((reference_s, _),) = paired_times(
+                [lambda b=batch: reference_scheme(model, b, 0)], 1 if size > 1 else 5
+            )
+            rows.append(
+                {
+                    "clare": clare,
+                    "stages": stages,
+                    "adapters": sum(len(layer.adapters) for layer in model.expandable()),
+                    "discriminator_params": sum(
+                        p.numel() for layer in model.expandable() for p in layer.discriminators.parameters()
+                    ),
+                    "batch": size,
+                    "base_ms": 1e3 * base_s,
+                    "clare_ms": 1e3 * clare_s,
+                    "clare_ratio": clare_s / base_s,
+                    "clare_ratio_median": clare_med / base_med,
+                    "reference_ms": 1e3 * reference_s,
+                    "reference_ratio": reference_s / base_s,
+                }
+            )
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--preset", default="small", help="policy preset (tiny, small, paper)")
+    parser.add_argument("--camera", type=int, default=96, help="camera size in pixels; 0 for no camera")
+    parser.add_argument("--clare", nargs="+", default=["small", "paper"], help="CLARE presets to measure")
+    parser.add_argument("--repeats", type=int, default=30)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--json", type=Path, default=None, help="also write the results here")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    rows = [row for clare in args.clare for row in measure(args.preset, args.camera, clare, args.repeats)]
+    print(f"policy preset={args.preset} camera={args.camera}px threads={args.threads} batch sizes={BATCHES}")
+    header = (
+        "clare",
+        "stages",
+        "adapters",
+        "disc Mparams",
+        "batch",
+        "base ms",
+        "clare ms",
+        "ratio",
+        "(median)",
+        "ref ms",
+        "ref ratio",
+    )
+    print(" ".join(f"{h:>12}" for h in header))
+    for r in rows:
+        values = (
+            r["clare"],
+            r["stages"],
+            r["adapters"],
+            f"{r['discriminator_params'] / 1e6:.2f}",
+            r["batch"],
+            f"{r['base_ms']:.2f}",
+            f"{r['clare_ms']:.2f}",
+            f"{r['clare_ratio']:.3f}",
+            f"{r['clare_ratio_median']:.3f}",
+            f"{r['reference_ms']:.2f}",
+            f"{r['reference_ratio']:.2f}",
+        )
+        print(" ".join(f"{v:>12}" for v in values))
+    for r in rows:
+        if r["stages"] == 40 and r["batch"] == 1:
+            verdict = "meets" if r["clare_ratio"] <= TARGET else "misses"
+            print(
+                f"clare={r['clare']}, 40 stages, batch 1: "
+                f"{r['clare_ratio']:.3f}x the base ({verdict} {TARGET:.2f}x)"
+            )
+    if args.json is not None:
+        args.json.write_text(
+            json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "rows": rows}, indent=2)
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
