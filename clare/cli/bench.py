@@ -11,6 +11,8 @@ from typing import Any
 
 import typer
 
+from clare.cli.bench_run import run as run_command
+
 app = typer.Typer(
     help="Meta-World benchmark: demonstrations, metrics (AUC/FWT/NBT) and reports.", no_args_is_help=True
 )
@@ -104,3 +106,6 @@ def report(
     except ReportError as error:
         _fail(str(error))
     typer.echo(str(path))
+
+
+app.command("run")(run_command)

@@ -1,0 +1,278 @@
+"""One continual-learning benchmark run: demonstrations, a pre-trained base, the sequence stage by
+stage, and after every stage an evaluation of every task seen so far.
+
+Demonstrations and pre-trained bases are cached on disk (keyed by everything that shapes them), so
+the methods and seeds of one benchmark share them and a rerun skips straight to the stages. The
+result is the JSON ``clare.bench.report`` reads.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from clare.baselines import METHODS, make_method
+from clare.bench.metrics import compute
+from clare.continual import TqdmProgress
+from clare.data.episodes import EpisodeDataset
+from clare.data.frames import ActionChunkFrames
+from clare.data.lerobot import read_lerobot, write_lerobot
+from clare.policy import FlowMatchingPolicy, NormalizationStats, PolicyConfig
+from clare.policy.datasets import concatenate
+from clare.policy.training import TrainConfig, Trainer
+from clare.sim.demos import generate_demos
+from clare.sim.rollout import Evaluator
+from clare.sim.tasks import MAX_EPISODE_STEPS, ObsConfig, get_sequence
+
+DEFAULT_CACHE = Path(".clare") / "bench"
+CONSTANT_STD = 1e-3
+Log = Callable[[str], None]
+
+
+@dataclass
+class RunConfig:
+    """Everything one benchmark run depends on; it is stored in the results file as ``config``."""
+
+    method: str
+    sequence: str = "cw10"
+    obs: str = "state"
+    config: str = "small"
+    stages: int | None = None  # the first N tasks of the sequence (all when None)
+    steps: int = 300  # optimisation steps per stage
+    rollouts: int = 20  # evaluation rollouts per task and stage
+    seed: int = 0
+    episodes: int = 20  # demonstrations per sequence task
+    pretrain_tasks: str = "pretrain"
+    pretrain_episodes: int = 10  # demonstrations per pre-training task
+    pretrain_steps: int = 2000
+    pretrain_batch: int = 64
+    batch_size: int = 32
+    base: str | None = None  # a saved FlowMatchingPolicy instead of pre-training one
+    max_steps: int = MAX_EPISODE_STEPS  # evaluation episode length
+    workers: int = 1
+    text_encoder: str = "auto"
+    cache: str = str(DEFAULT_CACHE)
+    tasks: list[str] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        problems = []
+        if self.method not in METHODS:
+            problems.append(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
+        if self.obs not in ("state", "rgb"):
+            problems.append(f"obs must be state or rgb, got {self.obs!r}")
+        for name in ("steps", "rollouts", "episodes", "pretrain_episodes", "pretrain_steps", "batch_size"):
+            if getattr(self, name) < 1:
+                problems.append(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.stages is not None and self.stages < 1:
+            problems.append(f"stages must be at least 1, got {self.stages}")
+        if not 0 <= self.seed < 1000:
+            problems.append(f"seed must be in [0, 1000), got {self.seed}")
+        if not 1 <= self.max_steps <= MAX_EPISODE_STEPS:
+            problems.append(f"max_steps must be in [1, {MAX_EPISODE_STEPS}], got {self.max_steps}")
+        if self.workers < 1:
+            problems.append(f"workers must be at least 1, got {self.workers}")
+        if problems:
+            raise ValueError("invalid benchmark run: " + "; ".join(problems))
+        tasks = [task.name for task in get_sequence(self.sequence)]
+        if self.stages is not None:
+            if self.stages > len(tasks):
+                raise ValueError(
+                    f"--stages {self.stages}: the sequence {self.sequence!r} has {len(tasks)} tasks"
+                )
+            tasks = tasks[: self.stages]
+        pretrain = {task.name for task in get_sequence(self.pretrain_tasks)}
+        overlap = sorted(pretrain & set(tasks))
+        if overlap and self.base is None:
+            raise ValueError(f"pre-training tasks must lie outside the sequence; both hold {overlap}")
+        self.tasks = tasks
+
+
+def _key(*parts: Any) -> str:
+    return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def cached_demos(
+    task: str, obs: ObsConfig, seed: int, episodes: int, cache: Path, log: Log = print
+) -> EpisodeDataset:
+    """Scripted demonstrations from the cache, generated and written there the first time."""
+    path = cache / "demos" / f"{task}-{obs.mode}-s{seed}-e{episodes}-{_key(asdict(obs))}"
+    if (path / "meta" / "info.json").is_file():
+        return read_lerobot(path)
+    log(f"generating {episodes} demonstrations of {task} ({obs.mode}, seed {seed}) into {path}")
+    dataset = generate_demos(task, episodes, obs, seed=seed)
+    write_lerobot(dataset, path)
+    return dataset
+
+
+def pretraining_stats(dataset: EpisodeDataset) -> NormalizationStats:
+    """Normalisation from the pre-training data, with state dimensions it never varies left unscaled.
+
+    Pre-training tasks have no second object, so those state dimensions are constant there; scaling
+    them by the std floor would blow up the later tasks that use them (hammer, stick-pull) by ~1000x.
+    """
+    stats = NormalizationStats.from_dataset(dataset)
+    constant = stats.state_std < CONSTANT_STD
+    stats.state_std = np.where(constant, 1.0, stats.state_std).astype(np.float32)
+    stats.state_mean = np.where(constant, 0.0, stats.state_mean).astype(np.float32)
+    return stats
+
+
+def pretrained_base(run: RunConfig, obs: ObsConfig, log: Log = print) -> tuple[FlowMatchingPolicy, str]:
+    """The base policy for ``run``: loaded from ``run.base``, from the cache, or pre-trained into it."""
+    if run.base is not None:
+        policy = FlowMatchingPolicy.from_pretrained(run.base)
+        if policy.config.schema != obs.schema:
+            raise ValueError(
+                f"--base {run.base} has schema {policy.config.schema}, the run needs {obs.schema}"
+            )
+        return policy, str(run.base)
+    cache = Path(run.cache)
+    tasks = [task.name for task in get_sequence(run.pretrain_tasks)]
+    key = _key(
+        run.config,
+        asdict(obs),
+        run.seed,
+        run.pretrain_steps,
+        run.pretrain_episodes,
+        run.pretrain_batch,
+        tasks,
+        run.text_encoder,
+    )
+    path = cache / "bases" / f"{run.config}-{obs.mode}-s{run.seed}-p{run.pretrain_steps}-{key}"
+    if (path / "model.safetensors").is_file() and (path / "config.json").is_file():
+        return FlowMatchingPolicy.from_pretrained(path), str(path)
+    datasets = [cached_demos(task, obs, run.seed, run.pretrain_episodes, cache, log) for task in tasks]
+    dataset = concatenate(datasets)
+    config = PolicyConfig.preset(run.config, obs.schema, text_encoder=run.text_encoder)
+    torch.manual_seed(run.seed)
+    policy = FlowMatchingPolicy(config, pretraining_stats(dataset))
+    log(
+        f"pre-training a {run.config} base ({policy.num_parameters():,} parameters) on {len(tasks)} tasks, "
+        f"{dataset.num_frames} frames, {run.pretrain_steps} steps, into {path}"
+    )
+    train = TrainConfig(
+        steps=run.pretrain_steps,
+        batch_size=run.pretrain_batch,
+        seed=run.seed,
+        warmup_steps=min(100, max(1, run.pretrain_steps // 10)),
+        checkpoint_every=max(1, min(500, run.pretrain_steps)),
+    )
+    trainer = Trainer(policy, ActionChunkFrames(dataset, config.chunk_size), train, path)
+    trainer.run(progress=True, description="pretrain")
+    trainer.finish()
+    return FlowMatchingPolicy.from_pretrained(path), str(path)
+
+
+def run_benchmark(run: RunConfig, log: Log = print, progress: bool = True) -> dict[str, Any]:
+    """Learn ``run.tasks`` one stage at a time and evaluate all tasks seen after each; the results dict."""
+    torch.manual_seed(run.seed)
+    obs = ObsConfig(mode=run.obs)  # type: ignore[arg-type]
+    cache = Path(run.cache)
+    datasets = [cached_demos(task, obs, run.seed, run.episodes, cache, log) for task in run.tasks]
+    base, base_source = pretrained_base(run, obs, log)
+    method = make_method(run.method, base, run.steps, run.seed, run.batch_size)
+    n = len(run.tasks)
+    matrix: list[list[float | None]] = [[None] * n for _ in range(n)]
+    stage_info: list[dict[str, Any]] = []
+    wall, train_time, eval_time = [], [], []
+    correct = total = 0
+    routing_per_stage: list[float | None] = []
+    with Evaluator(obs, workers=run.workers, max_steps=run.max_steps) as evaluator:
+        stages = tqdm(range(1, n + 1), desc=f"{run.method} stages", unit="stage", disable=not progress)
+        for stage in stages:
+            task = run.tasks[stage - 1]
+            stages.set_postfix(task=task)
+            began = time.perf_counter()
+            bar = TqdmProgress(f"stage {stage} {task}", disable=not progress)
+            try:
+                info = method.learn_stage(datasets[stage - 1], stage, bar)
+            finally:
+                bar.close()
+            trained = time.perf_counter()
+            provider = method.chunk_provider(seed=0)
+            results = evaluator.evaluate(
+                provider, run.tasks[:stage], n_rollouts=run.rollouts, progress=progress
+            )
+            done = time.perf_counter()
+            for row, name in enumerate(run.tasks[:stage]):
+                matrix[row][stage - 1] = results[name].success_rate
+            accuracy = getattr(provider, "routing_accuracy", None)
+            routing_per_stage.append(accuracy)
+            if accuracy is not None:
+                correct += provider.correct  # type: ignore[attr-defined]
+                total += provider.total  # type: ignore[attr-defined]
+            train_time.append(trained - began)
+            eval_time.append(done - trained)
+            wall.append(done - began)
+            stage_info.append(
+                {
+                    "stage": stage,
+                    "task": task,
+                    **info,
+                    "success": {k: v.success_rate for k, v in results.items()},
+                    "mean_return": {k: v.mean_return for k, v in results.items()},
+                }
+            )
+            log(
+                json.dumps(
+                    {
+                        "stage": stage,
+                        "task": task,
+                        "success": [matrix[r][stage - 1] for r in range(stage)],
+                        "train_s": round(train_time[-1], 1),
+                        "eval_s": round(eval_time[-1], 1),
+                        "routing_accuracy": accuracy,
+                        "loss": info.get("loss"),
+                    }
+                )
+            )
+    metrics = compute(matrix)
+    return {
+        "method": run.method,
+        "config": {**asdict(run), "base": base_source},
+        "seed": run.seed,
+        "tasks": list(run.tasks),
+        "matrix": matrix,
+        **metrics.to_dict(),
+        "routing_accuracy": correct / total if total else None,
+        "routing_accuracy_per_stage": routing_per_stage,
+        "params_base": method.base_parameters(),
+        "params_added_per_stage": [int(info["params_added"]) for info in stage_info],
+        "wall_time_per_stage": wall,
+        "train_time_per_stage": train_time,
+        "eval_time_per_stage": eval_time,
+        "stages": stage_info,
+        "environment": {
+            "torch": torch.__version__,
+            "threads": torch.get_num_threads(),
+            "python": platform.python_version(),
+            "cpus": os.cpu_count(),
+        },
+    }
+
+
+def write_results(results: dict[str, Any], out: Path) -> Path:
+    """Write the results JSON in one step: the file is complete or absent."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", dir=out.parent)
+    try:
+        with os.fdopen(fd, "w") as handle:
+            json.dump(results, handle, indent=2)
+        os.replace(tmp, out)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return out

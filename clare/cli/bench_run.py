@@ -1,0 +1,71 @@
+"""``clare bench run``: one method on one task sequence, stage by stage, into a results JSON file.
+
+Heavy imports happen inside the command so ``clare --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+
+def run(
+    method: str = typer.Option(..., help="clare, seqfft, seqlora, er, packnet or ewc"),
+    sequence: str = typer.Option("cw10", help="a named sequence (cw10) or comma-separated task names"),
+    obs: str = typer.Option("state", help="observation mode: state or rgb"),
+    config: str = typer.Option("small", help="policy preset of the base: tiny, small or paper"),
+    stages: int | None = typer.Option(None, min=1, help="learn only the first N tasks of the sequence"),
+    steps: int = typer.Option(300, min=1, help="optimisation steps per stage"),
+    rollouts: int = typer.Option(20, min=1, help="evaluation rollouts per task and stage"),
+    seed: int = typer.Option(0, min=0, max=999, help="seed of demonstrations, pre-training and training"),
+    episodes: int = typer.Option(20, min=1, help="demonstrations per sequence task"),
+    pretrain_steps: int = typer.Option(2000, min=1, help="pre-training steps (ignored with --base)"),
+    pretrain_episodes: int = typer.Option(10, min=1, help="demonstrations per pre-training task"),
+    pretrain_tasks: str = typer.Option("pretrain", help="pre-training tasks: a named list or task names"),
+    base: Path | None = typer.Option(None, help="a saved base policy directory instead of pre-training"),
+    batch_size: int = typer.Option(32, min=1, help="training batch per step, for every method"),
+    max_steps: int = typer.Option(500, min=1, help="evaluation episode length in environment steps"),
+    workers: int = typer.Option(1, min=1, help="simulator processes for the rollouts"),
+    text_encoder: str = typer.Option("auto", help="text encoder of a newly pre-trained base"),
+    cache: Path = typer.Option(Path(".clare/bench"), help="cache of demonstrations and pre-trained bases"),
+    out: Path = typer.Option(..., help="results JSON file to write"),
+) -> None:
+    """Learn a task sequence with one method, evaluate after every stage, and write AUC/FWT/NBT and more."""
+    import json
+
+    from clare.bench.runner import RunConfig, run_benchmark, write_results
+
+    if out.exists() and out.is_dir():
+        typer.echo(f"error: --out {out} is a directory; give a file name", err=True)
+        raise typer.Exit(code=1)
+    try:
+        run_config = RunConfig(
+            method=method,
+            sequence=sequence,
+            obs=obs,
+            config=config,
+            stages=stages,
+            steps=steps,
+            rollouts=rollouts,
+            seed=seed,
+            episodes=episodes,
+            pretrain_tasks=pretrain_tasks,
+            pretrain_episodes=pretrain_episodes,
+            pretrain_steps=pretrain_steps,
+            batch_size=batch_size,
+            base=None if base is None else str(base),
+            max_steps=max_steps,
+            workers=workers,
+            text_encoder=text_encoder,
+            cache=str(cache),
+        )
+        results = run_benchmark(run_config, log=lambda line: typer.echo(line, err=True))
+    except (ValueError, FileNotFoundError) as error:
+        typer.echo(f"error: {error}", err=True)
+        raise typer.Exit(code=1) from None
+    write_results(results, out)
+    summary = {
+        key: results[key] for key in ("method", "seed", "tasks", "auc", "fwt", "nbt", "routing_accuracy")
+    }
+    typer.echo(json.dumps({"out": str(out), **summary}))

@@ -1,0 +1,108 @@
+"""``clare bench run`` end to end on a tiny configuration: demos, a base, two stages, the results JSON."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from clare.bench.metrics import compute
+from clare.bench.report import parse_result
+from service.cli import app
+from tests.conftest import require
+
+TASKS = ["push", "faucet-close"]
+TINY = [
+    "--sequence", ",".join(TASKS), "--obs", "state", "--config", "tiny", "--steps", "2", "--rollouts", "2",
+    "--episodes", "2", "--pretrain-steps", "2", "--pretrain-episodes", "1", "--pretrain-tasks", "reach",
+    "--max-steps", "24", "--text-encoder", "hashed", "--seed", "3",
+]  # fmt: skip
+
+
+def bench_run(method: str, cache: Path, out: Path, *extra: str) -> tuple[int, str]:
+    args = ["bench", "run", "--method", method, *TINY, "--cache", str(cache), "--out", str(out), *extra]
+    result = CliRunner().invoke(app, args)
+    return result.exit_code, result.output
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    require(importlib.util.find_spec("metaworld") is not None, "metaworld is not installed (the sim extra)")
+    root = tmp_path_factory.mktemp("bench")
+    cache = root / "cache"
+    outcome = {"cache": cache}
+    for method in ("clare", "er"):
+        code, output = bench_run(method, cache, root / f"{method}.json")
+        assert code == 0, output
+        outcome[method] = json.loads((root / f"{method}.json").read_text())
+    return outcome
+
+
+@pytest.mark.sim
+def test_results_have_every_field_and_a_valid_matrix(runs: dict) -> None:
+    for method in ("clare", "er"):
+        results = runs[method]
+        assert results["method"] == method and results["seed"] == 3 and results["tasks"] == TASKS
+        matrix = results["matrix"]
+        assert len(matrix) == 2 and all(len(row) == 2 for row in matrix)
+        assert matrix[1][0] is None
+        assert all(0.0 <= matrix[n][m] <= 1.0 for n in range(2) for m in range(n, 2))
+        metrics = compute(matrix)
+        assert results["auc"] == pytest.approx(metrics.auc)
+        assert results["fwt"] == pytest.approx(metrics.fwt)
+        assert results["nbt"] == pytest.approx(metrics.nbt)
+        assert len(results["wall_time_per_stage"]) == 2 and min(results["wall_time_per_stage"]) > 0
+        assert results["params_base"] > 0
+        assert results["config"]["config"] == "tiny" and results["config"]["rollouts"] == 2
+        assert [stage["task"] for stage in results["stages"]] == TASKS
+        parsed = parse_result(results, method)  # exactly what clare bench report accepts
+        assert parsed.stages == 2
+
+
+@pytest.mark.sim
+def test_clare_grows_and_reports_routing_while_er_does_not(runs: dict) -> None:
+    clare, er = runs["clare"], runs["er"]
+    assert all(added > 0 for added in clare["params_added_per_stage"])
+    assert 0.0 <= clare["routing_accuracy"] <= 1.0
+    assert len(clare["routing_accuracy_per_stage"]) == 2
+    assert er["routing_accuracy"] is None and er["params_added_per_stage"] == [0, 0]
+    assert er["stages"][1]["replay_episodes"] == 4
+    assert clare["params_base"] == er["params_base"]  # one cached base serves both methods
+    assert clare["config"]["base"] == er["config"]["base"]
+
+
+@pytest.mark.sim
+def test_a_rerun_takes_demos_and_base_from_the_cache(runs: dict, tmp_path: Path, monkeypatch) -> None:
+    import clare.bench.runner as runner
+
+    def refuse(*args: object, **kwargs: object) -> None:
+        raise AssertionError("the cache should have been used")
+
+    monkeypatch.setattr(runner, "generate_demos", refuse)
+    monkeypatch.setattr(runner, "Trainer", refuse)
+    code, output = bench_run("seqfft", runs["cache"], tmp_path / "seqfft.json", "--stages", "1")
+    assert code == 0, output
+    assert json.loads((tmp_path / "seqfft.json").read_text())["tasks"] == TASKS[:1]
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--method", "gem"], "method must be one of"),
+        (["--method", "er", "--stages", "5"], "--stages 5"),
+        (["--method", "er", "--sequence", "push,reach"], "outside the sequence"),
+        (["--method", "er", "--sequence", "hamer"], "did you mean hammer"),
+    ],
+)
+def test_bad_arguments_are_named_and_nothing_is_written(
+    tmp_path: Path, extra: list[str], message: str
+) -> None:
+    out = tmp_path / "results.json"
+    args = ["bench", "run", *TINY, "--cache", str(tmp_path / "cache"), "--out", str(out), *extra]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 1
+    assert message in result.output
+    assert not out.exists() and not (tmp_path / "cache").exists()
