@@ -373,3 +373,18 @@ def test_tqdm_progress_follows_the_phases(capsys: pytest.CaptureFixture[str]) ->
     assert progress._bar is None
     err = capsys.readouterr().err
     assert "stage 1 adapters" in err and "3/3" in err and "stage 1 discriminators" in err
+
+
+def test_lora_adapters_learn_a_stage() -> None:
+    config = small_config(adapter="lora", adapter_steps=80, discriminator_steps=20)
+    model = ClarePolicy(tiny_base(), config)
+    losses: list[float] = []
+    record = run_stage(
+        model,
+        task_dataset(2),
+        config,
+        progress=lambda p, s, t, loss: losses.append(loss) if p == "adapters" else None,
+    )
+    assert len(losses) == 80 and np.mean(losses[-10:]) < 0.7 * np.mean(losses[:10])
+    assert all(type(a).__name__ == "LoRAAdapter" for layer in model.expandable() for a in layer.adapters)
+    assert record.layers[0].adapter_parameters == 32 * (4 + 32)  # rank 32: A (32, 4) and B (32, 32)

@@ -88,7 +88,7 @@ class ClareLayer(nn.Module):
         self.__dict__["routing"] = RoutingState()
         self._stack: StackedDiscriminators | None = None
         self._links_tensor: torch.Tensor | None = None
-        self._hook = module.register_forward_hook(self._add_adapter_output)
+        module.register_forward_hook(self._add_adapter_output)
 
     # growth --------------------------------------------------------------------------------------
     def add_adapter(self, stage: int) -> int:
@@ -116,9 +116,6 @@ class ClareLayer(nn.Module):
     def _apply(self, fn, recurse=True):  # type: ignore[no-untyped-def]
         self.invalidate()
         return super()._apply(fn, recurse)
-
-    def detach_hook(self) -> None:
-        self._hook.remove()
 
     # routing -------------------------------------------------------------------------------------
     def stacked(self) -> StackedDiscriminators:
