@@ -388,3 +388,26 @@ def test_lora_adapters_learn_a_stage() -> None:
     assert len(losses) == 80 and np.mean(losses[-10:]) < 0.7 * np.mean(losses[:10])
     assert all(type(a).__name__ == "LoRAAdapter" for layer in model.expandable() for a in layer.adapters)
     assert record.layers[0].adapter_parameters == 32 * (4 + 32)  # rank 32: A (32, 4) and B (32, 32)
+
+
+def test_describe_lists_adapters_and_auxiliary_discriminators() -> None:
+    model = ClarePolicy(tiny_base(), small_config())
+    generator = torch.Generator().manual_seed(0)
+    first = model.layer_names[0]
+    synthesize_stage(model, {}, generator)  # stage 1: every layer gets its first adapter
+    synthesize_stage(model, {first: True}, generator)  # stage 2: only the first layer expands
+    info = json.loads(json.dumps(model.describe()))
+    assert info["num_stages"] == 2
+    shallow, deep = info["layers"][first], info["layers"][model.layer_names[-1]]
+    assert [a["stage"] for a in shallow["adapters"]] == [1, 2] and [a["stage"] for a in deep["adapters"]] == [
+        1
+    ]
+    assert [d["auxiliary"] for d in shallow["discriminators"]] == [False, False]
+    assert deep["discriminators"][1] == {
+        **deep["discriminators"][1],
+        "adapter": 0,
+        "auxiliary": True,
+        "stage": 2,
+    }
+    stats = model.layer(first).discriminators[1]
+    assert shallow["discriminators"][1]["error_mean"] == pytest.approx(float(stats.error_mean))

@@ -187,6 +187,33 @@ class ClarePolicy(nn.Module):
         self.base.reset()
 
     # sizes ---------------------------------------------------------------------------------------
+    def describe(self) -> dict[str, Any]:
+        """JSON-ready inventory per layer: adapters (stage, size) and discriminators (stage, link,
+        auxiliary or not, running statistics), for listings that need no stage records."""
+        layers = {}
+        for layer in self.expandable():
+            adapters = [
+                {
+                    "index": k,
+                    "stage": stage,
+                    "parameters": sum(p.numel() for p in layer.adapters[k].parameters()),
+                }
+                for k, stage in enumerate(layer.adapter_stages)
+            ]
+            discriminators = [
+                {
+                    "index": j,
+                    "stage": j + 1,
+                    "adapter": link,
+                    "auxiliary": layer.adapter_stages[link] != j + 1,
+                    "error_mean": float(d.error_mean),
+                    "error_std": float(d.error_std),
+                }
+                for j, (link, d) in enumerate(zip(layer.links, layer.discriminators, strict=True))
+            ]
+            layers[layer.name] = {"adapters": adapters, "discriminators": discriminators}
+        return {"num_stages": self.num_stages, "layers": layers}
+
     def stage_parameters(self, stage: int) -> dict[str, tuple[int, int]]:
         """Per layer, (adapter, discriminator) parameter counts added at ``stage``."""
         counts = {}
