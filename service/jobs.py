@@ -1,15 +1,31 @@
-"""How the API hands work to the worker: a queue of stage ids. The stage row (status queued) is the
-source of truth; the queue only says "look at stage N now"."""
+"""How the API hands work to the worker: a queue of stage ids and evaluation requests. The stage row
+(status queued) is the source of truth; the queue only says "look at stage N now"."""
 
 from __future__ import annotations
 
 import threading
+from dataclasses import dataclass
 from typing import Protocol
+
+
+@dataclass(frozen=True)
+class EvaluationRequest:
+    """Simulated rollouts of ``version`` of a policy on every task it has learned (r[n][version])."""
+
+    policy_id: int
+    version: int
+    rollouts: int
+    max_steps: int
+    seed: int = 0
 
 
 class StageQueue(Protocol):
     def enqueue(self, stage_id: int) -> None:
         """Ask a worker to run the queued stage ``stage_id``; raise if the hand-off failed."""
+        ...
+
+    def enqueue_evaluation(self, request: EvaluationRequest) -> None:
+        """Ask a worker to run an evaluation; raise if the hand-off failed."""
         ...
 
 
@@ -19,10 +35,15 @@ class InProcessStageQueue:
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._pending: list[int] = []
+        self.evaluations: list[EvaluationRequest] = []
 
     def enqueue(self, stage_id: int) -> None:
         with self._lock:
             self._pending.append(stage_id)
+
+    def enqueue_evaluation(self, request: EvaluationRequest) -> None:
+        with self._lock:
+            self.evaluations.append(request)
 
     def drain(self) -> list[int]:
         """The ids handed over since the last drain, in order."""
