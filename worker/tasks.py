@@ -2,13 +2,69 @@
 
 from __future__ import annotations
 
+import logging
 import os
 import socket
+from typing import Any
 
+from celery import Task
+from celery.signals import worker_init, worker_process_init, worker_ready
+from sqlalchemy.exc import SQLAlchemyError
+
+from service.core.config import get_settings
+from service.core.logging import configure_logging
+from service.evaluations import EvaluationError
+from service.jobs import EvaluationRequest
 from worker.app import app
+from worker.evaluation import run_evaluation_job
+from worker.pipeline import run_stage_job
+from worker.recovery import pending_stages
+
+log = logging.getLogger("clare.worker.tasks")
 
 
 @app.task(name="clare.ping")
 def ping() -> dict[str, str | int]:
     """Liveness probe: proves a worker is consuming this broker, and which one."""
     return {"host": socket.gethostname(), "pid": os.getpid()}
+
+
+@app.task(name="clare.run_stage", bind=True)
+def run_stage(self: Task, stage_id: int) -> dict[str, Any]:
+    """Train the stage's policy up to date; if another worker holds the policy, try again after its lease."""
+    outcome = run_stage_job(stage_id, get_settings())
+    if outcome.retry_in_s is not None:
+        raise self.retry(countdown=outcome.retry_in_s, max_retries=None)
+    return {"stage_id": stage_id, "finished": {str(k): v for k, v in outcome.finished.items()}}
+
+
+@app.task(name="clare.evaluate")
+def evaluate(**request: Any) -> dict[str, Any]:
+    """Rollouts of one version on its learned tasks; a request that cannot run is logged, not retried."""
+    try:
+        rates = run_evaluation_job(EvaluationRequest(**request), get_settings())
+    except EvaluationError as error:
+        log.error("evaluation %s rejected: %s", request, error.message)
+        return {"error": {"code": error.code, "message": error.message}}
+    return {"success_rates": {str(k): v for k, v in rates.items()}}
+
+
+@worker_init.connect
+@worker_process_init.connect
+def _logging(**_: Any) -> None:
+    configure_logging(get_settings().log_level)
+
+
+@worker_ready.connect
+def recover(**_: Any) -> list[int]:
+    """Re-send the registry's pending stages: messages a killed worker held may be gone with it."""
+    try:
+        stage_ids = pending_stages(get_settings())
+    except SQLAlchemyError as error:  # no registry yet: nothing can be pending
+        log.warning("start-up sweep skipped: %s", error)
+        return []
+    for stage_id in stage_ids:
+        run_stage.apply_async(args=[stage_id])
+    if stage_ids:
+        log.info("start-up sweep re-sent stages %s", stage_ids)
+    return stage_ids

@@ -1,0 +1,67 @@
+"""Evaluation jobs: simulated rollouts of one policy version on every task it has learned, stored as
+r[n][m] (task learned at stage n, after stage m). A re-run of the same (n, m) replaces the old row."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+from sqlalchemy import delete
+
+from service.core.config import Settings
+from service.evaluations import EvaluationError, plan_evaluation
+from service.jobs import EvaluationRequest
+from service.registry.models import Evaluation, Policy
+from service.registry.session import session_factory
+from service.store import ArtifactStore, make_store
+from worker.pipeline import load_policy_version, worker_cache_dir
+
+log = logging.getLogger("clare.worker.evaluation")
+
+
+def run_evaluation_job(
+    request: EvaluationRequest, settings: Settings, *, store: ArtifactStore | None = None
+) -> dict[int, float]:
+    """Success rate per learned stage n, for version ``request.version``; also written to the registry."""
+    from clare.sim.rollout import Evaluator, PolicyChunks
+
+    sessions = session_factory(settings.database_url)
+    with sessions() as session:
+        policy = session.get(Policy, request.policy_id)
+        if policy is None:
+            raise EvaluationError("unknown_policy", f"policy {request.policy_id} does not exist")
+        plan = plan_evaluation(session, policy, request.version)
+        session.expunge(policy)
+    store = store or make_store(settings)
+    model = load_policy_version(sessions, store, worker_cache_dir(settings), policy, plan.version)
+    specs = [spec for learned in plan.learned for spec in learned.tasks]
+    log.info("evaluating %s version %s on %s", policy.name, plan.version, [s.name for s in specs])
+    with Evaluator(plan.obs, workers=1, max_envs=16, max_steps=request.max_steps) as evaluator:
+        results = evaluator.evaluate(
+            PolicyChunks(model, seed=request.seed), specs, request.rollouts, progress=False
+        )
+    rates = {
+        learned.stage: float(np.mean([results[spec.name].success_rate for spec in learned.tasks]))
+        for learned in plan.learned
+    }
+    with sessions() as session:
+        for learned in plan.learned:
+            session.execute(
+                delete(Evaluation).where(
+                    Evaluation.policy_id == policy.id,
+                    Evaluation.task_index == learned.stage,
+                    Evaluation.stage_index == plan.version,
+                )
+            )
+            session.add(
+                Evaluation(
+                    policy_id=policy.id,
+                    task=learned.label,
+                    task_index=learned.stage,
+                    stage_index=plan.version,
+                    success_rate=rates[learned.stage],
+                    rollouts=request.rollouts * len(learned.tasks),
+                )
+            )
+        session.commit()
+    return rates

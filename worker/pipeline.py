@@ -1,0 +1,362 @@
+"""The stage pipeline: train a policy's queued stages strictly in order and publish each one atomically.
+
+A job names one stage, but the registry decides what runs: under the policy's lease the job trains
+every queued stage of that policy, lowest index first, so duplicated, reordered or redelivered
+messages are harmless. Each stage loads version n-1 from the artifact store, runs Algorithm 1,
+writes its artifacts, and then one transaction records adapters, discriminators, z-scores and the
+stage record and moves the policy to version n. Anything short of that leaves version n-1 serving.
+
+A stage found ``running`` under a lapsed lease lost its worker; it restarts from version n-1 (the
+model is reloaded, nothing of the dead attempt is reused) until ``stage_max_attempts`` is spent.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import select, update
+from sqlalchemy.orm import Session, sessionmaker
+
+from clare.continual import ClareConfig, ClarePolicy, StageRecord, load_version, run_stage, save_stage
+from clare.data import EpisodeDataset, FeatureSchema, load_dataset
+from service.core.config import Settings
+from service.registry.base import utcnow
+from service.registry.models import Adapter, Dataset, Discriminator, Policy, Stage, StageZScore
+from service.registry.session import session_factory
+from service.store import ArtifactStore, make_store, materialize, put_directory
+from worker.lease import PolicyLeases, worker_identity
+from worker.monitor import LeaseLost, StageCancelled, StageMonitor, idle_progress
+
+log = logging.getLogger("clare.worker.pipeline")
+
+PENDING = ("queued", "running")
+FINAL = ("ready", "failed", "cancelled")
+
+
+@dataclass(frozen=True)
+class JobOutcome:
+    """What one job did: the stages it finished (id -> final status), or how long until it may retry."""
+
+    stage_id: int
+    finished: dict[int, str] = field(default_factory=dict)
+    retry_in_s: float | None = None
+
+
+@dataclass
+class PipelineContext:
+    settings: Settings
+    sessions: sessionmaker[Session]
+    store: ArtifactStore
+    leases: PolicyLeases
+    progress_interval_s: float
+
+    @property
+    def cache_dir(self) -> Path:
+        return worker_cache_dir(self.settings)
+
+    @property
+    def scratch_dir(self) -> Path:
+        path = self.settings.data_dir.expanduser() / "tmp"
+        path.mkdir(parents=True, exist_ok=True)
+        return path
+
+
+def worker_cache_dir(settings: Settings) -> Path:
+    """Where workers unpack checkpoints from the store (shared by every job of this machine)."""
+    return settings.data_dir.expanduser() / "worker" / "cache"
+
+
+def run_stage_job(
+    stage_id: int,
+    settings: Settings,
+    *,
+    store: ArtifactStore | None = None,
+    progress_interval_s: float = 1.0,
+) -> JobOutcome:
+    """Bring stage ``stage_id``'s policy up to date: every queued stage, in order, or nothing if busy."""
+    sessions = session_factory(settings.database_url)
+    with sessions() as session:
+        stage = session.get(Stage, stage_id)
+        if stage is None:
+            raise LookupError(f"stage {stage_id} does not exist")
+        policy_id, status = stage.policy_id, stage.status
+    if status in FINAL:
+        log.info("stage %s is already %s; nothing to do", stage_id, status)
+        return JobOutcome(stage_id)
+    leases = PolicyLeases(sessions, policy_id, worker_identity(), settings.stage_lease_s)
+    context = PipelineContext(settings, sessions, store or make_store(settings), leases, progress_interval_s)
+    finished: dict[int, str] = {}
+    while True:
+        if not leases.acquire():
+            wait = max(leases.state().expires_at - time.time(), 0.0) + 1.0
+            log.info("policy %s is being trained by another worker; stage %s retries", policy_id, stage_id)
+            return JobOutcome(stage_id, finished, retry_in_s=wait)
+        try:
+            while (next_id := _next_stage(sessions, policy_id)) is not None:
+                finished[next_id] = _run_one(context, next_id)
+        except LeaseLost as error:
+            log.warning("%s; stopping", error)
+            return JobOutcome(stage_id, finished)
+        finally:
+            leases.release()
+        # A stage queued while the lease was held found it busy; look once more now it is free.
+        if _next_stage(sessions, policy_id) is None:
+            return JobOutcome(stage_id, finished)
+
+
+def _next_stage(sessions: sessionmaker[Session], policy_id: int) -> int | None:
+    with sessions() as session:
+        return session.scalars(
+            select(Stage.id)
+            .where(Stage.policy_id == policy_id, Stage.status.in_(PENDING))
+            .order_by(Stage.index)
+            .limit(1)
+        ).first()
+
+
+def _claim(context: PipelineContext, stage_id: int) -> tuple[Stage, Policy, Dataset] | str:
+    """Mark the stage running (one more attempt), or return why it cannot run."""
+    with context.sessions() as session:
+        stage = session.get(Stage, stage_id)
+        assert stage is not None
+        policy = session.get(Policy, stage.policy_id)
+        assert policy is not None
+        previous = session.scalars(
+            select(Stage).where(Stage.policy_id == policy.id, Stage.index == stage.index - 1)
+        ).first()
+        if stage.index > 1 and (previous is None or previous.status != "ready"):
+            state = "missing" if previous is None else previous.status
+            return f"stage {stage.index - 1} is {state}; stages are learned strictly in order"
+        if policy.current_version != stage.index - 1:
+            return (
+                f"policy is at version {policy.current_version}, stage {stage.index} needs {stage.index - 1}"
+            )
+        if stage.attempts >= context.settings.stage_max_attempts:
+            return (
+                f"the worker running this stage stopped {stage.attempts} times without finishing "
+                f"(limit {context.settings.stage_max_attempts})"
+            )
+        if stage.status == "running":
+            log.warning(
+                "stage %s: its worker was lost; starting it again from version %s", stage.id, stage.index - 1
+            )
+        claimed = session.execute(
+            update(Stage)
+            .where(Stage.id == stage_id, Stage.status.in_(PENDING))
+            .values(
+                status="running",
+                attempts=Stage.attempts + 1,
+                started_at=utcnow(),
+                error=None,
+                progress=idle_progress("loading"),
+            )
+        ).rowcount
+        session.commit()
+        if claimed == 0:
+            return ""
+        session.refresh(stage)
+        dataset = session.get(Dataset, stage.dataset_id)
+        assert dataset is not None
+        session.expunge_all()
+        return stage, policy, dataset
+
+
+def _fail(context: PipelineContext, stage_id: int, reason: str) -> str:
+    with context.sessions() as session:
+        failed = session.execute(
+            update(Stage)
+            .where(Stage.id == stage_id, Stage.status.in_(PENDING))
+            .values(status="failed", error=reason, finished_at=utcnow(), progress=idle_progress("failed"))
+        ).rowcount
+        session.commit()
+        status = (
+            "failed" if failed else session.scalars(select(Stage.status).where(Stage.id == stage_id)).one()
+        )
+    log.error("stage %s failed: %s", stage_id, reason)
+    return status
+
+
+def _run_one(context: PipelineContext, stage_id: int) -> str:
+    """Train and publish one stage; its final status."""
+    claim = _claim(context, stage_id)
+    if isinstance(claim, str):
+        if claim:
+            return _fail(context, stage_id, claim)
+        with context.sessions() as session:
+            return session.scalars(select(Stage.status).where(Stage.id == stage_id)).one()
+    stage, policy, dataset = claim
+    log.info("stage %s: training policy %s stage %s", stage.id, policy.name, stage.index)
+    timings: dict[str, Any] = {"attempt": stage.attempts}
+    scratch = Path(tempfile.mkdtemp(prefix=f"stage-{stage.id}-", dir=context.scratch_dir))
+    try:
+        with StageMonitor(context.sessions, stage.id, context.leases, context.progress_interval_s) as monitor:
+            began = time.perf_counter()
+            model = load_policy_version(
+                context.sessions, context.store, context.cache_dir, policy, stage.index - 1
+            )
+            data = load_stage_dataset(
+                context, dataset, FeatureSchema.from_dict(policy.feature_schema), scratch
+            )
+            config = ClareConfig.from_dict({**model.config.to_dict(), **stage.hyperparameters})
+            timings["load"] = time.perf_counter() - began
+            monitor.check()
+            record = run_stage(model, data, config, progress=monitor.progress)
+            monitor.set_phase("saving")
+            began = time.perf_counter()
+            artifact_key = put_directory(context.store, save_stage(model, stage.index, scratch / "stage"))
+            timings["save"] = time.perf_counter() - began
+            monitor.check()
+        timings.update(record.timings)
+        _publish(context, stage, record, artifact_key, timings)
+    except StageCancelled:
+        log.info("stage %s was cancelled; nothing published", stage.id)
+        return "cancelled"
+    except LeaseLost:
+        raise
+    except Exception as error:
+        return _fail(context, stage.id, f"{type(error).__name__}: {error}")
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    log.info("stage %s ready: policy %s is at version %s", stage.id, policy.name, stage.index)
+    return "ready"
+
+
+def load_policy_version(
+    sessions: sessionmaker[Session], store: ArtifactStore, cache_dir: Path, policy: Policy, version: int
+) -> ClarePolicy:
+    """Version ``version`` of the policy, from the base checkpoint and the ready stages' artifacts."""
+    with sessions() as session:
+        keys = session.scalars(
+            select(Stage.artifact_key)
+            .where(Stage.policy_id == policy.id, Stage.status == "ready", Stage.index <= version)
+            .order_by(Stage.index)
+        ).all()
+    if len(keys) != version or not all(keys):
+        raise RuntimeError(f"policy {policy.name!r} has no complete version {version} in the registry")
+    base = materialize(store, policy.base_artifact, cache_dir)
+    stages = [materialize(store, key, cache_dir) for key in keys if key]
+    return load_version(base, stages)
+
+
+def load_stage_dataset(
+    context: PipelineContext, dataset: Dataset, schema: FeatureSchema, scratch: Path
+) -> EpisodeDataset:
+    """The stage's uploaded dataset, read back from the store and checked against the policy's schema."""
+    path = scratch / ("dataset.hdf5" if dataset.format == "hdf5" else "dataset.archive")
+    with context.store.open(dataset.artifact_key) as source, path.open("wb") as out:
+        shutil.copyfileobj(source, out, 1 << 20)
+    try:
+        return load_dataset(path, schema=schema, workdir=scratch)
+    finally:
+        path.unlink(missing_ok=True)
+
+
+def _publish(
+    context: PipelineContext, stage: Stage, record: StageRecord, artifact_key: str, timings: dict[str, Any]
+) -> None:
+    """One transaction: the stage's modules, z-scores and record, and the policy's new version."""
+    with context.sessions() as session:
+        # The first statement writes, so SQLite takes its write lock here and the reads below are current.
+        flipped = session.execute(
+            update(Stage)
+            .where(Stage.id == stage.id, Stage.status == "running")
+            .values(
+                status="ready",
+                record=record.to_dict(),
+                timings=timings,
+                artifact_key=artifact_key,
+                finished_at=utcnow(),
+                error=None,
+                progress={
+                    "phase": "ready",
+                    "step": 1,
+                    "total": 1,
+                    "loss": _finite(record.adapter_loss),
+                    "eta_s": 0.0,
+                },
+            )
+        ).rowcount
+        if flipped == 0:
+            session.rollback()
+            raise StageCancelled(f"stage {stage.id} left 'running' before it was published")
+        if context.leases.state(session).owner != context.leases.owner:
+            session.rollback()
+            raise LeaseLost(
+                f"stage {stage.id}: the policy's lease passed to another worker before publishing"
+            )
+        moved = session.execute(
+            update(Policy)
+            .where(Policy.id == stage.policy_id, Policy.current_version == stage.index - 1)
+            .values(current_version=stage.index)
+        ).rowcount
+        if moved == 0:
+            session.rollback()
+            raise RuntimeError(f"policy {stage.policy_id} moved past version {stage.index - 1} meanwhile")
+        _record_modules(session, stage, record)
+        session.commit()
+
+
+def _record_modules(session: Session, stage: Stage, record: StageRecord) -> None:
+    for layer in record.layers:
+        if layer.expanded:
+            session.add(
+                Adapter(
+                    policy_id=stage.policy_id,
+                    layer=layer.name,
+                    index=layer.adapter,
+                    stage_id=stage.id,
+                    num_params=layer.adapter_parameters,
+                )
+            )
+    session.flush()
+    adapters = {
+        (row.layer, row.index): row.id
+        for row in session.scalars(select(Adapter).where(Adapter.policy_id == stage.policy_id))
+    }
+    # Discriminator j of a layer belongs to stage j + 1.
+    previous = {
+        (row.layer, index): row.id
+        for row, index in session.execute(
+            select(Discriminator, Stage.index)
+            .join(Stage, Discriminator.stage_id == Stage.id)
+            .where(Discriminator.policy_id == stage.policy_id)
+        ).tuples()
+    }
+    for layer in record.layers:
+        link = (layer.name, layer.adapter)
+        if link not in adapters:
+            raise RuntimeError(f"layer {layer.name!r} links to adapter {layer.adapter}, which has no row")
+        session.add(
+            Discriminator(
+                policy_id=stage.policy_id,
+                layer=layer.name,
+                stage_id=stage.id,
+                running_mean=layer.error_mean,
+                running_std=layer.error_std,
+                adapter_id=adapters[link],
+                auxiliary=not layer.expanded,
+            )
+        )
+        for j, (z, error) in enumerate(zip(layer.z_scores, layer.mean_errors, strict=True)):
+            discriminator = previous.get((layer.name, j + 1))
+            if discriminator is None:
+                raise RuntimeError(
+                    f"layer {layer.name!r}: no registry row for the discriminator of stage {j + 1}"
+                )
+            session.add(
+                StageZScore(
+                    stage_id=stage.id, layer=layer.name, discriminator_id=discriminator, z=z, mean_error=error
+                )
+            )
+    session.flush()
+
+
+def _finite(value: float) -> float | None:
+    return value if math.isfinite(value) else None
