@@ -6,13 +6,14 @@ import logging
 from typing import Any
 
 from fastapi import APIRouter, Depends, status
-from sqlalchemy import func, select
+from sqlalchemy import func, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from service.api.deps import Services, audit, get_session, policy_by_name, require, services
 from service.core.errors import ApiError
 from service.core.security import Principal, Role
+from service.registry.base import utcnow
 from service.registry.models import Dataset, Stage
 from service.schemas.common import error_responses
 from service.schemas.stages import StageCreate, StageOut
@@ -99,4 +100,42 @@ def get_stage(
     stage = session.scalars(select(Stage).where(Stage.policy_id == row.id, Stage.index == n)).first()
     if stage is None:
         raise ApiError(404, "unknown_stage", f"policy {policy!r} has no stage {n}")
+    return stage
+
+
+@router.post(
+    "/{n}/cancel",
+    response_model=StageOut,
+    summary="Cancel stage n",
+    description="A queued stage never starts; a running one stops at its next progress check and publishes "
+    "nothing, so the previous version keeps serving. Cancelling a cancelled stage is a no-op.",
+    responses=error_responses(401, 403, 404, 409),
+)
+def cancel_stage(
+    policy: str,
+    n: int,
+    session: Session = Depends(get_session),
+    principal: Principal = Depends(require(Role.operator)),
+) -> Stage:
+    row = policy_by_name(session, policy)
+    stage = session.scalars(select(Stage).where(Stage.policy_id == row.id, Stage.index == n)).first()
+    if stage is None:
+        raise ApiError(404, "unknown_stage", f"policy {policy!r} has no stage {n}")
+    # Conditional, so a worker publishing at this moment and this request cannot both win.
+    cancelled = session.execute(
+        update(Stage)
+        .where(Stage.id == stage.id, Stage.status.in_(("queued", "running")))
+        .values(
+            status="cancelled",
+            error=f"cancelled by {principal.name}",
+            finished_at=utcnow(),
+            progress={"phase": "cancelled", "step": 0, "total": 0, "loss": None, "eta_s": None},
+        )
+    ).rowcount
+    if cancelled:
+        audit(session, principal, "stage.cancel", f"{policy}/stages/{n}")
+    session.commit()
+    session.refresh(stage)
+    if stage.status != "cancelled":
+        raise ApiError(409, "stage_finished", f"stage {n} of {policy!r} is already {stage.status}")
     return stage
