@@ -327,7 +327,7 @@ def _record_modules(session: Session, stage: Stage, record: StageRecord) -> None
             select(Discriminator, Stage.index)
             .join(Stage, Discriminator.stage_id == Stage.id)
             .where(Discriminator.policy_id == stage.policy_id)
-        ).tuples()
+        )
     }
     for layer in record.layers:
         link = (layer.name, layer.adapter)

@@ -1,0 +1,302 @@
+"""The stage pipeline called directly (no Celery): order, publication, idempotence, progress,
+cancellation, lost workers, failures, the start-up sweep and evaluation jobs."""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from sqlalchemy import event, func, select, update
+
+from service.registry.models import Adapter, Discriminator, Evaluation, Policy, PolicyLease, Stage
+from service.registry.session import engine_for, session_factory, session_scope
+from tests.test_service_support import (
+    Api,
+    any_db_api_fixture,  # noqa: F401  (fixture)
+    api_fixture,  # noqa: F401  (fixture)
+)
+from tests.test_worker_support import (
+    check_registry_matches_checkpoints,
+    stage_row,
+    submit_stage,
+    upload_task,
+    wait_for,
+)
+from worker.lease import PolicyLeases
+from worker.monitor import StageMonitor
+from worker.pipeline import run_stage_job
+from worker.recovery import pending_stages
+
+
+def _teach(api: Api, tmp_path: Path, tasks: list[str], policy: str = "arm", **hyper: object) -> list[int]:
+    stage_ids = []
+    for seed, task in enumerate(tasks):
+        dataset = upload_task(api, policy, task, seed, tmp_path / f"{policy}-{seed}")
+        stage_ids.append(submit_stage(api, policy, dataset, **hyper)["id"])
+    return stage_ids
+
+
+def _count(api: Api, model: type) -> int:
+    with session_scope(api.settings.database_url) as session:
+        return int(session.scalar(select(func.count()).select_from(model)) or 0)
+
+
+def test_one_job_learns_every_queued_stage_in_order_and_publishes_rows_that_match(
+    any_db_api: Api, tmp_path: Path
+) -> None:
+    api = any_db_api
+    api.create_policy("arm")
+    ids = _teach(api, tmp_path, ["task 0", "task 1", "task 2"])
+    # The message of the last stage arrives first: the job still learns 1, 2, 3 in that order.
+    outcome = run_stage_job(ids[2], api.settings, store=api.store)
+    assert outcome.finished == {ids[0]: "ready", ids[1]: "ready", ids[2]: "ready"}
+    assert list(outcome.finished) == ids and outcome.retry_in_s is None
+    rows = [stage_row(api, "arm", n) for n in (1, 2, 3)]
+    assert [r["status"] for r in rows] == ["ready"] * 3
+    for earlier, later in zip(rows, rows[1:], strict=False):
+        assert earlier["finished_at"] <= later["started_at"]
+    for row in rows:
+        assert row["progress"]["phase"] == "ready" and row["error"] is None
+        assert row["timings"]["attempt"] == 1 and row["timings"]["adapters"] > 0
+        assert row["record"]["tasks"] == [f"task {row['index'] - 1}"]
+    assert check_registry_matches_checkpoints(api.settings, api.store, "arm") == 3
+    assert api.request("GET", "/v1/policies/arm", role="viewer").json()["current_version"] == 3
+
+    # Redelivered messages find their stages ready: nothing runs, nothing is recorded twice.
+    counts = (_count(api, Adapter), _count(api, Discriminator))
+    for stage_id in ids:
+        assert run_stage_job(stage_id, api.settings, store=api.store).finished == {}
+    assert (_count(api, Adapter), _count(api, Discriminator)) == counts
+    with session_scope(api.settings.database_url) as session:
+        assert session.get(PolicyLease, 1).owner is None  # released
+
+
+def test_progress_is_written_at_a_bounded_rate_and_cancel_stops_training(api: Api, tmp_path: Path) -> None:
+    api.create_policy("arm")
+    (stage_id,) = _teach(api, tmp_path, ["task 0"], adapter_steps=5000)
+    statements: list[str] = []
+    engine = engine_for(api.settings.database_url)
+
+    def count(_conn, _cursor, statement, *_args) -> None:  # type: ignore[no-untyped-def]
+        if statement.lstrip().upper().startswith("UPDATE STAGES"):
+            statements.append(statement)
+
+    event.listen(engine, "before_cursor_execute", count)
+    outcome = {}
+    job = threading.Thread(
+        target=lambda: outcome.update(
+            result=run_stage_job(stage_id, api.settings, store=api.store, progress_interval_s=0.25)
+        )
+    )
+    try:
+        job.start()
+        progress = wait_for(
+            lambda: (
+                (p := stage_row(api, "arm", 1)["progress"])["phase"] == "adapters" and p["step"] > 0 and p
+            ),
+            60,
+            "adapter training to report progress",
+        )
+        assert set(progress) == {"phase", "step", "total", "loss", "eta_s"}
+        assert progress["total"] == 5000 and progress["loss"] > 0 and progress["eta_s"] > 0
+        began, writes = time.monotonic(), len(statements)
+        time.sleep(1.5)
+        # Thousands of steps a second would be thousands of writes; the monitor writes about 4 a second.
+        assert 2 <= len(statements) - writes <= 1.5 / 0.25 + 3, time.monotonic() - began
+        assert stage_row(api, "arm", 1)["progress"]["step"] > progress["step"]
+
+        response = api.request("POST", "/v1/policies/arm/stages/1/cancel", role="operator")
+        assert response.status_code == 200 and response.json()["status"] == "cancelled"
+        job.join(timeout=30)
+        assert not job.is_alive()
+    finally:
+        event.remove(engine, "before_cursor_execute", count)
+    assert outcome["result"].finished == {stage_id: "cancelled"}
+    row = stage_row(api, "arm", 1)
+    assert row["status"] == "cancelled" and row["artifact_key"] is None and row["record"] is None
+    assert _count(api, Adapter) == _count(api, Discriminator) == 0
+    assert api.request("GET", "/v1/policies/arm", role="viewer").json()["current_version"] == 0
+    assert api.request("POST", "/v1/policies/arm/stages/1/cancel", role="operator").status_code == 200
+
+    # A stage queued behind a cancelled one cannot be learned as its successor: it fails, saying why.
+    (second,) = _teach(api, tmp_path / "b", ["task 1"])
+    assert run_stage_job(second, api.settings, store=api.store).finished == {second: "failed"}
+    assert "stage 1 is cancelled" in stage_row(api, "arm", 2)["error"]
+    response = api.request("POST", "/v1/policies/arm/stages/2/cancel", role="operator")
+    assert response.status_code == 409 and response.json()["error"]["code"] == "stage_finished"
+
+
+def _orphan(api: Api, stage_id: int, attempts: int, owner: str, expires_in: float) -> None:
+    """What a worker that died mid-stage leaves: the stage running, its lease on the policy."""
+    with session_scope(api.settings.database_url) as session:
+        stage = session.get(Stage, stage_id)
+        stage.status, stage.attempts = "running", attempts
+        stage.progress = {"phase": "adapters", "step": 7, "total": 12, "loss": 1.0, "eta_s": 3.0}
+        session.merge(
+            PolicyLease(policy_id=stage.policy_id, owner=owner, expires_at=time.time() + expires_in)
+        )
+
+
+def test_a_stage_whose_worker_died_restarts_cleanly_once_its_lease_lapses(api: Api, tmp_path: Path) -> None:
+    api.create_policy("arm")
+    first, second = _teach(api, tmp_path, ["task 0", "task 1"])
+    assert run_stage_job(first, api.settings, store=api.store).finished == {first: "ready", second: "ready"}
+    (third,) = _teach(api, tmp_path / "c", ["task 2"])
+
+    # The dead worker's lease is still live: the job waits for it instead of training beside it.
+    _orphan(api, third, attempts=1, owner="dead-host:1:x", expires_in=30)
+    busy = run_stage_job(third, api.settings, store=api.store)
+    assert busy.finished == {} and 25 < busy.retry_in_s <= 32
+    assert stage_row(api, "arm", 3)["status"] == "running"
+
+    _orphan(api, third, attempts=1, owner="dead-host:1:x", expires_in=-1)
+    assert run_stage_job(third, api.settings, store=api.store).finished == {third: "ready"}
+    row = stage_row(api, "arm", 3)
+    assert row["timings"]["attempt"] == 2 and row["progress"]["phase"] == "ready"
+    assert check_registry_matches_checkpoints(api.settings, api.store, "arm") == 3
+
+
+def test_a_stage_that_keeps_losing_its_worker_fails_with_the_reason(api: Api, tmp_path: Path) -> None:
+    api.create_policy("arm")
+    (stage_id,) = _teach(api, tmp_path, ["task 0"])
+    _orphan(api, stage_id, attempts=api.settings.stage_max_attempts, owner="dead:1:x", expires_in=-1)
+    assert run_stage_job(stage_id, api.settings, store=api.store).finished == {stage_id: "failed"}
+    row = stage_row(api, "arm", 1)
+    assert "stopped 3 times" in row["error"] and row["progress"]["phase"] == "failed"
+
+
+def test_a_failing_stage_is_marked_failed_and_the_previous_version_keeps_serving(
+    api: Api, tmp_path: Path
+) -> None:
+    api.create_policy("arm")
+    (first,) = _teach(api, tmp_path, ["task 0"])
+    run_stage_job(first, api.settings, store=api.store)
+    (second,) = _teach(api, tmp_path / "b", ["task 1"])
+    with session_scope(api.settings.database_url) as session:
+        api.store.delete(session.get(Stage, second).dataset.artifact_key)
+    assert run_stage_job(second, api.settings, store=api.store).finished == {second: "failed"}
+    row = stage_row(api, "arm", 2)
+    assert row["status"] == "failed" and "ArtifactNotFound" in row["error"] and row["artifact_key"] is None
+    assert api.request("GET", "/v1/policies/arm", role="viewer").json()["current_version"] == 1
+    assert _count(api, Adapter) == 4 and _count(api, Discriminator) == 4  # stage 1's only
+    assert check_registry_matches_checkpoints(api.settings, api.store, "arm") == 1
+
+
+def test_only_one_worker_holds_a_policy(api: Api) -> None:
+    api.create_policy("arm")
+    sessions = session_factory(api.settings.database_url)
+    a = PolicyLeases(sessions, 1, "a", ttl_s=0.5)
+    b = PolicyLeases(sessions, 1, "b", ttl_s=0.5)
+    assert a.acquire() and not b.acquire() and a.acquire()  # re-entrant for its owner
+    assert a.renew() and not b.renew()
+    time.sleep(0.6)
+    assert b.acquire() and not a.renew() and not a.acquire()
+    b.release()
+    assert b.state().owner is None and a.acquire()
+    with pytest.raises(ValueError, match="ttl"):
+        PolicyLeases(sessions, 1, "c", ttl_s=0)
+
+
+def test_monitor_reports_a_lost_lease_and_a_cancelled_stage(api: Api, tmp_path: Path) -> None:
+    api.create_policy("arm")
+    (stage_id,) = _teach(api, tmp_path, ["task 0"])
+    sessions = session_factory(api.settings.database_url)
+    with session_scope(api.settings.database_url) as session:
+        session.execute(update(Stage).values(status="running"))
+    leases = PolicyLeases(sessions, 1, "me", ttl_s=0.3)
+    assert leases.acquire()
+    with StageMonitor(sessions, stage_id, leases, interval_s=0.05) as monitor:
+        monitor.progress("adapters", 1, 10, 0.5)
+        wait_for(lambda: stage_row(api, "arm", 1)["progress"]["step"] == 1, 5, "the progress write")
+        with session_scope(api.settings.database_url) as session:
+            session.execute(update(PolicyLease).values(owner="thief", expires_at=time.time() + 60))
+        wait_for(monitor.lost.is_set, 5, "the lost lease")
+        with pytest.raises(Exception, match="lease passed to another worker"):
+            monitor.progress("adapters", 2, 10, 0.5)
+    with session_scope(api.settings.database_url) as session:
+        session.execute(update(Stage).values(status="cancelled"))
+        session.execute(update(PolicyLease).values(owner="me"))
+    with StageMonitor(sessions, stage_id, leases, interval_s=0.05) as monitor:
+        wait_for(monitor.cancelled.is_set, 5, "the cancellation")
+        with pytest.raises(Exception, match="was cancelled"):
+            monitor.progress("discriminators", 1, 10, float("nan"))
+
+
+def test_start_up_sweep_lists_the_lowest_pending_stage_of_each_policy(api: Api, tmp_path: Path) -> None:
+    api.create_policy("arm")
+    api.create_policy("leg")
+    arm = _teach(api, tmp_path, ["task 0", "task 1"], policy="arm")
+    leg = _teach(api, tmp_path, ["task 0"], policy="leg")
+    assert pending_stages(api.settings) == [arm[0], leg[0]]
+    with session_scope(api.settings.database_url) as session:
+        session.get(Stage, arm[0]).status = "ready"
+        session.get(Stage, leg[0]).status = "running"
+    assert pending_stages(api.settings) == [arm[1], leg[0]]
+    with session_scope(api.settings.database_url) as session:
+        session.execute(update(Stage).values(status="failed"))
+    assert pending_stages(api.settings) == []
+
+
+@pytest.mark.sim
+def test_evaluation_jobs_store_success_rates_of_every_learned_task(api: Api, tmp_path: Path) -> None:
+    from clare.data import FeatureSchema
+    from clare.sim.tasks import get_task
+    from worker.evaluation import run_evaluation_job
+
+    meta = FeatureSchema(state_dim=39, action_dim=4)
+    api.create_policy("sawyer", meta)
+    response = api.request("POST", "/v1/policies/sawyer/evaluations", role="operator", json={})
+    assert response.status_code == 422 and response.json()["error"]["code"] == "nothing_learned"
+    for seed, task in enumerate(["reach", get_task("button-press").instruction]):
+        dataset = upload_task(api, "sawyer", task, seed, tmp_path / task[:8], meta)
+        submit_stage(api, "sawyer", dataset)
+    run_stage_job(1, api.settings, store=api.store)
+
+    response = api.request(
+        "POST", "/v1/policies/sawyer/evaluations", role="operator", json={"rollouts": 2, "max_steps": 12}
+    )
+    assert response.status_code == 202, response.text
+    body = response.json()
+    assert body["version"] == 2
+    assert body["tasks"] == [{"task_index": 1, "task": "reach"}, {"task_index": 2, "task": "button-press"}]
+    (request,) = api.queue.evaluations
+    assert (request.version, request.rollouts, request.max_steps) == (2, 2, 12)
+    rates = run_evaluation_job(request, api.settings, store=api.store)
+    assert set(rates) == {1, 2} and all(0.0 <= r <= 1.0 for r in rates.values())
+    run_evaluation_job(request, api.settings, store=api.store)  # a re-run replaces, never duplicates
+    listed = api.request("GET", "/v1/policies/sawyer/evaluations", role="viewer").json()
+    assert [(e["task"], e["task_index"], e["stage_index"], e["rollouts"]) for e in listed] == [
+        ("reach", 1, 2, 2),
+        ("button-press", 2, 2, 2),
+    ]
+    assert _count(api, Evaluation) == 2
+
+    response = api.request("POST", "/v1/policies/sawyer/evaluations", role="operator", json={"version": 5})
+    assert response.status_code == 404 and response.json()["error"]["code"] == "unknown_version"
+
+
+def test_evaluations_reject_tasks_and_policies_the_simulator_does_not_have(api: Api, tmp_path: Path) -> None:
+    api.create_policy("arm")  # a 4-dimensional state: not a Meta-World observation
+    (stage_id,) = _teach(api, tmp_path, ["task 0"])
+    run_stage_job(stage_id, api.settings, store=api.store)
+    response = api.request("POST", "/v1/policies/arm/evaluations", role="operator", json={})
+    assert response.status_code == 422 and response.json()["error"]["code"] == "not_simulatable"
+
+    from clare.data import FeatureSchema
+
+    api.create_policy("sawyer", FeatureSchema(state_dim=39, action_dim=4))
+    dataset = upload_task(api, "sawyer", "fold the laundry", 0, tmp_path / "x", FeatureSchema(39, 4))
+    submit_stage(api, "sawyer", dataset)
+    with session_scope(api.settings.database_url) as session:  # pretend it was learned
+        session.execute(
+            update(Stage).where(Stage.policy_id == 2).values(status="ready", artifact_key="0" * 64)
+        )
+        session.execute(update(Policy).where(Policy.id == 2).values(current_version=1))
+    response = api.request("POST", "/v1/policies/sawyer/evaluations", role="operator", json={})
+    assert response.status_code == 422 and response.json()["error"]["code"] == "unknown_sim_task"
+    assert "fold the laundry" in response.json()["error"]["message"]
+    response = api.request("POST", "/v1/policies/sawyer/evaluations", role="robot", json={})
+    assert response.status_code == 403
+    assert api.queue.evaluations == []
