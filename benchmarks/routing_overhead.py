@@ -5,6 +5,12 @@ weights, no training) it times ``predict_action_chunk`` at batch 1 and 64 and di
 policy's latency measured in the same run. Beside it runs the reference implementation's scheme:
 samples one by one, re-routed at every integration step. Target: <= 1.10x at 40 stages, batch 1.
 
+Where the time goes at batch 1 on a CPU: memory traffic, not arithmetic. Each integration step
+reads the chosen adapter of every AdaLN layer, and the one routing call per observation reads every
+discriminator of every layer; both grow with the modules' sizes (the paper preset's 1024-wide
+adapters and D-256-128-256-D discriminators dwarf a small base), while routing once per
+observation keeps the cost independent of the number of integration steps.
+
     python benchmarks/routing_overhead.py [--preset small] [--camera 96] [--json out.json]
 """
 
