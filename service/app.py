@@ -90,7 +90,10 @@ def create_app(
     install_error_handlers(app)
 
     def body_limit(scope: Scope) -> int:
-        upload = scope.get("method") == "POST" and scope.get("path", "").endswith("/datasets")
+        path = scope.get("path", "")
+        upload = scope.get("method") == "POST" and (
+            path.endswith("/datasets") or path == "/v1/policies/import"
+        )
         return settings.max_upload_bytes if upload else settings.max_request_bytes
 
     app.add_middleware(BodyLimitMiddleware, limit_for=body_limit)

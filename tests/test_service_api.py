@@ -28,6 +28,7 @@ from service.store import materialize
 from tests.test_service_support import (
     CAMERA_SCHEMA,
     STATE_SCHEMA,
+    TINY,
     Api,
     any_db_api_fixture,  # noqa: F401  (fixture)
     api_fixture,  # noqa: F401  (fixture)
@@ -480,3 +481,97 @@ def test_openapi_documents_every_route_with_examples(api: Api) -> None:
     for name in ("PolicyCreate", "PolicyOut", "StageOut", "DatasetOut", "ActResponse", "ErrorResponse"):
         assert schemas[name].get("examples"), name
     assert api.client.get("/docs").status_code == 200
+
+
+# ---------------------------------------------------------------- policies from uploaded checkpoints
+def _checkpoint_archive(tmp_path: Path, clare_base: bool, suffix: str = ".tar.gz") -> tuple[Path, object]:
+    import torch
+
+    from clare.continual import ClareConfig, ClarePolicy, save_base
+    from clare.policy import FlowMatchingPolicy, PolicyConfig
+
+    torch.manual_seed(1)
+    policy = FlowMatchingPolicy(PolicyConfig.preset("tiny", STATE_SCHEMA, **TINY))
+    directory = tmp_path / "ckpt"
+    if clare_base:
+        save_base(ClarePolicy(policy, ClareConfig.preset("small")), directory)
+    else:
+        policy.save_pretrained(directory)
+    return _archive_dir(directory, tmp_path / f"ckpt{suffix}"), policy
+
+
+def _archive_dir(directory: Path, path: Path) -> Path:
+    import zipfile
+
+    if path.suffix == ".zip":
+        with zipfile.ZipFile(path, "w") as archive:
+            for file in sorted(directory.rglob("*")):
+                archive.write(file, file.relative_to(directory).as_posix())
+    else:
+        with tarfile.open(path, "w:gz") as archive:
+            archive.add(directory, arcname="checkpoint")
+    return path
+
+
+def _import(api: Api, path: Path, name: str = "pretrained", **form: str):  # type: ignore[no-untyped-def]
+    with path.open("rb") as handle:
+        return api.request(
+            "POST", "/v1/policies/import", data={"name": name, **form}, files={"file": (path.name, handle)}
+        )
+
+
+@pytest.mark.parametrize(("clare_base", "suffix"), [(False, ".tar.gz"), (True, ".zip")])
+def test_policies_import_uploaded_checkpoints(
+    api: Api, tmp_path: Path, clare_base: bool, suffix: str
+) -> None:
+    import torch
+
+    path, policy = _checkpoint_archive(tmp_path, clare_base, suffix)
+    response = _import(api, path, clare_overrides='{"gamma": 1.5}')
+    assert response.status_code == 201, response.text
+    created = response.json()
+    assert created["feature_schema"] == STATE_SCHEMA.to_dict()
+    assert created["policy_config"]["clare"]["gamma"] == (
+        2.5 if clare_base else 1.5
+    )  # a CLARE base keeps its own
+
+    # The served model is the uploaded one: same seed, same chunk as in-process.
+    act = api.request(
+        "POST",
+        "/v1/policies/pretrained/act",
+        role="robot",
+        json={"observation": {"observation.state": [0.1, 0.2, 0.3, 0.4]}, "task": "push", "seed": 9},
+    )
+    assert act.status_code == 200, act.text
+    expected = policy.eval().predict_action_chunk(
+        {"observation.state": torch.tensor([[0.1, 0.2, 0.3, 0.4]]), "task": ["push"]}, seed=9
+    )
+    np.testing.assert_allclose(np.asarray(act.json()["actions"]), expected[0].numpy(), rtol=1e-5, atol=1e-6)
+    _error(_import(api, path), 409, "policy_exists")
+
+
+def test_bad_checkpoint_uploads_leave_nothing(api: Api, tmp_path: Path) -> None:
+    empty = tmp_path / "empty"
+    (empty / "sub").mkdir(parents=True)
+    (empty / "sub" / "notes.txt").write_text("no checkpoint here")
+    no_config = _archive_dir(empty, tmp_path / "none.tar.gz")
+    broken_dir = tmp_path / "broken"
+    broken_dir.mkdir()
+    (broken_dir / "config.json").write_text('{"format_version": 1, "config": {}}')
+    (broken_dir / "model.safetensors").write_bytes(b"not tensors")
+    broken = _archive_dir(broken_dir, tmp_path / "broken.tar.gz")
+    text = tmp_path / "ckpt.txt"
+    text.write_text("hello")
+    before = stored_files(api.settings.artifact_root)
+    _error(_import(api, no_config), 422, "invalid_checkpoint")
+    _error(_import(api, broken), 422, "invalid_checkpoint")
+    _error(_import(api, _traversal_tar(tmp_path)), 422, "unsafe_archive")
+    _error(_import(api, text), 415, "unsupported_format")
+    path, _ = _checkpoint_archive(tmp_path, clare_base=False)
+    _error(_import(api, path, clare_overrides="[1]"), 422, "validation_error")
+    _error(_import(api, path, clare_overrides='{"no_such": 1}'), 422, "invalid_policy_config")
+    _error(_import(api, path, name="Not Valid"), 422, "validation_error")
+    assert stored_files(api.settings.artifact_root) == before
+    assert not any((api.settings.data_dir / "tmp").iterdir())
+    with session_scope(api.settings.database_url) as session:
+        assert session.scalars(select(Policy)).all() == []

@@ -28,6 +28,7 @@ from tests.test_service_support import (
 # (method, route template, concrete path, role needed)
 ROUTES = [
     ("POST", "/v1/policies", "/v1/policies", Role.admin),
+    ("POST", "/v1/policies/import", "/v1/policies/import", Role.admin),
     ("GET", "/v1/policies", "/v1/policies", Role.viewer),
     ("GET", "/v1/policies/{policy}", "/v1/policies/arm", Role.viewer),
     ("POST", "/v1/policies/{policy}/datasets", "/v1/policies/arm/datasets", Role.operator),
@@ -36,9 +37,11 @@ ROUTES = [
     ("POST", "/v1/policies/{policy}/stages", "/v1/policies/arm/stages", Role.operator),
     ("GET", "/v1/policies/{policy}/stages", "/v1/policies/arm/stages", Role.viewer),
     ("GET", "/v1/policies/{policy}/stages/{n}", "/v1/policies/arm/stages/1", Role.viewer),
+    ("POST", "/v1/policies/{policy}/stages/{n}/cancel", "/v1/policies/arm/stages/1/cancel", Role.operator),
     ("GET", "/v1/policies/{policy}/adapters", "/v1/policies/arm/adapters", Role.viewer),
     ("GET", "/v1/policies/{policy}/discriminators", "/v1/policies/arm/discriminators", Role.viewer),
     ("GET", "/v1/policies/{policy}/evaluations", "/v1/policies/arm/evaluations", Role.viewer),
+    ("POST", "/v1/policies/{policy}/evaluations", "/v1/policies/arm/evaluations", Role.operator),
     ("POST", "/v1/policies/{policy}/act", "/v1/policies/arm/act", Role.robot),
     ("POST", "/v1/keys", "/v1/keys", Role.admin),
     ("GET", "/v1/keys", "/v1/keys", Role.admin),
@@ -142,6 +145,7 @@ def test_clare_serve_runs_uvicorn_and_warns_in_dev_mode(tmp_path: Path) -> None:
             "--port",
             str(port),
             "--dev-no-auth",
+            "--no-worker",
         ],
         env=env,
         stdout=subprocess.PIPE,

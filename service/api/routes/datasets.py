@@ -3,9 +3,7 @@ stored and recorded in one step; anything that fails leaves no file and no row b
 
 from __future__ import annotations
 
-import hashlib
 import logging
-import re
 import shutil
 import tempfile
 from pathlib import Path
@@ -18,6 +16,7 @@ from sqlalchemy.orm import Session
 from clare.data import DatasetError, FeatureSchema, load_dataset
 from clare.data.archive import archive_kind
 from service.api.deps import Services, audit, get_session, policy_by_name, require, services
+from service.api.uploads import receive
 from service.core.errors import ApiError
 from service.core.security import Principal, Role
 from service.registry.models import Dataset
@@ -41,12 +40,6 @@ def dataset_format(filename: str) -> str:
         "unsupported_format",
         f"{filename!r}: upload a LeRobot v3 dataset as .tar, .tar.gz or .zip, or an .hdf5 file",
     )
-
-
-def _safe_name(filename: str) -> str:
-    """The upload's base name with nothing that could climb out of the temp directory."""
-    base = re.sub(r"[^A-Za-z0-9._-]", "_", Path(filename.replace("\\", "/")).name).lstrip(".")
-    return base[-200:] or "upload"
 
 
 def _out(dataset: Dataset, duplicate: bool) -> DatasetOut:
@@ -79,14 +72,8 @@ def upload_dataset(
     kind = dataset_format(filename)
     scratch = Path(tempfile.mkdtemp(prefix="upload-", dir=svc.scratch_dir))
     try:
-        path = scratch / _safe_name(filename)
-        digest, size = hashlib.sha256(), 0
-        with path.open("wb") as out:
-            for chunk in iter(lambda: file.file.read(1 << 20), b""):
-                digest.update(chunk)
-                size += len(chunk)
-                out.write(chunk)
-        sha256 = digest.hexdigest()
+        received = receive(file, scratch)
+        path, sha256, size = received.path, received.sha256, received.size
         existing = _existing(session, row.id, sha256)
         if existing is not None:
             response.status_code = status.HTTP_200_OK

@@ -1,35 +1,54 @@
-"""Policies: create one with a freshly initialised base model, list them, read one."""
+"""Policies: create one with a freshly initialised base model or from an uploaded checkpoint, list
+them, read one."""
 
 from __future__ import annotations
 
+import json
+import re
 import shutil
 import tempfile
 from pathlib import Path
+from typing import Any
 
 import torch
-from fastapi import APIRouter, Depends, status
+from fastapi import APIRouter, Depends, File, Form, UploadFile, status
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from clare.data import FeatureSchema
+from clare.data.archive import archive_kind, safe_extract
 from service.api.deps import Services, audit, get_session, policy_by_name, require, services
+from service.api.uploads import receive
 from service.core.errors import ApiError
 from service.core.security import Principal, Role
 from service.registry.models import Policy
 from service.schemas.common import error_responses
-from service.schemas.policies import PolicyCreate, PolicyOut
+from service.schemas.policies import NAME_PATTERN, PolicyCreate, PolicyOut
 from service.store import put_directory
 
 router = APIRouter(prefix="/v1/policies", tags=["policies"])
 
+CLARE_MANIFEST = "clare.json"
+POLICY_CONFIG = "config.json"
 
-def build_base_checkpoint(body: PolicyCreate, directory: Path) -> dict[str, object]:
+
+def _clare_config(preset: str, overrides: dict[str, Any]) -> Any:
+    from clare.continual import ClareConfig
+
+    try:
+        return ClareConfig.preset(preset, **overrides)
+    except (ValueError, TypeError) as error:
+        raise ApiError(422, "invalid_policy_config", str(error)) from error
+
+
+def build_base_checkpoint(body: PolicyCreate, directory: Path) -> Any:
     """Initialise the base policy from its preset (seeded, without touching the global RNG) and save it
     as a CLARE base checkpoint, the version-0 directory every later stage builds on."""
-    from clare.continual import ClareConfig, ClarePolicy, save_base
+    from clare.continual import ClarePolicy, save_base
     from clare.policy import FlowMatchingPolicy, PolicyConfig
 
+    clare_config = _clare_config(body.clare_preset, body.clare_overrides)
     try:
         schema = FeatureSchema(
             state_dim=body.feature_schema.state_dim,
@@ -37,14 +56,86 @@ def build_base_checkpoint(body: PolicyCreate, directory: Path) -> dict[str, obje
             cameras=dict(body.feature_schema.cameras),
         )
         config = PolicyConfig.preset(body.preset, schema, **body.overrides)
-        clare_config = ClareConfig.preset(body.clare_preset, **body.clare_overrides)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(body.seed)
             model = ClarePolicy(FlowMatchingPolicy(config), clare_config)
     except (ValueError, TypeError) as error:  # the model's own checks name the bad setting
         raise ApiError(422, "invalid_policy_config", str(error)) from error
     save_base(model, directory)
-    return {"policy": model.base.config.to_dict(), "clare": clare_config.to_dict()}
+    return model
+
+
+def import_base_checkpoint(
+    root: Path, directory: Path, clare_preset: str, clare_overrides: dict[str, Any]
+) -> Any:
+    """A CLARE base checkpoint as it is, or a plain policy checkpoint (``save_pretrained``, e.g. from
+    ``clare pretrain``) wrapped with the given CLARE configuration; loaded completely either way."""
+    from clare.continual import ClarePolicy, load_version, save_base
+    from clare.policy import FlowMatchingPolicy
+
+    try:
+        if (root / CLARE_MANIFEST).is_file():
+            model = load_version(root, [])
+            shutil.copytree(root, directory)
+        else:
+            model = ClarePolicy(
+                FlowMatchingPolicy.from_pretrained(root), _clare_config(clare_preset, clare_overrides)
+            )
+            save_base(model, directory)
+    except ApiError:
+        raise
+    except Exception as error:  # noqa: BLE001 - any failure to load means the upload is not a checkpoint
+        raise ApiError(
+            422, "invalid_checkpoint", f"the archive is not a loadable policy checkpoint: {error}"
+        ) from error
+    return model
+
+
+def _checkpoint_root(extracted: Path) -> Path:
+    """The checkpoint may sit at the archive's top level or inside one top-level folder."""
+    if (extracted / POLICY_CONFIG).is_file():
+        return extracted
+    entries = [p for p in extracted.iterdir() if not p.name.startswith(".")]
+    if len(entries) == 1 and entries[0].is_dir() and (entries[0] / POLICY_CONFIG).is_file():
+        return entries[0]
+    raise ApiError(422, "invalid_checkpoint", f"the archive holds no {POLICY_CONFIG} at its top level")
+
+
+def _record(
+    session: Session,
+    svc: Services,
+    principal: Principal,
+    name: str,
+    description: str,
+    base_dir: Path,
+    model: Any,
+) -> Policy:
+    """Store the checkpoint, then record the policy and its audit entry in one transaction."""
+    base_key = put_directory(svc.store, base_dir)
+    policy = Policy(
+        name=name,
+        description=description,
+        feature_schema=model.base.config.schema.to_dict(),
+        policy_config={"policy": model.base.config.to_dict(), "clare": model.config.to_dict()},
+        base_artifact=base_key,
+        current_version=0,
+    )
+    session.add(policy)
+    try:
+        session.flush()
+        audit(session, principal, "policy.create", name, base_artifact=base_key)
+        session.commit()
+    except IntegrityError as error:
+        session.rollback()
+        raise ApiError(409, "policy_exists", f"a policy named {name!r} already exists") from error
+    return policy
+
+
+def _check_new_name(session: Session, name: str) -> None:
+    if not re.fullmatch(NAME_PATTERN, name):
+        raise ApiError(422, "validation_error", f"name {name!r} must match {NAME_PATTERN}")
+    if session.scalars(select(Policy.id).where(Policy.name == name)).first() is not None:
+        raise ApiError(409, "policy_exists", f"a policy named {name!r} already exists")
 
 
 @router.post(
@@ -60,31 +151,57 @@ def create_policy(
     svc: Services = Depends(services),
     principal: Principal = Depends(require(Role.admin)),
 ) -> Policy:
-    if session.scalars(select(Policy.id).where(Policy.name == body.name)).first() is not None:
-        raise ApiError(409, "policy_exists", f"a policy named {body.name!r} already exists")
+    _check_new_name(session, body.name)
     scratch = Path(tempfile.mkdtemp(prefix="policy-", dir=svc.scratch_dir))
     try:
-        config = build_base_checkpoint(body, scratch / "base")
-        base_key = put_directory(svc.store, scratch / "base")
+        model = build_base_checkpoint(body, scratch / "base")
+        return _record(session, svc, principal, body.name, body.description, scratch / "base", model)
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
-    policy = Policy(
-        name=body.name,
-        description=body.description,
-        feature_schema=body.feature_schema.model_dump(mode="json"),
-        policy_config=config,
-        base_artifact=base_key,
-        current_version=0,
-    )
-    session.add(policy)
+
+
+@router.post(
+    "/import",
+    status_code=status.HTTP_201_CREATED,
+    response_model=PolicyOut,
+    summary="Create a policy from an uploaded base checkpoint",
+    description="Multipart: `file`, a .tar/.tar.gz/.zip of a checkpoint directory: either a CLARE base "
+    "(`clare.json` beside the policy files) or a plain policy (`config.json` + `model.safetensors`, as "
+    "`clare pretrain` writes), which is wrapped with `clare_preset`/`clare_overrides`. The feature schema "
+    "comes from the checkpoint.",
+    responses=error_responses(401, 403, 409, 413, 415, 422),
+)
+def import_policy(
+    name: str = Form(description="URL-safe, unique."),
+    file: UploadFile = File(description="The checkpoint archive."),
+    description: str = Form("", max_length=2000),
+    clare_preset: str = Form("small"),
+    clare_overrides: str = Form("{}", description="JSON object of ClareConfig fields."),
+    session: Session = Depends(get_session),
+    svc: Services = Depends(services),
+    principal: Principal = Depends(require(Role.admin)),
+) -> Policy:
+    _check_new_name(session, name)
     try:
-        session.flush()
-        audit(session, principal, "policy.create", body.name, preset=body.preset, base_artifact=base_key)
-        session.commit()
-    except IntegrityError as error:
-        session.rollback()
-        raise ApiError(409, "policy_exists", f"a policy named {body.name!r} already exists") from error
-    return policy
+        overrides = json.loads(clare_overrides)
+    except json.JSONDecodeError as error:
+        raise ApiError(422, "validation_error", f"clare_overrides is not JSON: {error}") from error
+    if not isinstance(overrides, dict):
+        raise ApiError(422, "validation_error", "clare_overrides must be a JSON object")
+    filename = file.filename or "upload"
+    if archive_kind(Path(filename.lower())) is None:
+        raise ApiError(
+            415, "unsupported_format", f"{filename!r}: upload the checkpoint as .tar, .tar.gz or .zip"
+        )
+    scratch = Path(tempfile.mkdtemp(prefix="import-", dir=svc.scratch_dir))
+    try:
+        archive = receive(file, scratch).path
+        root = _checkpoint_root(safe_extract(archive, scratch / "content"))
+        model = import_base_checkpoint(root, scratch / "base", clare_preset, overrides)
+        return _record(session, svc, principal, name, description, scratch / "base", model)
+    finally:
+        file.file.close()
+        shutil.rmtree(scratch, ignore_errors=True)
 
 
 @router.get("", response_model=list[PolicyOut], summary="List policies", responses=error_responses(401, 403))
