@@ -89,15 +89,10 @@ def test_same_seed_same_chunk_and_different_seeds_differ(trained) -> None:
     assert first.shape == (3, HORIZON, 2) and first.dtype == torch.float32
     assert torch.equal(first, policy.predict_action_chunk(batch, seed=7))
     assert torch.equal(first, policy.predict_action_chunk(batch, generator=torch.Generator().manual_seed(7)))
-    # An untrained policy ignores the noise less, so compare on a fresh one where noise matters.
-    fresh = make_policy(make_dataset())
-    assert not torch.equal(
-        fresh.predict_action_chunk(batch, seed=7), fresh.predict_action_chunk(batch, seed=8)
-    )
-    assert not torch.equal(
-        policy.predict_action_chunk(batch, seed=7, num_inference_steps=1),
-        policy.predict_action_chunk(batch, seed=8),
-    )
+    other = policy.predict_action_chunk(batch, seed=8)
+    assert not torch.equal(first, other)
+    # Trained, the chunk depends on the observation far more than on the noise.
+    assert (first - other).abs().mean() < 0.5 * (first[0] - first[1]).abs().mean()
 
 
 def test_checkpoint_round_trip_is_bit_identical(trained, tmp_path: Path) -> None:
