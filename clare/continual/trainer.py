@@ -139,8 +139,11 @@ def _train_discriminators(
     config: ClareConfig,
     progress: ProgressFn | None,
 ) -> dict[str, float]:
-    """Phase 2: only the new discriminators learn, on reconstruction of the stage's own features;
-    then a pass over all features settles their running statistics on the final weights."""
+    """Phase 2: only the new discriminators learn, on reconstruction of the stage's own features.
+
+    Their running statistics then come from one shuffled pass over all those features with the
+    final weights (an EMA over batches), so they describe the discriminator as it is deployed.
+    """
     discriminators = {layer.name: layer.discriminators[stage - 1] for layer in model.expandable()}
     params = [p for d in discriminators.values() for p in d.parameters()]
     for p in params:
@@ -158,7 +161,6 @@ def _train_discriminators(
                 errors = discriminator.error(features[name][index.to(features[name].device)])
                 loss = errors.mean()
                 loss.backward()
-                discriminator.update_statistics(errors, config.ema_momentum)
                 history[name].append(float(loss.detach()))
                 total += history[name][-1]
             optimizer.step()
