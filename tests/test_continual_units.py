@@ -411,3 +411,14 @@ def test_describe_lists_adapters_and_auxiliary_discriminators() -> None:
     }
     stats = model.layer(first).discriminators[1]
     assert shallow["discriminators"][1]["error_mean"] == pytest.approx(float(stats.error_mean))
+
+
+def test_stages_on_token_shaped_layers() -> None:
+    config = small_config(layer_kind="decoder", adapter_steps=20, discriminator_steps=20)
+    model = ClarePolicy(tiny_base(), config)
+    for task in range(2):
+        record = run_stage(model, task_dataset(task), config)
+    assert len(record.layers) == 4 and all(len(layer.z_scores) == 1 for layer in record.layers)
+    assert all(np.isfinite(layer.error_mean) and layer.error_std > 0 for layer in record.layers)
+    _, report = model.predict_with_routing(held_out_batch(0, 6), seed=0)
+    assert all(len(entry["errors"]) == 2 for entry in report.sample(0)["layers"].values())
