@@ -12,7 +12,6 @@ from celery.signals import worker_init, worker_process_init, worker_ready
 from sqlalchemy.exc import SQLAlchemyError
 
 from service.core.config import get_settings
-from service.core.logging import configure_logging
 from service.evaluations import EvaluationError
 from service.jobs import EvaluationRequest
 from worker.app import app
@@ -52,7 +51,8 @@ def evaluate(**request: Any) -> dict[str, Any]:
 @worker_init.connect
 @worker_process_init.connect
 def _logging(**_: Any) -> None:
-    configure_logging(get_settings().log_level)
+    """Celery's root handler prints clare's records; only their level comes from the settings."""
+    logging.getLogger("clare").setLevel(get_settings().log_level)
 
 
 @worker_ready.connect
