@@ -6,6 +6,7 @@ import copy
 import json
 import math
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,8 +17,11 @@ from clare.continual import (
     ClarePolicy,
     LayerEvidence,
     StageRecord,
+    load_version,
     plan_expansion,
     run_stage,
+    save_base,
+    save_stage,
 )
 from clare.continual.adapters import LoRAAdapter, MLPAdapter
 from clare.continual.discriminators import Discriminator, StackedDiscriminators
@@ -422,3 +426,18 @@ def test_stages_on_token_shaped_layers() -> None:
     assert all(np.isfinite(layer.error_mean) and layer.error_std > 0 for layer in record.layers)
     _, report = model.predict_with_routing(held_out_batch(0, 6), seed=0)
     assert all(len(entry["errors"]) == 2 for entry in report.sample(0)["layers"].values())
+
+
+def test_a_routed_model_saves_and_loads_every_version(tmp_path: Path) -> None:
+    model = ClarePolicy(tiny_base(), small_config())
+    save_base(model, tmp_path / "base")
+    generator = torch.Generator().manual_seed(3)
+    batch = mixed_batch(8)
+    dirs, outputs = [], []
+    for _ in range(3):
+        synthesize_stage(model, {model.layer_names[0]: True}, generator)
+        outputs.append(model.predict_action_chunk(batch, seed=1))  # stacks now hold the tensors
+        dirs.append(save_stage(model, model.num_stages, tmp_path / f"stage-{model.num_stages}"))
+    for n in range(1, 4):
+        loaded = load_version(tmp_path / "base", dirs[:n])
+        assert torch.equal(loaded.predict_action_chunk(batch, seed=1), outputs[n - 1])

@@ -90,8 +90,11 @@ def save_stage(model: ClarePolicy, stage: int, directory: str | Path) -> Path:
     if not 1 <= stage <= model.num_stages:
         raise CheckpointError(f"stage {stage} does not exist (the model has {model.num_stages} stages)")
     prefixes = tuple(p for group in _stage_prefixes(model, stage).values() for p in group)
+    # copies: a routed model's discriminator tensors are views into its layers' stacks
     tensors = {
-        k: v.detach().cpu().contiguous() for k, v in model.state_dict().items() if k.startswith(prefixes)
+        k: v.detach().to("cpu", copy=True).contiguous()
+        for k, v in model.state_dict().items()
+        if k.startswith(prefixes)
     }
     layers = {}
     for layer in model.expandable():
