@@ -29,6 +29,7 @@ from tqdm import tqdm
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from clare.continual import ClarePolicy  # noqa: E402
 from clare.data import FeatureSchema  # noqa: E402
 from service import msgpack_numpy  # noqa: E402
 
@@ -118,7 +119,16 @@ def http_run(
     return latencies
 
 
-def paired(model, batch: dict, url: str, key: str, body: bytes, content_type: str, requests: int, label: str):  # type: ignore[no-untyped-def]
+def paired(
+    model: ClarePolicy,
+    batch: dict,
+    url: str,
+    key: str,
+    body: bytes,
+    content_type: str,
+    requests: int,
+    label: str,
+) -> tuple[list[float], list[float], list[dict[str, float]]]:
     """One client: each round runs the in-process call, then the same observation over HTTP, so load
     from other processes hits both alike. Returns in-process and HTTP latencies and the server's timing."""
     headers = {"Authorization": f"Bearer {key}", "Content-Type": content_type}
@@ -144,7 +154,7 @@ def paired(model, batch: dict, url: str, key: str, body: bytes, content_type: st
     return local, remote, server
 
 
-def chunk_only(model, batch: dict, requests: int) -> list[float]:  # type: ignore[no-untyped-def]
+def chunk_only(model: ClarePolicy, batch: dict, requests: int) -> list[float]:
     latencies = []
     with torch.inference_mode():
         for _ in range(5):

@@ -3,7 +3,7 @@ the tests, never collide)."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 from prometheus_client import CollectorRegistry, Gauge, Histogram, generate_latest
 from prometheus_client.core import GaugeMetricFamily
@@ -17,10 +17,10 @@ class _Callback(Collector):
 
     def __init__(
         self, name: str, doc: str, labels: list[str], read: Callable[[], dict[tuple[str, ...], float]]
-    ):
+    ) -> None:
         self.name, self.doc, self.labels, self.read = name, doc, labels, read
 
-    def collect(self):  # type: ignore[no-untyped-def]
+    def collect(self) -> Iterator[GaugeMetricFamily]:
         family = GaugeMetricFamily(self.name, self.doc, labels=self.labels)
         for values, value in self.read().items():
             family.add_metric(list(values), value)
