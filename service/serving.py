@@ -101,7 +101,12 @@ def load_model(base_dir: Path, stage_dirs: list[Path]) -> Any:
 
 
 class ModelHolder:
-    """The current version of one policy plus a few pinned older ones."""
+    """The current version of one policy plus a few pinned older ones.
+
+    A new version loads in a background thread while the old one keeps answering, so a robot's control
+    loop never stalls on a model load; it is swapped in (one pointer assignment) only once it loaded
+    completely. Only when nothing is loaded yet does a request wait for the load.
+    """
 
     def __init__(
         self,
@@ -114,46 +119,89 @@ class ModelHolder:
         self.retry_s = retry_s
         self._failed_at: dict[int, float] = {}
         self._loader = loader
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # one load at a time
+        self._state = threading.Lock()  # guards _loading and _thread
+        self._loading: int | None = None
+        self._thread: threading.Thread | None = None
         self.current: LoadedModel | None = None
         self.last_error: str | None = None
         self._pinned: OrderedDict[int, LoadedModel] = OrderedDict()
         self._pinned_capacity = pinned_capacity
 
     def ensure_current(self, version: int) -> LoadedModel:
-        """Serve ``version``: load it fully and swap it in, or keep the old one if loading fails."""
+        """The model to answer with while ``version`` is the newest ready one."""
         current = self.current
         if current is not None and current.version == version:
             return current
-        with self._lock:
-            current = self.current
-            if current is not None and current.version == version:
-                return current
+        if current is None:
             failed_at = self._failed_at.get(version)
-            if current is not None and failed_at is not None and time.monotonic() - failed_at < self.retry_s:
-                return current  # do not retry a broken version on every request
-            try:
-                loaded = LoadedModel(version, self._loader(self.policy_id, version))
-            except ApiError:
-                raise
-            except Exception as error:
-                self._failed_at[version] = time.monotonic()
-                self.last_error = f"loading version {version} failed: {error}"
-                if current is None:
-                    log.error("policy %s: %s; nothing to serve", self.policy_id, self.last_error)
-                    raise ApiError(503, "model_unavailable", self.last_error) from error
+            if failed_at is not None and time.monotonic() - failed_at < self.retry_s:
+                raise ApiError(
+                    503, "model_unavailable", self.last_error or f"version {version} failed to load"
+                )
+            with self._lock:
+                if self.current is None:
+                    self._load(version, background=False)
+                assert self.current is not None
+                return self.current
+        self._load_in_background(version)
+        return current
+
+    def wait(self, timeout: float | None = None) -> None:
+        """Block until a background load under way has finished (tests, orderly shutdown)."""
+        thread = self._thread
+        if thread is not None:
+            thread.join(timeout)
+
+    def _load_in_background(self, version: int) -> None:
+        failed_at = self._failed_at.get(version)
+        if failed_at is not None and time.monotonic() - failed_at < self.retry_s:
+            return  # do not retry a broken version on every request
+        with self._state:
+            if self._loading is not None:
+                return
+            self._loading = version
+            self._thread = threading.Thread(
+                target=self._background,
+                args=(version,),
+                name=f"load-policy-{self.policy_id}-v{version}",
+                daemon=True,
+            )
+            self._thread.start()
+
+    def _background(self, version: int) -> None:
+        try:
+            with self._lock:
+                self._load(version, background=True)
+        finally:
+            with self._state:
+                self._loading = None
+
+    def _load(self, version: int, background: bool) -> None:
+        try:
+            model = self._loader(self.policy_id, version)
+        except Exception as error:
+            self._failed_at[version] = time.monotonic()
+            self.last_error = f"loading version {version} failed: {error}"
+            current = self.current
+            if current is not None:
                 log.error(
                     "policy %s: %s; still serving version %s",
                     self.policy_id,
                     self.last_error,
                     current.version,
                 )
-                return current
-            self.current = loaded
-            self.last_error = None
-            self._failed_at.pop(version, None)
-            log.info("policy %s: now serving version %s", self.policy_id, version)
-            return loaded
+                return
+            log.error("policy %s: %s; nothing to serve", self.policy_id, self.last_error)
+            if background:
+                return
+            if isinstance(error, ApiError):
+                raise
+            raise ApiError(503, "model_unavailable", self.last_error) from error
+        self.current = LoadedModel(version, model)
+        self.last_error = None
+        self._failed_at.pop(version, None)
+        log.info("policy %s: now serving version %s", self.policy_id, version)
 
     def pinned(self, version: int) -> LoadedModel:
         """An explicitly requested version, loaded beside the current one without replacing it."""

@@ -230,29 +230,31 @@ def test_holder_swaps_only_after_a_complete_load_and_keeps_the_old_on_failure(
         if version == 1:
             loading.set()
             release.wait(5)
-            return f"model-v{version}"
         if version == 2:
             raise OSError("stage 2 artifacts are corrupt")
         return f"model-v{version}"
 
     holder = ModelHolder(policy_id=7, loader=loader)
-    assert holder.ensure_current(0).model == "model-v0"
+    assert holder.ensure_current(0).model == "model-v0"  # nothing loaded yet: the caller waits
 
-    swapped: list[object] = []
-    thread = threading.Thread(target=lambda: swapped.append(holder.ensure_current(1).model))
-    thread.start()
+    # While version 1 loads in the background, requests are answered by version 0 without waiting.
+    assert holder.ensure_current(1).model == "model-v0"
     assert loading.wait(5)
-    assert holder.current is not None and holder.current.model == "model-v0"  # still serving v0 mid-load
+    assert holder.ensure_current(1).model == "model-v0"
+    assert holder.current is not None and holder.current.version == 0
     release.set()
-    thread.join(5)
-    assert swapped == ["model-v1"] and holder.current.version == 1
+    holder.wait(5)
+    assert holder.current.version == 1 and holder.ensure_current(1).model == "model-v1"
+    assert calls == [0, 1]  # the second request during the load did not start another
 
     with caplog.at_level(logging.ERROR, logger="clare.service.serving"):
-        kept = holder.ensure_current(2)
-    assert kept.version == 1 and kept.model == "model-v1"
+        assert holder.ensure_current(2).model == "model-v1"
+        holder.wait(5)
+    assert holder.current.version == 1
     assert "stage 2 artifacts are corrupt" in caplog.text and "still serving version 1" in caplog.text
     assert holder.last_error is not None
     holder.ensure_current(2)
+    holder.wait(5)
     assert calls.count(2) == 1  # a broken version is not retried on every request
 
     pinned = holder.pinned(0)
@@ -263,9 +265,12 @@ def test_holder_without_any_model_reports_unavailable() -> None:
     def loader(policy_id: int, version: int) -> object:
         raise RuntimeError("disk full")
 
-    with pytest.raises(ApiError) as error:
-        ModelHolder(policy_id=1, loader=loader).ensure_current(0)
-    assert error.value.status == 503 and error.value.code == "model_unavailable"
+    holder = ModelHolder(policy_id=1, loader=loader)
+    for _ in range(2):
+        with pytest.raises(ApiError) as error:
+            holder.ensure_current(0)
+        assert error.value.status == 503 and error.value.code == "model_unavailable"
+        assert "disk full" in error.value.message
 
 
 def test_a_broken_base_checkpoint_is_a_503_not_a_crash(api: Api) -> None:
@@ -320,6 +325,9 @@ def test_a_new_ready_version_is_swapped_in_and_a_broken_one_is_not(settings, tmp
         key = put_directory(api.store, save_stage(model, 1, tmp_path / "stage1"))
         _publish_stage(api, policy, tmp_path, 1, key)
 
+        holder = api.app.state.services.pool.holder(policy["id"])
+        assert _act(api, body).json()["model_version"] == 0  # version 1 loads in the background
+        holder.wait(30)
         after = _act(api, body).json()
         assert after["model_version"] == 1
         assert any(layer["adapter"] == 0 for layer in after["routing"].values()), after["routing"]
@@ -330,6 +338,8 @@ def test_a_new_ready_version_is_swapped_in_and_a_broken_one_is_not(settings, tmp
         broken = api.store.put_bytes(b'{"format": "clare.directory/1", "files": {}}')
         _publish_stage(api, policy, tmp_path, 2, broken)
         with caplog.at_level(logging.ERROR, logger="clare.service.serving"):
+            _act(api, body)
+            holder.wait(30)
             still = _act(api, body)
         assert still.status_code == 200 and still.json()["model_version"] == 1
         assert still.json()["actions"] == after["actions"]
