@@ -39,6 +39,7 @@ from tests.test_service_support import (
     stored_files,
     tar_with,
 )
+from tests.test_store import _s3_client, moto_endpoint  # noqa: F401  (fixture)
 
 
 def _error(response, status: int, code: str) -> str:  # type: ignore[no-untyped-def]
@@ -575,3 +576,29 @@ def test_bad_checkpoint_uploads_leave_nothing(api: Api, tmp_path: Path) -> None:
     assert not any((api.settings.data_dir / "tmp").iterdir())
     with session_scope(api.settings.database_url) as session:
         assert session.scalars(select(Policy)).all() == []
+
+
+def test_the_service_runs_on_the_s3_store(settings, tmp_path: Path, monkeypatch, request) -> None:  # type: ignore[no-untyped-def]
+    endpoint = request.getfixturevalue("moto_endpoint")
+    monkeypatch.setenv("AWS_ACCESS_KEY_ID", "test")
+    monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "test")
+    _s3_client(endpoint).create_bucket(Bucket="clare-service")
+    s3 = settings.model_copy(
+        update={"artifact_backend": "s3", "s3_bucket": "clare-service", "s3_endpoint_url": endpoint}
+    )
+    for api in make_api(s3):
+        assert type(api.store).__name__ == "S3Store"
+        api.create_policy("arm", STATE_SCHEMA)
+        record = api.upload("arm", hdf5_file(episodes(STATE_SCHEMA), tmp_path)).json()
+        body = (
+            _s3_client(endpoint).get_object(Bucket="clare-service", Key=record["artifact_key"])["Body"].read()
+        )
+        assert body == (tmp_path / "demos.hdf5").read_bytes()
+        act = api.request(
+            "POST",
+            "/v1/policies/arm/act",
+            role="robot",
+            json={"observation": {"observation.state": [0.0] * 4}, "task": "push"},
+        )
+        assert act.status_code == 200, act.text
+        assert api.client.get("/readyz").status_code == 200
