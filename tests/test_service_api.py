@@ -315,6 +315,7 @@ def test_a_stage_that_cannot_be_queued_is_not_recorded(api: Api, tmp_path: Path)
     assert "broker down" in _error(response, 503, "queue_unavailable")
     with session_scope(api.settings.database_url) as session:
         assert session.scalars(select(Stage)).all() == []
+        assert "stage.create" not in [e.action for e in session.scalars(select(AuditEntry))]
 
 
 def test_datasets_of_another_policy_cannot_be_learned(api: Api, tmp_path: Path) -> None:

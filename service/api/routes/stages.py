@@ -66,9 +66,7 @@ def create_stage(
     )
     session.add(stage)
     try:
-        session.flush()
-        audit(session, principal, "stage.create", f"{policy}/stages/{stage.index}", dataset_id=dataset.id)
-        session.commit()
+        session.commit()  # the worker must find the row when the message arrives
     except IntegrityError as error:
         session.rollback()
         raise ApiError(409, "stage_conflict", "another stage was created at the same time; retry") from error
@@ -79,6 +77,8 @@ def create_stage(
         session.delete(stage)
         session.commit()
         raise ApiError(503, "queue_unavailable", f"the job queue is unreachable: {error}") from error
+    audit(session, principal, "stage.create", f"{policy}/stages/{stage.index}", dataset_id=dataset.id)
+    session.commit()
     return stage
 
 
