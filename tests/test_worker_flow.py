@@ -30,7 +30,7 @@ from tests.test_worker_support import (
 )
 
 STAGE_TIMEOUT_S = 150
-LONG_STAGE_STEPS = 2500  # a few seconds of training: long enough to act (and to kill) mid-stage
+LONG_STAGE_STEPS = 1500  # a few seconds of training: long enough to act (and to kill) mid-stage
 
 
 def _celery_api(settings: Settings) -> Iterator[Api]:
@@ -115,9 +115,9 @@ def test_three_stages_through_the_api_with_a_worker_process(flow_settings: Setti
 @pytest.mark.celery
 @pytest.mark.slow
 def test_a_worker_killed_mid_stage_is_replaced_and_the_stage_completes_once(
-    settings: Settings, tmp_path: Path
+    flow_settings: Settings, tmp_path: Path
 ) -> None:
-    settings = settings.model_copy(update={"stage_lease_s": 3.0, "serving_refresh_s": 0.2})
+    settings = flow_settings
     log = tmp_path / "worker.log"
     for api in _celery_api(settings):
         api.create_policy("arm")
@@ -134,8 +134,9 @@ def test_a_worker_killed_mid_stage_is_replaced_and_the_stage_completes_once(
         assert row["status"] == "running" and row["artifact_key"] is None
         assert act(api, "arm")["model_version"] == 0
 
-        # Its message died with it (the SQLite transport held it in memory): the new worker's start-up
-        # sweep finds the stage, waits out the dead worker's lease and trains it again from version 0.
+        # Its message died with it (the SQLite transport held it in memory; Redis would hold it back for
+        # the visibility timeout): the new worker's start-up sweep finds the stage, waits out the dead
+        # worker's lease and trains it again from version 0.
         worker = start_worker(worker_env(settings), log)
         try:
             row = _ready(api, 1, log)
