@@ -18,6 +18,7 @@ from clare.continual.config import ClareConfig
 from clare.continual.expansion import LayerEvidence, plan_expansion
 from clare.continual.policy import ClarePolicy
 from clare.continual.record import LayerRecord, StageRecord
+from clare.continual.resume import TrainingCheckpoint, restore_training_state, training_state
 from clare.data.episodes import EpisodeDataset
 from clare.data.frames import ActionChunkFrames
 
@@ -97,8 +98,10 @@ def _train_adapters(
     stage: int,
     config: ClareConfig,
     progress: ProgressFn | None,
+    checkpoint: TrainingCheckpoint | None = None,
 ) -> float:
-    """Phase 1: only the stage's new adapters learn, on the flow loss, under the stage's links."""
+    """Phase 1: only the stage's new adapters learn, on the flow loss, under the stage's links.
+    With ``checkpoint``, it continues from the last saved state that fits and saves when one is due."""
     params = [
         p
         for layer in model.expandable()
@@ -112,10 +115,17 @@ def _train_adapters(
     rng = np.random.default_rng([config.seed, stage, 1])
     device = _device(model)
     losses: list[float] = []
+    first = 1
     try:
         with model.forced_routing(model.stage_links(stage)), torch.random.fork_rng(devices=[]):
             torch.manual_seed(config.seed + stage)
-            for step in range(1, config.adapter_steps + 1):
+            state = checkpoint.load() if checkpoint is not None else None
+            resumed = None
+            if state is not None:
+                resumed = restore_training_state(state, model, stage, config, optimizer, schedule, rng)
+            if resumed is not None:
+                first, losses = resumed
+            for step in range(first, config.adapter_steps + 1):
                 batch = _to_device(
                     frames.batch(rng.integers(0, len(frames), size=config.adapter_batch)), device
                 )
@@ -126,6 +136,10 @@ def _train_adapters(
                 schedule.step()
                 losses.append(float(loss.detach()))
                 _report(progress, "adapters", step, config.adapter_steps, losses[-1])
+                if checkpoint is not None and step < config.adapter_steps and checkpoint.due(step):
+                    checkpoint.save(
+                        training_state(model, stage, step, config, optimizer, schedule, rng, losses)
+                    )
     finally:
         for p in params:
             p.requires_grad_(False)
@@ -183,11 +197,14 @@ def run_stage(
     dataset: EpisodeDataset,
     config: ClareConfig | None = None,
     progress: ProgressFn | None = None,
+    checkpoint: TrainingCheckpoint | None = None,
 ) -> StageRecord:
     """Learn ``dataset`` as the model's next stage; everything that existed before stays bit-identical.
 
     ``config`` may change training settings (steps, rates, gamma) but not the modules' shapes. On
-    any failure the stage's new modules are removed again, so the model is as it was.
+    any failure the stage's new modules are removed again, so the model is as it was. With
+    ``checkpoint``, adapter training saves its state when ``checkpoint.due(step)`` and resumes from
+    ``checkpoint.load()`` (a state of this stage under the same settings), giving the same result.
     """
     config = config or model.config
     changed = [k for k, v in config.structure().items() if model.config.structure()[k] != v]
@@ -223,7 +240,7 @@ def run_stage(
     lap("evidence")
     model.grow(stage, plans)
     try:
-        adapter_loss = _train_adapters(model, frames, stage, config, progress)
+        adapter_loss = _train_adapters(model, frames, stage, config, progress, checkpoint)
         lap("adapters")
         features = collect_features(model, frames, indices, config, model.stage_links(stage), progress)
         lap("features")
