@@ -38,6 +38,9 @@ class Settings(BaseSettings):
     stage_lease_s: float = Field(
         default=30.0, gt=0, description="How long a worker's claim on a policy lasts unless it renews it."
     )
+    stage_checkpoint_s: float = Field(
+        default=60.0, gt=0, description="How often a training stage saves a checkpoint to resume from."
+    )
     stage_max_attempts: int = Field(
         default=3, ge=1, description="Times a stage is started before a stage whose workers keep dying fails."
     )

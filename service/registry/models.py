@@ -98,6 +98,8 @@ class Stage(TimestampMixin, Base):
     timings: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict, nullable=False)
     # Manifest of this stage's new tensors in the artifact store, written before status flips to ready.
     artifact_key: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    # The newest training checkpoint (a blob in the store) a restarted worker resumes from; None once done.
+    resume_artifact: Mapped[str | None] = mapped_column(String(64), nullable=True)
     # How many times a worker began training this stage; a stage whose workers keep dying fails.
     attempts: Mapped[int] = mapped_column(Integer, default=0, server_default="0", nullable=False)
     started_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
