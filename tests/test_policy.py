@@ -243,3 +243,20 @@ def test_presets_and_config_validation() -> None:
         PolicyConfig.preset("tiny", schema, vision_encoder="pretrained")
     with pytest.raises(ValueError, match="unknown PolicyConfig fields"):
         PolicyConfig.from_dict({**paper.to_dict(), "bogus": 1})
+
+
+def test_normalisation_statistics_come_from_the_data_and_are_applied() -> None:
+    dataset = make_dataset()
+    for episode in dataset.episodes:
+        episode.action[:, 1] = 5.0  # a constant dimension: std 0, kept finite by the floor
+    stats = NormalizationStats.from_dataset(dataset)
+    actions = np.concatenate([e.action for e in dataset.episodes])
+    assert np.allclose(stats.action_mean, actions.mean(0), atol=1e-5)
+    assert stats.action_std[1] == 0.0
+    policy = make_policy(dataset)
+    normalised = policy.normalizer.action(torch.from_numpy(actions))
+    assert torch.isfinite(normalised).all() and torch.allclose(normalised[:, 1], torch.zeros(len(actions)))
+    assert torch.allclose(policy.normalizer.unaction(normalised), torch.from_numpy(actions), atol=1e-5)
+    assert NormalizationStats.from_dict(stats.to_dict()).to_dict() == stats.to_dict()
+    with pytest.raises(ValueError, match="action_std"):
+        NormalizationStats.from_dict({k: v for k, v in stats.to_dict().items() if k != "action_std"})

@@ -151,4 +151,7 @@ def test_pretrain_cli_rgb_and_bad_input(dataset_dirs: list[Path], tmp_path: Path
     assert result.exit_code == 1 and "dataset 1 has schema" in result.output
     result = runner.invoke(app, pretrain_args([tmp_path / "missing"], tmp_path / "z", "--steps", "1"))
     assert result.exit_code == 1 and "does not exist" in result.output
+    FlowMatchingPolicy.from_pretrained(out).save_pretrained(tmp_path / "finished")
+    result = runner.invoke(app, pretrain_args(dataset_dirs[:1], tmp_path / "finished", "--steps", "1"))
+    assert result.exit_code == 1 and "already holds a policy" in result.output
     assert not (tmp_path / "x").exists() and not (tmp_path / "z").exists()

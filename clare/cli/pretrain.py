@@ -37,16 +37,26 @@ def pretrain(
     vision_backbone: Path | None = typer.Option(
         None, help="rgb: local directory of a pretrained vision model (transformers) instead of the CNN"
     ),
+    threads: int | None = typer.Option(
+        None, min=1, help="torch CPU threads (1 is fastest on a machine shared with other jobs)"
+    ),
 ) -> None:
     """Pre-train the base flow-matching policy; rerun the same command to resume from its last checkpoint."""
+    import torch
+
     from clare.data import DatasetError
     from clare.data.frames import ActionChunkFrames
     from clare.policy import FlowMatchingPolicy, NormalizationStats, PolicyConfig
     from clare.policy.datasets import concatenate, select_observations
+    from clare.policy.modeling import CONFIG_NAME
     from clare.policy.training import TrainConfig, Trainer, last_checkpoint
 
     if obs not in ("state", "rgb"):
         _fail(f"--obs must be state or rgb, got {obs!r}")
+    if threads is not None:
+        torch.set_num_threads(threads)
+    if last_checkpoint(out) is None and (out / CONFIG_NAME).exists():
+        _fail(f"{out} already holds a policy and no checkpoint to resume; choose a new --out")
     try:
         train = TrainConfig(
             steps=steps, batch_size=batch_size, lr=lr, seed=seed, checkpoint_every=checkpoint_every
