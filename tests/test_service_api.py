@@ -11,6 +11,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from fastapi.testclient import TestClient
 from sqlalchemy import select
 
 from clare.data import FeatureSchema, load_dataset
@@ -603,3 +604,25 @@ def test_the_service_runs_on_the_s3_store(settings, tmp_path: Path, monkeypatch,
         )
         assert act.status_code == 200, act.text
         assert api.client.get("/readyz").status_code == 200
+
+
+def test_a_failure_after_storing_removes_the_blob_and_the_row(api: Api, tmp_path: Path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    from service.api.routes import datasets as datasets_route
+
+    api.create_policy("arm", STATE_SCHEMA)
+    before = stored_files(api.settings.artifact_root)
+
+    def failing_audit(*_args: object, **_kwargs: object) -> None:
+        raise RuntimeError("registry went away mid-transaction")
+
+    monkeypatch.setattr(datasets_route, "audit", failing_audit)
+    path = hdf5_file(episodes(STATE_SCHEMA), tmp_path)
+    with path.open("rb") as handle:
+        response = TestClient(api.app, raise_server_exceptions=False).post(
+            "/v1/policies/arm/datasets", headers=api.auth("operator"), files={"file": (path.name, handle)}
+        )
+    _error(response, 500, "internal_error")
+    assert stored_files(api.settings.artifact_root) == before
+    assert not any((api.settings.data_dir / "tmp").iterdir())
+    with session_scope(api.settings.database_url) as session:
+        assert session.scalars(select(Dataset)).all() == []
