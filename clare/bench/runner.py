@@ -31,7 +31,7 @@ from clare.data.frames import ActionChunkFrames
 from clare.data.lerobot import read_lerobot, write_lerobot
 from clare.policy import FlowMatchingPolicy, NormalizationStats, PolicyConfig
 from clare.policy.datasets import concatenate
-from clare.policy.training import TrainConfig, Trainer
+from clare.policy.training import TrainConfig, Trainer, last_checkpoint
 from clare.sim.demos import generate_demos
 from clare.sim.rollout import Evaluator
 from clare.sim.tasks import MAX_EPISODE_STEPS, ObsConfig, get_sequence
@@ -169,7 +169,12 @@ def pretrained_base(run: RunConfig, obs: ObsConfig, log: Log = print) -> tuple[F
         warmup_steps=min(100, max(1, run.pretrain_steps // 10)),
         checkpoint_every=max(1, min(500, run.pretrain_steps)),
     )
-    trainer = Trainer(policy, ActionChunkFrames(dataset, config.chunk_size), train, path)
+    frames = ActionChunkFrames(dataset, config.chunk_size)
+    if last_checkpoint(path) is not None:
+        trainer = Trainer.resume(path, frames, train)
+        log(f"resuming the interrupted pre-training in {path} from step {trainer.step}")
+    else:
+        trainer = Trainer(policy, frames, train, path)
     trainer.run(progress=True, description="pretrain")
     trainer.finish()
     return FlowMatchingPolicy.from_pretrained(path), str(path)
