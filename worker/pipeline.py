@@ -6,8 +6,9 @@ messages are harmless. Each stage loads version n-1 from the artifact store, run
 writes its artifacts, and then one transaction records adapters, discriminators, z-scores and the
 stage record and moves the policy to version n. Anything short of that leaves version n-1 serving.
 
-A stage found ``running`` under a lapsed lease lost its worker; it restarts from version n-1 (the
-model is reloaded, nothing of the dead attempt is reused) until ``stage_max_attempts`` is spent.
+A stage found ``running`` under a lapsed lease lost its worker; it runs again from version n-1 (the
+model is reloaded), with adapter training resumed from the newest training checkpoint the dead
+attempt saved (every ``stage_checkpoint_s``), until ``stage_max_attempts`` is spent.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import torch
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -31,6 +33,7 @@ from service.registry.base import utcnow
 from service.registry.models import Adapter, Dataset, Discriminator, Policy, Stage, StageZScore
 from service.registry.session import session_factory
 from service.store import ArtifactStore, make_store, materialize, put_directory
+from worker.checkpoints import StoredCheckpoint
 from worker.lease import PolicyLeases, worker_identity
 from worker.monitor import LeaseLost, StageCancelled, StageMonitor, idle_progress
 
@@ -188,13 +191,20 @@ def _run_one(context: PipelineContext, stage_id: int) -> str:
     claim = _claim(context, stage_id)
     if isinstance(claim, str):
         if claim:
-            return _fail(context, stage_id, claim)
+            status = _fail(context, stage_id, claim)
+            with context.sessions() as session:
+                key = session.scalars(select(Stage.resume_artifact).where(Stage.id == stage_id)).one()
+            StoredCheckpoint(context.sessions, context.store, stage_id, key, 1.0).discard()
+            return status
         with context.sessions() as session:
             return session.scalars(select(Stage.status).where(Stage.id == stage_id)).one()
     stage, policy, dataset = claim
     log.info("stage %s: training policy %s stage %s", stage.id, policy.name, stage.index)
     timings: dict[str, Any] = {"attempt": stage.attempts}
     scratch = Path(tempfile.mkdtemp(prefix=f"stage-{stage.id}-", dir=context.scratch_dir))
+    checkpoint = StoredCheckpoint(
+        context.sessions, context.store, stage.id, stage.resume_artifact, context.settings.stage_checkpoint_s
+    )
     try:
         with StageMonitor(context.sessions, stage.id, context.leases, context.progress_interval_s) as monitor:
             began = time.perf_counter()
@@ -207,7 +217,13 @@ def _run_one(context: PipelineContext, stage_id: int) -> str:
             config = ClareConfig.from_dict({**model.config.to_dict(), **stage.hyperparameters})
             timings["load"] = time.perf_counter() - began
             monitor.check()
-            record = run_stage(model, data, config, progress=monitor.progress)
+            # New modules are initialised from torch's global generator: seed it per stage, so a stage
+            # run again (or resumed) in any process gives the model an uninterrupted run would.
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(config.seed + stage.index)
+                record = run_stage(model, data, config, progress=monitor.progress, checkpoint=checkpoint)
+            if checkpoint.resumed_from is not None:
+                timings["resumed_after_step"] = checkpoint.resumed_from
             monitor.set_phase("saving")
             began = time.perf_counter()
             artifact_key = put_directory(context.store, save_stage(model, stage.index, scratch / "stage"))
@@ -217,13 +233,17 @@ def _run_one(context: PipelineContext, stage_id: int) -> str:
         _publish(context, stage, record, artifact_key, timings)
     except StageCancelled:
         log.info("stage %s was cancelled; nothing published", stage.id)
+        checkpoint.discard()
         return "cancelled"
     except LeaseLost:
         raise
     except Exception as error:
-        return _fail(context, stage.id, f"{type(error).__name__}: {error}")
+        status = _fail(context, stage.id, f"{type(error).__name__}: {error}")
+        checkpoint.discard()
+        return status
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
+    checkpoint.discard()
     log.info("stage %s ready: policy %s is at version %s", stage.id, policy.name, stage.index)
     return "ready"
 
@@ -272,6 +292,7 @@ def _publish(
                 record=record.to_dict(),
                 timings=timings,
                 artifact_key=artifact_key,
+                resume_artifact=None,
                 finished_at=utcnow(),
                 error=None,
                 progress={

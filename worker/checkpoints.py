@@ -1,0 +1,83 @@
+"""Training checkpoints of running stages, kept in the artifact store (so any machine's worker can resume
+them) and named by the stage row, which only ever points at the newest one."""
+
+from __future__ import annotations
+
+import io
+import logging
+import time
+from typing import Any
+
+import torch
+from sqlalchemy import update
+from sqlalchemy.orm import Session, sessionmaker
+
+from service.registry.models import Stage
+from service.store import ArtifactNotFound, ArtifactStore
+
+log = logging.getLogger("clare.worker.checkpoints")
+
+
+class StoredCheckpoint:
+    """A clare.continual.resume.TrainingCheckpoint for one stage: saves at most every ``interval_s``."""
+
+    def __init__(
+        self,
+        sessions: sessionmaker[Session],
+        store: ArtifactStore,
+        stage_id: int,
+        key: str | None,
+        interval_s: float,
+    ) -> None:
+        self.sessions = sessions
+        self.store = store
+        self.stage_id = stage_id
+        self.key = key
+        self.interval_s = interval_s
+        self._last = time.monotonic()
+        self.resumed_from: int | None = None
+
+    def due(self, step: int) -> bool:
+        return time.monotonic() - self._last >= self.interval_s
+
+    def load(self) -> dict[str, Any] | None:
+        if self.key is None:
+            return None
+        try:
+            state = torch.load(io.BytesIO(self.store.get(self.key)), weights_only=True)
+        except (ArtifactNotFound, RuntimeError, ValueError, EOFError) as error:
+            log.warning(
+                "stage %s: checkpoint %s unusable (%s); starting over", self.stage_id, self.key, error
+            )
+            return None
+        self.resumed_from = int(state.get("step", 0))
+        log.info("stage %s: resuming adapter training after step %s", self.stage_id, self.resumed_from)
+        return state
+
+    def save(self, state: dict[str, Any]) -> None:
+        buffer = io.BytesIO()
+        torch.save(state, buffer)
+        key = self.store.put_bytes(buffer.getvalue())
+        with self.sessions() as session:
+            recorded = session.execute(
+                update(Stage)
+                .where(Stage.id == self.stage_id, Stage.status == "running")
+                .values(resume_artifact=key)
+            ).rowcount
+            session.commit()
+        if not recorded:  # the stage left running (cancelled); nobody will resume it
+            self.store.delete(key)
+            return
+        previous, self.key = self.key, key
+        if previous is not None and previous != key:
+            self.store.delete(previous)
+        self._last = time.monotonic()
+
+    def discard(self) -> None:
+        """Once the stage is published, failed or cancelled: drop the blob and the row's pointer."""
+        with self.sessions() as session:
+            session.execute(update(Stage).where(Stage.id == self.stage_id).values(resume_artifact=None))
+            session.commit()
+        if self.key is not None:
+            self.store.delete(self.key)
+            self.key = None
