@@ -1,0 +1,380 @@
+"""Typed Python client of the CLARE HTTP API over httpx.
+
+Responses are parsed with the service's own pydantic schemas, so a client and a server of one
+release agree on every field; any non-2xx answer becomes a ClientError carrying the server's stable
+error code, and a network failure becomes one with the code ``connection_error`` or ``timeout``.
+"""
+
+from __future__ import annotations
+
+import json
+import tarfile
+import tempfile
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal, TypeVar
+
+import httpx
+import numpy as np
+from pydantic import BaseModel, TypeAdapter
+
+from service import msgpack_numpy
+from service.schemas.act import ActResponse, Timing
+from service.schemas.datasets import DatasetOut
+from service.schemas.evaluations import EvaluationJobOut
+from service.schemas.keys import KeyCreated, KeyOut
+from service.schemas.modules import AdapterOut, DiscriminatorOut, EvaluationOut
+from service.schemas.policies import PolicyOut
+from service.schemas.stages import StageOut
+
+Encoding = Literal["json", "msgpack"]
+MSGPACK = "application/msgpack"
+STATE_KEY = "observation.state"
+IMAGE_PREFIX = "observation.images."
+FINISHED = ("ready", "failed", "cancelled")
+DEFAULT_TIMEOUT_S = 30.0
+UPLOAD_TIMEOUT_S = 600.0
+
+Model = TypeVar("Model", bound=BaseModel)
+
+
+class ClientError(Exception):
+    """A failed request: ``status`` is the HTTP status (None without an answer), ``code`` the server's
+    machine-readable error code."""
+
+    def __init__(self, status: int | None, code: str, message: str) -> None:
+        super().__init__(f"{code}: {message}" if status is None else f"HTTP {status} {code}: {message}")
+        self.status = status
+        self.code = code
+        self.message = message
+
+
+class StageFailedError(ClientError):
+    """``wait_for_stage`` saw the stage end as failed or cancelled; ``stage`` is its last state."""
+
+    def __init__(self, stage: StageOut) -> None:
+        super().__init__(None, f"stage_{stage.status}", f"stage {stage.index} {stage.status}: {stage.error}")
+        self.stage = stage
+
+
+@dataclass
+class ActResult:
+    """One action chunk with what the server said about it; ``latency_ms`` is the client's round trip."""
+
+    policy: str
+    model_version: int
+    actions: np.ndarray  # (H, action_dim) float32, dataset units
+    routing: dict[str, Any]
+    novelty: float | None
+    timing: Timing
+    latency_ms: float = 0.0
+
+
+def _error_from(response: httpx.Response) -> ClientError:
+    try:
+        detail = response.json()["error"]
+        return ClientError(response.status_code, str(detail["code"]), str(detail["message"]))
+    except (ValueError, KeyError, TypeError):
+        text = response.text[:300] or response.reason_phrase
+        return ClientError(response.status_code, "http_error", text)
+
+
+def _auth_header(api_key: str | None) -> dict[str, str]:
+    return {"Authorization": f"Bearer {api_key}"} if api_key else {}
+
+
+def _archive(directory: Path, scratch: Path) -> Path:
+    """A directory (LeRobot dataset, checkpoint) as a .tar.gz with its files under one top folder."""
+    path = scratch / f"{directory.name or 'upload'}.tar.gz"
+    with tarfile.open(path, "w:gz") as archive:
+        archive.add(directory, arcname=directory.name or "upload")
+    return path
+
+
+class ClareClient:
+    """One connection pool to one CLARE server, authenticated with a bearer key.
+
+    ``transport`` replaces the network (an ``httpx.MockTransport``, or the app's ASGI transport in
+    tests); ``timeout`` bounds every request except uploads, which get ``upload_timeout``.
+    """
+
+    def __init__(
+        self,
+        base_url: str,
+        api_key: str | None = None,
+        *,
+        timeout: float = DEFAULT_TIMEOUT_S,
+        upload_timeout: float | None = UPLOAD_TIMEOUT_S,
+        transport: httpx.BaseTransport | None = None,
+    ) -> None:
+        self.upload_timeout = upload_timeout
+        self._auth = _auth_header(api_key)
+        self._http = httpx.Client(base_url=base_url.rstrip("/"), timeout=timeout, transport=transport)
+        self._owns_http = True
+
+    @classmethod
+    def from_httpx(cls, http: httpx.Client, api_key: str | None = None) -> ClareClient:
+        """Send through an existing httpx client (e.g. FastAPI's TestClient), which stays the caller's."""
+        client = cls.__new__(cls)
+        client.upload_timeout = None  # the wrapped client's own timeout applies
+        client._auth = _auth_header(api_key)
+        client._http = http
+        client._owns_http = False
+        return client
+
+    def __enter__(self) -> ClareClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._owns_http:
+            self._http.close()
+
+    # -- plumbing ----------------------------------------------------------------------------------
+
+    def _request(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
+        headers = {**self._auth, **kwargs.pop("headers", {})}
+        try:
+            response = self._http.request(method, path, headers=headers, **kwargs)
+        except httpx.TimeoutException as error:
+            raise ClientError(None, "timeout", f"{method} {path} timed out: {error}") from error
+        except httpx.TransportError as error:
+            raise ClientError(None, "connection_error", f"{method} {path}: {error}") from error
+        if response.status_code >= 400:
+            raise _error_from(response)
+        return response
+
+    def _get(self, path: str, model: type[Model]) -> Model:
+        return model.model_validate(self._request("GET", path).json())
+
+    def _list(self, path: str, model: type[Model]) -> list[Model]:
+        return TypeAdapter(list[model]).validate_python(self._request("GET", path).json())  # type: ignore[valid-type]
+
+    def _post(self, path: str, model: type[Model], body: Mapping[str, Any] | None = None) -> Model:
+        return model.model_validate(self._request("POST", path, json=body or {}).json())
+
+    def _upload(self, path: str, file: Path, form: Mapping[str, str], model: type[Model]) -> Model:
+        """POST ``file`` (a directory is sent as a .tar.gz) as the multipart field ``file``."""
+        file = Path(file)
+        if not file.exists():
+            raise ClientError(None, "file_not_found", f"{file} does not exist")
+        timeout = {} if self.upload_timeout is None else {"timeout": self.upload_timeout}
+        with tempfile.TemporaryDirectory(prefix="clare-upload-") as scratch:
+            sent = _archive(file, Path(scratch)) if file.is_dir() else file
+            with sent.open("rb") as handle:
+                response = self._request(
+                    "POST",
+                    path,
+                    data=dict(form),
+                    files={"file": (sent.name, handle)},
+                    **timeout,
+                )
+        return model.model_validate(response.json())
+
+    # -- health ------------------------------------------------------------------------------------
+
+    def health(self) -> dict[str, Any]:
+        return dict(self._request("GET", "/healthz").json())
+
+    def ready(self) -> dict[str, Any]:
+        """Readiness; a server that is not ready raises ClientError with code ``not_ready``."""
+        return dict(self._request("GET", "/readyz").json())
+
+    def metrics(self) -> str:
+        """The Prometheus text exposition."""
+        return self._request("GET", "/metrics").text
+
+    # -- policies ----------------------------------------------------------------------------------
+
+    def create_policy(
+        self,
+        name: str,
+        feature_schema: Mapping[str, Any],
+        *,
+        preset: str = "tiny",
+        overrides: Mapping[str, Any] | None = None,
+        clare_preset: str = "small",
+        clare_overrides: Mapping[str, Any] | None = None,
+        description: str = "",
+        seed: int = 0,
+    ) -> PolicyOut:
+        """A policy with a freshly initialised base model (admin)."""
+        body = {
+            "name": name,
+            "description": description,
+            "feature_schema": dict(feature_schema),
+            "preset": preset,
+            "overrides": dict(overrides or {}),
+            "clare_preset": clare_preset,
+            "clare_overrides": dict(clare_overrides or {}),
+            "seed": seed,
+        }
+        return self._post("/v1/policies", PolicyOut, body)
+
+    def import_policy(
+        self,
+        name: str,
+        checkpoint: Path,
+        *,
+        clare_preset: str = "small",
+        clare_overrides: Mapping[str, Any] | None = None,
+        description: str = "",
+    ) -> PolicyOut:
+        """A policy from a checkpoint directory or archive, e.g. what ``clare pretrain`` wrote (admin)."""
+        form = {
+            "name": name,
+            "description": description,
+            "clare_preset": clare_preset,
+            "clare_overrides": json.dumps(dict(clare_overrides or {})),
+        }
+        return self._upload("/v1/policies/import", checkpoint, form, PolicyOut)
+
+    def list_policies(self) -> list[PolicyOut]:
+        return self._list("/v1/policies", PolicyOut)
+
+    def get_policy(self, policy: str) -> PolicyOut:
+        return self._get(f"/v1/policies/{policy}", PolicyOut)
+
+    # -- datasets ----------------------------------------------------------------------------------
+
+    def upload_dataset(self, policy: str, path: Path) -> DatasetOut:
+        """Upload a LeRobot v3 dataset (directory or archive) or an HDF5 file (operator)."""
+        return self._upload(f"/v1/policies/{policy}/datasets", path, {}, DatasetOut)
+
+    def list_datasets(self, policy: str) -> list[DatasetOut]:
+        return self._list(f"/v1/policies/{policy}/datasets", DatasetOut)
+
+    def get_dataset(self, policy: str, dataset_id: int) -> DatasetOut:
+        return self._get(f"/v1/policies/{policy}/datasets/{dataset_id}", DatasetOut)
+
+    # -- stages ------------------------------------------------------------------------------------
+
+    def create_stage(
+        self, policy: str, dataset_id: int, hyperparameters: Mapping[str, Any] | None = None
+    ) -> StageOut:
+        """Queue the next stage on a ready dataset (operator); it trains in the background."""
+        body = {"dataset_id": dataset_id, "hyperparameters": dict(hyperparameters or {})}
+        return self._post(f"/v1/policies/{policy}/stages", StageOut, body)
+
+    def list_stages(self, policy: str) -> list[StageOut]:
+        return self._list(f"/v1/policies/{policy}/stages", StageOut)
+
+    def get_stage(self, policy: str, n: int) -> StageOut:
+        return self._get(f"/v1/policies/{policy}/stages/{n}", StageOut)
+
+    def cancel_stage(self, policy: str, n: int) -> StageOut:
+        return self._post(f"/v1/policies/{policy}/stages/{n}/cancel", StageOut)
+
+    def wait_for_stage(
+        self,
+        policy: str,
+        n: int,
+        *,
+        poll: float = 1.0,
+        timeout: float | None = None,
+        on_progress: Callable[[StageOut], None] | None = None,
+    ) -> StageOut:
+        """Poll stage ``n`` until it is ready; ``on_progress`` sees every polled state.
+
+        Raises StageFailedError when it fails or is cancelled, TimeoutError after ``timeout`` seconds.
+        """
+        if poll <= 0:
+            raise ValueError(f"poll must be positive, got {poll}")
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            stage = self.get_stage(policy, n)
+            if on_progress is not None:
+                on_progress(stage)
+            if stage.status == "ready":
+                return stage
+            if stage.status in FINISHED:
+                raise StageFailedError(stage)
+            if deadline is not None and time.monotonic() >= deadline:
+                raise TimeoutError(
+                    f"stage {n} of {policy!r} still {stage.status} after {timeout:.0f} s ({stage.progress})"
+                )
+            time.sleep(poll if deadline is None else max(0.0, min(poll, deadline - time.monotonic())))
+
+    # -- what stages added, and evaluations ----------------------------------------------------------
+
+    def list_adapters(self, policy: str) -> list[AdapterOut]:
+        return self._list(f"/v1/policies/{policy}/adapters", AdapterOut)
+
+    def list_discriminators(self, policy: str) -> list[DiscriminatorOut]:
+        return self._list(f"/v1/policies/{policy}/discriminators", DiscriminatorOut)
+
+    def list_evaluations(self, policy: str) -> list[EvaluationOut]:
+        return self._list(f"/v1/policies/{policy}/evaluations", EvaluationOut)
+
+    def create_evaluation(
+        self,
+        policy: str,
+        *,
+        version: int | None = None,
+        rollouts: int = 10,
+        max_steps: int = 300,
+        seed: int = 0,
+    ) -> EvaluationJobOut:
+        """Queue simulated rollouts of a version on every task it learned (run by the worker)."""
+        body = {"version": version, "rollouts": rollouts, "max_steps": max_steps, "seed": seed}
+        return self._post(f"/v1/policies/{policy}/evaluations", EvaluationJobOut, body)
+
+    # -- act ---------------------------------------------------------------------------------------
+
+    def act(
+        self,
+        policy: str,
+        state: np.ndarray | list[float],
+        task: str,
+        *,
+        images: Mapping[str, np.ndarray] | None = None,
+        version: int | None = None,
+        seed: int | None = None,
+        encoding: Encoding = "msgpack",
+    ) -> ActResult:
+        """One observation in, one action chunk out (robot). msgpack sends arrays as raw bytes."""
+        if encoding not in ("json", "msgpack"):
+            raise ValueError(f"encoding must be json or msgpack, got {encoding!r}")
+        state_array = np.asarray(state, dtype=np.float32)
+        observation: dict[str, Any] = {STATE_KEY: state_array}
+        for camera, image in (images or {}).items():
+            observation[IMAGE_PREFIX + camera] = np.asarray(image, dtype=np.uint8)
+        body = {"observation": observation, "task": task, "version": version, "seed": seed}
+        path = f"/v1/policies/{policy}/act"
+        start = time.perf_counter()
+        if encoding == "msgpack":
+            response = self._request(
+                "POST", path, content=msgpack_numpy.packb(body), headers={"Content-Type": MSGPACK}
+            )
+            payload = msgpack_numpy.unpackb(response.content)
+        else:
+            body["observation"] = {key: value.tolist() for key, value in observation.items()}
+            payload = self._request("POST", path, json=body).json()
+        latency_ms = (time.perf_counter() - start) * 1000
+        actions = np.array(payload.pop("actions"), dtype=np.float32)
+        reply = ActResponse.model_validate({**payload, "actions": []})
+        return ActResult(
+            policy=reply.policy,
+            model_version=reply.model_version,
+            actions=actions,
+            routing=reply.routing,
+            novelty=reply.novelty,
+            timing=reply.timing,
+            latency_ms=latency_ms,
+        )
+
+    # -- keys --------------------------------------------------------------------------------------
+
+    def create_key(self, role: str, name: str = "") -> KeyCreated:
+        """A new API key (admin); its secret is only in this answer."""
+        return self._post("/v1/keys", KeyCreated, {"role": role, "name": name})
+
+    def list_keys(self) -> list[KeyOut]:
+        return self._list("/v1/keys", KeyOut)
+
+    def revoke_key(self, key_id: int) -> KeyOut:
+        return KeyOut.model_validate(self._request("DELETE", f"/v1/keys/{key_id}").json())
