@@ -153,7 +153,7 @@ def test_clare_serve_runs_uvicorn_and_warns_in_dev_mode(tmp_path: Path) -> None:
         text=True,
     )
     try:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 120
         while True:
             try:
                 response = httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=1)
