@@ -25,6 +25,7 @@ from service.core.config import Settings
 from service.core.errors import install_error_handlers
 from service.core.logging import configure_logging
 from service.core.security import KeyCache
+from service.dashboard import install as install_dashboard
 from service.jobs import InProcessStageQueue, StageQueue
 from service.metrics import Metrics
 from service.registry import migrate
@@ -102,4 +103,5 @@ def create_app(
     app.include_router(health.router)
     for module in (policies, datasets, stages, adapters, discriminators, evaluations, act, keys):
         app.include_router(module.router)
+    install_dashboard(app)
     return app

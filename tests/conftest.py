@@ -79,7 +79,7 @@ def redis_url() -> str:
     return REDIS_URL
 
 
-RESOURCE_MARKERS = ("postgres", "redis", "celery", "sim")
+RESOURCE_MARKERS = ("postgres", "redis", "celery", "sim", "browser")
 
 
 @pytest.hookimpl(hookwrapper=True)

@@ -77,6 +77,7 @@ async def act(policy: str, request: Request, _: Principal = Depends(require(Role
         result["timing"]["total_ms"] / 1000
     )
     svc.metrics.inference_latency.labels(result["policy"]).observe(result["timing"]["inference_ms"] / 1000)
+    request.app.state.act_traffic.record(result, "msgpack" if kind == MSGPACK else "json")
     if kind == MSGPACK:
         return Response(msgpack_numpy.packb(result), media_type=MSGPACK)
     result["actions"] = result["actions"].tolist()

@@ -1,0 +1,158 @@
+"""The dashboard's pages and the small JSON endpoint their live-progress script polls."""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from typing import Any
+
+from fastapi import APIRouter, FastAPI, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import JSONResponse
+from sqlalchemy import select
+from starlette.responses import RedirectResponse, Response
+
+from service.api.deps import Services
+from service.core.security import Role, allows
+from service.dashboard import access, render, view
+from service.dashboard.traffic import ActTraffic, TrafficSummary
+from service.registry.models import Policy
+
+router = APIRouter(prefix="/dashboard", include_in_schema=False)
+
+RECENT_CALLS = 25
+
+
+def _json_refusal(status: int, text: str) -> Response:
+    code = "missing_key" if status == 401 else "forbidden"
+    return JSONResponse({"error": {"code": code, "message": text}}, status_code=status)
+
+
+def _login_page(request: Request) -> access.Refusal:
+    next_path = access.safe_next(request.url.path)
+    return lambda status, text: render.message(status, text, login=status == 401, next_path=next_path)
+
+
+def _traffic(request: Request) -> ActTraffic:
+    return request.app.state.act_traffic
+
+
+def _summary_json(summary: TrafficSummary) -> dict[str, Any]:
+    return {
+        "count": summary.count,
+        "latency_p50_ms": summary.latency_p50_ms,
+        "latency_p95_ms": summary.latency_p95_ms,
+        "novelty_mean": summary.novelty_mean,
+    }
+
+
+@router.get("")
+async def index(request: Request) -> Response:
+    principal = await access.check(request, _login_page(request), _login_page(request))
+    svc: Services = request.app.state.services
+
+    def load() -> list[view.PolicySummary]:
+        with svc.session_factory() as session:
+            return view.policy_summaries(session)
+
+    policies = await run_in_threadpool(load)
+    traffic = _traffic(request)
+    return render.page(
+        "index.html",
+        policies=policies,
+        calls={p.name: len(traffic.recent(p.name)) for p in policies},
+        principal=principal,
+        auth=svc.auth_enabled,
+    )
+
+
+@router.get("/policies/{name}")
+async def policy(request: Request, name: str) -> Response:
+    principal = await access.check(request, _login_page(request), _login_page(request))
+    svc: Services = request.app.state.services
+
+    def load() -> view.PolicyPage | None:
+        with svc.session_factory() as session:
+            row = session.scalars(select(Policy).where(Policy.name == name)).first()
+            return None if row is None else view.policy_page(session, row)
+
+    data = await run_in_threadpool(load)
+    if data is None:
+        return render.message(404, f"there is no policy named {name!r}")
+    summary = _traffic(request).summary(name)
+    scored = data.matrix.metrics()
+    return render.page(
+        "policy.html",
+        p=data,
+        now=datetime.now(UTC),
+        metrics=scored[0] if scored else None,
+        metrics_stages=scored[1] if scored else 0,
+        traffic=summary,
+        recent=summary.calls[:RECENT_CALLS],
+        principal=principal,
+        auth=svc.auth_enabled,
+        can_operate=allows(principal.role, Role.operator),
+    )
+
+
+@router.get("/policies/{name}/live")
+async def live(request: Request, name: str) -> Response:
+    """Stage statuses and progress, and the act traffic headline, for the page's polling script."""
+    await access.check(request, _json_refusal)
+    svc: Services = request.app.state.services
+
+    def load() -> tuple[int, list[view.StageView]] | None:
+        with svc.session_factory() as session:
+            row = session.scalars(select(Policy).where(Policy.name == name)).first()
+            return None if row is None else (row.current_version, view.stage_views(session, row.id))
+
+    data = await run_in_threadpool(load)
+    if data is None:
+        return JSONResponse(
+            {"error": {"code": "unknown_policy", "message": f"no policy named {name!r}"}}, status_code=404
+        )
+    version, stages = data
+    now = datetime.now(UTC)
+    return JSONResponse(
+        {
+            "policy": name,
+            "version": version,
+            "pending": any(s.status in view.ACTIVE for s in stages),
+            "stages": [s.live(now) for s in stages],
+            "traffic": _summary_json(_traffic(request).summary(name)),
+        },
+        headers={"Cache-Control": "no-store"},
+    )
+
+
+@router.post("/login")
+async def login(request: Request) -> Response:
+    form = await request.form()
+    key = str(form.get("key") or "").strip()
+    next_path = access.safe_next(str(form.get("next") or ""))
+    svc: Services = request.app.state.services
+    principal = await access.principal_for(svc, key) if key else None
+    if principal is None:
+        text = "enter an API key" if not key else "that API key is unknown or revoked"
+        return render.message(401, text, login=True, next_path=next_path)
+    if not allows(principal.role, Role.viewer):
+        return render.message(403, f"a {principal.role.value} key may not read the dashboard")
+    return access.key_cookie(RedirectResponse(next_path, 303), request, key)
+
+
+@router.post("/logout")
+async def logout() -> Response:
+    response = RedirectResponse(access.COOKIE_PATH, 303)
+    response.delete_cookie(access.COOKIE, path=access.COOKIE_PATH)
+    return response
+
+
+async def _answer(_: Request, error: Exception) -> Response:
+    assert isinstance(error, access.DashboardResponse)
+    return error.response
+
+
+def install(app: FastAPI) -> None:
+    """Serve the dashboard from ``app`` and give it the act-traffic buffer the act route fills."""
+    app.state.act_traffic = ActTraffic()
+    app.add_exception_handler(access.DashboardResponse, _answer)
+    app.include_router(router)

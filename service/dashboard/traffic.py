@@ -1,0 +1,105 @@
+"""Recent act calls per policy, kept in memory by the serving process for the dashboard.
+
+A bounded ring buffer per policy: recording is one append under a lock, so the act path pays nothing
+noticeable, and memory stays fixed however long the service runs. Each API process sees only the
+calls it answered; that is what a person watching one robot's traffic needs."""
+
+from __future__ import annotations
+
+import statistics
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+
+@dataclass(frozen=True)
+class ActCall:
+    """One answered act request: when, which version, how long, how novel, which adapters fired."""
+
+    at: float  # unix seconds
+    version: int
+    encoding: str
+    total_ms: float
+    inference_ms: float
+    novelty: float | None
+    adapters: dict[str, int | None]  # per expandable layer: the adapter that ran (None: none did)
+
+
+@dataclass(frozen=True)
+class TrafficSummary:
+    """What the dashboard shows of a policy's recent calls (newest first)."""
+
+    calls: list[ActCall]
+    count: int
+    latency_p50_ms: float | None
+    latency_p95_ms: float | None
+    novelty_mean: float | None
+    # layer -> adapter index (None: no adapter) -> how many of the recent calls it answered
+    adapter_use: dict[str, dict[int | None, int]] = field(default_factory=dict)
+
+
+def _percentile(sorted_values: list[float], q: float) -> float:
+    index = min(len(sorted_values) - 1, max(0, round(q * (len(sorted_values) - 1))))
+    return sorted_values[index]
+
+
+class ActTraffic:
+    """The last ``capacity`` act calls of every policy this process served."""
+
+    def __init__(self, capacity: int = 200) -> None:
+        if capacity < 1:
+            raise ValueError(f"capacity must be at least 1, got {capacity}")
+        self.capacity = capacity
+        self._calls: dict[str, deque[ActCall]] = {}
+        self._lock = threading.Lock()
+
+    def record(self, result: Mapping[str, Any], encoding: str, at: float | None = None) -> None:
+        """Keep one act result (the route's response dict before encoding)."""
+        routing = result.get("routing") or {}
+        call = ActCall(
+            at=time.time() if at is None else at,
+            version=int(result["model_version"]),
+            encoding=encoding,
+            total_ms=float(result["timing"]["total_ms"]),
+            inference_ms=float(result["timing"]["inference_ms"]),
+            novelty=None if result.get("novelty") is None else float(result["novelty"]),
+            adapters={
+                str(layer): (decision.get("adapter") if isinstance(decision, Mapping) else None)
+                for layer, decision in routing.items()
+            },
+        )
+        with self._lock:
+            calls = self._calls.get(result["policy"])
+            if calls is None:
+                calls = self._calls[result["policy"]] = deque(maxlen=self.capacity)
+            calls.append(call)
+
+    def recent(self, policy: str, limit: int | None = None) -> list[ActCall]:
+        """Newest first."""
+        with self._lock:
+            calls = list(self._calls.get(policy, ()))
+        calls.reverse()
+        return calls if limit is None else calls[:limit]
+
+    def summary(self, policy: str) -> TrafficSummary:
+        calls = self.recent(policy)
+        latencies = sorted(c.total_ms for c in calls)
+        novelties = [c.novelty for c in calls if c.novelty is not None]
+        use: dict[str, Counter[int | None]] = {}
+        for call in calls:
+            for layer, adapter in call.adapters.items():
+                use.setdefault(layer, Counter())[adapter] += 1
+        return TrafficSummary(
+            calls=calls,
+            count=len(calls),
+            latency_p50_ms=_percentile(latencies, 0.5) if latencies else None,
+            latency_p95_ms=_percentile(latencies, 0.95) if latencies else None,
+            novelty_mean=statistics.fmean(novelties) if novelties else None,
+            adapter_use={
+                layer: dict(sorted(counts.items(), key=lambda kv: (kv[0] is None, kv[0] or 0)))
+                for layer, counts in use.items()
+            },
+        )

@@ -1,0 +1,332 @@
+"""What the dashboard shows, read from the registry into plain dataclasses the templates render.
+
+Every number on a page comes from here, so the tests can check the page against the registry."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from typing import Any
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from clare.bench.metrics import Metrics, compute
+from service.registry.models import Adapter, Dataset, Discriminator, Evaluation, Policy, Stage
+
+ACTIVE = ("queued", "running")
+
+
+def as_utc(value: datetime | None) -> datetime | None:
+    """SQLite hands back naive datetimes; every registry time is UTC."""
+    if value is None:
+        return None
+    return value.replace(tzinfo=UTC) if value.tzinfo is None else value.astimezone(UTC)
+
+
+@dataclass(frozen=True)
+class StageView:
+    index: int
+    status: str
+    tasks: list[str]
+    dataset_id: int
+    dataset_name: str
+    phase: str
+    step: int
+    total: int
+    loss: float | None
+    eta_s: float | None
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+    adapters_added: int | None
+    adapter_parameters: int | None
+    discriminator_parameters: int | None
+    error: str | None
+
+    @property
+    def fraction(self) -> float:
+        """How far the current phase is, 0..1 (1 once ready)."""
+        if self.status == "ready":
+            return 1.0
+        return min(max(self.step / self.total, 0.0), 1.0) if self.total > 0 else 0.0
+
+    def duration_s(self, now: datetime) -> float | None:
+        """Training time: finished - started, or so far while running."""
+        if self.started_at is None:
+            return None
+        end = self.finished_at or (now if self.status == "running" else None)
+        return None if end is None else max((end - self.started_at).total_seconds(), 0.0)
+
+    def live(self, now: datetime) -> dict[str, Any]:
+        """The JSON the page polls while a stage is pending."""
+        return {
+            "index": self.index,
+            "status": self.status,
+            "phase": self.phase,
+            "step": self.step,
+            "total": self.total,
+            "fraction": self.fraction,
+            "loss": self.loss,
+            "eta_s": self.eta_s,
+            "duration_s": self.duration_s(now),
+            "error": self.error,
+        }
+
+
+@dataclass(frozen=True)
+class LayerDecision:
+    """One layer's part of a stage: the z-scores against earlier discriminators and what was added."""
+
+    layer: str
+    z_scores: list[float]  # against the discriminators of stages 1..n-1
+    expanded: bool
+    adapter: int
+    reason: str
+
+
+@dataclass(frozen=True)
+class StageDecisions:
+    index: int
+    gamma: float | None
+    layers: list[LayerDecision]
+
+
+@dataclass(frozen=True)
+class AdapterView:
+    layer: str
+    index: int
+    stage: int
+    num_params: int
+
+
+@dataclass(frozen=True)
+class LinkView:
+    """Discriminator of (layer, stage) -> the adapter it routes to."""
+
+    layer: str
+    stage: int
+    adapter: int
+    auxiliary: bool
+    running_mean: float
+    running_std: float
+
+
+@dataclass(frozen=True)
+class SuccessMatrix:
+    """r[n][m]: success on task n (learned at stage n) after stage m, both 1-based."""
+
+    size: int
+    tasks: dict[int, str]
+    cells: dict[tuple[int, int], tuple[float, int]]  # (n, m) -> (success rate, rollouts)
+
+    def complete_prefix(self) -> int:
+        """The largest k whose k x k lower-triangular-by-stage part is fully evaluated."""
+        k = 0
+        while k < self.size and all((n, k + 1) in self.cells for n in range(1, k + 2)):
+            k += 1
+        return k
+
+    def metrics(self) -> tuple[Metrics, int] | None:
+        """AUC/FWT/NBT of the complete prefix, and its size; None before any complete evaluation."""
+        k = self.complete_prefix()
+        if k == 0:
+            return None
+        rows = [[self.cells[(n, m)][0] if m >= n else None for m in range(1, k + 1)] for n in range(1, k + 1)]
+        return compute(rows), k
+
+
+@dataclass(frozen=True)
+class PolicySummary:
+    name: str
+    description: str
+    version: int
+    stages_total: int
+    stages_ready: int
+    active: StageView | None
+    created_at: datetime
+
+
+@dataclass(frozen=True)
+class PolicyPage:
+    name: str
+    description: str
+    version: int
+    feature_schema: dict[str, Any]
+    preset: str
+    gamma: float | None
+    created_at: datetime
+    stages: list[StageView]
+    matrix: SuccessMatrix
+    decisions: list[StageDecisions]
+    adapters: list[AdapterView]
+    links: list[LinkView]
+    layers: list[str] = field(default_factory=list)  # expandable layers, shallow to deep
+
+    @property
+    def pending(self) -> bool:
+        return any(stage.status in ACTIVE for stage in self.stages)
+
+
+def _stage_view(stage: Stage, dataset: Dataset | None) -> StageView:
+    progress = stage.progress or {}
+    record = stage.record or {}
+    layers = record.get("layers", [])
+    return StageView(
+        index=stage.index,
+        status=stage.status,
+        tasks=list(record.get("tasks") or (dataset.tasks if dataset is not None else [])),
+        dataset_id=stage.dataset_id,
+        dataset_name=(dataset.filename or f"dataset {dataset.id}") if dataset is not None else "",
+        phase=str(progress.get("phase") or stage.status),
+        step=int(progress.get("step") or 0),
+        total=int(progress.get("total") or 0),
+        loss=progress.get("loss"),
+        eta_s=progress.get("eta_s"),
+        created_at=as_utc(stage.created_at) or datetime.now(UTC),
+        started_at=as_utc(stage.started_at),
+        finished_at=as_utc(stage.finished_at),
+        adapters_added=record.get("adapters_added") if stage.record is not None else None,
+        adapter_parameters=sum(int(layer.get("adapter_parameters", 0)) for layer in layers)
+        if stage.record is not None
+        else None,
+        discriminator_parameters=sum(int(layer.get("discriminator_parameters", 0)) for layer in layers)
+        if stage.record is not None
+        else None,
+        error=stage.error,
+    )
+
+
+def stage_views(session: Session, policy_id: int) -> list[StageView]:
+    rows = session.execute(
+        select(Stage, Dataset)
+        .join(Dataset, Stage.dataset_id == Dataset.id, isouter=True)
+        .where(Stage.policy_id == policy_id)
+        .order_by(Stage.index)
+    )
+    return [_stage_view(stage, dataset) for stage, dataset in rows]
+
+
+def policy_summaries(session: Session) -> list[PolicySummary]:
+    counts = {
+        (policy_id, status): count
+        for policy_id, status, count in session.execute(
+            select(Stage.policy_id, Stage.status, func.count()).group_by(Stage.policy_id, Stage.status)
+        )
+    }
+    active: dict[int, StageView] = {}
+    for stage, dataset in session.execute(
+        select(Stage, Dataset)
+        .join(Dataset, Stage.dataset_id == Dataset.id, isouter=True)
+        .where(Stage.status.in_(ACTIVE))
+        .order_by(Stage.index.desc())
+    ):
+        active[stage.policy_id] = _stage_view(stage, dataset)  # the lowest pending index wins
+    summaries = []
+    for policy in session.scalars(select(Policy).order_by(Policy.name)):
+        per_status = {status: n for (pid, status), n in counts.items() if pid == policy.id}
+        summaries.append(
+            PolicySummary(
+                name=policy.name,
+                description=policy.description,
+                version=policy.current_version,
+                stages_total=sum(per_status.values()),
+                stages_ready=per_status.get("ready", 0),
+                active=active.get(policy.id),
+                created_at=as_utc(policy.created_at) or datetime.now(UTC),
+            )
+        )
+    return summaries
+
+
+def _matrix(session: Session, policy_id: int, stages: list[StageView]) -> SuccessMatrix:
+    rows = session.scalars(select(Evaluation).where(Evaluation.policy_id == policy_id)).all()
+    tasks: dict[int, str] = {}
+    for stage in stages:
+        if stage.status == "ready":
+            tasks[stage.index] = ", ".join(stage.tasks)
+    cells: dict[tuple[int, int], tuple[float, int]] = {}
+    for row in rows:
+        tasks.setdefault(row.task_index, row.task)
+        cells[(row.task_index, row.stage_index)] = (row.success_rate, row.rollouts)
+    size = max([*tasks, *(m for _, m in cells), 0])
+    return SuccessMatrix(size=size, tasks=tasks, cells=cells)
+
+
+def _gamma(policy: Policy, stage: Stage) -> float | None:
+    value = stage.hyperparameters.get("gamma", (policy.policy_config.get("clare") or {}).get("gamma"))
+    return float(value) if isinstance(value, int | float) else None
+
+
+def policy_page(session: Session, policy: Policy) -> PolicyPage:
+    stages = stage_views(session, policy.id)
+    rows = session.scalars(select(Stage).where(Stage.policy_id == policy.id).order_by(Stage.index)).all()
+    decisions = [
+        StageDecisions(
+            index=stage.index,
+            gamma=_gamma(policy, stage),
+            layers=[
+                LayerDecision(
+                    layer=layer["name"],
+                    z_scores=[float(z) for z in layer.get("z_scores", [])],
+                    expanded=bool(layer["expanded"]),
+                    adapter=int(layer["adapter"]),
+                    reason=str(layer.get("reason", "")),
+                )
+                for layer in stage.record.get("layers", [])
+            ],
+        )
+        for stage in rows
+        if stage.status == "ready" and stage.record is not None
+    ]
+    adapters = [
+        AdapterView(layer=a.layer, index=a.index, stage=index, num_params=a.num_params)
+        for a, index in session.execute(
+            select(Adapter, Stage.index)
+            .join(Stage, Adapter.stage_id == Stage.id)
+            .where(Adapter.policy_id == policy.id)
+            .order_by(Adapter.layer, Adapter.index)
+        )
+    ]
+    links = [
+        LinkView(
+            layer=d.layer,
+            stage=stage_index,
+            adapter=adapter_index,
+            auxiliary=d.auxiliary,
+            running_mean=d.running_mean,
+            running_std=d.running_std,
+        )
+        for d, stage_index, adapter_index in session.execute(
+            select(Discriminator, Stage.index, Adapter.index)
+            .join(Stage, Discriminator.stage_id == Stage.id)
+            .join(Adapter, Discriminator.adapter_id == Adapter.id)
+            .where(Discriminator.policy_id == policy.id)
+            .order_by(Stage.index, Discriminator.layer)
+        )
+    ]
+    # Layer order as the model has it (shallow to deep), from the first stage's record.
+    layers: list[str] = []
+    for decision in decisions:
+        layers.extend(layer.layer for layer in decision.layers if layer.layer not in layers)
+    for link in links:
+        if link.layer not in layers:
+            layers.append(link.layer)
+    depth = {name: i for i, name in enumerate(layers)}
+    adapters.sort(key=lambda a: (depth.get(a.layer, len(depth)), a.index))
+    config = policy.policy_config or {}
+    return PolicyPage(
+        name=policy.name,
+        description=policy.description,
+        version=policy.current_version,
+        feature_schema=dict(policy.feature_schema),
+        preset=str((config.get("policy") or {}).get("preset_name", "")),
+        gamma=float(g) if isinstance(g := (config.get("clare") or {}).get("gamma"), int | float) else None,
+        created_at=as_utc(policy.created_at) or datetime.now(UTC),
+        stages=stages,
+        matrix=_matrix(session, policy.id, stages),
+        decisions=decisions,
+        adapters=adapters,
+        links=links,
+        layers=layers,
+    )
