@@ -192,6 +192,7 @@ def main() -> int:
     schema = SCHEMAS[args.obs]
     results: dict[str, dict[str, float]] = {}
     overheads: dict[str, float] = {}
+    in_server: dict[str, float] = {}  # decode + validation + lookup, inside the server's own timing
     with tempfile.TemporaryDirectory(prefix="clare-bench-") as scratch:
         data_dir = Path(scratch) / "clare"
         settings = Settings(data_dir=data_dir)
@@ -237,6 +238,7 @@ def main() -> int:
                 for part in ("inference_ms", "total_ms"):
                     results[f"  server-reported {part} ({encoding})"] = row([t[part] / 1e3 for t in timing])
                 overheads[encoding] = float(np.median(np.asarray(remote) - np.asarray(local)) * 1e3)
+                in_server[encoding] = float(np.median([t["total_ms"] - t["inference_ms"] for t in timing]))
                 label = f"HTTP {encoding}, 8 clients"
                 latencies = http_run(url, robot, body, content_type, args.requests, 8, label)
                 results[label] = row(latencies, body_bytes=float(len(body)))
@@ -257,8 +259,13 @@ def main() -> int:
         + ", ".join(f"{enc} {ms:.2f} ms" for enc, ms in overheads.items())
         + f"; target < {TARGET_OVERHEAD_MS} ms for state observations: {'MET' if verdict else 'MISSED'}"
     )
+    print(
+        "of which inside the server (total_ms - inference_ms, median): "
+        + ", ".join(f"{enc} {ms:.2f} ms" for enc, ms in in_server.items())
+    )
     if args.json_out:
-        args.json_out.write_text(json.dumps({"results": results, "overhead_p50_ms": overheads}, indent=2))
+        summary = {"results": results, "overhead_p50_ms": overheads, "in_server_p50_ms": in_server}
+        args.json_out.write_text(json.dumps(summary, indent=2))
     return 0
 
 
