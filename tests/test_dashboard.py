@@ -123,6 +123,11 @@ def test_the_policy_page_shows_what_the_registry_holds(taught: Api) -> None:  # 
         == [("1", "ready"), ("2", "ready"), ("3", "queued")]
     )
 
+    for stage in stages[:2]:  # the duration cell breaks the time down by phase
+        row = html.split(f'data-stage="{stage["index"]}" data-status="ready">')[1].split("</tr>")[0]
+        phases = re.search(r'data-field="duration" title="([^"]+)"', row).group(1)
+        assert "adapters" in phases and "discriminators" in phases and "attempt" not in phases
+
     # Per stage, per layer: the decision and the z-scores the worker recorded.
     for stage in stages[:2]:
         block = html.split(f'<details class="stage-decisions" data-stage="{stage["index"]}"')[1].split(

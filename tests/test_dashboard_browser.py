@@ -15,6 +15,7 @@ import pytest
 import uvicorn
 from sqlalchemy import select
 
+from service.registry.base import utcnow
 from service.registry.models import Stage
 from service.registry.session import session_scope
 from tests.conftest import require
@@ -82,7 +83,7 @@ def browser_page(tmp_path: Path) -> Iterator[object]:
 def _set_progress(api: Api, index: int, step: int, total: int) -> None:
     with session_scope(api.settings.database_url) as session:
         stage = session.scalars(select(Stage).where(Stage.index == index)).one()
-        stage.status = "running"
+        stage.status, stage.started_at = "running", utcnow()
         stage.progress = {"phase": "adapters", "step": step, "total": total, "loss": 0.5, "eta_s": 12.0}
 
 
@@ -107,6 +108,7 @@ def test_a_person_signs_in_and_reads_the_policy_page(taught: Api, base_url: str,
     assert page.url == f"{base_url}/dashboard"
     rows = page.locator("tr.policy-row")
     assert sorted(rows.evaluate_all("rows => rows.map(r => r.dataset.policy)")) == ["arm", "idle"]
+    page.screenshot(path=str(artifacts_dir() / "dashboard-index.png"), full_page=True)
 
     page.click("a[href='/dashboard/policies/arm']")
     page.wait_for_selector("svg#success-heatmap")
@@ -143,6 +145,7 @@ def test_a_person_signs_in_and_reads_the_policy_page(taught: Api, base_url: str,
     assert row.locator("[data-field=status]").inner_text() == "running"
     assert row.locator("[data-field=steps]").inner_text() == "30/120"
     assert row.locator("[data-field=eta]").inner_text() == "12.0 s"
+    assert row.locator("[data-field=duration]").inner_text().endswith(" s")  # running for a while now
     assert page.evaluate("() => window.sameDocument") is True  # updated in place, not reloaded
     page.screenshot(path=str(artifacts_dir() / "dashboard-live.png"), full_page=True)
 

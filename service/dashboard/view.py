@@ -43,6 +43,7 @@ class StageView:
     adapter_parameters: int | None
     discriminator_parameters: int | None
     error: str | None
+    phases_s: dict[str, float] = field(default_factory=dict)  # seconds per phase of a finished stage
 
     @property
     def fraction(self) -> float:
@@ -194,6 +195,11 @@ def _stage_view(stage: Stage, dataset: Dataset | None) -> StageView:
         if stage.record is not None
         else None,
         error=stage.error,
+        phases_s={
+            name: float(value)
+            for name, value in (stage.timings or {}).items()
+            if name != "attempt" and isinstance(value, int | float)
+        },
     )
 
 
