@@ -191,8 +191,11 @@ def test_the_index_lists_every_policy_with_its_state(taught: Api) -> None:  # no
     assert re.findall(r'<tr class="policy-row" data-policy="([^"]+)">', html) == ["arm", "idle"]
     arm = html.split('data-policy="arm"')[1].split("</tr>")[0]
     assert "stage 3 queued" in arm and "2 / 3" in arm and f'<td class="num">{ACT_CALLS}</td>' in arm
+    auc = compute([[SUCCESS[(1, 1)], SUCCESS[(1, 2)]], [None, SUCCESS[(2, 2)]]]).auc
+    assert f'data-field="auc">{auc * 100:.1f}% <span class="muted small">(1..2)' in arm
+    assert '<meta http-equiv="refresh" content="10">' in html  # a stage is pending: the list follows it
     idle = html.split('data-policy="idle"')[1].split("</tr>")[0]
-    assert "idle" in idle and "0 / 0" in idle
+    assert "idle" in idle and "0 / 0" in idle and 'data-field="auc">–<' in idle
 
 
 def test_the_live_endpoint_reports_stage_progress_and_traffic(taught: Api) -> None:  # noqa: F811

@@ -146,6 +146,7 @@ class PolicySummary:
     stages_ready: int
     active: StageView | None
     created_at: datetime
+    metrics: tuple[Metrics, int] | None  # AUC/FWT/NBT of the fully evaluated stages, and how many
 
 
 @dataclass(frozen=True)
@@ -228,6 +229,12 @@ def policy_summaries(session: Session) -> list[PolicySummary]:
         .order_by(Stage.index.desc())
     ):
         active[stage.policy_id] = _stage_view(stage, dataset)  # the lowest pending index wins
+    cells: dict[int, dict[tuple[int, int], tuple[float, int]]] = {}
+    for row in session.scalars(select(Evaluation)):
+        cells.setdefault(row.policy_id, {})[(row.task_index, row.stage_index)] = (
+            row.success_rate,
+            row.rollouts,
+        )
     summaries = []
     for policy in session.scalars(select(Policy).order_by(Policy.name)):
         per_status = {status: n for (pid, status), n in counts.items() if pid == policy.id}
@@ -240,9 +247,15 @@ def policy_summaries(session: Session) -> list[PolicySummary]:
                 stages_ready=per_status.get("ready", 0),
                 active=active.get(policy.id),
                 created_at=as_utc(policy.created_at) or datetime.now(UTC),
+                metrics=_evaluated(cells.get(policy.id, {})).metrics(),
             )
         )
     return summaries
+
+
+def _evaluated(cells: dict[tuple[int, int], tuple[float, int]]) -> SuccessMatrix:
+    size = max([0, *(max(n, m) for n, m in cells)])
+    return SuccessMatrix(size=size, tasks={}, cells=cells)
 
 
 def _matrix(session: Session, policy_id: int, stages: list[StageView]) -> SuccessMatrix:
