@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +16,15 @@ from clare.policy import FlowMatchingPolicy, NormalizationStats, PolicyConfig
 from clare.policy.training import TrainConfig, Trainer
 
 HORIZON = 8
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread() -> Iterator[None]:
+    """These models are tiny: one thread is as fast, and far faster on a CPU shared with other jobs."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 def make_dataset(cameras: dict[str, tuple[int, int]] | None = None, episodes: int = 4, length: int = 30):
