@@ -1,6 +1,6 @@
 """Latency of FlowMatchingPolicy.predict_action_chunk (batch 1 and 64) and training samples/s per preset.
 
-Run: ``.venv/bin/python benchmarks/policy_inference.py [--obs state|rgb] [--presets tiny,small,paper]``.
+Run: ``.venv/bin/python benchmarks/policy_inference.py [--obs state|rgb] [--presets ...] [--threads N]``.
 Inputs are Meta-World shaped (state: 39-d state; rgb: one 64x64 camera plus 18-d proprioception),
 4-d actions, chunks of 16, K=10 Euler steps; weights are random, which does not change the cost.
 """
@@ -79,7 +79,10 @@ def main() -> None:
     parser.add_argument("--architecture", choices=["dit_dec", "dit_encdec"], default="dit_dec")
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--train-steps", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     args = parser.parse_args()
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
     presets = [p.strip() for p in args.presets.split(",") if p.strip()]
     torch.manual_seed(0)
     rows = {}
