@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e '.[sim,dev]'
+	$(PY) -m pip install --quiet -e '.[sim,dev,text]'
 	touch $(STAMP)
 
 demo: $(STAMP)
