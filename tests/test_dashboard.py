@@ -7,6 +7,7 @@ from __future__ import annotations
 import re
 import threading
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,8 +21,11 @@ from service.dashboard import ActTraffic
 from service.dashboard.access import COOKIE, safe_next
 from service.dashboard.charts import colour, count, heatmap, links
 from service.dashboard.view import LinkView, SuccessMatrix
+from service.registry.models import Stage
+from service.registry.session import session_scope
 from tests.test_dashboard_support import ACT_CALLS, SUCCESS, taught  # noqa: F401
 from tests.test_service_support import Api
+from tests.test_worker_support import submit_stage, upload_task
 
 PAGE = "/dashboard/policies/arm"
 
@@ -188,7 +192,8 @@ def test_pages_escape_input_and_load_nothing_from_elsewhere(taught: Api) -> None
 
 def test_the_index_lists_every_policy_with_its_state(taught: Api) -> None:  # noqa: F811
     html = taught.request("GET", "/dashboard", role="viewer").text
-    assert re.findall(r'<tr class="policy-row" data-policy="([^"]+)">', html) == ["arm", "idle"]
+    names = re.findall(r'<tr class="policy-row" data-policy="([^"]+)">', html)
+    assert names == sorted(names) and {"arm", "idle"} <= set(names)
     arm = html.split('data-policy="arm"')[1].split("</tr>")[0]
     assert "stage 3 queued" in arm and "2 / 3" in arm and f'<td class="num">{ACT_CALLS}</td>' in arm
     auc = compute([[SUCCESS[(1, 1)], SUCCESS[(1, 2)]], [None, SUCCESS[(2, 2)]]]).auc
@@ -309,3 +314,18 @@ def test_in_development_mode_the_dashboard_is_open(settings: Settings) -> None:
         response = client.get("/dashboard")
         assert response.status_code == 200 and "development mode: no authentication" in response.text
         assert "No policies yet" in response.text
+
+
+def test_a_failed_stage_shows_its_error_escaped(taught: Api, tmp_path: Path) -> None:  # noqa: F811
+    taught.create_policy("broken")
+    stage = submit_stage(taught, "broken", upload_task(taught, "broken", "task x", 5, tmp_path))
+    with session_scope(taught.settings.database_url) as session:
+        row = session.get(Stage, stage["id"])
+        row.status, row.error = "failed", "ValueError: <bad> input"
+        row.progress = {"phase": "failed", "step": 0, "total": 0, "loss": None, "eta_s": None}
+    html = taught.request("GET", "/dashboard/policies/broken", role="viewer").text
+    assert '<tr class="stage-row" data-stage="1" data-status="failed">' in html
+    error = html.split('<tr class="stage-error" data-stage="1">')[1].split("</tr>")[0]
+    assert "ValueError: &lt;bad&gt; input" in error
+    live = taught.request("GET", "/dashboard/policies/broken/live", role="viewer").json()
+    assert live["pending"] is False and live["stages"][0]["error"] == "ValueError: <bad> input"
