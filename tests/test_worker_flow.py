@@ -10,11 +10,13 @@ from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
+from sqlalchemy import select
 
 from service.app import create_app
 from service.celery_queue import CeleryStageQueue
 from service.core.config import Settings
 from service.core.security import Role, create_api_key
+from service.registry.models import Stage
 from service.registry.session import session_scope
 from tests.test_service_support import Api
 from tests.test_worker_support import (
@@ -52,7 +54,7 @@ def _celery_api(settings: Settings) -> Iterator[Api]:
     ]
 )
 def flow_settings(request: pytest.FixtureRequest, settings: Settings) -> Settings:
-    changes: dict[str, object] = {"stage_lease_s": 4.0, "serving_refresh_s": 0.2}
+    changes: dict[str, object] = {"stage_lease_s": 4.0, "serving_refresh_s": 0.2, "stage_checkpoint_s": 0.5}
     if request.param == "redis+postgres":
         redis_url = request.getfixturevalue("redis_url")
         changes.update(
@@ -79,6 +81,11 @@ def _training(api: Api, n: int, log: Path) -> dict:
         f"stage {n} to train",
         log,
     )
+
+
+def _resumable(api: Api) -> bool:
+    with session_scope(api.settings.database_url) as session:
+        return session.scalars(select(Stage.resume_artifact).where(Stage.index == 1)).one() is not None
 
 
 @pytest.mark.celery
@@ -127,6 +134,7 @@ def test_a_worker_killed_mid_stage_is_replaced_and_the_stage_completes_once(
         worker = start_worker(worker_env(settings), log)
         try:
             _training(api, 1, log)
+            wait_for(lambda api=api: _resumable(api), STAGE_TIMEOUT_S, "a training checkpoint", log)
         finally:
             stop_worker(worker, signal.SIGKILL)
         # The dead worker published nothing; the base keeps serving.
@@ -136,12 +144,13 @@ def test_a_worker_killed_mid_stage_is_replaced_and_the_stage_completes_once(
 
         # Its message died with it (the SQLite transport held it in memory; Redis would hold it back for
         # the visibility timeout): the new worker's start-up sweep finds the stage, waits out the dead
-        # worker's lease and trains it again from version 0.
+        # worker's lease, reloads version 0 and resumes training from the newest checkpoint.
         worker = start_worker(worker_env(settings), log)
         try:
             row = _ready(api, 1, log)
         finally:
             stop_worker(worker)
-        assert row["timings"]["attempt"] == 2
+        # It resumed from the training checkpoint the dead worker saved, not from step 1.
+        assert row["timings"]["attempt"] == 2 and row["timings"]["resumed_after_step"] > 0
         assert check_registry_matches_checkpoints(settings, api.store, "arm") == 1
         wait_for(lambda api=api: act(api, "arm")["model_version"] == 1, 30, "version 1 to be served", log)

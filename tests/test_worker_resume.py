@@ -19,7 +19,7 @@ from tests.test_worker_support import check_registry_matches_checkpoints, stage_
 from worker import pipeline
 from worker.pipeline import run_stage_job
 
-STEPS = 24
+STEPS = 16
 
 
 class Memory:
@@ -48,7 +48,7 @@ class Crash(Exception):
 def _model() -> ClarePolicy:
     torch.manual_seed(0)
     base = FlowMatchingPolicy(PolicyConfig.preset("tiny", STATE_SCHEMA, **TINY))
-    return ClarePolicy(base, ClareConfig(adapter_steps=STEPS, discriminator_steps=8, adapter_batch=8))
+    return ClarePolicy(base, ClareConfig(adapter_steps=STEPS, discriminator_steps=4, adapter_batch=8))
 
 
 def _stage_tensors(model: ClarePolicy) -> dict[str, torch.Tensor]:

@@ -157,6 +157,7 @@ def worker_env(settings: Settings, **extra: str) -> dict[str, str]:
         CLARE_BROKER_URL=settings.broker_url,
         CLARE_RESULT_BACKEND=settings.result_backend,
         CLARE_STAGE_LEASE_S=str(settings.stage_lease_s),
+        CLARE_STAGE_CHECKPOINT_S=str(settings.stage_checkpoint_s),
         OMP_NUM_THREADS="1",
         **extra,
     )

@@ -148,7 +148,7 @@ def _claim(context: PipelineContext, stage_id: int) -> tuple[Stage, Policy, Data
             )
         if stage.status == "running":
             log.warning(
-                "stage %s: its worker was lost; starting it again from version %s", stage.id, stage.index - 1
+                "stage %s: its worker was lost; running it again, from its checkpoint if any", stage.id
             )
         claimed = session.execute(
             update(Stage)
