@@ -4,8 +4,11 @@ Holds fixtures and helpers only; the tests that use them live in the other test_
 
 from __future__ import annotations
 
+import atexit
 import io
+import shutil
 import tarfile
+import tempfile
 import zipfile
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -24,6 +27,7 @@ from service.app import create_app
 from service.core.config import Settings
 from service.core.security import Role, create_api_key
 from service.jobs import InProcessStageQueue
+from service.registry import migrate
 from service.registry.session import session_scope
 
 STATE_SCHEMA = FeatureSchema(state_dim=4, action_dim=2)
@@ -81,9 +85,30 @@ class Api:
             )
 
 
+_SQLITE_TEMPLATE: list[Path] = []
+
+
+def _migrated_sqlite(url: str) -> bool:
+    """Copy a registry migrated once per test session into place (migrating each test's database costs
+    more than the test); False for other databases, which the app migrates itself."""
+    prefix = "sqlite:///"
+    if not url.startswith(prefix):
+        return False
+    if not _SQLITE_TEMPLATE:
+        directory = tempfile.mkdtemp(prefix="clare-registry-")
+        atexit.register(shutil.rmtree, directory, True)
+        template = Path(directory) / "registry.db"
+        migrate.upgrade(f"{prefix}{template}")
+        _SQLITE_TEMPLATE.append(template)
+    target = Path(url[len(prefix) :])
+    target.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(_SQLITE_TEMPLATE[0], target)
+    return True
+
+
 def make_api(settings: Settings) -> Iterator[Api]:
     queue = InProcessStageQueue()
-    app = create_app(settings, queue=queue)
+    app = create_app(settings, queue=queue, migrate_db=not _migrated_sqlite(settings.database_url))
     api = Api(TestClient(app), app, settings, queue)
     with session_scope(settings.database_url) as session:
         for role in Role:
