@@ -1,21 +1,395 @@
-"""``clare demo``: the end-to-end job on the embedded default."""
+"""``clare demo``: the whole job end to end on the embedded default, driven only through the HTTP API.
+
+It starts ``clare serve`` (API + embedded worker) on a free loopback port over a fresh data
+directory, imports the shipped base checkpoint (pre-trained by ``clare pretrain`` on Meta-World tasks
+outside CW10), uploads scripted demonstrations of three CW10 tasks, teaches one stage per task, and
+after each stage rolls out every task learned so far in the simulator, which plays the robot by
+calling the act endpoint. It prints the success matrix, AUC/FWT/NBT, the dashboard's URL and the wall
+time, and stops the service whatever happens.
+"""
 
 from __future__ import annotations
 
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tarfile
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
 import typer
 
-PLAN = """\
-clare demo will, on the embedded default (SQLite registry, SQLite broker, local artifacts):
-  1. start the service and a worker beside it;
-  2. create a policy from a base checkpoint pre-trained on Meta-World tasks outside the sequence;
-  3. upload demonstrations of three tasks and teach one stage each through the HTTP API;
-  4. after each stage, evaluate every task seen so far in simulation through the act endpoint;
-  5. print the success matrix, AUC / FWT / NBT and the dashboard's URL.
-"""
+REPO_ROOT = Path(__file__).resolve().parents[2]
+DEFAULT_BASE = REPO_ROOT / "assets" / "base-tiny-state"
+DEFAULT_TASKS = "faucet-close,handle-press-side,window-close"
+POLICY = "demo-arm"
+LOG_TAIL = 3000
+STOP_TIMEOUT_S = 60.0
 
 
-def demo() -> None:
-    """Run the end-to-end demo on the embedded default."""
-    typer.echo(PLAN)
-    typer.echo("The demo pipeline is not built yet (issue: make demo end to end); nothing was run.", err=True)
-    raise typer.Exit(code=2)
+Log = Callable[[str], None]
+
+
+class DemoError(Exception):
+    """A step of the demo failed; the message says which and why."""
+
+
+@dataclass
+class DemoConfig:
+    tasks: list[str]
+    data_dir: Path
+    base: Path
+    episodes: int = 10
+    adapter_steps: int = 300
+    discriminator_steps: int = 150
+    rollouts: int = 5
+    max_steps: int = 200
+    concurrency: int = 2
+    port: int = 0
+    startup_timeout_s: float = 180.0
+    stage_timeout_s: float = 1200.0
+    seed: int = 0
+
+    def check(self) -> None:
+        from clare.sim.tasks import CW10, get_task
+
+        problems = []
+        for task in self.tasks:
+            try:
+                get_task(task)
+            except ValueError as error:
+                problems.append(str(error))
+        names = [task.strip().removesuffix("-v3") for task in self.tasks]
+        if not names or len(set(names)) != len(names):
+            problems.append(f"--tasks must name distinct Meta-World tasks, got {','.join(self.tasks)!r}")
+        outside = [name for name in names if name not in CW10]
+        if outside and not problems:  # the base was pre-trained on tasks outside CW10
+            problems.append(f"{outside} are not in the CW10 sequence ({', '.join(CW10)})")
+        for name in ("episodes", "adapter_steps", "discriminator_steps", "rollouts", "concurrency"):
+            if getattr(self, name) < 1:
+                problems.append(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
+        if not 1 <= self.max_steps <= 500:
+            problems.append(f"--max-steps must be in [1, 500], got {self.max_steps}")
+        if not (self.base / "config.json").is_file() or not (self.base / "model.safetensors").is_file():
+            problems.append(
+                f"--base {self.base} is not a policy checkpoint (config.json + model.safetensors)"
+            )
+        if self.data_dir.exists() and (not self.data_dir.is_dir() or any(self.data_dir.iterdir())):
+            problems.append(f"--data-dir {self.data_dir} exists and is not empty; the demo needs a fresh one")
+        if problems:
+            raise DemoError("; ".join(problems))
+        self.tasks = names
+
+
+@dataclass
+class DemoResult:
+    tasks: list[str]
+    matrix: list[list[float | None]]
+    metrics: dict[str, float]
+    stage_seconds: list[float] = field(default_factory=list)
+    eval_seconds: list[float] = field(default_factory=list)
+    act_latency_ms: dict[str, float] = field(default_factory=dict)
+    adapters: int = 0
+    port: int = 0
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def embedded_env(data_dir: Path) -> dict[str, str]:
+    """This process's environment with every CLARE_ setting removed but the data directory: the demo
+    always runs on the embedded default, whatever the shell points at."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("CLARE_")}
+    env.update(CLARE_DATA_DIR=str(data_dir), CLARE_LOG_LEVEL="WARNING")
+    return env
+
+
+def admin_key(data_dir: Path) -> str:
+    """Create the registry and an admin key for the demo, before the service starts."""
+    from service.core.config import Settings
+    from service.core.security import Role, create_api_key
+    from service.registry import migrate
+    from service.registry.session import session_scope
+
+    settings = Settings(
+        data_dir=data_dir, database_url="", broker_url="", result_backend="", artifact_root=None
+    )
+    settings.ensure_dirs()
+    migrate.upgrade(settings.database_url)
+    with session_scope(settings.database_url) as session:
+        return create_api_key(session, Role.admin, "clare demo")[1]
+
+
+class EmbeddedService:
+    """``clare serve`` (uvicorn + embedded worker) as a child process; ``stop`` always leaves it down."""
+
+    def __init__(self, data_dir: Path, port: int) -> None:
+        self.data_dir = data_dir
+        self.port = port
+        self.url = f"http://127.0.0.1:{port}"
+        self.log_path = data_dir / "serve.log"
+        self.process: subprocess.Popen[bytes] | None = None
+
+    def start(self, timeout_s: float) -> None:
+        import httpx
+
+        command = [sys.executable, "-c", "from service.cli import app; app()", "serve"]
+        command += ["--host", "127.0.0.1", "--port", str(self.port)]
+        with self.log_path.open("wb") as log:
+            self.process = subprocess.Popen(
+                command,
+                env=embedded_env(self.data_dir),
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+            )
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.process.poll() is not None:
+                raise DemoError(f"the service exited with code {self.process.returncode}:\n{self.log_tail()}")
+            try:
+                if httpx.get(f"{self.url}/healthz", timeout=2).status_code == 200:
+                    return
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.5)
+        raise DemoError(f"the service did not answer within {timeout_s:.0f} s:\n{self.log_tail()}")
+
+    def log_tail(self) -> str:
+        try:
+            return self.log_path.read_text(errors="replace")[-LOG_TAIL:]
+        except OSError:
+            return "(no log)"
+
+    def stop(self) -> None:
+        """SIGTERM: uvicorn shuts down and ``clare serve`` stops its worker; SIGKILL after a minute."""
+        process = self.process
+        if process is None or process.poll() is not None:
+            return
+        process.send_signal(signal.SIGTERM)
+        try:
+            process.wait(timeout=STOP_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait()
+
+
+def _lerobot_archive(dataset: Any, directory: Path) -> Path:
+    from clare.data.lerobot import write_lerobot
+
+    root = write_lerobot(dataset, directory / "lerobot")
+    path = directory / "demos.tar.gz"
+    with tarfile.open(path, "w:gz") as archive:
+        archive.add(root, arcname="lerobot")
+    return path
+
+
+class StageBar:
+    """A tqdm bar that follows a stage's polled progress, one bar per training phase."""
+
+    def __init__(self, label: str) -> None:
+        self.label = label
+        self.bar: Any = None
+        self.phase = ""
+
+    def __call__(self, stage: Any) -> None:
+        from tqdm.auto import tqdm
+
+        progress = stage.progress or {}
+        phase = str(progress.get("phase") or stage.status)
+        total = int(progress.get("total") or 0)
+        if self.bar is None or phase != self.phase:
+            self.close()
+            self.phase = phase
+            self.bar = tqdm(total=total or None, desc=f"{self.label} {phase}", unit="step", leave=False)
+        if total and self.bar.total != total:
+            self.bar.total = total
+        step = int(progress.get("step") or 0)
+        if step >= self.bar.n:
+            self.bar.update(step - self.bar.n)
+        loss = progress.get("loss")
+        if loss is not None:
+            self.bar.set_postfix(loss=f"{loss:.4f}", refresh=False)
+        self.bar.refresh()
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+
+def _upload_demos(client: Any, config: DemoConfig, log: Log) -> list[int]:
+    """Scripted demonstrations of every task, written as LeRobot v3 and uploaded; the dataset ids."""
+    from clare.sim.demos import generate_demos
+
+    ids = []
+    for task in config.tasks:
+        dataset = generate_demos(task, config.episodes, "state", seed=config.seed)
+        with tempfile.TemporaryDirectory(dir=config.data_dir) as scratch:
+            uploaded = client.upload_dataset(POLICY, _lerobot_archive(dataset, Path(scratch)))
+        log(f"uploaded {uploaded.num_episodes} demonstrations of {task}: {uploaded.num_frames} frames")
+        ids.append(uploaded.id)
+    return ids
+
+
+def _teach(client: Any, config: DemoConfig, task: str, dataset_id: int) -> Any:
+    """One stage through the API, its progress followed until it is ready."""
+    hyper = {"adapter_steps": config.adapter_steps, "discriminator_steps": config.discriminator_steps}
+    stage = client.create_stage(POLICY, dataset_id, hyper)
+    bar = StageBar(f"stage {stage.index} ({task})")
+    try:
+        return client.wait_for_stage(
+            POLICY, stage.index, poll=1.0, timeout=config.stage_timeout_s, on_progress=bar
+        )
+    finally:
+        bar.close()
+
+
+def _wait_until_served(client: Any, version: int, state_dim: int, timeout_s: float) -> None:
+    """A new version loads in the background while the old one keeps answering; wait for the swap so
+    every evaluation request is answered by the version it evaluates."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        served = client.act(POLICY, [0.0] * state_dim, "probe", version=version, seed=0).model_version
+        if served == version:
+            return
+        if time.monotonic() >= deadline:
+            raise DemoError(f"version {version} was not served within {timeout_s:.0f} s (still {served})")
+        time.sleep(0.5)
+
+
+def run_demo(config: DemoConfig, log: Log = typer.echo) -> DemoResult:
+    """Everything between starting and stopping the service; raises DemoError on any failure."""
+    import numpy as np
+
+    from clare.bench.metrics import compute
+    from clare.sim.rollout import Evaluator
+    from service.client import ClareClient, ClientError
+    from service.client.sim import ActChunks
+
+    config.data_dir.mkdir(parents=True, exist_ok=True)
+    key = admin_key(config.data_dir)
+    service = EmbeddedService(config.data_dir, config.port or free_port())
+    log(f"starting the service on {service.url} (data in {config.data_dir}, log {service.log_path})")
+    n = len(config.tasks)
+    result = DemoResult(config.tasks, [[None] * n for _ in range(n)], {}, port=service.port)
+    latencies: list[float] = []
+    try:
+        service.start(config.startup_timeout_s)
+        with ClareClient(service.url, key, timeout=120) as client:
+            policy = client.import_policy(
+                POLICY, config.base, description=f"clare demo: {', '.join(config.tasks)}"
+            )
+            log(f"policy {policy.name!r} imported from {config.base}")
+            dataset_ids = _upload_demos(client, config, log)
+            with Evaluator("state", max_steps=config.max_steps) as evaluator:
+                for m, (task, dataset_id) in enumerate(zip(config.tasks, dataset_ids, strict=True), start=1):
+                    began = time.perf_counter()
+                    stage = _teach(client, config, task, dataset_id)
+                    result.stage_seconds.append(time.perf_counter() - began)
+                    added = (stage.record or {}).get("adapters_added", "?")
+                    log(f"stage {m} ({task}) ready in {result.stage_seconds[-1]:.0f} s, {added} new adapters")
+                    began = time.perf_counter()
+                    _wait_until_served(client, m, policy.feature_schema["state_dim"], config.stage_timeout_s)
+                    with ActChunks(
+                        client, POLICY, version=m, seed=config.seed, concurrency=config.concurrency
+                    ) as provider:
+                        scores = evaluator.evaluate(provider, config.tasks[:m], n_rollouts=config.rollouts)
+                    if provider.versions != {m}:
+                        raise DemoError(f"act served versions {sorted(provider.versions)}, not {m}")
+                    latencies += provider.latencies_ms
+                    result.eval_seconds.append(time.perf_counter() - began)
+                    for row, name in enumerate(config.tasks[:m]):
+                        result.matrix[row][m - 1] = scores[name].success_rate
+                    rates = ", ".join(f"{name} {scores[name].success_rate:.0%}" for name in config.tasks[:m])
+                    log(f"after stage {m}: {rates} ({result.eval_seconds[-1]:.0f} s)")
+            result.adapters = len(client.list_adapters(POLICY))
+    except ClientError as error:
+        raise DemoError(f"the service refused a request: {error}\n{service.log_tail()}") from error
+    except (TimeoutError, OSError, ValueError) as error:
+        raise DemoError(f"{type(error).__name__}: {error}") from error
+    finally:
+        service.stop()
+    result.metrics = compute(result.matrix).to_dict()
+    result.act_latency_ms = {
+        "p50": float(np.percentile(latencies, 50)),
+        "p99": float(np.percentile(latencies, 99)),
+        "requests": float(len(latencies)),
+    }
+    return result
+
+
+def format_result(result: DemoResult) -> str:
+    """The success matrix r[n][m] (rows: tasks in learning order, columns: after stage m) and metrics."""
+    width = max(len(task) for task in result.tasks) + 2
+    header = "task".ljust(width) + "".join(f"stage {m:<4d}" for m in range(1, len(result.tasks) + 1))
+    lines = ["success rate r[n][m] (after stage m, through the act endpoint):", header]
+    for task, row in zip(result.tasks, result.matrix, strict=True):
+        cells = "".join(("-" if v is None else f"{v:.0%}").ljust(10) for v in row)
+        lines.append(task.ljust(width) + cells)
+    metrics = result.metrics
+    lines.append(f"AUC {metrics['auc']:.3f}   FWT {metrics['fwt']:.3f}   NBT {metrics['nbt']:.3f}")
+    latency = result.act_latency_ms
+    if latency:
+        lines.append(
+            f"act round trip p50 {latency['p50']:.1f} ms, p99 {latency['p99']:.1f} ms "
+            f"over {int(latency['requests'])} requests; {result.adapters} adapters in the policy"
+        )
+    return "\n".join(lines)
+
+
+def demo(
+    data_dir: Path | None = typer.Option(
+        None, help="Fresh (empty or new) directory for all the demo's state; default: a new temp dir."
+    ),
+    tasks: str = typer.Option(
+        DEFAULT_TASKS, help="CW10 tasks, comma-separated, in learning order (one stage each)."
+    ),
+    base: Path = typer.Option(DEFAULT_BASE, help="Base policy checkpoint (what `clare pretrain` wrote)."),
+    episodes: int = typer.Option(10, help="Scripted demonstrations per task."),
+    adapter_steps: int = typer.Option(300, help="Adapter training steps per stage."),
+    discriminator_steps: int = typer.Option(150, help="Discriminator training steps per stage."),
+    rollouts: int = typer.Option(5, help="Evaluation episodes per task and stage."),
+    max_steps: int = typer.Option(200, help="Simulator steps per evaluation episode."),
+    concurrency: int = typer.Option(2, help="act requests in flight at once during evaluation."),
+    port: int = typer.Option(0, help="Loopback port of the service; 0 picks a free one."),
+) -> None:
+    """Run the end-to-end demo on the embedded default: serve, teach three stages, evaluate, report."""
+    began = time.perf_counter()
+    directory = data_dir if data_dir is not None else Path(tempfile.mkdtemp(prefix="clare-demo-"))
+    config = DemoConfig(
+        tasks=[t for t in (p.strip() for p in tasks.split(",")) if t],
+        data_dir=directory.expanduser().resolve(),
+        base=base.expanduser().resolve(),
+        episodes=episodes,
+        adapter_steps=adapter_steps,
+        discriminator_steps=discriminator_steps,
+        rollouts=rollouts,
+        max_steps=max_steps,
+        concurrency=concurrency,
+        port=port,
+    )
+    try:
+        config.check()
+        result = run_demo(config)
+    except DemoError as error:
+        typer.echo(f"demo failed: {error}", err=True)
+        typer.echo("the service is stopped", err=True)
+        raise typer.Exit(code=1) from None
+    typer.echo("")
+    typer.echo(format_result(result))
+    typer.echo(f"dashboard: http://127.0.0.1:{result.port}/dashboard")
+    typer.echo(
+        f"  (the service is stopped now; to browse it again: "
+        f"CLARE_DATA_DIR={config.data_dir} clare serve --port {result.port})"
+    )
+    typer.echo(f"wall time: {time.perf_counter() - began:.0f} s")
