@@ -45,11 +45,11 @@ class DemoConfig:
     tasks: list[str]
     data_dir: Path
     base: Path
-    episodes: int = 10
-    adapter_steps: int = 300
-    discriminator_steps: int = 150
-    rollouts: int = 5
-    max_steps: int = 200
+    episodes: int = 20
+    adapter_steps: int = 150
+    discriminator_steps: int = 50
+    rollouts: int = 10
+    max_steps: int = 150
     concurrency: int = 2
     port: int = 0
     startup_timeout_s: float = 180.0
@@ -347,6 +347,11 @@ def format_result(result: DemoResult) -> str:
     return "\n".join(lines)
 
 
+def _terminated(signum: int, _frame: object) -> None:
+    """SIGTERM unwinds like Ctrl-C, so the service is stopped on the way out."""
+    raise DemoError(f"interrupted by signal {signum}")
+
+
 def demo(
     data_dir: Path | None = typer.Option(
         None, help="Fresh (empty or new) directory for all the demo's state; default: a new temp dir."
@@ -355,11 +360,13 @@ def demo(
         DEFAULT_TASKS, help="CW10 tasks, comma-separated, in learning order (one stage each)."
     ),
     base: Path = typer.Option(DEFAULT_BASE, help="Base policy checkpoint (what `clare pretrain` wrote)."),
-    episodes: int = typer.Option(10, help="Scripted demonstrations per task."),
-    adapter_steps: int = typer.Option(300, help="Adapter training steps per stage."),
-    discriminator_steps: int = typer.Option(150, help="Discriminator training steps per stage."),
-    rollouts: int = typer.Option(5, help="Evaluation episodes per task and stage."),
-    max_steps: int = typer.Option(200, help="Simulator steps per evaluation episode."),
+    episodes: int = typer.Option(20, help="Scripted demonstrations per task."),
+    adapter_steps: int = typer.Option(150, help="Adapter training steps per stage."),
+    discriminator_steps: int = typer.Option(50, help="Discriminator training steps per stage."),
+    rollouts: int = typer.Option(10, help="Evaluation episodes per task and stage."),
+    max_steps: int = typer.Option(
+        150, help="Simulator steps per evaluation episode (the experts need 50-90)."
+    ),
     concurrency: int = typer.Option(2, help="act requests in flight at once during evaluation."),
     port: int = typer.Option(0, help="Loopback port of the service; 0 picks a free one."),
 ) -> None:
@@ -378,6 +385,7 @@ def demo(
         concurrency=concurrency,
         port=port,
     )
+    signal.signal(signal.SIGTERM, _terminated)
     try:
         config.check()
         result = run_demo(config)
