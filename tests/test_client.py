@@ -167,3 +167,29 @@ def test_evaluation_requests_are_checked_by_the_server(api: Api) -> None:
     with pytest.raises(ClientError) as nothing_learned:
         _client(api, "operator").create_evaluation("arm", rollouts=2)
     assert nothing_learned.value.status in (404, 422)
+
+
+def test_act_chunks_serve_a_simulator_batch_one_request_per_row(api: Api) -> None:
+    import torch
+
+    from service.client.sim import ActChunks
+
+    _policy(api)
+    batch = {
+        "observation.state": torch.tensor([STATE, STATE, [0.0, 0.0, 0.0, 1.0]]),
+        "task": ["push", "push", "push"],
+    }
+    with ActChunks(_client(api, "robot"), "arm", version=0, seed=5, concurrency=2) as provider:
+        first = provider(batch)
+        second = provider(batch)
+        provider.reset()
+        again = provider(batch)
+    assert first.shape == (3, 16, STATE_SCHEMA.action_dim)
+    np.testing.assert_array_equal(first[0], first[1])  # one round, one seed: same observation, same chunk
+    assert not np.array_equal(first, second)  # the next round draws the next seed
+    np.testing.assert_array_equal(first, again)  # reset: the evaluation repeats exactly
+    expected = _client(api, "robot").act("arm", STATE, "push", seed=5).actions
+    np.testing.assert_array_equal(first[0], expected)
+    assert provider.versions == {0} and len(provider.latencies_ms) == 9
+    with pytest.raises(ValueError, match="concurrency"):
+        ActChunks(_client(api), "arm", concurrency=0)
