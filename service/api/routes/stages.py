@@ -35,6 +35,33 @@ def check_hyperparameters(policy_config: dict[str, Any], hyperparameters: dict[s
         ) from error
 
 
+def _release_failed_numbers(session: Session, principal: Principal, policy: str, policy_id: int) -> int:
+    """The highest stage number still in use. Stage numbers are version numbers, so failed or cancelled
+    stages after it give their numbers back to the next stage (the audit log keeps what they were);
+    otherwise one failure would stop the policy from ever learning again."""
+    live = (
+        session.scalar(
+            select(func.max(Stage.index)).where(
+                Stage.policy_id == policy_id, Stage.status.in_(("queued", "running", "ready"))
+            )
+        )
+        or 0
+    )
+    for old in session.scalars(select(Stage).where(Stage.policy_id == policy_id, Stage.index > live)):
+        audit(
+            session,
+            principal,
+            "stage.supersede",
+            f"{policy}/stages/{old.index}",
+            status=old.status,
+            error=old.error,
+            dataset_id=old.dataset_id,
+        )
+        session.delete(old)
+    session.flush()
+    return live
+
+
 @router.post(
     "",
     status_code=status.HTTP_202_ACCEPTED,
@@ -54,7 +81,7 @@ def create_stage(
     if dataset is None or dataset.policy_id != row.id or dataset.status != "ready":
         raise ApiError(404, "unknown_dataset", f"policy {policy!r} has no ready dataset {body.dataset_id}")
     check_hyperparameters(row.policy_config, body.hyperparameters)
-    last = session.scalar(select(func.max(Stage.index)).where(Stage.policy_id == row.id)) or 0
+    last = _release_failed_numbers(session, principal, policy, row.id)
     stage = Stage(
         policy_id=row.id,
         index=last + 1,
