@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 from sqlalchemy import event, func, select, update
 
-from service.registry.models import Adapter, Discriminator, Evaluation, Policy, PolicyLease, Stage
+from service.registry.models import Adapter, AuditEntry, Discriminator, Evaluation, Policy, PolicyLease, Stage
 from service.registry.session import engine_for, session_factory, session_scope
 from tests.test_service_support import (
     Api,
@@ -94,7 +94,9 @@ def test_progress_is_written_at_a_bounded_rate_and_cancel_stops_training(api: Ap
         job.start()
         progress = wait_for(
             lambda: (
-                (p := stage_row(api, "arm", 1)["progress"])["phase"] == "adapters" and p["step"] > 0 and p
+                (p := stage_row(api, "arm", 1)["progress"])["phase"] == "adapters"
+                and p["eta_s"] is not None
+                and p
             ),
             60,
             "adapter training to report progress",
@@ -106,6 +108,8 @@ def test_progress_is_written_at_a_bounded_rate_and_cancel_stops_training(api: Ap
         # Thousands of steps a second would be thousands of writes; the monitor writes about 4 a second.
         assert 2 <= len(statements) - writes <= 1.5 / 0.25 + 3, time.monotonic() - began
         assert stage_row(api, "arm", 1)["progress"]["step"] > progress["step"]
+        # Queued behind stage 1 while it trains; once stage 1 is cancelled it cannot follow it.
+        (behind,) = _teach(api, tmp_path / "b", ["task 1"])
 
         response = api.request("POST", "/v1/policies/arm/stages/1/cancel", role="operator")
         assert response.status_code == 200 and response.json()["status"] == "cancelled"
@@ -113,19 +117,28 @@ def test_progress_is_written_at_a_bounded_rate_and_cancel_stops_training(api: Ap
         assert not job.is_alive()
     finally:
         event.remove(engine, "before_cursor_execute", count)
-    assert outcome["result"].finished == {stage_id: "cancelled"}
+    assert outcome["result"].finished == {stage_id: "cancelled", behind: "failed"}
+    assert "stage 1 is cancelled" in stage_row(api, "arm", 2)["error"]
     row = stage_row(api, "arm", 1)
     assert row["status"] == "cancelled" and row["artifact_key"] is None and row["record"] is None
     assert _count(api, Adapter) == _count(api, Discriminator) == 0
     assert api.request("GET", "/v1/policies/arm", role="viewer").json()["current_version"] == 0
     assert api.request("POST", "/v1/policies/arm/stages/1/cancel", role="operator").status_code == 200
 
-    # A stage queued behind a cancelled one cannot be learned as its successor: it fails, saying why.
-    (second,) = _teach(api, tmp_path / "b", ["task 1"])
-    assert run_stage_job(second, api.settings, store=api.store).finished == {second: "failed"}
-    assert "stage 1 is cancelled" in stage_row(api, "arm", 2)["error"]
     response = api.request("POST", "/v1/policies/arm/stages/2/cancel", role="operator")
     assert response.status_code == 409 and response.json()["error"]["code"] == "stage_finished"
+
+    # The next stage submitted takes number 1 back (the audit log keeps what 1 and 2 were) and learns.
+    (again,) = _teach(api, tmp_path / "c", ["task 2"])
+    assert [s["index"] for s in api.request("GET", "/v1/policies/arm/stages", role="viewer").json()] == [1]
+    assert run_stage_job(again, api.settings, store=api.store).finished == {again: "ready"}
+    assert api.request("GET", "/v1/policies/arm", role="viewer").json()["current_version"] == 1
+    with session_scope(api.settings.database_url) as session:
+        superseded = session.scalars(select(AuditEntry).where(AuditEntry.action == "stage.supersede")).all()
+        assert sorted((e.target, e.details["status"]) for e in superseded) == [
+            ("arm/stages/1", "cancelled"),
+            ("arm/stages/2", "failed"),
+        ]
 
 
 def _orphan(api: Api, stage_id: int, attempts: int, owner: str, expires_in: float) -> None:

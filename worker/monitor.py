@@ -55,6 +55,7 @@ class StageMonitor:
         self._latest: dict[str, Any] = idle_progress("loading")
         self._phase: str | None = None
         self._phase_began = time.monotonic()
+        self._phase_first_step = 0
         self._thread = threading.Thread(target=self._run, name=f"stage-{stage_id}-monitor", daemon=True)
 
     def __enter__(self) -> StageMonitor:
@@ -74,9 +75,10 @@ class StageMonitor:
     def progress(self, phase: str, step: int, total: int, loss: float) -> None:
         """run_stage's callback: note where training is, and stop it if it should stop."""
         now = time.monotonic()
-        if phase != self._phase:
-            self._phase, self._phase_began = phase, now
-        eta = (total - step) * (now - self._phase_began) / step if step > 0 else None
+        if phase != self._phase:  # rates are measured from the phase's first report (a resume may start late)
+            self._phase, self._phase_began, self._phase_first_step = phase, now, step
+        done = step - self._phase_first_step
+        eta = (total - step) * (now - self._phase_began) / done if done > 0 else None
         with self._lock:
             self._latest = {
                 "phase": phase,
