@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from alembic import context
-from sqlalchemy import pool
 
 from service.registry import models  # noqa: F401  (registers every table on Base.metadata)
 from service.registry.base import Base
@@ -28,7 +27,6 @@ def run_migrations_online() -> None:
     url = config.get_main_option("sqlalchemy.url")
     assert url is not None
     engine = make_engine(url)
-    engine.pool = pool.NullPool(engine.pool._creator)  # one-shot connection for the migration
     with engine.connect() as connection:
         context.configure(connection=connection, target_metadata=target_metadata, render_as_batch=True)
         with context.begin_transaction():
