@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -176,7 +176,7 @@ class PolicyMethod:
         """The run's settings with a seed of its own per stage."""
         if stage_index < 1:
             raise ValueError(f"stages are numbered from 1, got {stage_index}")
-        return TrainSettings(**{**self.settings.__dict__, "seed": self.settings.seed * 1000 + stage_index})
+        return replace(self.settings, seed=self.settings.seed * 1000 + stage_index)
 
     def sampler(self, dataset: EpisodeDataset, stage_index: int) -> FrameSampler:
         return FrameSampler(dataset, self.policy.config.chunk_size, self.stage_settings(stage_index).seed)

@@ -8,6 +8,7 @@ per tensor; one-dimensional ones (biases, norms) learn in the first stage only, 
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Any
 
 import torch
@@ -88,7 +89,7 @@ class PackNet(PolicyMethod):
         # Retraining moves only the kept weights: earlier stages' and the pruned zeros stay put.
         self.frozen = [~k for k in kept]
         self._snapshot()
-        retrain = TrainSettings(**{**settings.__dict__, "seed": settings.seed + 1})
+        retrain = replace(settings, seed=settings.seed + 1)
         retrain_info = train(
             self.policy,
             sample,

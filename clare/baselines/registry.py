@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 from clare.baselines.base import ContinualMethod, TrainSettings
 from clare.baselines.clare_method import ClareMethod
 from clare.baselines.er import ExperienceReplay
@@ -32,7 +34,7 @@ def make_method(
     if name == "seqfft":
         return SeqFFT(base, settings)
     if name == "seqlora":
-        return SeqLoRA(base, TrainSettings(**{**settings.__dict__, "lr": LORA_LR}))
+        return SeqLoRA(base, replace(settings, lr=LORA_LR))
     if name == "er":
         return ExperienceReplay(base, settings)
     if name == "packnet":
