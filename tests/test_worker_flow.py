@@ -32,7 +32,7 @@ from tests.test_worker_support import (
 )
 
 STAGE_TIMEOUT_S = 150
-LONG_STAGE_STEPS = 1500  # a few seconds of training: long enough to act (and to kill) mid-stage
+LONG_STAGE_STEPS = 800  # a few seconds of training: long enough to act (and to kill) mid-stage
 
 
 def _celery_api(settings: Settings) -> Iterator[Api]:
