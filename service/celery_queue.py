@@ -15,6 +15,8 @@ from service.jobs import EvaluationRequest
 
 RUN_STAGE_TASK = "clare.run_stage"
 EVALUATE_TASK = "clare.evaluate"
+# An unreachable broker fails the request (503) within seconds instead of hanging it.
+RETRY_POLICY = {"max_retries": 2, "interval_start": 0.2, "interval_step": 0.5, "interval_max": 1.0}
 
 
 class CeleryStageQueue:
@@ -26,7 +28,9 @@ class CeleryStageQueue:
         self.client.conf.update(task_serializer="json", accept_content=["json"], task_ignore_result=True)
 
     def enqueue(self, stage_id: int) -> None:
-        self.client.send_task(RUN_STAGE_TASK, args=[stage_id], ignore_result=True)
+        self.client.send_task(RUN_STAGE_TASK, args=[stage_id], ignore_result=True, retry_policy=RETRY_POLICY)
 
     def enqueue_evaluation(self, request: EvaluationRequest) -> None:
-        self.client.send_task(EVALUATE_TASK, kwargs=asdict(request), ignore_result=True)
+        self.client.send_task(
+            EVALUATE_TASK, kwargs=asdict(request), ignore_result=True, retry_policy=RETRY_POLICY
+        )

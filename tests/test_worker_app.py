@@ -76,3 +76,30 @@ def test_stage_jobs_survive_a_lost_worker_by_configuration(tmp_path: Path) -> No
 
     production = make_celery(Settings(data_dir=tmp_path, broker_url="redis://127.0.0.1:6379/0"))
     assert production.conf.broker_transport_options["visibility_timeout"] >= 6 * 3600
+
+
+def test_an_unreachable_broker_fails_the_hand_off_fast_and_leaves_no_stage(
+    settings: Settings, tmp_path: Path
+) -> None:
+    import time
+
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+    from service.celery_queue import CeleryStageQueue
+    from service.registry.models import Stage
+    from service.registry.session import session_scope
+    from tests.test_service_support import STATE_SCHEMA, TINY, episodes, hdf5_file
+
+    dead = settings.model_copy(update={"broker_url": "redis://127.0.0.1:1/0", "dev_no_auth": True})
+    with TestClient(create_app(dead, queue=CeleryStageQueue(dead))) as client:
+        body = {"name": "arm", "feature_schema": STATE_SCHEMA.to_dict(), "preset": "tiny", "overrides": TINY}
+        assert client.post("/v1/policies", json=body).status_code == 201
+        with hdf5_file(episodes(STATE_SCHEMA), tmp_path).open("rb") as handle:
+            dataset = client.post("/v1/policies/arm/datasets", files={"file": ("d.hdf5", handle)}).json()
+        began = time.monotonic()
+        response = client.post("/v1/policies/arm/stages", json={"dataset_id": dataset["id"]})
+        assert time.monotonic() - began < 15
+    assert response.status_code == 503 and response.json()["error"]["code"] == "queue_unavailable"
+    with session_scope(dead.database_url) as session:
+        assert session.query(Stage).count() == 0
