@@ -46,11 +46,12 @@ class DemoConfig:
     data_dir: Path
     base: Path
     episodes: int = 20
-    adapter_steps: int = 150
-    discriminator_steps: int = 50
-    rollouts: int = 10
+    adapter_steps: int = 300
+    discriminator_steps: int = 100
+    rollouts: int = 20
     max_steps: int = 150
     concurrency: int = 2
+    threads: int = 1
     port: int = 0
     startup_timeout_s: float = 180.0
     stage_timeout_s: float = 1200.0
@@ -71,7 +72,14 @@ class DemoConfig:
         outside = [name for name in names if name not in CW10]
         if outside and not problems:  # the base was pre-trained on tasks outside CW10
             problems.append(f"{outside} are not in the CW10 sequence ({', '.join(CW10)})")
-        for name in ("episodes", "adapter_steps", "discriminator_steps", "rollouts", "concurrency"):
+        for name in (
+            "episodes",
+            "adapter_steps",
+            "discriminator_steps",
+            "rollouts",
+            "concurrency",
+            "threads",
+        ):
             if getattr(self, name) < 1:
                 problems.append(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
         if not 1 <= self.max_steps <= 500:
@@ -105,11 +113,14 @@ def free_port() -> int:
         return int(sock.getsockname()[1])
 
 
-def embedded_env(data_dir: Path) -> dict[str, str]:
-    """This process's environment with every CLARE_ setting removed but the data directory: the demo
-    always runs on the embedded default, whatever the shell points at."""
+def embedded_env(data_dir: Path, threads: int) -> dict[str, str]:
+    """This process's environment with every CLARE_ setting removed but the data directory (the demo
+    always runs on the embedded default, whatever the shell points at), and ``threads`` torch threads
+    per process: on a small, shared machine two OpenMP threads per process fight over the cores and
+    a training step gets 10x slower than with one."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("CLARE_")}
     env.update(CLARE_DATA_DIR=str(data_dir), CLARE_LOG_LEVEL="WARNING")
+    env.update(OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
     return env
 
 
@@ -132,9 +143,10 @@ def admin_key(data_dir: Path) -> str:
 class EmbeddedService:
     """``clare serve`` (uvicorn + embedded worker) as a child process; ``stop`` always leaves it down."""
 
-    def __init__(self, data_dir: Path, port: int) -> None:
+    def __init__(self, data_dir: Path, port: int, threads: int = 1) -> None:
         self.data_dir = data_dir
         self.port = port
+        self.threads = threads
         self.url = f"http://127.0.0.1:{port}"
         self.log_path = data_dir / "serve.log"
         self.process: subprocess.Popen[bytes] | None = None
@@ -147,7 +159,7 @@ class EmbeddedService:
         with self.log_path.open("wb") as log:
             self.process = subprocess.Popen(
                 command,
-                env=embedded_env(self.data_dir),
+                env=embedded_env(self.data_dir, self.threads),
                 stdout=log,
                 stderr=subprocess.STDOUT,
                 start_new_session=True,
@@ -278,7 +290,7 @@ def run_demo(config: DemoConfig, log: Log = typer.echo) -> DemoResult:
 
     config.data_dir.mkdir(parents=True, exist_ok=True)
     key = admin_key(config.data_dir)
-    service = EmbeddedService(config.data_dir, config.port or free_port())
+    service = EmbeddedService(config.data_dir, config.port or free_port(), config.threads)
     log(f"starting the service on {service.url} (data in {config.data_dir}, log {service.log_path})")
     n = len(config.tasks)
     result = DemoResult(config.tasks, [[None] * n for _ in range(n)], {}, port=service.port)
@@ -361,13 +373,14 @@ def demo(
     ),
     base: Path = typer.Option(DEFAULT_BASE, help="Base policy checkpoint (what `clare pretrain` wrote)."),
     episodes: int = typer.Option(20, help="Scripted demonstrations per task."),
-    adapter_steps: int = typer.Option(150, help="Adapter training steps per stage."),
-    discriminator_steps: int = typer.Option(50, help="Discriminator training steps per stage."),
-    rollouts: int = typer.Option(10, help="Evaluation episodes per task and stage."),
+    adapter_steps: int = typer.Option(300, help="Adapter training steps per stage."),
+    discriminator_steps: int = typer.Option(100, help="Discriminator training steps per stage."),
+    rollouts: int = typer.Option(20, help="Evaluation episodes per task and stage."),
     max_steps: int = typer.Option(
         150, help="Simulator steps per evaluation episode (the experts need 50-90)."
     ),
     concurrency: int = typer.Option(2, help="act requests in flight at once during evaluation."),
+    threads: int = typer.Option(1, help="torch threads of the service's processes (API and worker)."),
     port: int = typer.Option(0, help="Loopback port of the service; 0 picks a free one."),
 ) -> None:
     """Run the end-to-end demo on the embedded default: serve, teach three stages, evaluate, report."""
@@ -383,6 +396,7 @@ def demo(
         rollouts=rollouts,
         max_steps=max_steps,
         concurrency=concurrency,
+        threads=threads,
         port=port,
     )
     signal.signal(signal.SIGTERM, _terminated)
