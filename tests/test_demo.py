@@ -96,6 +96,9 @@ def test_the_report_shows_the_matrix_and_metrics() -> None:
     assert lines[3].split() == ["push-back", "-", "40%"]
     assert "AUC 0.500" in lines[4] and "FWT 0.600" in lines[4] and "NBT 0.200" in lines[4]
     assert "p50 12.0 ms" in lines[5] and "40 requests" in lines[5] and "9 adapters" in lines[5]
+    result.registry_matrix = [[1.0, 0.5], [None, 1.0]]
+    assert "the worker's own evaluation" in format_result(result).splitlines()[5]
+    assert "AUC 0.875" in format_result(result).splitlines()[5] and "NBT 0.500" in format_result(result)
 
 
 def _port_open(port: int) -> bool:
@@ -125,6 +128,8 @@ def test_the_demo_end_to_end_on_a_tiny_base(tmp_path: Path, tiny_base: Path) -> 
     assert result.matrix == [[result.matrix[0][0]]] and 0.0 <= result.matrix[0][0] <= 1.0
     assert set(result.metrics) == {"auc", "fwt", "nbt"}
     assert result.adapters > 0 and result.act_latency_ms["requests"] >= 2  # 16 steps: two chunks
+    assert result.registry_matrix is not None and len(result.registry_matrix) == 1
+    assert 0.0 <= result.registry_matrix[0][0] <= 1.0  # the worker's own evaluation, for the dashboard
     assert any("stage 1 (faucet-close) ready" in line for line in log)
     assert not _port_open(result.port)  # the service is stopped
     with sqlite3.connect(config.data_dir / "registry.db") as registry:

@@ -52,6 +52,7 @@ class DemoConfig:
     max_steps: int = 150
     concurrency: int = 2
     threads: int = 1
+    registry_eval: bool = True
     port: int = 0
     startup_timeout_s: float = 180.0
     stage_timeout_s: float = 1200.0
@@ -105,6 +106,7 @@ class DemoResult:
     act_latency_ms: dict[str, float] = field(default_factory=dict)
     adapters: int = 0
     port: int = 0
+    registry_matrix: list[list[float | None]] | None = None
 
 
 def free_port() -> int:
@@ -279,6 +281,29 @@ def _wait_until_served(client: Any, version: int, state_dim: int, timeout_s: flo
         time.sleep(0.5)
 
 
+def _registry_matrix(client: Any, n: int, timeout_s: float) -> list[list[float | None]]:
+    """Wait for the worker's own evaluations (what the dashboard shows) of every stage; r[n][m]."""
+    from tqdm.auto import tqdm
+
+    expected = n * (n + 1) // 2
+    deadline = time.monotonic() + timeout_s
+    with tqdm(total=expected, desc="worker evaluations", unit="cell", leave=False) as bar:
+        while True:
+            rows = client.list_evaluations(POLICY)
+            bar.update(len(rows) - bar.n)
+            if len(rows) >= expected:
+                break
+            if time.monotonic() >= deadline:
+                raise DemoError(
+                    f"the worker stored {len(rows)} of {expected} evaluations in {timeout_s:.0f} s"
+                )
+            time.sleep(1.0)
+    matrix: list[list[float | None]] = [[None] * n for _ in range(n)]
+    for row in rows:
+        matrix[row.task_index - 1][row.stage_index - 1] = row.success_rate
+    return matrix
+
+
 def run_demo(config: DemoConfig, log: Log = typer.echo) -> DemoResult:
     """Everything between starting and stopping the service; raises DemoError on any failure."""
     import numpy as np
@@ -324,6 +349,12 @@ def run_demo(config: DemoConfig, log: Log = typer.echo) -> DemoResult:
                         result.matrix[row][m - 1] = scores[name].success_rate
                     rates = ", ".join(f"{name} {scores[name].success_rate:.0%}" for name in config.tasks[:m])
                     log(f"after stage {m}: {rates} ({result.eval_seconds[-1]:.0f} s)")
+                    if config.registry_eval:
+                        client.create_evaluation(
+                            POLICY, version=m, rollouts=config.rollouts, max_steps=config.max_steps
+                        )
+            if config.registry_eval:
+                result.registry_matrix = _registry_matrix(client, n, config.stage_timeout_s)
             result.adapters = len(client.list_adapters(POLICY))
     except ClientError as error:
         raise DemoError(f"the service refused a request: {error}\n{service.log_tail()}") from error
@@ -342,6 +373,8 @@ def run_demo(config: DemoConfig, log: Log = typer.echo) -> DemoResult:
 
 def format_result(result: DemoResult) -> str:
     """The success matrix r[n][m] (rows: tasks in learning order, columns: after stage m) and metrics."""
+    from clare.bench.metrics import compute
+
     width = max(len(task) for task in result.tasks) + 2
     header = "task".ljust(width) + "".join(f"stage {m:<4d}" for m in range(1, len(result.tasks) + 1))
     lines = ["success rate r[n][m] (after stage m, through the act endpoint):", header]
@@ -350,6 +383,12 @@ def format_result(result: DemoResult) -> str:
         lines.append(task.ljust(width) + cells)
     metrics = result.metrics
     lines.append(f"AUC {metrics['auc']:.3f}   FWT {metrics['fwt']:.3f}   NBT {metrics['nbt']:.3f}")
+    if result.registry_matrix is not None:
+        registry = compute(result.registry_matrix)
+        lines.append(
+            f"the worker's own evaluation (in the registry, on the dashboard): AUC {registry.auc:.3f}   "
+            f"FWT {registry.fwt:.3f}   NBT {registry.nbt:.3f}"
+        )
     latency = result.act_latency_ms
     if latency:
         lines.append(
@@ -381,6 +420,9 @@ def demo(
     ),
     concurrency: int = typer.Option(2, help="act requests in flight at once during evaluation."),
     threads: int = typer.Option(1, help="torch threads of the service's processes (API and worker)."),
+    registry_eval: bool = typer.Option(
+        True, help="Also have the worker evaluate each stage, so the dashboard shows the matrix."
+    ),
     port: int = typer.Option(0, help="Loopback port of the service; 0 picks a free one."),
 ) -> None:
     """Run the end-to-end demo on the embedded default: serve, teach three stages, evaluate, report."""
@@ -397,6 +439,7 @@ def demo(
         max_steps=max_steps,
         concurrency=concurrency,
         threads=threads,
+        registry_eval=registry_eval,
         port=port,
     )
     signal.signal(signal.SIGTERM, _terminated)
