@@ -26,10 +26,13 @@ def images_to_float(images: torch.Tensor, mean: torch.Tensor, std: torch.Tensor)
 
 
 class SmallCNN(nn.Module):
-    """Strided conv stack with GroupNorm (no batch statistics, so train and eval agree), pooled to 4x4.
+    """Strided conv stack with GroupNorm (no batch statistics, so train and eval agree), then a 1x1
+    conv that squeezes the channels, pooled to 4x4.
 
     Keeping a coarse 4x4 grid instead of a global average preserves where things are in the image,
-    which manipulation needs.
+    which manipulation needs. Squeezing to ``channels[-1] // 8`` channels first keeps the feature at a
+    few hundred dimensions instead of thousands: the camera projection, and the adapters and
+    discriminators CLARE grows on it, are sized by it, and at batch 1 their cost is reading weights.
     """
 
     grid = 4
@@ -46,8 +49,11 @@ class SmallCNN(nn.Module):
                 nn.ReLU(),
             ]
             in_ch = ch
-        self.net = nn.Sequential(*layers, nn.AdaptiveAvgPool2d(self.grid), nn.Flatten())
-        self.out_dim = in_ch * self.grid * self.grid
+        squeezed = max(8, in_ch // 8)
+        self.net = nn.Sequential(
+            *layers, nn.Conv2d(in_ch, squeezed, 1), nn.AdaptiveAvgPool2d(self.grid), nn.Flatten()
+        )
+        self.out_dim = squeezed * self.grid * self.grid
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD), persistent=False)
 
