@@ -89,13 +89,14 @@ class StackedDiscriminators:
     def errors(self, x: torch.Tensor) -> torch.Tensor:
         """Errors (J, B) of every discriminator on x (B, ..., D)."""
         flat = x.reshape(-1, x.shape[-1])
-        h = flat
+        last = len(self.weights) - 1
+        h = flat.expand(self.error_mean.shape[0], *flat.shape)  # (J, N, D), a view: no copy
         for index, (weight, bias) in enumerate(zip(self.weights, self.biases, strict=True)):
-            h = torch.baddbmm(bias, h, weight) if h.dim() == 3 else torch.matmul(h, weight) + bias
-            if index < len(self.weights) - 1:
-                h = torch.relu(h)
-        error = (h - flat).norm(dim=-1)  # (J, N)
-        return error.reshape(error.shape[0], x.shape[0], -1).mean(-1)
+            h = torch.baddbmm(bias, h, weight)
+            if index < last:
+                h = h.relu_()
+        error = torch.linalg.vector_norm(h.sub_(flat), dim=-1)  # (J, N)
+        return error.view(error.shape[0], x.shape[0], -1).mean(-1)
 
     def z_scores(self, errors: torch.Tensor) -> torch.Tensor:
         """Per-sample ``(e - mu) / sigma`` (J, B); Eq. 6 is its mean over the data."""
