@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from clare.continual.config import ClareConfig
@@ -21,7 +22,9 @@ class MLPAdapter(nn.Module):
         nn.init.zeros_(self.up.bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.up(torch.relu(self.down(x)))
+        # functional calls skip two submodule dispatches: this runs at every integration step
+        down, up = self.down, self.up
+        return F.linear(torch.relu(F.linear(x, down.weight, down.bias)), up.weight, up.bias)
 
 
 class LoRAAdapter(nn.Module):

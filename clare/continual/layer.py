@@ -34,19 +34,30 @@ class LayerDecision:
     groups: list[tuple[int, torch.Tensor]] = field(default_factory=list)
     discriminator: torch.Tensor | None = None  # (B,) long, argmin of the errors
     errors: torch.Tensor | None = None  # (J, B)
-    z_scores: torch.Tensor | None = None  # (J, B)
+    stack: StackedDiscriminators | None = None  # whose running statistics turn errors into z-scores
+
+    @property
+    def z_scores(self) -> torch.Tensor | None:
+        """(J, B), computed when asked for: most calls (a robot's act) never read them."""
+        if self.errors is None or self.stack is None:
+            return None
+        return self.stack.z_scores(self.errors)
 
     @classmethod
-    def from_adapters(cls, adapter: torch.Tensor, **evidence: torch.Tensor | None) -> LayerDecision:
+    def from_adapters(cls, adapter: torch.Tensor, **evidence: object) -> LayerDecision:
         if adapter.numel() == 1 or bool(adapter.min() == adapter.max()):
-            return cls(adapter, int(adapter[0]), [], **evidence)
+            return cls(adapter, int(adapter[0]), [], **evidence)  # type: ignore[arg-type]
         groups = [(int(k), (adapter == k).nonzero().squeeze(1)) for k in torch.unique(adapter).tolist()]
-        return cls(adapter, None, groups, **evidence)
+        return cls(adapter, None, groups, **evidence)  # type: ignore[arg-type]
 
 
 @dataclass
 class _Session:
+    """One routing session of one layer: the decision, and for a uniform one the adapter it runs."""
+
     decision: LayerDecision | None = None
+    uniform: bool = False
+    adapter: nn.Module | None = None
 
 
 class RoutingState(threading.local):
@@ -151,9 +162,7 @@ class ClareLayer(nn.Module):
             adapter = links[stages - 1]
         else:
             adapter = links[chosen]
-        return LayerDecision.from_adapters(
-            adapter, discriminator=chosen, errors=errors, z_scores=stack.z_scores(errors)
-        )
+        return LayerDecision.from_adapters(adapter, discriminator=chosen, errors=errors, stack=stack)
 
     def _decision_for(self, x: torch.Tensor) -> LayerDecision:
         state = self.routing
@@ -163,7 +172,10 @@ class ClareLayer(nn.Module):
         if session.decision is None:
             if state.capture is not None:
                 state.capture.append(x.detach())
-            session.decision = self.decide(x)
+            decision = session.decision = self.decide(x)
+            if decision.uniform is not None:
+                session.uniform = True
+                session.adapter = None if decision.uniform == NO_ADAPTER else self.adapters[decision.uniform]
         decision = session.decision
         if decision.adapter.shape[0] != x.shape[0]:
             raise RuntimeError(
@@ -188,6 +200,11 @@ class ClareLayer(nn.Module):
 
     def _add_adapter_output(self, module: nn.Module, args: tuple, output: torch.Tensor) -> torch.Tensor:
         x = args[0]
+        session = self.routing.session
+        if session is not None and session.uniform and session.decision.adapter.shape[0] == x.shape[0]:
+            # every integration step after the routing call: one adapter, no further lookups
+            adapter = session.adapter
+            return output if adapter is None else output + adapter(x)
         delta = self.delta(x, self._decision_for(x))
         return output if delta is None else output + delta
 
