@@ -11,7 +11,7 @@ discriminator of every layer; both grow with the modules' sizes (the paper prese
 adapters and D-256-128-256-D discriminators dwarf a small base), while routing once per
 observation keeps the cost independent of the number of integration steps.
 
-    python benchmarks/routing_overhead.py [--preset small] [--camera 96] [--json out.json]
+    OMP_NUM_THREADS=1 python benchmarks/routing_overhead.py [--preset small] [--camera 96 0] [--json out.json]
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ import statistics
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -80,21 +81,38 @@ def synthesize_stages(model: ClarePolicy, stages: int, seed: int) -> None:
                 discriminator.error_std.fill_(float(rng.uniform(0.5, 1)))
 
 
-def paired_times(runs: list[Callable[[], object]], repeats: int) -> list[tuple[float, float]]:
-    """(fastest, median) seconds of each run, measured in turns so a busy machine slows them alike.
+@dataclass
+class Timing:
+    """Fastest and median of one run's repeats, in CPU seconds of this process and in wall seconds."""
 
-    The fastest run is the headline: on a shared machine it is the best estimate of the latency
-    without interference; the median is reported beside it.
+    cpu: float
+    cpu_median: float
+    wall: float
+    wall_median: float
+
+
+def paired_times(runs: list[Callable[[], object]], repeats: int, warmup: int = 3) -> list[Timing]:
+    """Each run timed ``repeats`` times in turns, after ``warmup`` untimed turns.
+
+    Taking turns makes a busy machine slow the runs alike. CPU time (``time.process_time``) leaves
+    out the time the process waits for a core, which on a shared machine swamps wall time; the
+    fastest repeat is the headline, the median is reported beside it.
     """
-    for run in runs:
-        run()
-    times: list[list[float]] = [[] for _ in runs]
-    for _ in range(repeats):
-        for run, samples in zip(runs, times, strict=True):
-            began = time.perf_counter()
+    for _ in range(warmup):
+        for run in runs:
             run()
-            samples.append(time.perf_counter() - began)
-    return [(min(samples), statistics.median(samples)) for samples in times]
+    cpu: list[list[float]] = [[] for _ in runs]
+    wall: list[list[float]] = [[] for _ in runs]
+    for _ in range(repeats):
+        for run, cpu_samples, wall_samples in zip(runs, cpu, wall, strict=True):
+            began_cpu, began_wall = time.process_time(), time.perf_counter()
+            run()
+            wall_samples.append(time.perf_counter() - began_wall)
+            cpu_samples.append(time.process_time() - began_cpu)
+    return [
+        Timing(min(c), statistics.median(c), min(w), statistics.median(w))
+        for c, w in zip(cpu, wall, strict=True)
+    ]
 
 
 def reference_scheme(model: ClarePolicy, batch: dict, seed: int) -> torch.Tensor:
@@ -116,22 +134,23 @@ def measure(preset: str, camera: int, clare: str, repeats: int) -> list[dict]:
     counts = {1: repeats, 64: max(3, repeats // 8)}
     rows = []
     grown = 0
-    for stages in tqdm(STAGES, desc=f"clare={clare}"):
+    for stages in tqdm(STAGES, desc=f"camera={camera} clare={clare}"):
         synthesize_stages(model, stages - grown, seed=stages)
         grown = stages
         for size, batch in batches.items():
-            (base_s, base_med), (clare_s, clare_med) = paired_times(
+            plain_t, clare_t = paired_times(
                 [
                     lambda b=batch: plain.predict_action_chunk(b, seed=0),
                     lambda b=batch: model.predict_action_chunk(b, seed=0),
                 ],
                 counts[size],
             )
-            ((reference_s, _),) = paired_times(
-                [lambda b=batch: reference_scheme(model, b, 0)], 1 if size > 1 else 5
+            (reference_t,) = paired_times(
+                [lambda b=batch: reference_scheme(model, b, 0)], 1 if size > 1 else 5, warmup=1
             )
             rows.append(
                 {
+                    "camera": camera,
                     "clare": clare,
                     "stages": stages,
                     "adapters": sum(len(layer.adapters) for layer in model.expandable()),
@@ -139,64 +158,86 @@ def measure(preset: str, camera: int, clare: str, repeats: int) -> list[dict]:
                         p.numel() for layer in model.expandable() for p in layer.discriminators.parameters()
                     ),
                     "batch": size,
-                    "base_ms": 1e3 * base_s,
-                    "clare_ms": 1e3 * clare_s,
-                    "clare_ratio": clare_s / base_s,
-                    "clare_ratio_median": clare_med / base_med,
-                    "reference_ms": 1e3 * reference_s,
-                    "reference_ratio": reference_s / base_s,
+                    "base_ms": 1e3 * plain_t.cpu,
+                    "clare_ms": 1e3 * clare_t.cpu,
+                    "clare_ratio": clare_t.cpu / plain_t.cpu,
+                    "clare_ratio_median": clare_t.cpu_median / plain_t.cpu_median,
+                    "clare_ratio_wall": clare_t.wall / plain_t.wall,
+                    "reference_ms": 1e3 * reference_t.cpu,
+                    "reference_ratio": reference_t.cpu / plain_t.cpu,
                 }
             )
     return rows
 
 
+HEADER = (
+    "camera",
+    "clare",
+    "stages",
+    "adapters",
+    "disc Mparams",
+    "batch",
+    "base ms",
+    "clare ms",
+    "ratio",
+    "(median)",
+    "(wall)",
+    "ref ms",
+    "ref ratio",
+)
+
+
+def table_row(r: dict) -> tuple:
+    return (
+        r["camera"],
+        r["clare"],
+        r["stages"],
+        r["adapters"],
+        f"{r['discriminator_params'] / 1e6:.2f}",
+        r["batch"],
+        f"{r['base_ms']:.2f}",
+        f"{r['clare_ms']:.2f}",
+        f"{r['clare_ratio']:.3f}",
+        f"{r['clare_ratio_median']:.3f}",
+        f"{r['clare_ratio_wall']:.3f}",
+        f"{r['reference_ms']:.2f}",
+        f"{r['reference_ratio']:.2f}",
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", default="small", help="policy preset (tiny, small, paper)")
-    parser.add_argument("--camera", type=int, default=96, help="camera size in pixels; 0 for no camera")
+    parser.add_argument(
+        "--camera", type=int, nargs="+", default=[96, 0], help="camera sizes in pixels; 0 for state only"
+    )
     parser.add_argument("--clare", nargs="+", default=["small", "paper"], help="CLARE presets to measure")
     parser.add_argument("--repeats", type=int, default=30)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--json", type=Path, default=None, help="also write the results here")
     args = parser.parse_args(argv)
+    if args.repeats <= 0 or args.threads <= 0 or any(c < 0 for c in args.camera):
+        parser.error("--repeats and --threads must be positive and --camera sizes not negative")
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    rows = [row for clare in args.clare for row in measure(args.preset, args.camera, clare, args.repeats)]
-    print(f"policy preset={args.preset} camera={args.camera}px threads={args.threads} batch sizes={BATCHES}")
-    header = (
-        "clare",
-        "stages",
-        "adapters",
-        "disc Mparams",
-        "batch",
-        "base ms",
-        "clare ms",
-        "ratio",
-        "(median)",
-        "ref ms",
-        "ref ratio",
+    rows = [
+        row
+        for camera in args.camera
+        for clare in args.clare
+        for row in measure(args.preset, camera, clare, args.repeats)
+    ]
+    print(
+        f"policy preset={args.preset} threads={args.threads} batch sizes={BATCHES}; "
+        "ms are CPU time of the fastest repeat; ratio = CLARE / base (median and wall-clock beside it)"
     )
-    print(" ".join(f"{h:>12}" for h in header))
+    print(" ".join(f"{h:>12}" for h in HEADER))
     for r in rows:
-        values = (
-            r["clare"],
-            r["stages"],
-            r["adapters"],
-            f"{r['discriminator_params'] / 1e6:.2f}",
-            r["batch"],
-            f"{r['base_ms']:.2f}",
-            f"{r['clare_ms']:.2f}",
-            f"{r['clare_ratio']:.3f}",
-            f"{r['clare_ratio_median']:.3f}",
-            f"{r['reference_ms']:.2f}",
-            f"{r['reference_ratio']:.2f}",
-        )
-        print(" ".join(f"{v:>12}" for v in values))
+        print(" ".join(f"{v:>12}" for v in table_row(r)))
     for r in rows:
         if r["stages"] == 40 and r["batch"] == 1:
             verdict = "meets" if r["clare_ratio"] <= TARGET else "misses"
             print(
-                f"clare={r['clare']}, 40 stages, batch 1: "
+                f"camera={r['camera']}px clare={r['clare']}, 40 stages, batch 1: "
                 f"{r['clare_ratio']:.3f}x the base ({verdict} {TARGET:.2f}x)"
             )
     if args.json is not None:
