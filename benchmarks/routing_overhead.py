@@ -9,7 +9,10 @@ Where the time goes at batch 1 on a CPU: memory traffic, not arithmetic. Each in
 reads the chosen adapter of every AdaLN layer, and the one routing call per observation reads every
 discriminator of every layer; both grow with the modules' sizes (the paper preset's 1024-wide
 adapters and D-256-128-256-D discriminators dwarf a small base), while routing once per
-observation keeps the cost independent of the number of integration steps.
+observation keeps the cost independent of the number of integration steps. Measured on a shared
+2-core CPU (small policy, clare small): the AdaLN adapters cost ~0.5 ms per step although one runs
+in 0.02 ms with warm caches, because the base's decoder evicts them between steps (that part does
+not grow with stages); the routing call at 40 stages costs ~2 ms (hooks themselves ~2 us a call).
 
     OMP_NUM_THREADS=1 python benchmarks/routing_overhead.py [--preset small] [--camera 96 0] [--json out.json]
 """
