@@ -10,6 +10,7 @@ import pytest
 from typer.testing import CliRunner
 
 from clare.bench.metrics import compute
+from clare.bench.prefix import prefix_results
 from clare.bench.report import parse_result
 from service.cli import app
 from tests.conftest import require
@@ -38,6 +39,7 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict:
         code, output = bench_run(method, cache, root / f"{method}.json")
         assert code == 0, output
         outcome[method] = json.loads((root / f"{method}.json").read_text())
+        assert not (root / f"{method}.partial.json").exists()  # removed once the run is complete
     return outcome
 
 
@@ -83,9 +85,36 @@ def test_a_rerun_takes_demos_and_base_from_the_cache(runs: dict, tmp_path: Path,
 
     monkeypatch.setattr(runner, "generate_demos", refuse)
     monkeypatch.setattr(runner, "Trainer", refuse)
-    code, output = bench_run("seqfft", runs["cache"], tmp_path / "seqfft.json", "--stages", "1")
+    partials: list[dict] = []
+    monkeypatch.setattr(runner, "write_results", lambda results, out: partials.append(results))
+    code, output = bench_run("clare", runs["cache"], tmp_path / "short.json", "--stages", "1")
     assert code == 0, output
-    assert json.loads((tmp_path / "seqfft.json").read_text())["tasks"] == TASKS[:1]
+    assert partials == [partials[-1]] and partials[-1]["complete"] and partials[-1]["tasks"] == TASKS[:1]
+    # The first stage of the two-stage run is exactly the one-stage run.
+    cut = prefix_results(runs["clare"], 1)
+    assert cut["matrix"] == partials[-1]["matrix"]
+    assert cut["params_added_per_stage"] == partials[-1]["params_added_per_stage"]
+    assert cut["routing_counts_per_stage"] == partials[-1]["routing_counts_per_stage"]
+    assert parse_result(cut).stages == 1
+
+
+@pytest.mark.sim
+def test_stages_done_so_far_are_reported_after_each_stage(runs: dict, tmp_path: Path) -> None:
+    from clare.bench.runner import RunConfig, run_benchmark
+
+    run = RunConfig(
+        method="seqfft", sequence=",".join(TASKS), config="tiny", steps=2, rollouts=2, seed=3, episodes=2,
+        pretrain_tasks="reach", pretrain_episodes=1, pretrain_steps=2, max_steps=24, text_encoder="hashed",
+        cache=str(runs["cache"]),
+    )  # fmt: skip
+    seen: list[dict] = []
+    final = run_benchmark(run, log=lambda line: None, progress=False, on_stage=seen.append)
+    assert [r["complete"] for r in seen] == [False, True]
+    assert seen[0]["tasks"] == TASKS[:1] and parse_result(seen[0]).stages == 1
+    assert seen[1]["matrix"] == final["matrix"]
+    assert prefix_results(final, 1)["matrix"] == seen[0]["matrix"]
+    with pytest.raises(ValueError, match="k must be in"):
+        prefix_results(final, 3)
 
 
 @pytest.mark.parametrize(

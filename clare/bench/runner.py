@@ -180,8 +180,17 @@ def pretrained_base(run: RunConfig, obs: ObsConfig, log: Log = print) -> tuple[F
     return FlowMatchingPolicy.from_pretrained(path), str(path)
 
 
-def run_benchmark(run: RunConfig, log: Log = print, progress: bool = True) -> dict[str, Any]:
-    """Learn ``run.tasks`` one stage at a time and evaluate all tasks seen after each; the results dict."""
+def run_benchmark(
+    run: RunConfig,
+    log: Log = print,
+    progress: bool = True,
+    on_stage: Callable[[dict[str, Any]], None] | None = None,
+) -> dict[str, Any]:
+    """Learn ``run.tasks`` one stage at a time and evaluate all tasks seen after each; the results dict.
+
+    ``on_stage`` gets, after every stage, the results of the stages done so far (a complete results
+    file of that shorter sequence, with ``complete`` false until the last stage).
+    """
     torch.manual_seed(run.seed)
     obs = ObsConfig(mode=run.obs)  # type: ignore[arg-type]
     cache = Path(run.cache)
@@ -189,11 +198,7 @@ def run_benchmark(run: RunConfig, log: Log = print, progress: bool = True) -> di
     base, base_source = pretrained_base(run, obs, log)
     method = make_method(run.method, base, run.steps, run.seed, run.batch_size)
     n = len(run.tasks)
-    matrix: list[list[float | None]] = [[None] * n for _ in range(n)]
-    stage_info: list[dict[str, Any]] = []
-    wall, train_time, eval_time = [], [], []
-    correct = total = 0
-    routing_per_stage: list[float | None] = []
+    record = _Record(run, base_source, method.base_parameters(), n)
     with Evaluator(obs, workers=run.workers, max_steps=run.max_steps) as evaluator:
         stages = tqdm(range(1, n + 1), desc=f"{run.method} stages", unit="stage", disable=not progress)
         for stage in stages:
@@ -211,61 +216,93 @@ def run_benchmark(run: RunConfig, log: Log = print, progress: bool = True) -> di
                 provider, run.tasks[:stage], n_rollouts=run.rollouts, progress=progress
             )
             done = time.perf_counter()
-            for row, name in enumerate(run.tasks[:stage]):
-                matrix[row][stage - 1] = results[name].success_rate
-            accuracy = getattr(provider, "routing_accuracy", None)
-            routing_per_stage.append(accuracy)
-            if accuracy is not None:
-                correct += provider.correct  # type: ignore[attr-defined]
-                total += provider.total  # type: ignore[attr-defined]
-            train_time.append(trained - began)
-            eval_time.append(done - trained)
-            wall.append(done - began)
-            stage_info.append(
-                {
-                    "stage": stage,
-                    "task": task,
-                    **info,
-                    "success": {k: v.success_rate for k, v in results.items()},
-                    "mean_return": {k: v.mean_return for k, v in results.items()},
-                }
-            )
-            log(
-                json.dumps(
-                    {
-                        "stage": stage,
-                        "task": task,
-                        "success": [matrix[r][stage - 1] for r in range(stage)],
-                        "train_s": round(train_time[-1], 1),
-                        "eval_s": round(eval_time[-1], 1),
-                        "routing_accuracy": accuracy,
-                        "loss": info.get("loss"),
-                    }
-                )
-            )
-    metrics = compute(matrix)
-    return {
-        "method": run.method,
-        "config": {**asdict(run), "base": base_source},
-        "seed": run.seed,
-        "tasks": list(run.tasks),
-        "matrix": matrix,
-        **metrics.to_dict(),
-        "routing_accuracy": correct / total if total else None,
-        "routing_accuracy_per_stage": routing_per_stage,
-        "params_base": method.base_parameters(),
-        "params_added_per_stage": [int(info["params_added"]) for info in stage_info],
-        "wall_time_per_stage": wall,
-        "train_time_per_stage": train_time,
-        "eval_time_per_stage": eval_time,
-        "stages": stage_info,
-        "environment": {
-            "torch": torch.__version__,
-            "threads": torch.get_num_threads(),
-            "python": platform.python_version(),
-            "cpus": os.cpu_count(),
-        },
-    }
+            counts = (provider.correct, provider.total) if hasattr(provider, "routing_accuracy") else None
+            record.add(stage, info, results, counts, trained - began, done - trained)
+            log(json.dumps(record.summary_line()))
+            if on_stage is not None:
+                on_stage(record.results())
+    return record.results()
+
+
+class _Record:
+    """What the stages done so far measured, and the results file they make."""
+
+    def __init__(self, run: RunConfig, base_source: str, params_base: int, n: int) -> None:
+        self.run = run
+        self.base_source = base_source
+        self.params_base = params_base
+        self.matrix: list[list[float | None]] = [[None] * n for _ in range(n)]
+        self.stages: list[dict[str, Any]] = []
+        self.train_time: list[float] = []
+        self.eval_time: list[float] = []
+        self.routing_counts: list[tuple[int, int] | None] = []
+
+    def add(
+        self,
+        stage: int,
+        info: dict[str, Any],
+        results: dict[str, Any],
+        counts: tuple[int, int] | None,
+        train_seconds: float,
+        eval_seconds: float,
+    ) -> None:
+        for row, name in enumerate(self.run.tasks[:stage]):
+            self.matrix[row][stage - 1] = results[name].success_rate
+        self.routing_counts.append(counts)
+        self.train_time.append(train_seconds)
+        self.eval_time.append(eval_seconds)
+        self.stages.append(
+            {
+                "stage": stage,
+                "task": self.run.tasks[stage - 1],
+                **info,
+                "success": {k: v.success_rate for k, v in results.items()},
+                "mean_return": {k: v.mean_return for k, v in results.items()},
+            }
+        )
+
+    def summary_line(self) -> dict[str, Any]:
+        k = len(self.stages)
+        counts = self.routing_counts[-1]
+        return {
+            "stage": k,
+            "task": self.run.tasks[k - 1],
+            "success": [self.matrix[r][k - 1] for r in range(k)],
+            "train_s": round(self.train_time[-1], 1),
+            "eval_s": round(self.eval_time[-1], 1),
+            "routing_accuracy": counts[0] / counts[1] if counts and counts[1] else None,
+            "loss": self.stages[-1].get("loss"),
+        }
+
+    def results(self) -> dict[str, Any]:
+        k = len(self.stages)
+        matrix = [row[:k] for row in self.matrix[:k]]
+        counted = [c for c in self.routing_counts if c is not None]
+        correct, total = sum(c for c, _ in counted), sum(t for _, t in counted)
+        return {
+            "method": self.run.method,
+            "config": {**asdict(self.run), "base": self.base_source},
+            "seed": self.run.seed,
+            "tasks": list(self.run.tasks[:k]),
+            "complete": k == len(self.run.tasks),
+            "matrix": matrix,
+            **compute(matrix).to_dict(),
+            "routing_accuracy": correct / total if total else None,
+            "routing_accuracy_per_stage": [c[0] / c[1] if c and c[1] else None for c in self.routing_counts],
+            "routing_counts_per_stage": [list(c) if c else None for c in self.routing_counts],
+            "params_base": self.params_base,
+            "params_added_per_stage": [int(info["params_added"]) for info in self.stages],
+            "wall_time_per_stage": [t + e for t, e in zip(self.train_time, self.eval_time, strict=True)],
+            "train_time_per_stage": list(self.train_time),
+            "eval_time_per_stage": list(self.eval_time),
+            "stages": list(self.stages),
+            "environment": {
+                "torch": torch.__version__,
+                "threads": torch.get_num_threads(),
+                "python": platform.python_version(),
+                "cpus": os.cpu_count(),
+            },
+        }
 
 
 def write_results(results: dict[str, Any], out: Path) -> Path:

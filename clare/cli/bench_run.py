@@ -1,5 +1,8 @@
 """``clare bench run``: one method on one task sequence, stage by stage, into a results JSON file.
 
+After each stage but the last, ``NAME.partial.json`` beside ``--out`` holds the stages done so far (a
+valid results file of that shorter sequence), so a long run that is stopped still leaves its prefix.
+
 Heavy imports happen inside the command so ``clare --help`` stays fast.
 """
 
@@ -60,11 +63,17 @@ def run(
             text_encoder=text_encoder,
             cache=str(cache),
         )
-        results = run_benchmark(run_config, log=lambda line: typer.echo(line, err=True))
+        partial = out.with_name(f"{out.stem}.partial{out.suffix}")
+        results = run_benchmark(
+            run_config,
+            log=lambda line: typer.echo(line, err=True),
+            on_stage=lambda so_far: None if so_far["complete"] else write_results(so_far, partial),
+        )
     except (ValueError, FileNotFoundError) as error:
         typer.echo(f"error: {error}", err=True)
         raise typer.Exit(code=1) from None
     write_results(results, out)
+    partial.unlink(missing_ok=True)
     summary = {
         key: results[key] for key in ("method", "seed", "tasks", "auc", "fwt", "nbt", "routing_accuracy")
     }
