@@ -97,21 +97,22 @@ class Timing:
 def paired_times(runs: list[Callable[[], object]], repeats: int, warmup: int = 3) -> list[Timing]:
     """Each run timed ``repeats`` times in turns, after ``warmup`` untimed turns.
 
-    Taking turns makes a busy machine slow the runs alike. CPU time (``time.process_time``) leaves
-    out the time the process waits for a core, which on a shared machine swamps wall time; the
-    fastest repeat is the headline, the median is reported beside it.
+    Taking turns, in a rotating order, makes a busy machine slow the runs alike. CPU time
+    (``time.process_time``) leaves out the time the process waits for a core, which on a shared
+    machine swamps wall time; the fastest repeat is the headline, the median is reported beside it.
     """
     for _ in range(warmup):
         for run in runs:
             run()
     cpu: list[list[float]] = [[] for _ in runs]
     wall: list[list[float]] = [[] for _ in runs]
-    for _ in range(repeats):
-        for run, cpu_samples, wall_samples in zip(runs, cpu, wall, strict=True):
+    for turn in range(repeats):
+        for offset in range(len(runs)):
+            index = (offset + turn) % len(runs)  # each run goes first as often as the others
             began_cpu, began_wall = time.process_time(), time.perf_counter()
-            run()
-            wall_samples.append(time.perf_counter() - began_wall)
-            cpu_samples.append(time.process_time() - began_cpu)
+            runs[index]()
+            wall[index].append(time.perf_counter() - began_wall)
+            cpu[index].append(time.process_time() - began_cpu)
     return [
         Timing(min(c), statistics.median(c), min(w), statistics.median(w))
         for c, w in zip(cpu, wall, strict=True)
