@@ -53,11 +53,32 @@ class LayerDecision:
 
 @dataclass
 class _Session:
-    """One routing session of one layer: the decision, and for a uniform one the adapter it runs."""
+    """One routing session of one layer: the decision, and for a uniform one the adapter it runs.
+
+    ``forecast`` (K, B, D) holds the inputs the layer is expected to get on its next K calls (the
+    AdaLN inputs of every integration step, known once the observation is encoded): the adapter then
+    runs once on all of them, reading its weights once per chunk instead of once per step. Each call
+    checks that its input is exactly the forecast one, and the session drops the forecast otherwise.
+    """
 
     decision: LayerDecision | None = None
     uniform: bool = False
     adapter: nn.Module | None = None
+    forecast: torch.Tensor | None = None
+    forecast_output: torch.Tensor | None = None
+    calls: int = 0
+
+    def adapter_output(self, adapter: nn.Module, x: torch.Tensor) -> torch.Tensor:
+        forecast, step = self.forecast, self.calls
+        self.calls += 1
+        if forecast is not None:
+            if step < forecast.shape[0] and forecast.shape[1:] == x.shape and torch.equal(forecast[step], x):
+                if self.forecast_output is None:
+                    flat = adapter(forecast.reshape(-1, x.shape[-1]))
+                    self.forecast_output = flat.view(*forecast.shape[:-1], flat.shape[-1])
+                return self.forecast_output[step]
+            self.forecast = self.forecast_output = None
+        return adapter(x)
 
 
 class RoutingState(threading.local):
@@ -201,12 +222,14 @@ class ClareLayer(nn.Module):
     def _add_adapter_output(self, module: nn.Module, args: tuple, output: torch.Tensor) -> torch.Tensor:
         x = args[0]
         session = self.routing.session
-        if session is not None and session.uniform and session.decision.adapter.shape[0] == x.shape[0]:
-            # every integration step after the routing call: one adapter, no further lookups
-            adapter = session.adapter
-            return output if adapter is None else output + adapter(x)
-        delta = self.delta(x, self._decision_for(x))
-        return output if delta is None else output + delta
+        if session is None or not session.uniform or session.decision.adapter.shape[0] != x.shape[0]:
+            decision = self._decision_for(x)
+            if session is None or not session.uniform:
+                delta = self.delta(x, decision)
+                return output if delta is None else output + delta
+        # a uniform decision in a session (always so at batch 1): one adapter, no further lookups
+        adapter = session.adapter
+        return output if adapter is None else output + session.adapter_output(adapter, x)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.frozen(x)
