@@ -147,6 +147,20 @@ class ModelHolder:
         self._load_in_background(version)
         return current
 
+    def require(self, version: int) -> LoadedModel:
+        """Exactly ``version`` as the current model: a robot that pins the newest version is never
+        answered by the previous one, so it waits for the load instead (and gets a 503 if it fails)."""
+        with self._lock:
+            current = self.current
+            if current is None or current.version != version:
+                self._load(version, background=False)
+            current = self.current
+            if current is None or current.version != version:
+                raise ApiError(
+                    503, "model_unavailable", self.last_error or f"version {version} is not loaded"
+                )
+            return current
+
     def wait(self, timeout: float | None = None) -> None:
         """Block until a background load under way has finished (tests, orderly shutdown)."""
         thread = self._thread
@@ -290,8 +304,10 @@ class ServingPool:
 
     def model_for(self, info: PolicyInfo, version: int | None) -> LoadedModel:
         holder = self.holder(info.id)
-        if version is None or version == info.current_version:
+        if version is None:
             return holder.ensure_current(info.current_version)
+        if version == info.current_version:
+            return holder.require(version)
         if version > info.current_version:
             raise ApiError(
                 404,

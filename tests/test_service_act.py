@@ -261,6 +261,23 @@ def test_holder_swaps_only_after_a_complete_load_and_keeps_the_old_on_failure(
     assert pinned.version == 0 and holder.current.version == 1
 
 
+def test_a_pinned_newest_version_is_answered_by_exactly_that_version() -> None:
+    def loader(policy_id: int, version: int) -> object:
+        if version == 3:
+            raise OSError("stage 3 artifacts are corrupt")
+        return f"model-v{version}"
+
+    holder = ModelHolder(policy_id=7, loader=loader)
+    assert holder.ensure_current(1).model == "model-v1"
+    required = holder.require(2)
+    assert required.version == 2 and required.model == "model-v2"
+    assert holder.current is required  # swapped in, not loaded a second time on the side
+    with pytest.raises(ApiError) as error:
+        holder.require(3)
+    assert error.value.status == 503 and "stage 3 artifacts are corrupt" in error.value.message
+    assert holder.current.version == 2  # the failed load kept the old version serving
+
+
 def test_holder_without_any_model_reports_unavailable() -> None:
     def loader(policy_id: int, version: int) -> object:
         raise RuntimeError("disk full")
