@@ -276,10 +276,10 @@ class ServingPool:
         self._info: dict[str, PolicyInfo] = {}
         self._holders: dict[int, ModelHolder] = {}
 
-    def info(self, name: str) -> PolicyInfo:
+    def info(self, name: str, *, fresh: bool = False) -> PolicyInfo:
         cached = self._info.get(name)
         now = time.monotonic()
-        if cached is not None and now - cached.read_at < self.refresh_s:
+        if cached is not None and not fresh and now - cached.read_at < self.refresh_s:
             return cached
         with self.session_factory() as session:
             policy = session.scalars(select(Policy).where(Policy.name == name)).first()
@@ -304,6 +304,8 @@ class ServingPool:
 
     def model_for(self, info: PolicyInfo, version: int | None) -> LoadedModel:
         holder = self.holder(info.id)
+        if version is not None and version > info.current_version:
+            info = self.info(info.name, fresh=True)  # published since the cached read?
         if version is None:
             return holder.ensure_current(info.current_version)
         if version == info.current_version:

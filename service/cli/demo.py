@@ -268,19 +268,6 @@ def _teach(client: Any, config: DemoConfig, task: str, dataset_id: int) -> Any:
         bar.close()
 
 
-def _wait_until_served(client: Any, version: int, state_dim: int, timeout_s: float) -> None:
-    """A new version loads in the background while the old one keeps answering; wait for the swap so
-    every evaluation request is answered by the version it evaluates."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        served = client.act(POLICY, [0.0] * state_dim, "probe", version=version, seed=0).model_version
-        if served == version:
-            return
-        if time.monotonic() >= deadline:
-            raise DemoError(f"version {version} was not served within {timeout_s:.0f} s (still {served})")
-        time.sleep(0.5)
-
-
 def _registry_matrix(client: Any, n: int, timeout_s: float) -> list[list[float | None]]:
     """Wait for the worker's own evaluations (what the dashboard shows) of every stage; r[n][m]."""
     from tqdm.auto import tqdm
@@ -336,7 +323,6 @@ def run_demo(config: DemoConfig, log: Log = typer.echo) -> DemoResult:
                     added = (stage.record or {}).get("adapters_added", "?")
                     log(f"stage {m} ({task}) ready in {result.stage_seconds[-1]:.0f} s, {added} new adapters")
                     began = time.perf_counter()
-                    _wait_until_served(client, m, policy.feature_schema["state_dim"], config.stage_timeout_s)
                     with ActChunks(
                         client, POLICY, version=m, seed=config.seed, concurrency=config.concurrency
                     ) as provider:
