@@ -5,14 +5,12 @@ weights, no training) it times ``predict_action_chunk`` at batch 1 and 64 and di
 policy's latency measured in the same run. Beside it runs the reference implementation's scheme:
 samples one by one, re-routed at every integration step. Target: <= 1.10x at 40 stages, batch 1.
 
-Where the time goes at batch 1 on a CPU: memory traffic, not arithmetic. Each integration step
-reads the chosen adapter of every AdaLN layer, and the one routing call per observation reads every
-discriminator of every layer; both grow with the modules' sizes (the paper preset's 1024-wide
-adapters and D-256-128-256-D discriminators dwarf a small base), while routing once per
-observation keeps the cost independent of the number of integration steps. Measured on a shared
-2-core CPU (small policy, clare small): the AdaLN adapters cost ~0.5 ms per step although one runs
-in 0.02 ms with warm caches, because the base's decoder evicts them between steps (that part does
-not grow with stages); the routing call at 40 stages costs ~2 ms (hooks themselves ~2 us a call).
+Where the time goes at batch 1 on a CPU: memory traffic, not arithmetic. The one routing call per
+observation reads every discriminator of every layer, so it grows with the stages and with the
+discriminators' size (the paper preset's D-256-128-256-D ones dwarf a small base: ~70M parameters at
+40 stages); the chosen AdaLN adapters run once per chunk on the forecast inputs of all integration
+steps (see ClarePolicy._forecast), so their cost no longer grows with the number of steps. Routing
+once per observation keeps the discriminators' cost independent of the number of steps too.
 
     OMP_NUM_THREADS=1 python benchmarks/routing_overhead.py [--preset small] [--camera 96 0] [--json out.json]
 """
