@@ -258,11 +258,17 @@ def test_presets_and_config_validation() -> None:
 def test_normalisation_statistics_come_from_the_data_and_are_applied() -> None:
     dataset = make_dataset()
     for episode in dataset.episodes:
-        episode.action[:, 1] = 5.0  # a constant dimension: std 0, kept finite by the floor
+        episode.action[:, 1] = 5.0  # a constant dimension: left unscaled, not divided by ~0
+        episode.state[:, 0] = -2.0
     stats = NormalizationStats.from_dataset(dataset)
     actions = np.concatenate([e.action for e in dataset.episodes])
     assert np.allclose(stats.action_mean, actions.mean(0), atol=1e-5)
-    assert stats.action_std[1] == 0.0
+    assert stats.action_std[1] == 1.0 and stats.state_std[0] == 1.0
+    assert stats.action_std[0] != 1.0 and (stats.state_std[1:] != 1.0).all()
+    # a later task that moves the constant dimension sees it in its own units, not scaled up
+    moved = torch.full((1, dataset.schema.state_dim), 0.0)
+    moved[0, 0] = -1.0
+    assert torch.isclose(make_policy(dataset).normalizer.state(moved)[0, 0], torch.tensor(1.0))
     policy = make_policy(dataset)
     normalised = policy.normalizer.action(torch.from_numpy(actions))
     assert torch.isfinite(normalised).all() and torch.allclose(normalised[:, 1], torch.zeros(len(actions)))

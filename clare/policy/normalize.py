@@ -11,6 +11,11 @@ from torch import nn
 
 from clare.data.episodes import EpisodeDataset
 
+# A dimension that varies less than this in the data is left unscaled: pre-training data often holds
+# dimensions that never move (Meta-World's second-object slots), and dividing them by a tiny std would
+# blow up every later task that does move them by orders of magnitude.
+CONSTANT_STD = 1e-3
+
 
 @dataclass
 class NormalizationStats:
@@ -31,9 +36,9 @@ class NormalizationStats:
         action = np.concatenate([e.action for e in episodes]).astype(np.float64)
         return cls(
             state_mean=state.mean(0).astype(np.float32),
-            state_std=state.std(0).astype(np.float32),
+            state_std=_unscaled_if_constant(state.std(0)),
             action_mean=action.mean(0).astype(np.float32),
-            action_std=action.std(0).astype(np.float32),
+            action_std=_unscaled_if_constant(action.std(0)),
         )
 
     @classmethod
@@ -58,6 +63,10 @@ class NormalizationStats:
     @staticmethod
     def _names() -> tuple[str, ...]:
         return ("state_mean", "state_std", "action_mean", "action_std")
+
+
+def _unscaled_if_constant(std: np.ndarray) -> np.ndarray:
+    return np.where(std < CONSTANT_STD, 1.0, std).astype(np.float32)
 
 
 class Normalizer(nn.Module):
