@@ -19,7 +19,6 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from tqdm.auto import tqdm
 
@@ -37,7 +36,6 @@ from clare.sim.rollout import Evaluator
 from clare.sim.tasks import MAX_EPISODE_STEPS, ObsConfig, get_sequence
 
 DEFAULT_CACHE = Path(".clare") / "bench"
-CONSTANT_STD = 1e-3
 Log = Callable[[str], None]
 
 
@@ -116,19 +114,6 @@ def cached_demos(
     return dataset
 
 
-def pretraining_stats(dataset: EpisodeDataset) -> NormalizationStats:
-    """Normalisation from the pre-training data, with state dimensions it never varies left unscaled.
-
-    Pre-training tasks have no second object, so those state dimensions are constant there; scaling
-    them by the std floor would blow up the later tasks that use them (hammer, stick-pull) by ~1000x.
-    """
-    stats = NormalizationStats.from_dataset(dataset)
-    constant = stats.state_std < CONSTANT_STD
-    stats.state_std = np.where(constant, 1.0, stats.state_std).astype(np.float32)
-    stats.state_mean = np.where(constant, 0.0, stats.state_mean).astype(np.float32)
-    return stats
-
-
 def pretrained_base(run: RunConfig, obs: ObsConfig, log: Log = print) -> tuple[FlowMatchingPolicy, str]:
     """The base policy for ``run``: loaded from ``run.base``, from the cache, or pre-trained into it."""
     if run.base is not None:
@@ -157,7 +142,7 @@ def pretrained_base(run: RunConfig, obs: ObsConfig, log: Log = print) -> tuple[F
     dataset = concatenate(datasets)
     config = PolicyConfig.preset(run.config, obs.schema, text_encoder=run.text_encoder)
     torch.manual_seed(run.seed)
-    policy = FlowMatchingPolicy(config, pretraining_stats(dataset))
+    policy = FlowMatchingPolicy(config, NormalizationStats.from_dataset(dataset))
     log(
         f"pre-training a {run.config} base ({policy.num_parameters():,} parameters) on {len(tasks)} tasks, "
         f"{dataset.num_frames} frames, {run.pretrain_steps} steps, into {path}"
