@@ -183,6 +183,21 @@ def test_receding_horizon_executes_n_action_steps_per_chunk() -> None:
 
 
 @sim
+def test_more_rollouts_than_environments_all_run_when_a_whole_round_ends_together() -> None:
+    needs_simulator()
+    from clare.sim.rollout import Evaluator
+
+    def still(batch: dict) -> np.ndarray:
+        return np.zeros((len(batch["task"]), 16, 4), dtype=np.float32)
+
+    # 5 rollouts on 2 environments: every round's rollouts hit max_steps together, leaving none running
+    with Evaluator("state", max_envs=2, max_steps=16) as evaluator:
+        result = evaluator.evaluate(still, ["reach"], n_rollouts=5, progress=False)["reach"]
+    assert len(result.episodes) == 5
+    assert [e.steps for e in result.episodes] == [16] * 5
+
+
+@sim
 def test_bad_chunks_get_clear_errors() -> None:
     needs_simulator()
     from clare.sim.rollout import evaluate

@@ -186,7 +186,10 @@ class Evaluator:
                         else:
                             running[job_id] = outcome.observation
                 if not running:
-                    break
+                    if not any(pending):
+                        break
+                    actions = [{} for _ in self._groups]  # a whole round ended together; start the next
+                    continue
                 order = sorted(running)
                 batch = _batch(
                     [running[j] for j in order], [instruction[job_by_id[j].task] for j in order], self.obs
