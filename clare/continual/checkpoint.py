@@ -9,8 +9,6 @@ their target and renamed into place, so a reader never sees half a checkpoint.
 from __future__ import annotations
 
 import json
-import shutil
-import tempfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -21,6 +19,7 @@ from torch import nn
 from clare.continual.config import ClareConfig
 from clare.continual.expansion import LayerDecisionPlan
 from clare.continual.policy import ClarePolicy
+from clare.staging import staged_directory
 
 FORMAT_VERSION = 1
 CLARE_NAME = "clare.json"
@@ -36,16 +35,8 @@ def _write_directory(target: Path, write: Callable[[Path], None]) -> Path:
     target = Path(target)
     if target.exists() and (not target.is_dir() or any(target.iterdir())):
         raise CheckpointError(f"{target} already exists and is not empty; checkpoints are never overwritten")
-    target.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
-    try:
+    with staged_directory(target) as staging:
         write(staging)
-        if target.exists():
-            target.rmdir()
-        staging.rename(target)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
     return target
 
 

@@ -9,11 +9,8 @@ when everything succeeded; on any failure nothing is left behind.
 
 from __future__ import annotations
 
-import os
-import shutil
 import stat
 import tarfile
-import tempfile
 import zipfile
 import zlib
 from collections.abc import Iterator
@@ -22,6 +19,7 @@ from pathlib import Path, PurePosixPath
 from typing import BinaryIO
 
 from clare.data.errors import DatasetError
+from clare.staging import staged_directory
 
 _CHUNK = 1 << 20
 TAR_SUFFIXES = (".tar", ".tar.gz", ".tgz", ".tar.bz2", ".tar.xz")
@@ -75,18 +73,12 @@ def safe_extract(archive_path: Path, dest: Path, limits: ArchiveLimits | None = 
         raise DatasetError(
             "corrupt_file", f"{archive_path.name} is not a .tar, .tar.gz, .tgz or .zip archive"
         )
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{dest.name}.partial-", dir=dest.parent))
-    try:
+    with staged_directory(dest) as staging:
         budget = _Budget(limits, archive_path.stat().st_size)
         if kind == "zip":
             _extract_zip(archive_path, staging, budget)
         else:
             _extract_tar(archive_path, staging, budget)
-        os.rename(staging, dest)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
     return dest
 
 

@@ -14,9 +14,6 @@ rejected with a DatasetError naming the video feature, so re-export them with im
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
 from dataclasses import dataclass
 from io import BytesIO
 from pathlib import Path
@@ -32,6 +29,7 @@ from tqdm import tqdm
 from clare.data.episodes import Episode, EpisodeDataset
 from clare.data.errors import DatasetError
 from clare.data.schema import ACTION, IMAGE_PREFIX, STATE, FeatureSchema
+from clare.staging import staged_directory
 
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000
@@ -70,16 +68,8 @@ def write_lerobot(
     root = Path(root)
     if root.exists() and (not root.is_dir() or any(root.iterdir())):
         raise FileExistsError(f"{root} exists and is not an empty directory")
-    root.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{root.name}.partial-", dir=root.parent))
-    try:
+    with staged_directory(root) as staging:
         _write_into(dataset, staging, progress, file_size_mb << 20)
-        if root.exists():
-            root.rmdir()
-        os.rename(staging, root)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
     return root
 
 
