@@ -8,26 +8,14 @@ import h5py
 import numpy as np
 import pytest
 
-from clare.data import DatasetError, Episode, EpisodeDataset, FeatureSchema
+from clare.data import DatasetError, EpisodeDataset, FeatureSchema
 from clare.data.hdf5 import read_hdf5, write_hdf5
+from tests.datasets import random_dataset
 
 
 def tiny_dataset(lengths: tuple[int, ...] = (3, 5, 4)) -> EpisodeDataset:
-    rng = np.random.default_rng(1)
     schema = FeatureSchema(state_dim=5, action_dim=2, cameras={"agentview": (8, 8), "eye_in_hand": (6, 8)})
-    episodes = [
-        Episode(
-            task=f"put the bowl on plate {i % 2}",
-            state=rng.normal(size=(n, 5)).astype(np.float32),
-            action=rng.normal(size=(n, 2)).astype(np.float32),
-            images={
-                cam: rng.integers(0, 256, (n, h, w, 3), dtype=np.uint8)
-                for cam, (h, w) in schema.cameras.items()
-            },
-        )
-        for i, n in enumerate(lengths)
-    ]
-    return EpisodeDataset(schema=schema, episodes=episodes, fps=10)
+    return random_dataset(schema, lengths, seed=1, task="put the bowl on plate {}", fps=10)
 
 
 def libero_file(

@@ -10,29 +10,17 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from clare.data import DatasetError, Episode, EpisodeDataset, FeatureSchema
+from clare.data import DatasetError, EpisodeDataset, FeatureSchema
 from clare.data.lerobot import read_lerobot, write_lerobot
+from tests.datasets import random_dataset
 
 DATA = "data/chunk-000/file-000.parquet"
 EPISODES = "meta/episodes/chunk-000/file-000.parquet"
 
 
 def tiny_dataset(lengths: tuple[int, ...] = (3, 5, 4), seed: int = 0) -> EpisodeDataset:
-    rng = np.random.default_rng(seed)
     schema = FeatureSchema(state_dim=3, action_dim=2, cameras={"front": (8, 8), "wrist": (6, 8)})
-    episodes = [
-        Episode(
-            task=f"task {i % 2}",
-            state=rng.normal(size=(n, 3)).astype(np.float32),
-            action=rng.normal(size=(n, 2)).astype(np.float32),
-            images={
-                cam: rng.integers(0, 256, (n, h, w, 3), dtype=np.uint8)
-                for cam, (h, w) in schema.cameras.items()
-            },
-        )
-        for i, n in enumerate(lengths)
-    ]
-    return EpisodeDataset(schema=schema, episodes=episodes, fps=15)
+    return random_dataset(schema, lengths, seed=seed)
 
 
 @pytest.fixture
