@@ -8,9 +8,9 @@ samples one by one, re-routed at every integration step. Target: <= 1.10x at 40 
 Where the time goes at batch 1 on a CPU: memory traffic, not arithmetic. The one routing call per
 observation reads every discriminator of every layer, so it grows with the stages and with the
 discriminators' size (the paper preset's D-256-128-256-D ones dwarf a small base: ~70M parameters at
-40 stages); the chosen AdaLN adapters run once per chunk on the forecast inputs of all integration
-steps (see ClarePolicy._forecast), so their cost no longer grows with the number of steps. Routing
-once per observation keeps the discriminators' cost independent of the number of steps too.
+40 stages). The base computes the AdaLN modulation of all integration steps in one call per chunk, so
+the chosen AdaLN adapters also run once per chunk, and routing once per observation keeps the
+discriminators' cost independent of the number of steps too.
 
     OMP_NUM_THREADS=1 python benchmarks/routing_overhead.py [--preset small] [--camera 96 0] [--json out.json]
 """
@@ -118,12 +118,21 @@ def paired_times(runs: list[Callable[[], object]], repeats: int, warmup: int = 3
 
 
 def reference_scheme(model: ClarePolicy, batch: dict, seed: int) -> torch.Tensor:
-    """One sample at a time, with no routing session: every layer re-routes at every call."""
+    """One sample at a time, with no routing session and one ``velocity`` call per integration step:
+    every AdaLN layer re-routes at every step, as the reference implementation does."""
+    base = model.base
     size = batch["observation.state"].shape[0]
+    steps = base.config.num_inference_steps
+    generator = torch.Generator().manual_seed(seed)
+    noise = torch.randn((size, base.config.chunk_size, base.config.schema.action_dim), generator=generator)
     chunks = []
-    for i in range(size):
-        single = {k: v[i : i + 1] for k, v in batch.items()}
-        chunks.append(model.base.predict_action_chunk(single, seed=seed))
+    with torch.no_grad():
+        for i in range(size):
+            obs = base.encode_observation({k: v[i : i + 1] for k, v in batch.items()})
+            x = noise[i : i + 1]
+            for k in range(steps):
+                x = x + base.velocity(x, torch.full((1,), k / steps), obs) / steps
+            chunks.append(base.normalizer.unaction(x))
     return torch.cat(chunks)
 
 

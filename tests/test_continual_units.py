@@ -242,7 +242,11 @@ def test_routing_is_decided_once_per_observation(monkeypatch: pytest.MonkeyPatch
     model.predict_action_chunk(batch, seed=0, num_inference_steps=7)
     assert calls["n"] == len(model.layer_names)
     calls["n"] = 0
-    model.base.predict_action_chunk(batch, seed=0, num_inference_steps=7)  # no session: every call routes
+    with torch.no_grad():  # no session, one velocity call per step: every call of a layer routes
+        obs = model.base.encode_observation(batch)
+        noisy = torch.zeros(8, model.base.config.chunk_size, model.base.config.schema.action_dim)
+        for k in range(7):
+            model.base.velocity(noisy, torch.full((8,), k / 7), obs)
     adaln = sum("adaln" in name for name in model.layer_names)
     assert calls["n"] == len(model.layer_names) - adaln + 7 * adaln
 

@@ -175,10 +175,32 @@ def test_rgb_policy_trains_and_encodes_observation_once_per_chunk() -> None:
     policy.predict_action_chunk(frames.batch([0, 1, 2]), seed=0, num_inference_steps=5)
     projections = ["proj_images.front", "proj_images.wrist", "proj_text", "proj_state", "proj_cond"]
     assert {n: calls[n] for n in projections} == dict.fromkeys(projections, 1)
+    # every step's conditioning is known up front: each AdaLN module runs once, on all 5 steps
     assert {n: c for n, c in calls.items() if n not in projections} == {
-        "decoder.blocks.0.adaln": 5,
-        "decoder.blocks.1.adaln": 5,
+        "decoder.blocks.0.adaln": 1,
+        "decoder.blocks.1.adaln": 1,
     }
+    assert policy.step_batched_layers() == ["decoder.blocks.0.adaln", "decoder.blocks.1.adaln"]
+
+
+def euler_step_by_step(policy: FlowMatchingPolicy, batch: dict, seed: int, steps: int) -> torch.Tensor:
+    """The Euler loop written out, one ``velocity`` call (AdaLN included) per integration step."""
+    generator = torch.Generator().manual_seed(seed)
+    size = batch["observation.state"].shape[0]
+    x = torch.randn((size, HORIZON, policy.config.schema.action_dim), generator=generator)
+    with torch.no_grad():
+        obs = policy.encode_observation(batch)
+        for k in range(steps):
+            x = x + (1.0 / steps) * policy.velocity(x, torch.full((size,), k / steps), obs)
+    return policy.normalizer.unaction(x)
+
+
+def test_chunk_with_modulations_of_all_steps_at_once_equals_the_step_by_step_loop(trained) -> None:
+    policy, frames, _ = trained
+    batch = frames.batch([0, 5, 17, 30])
+    chunk = policy.predict_action_chunk(batch, seed=3, num_inference_steps=7)
+    torch.testing.assert_close(chunk, euler_step_by_step(policy, batch, 3, 7), rtol=1e-5, atol=1e-5)
+    assert not torch.allclose(chunk, euler_step_by_step(policy, batch, 3, 6), atol=1e-3)
 
 
 class Doubling(torch.nn.Module):

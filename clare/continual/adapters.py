@@ -22,7 +22,7 @@ class MLPAdapter(nn.Module):
         nn.init.zeros_(self.up.bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        # functional calls skip two submodule dispatches: this runs at every integration step
+        # functional calls skip two submodule dispatches on the inference path
         down, up = self.down, self.up
         return F.linear(torch.relu(F.linear(x, down.weight, down.bias)), up.weight, up.bias)
 

@@ -53,32 +53,11 @@ class LayerDecision:
 
 @dataclass
 class _Session:
-    """One routing session of one layer: the decision, and for a uniform one the adapter it runs.
-
-    ``forecast`` (K, B, D) holds the inputs the layer is expected to get on its next K calls (the
-    AdaLN inputs of every integration step, known once the observation is encoded): the adapter then
-    runs once on all of them, reading its weights once per chunk instead of once per step. Each call
-    checks that its input is exactly the forecast one, and the session drops the forecast otherwise.
-    """
+    """One routing session of one layer: the decision, and for a uniform one the adapter it runs."""
 
     decision: LayerDecision | None = None
     uniform: bool = False
     adapter: nn.Module | None = None
-    forecast: torch.Tensor | None = None
-    forecast_output: torch.Tensor | None = None
-    calls: int = 0
-
-    def adapter_output(self, adapter: nn.Module, x: torch.Tensor) -> torch.Tensor:
-        forecast, step = self.forecast, self.calls
-        self.calls += 1
-        if forecast is not None:
-            if step < forecast.shape[0] and forecast.shape[1:] == x.shape and torch.equal(forecast[step], x):
-                if self.forecast_output is None:
-                    flat = adapter(forecast.reshape(-1, x.shape[-1]))
-                    self.forecast_output = flat.view(*forecast.shape[:-1], flat.shape[-1])
-                return self.forecast_output[step]
-            self.forecast = self.forecast_output = None
-        return adapter(x)
 
 
 class RoutingState(threading.local):
@@ -117,6 +96,7 @@ class ClareLayer(nn.Module):
         self.discriminators = nn.ModuleList()
         self.adapter_stages: list[int] = []
         self.links: list[int] = []
+        self.stepped = False  # set by ClarePolicy: inference inputs are (B, K, D), K integration steps
         self.__dict__["routing"] = RoutingState()
         self._stack: StackedDiscriminators | None = None
         self._links_tensor: torch.Tensor | None = None
@@ -185,15 +165,21 @@ class ClareLayer(nn.Module):
             adapter = links[chosen]
         return LayerDecision.from_adapters(adapter, discriminator=chosen, errors=errors, stack=stack)
 
+    def routing_input(self, x: torch.Tensor) -> torch.Tensor:
+        """What the discriminators see: x, or for a stepped layer's (B, K, D) the first step's (B, D),
+        so a chunk is routed on the observation as the features of its stage were captured."""
+        return x[:, 0] if self.stepped and x.dim() == 3 else x
+
     def _decision_for(self, x: torch.Tensor) -> LayerDecision:
         state = self.routing
         session = state.session
         if session is None:
-            return self.decide(x)
+            return self.decide(self.routing_input(x))
         if session.decision is None:
+            routed = self.routing_input(x)
             if state.capture is not None:
-                state.capture.append(x.detach())
-            decision = session.decision = self.decide(x)
+                state.capture.append(routed.detach())
+            decision = session.decision = self.decide(routed)
             if decision.uniform is not None:
                 session.uniform = True
                 session.adapter = None if decision.uniform == NO_ADAPTER else self.adapters[decision.uniform]
@@ -229,7 +215,7 @@ class ClareLayer(nn.Module):
                 return output if delta is None else output + delta
         # a uniform decision in a session (always so at batch 1): one adapter, no further lookups
         adapter = session.adapter
-        return output if adapter is None else output + session.adapter_output(adapter, x)
+        return output if adapter is None else output + adapter(x)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.frozen(x)

@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-import threading
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from typing import Any
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from clare.continual.config import ClareConfig
@@ -21,17 +19,6 @@ Batch = Mapping[str, Any]
 
 def _key(name: str) -> str:
     return name.replace(".", "__")
-
-
-class _ForecastState(threading.local):
-    """The open routing session's layer sessions and step count, per thread (see _forecast)."""
-
-    def __init__(self) -> None:
-        self.sessions: dict[str, _Session] | None = None
-        self.steps: int = 0
-
-    def __reduce__(self) -> tuple:
-        return (_ForecastState, ())
 
 
 class ClarePolicy(nn.Module):
@@ -52,11 +39,10 @@ class ClarePolicy(nn.Module):
         if not modules:
             raise ValueError(f"the base policy has no expandable layers of kind {config.layer_kind!r}")
         self.layers = nn.ModuleDict({_key(name): ClareLayer(name, m, config) for name, m in modules.items()})
+        stepped = set(getattr(base, "step_batched_layers", list)())
+        for layer in self.expandable():
+            layer.stepped = layer.name in stepped
         self.num_stages = 0
-        self.__dict__["_forecast_state"] = _ForecastState()
-        self.__dict__["_time_cache"] = None
-        if isinstance(getattr(base, "proj_cond", None), nn.Module) and hasattr(base, "time_embedding"):
-            base.proj_cond.register_forward_hook(self._forecast)
 
     # structure -----------------------------------------------------------------------------------
     @property
@@ -131,55 +117,19 @@ class ClarePolicy(nn.Module):
                 layer.routing.oracle_stages = None
 
     @contextmanager
-    def routing_session(self, steps: int | None = None) -> Iterator[dict[str, _Session]]:
-        """Within it each layer routes on its first call and reuses that choice afterwards.
-
-        ``steps`` (default: the base's) is the number of integration steps the session will run,
-        for the forecast of the AdaLN inputs.
-        """
+    def routing_session(self) -> Iterator[dict[str, _Session]]:
+        """Within it each layer routes on its first call and reuses that choice afterwards."""
         layers = self.expandable()
         if any(layer.routing.session is not None for layer in layers):
             raise RuntimeError("a routing session is already open")
         sessions = {layer.name: _Session() for layer in layers}
         for layer in layers:
             layer.routing.session = sessions[layer.name]
-        state = self._forecast_state
-        state.sessions = sessions
-        state.steps = steps or int(getattr(getattr(self.base, "config", None), "num_inference_steps", 0))
         try:
             yield sessions
         finally:
-            state.sessions = None
             for layer in layers:
                 layer.routing.session = None
-
-    def _forecast(self, module: nn.Module, args: tuple, cond: torch.Tensor) -> None:
-        """Hook on the base's global conditioning: hand every session the AdaLN inputs of all steps.
-
-        The base feeds each AdaLN module ``silu(cond + time_embedding(s_k))`` at step k; computing
-        them ahead lets each adapter run once per chunk (see _Session.adapter_output). The time
-        embeddings are the base's own, computed with its shapes, so a forecast input is bit-identical
-        to the real one; a layer whose input differs just runs its adapter per call.
-        """
-        state = self._forecast_state
-        if state.sessions is None or state.steps <= 0 or torch.is_grad_enabled() or cond.dim() != 2:
-            return
-        embeddings = self._time_embeddings(state.steps, cond.shape[0], cond.device)
-        forecast = torch.stack([F.silu(cond + embedding) for embedding in embeddings])
-        for session in state.sessions.values():
-            session.forecast = forecast
-
-    def _time_embeddings(self, steps: int, size: int, device: torch.device) -> list[torch.Tensor]:
-        """The base's time embedding at each Euler step's s = k / steps, cached: the base is frozen."""
-        embedding = self.base.time_embedding
-        key = (steps, size, str(device), tuple((p.data_ptr(), p._version) for p in embedding.parameters()))
-        cached = self._time_cache
-        if cached is not None and cached[0] == key:
-            return cached[1]
-        dt = 1.0 / steps
-        values = [embedding(torch.full((size,), k * dt, device=device)) for k in range(steps)]
-        self.__dict__["_time_cache"] = (key, values)
-        return values
 
     @contextmanager
     def capturing(self) -> Iterator[dict[str, list[torch.Tensor]]]:
@@ -211,7 +161,7 @@ class ClarePolicy(nn.Module):
         options: dict[str, Any] = {"seed": seed, "generator": generator}
         if num_inference_steps is not None:
             options["num_inference_steps"] = num_inference_steps
-        with self.routing_session(num_inference_steps) as sessions:
+        with self.routing_session() as sessions:
             chunk = self.base.predict_action_chunk(batch, **options)
         decisions = {name: s.decision for name, s in sessions.items() if s.decision is not None}
         return chunk, RoutingReport(decisions)

@@ -113,8 +113,12 @@ class DiTBlock(nn.Module):
             self.norm_cross = nn.LayerNorm(dim)
             self.cross_attn = Attention(dim, heads, dropout)
 
-    def forward(self, x: torch.Tensor, cond: torch.Tensor, memory: torch.Tensor | None) -> torch.Tensor:
-        shift1, scale1, gate1, shift2, scale2, gate2 = self.adaln(F.silu(cond)).unsqueeze(1).chunk(6, dim=-1)
+    def modulation(self, cond: torch.Tensor) -> torch.Tensor:
+        """The AdaLN output (..., 6d) for conditioning (..., d): shift, scale and gate of both sub-layers."""
+        return self.adaln(F.silu(cond))
+
+    def forward(self, x: torch.Tensor, modulation: torch.Tensor, memory: torch.Tensor | None) -> torch.Tensor:
+        shift1, scale1, gate1, shift2, scale2, gate2 = modulation.unsqueeze(1).chunk(6, dim=-1)
         h = self.norm1(x) * (1 + scale1) + shift1
         x = x + gate1 * self.attn(h, h)
         if memory is not None:
@@ -137,10 +141,16 @@ class Decoder(nn.Module):
         self.norm_out = nn.LayerNorm(d)
         self.action_out = nn.Linear(d, action_dim)
 
-    def forward(self, noisy: torch.Tensor, cond: torch.Tensor, memory: torch.Tensor | None) -> torch.Tensor:
+    def modulations(self, cond: torch.Tensor) -> list[torch.Tensor]:
+        """Every block's AdaLN output for ``cond`` (B, d), or (B, K, d) for K integration steps at once."""
+        return [block.modulation(cond) for block in self.blocks]
+
+    def forward(
+        self, noisy: torch.Tensor, modulations: list[torch.Tensor], memory: torch.Tensor | None
+    ) -> torch.Tensor:
         x = self.action_in(noisy) + self.pos
-        for block in self.blocks:
-            x = block(x, cond, memory)
+        for block, modulation in zip(self.blocks, modulations, strict=True):
+            x = block(x, modulation, memory)
         return self.action_out(self.norm_out(x))
 
 
@@ -221,7 +231,7 @@ class FlowMatchingPolicy(nn.Module):
             projections.append("proj_text")
         projections += ["proj_state", "proj_cond"]
         blocks = range(self.config.num_layers)
-        adaln = [f"decoder.blocks.{i}.adaln" for i in blocks]
+        adaln = self.step_batched_layers()
         decoder = [f"decoder.blocks.{i}.ffn.{fc}" for i in blocks for fc in ("fc1", "fc2")]
         kinds = {
             "projections": projections,
@@ -243,6 +253,12 @@ class FlowMatchingPolicy(nn.Module):
                 f"use one of {sorted(kinds)}"
             )
         return {name: self.get_submodule(name) for name in kinds[kind]}
+
+    def step_batched_layers(self) -> list[str]:
+        """Modules that ``predict_action_chunk`` calls once per chunk with the integration steps as
+        axis 1 of their input (B, K, d): the AdaLN modulations, whose inputs do not depend on the
+        noisy actions. Training calls them on (B, d)."""
+        return [f"decoder.blocks.{i}.adaln" for i in range(self.config.num_layers)]
 
     def freeze_vision_encoder(self) -> None:
         """End of pre-training: the CNN stops learning and the saved config says so."""
@@ -305,7 +321,8 @@ class FlowMatchingPolicy(nn.Module):
 
     def velocity(self, noisy: torch.Tensor, s: torch.Tensor, obs: ObservationEncoding) -> torch.Tensor:
         """The learned vector field v(A^s, o, s) in normalised action units."""
-        return self.decoder(noisy, obs.cond + self.time_embedding(s), obs.memory)
+        modulations = self.decoder.modulations(obs.cond + self.time_embedding(s))
+        return self.decoder(noisy, modulations, obs.memory)
 
     # ----------------------------------------------------------------- training
     def forward(
@@ -359,9 +376,12 @@ class FlowMatchingPolicy(nn.Module):
         shape = (size, self.config.chunk_size, self.config.schema.action_dim)
         x = torch.randn(shape, generator=generator, device="cpu").to(device)
         dt = 1.0 / steps
+        # The conditioning of every step is known before the loop, so each AdaLN module runs once
+        # per chunk on all K steps (reading its weights once, not K times).
+        times = self.time_embedding(torch.tensor([k * dt for k in range(steps)], device=device))
+        modulations = self.decoder.modulations(obs.cond[:, None, :] + times[None])  # (B, K, 6d) each
         for k in range(steps):
-            s = torch.full((size,), k * dt, device=device)
-            x = x + dt * self.velocity(x, s, obs)
+            x = x + dt * self.decoder(x, [m[:, k] for m in modulations], obs.memory)
         return self.normalizer.unaction(x).float()
 
     @torch.no_grad()
