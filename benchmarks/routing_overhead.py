@@ -136,6 +136,12 @@ def reference_scheme(model: ClarePolicy, batch: dict, seed: int) -> torch.Tensor
     return torch.cat(chunks)
 
 
+def forced_chunk(model: ClarePolicy, links: dict[str, int], batch: dict) -> torch.Tensor:
+    """The chunk with one stage's adapters forced: CLARE's cost without the discriminators."""
+    with model.forced_routing(links):
+        return model.predict_action_chunk(batch, seed=0)
+
+
 def measure(preset: str, camera: int, clare: str, repeats: int) -> list[dict]:
     base = make_base(preset, camera)
     plain = make_base(preset, camera)  # an unwrapped copy with the same weights: the baseline
@@ -148,11 +154,13 @@ def measure(preset: str, camera: int, clare: str, repeats: int) -> list[dict]:
     for stages in tqdm(STAGES, desc=f"camera={camera} clare={clare}"):
         synthesize_stages(model, stages - grown, seed=stages)
         grown = stages
+        links = model.stage_links(stages)
         for size, batch in batches.items():
-            plain_t, clare_t = paired_times(
+            plain_t, clare_t, forced_t = paired_times(
                 [
                     lambda b=batch: plain.predict_action_chunk(b, seed=0),
                     lambda b=batch: model.predict_action_chunk(b, seed=0),
+                    lambda b=batch, f=links: forced_chunk(model, f, b),
                 ],
                 counts[size],
             )
@@ -174,6 +182,7 @@ def measure(preset: str, camera: int, clare: str, repeats: int) -> list[dict]:
                     "clare_ratio": clare_t.cpu / plain_t.cpu,
                     "clare_ratio_median": clare_t.cpu_median / plain_t.cpu_median,
                     "clare_ratio_wall": clare_t.wall / plain_t.wall,
+                    "forced_ratio": forced_t.cpu / plain_t.cpu,
                     "reference_ms": 1e3 * reference_t.cpu,
                     "reference_ratio": reference_t.cpu / plain_t.cpu,
                 }
@@ -193,6 +202,7 @@ HEADER = (
     "ratio",
     "(median)",
     "(wall)",
+    "no-disc ratio",
     "ref ms",
     "ref ratio",
 )
@@ -211,6 +221,7 @@ def table_row(r: dict) -> tuple:
         f"{r['clare_ratio']:.3f}",
         f"{r['clare_ratio_median']:.3f}",
         f"{r['clare_ratio_wall']:.3f}",
+        f"{r['forced_ratio']:.3f}",
         f"{r['reference_ms']:.2f}",
         f"{r['reference_ratio']:.2f}",
     )
@@ -239,7 +250,8 @@ def main(argv: list[str] | None = None) -> int:
     ]
     print(
         f"policy preset={args.preset} threads={args.threads} batch sizes={BATCHES}; "
-        "ms are CPU time of the fastest repeat; ratio = CLARE / base (median and wall-clock beside it)"
+        "ms are CPU time of the fastest repeat; ratio = CLARE / base (median and wall-clock beside it); "
+        "no-disc ratio = CLARE with one stage's adapters forced (no discriminators run) / base"
     )
     print(" ".join(f"{h:>12}" for h in HEADER))
     for r in rows:
