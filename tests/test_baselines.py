@@ -218,6 +218,7 @@ def test_clare_method_routes_and_scores_its_routing(data) -> None:
     provider = method.chunk_provider(seed=0)
     batches = [observation(data[0]), observation(data[1]), observation(task_dataset("unseen task", 0.1, 9))]
     expected_correct = 0
+    expected_layer = dict.fromkeys(method.model.layer_names, 0)
     for stage, batch in enumerate(batches, 1):
         chunk = provider(batch)
         assert chunk.shape == (6, 4, SCHEMA.action_dim)
@@ -227,7 +228,10 @@ def test_clare_method_routes_and_scores_its_routing(data) -> None:
             agree = torch.ones(6, dtype=torch.bool)
             for name, adapters in report.adapters().items():
                 agree &= adapters == links[name]
+                expected_layer[name] += int((adapters == links[name]).sum())
             expected_correct += int(agree.sum())
     assert provider.total == 12  # the unseen task's observations are not scored
     assert provider.correct == expected_correct
     assert provider.routing_accuracy == expected_correct / 12
+    assert provider.layer_accuracy == {name: count / 12 for name, count in expected_layer.items()}
+    assert min(provider.layer_accuracy.values()) >= provider.routing_accuracy

@@ -70,6 +70,9 @@ def test_clare_grows_and_reports_routing_while_er_does_not(runs: dict) -> None:
     assert all(added > 0 for added in clare["params_added_per_stage"])
     assert 0.0 <= clare["routing_accuracy"] <= 1.0
     assert len(clare["routing_accuracy_per_stage"]) == 2
+    for stage, accuracy in zip(clare["stages"], clare["routing_accuracy_per_stage"], strict=True):
+        per_layer = stage["routing_accuracy_per_layer"]
+        assert per_layer and min(per_layer.values()) >= accuracy  # every layer right when all are
     assert er["routing_accuracy"] is None and er["params_added_per_stage"] == [0, 0]
     assert er["stages"][1]["replay_episodes"] == 4
     assert clare["params_base"] == er["params_base"]  # one cached base serves both methods

@@ -1,7 +1,8 @@
 """CLARE behind the shared stage interface: ClarePolicy plus run_stage, evaluated with autonomous routing.
 
 Its chunk provider also scores the router: an evaluation observation counts as correctly routed when
-every expandable layer picked the adapter the oracle (the observation's own stage links) would pick.
+every expandable layer picked the adapter the oracle (the observation's own stage links) would pick;
+per-layer counts say which layers misroute.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ class RoutedChunks:
         self.calls = 0
         self.correct = 0
         self.total = 0
+        self.layer_correct: dict[str, int] = {}
 
     def reset(self) -> None:
         self.calls = 0
@@ -37,6 +39,11 @@ class RoutedChunks:
     @property
     def routing_accuracy(self) -> float | None:
         return self.correct / self.total if self.total else None
+
+    @property
+    def layer_accuracy(self) -> dict[str, float]:
+        """Per expandable layer, the fraction of scored observations routed to the oracle's adapter."""
+        return {name: count / self.total for name, count in self.layer_correct.items()} if self.total else {}
 
     def __call__(self, batch: dict[str, Any]) -> torch.Tensor:
         chunk, report = self.model.predict_with_routing(batch, seed=self.seed + self.calls)
@@ -49,7 +56,9 @@ class RoutedChunks:
             for name, adapters in report.adapters().items():
                 links = self.model.layer(name).links
                 oracle = torch.tensor([links[s - 1] for s in stages])
-                match &= adapters.cpu().index_select(0, index) == oracle
+                layer_match = adapters.cpu().index_select(0, index) == oracle
+                self.layer_correct[name] = self.layer_correct.get(name, 0) + int(layer_match.sum())
+                match &= layer_match
             self.correct += int(match.sum())
             self.total += len(known)
         return chunk

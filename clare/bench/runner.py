@@ -202,6 +202,8 @@ def run_benchmark(
             )
             done = time.perf_counter()
             counts = (provider.correct, provider.total) if hasattr(provider, "routing_accuracy") else None
+            if hasattr(provider, "layer_accuracy"):
+                info = {**info, "routing_accuracy_per_layer": provider.layer_accuracy}
             record.add(stage, info, results, counts, trained - began, done - trained)
             log(json.dumps(record.summary_line()))
             if on_stage is not None:
