@@ -13,6 +13,9 @@ the chosen AdaLN adapters also run once per chunk, and routing once per observat
 discriminators' cost independent of the number of steps too.
 
     OMP_NUM_THREADS=1 python benchmarks/routing_overhead.py [--preset small] [--camera 96 0] [--json out.json]
+
+For a tighter figure on the headline row alone: ``--camera 0 --clare small --stages 40 --batches 1
+--repeats 300``.
 """
 
 from __future__ import annotations
@@ -142,16 +145,22 @@ def forced_chunk(model: ClarePolicy, links: dict[str, int], batch: dict) -> torc
         return model.predict_action_chunk(batch, seed=0)
 
 
-def measure(preset: str, camera: int, clare: str, repeats: int) -> list[dict]:
+def measure(
+    preset: str,
+    camera: int,
+    clare: str,
+    repeats: int,
+    stage_counts: tuple[int, ...] = STAGES,
+    batch_sizes: tuple[int, ...] = BATCHES,
+) -> list[dict]:
     base = make_base(preset, camera)
     plain = make_base(preset, camera)  # an unwrapped copy with the same weights: the baseline
     plain.load_state_dict(base.state_dict())
     model = ClarePolicy(base, ClareConfig.preset(clare))
-    batches = {size: make_batch(base, size, seed=size) for size in BATCHES}
-    counts = {1: repeats, 64: max(3, repeats // 8)}
+    batches = {size: make_batch(base, size, seed=size) for size in batch_sizes}
     rows = []
     grown = 0
-    for stages in tqdm(STAGES, desc=f"camera={camera} clare={clare}"):
+    for stages in tqdm(stage_counts, desc=f"camera={camera} clare={clare}"):
         synthesize_stages(model, stages - grown, seed=stages)
         grown = stages
         links = model.stage_links(stages)
@@ -162,7 +171,7 @@ def measure(preset: str, camera: int, clare: str, repeats: int) -> list[dict]:
                     lambda b=batch: model.predict_action_chunk(b, seed=0),
                     lambda b=batch, f=links: forced_chunk(model, f, b),
                 ],
-                counts[size],
+                repeats if size == 1 else max(3, repeats // 8),
             )
             (reference_t,) = paired_times(
                 [lambda b=batch: reference_scheme(model, b, 0)], 1 if size > 1 else 5, warmup=1
@@ -234,22 +243,26 @@ def main(argv: list[str] | None = None) -> int:
         "--camera", type=int, nargs="+", default=[96, 0], help="camera sizes in pixels; 0 for state only"
     )
     parser.add_argument("--clare", nargs="+", default=["small", "paper"], help="CLARE presets to measure")
-    parser.add_argument("--repeats", type=int, default=30)
+    parser.add_argument("--stages", type=int, nargs="+", default=list(STAGES), help="stage counts to grow")
+    parser.add_argument("--batches", type=int, nargs="+", default=list(BATCHES), help="batch sizes to time")
+    parser.add_argument("--repeats", type=int, default=30, help="timed repeats at batch 1 (an eighth above)")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--json", type=Path, default=None, help="also write the results here")
     args = parser.parse_args(argv)
     if args.repeats <= 0 or args.threads <= 0 or any(c < 0 for c in args.camera):
         parser.error("--repeats and --threads must be positive and --camera sizes not negative")
+    if min(args.stages) <= 0 or min(args.batches) <= 0 or args.stages != sorted(set(args.stages)):
+        parser.error("--stages must be increasing positive counts and --batches positive sizes")
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     rows = [
         row
         for camera in args.camera
         for clare in args.clare
-        for row in measure(args.preset, camera, clare, args.repeats)
+        for row in measure(args.preset, camera, clare, args.repeats, tuple(args.stages), tuple(args.batches))
     ]
     print(
-        f"policy preset={args.preset} threads={args.threads} batch sizes={BATCHES}; "
+        f"policy preset={args.preset} threads={args.threads} batch sizes={args.batches}; "
         "ms are CPU time of the fastest repeat; ratio = CLARE / base (median and wall-clock beside it); "
         "no-disc ratio = CLARE with one stage's adapters forced (no discriminators run) / base"
     )
@@ -261,7 +274,8 @@ def main(argv: list[str] | None = None) -> int:
             verdict = "meets" if r["clare_ratio"] <= TARGET else "misses"
             print(
                 f"camera={r['camera']}px clare={r['clare']}, 40 stages, batch 1: "
-                f"{r['clare_ratio']:.3f}x the base ({verdict} {TARGET:.2f}x)"
+                f"{r['clare_ratio']:.3f}x the base, {r['clare_ratio_median']:.3f}x by medians "
+                f"({verdict} {TARGET:.2f}x)"
             )
     if args.json is not None:
         args.json.write_text(
