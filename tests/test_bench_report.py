@@ -40,13 +40,27 @@ def results_file(
     return path
 
 
+def routed_stages(per_layer: dict[str, float]) -> list[dict]:
+    return [{"stage": 1}, {"stage": 2}, {"stage": 3, "routing_accuracy_per_layer": per_layer}]
+
+
 def clare_and_er(tmp: Path) -> list[Path]:
     return [
         results_file(
-            tmp, "clare", 0, [[0.8, 0.8, 0.8], [None, 0.6, 0.7], [None, None, 0.9]], routing_accuracy=0.9
+            tmp,
+            "clare",
+            0,
+            [[0.8, 0.8, 0.8], [None, 0.6, 0.7], [None, None, 0.9]],
+            routing_accuracy=0.9,
+            stages=routed_stages({"proj_state": 0.9, "adaln.0": 1.0}),
         ),
         results_file(
-            tmp, "clare", 1, [[0.6, 0.6, 0.6], [None, 0.4, 0.5], [None, None, 0.7]], routing_accuracy=0.8
+            tmp,
+            "clare",
+            1,
+            [[0.6, 0.6, 0.6], [None, 0.4, 0.5], [None, None, 0.7]],
+            routing_accuracy=0.8,
+            stages=routed_stages({"proj_state": 0.8, "adaln.0": 0.96}),
         ),
         results_file(tmp, "er", 0, [[0.9, 0.5, 0.3], [None, 0.8, 0.4], [None, None, 0.9]]),
         results_file(tmp, "er", 1, [[0.9, 0.3, 0.1], [None, 0.8, 0.6], [None, None, 0.7]]),
@@ -76,6 +90,9 @@ def test_report_table_has_mean_and_std_over_seeds(tmp_path: Path) -> None:
         assert f"]({name})" in text
     assert "| er | 1 | er-1.json | 0.6 |" in text  # 36 s over three stages
     assert '{"obs": "state", "preset": "small"}' in text
+    assert "## clare: routing accuracy per layer after the last stage, %" in text
+    assert "| proj_state | 85.0 ± 5.0 |" in text and "| adaln.0 | 98.0 ± 2.0 |" in text
+    assert "## er: routing accuracy per layer" not in text
 
 
 def test_report_writes_readable_pngs(tmp_path: Path) -> None:
@@ -96,6 +113,7 @@ def test_report_writes_readable_pngs(tmp_path: Path) -> None:
         ({"matrix": [[80, 80, 80], [None, 60, 70], [None, None, 90]]}, r"success rates in \[0, 1\]"),
         ({"matrix": [[0.5, 0.5], [None, 0.5]]}, "2 rows for 3 tasks"),
         ({"params_added_per_stage": [1, 2]}, "one entry per stage"),
+        ({"stages": routed_stages({"proj_state": 1.5})}, "'routing_accuracy_per_layer' must map layer"),
         ({"method": ""}, "'method' must be a non-empty string"),
     ],
 )

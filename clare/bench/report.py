@@ -5,7 +5,8 @@ stages, and parameters over stages.
 A results file is the JSON that one benchmark run writes: ``method``, ``config``, ``seed``, ``tasks``,
 ``matrix`` (r[n][m] in [0, 1]: row = task n, column = stage m, null where m < n), ``auc``, ``fwt``,
 ``nbt`` (same units as the matrix), optionally ``routing_accuracy``, and ``params_base``,
-``params_added_per_stage``, ``wall_time_per_stage`` (seconds).
+``params_added_per_stage``, ``wall_time_per_stage`` (seconds). Where the last entry of ``stages``
+has ``routing_accuracy_per_layer`` (CLARE), the report also tabulates which layers misroute.
 """
 
 from __future__ import annotations
@@ -48,6 +49,7 @@ class RunResult:
     wall_time_per_stage: list[float]
     config: Any = None
     routing_accuracy: float | None = None
+    routing_per_layer: dict[str, float] | None = None  # after the last stage, over all tasks seen
     source: str = ""
 
     @property
@@ -150,6 +152,7 @@ def parse_result(data: Any, source: str = "results") -> RunResult:
         raise ReportError(f"{source}: 'routing_accuracy' must be null or a number in [0, 1]")
     if not isinstance(data["seed"], int):
         raise ReportError(f"{source}: 'seed' must be an integer")
+    per_layer = _routing_per_layer(data.get("stages"), source)
     return RunResult(
         method=method,
         seed=data["seed"],
@@ -163,8 +166,22 @@ def parse_result(data: Any, source: str = "results") -> RunResult:
         wall_time_per_stage=[float(v) for v in wall],
         config=data.get("config"),
         routing_accuracy=None if routing is None else float(routing),
+        routing_per_layer=per_layer,
         source=source,
     )
+
+
+def _routing_per_layer(stages: Any, source: str) -> dict[str, float] | None:
+    if not isinstance(stages, list) or not stages or not isinstance(stages[-1], dict):
+        return None
+    per_layer = stages[-1].get("routing_accuracy_per_layer")
+    if per_layer is None:
+        return None
+    if not isinstance(per_layer, dict) or not all(
+        isinstance(v, int | float) and not isinstance(v, bool) and 0.0 <= v <= 1.0 for v in per_layer.values()
+    ):
+        raise ReportError(f"{source}: 'routing_accuracy_per_layer' must map layer names to numbers in [0, 1]")
+    return {str(name): float(v) for name, v in per_layer.items()}
 
 
 def _numbers(values: Any, length: int, where: str, integer: bool) -> list[float]:
@@ -240,6 +257,8 @@ def markdown(summaries: Sequence[MethodSummary], plots: Sequence[str] = PLOT_NAM
         for n, task in enumerate(tasks):
             cells = ["–" if math.isnan(v) else f"{100 * v:.0f}" for v in mean[n]]
             lines.append(f"| {n + 1}. {task} | " + " | ".join(cells) + " |")
+    for summary in summaries:
+        lines += _routing_table(summary)
     lines += ["", "## Plots", ""]
     lines += [f"![{Path(name).stem}]({name})" for name in plots]
     lines += ["", "## Runs", "", "| Method | Seed | Results file | Total time (min) |", "|---|---|---|---|"]
@@ -255,6 +274,25 @@ def markdown(summaries: Sequence[MethodSummary], plots: Sequence[str] = PLOT_NAM
         ]
         lines += ["", "```json", *sorted(configs), "```"]
     return "\n".join(lines) + "\n"
+
+
+def _routing_table(summary: MethodSummary) -> list[str]:
+    """Per layer, the share of the last stage's evaluated observations routed as the oracle would."""
+    tables = [run.routing_per_layer for run in summary.runs]
+    if any(table is None for table in tables):
+        return []
+    names = [name for name in tables[0] if all(name in table for table in tables)]
+    lines = [
+        "",
+        f"## {summary.method}: routing accuracy per layer after the last stage, %",
+        "",
+        "| Layer | Routing acc. |",
+        "|---|---|",
+    ]
+    for name in names:
+        values = [table[name] for table in tables]
+        lines.append(f"| {name} | {_pm(float(np.mean(values)), float(np.std(values)))} |")
+    return lines
 
 
 def plot_matrices(summaries: Sequence[MethodSummary], path: Path) -> None:
