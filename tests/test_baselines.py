@@ -202,7 +202,9 @@ def test_ewc_keeps_weights_nearer_the_anchor_than_no_penalty(data) -> None:
         method.learn_stage(data[0], 1)
         anchor = [a.clone() for a in method.anchor]
         method.learn_stage(data[1], 2)
-        distances.append(sum(float((p - a).pow(2).sum()) for p, a in zip(method.params, anchor, strict=True)))
+        distances.append(
+            sum(float((p.detach() - a).pow(2).sum()) for p, a in zip(method.params, anchor, strict=True))
+        )
     assert distances[1] < 0.5 * distances[0]
 
 
