@@ -237,3 +237,11 @@ def test_clare_method_routes_and_scores_its_routing(data) -> None:
     assert provider.routing_accuracy == expected_correct / 12
     assert provider.layer_accuracy == {name: count / 12 for name, count in expected_layer.items()}
     assert min(provider.layer_accuracy.values()) >= provider.routing_accuracy
+
+    oracle = method.oracle_provider(seed=0)
+    for stage, batch in enumerate(batches[:2], 1):
+        with method.model.forced_routing(method.model.stage_links(stage)):
+            forced = method.model.predict_action_chunk(batch, seed=stage - 1)  # the provider's call count
+        assert torch.equal(oracle(batch), forced)
+    with pytest.raises(ValueError, match="no stage learned"):
+        oracle(batches[2])

@@ -35,8 +35,8 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict:
     root = tmp_path_factory.mktemp("bench")
     cache = root / "cache"
     outcome = {"cache": cache}
-    for method in ("clare", "er"):
-        code, output = bench_run(method, cache, root / f"{method}.json")
+    for method, extra in (("clare", ["--oracle"]), ("er", [])):
+        code, output = bench_run(method, cache, root / f"{method}.json", *extra)
         assert code == 0, output
         outcome[method] = json.loads((root / f"{method}.json").read_text())
         assert not (root / f"{method}.partial.json").exists()  # removed once the run is complete
@@ -74,6 +74,12 @@ def test_clare_grows_and_reports_routing_while_er_does_not(runs: dict) -> None:
         per_layer = stage["routing_accuracy_per_layer"]
         assert per_layer and min(per_layer.values()) >= accuracy  # every layer right when all are
     assert er["routing_accuracy"] is None and er["params_added_per_stage"] == [0, 0]
+    oracle = clare["oracle_matrix"]  # --oracle: every stage evaluated again under oracle routing
+    assert oracle[1][0] is None and all(0.0 <= oracle[n][m] <= 1.0 for n in range(2) for m in range(n, 2))
+    assert oracle[0][1] == clare["stages"][1]["oracle_success"][TASKS[0]]
+    assert clare["oracle_metrics"] == compute(oracle).to_dict()
+    assert "oracle_matrix" not in er and "oracle_success" not in er["stages"][0]
+    assert prefix_results(clare, 1)["oracle_matrix"] == [[oracle[0][0]]]
     assert er["stages"][1]["replay_episodes"] == 4
     assert clare["params_base"] == er["params_base"]  # one cached base serves both methods
     assert clare["config"]["base"] == er["config"]["base"]
@@ -127,6 +133,7 @@ def test_stages_done_so_far_are_reported_after_each_stage(runs: dict, tmp_path: 
         (["--method", "er", "--stages", "5"], "--stages 5"),
         (["--method", "er", "--sequence", "push,reach"], "outside the sequence"),
         (["--method", "er", "--sequence", "hamer"], "did you mean hammer"),
+        (["--method", "er", "--oracle"], "oracle routing is CLARE's; er has no router"),
     ],
 )
 def test_bad_arguments_are_named_and_nothing_is_written(

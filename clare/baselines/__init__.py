@@ -1,7 +1,7 @@
 """Continual-learning baselines behind one stage interface with CLARE: SeqFFT, SeqLoRA, ER, PackNet, EWC."""
 
 from clare.baselines.base import ContinualMethod, TrainSettings
-from clare.baselines.clare_method import ClareMethod, RoutedChunks
+from clare.baselines.clare_method import ClareMethod, OracleChunks, RoutedChunks
 from clare.baselines.er import ExperienceReplay, ReplayBuffer
 from clare.baselines.ewc import ElasticWeightConsolidation
 from clare.baselines.packnet import PackNet
@@ -16,6 +16,7 @@ __all__ = [
     "ElasticWeightConsolidation",
     "ExperienceReplay",
     "LoRAAdapters",
+    "OracleChunks",
     "PackNet",
     "ReplayBuffer",
     "RoutedChunks",

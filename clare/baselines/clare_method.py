@@ -2,7 +2,8 @@
 
 Its chunk provider also scores the router: an evaluation observation counts as correctly routed when
 every expandable layer picked the adapter the oracle (the observation's own stage links) would pick;
-per-layer counts say which layers misroute.
+per-layer counts say which layers misroute. The oracle provider routes every observation to its own
+stage's adapters with the same noise seeds, so the two evaluations differ by the routing alone.
 """
 
 from __future__ import annotations
@@ -64,6 +65,29 @@ class RoutedChunks:
         return chunk
 
 
+class OracleChunks:
+    """Seeded chunks routed by the stage that learned each observation's instruction; diagnosis only."""
+
+    def __init__(self, model: ClarePolicy, stage_of: dict[str, int], seed: int = 0) -> None:
+        self.model = model
+        self.stage_of = stage_of
+        self.seed = seed
+        self.calls = 0
+
+    def reset(self) -> None:
+        self.calls = 0
+
+    def __call__(self, batch: dict[str, Any]) -> torch.Tensor:
+        unknown = sorted({task for task in batch[TASK] if task not in self.stage_of})
+        if unknown:
+            raise ValueError(f"oracle routing needs a learned instruction; no stage learned {unknown}")
+        stages = torch.tensor([self.stage_of[task] for task in batch[TASK]])
+        with self.model.oracle_routing(stages):
+            chunk = self.model.predict_action_chunk(batch, seed=self.seed + self.calls)
+        self.calls += 1
+        return chunk
+
+
 class ClareMethod:
     """The frozen base grows adapters and discriminators per stage (paper Alg. 1)."""
 
@@ -96,3 +120,6 @@ class ClareMethod:
 
     def chunk_provider(self, seed: int = 0) -> RoutedChunks:
         return RoutedChunks(self.model, dict(self.stage_of), seed)
+
+    def oracle_provider(self, seed: int = 0) -> OracleChunks:
+        return OracleChunks(self.model, dict(self.stage_of), seed)

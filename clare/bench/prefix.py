@@ -14,7 +14,7 @@ from typing import Any
 
 from clare.bench.metrics import compute
 from clare.bench.report import ReportError, load_result
-from clare.bench.runner import write_results
+from clare.bench.runner import oracle_matrix, write_results
 
 PER_STAGE = (
     "params_added_per_stage",
@@ -41,6 +41,11 @@ def prefix_results(results: dict[str, Any], k: int) -> dict[str, Any]:
     cut.update({name: results[name][:k] for name in PER_STAGE if name in results})
     cut["complete"] = k == stages and results.get("complete", True)
     cut["prefix_of"] = {"stages": stages, "tasks": results["tasks"]}
+    cut.pop("oracle_matrix", None)
+    cut.pop("oracle_metrics", None)
+    oracle = oracle_matrix(cut["tasks"], cut.get("stages", []))
+    if oracle is not None:
+        cut.update({"oracle_matrix": oracle, "oracle_metrics": compute(oracle).to_dict()})
     if results.get("routing_accuracy") is not None:
         counts = [c for c in cut.get("routing_counts_per_stage", []) if c]
         if counts:

@@ -62,6 +62,7 @@ class RunConfig:
     workers: int = 1
     text_encoder: str = "auto"
     cache: str = str(DEFAULT_CACHE)
+    oracle: bool = False  # CLARE only: evaluate again with oracle routing, to price misrouting
     tasks: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -81,6 +82,8 @@ class RunConfig:
             problems.append(f"max_steps must be in [1, {MAX_EPISODE_STEPS}], got {self.max_steps}")
         if self.workers < 1:
             problems.append(f"workers must be at least 1, got {self.workers}")
+        if self.oracle and self.method != "clare":
+            problems.append(f"oracle routing is CLARE's; {self.method} has no router")
         if problems:
             raise ValueError("invalid benchmark run: " + "; ".join(problems))
         tasks = [task.name for task in get_sequence(self.sequence)]
@@ -204,11 +207,27 @@ def run_benchmark(
             counts = (provider.correct, provider.total) if hasattr(provider, "routing_accuracy") else None
             if hasattr(provider, "layer_accuracy"):
                 info = {**info, "routing_accuracy_per_layer": provider.layer_accuracy}
+            if run.oracle:
+                oracle = evaluator.evaluate(
+                    method.oracle_provider(seed=0),
+                    run.tasks[:stage],
+                    n_rollouts=run.rollouts,
+                    progress=progress,
+                )
+                info = {**info, "oracle_success": {k: v.success_rate for k, v in oracle.items()}}
             record.add(stage, info, results, counts, trained - began, done - trained)
             log(json.dumps(record.summary_line()))
             if on_stage is not None:
                 on_stage(record.results())
     return record.results()
+
+
+def oracle_matrix(tasks: list[str], stages: list[dict[str, Any]]) -> list[list[float | None]] | None:
+    """r[n][m] under oracle routing, from the stages' ``oracle_success``; None if a stage lacks it."""
+    if not stages or any("oracle_success" not in stage for stage in stages):
+        return None
+    k = len(stages)
+    return [[None if m < n else stages[m]["oracle_success"][tasks[n]] for m in range(k)] for n in range(k)]
 
 
 class _Record:
@@ -259,7 +278,18 @@ class _Record:
             "eval_s": round(self.eval_time[-1], 1),
             "routing_accuracy": counts[0] / counts[1] if counts and counts[1] else None,
             "loss": self.stages[-1].get("loss"),
+            **(
+                {"oracle_success": self.stages[-1]["oracle_success"]}
+                if "oracle_success" in self.stages[-1]
+                else {}
+            ),
         }
+
+    def _oracle(self) -> dict[str, Any]:
+        oracle = oracle_matrix(self.run.tasks, self.stages)
+        if oracle is None:
+            return {}
+        return {"oracle_matrix": oracle, "oracle_metrics": compute(oracle).to_dict()}
 
     def results(self) -> dict[str, Any]:
         k = len(self.stages)
@@ -282,6 +312,7 @@ class _Record:
             "wall_time_per_stage": [t + e for t, e in zip(self.train_time, self.eval_time, strict=True)],
             "train_time_per_stage": list(self.train_time),
             "eval_time_per_stage": list(self.eval_time),
+            **self._oracle(),
             "stages": list(self.stages),
             "environment": {
                 "torch": torch.__version__,

@@ -33,6 +33,9 @@ def run(
     text_encoder: str = typer.Option("auto", help="text encoder of a newly pre-trained base"),
     cache: Path = typer.Option(Path(".clare/bench"), help="cache of demonstrations and pre-trained bases"),
     out: Path = typer.Option(..., help="results JSON file to write"),
+    oracle: bool = typer.Option(
+        False, help="CLARE only: also evaluate with oracle routing (diagnosis; doubles evaluation time)"
+    ),
 ) -> None:
     """Learn a task sequence with one method, evaluate after every stage, and write AUC/FWT/NBT and more."""
     import json
@@ -62,6 +65,7 @@ def run(
             workers=workers,
             text_encoder=text_encoder,
             cache=str(cache),
+            oracle=oracle,
         )
         partial = out.with_name(f"{out.stem}.partial{out.suffix}")
         results = run_benchmark(
