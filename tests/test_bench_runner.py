@@ -102,6 +102,8 @@ def test_a_rerun_takes_demos_and_base_from_the_cache(runs: dict, tmp_path: Path,
     # The first stage of the two-stage run is exactly the one-stage run.
     cut = prefix_results(runs["clare"], 1)
     assert cut["matrix"] == partials[-1]["matrix"]
+    # Trained alike whether the base was pre-trained in this process or loaded from the cache.
+    assert cut["stages"][0]["loss"] == partials[-1]["stages"][0]["loss"]
     assert cut["params_added_per_stage"] == partials[-1]["params_added_per_stage"]
     assert cut["routing_counts_per_stage"] == partials[-1]["routing_counts_per_stage"]
     assert parse_result(cut).stages == 1

@@ -184,6 +184,7 @@ def run_benchmark(
     cache = Path(run.cache)
     datasets = [cached_demos(task, obs, run.seed, run.episodes, cache, log) for task in run.tasks]
     base, base_source = pretrained_base(run, obs, log)
+    torch.manual_seed(run.seed)  # pre-training here, or a cache hit, must not shift the stages' randomness
     method = make_method(run.method, base, run.steps, run.seed, run.batch_size)
     n = len(run.tasks)
     record = _Record(run, base_source, method.base_parameters(), n)
