@@ -13,6 +13,7 @@ from clare.baselines import (
     ElasticWeightConsolidation,
     ExperienceReplay,
     LoRAAdapters,
+    OracleChunks,
     PackNet,
     SeqFFT,
     SeqLoRA,
@@ -245,3 +246,8 @@ def test_clare_method_routes_and_scores_its_routing(data) -> None:
         assert torch.equal(oracle(batch), forced)
     with pytest.raises(ValueError, match="no stage learned"):
         oracle(batches[2])
+    swapped = OracleChunks(method.model, {TASK_A: 2, TASK_B: 1}, seed=0)  # the router's choice overruled
+    with method.model.forced_routing(method.model.stage_links(2)):
+        forced = method.model.predict_action_chunk(batches[0], seed=0)
+    assert torch.equal(swapped(batches[0]), forced)
+    assert not torch.equal(forced, method.model.predict_action_chunk(batches[0], seed=0))
