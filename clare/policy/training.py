@@ -26,6 +26,8 @@ CHECKPOINT_DIR = "checkpoints"
 LAST = "last"
 TRAINING_STATE = "training_state.pt"
 TRAINING_CONFIG = "training.json"
+LOSS_CURVE = "loss_curve.json"
+CURVE_EVERY = 50  # steps per point of the loss curve (each point is the mean loss of those steps)
 
 
 @dataclass
@@ -97,6 +99,8 @@ class Trainer:
         self.config = config
         self.run_dir = Path(run_dir) if run_dir is not None else None
         self.step = 0
+        self.curve: list[tuple[int, float]] = []  # (step, mean flow loss of the CURVE_EVERY steps up to it)
+        self._window: list[float] = []
         self.rng = np.random.default_rng(config.seed)
         self.generator = torch.Generator(device="cpu").manual_seed(config.seed)
         params = [p for p in policy.parameters() if p.requires_grad]
@@ -117,6 +121,8 @@ class Trainer:
         trainer.step = int(state["step"])
         trainer.rng.bit_generator.state = state["numpy_rng"]
         trainer.generator.set_state(state["torch_rng"])
+        trainer.curve = [(int(step), float(loss)) for step, loss in state.get("curve", [])]
+        trainer._window = [float(loss) for loss in state.get("window", [])]
         return trainer
 
     def train_step(self) -> float:
@@ -129,6 +135,10 @@ class Trainer:
         self.optimizer.step()
         self.scheduler.step()
         self.step += 1
+        self._window.append(info["loss"])
+        if self.step % CURVE_EVERY == 0:
+            self.curve.append((self.step, float(np.mean(self._window))))
+            self._window = []
         return info["loss"]
 
     def run(self, progress: bool = True, description: str = "pretrain") -> TrainResult:
@@ -173,6 +183,8 @@ class Trainer:
             "step": self.step,
             "numpy_rng": self.rng.bit_generator.state,
             "torch_rng": self.generator.get_state(),
+            "curve": self.curve,
+            "window": self._window,
         }
         torch.save(state, staging / TRAINING_STATE)
         (staging / TRAINING_CONFIG).write_text(json.dumps(asdict(self.config), indent=2))
@@ -183,11 +195,25 @@ class Trainer:
             last.rename(old)
         staging.rename(last)
         shutil.rmtree(old, ignore_errors=True)
+        self.write_curve()
         return last
+
+    def write_curve(self) -> Path:
+        """``loss_curve.json`` in the run directory: the batch size and (step, mean loss) points so far."""
+        if self.run_dir is None:
+            raise ValueError("this trainer has no run directory to write into")
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        path = self.run_dir / LOSS_CURVE
+        data = {"every": CURVE_EVERY, "batch_size": self.config.batch_size, "points": self.curve}
+        tmp = path.with_name(f".{path.name}.tmp")
+        tmp.write_text(json.dumps(data))
+        tmp.replace(path)
+        return path
 
     def finish(self) -> Path:
         """Freeze the vision encoder (end of stage 0) and write the finished policy into the run directory."""
         if self.run_dir is None:
             raise ValueError("this trainer has no run directory to save into")
         self.policy.freeze_vision_encoder()
+        self.write_curve()
         return self.policy.save_pretrained(self.run_dir)

@@ -133,7 +133,51 @@ PRETRAIN: tuple[str, ...] = (
     "lever-pull",
 )
 
-SEQUENCES: dict[str, tuple[str, ...]] = {"cw10": CW10, "pretrain": PRETRAIN}
+# Every task outside CW10 whose scripted expert succeeded in at least 19 of 20 noisy attempts
+# (action noise 0.1, 500 steps; `clare bench experts` measures it): the strong base's pre-training set.
+# handle-pull-side and soccer (17 of 20) are left out.
+PRETRAIN_ALL: tuple[str, ...] = (
+    "assembly",
+    "basketball",
+    "bin-picking",
+    "box-close",
+    "button-press",
+    "button-press-topdown",
+    "button-press-topdown-wall",
+    "button-press-wall",
+    "coffee-button",
+    "coffee-pull",
+    "coffee-push",
+    "dial-turn",
+    "disassemble",
+    "door-close",
+    "door-lock",
+    "door-open",
+    "door-unlock",
+    "drawer-close",
+    "drawer-open",
+    "faucet-open",
+    "hand-insert",
+    "handle-press",
+    "handle-pull",
+    "lever-pull",
+    "peg-insert-side",
+    "pick-out-of-hole",
+    "pick-place",
+    "pick-place-wall",
+    "plate-slide",
+    "plate-slide-back",
+    "plate-slide-back-side",
+    "plate-slide-side",
+    "reach",
+    "reach-wall",
+    "stick-push",
+    "sweep",
+    "sweep-into",
+    "window-open",
+)
+
+SEQUENCES: dict[str, tuple[str, ...]] = {"cw10": CW10, "pretrain": PRETRAIN, "pretrain-all": PRETRAIN_ALL}
 
 
 def get_task(name: str) -> TaskSpec:
