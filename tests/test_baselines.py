@@ -251,3 +251,101 @@ def test_clare_method_routes_and_scores_its_routing(data) -> None:
         forced = method.model.predict_action_chunk(batches[0], seed=0)
     assert torch.equal(swapped(batches[0]), forced)
     assert not torch.equal(forced, method.model.predict_action_chunk(batches[0], seed=0))
+
+
+def test_bounded_replay_keeps_five_episodes_of_each_earlier_stage(data) -> None:
+    many = task_dataset(TASK_A, 0.5, 1, episodes=8)
+    method = make_method("er_bounded", tiny_policy(data), steps=2, seed=0, batch_size=4)
+    assert method.name == "er_bounded" and method.buffer.episodes_per_stage == 5
+    method.learn_stage(many, 1)
+    info = method.learn_stage(data[1], 2)
+    assert info["replay_episodes"] == 5 + len(data[1].episodes)
+    full = make_method("er", tiny_policy(data), steps=2, seed=0, batch_size=4)
+    full.learn_stage(many, 1)
+    assert len(full.buffer) == 8
+
+
+def test_the_per_task_ceiling_starts_every_stage_from_the_base(data) -> None:
+    base = tiny_policy(data)
+    method = make_method("per_task_ft", tiny_policy(data), steps=5, seed=0, batch_size=4)
+    assert method.evaluates == "current"
+    method.learn_stage(data[0], 1)
+    second = method.learn_stage(data[1], 2)
+    alone = SeqFFT(base, TrainSettings(steps=5, batch_size=4, lr=1e-4, seed=0))
+    alone_info = alone.learn_stage(data[1], 2)  # the same seed as stage 2 of the ceiling
+    assert second["loss"] == pytest.approx(alone_info["loss"])
+    for key, value in alone.policy.state_dict().items():
+        assert torch.equal(method.policy.state_dict()[key], value), key
+
+
+@pytest.mark.parametrize("name", [m for m in METHODS if m != "clare"] + ["clare"])
+def test_a_saved_method_state_continues_exactly_like_the_method_itself(name: str, data, tmp_path) -> None:
+    """learn 1, save, learn 2 == learn 1, save, load into a fresh method, learn 2."""
+    overrides = {"discriminator_hidden": [8, 4, 8]} if name == "clare" else None
+    steps = 4
+    torch.manual_seed(0)
+    original = make_method(
+        name, tiny_policy(data), steps=steps, seed=1, batch_size=4, clare_overrides=overrides
+    )
+    original.learn_stage(data[0], 1)
+    original.save_state(tmp_path / "state")
+    rng = torch.get_rng_state()
+    expected = original.learn_stage(data[1], 2)
+    resumed = make_method(
+        name, tiny_policy(data), steps=steps, seed=1, batch_size=4, clare_overrides=overrides
+    )
+    resumed.load_state(tmp_path / "state", [data[0]])
+    torch.set_rng_state(rng)
+    got = resumed.learn_stage(data[1], 2)
+    assert got["loss"] == expected["loss"]
+    batch = observation(data[0])
+    assert torch.equal(original.chunk_provider(seed=0)(batch), resumed.chunk_provider(seed=0)(batch)), (
+        "the resumed method answers differently"
+    )
+
+
+def test_the_shared_loop_resumes_bit_for_bit_and_restores_requires_grad(data) -> None:
+    from clare.baselines.base import FrameSampler
+    from clare.finetune import train
+
+    class Every:
+        def __init__(self, stop: int | None) -> None:
+            self.state, self.stop = None, stop
+
+        def due(self, step: int) -> bool:
+            return True
+
+        def save(self, state: dict) -> None:
+            self.state = state
+            if self.stop is not None and state["step"] == self.stop:
+                raise KeyboardInterrupt
+
+        def load(self) -> dict | None:
+            return self.state
+
+    settings = TrainSettings(steps=6, batch_size=4, lr=1e-3, seed=5)
+    reference = tiny_policy(data)
+    frozen = reference.proj_state.weight
+    frozen.requires_grad_(False)
+    params = [p for p in reference.parameters() if p.requires_grad]
+    whole = train(reference, FrameSampler(data[0], 4), params, settings)
+    assert not frozen.requires_grad and all(p.requires_grad for p in params)
+    interrupted = tiny_policy(data)
+    interrupted.proj_state.weight.requires_grad_(False)
+    params = [p for p in interrupted.parameters() if p.requires_grad]
+    saver = Every(stop=3)
+    with pytest.raises(KeyboardInterrupt):
+        train(interrupted, FrameSampler(data[0], 4), params, settings, checkpoint=saver)
+    saver.stop = None
+    fresh = tiny_policy(data)
+    fresh.proj_state.weight.requires_grad_(False)
+    resumed = train(
+        fresh,
+        FrameSampler(data[0], 4),
+        [p for p in fresh.parameters() if p.requires_grad],
+        settings,
+        checkpoint=saver,
+    )
+    assert resumed.resumed_after_step == 3 and resumed.losses == whole.losses
+    for key, value in reference.state_dict().items():
+        assert torch.equal(fresh.state_dict()[key], value), key

@@ -67,7 +67,7 @@ def clare_and_er(tmp: Path) -> list[Path]:
     ]
 
 
-def test_report_table_has_mean_and_std_over_seeds(tmp_path: Path) -> None:
+def test_report_table_has_means_and_standard_errors(tmp_path: Path) -> None:
     out = tmp_path / "report"
     path = write_report(clare_and_er(tmp_path), out)
     assert path == out / REPORT_NAME
@@ -78,21 +78,39 @@ def test_report_table_has_mean_and_std_over_seeds(tmp_path: Path) -> None:
             rows.setdefault(line.split("|")[1].strip(), line)
     clare = [cell.strip() for cell in rows["clare"].split("|")[1:-1]]
     er = [cell.strip() for cell in rows["er"].split("|")[1:-1]]
-    # clare seed 0: auc (0.8 + 0.65 + 0.9)/3 = 78.3, seed 1: 58.3 -> 68.3 ± 10.0; fwt 76.7/56.7 -> 66.7 ± 10.0
-    assert clare[:5] == ["clare", "0, 1", "68.3 ± 10.0", "66.7 ± 10.0", "-5.0 ± 0.0"]
-    assert clare[5] == "85.0 ± 5.0"
-    assert er[5] == "NA"
+    # clare seed 0: auc (0.8 + 0.65 + 0.9)/3 = 78.3, seed 1: 58.3 -> 68.3, std 10 over 2 seeds: SE 7.1
+    assert clare[:5] == ["clare", "0, 1", "68.3 ± 7.1", "66.7 ± 7.1", "-5.0 ± 0.0"]
+    assert clare[5] == "0.0 ± 0.0"  # it only rose: no drops to forget
+    assert clare[6] == "85.0 ± 5.0"
+    assert er[6] == "NA"
     # er nbt seed 0: ((0.9-0.5 + 0.9-0.3)/2 + 0.4)/2 = 45.0; seed 1: ((0.6+0.8)/2 + 0.2)/2 = 45.0
-    assert er[4] == "45.0 ± 0.0"
-    assert clare[6] == "0.070 ± 0.000"
+    assert er[4] == "45.0 ± 0.0" and er[5] == "45.0 ± 0.0"
+    assert clare[7] == "2.33 ± 0.00"  # (50k + 20k + 0) / 3 stages of a 1 M base
     assert "| 2. push-wall | – | 50 | 60 |" in text
     for name in PLOT_NAMES:
         assert f"]({name})" in text
-    assert "| er | 1 | er-1.json | 0.6 |" in text  # 36 s over three stages
+    assert "| er | 1 | er-1.json | NA | no (one sitting) | 0.6 |" in text  # 36 s over three stages
     assert '{"obs": "state", "preset": "small"}' in text
     assert "## clare: routing accuracy per layer after the last stage, %" in text
     assert "| proj_state | 85.0 ± 5.0 |" in text and "| adaln.0 | 98.0 ± 2.0 |" in text
     assert "## er: routing accuracy per layer" not in text
+
+
+def test_a_single_run_shows_the_binomial_error_and_the_ceiling_its_fwt(tmp_path: Path) -> None:
+    paths = [results_file(tmp_path, "seqfft", 0, [[0.5, 0.1, 0.0], [None, 0.5, 0.2], [None, None, 0.9]],
+                          config={"rollouts": 30}, resumed_at_stages=[2])]  # fmt: skip
+    ceiling = results_file(tmp_path, "per_task_ft", 0, [[0.5, 0.5, 0.5], [None, 0.5, 0.5], [None, None, 0.9]])
+    data = json.loads(ceiling.read_text())
+    data.update(auc=None, nbt=None, fwt=(0.5 + 0.5 + 0.9) / 3)
+    data["matrix"] = [[0.5, None, None], [None, 0.5, None], [None, None, 0.9]]  # its own task only
+    ceiling.write_text(json.dumps(data))
+    text = write_report([*paths, ceiling], tmp_path / "report").read_text()
+    row = next(line for line in text.splitlines() if line.startswith("| seqfft |"))
+    # FWT's binomial SE: sqrt(0.25 + 0.25 + 0.09) / 30) / 3 = 4.68 points
+    assert "63.3 ± 4.7" in row
+    assert "| seqfft | 0 | seqfft-0.json | 30 | 2 |" in text
+    ceiling_row = next(line for line in text.splitlines() if line.startswith("| per_task_ft |"))
+    assert [c.strip() for c in ceiling_row.split("|")[3:7]] == ["NA", "63.3", "NA", "NA"]
 
 
 def test_report_writes_readable_pngs(tmp_path: Path) -> None:

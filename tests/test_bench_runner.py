@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -126,6 +127,60 @@ def test_stages_done_so_far_are_reported_after_each_stage(runs: dict, tmp_path: 
     assert prefix_results(final, 1)["matrix"] == seen[0]["matrix"]
     with pytest.raises(ValueError, match="k must be in"):
         prefix_results(final, 3)
+
+
+VOLATILE = (
+    "wall_time_per_stage",
+    "train_time_per_stage",
+    "eval_time_per_stage",
+    "samples_per_second_per_stage",
+)
+
+
+def comparable(results: dict) -> dict:
+    """A results dict without what depends on the clock or on whether the run was resumed."""
+    out = {k: v for k, v in results.items() if k not in VOLATILE and k != "resumed_at_stages"}
+    out["stages"] = [
+        {k: v for k, v in stage.items() if k not in ("timings", "train_seconds", "samples_per_second")}
+        for stage in results["stages"]
+    ]
+    return out
+
+
+class Interrupted(Exception):
+    pass
+
+
+@pytest.mark.sim
+@pytest.mark.parametrize("method", ["clare", "er_bounded", "ewc"])
+def test_an_interrupted_run_resumes_to_the_numbers_of_an_uninterrupted_one(
+    runs: dict, tmp_path: Path, method: str
+) -> None:
+    from clare.bench.runner import RunConfig, run_benchmark
+
+    tasks = [*TASKS, "window-close"]
+    run = RunConfig(
+        method=method, sequence=",".join(tasks), config="tiny", steps=3, rollouts=2, seed=3, episodes=6,
+        pretrain_tasks="reach", pretrain_episodes=1, pretrain_steps=2, max_steps=24, text_encoder="hashed",
+        cache=str(runs["cache"]),
+    )  # fmt: skip
+    whole = run_benchmark(run, log=lambda line: None, progress=False)
+
+    def stop_after_two(so_far: dict) -> None:
+        if len(so_far["stages"]) == 2:
+            raise Interrupted
+
+    state = tmp_path / "state"
+    with pytest.raises(Interrupted):
+        run_benchmark(run, log=lambda line: None, progress=False, on_stage=stop_after_two, state_dir=state)
+    lines: list[str] = []
+    resumed = run_benchmark(run, log=lines.append, progress=False, state_dir=state)
+    assert any("resuming" in line and "after stage 2" in line for line in lines)
+    assert resumed["resumed_at_stages"] == [3] and whole["resumed_at_stages"] == []
+    assert comparable(resumed) == comparable(whole)
+    # the state belongs to this configuration: another one is refused, not mixed in
+    with pytest.raises(ValueError, match="other settings"):
+        run_benchmark(replace(run, steps=4), log=lambda line: None, progress=False, state_dir=state)
 
 
 @pytest.mark.parametrize(

@@ -1,4 +1,4 @@
-"""The issue's targets (CLARE NBT <= 2, AUC >= ER + 10, FWT >= SeqFFT - 5) on synthetic results."""
+"""The CW10 targets (issue 13) on synthetic results: margins, bounds, and targets left open."""
 
 from __future__ import annotations
 
@@ -7,34 +7,60 @@ from pathlib import Path
 
 import pytest
 
-from clare.bench.metrics import compute
+from clare.bench.metrics import compute, forgetting
 from clare.bench.report import parse_result, summarize
 from clare.bench.targets import check_targets, main
 
 
-def result(method: str, seed: int, matrix: list[list[float | None]]) -> dict:
-    metrics = compute(matrix)
+def result(method: str, seed: int, matrix: list[list[float | None]], added: int = 0) -> dict:
+    metrics = compute(matrix).to_dict()
     return {
-        "method": method, "seed": seed, "tasks": ["a", "b"], "matrix": matrix, **metrics.to_dict(),
-        "params_base": 10, "params_added_per_stage": [0, 0], "wall_time_per_stage": [1.0, 1.0],
+        "method": method, "seed": seed, "tasks": ["a", "b"], "matrix": matrix, **metrics,
+        "params_base": 100, "params_added_per_stage": [added, added], "wall_time_per_stage": [1.0, 1.0],
+        "config": {"rollouts": 30},
     }  # fmt: skip
 
 
-CLARE = [[0.6, 0.6], [None, 0.8]]  # AUC 0.7, FWT 0.7, NBT 0
+def ceiling(diagonal: list[float]) -> dict:
+    matrix = [[diagonal[0], None], [None, diagonal[1]]]
+    return {
+        "method": "per_task_ft", "seed": 0, "tasks": ["a", "b"], "matrix": matrix, "auc": None,
+        "fwt": sum(diagonal) / 2, "nbt": None, "params_base": 100, "params_added_per_stage": [0, 0],
+        "wall_time_per_stage": [1.0, 1.0],
+    }  # fmt: skip
+
+
+CLARE = [[0.6, 0.6], [None, 0.8]]  # AUC 0.7, FWT 0.7, NBT 0, forgetting 0
 ER = [[0.7, 0.3], [None, 0.6]]  # AUC 0.55
+ER_BOUNDED = [[0.7, 0.1], [None, 0.6]]  # AUC 0.5
 SEQFFT = [[0.9, 0.1], [None, 0.9]]  # FWT 0.9
 
 
-def test_targets_report_margins_in_percentage_points() -> None:
-    runs = [
-        parse_result(result(m, s, x))
-        for m, x in (("clare", CLARE), ("er", ER), ("seqfft", SEQFFT))
-        for s in (0, 1)
+def test_targets_report_margins() -> None:
+    runs = [parse_result(result("clare", s, CLARE, added=2)) for s in (0, 1)]
+    runs += [
+        parse_result(result(m, 0, x)) for m, x in (("er", ER), ("er_bounded", ER_BOUNDED), ("seqfft", SEQFFT))
     ]
-    nbt, auc, fwt = check_targets(summarize(runs))
-    assert nbt.met and nbt.value == pytest.approx(0.0) and nbt.margin == pytest.approx(2.0)
-    assert auc.met is True and auc.bound == pytest.approx(65.0) and auc.margin == pytest.approx(5.0)
-    assert fwt.met is False and fwt.bound == pytest.approx(85.0) and fwt.margin == pytest.approx(-15.0)
+    runs.append(parse_result(ceiling([0.8, 0.7])))
+    nbt, drops, per_task, fft, bounded, full, size = check_targets(summarize(runs))
+    assert nbt.met and nbt.value == pytest.approx(0.0) and nbt.margin == pytest.approx(1.0)
+    assert drops.met and drops.margin == pytest.approx(2.0)
+    assert (
+        per_task.met is False
+        and per_task.bound == pytest.approx(72.0)
+        and per_task.margin == pytest.approx(-2.0)
+    )
+    assert fft.met is False and fft.bound == pytest.approx(85.0)
+    assert bounded.met and bounded.bound == pytest.approx(60.0) and bounded.margin == pytest.approx(10.0)
+    assert full.met and full.margin == pytest.approx(15.0)
+    assert size.met and size.value == pytest.approx(2.0)
+
+
+def test_forgetting_counts_drops_and_ignores_rises() -> None:
+    # task a drops 20 points at stage 2 and rises 20 at stage 3: NBT 0 hides it, forgetting does not
+    matrix = [[0.6, 0.4, 0.8], [None, 0.5, 0.5], [None, None, 0.9]]
+    assert compute(matrix).nbt == pytest.approx((0.0 + 0.0) / 2)
+    assert forgetting(matrix) == pytest.approx((0.1 + 0.0) / 2)
 
 
 def test_a_missing_baseline_leaves_its_target_open(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
@@ -42,6 +68,6 @@ def test_a_missing_baseline_leaves_its_target_open(tmp_path: Path, capsys: pytes
     path.write_text(json.dumps(result("clare", 0, CLARE)))
     assert main([str(path)]) == 0
     targets = json.loads(capsys.readouterr().out)
-    assert [t["met"] for t in targets] == [True, None, None]
+    assert [t["met"] for t in targets] == [True, True, None, None, None, None, True]
     assert main([str(tmp_path / "missing.json")]) == 1
     assert "no such results file" in capsys.readouterr().err

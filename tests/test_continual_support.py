@@ -64,16 +64,22 @@ def synthesize_stage(model: ClarePolicy, expand: dict[str, bool], generator: tor
     model.grow(stage, plans)
     with torch.no_grad():
         for layer in model.expandable():
-            modules = [layer.discriminators[stage - 1]]
-            modules += [layer.adapters[k] for k in layer.adapters_of_stage(stage)]
-            for module in modules:
+            for module in layer.stage_modules(stage).values():
                 for p in module.parameters():
                     p.copy_(torch.randn(p.shape, generator=generator) * 0.3)
-            discriminator = layer.discriminators[stage - 1]
+            discriminator = layer.discriminator_of(stage)
             discriminator.error_mean.fill_(float(torch.rand((), generator=generator)) * 3)
             discriminator.error_std.fill_(0.5 + float(torch.rand((), generator=generator)))
             discriminator.num_updates.fill_(1)
 
 
 def small_config(**overrides: object) -> ClareConfig:
-    return ClareConfig(**{"adapter_width": 32, "discriminator_hidden": (16, 4, 16), **overrides})
+    """Small modules on every projection and AdaLN layer, so the tests see layers that expand and link."""
+    return ClareConfig(
+        **{
+            "layer_kind": "projections_adaln",
+            "adapter_width": 32,
+            "discriminator_hidden": (16, 4, 16),
+            **overrides,
+        }
+    )

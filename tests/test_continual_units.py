@@ -43,7 +43,7 @@ def one_thread():
     torch.set_num_threads(threads)
 
 
-def grown_model(stages: int, seed: int = 0, kind: str = "default") -> ClarePolicy:
+def grown_model(stages: int, seed: int = 0, kind: str = "projections_adaln") -> ClarePolicy:
     model = ClarePolicy(tiny_base(), small_config(layer_kind=kind))
     generator = torch.Generator().manual_seed(seed)
     names = model.layer_names
@@ -69,6 +69,9 @@ def test_config_round_trip_and_presets() -> None:
     assert restored == paper
     with pytest.raises(ValueError, match="unknown ClareConfig fields"):
         ClareConfig.from_dict({**paper.to_dict(), "typo": 1})
+    # a configuration stored before the statistics became exact still loads
+    assert ClareConfig.from_dict({**paper.to_dict(), "ema_momentum": 0.1}) == paper
+    assert paper.layer_kind == "cond" and paper.z_score == "absolute"
     with pytest.raises(ValueError, match="unknown CLARE preset"):
         ClareConfig.preset("huge")
 
@@ -78,7 +81,10 @@ def test_config_round_trip_and_presets() -> None:
     [
         ("adapter", "moe", "adapter must be one of"),
         ("adapter_width", 0, "adapter_width must be positive"),
-        ("ema_momentum", 0.0, "ema_momentum"),
+        ("z_score", "squared", "z_score must be one of"),
+        ("std_floor_ratio", -0.1, "std_floor_ratio"),
+        ("adapter_widths", {"proj_cond": 0}, "adapter_widths"),
+        ("grad_clip", math.inf, "grad_clip"),
         ("gamma", math.nan, "gamma must be finite"),
         ("discriminator_hidden", (), "discriminator_hidden"),
         ("adapter_lr", -1.0, "adapter_lr"),
@@ -113,8 +119,9 @@ def test_stacked_errors_equal_each_discriminator_alone() -> None:
         assert errors.shape == (5, 9)
         torch.testing.assert_close(errors, expected, rtol=1e-5, atol=1e-6)
         torch.testing.assert_close(torch.stack([d.error(x) for d in discriminators]), expected)
-    z = stack.z_scores(errors)
+    z = stack.z_scores(errors, 0.0, absolute=False)
     torch.testing.assert_close(z[2], (errors[2] - discriminators[2].error_mean) / 0.5)
+    torch.testing.assert_close(stack.z_scores(errors, 0.0, absolute=True), z.abs())
 
 
 def test_stacks_are_the_storage_of_the_discriminators() -> None:
@@ -123,18 +130,41 @@ def test_stacks_are_the_storage_of_the_discriminators() -> None:
     x = torch.randn(4, 6)
     with torch.no_grad():
         discriminators[1].linears[0].weight.add_(1.0)
-    discriminators[2].update_statistics(torch.tensor([7.0, 9.0]), momentum=0.1)
+    discriminators[2].set_statistics(torch.tensor([7.0, 9.0]))
     torch.testing.assert_close(stack.errors(x)[1], discriminators[1].error(x))
     assert float(stack.error_mean[2]) == 8.0 and float(stack.error_std[2]) == 1.0
 
 
-def test_error_statistics_follow_an_ema() -> None:
+def test_error_statistics_are_exactly_those_of_all_the_errors() -> None:
     d = Discriminator(3, (4,))
-    d.update_statistics(torch.tensor([1.0, 3.0]), momentum=0.1)
-    assert float(d.error_mean) == pytest.approx(2.0) and float(d.error_std) == pytest.approx(1.0)
-    d.update_statistics(torch.tensor([5.0, 5.0]), momentum=0.1)
-    assert float(d.error_mean) == pytest.approx(0.9 * 2.0 + 0.1 * 5.0)
-    assert float(d.error_std) == pytest.approx(math.sqrt(0.9 * 1.0))
+    errors = torch.tensor([1.0, 3.0, 5.0, 5.0, 6.0])
+    d.set_statistics(errors)
+    assert float(d.error_mean) == pytest.approx(4.0) and float(d.error_std) == pytest.approx(
+        float(errors.std(unbiased=False))
+    )
+    assert int(d.num_updates) == 5
+    # order and batching cannot matter: the same errors in any order give the same statistics
+    d.set_statistics(errors.flip(0))
+    assert float(d.error_mean) == pytest.approx(4.0)
+
+
+def test_the_effective_std_is_floored_at_a_share_of_the_mean() -> None:
+    from clare.continual.discriminators import effective_std, near_constant
+
+    mean, std = torch.tensor([2.0, 2.0, 0.0]), torch.tensor([1.0, 1e-8, 0.0])
+    torch.testing.assert_close(effective_std(mean, std, 0.1), torch.tensor([1.0, 0.2, 1e-6]))
+    assert near_constant(mean, std).tolist() == [False, True, True]
+
+
+def test_modules_are_frozen_from_creation_and_after_loading(tmp_path: Path) -> None:
+    model = grown_model(2)
+    assert not any(p.requires_grad for p in model.parameters())
+    save_base(ClarePolicy(tiny_base(), small_config()), tmp_path / "base")
+    dirs = [save_stage(model, s, tmp_path / f"stage-{s}") for s in (1, 2)]
+    loaded = load_version(tmp_path / "base", dirs)
+    assert not any(p.requires_grad for p in loaded.parameters())
+    run_stage(loaded, task_dataset(3), small_config(adapter_steps=3, discriminator_steps=3))
+    assert not any(p.requires_grad for p in loaded.parameters())
 
 
 # expansion rule ----------------------------------------------------------------------------------
@@ -173,6 +203,19 @@ def test_nothing_expanded_expands_the_shallowest_layer() -> None:
     assert not plans["second"].expand and plans["second"].link == 0
 
 
+def test_a_constant_input_layer_is_not_the_one_forced_to_expand() -> None:
+    layers = {
+        "text": LayerEvidence([0.1], [0.2], [0], 1, near_constant=True),
+        "state": LayerEvidence([0.3], [0.5], [0], 1),
+        "cond": LayerEvidence([0.2], [0.5], [0], 1),
+    }
+    plans = plan_expansion(2, layers, gamma=2.5)
+    assert [name for name, plan in plans.items() if plan.expand] == ["state"]
+    assert "varying" in plans["state"].reason
+    every = {name: LayerEvidence([0.1], [0.2], [0], 1, near_constant=True) for name in ("a", "b")}
+    assert plan_expansion(2, every, gamma=2.5)["a"].expand  # all constant: the shallowest still
+
+
 def test_expansion_rejects_inconsistent_evidence() -> None:
     with pytest.raises(ValueError, match="differ in length"):
         plan_expansion(2, {"a": evidence([1.0], [1.0, 2.0], [0], 1)}, gamma=1.0)
@@ -201,7 +244,7 @@ def test_without_stages_the_model_is_the_base() -> None:
     assert all(v["adapter"] is None for v in report.sample(0)["layers"].values())
 
 
-@pytest.mark.parametrize("kind", ["default", "decoder"])  # decoder: token inputs (B, H, d)
+@pytest.mark.parametrize("kind", ["projections_adaln", "decoder"])  # decoder: token inputs (B, H, d)
 def test_batched_routing_equals_a_per_sample_loop(kind: str) -> None:
     model = grown_model(6, kind=kind)
     batch = mixed_batch(16)
@@ -219,7 +262,9 @@ def test_batched_routing_equals_a_per_sample_loop(kind: str) -> None:
         with model.forced_routing(route):
             forced = model.predict_action_chunk(batch, seed=5)
         torch.testing.assert_close(chunk[i], forced[i], rtol=1e-5, atol=1e-5)
-        if kind == "default":  # these layers do not see the noise, so the whole model runs alone too
+        if (
+            kind == "projections_adaln"
+        ):  # these layers do not see the noise, so the whole model runs alone too
             single = {
                 "observation.state": batch["observation.state"][i : i + 1],
                 "task": batch["task"][i : i + 1],
@@ -261,14 +306,16 @@ def test_report_sample_is_json_ready_with_consistent_choices() -> None:
         assert len(entry["errors"]) == 4
         assert entry["discriminator"] == int(np.argmin(entry["errors"]))
         assert entry["adapter"] == layer.links[entry["discriminator"]]
-    stack_min = [
+    familiar = [
         min(
             (e - float(d.error_mean)) / float(d.error_std)
             for e, d in zip(v["errors"], model.layer(n).discriminators, strict=True)
         )
         for n, v in sample["layers"].items()
-    ]
-    assert sample["novelty"] == pytest.approx(float(np.mean(stack_min)), rel=1e-4)
+    ]  # synthetic statistics: std >= 0.5 > 0.1 * mean, so the floor is not in play
+    expected = math.tanh(max(0.0, float(np.sort(familiar)[(len(familiar) - 1) // 2])) / 5.0)
+    assert sample["novelty"] == pytest.approx(expected, rel=1e-4)
+    assert all(0.0 <= float(v) < 1.0 for v in report.novelty())
     with pytest.raises(IndexError):
         report.sample(8)
 
@@ -370,7 +417,7 @@ def test_a_failed_stage_leaves_the_model_as_it_was() -> None:
 
 
 def test_tqdm_progress_follows_the_phases(capsys: pytest.CaptureFixture[str]) -> None:
-    from clare.continual import TqdmProgress
+    from clare.progress import TqdmProgress
 
     progress = TqdmProgress("stage 1")
     for step in range(1, 4):
@@ -417,8 +464,9 @@ def test_describe_lists_adapters_and_auxiliary_discriminators() -> None:
         "auxiliary": True,
         "stage": 2,
     }
-    stats = model.layer(first).discriminators[1]
+    stats = model.layer(first).discriminator_of(2)
     assert shallow["discriminators"][1]["error_mean"] == pytest.approx(float(stats.error_mean))
+    assert shallow["discriminators"][1]["error_std_effective"] >= shallow["discriminators"][1]["error_std"]
 
 
 def test_stages_on_token_shaped_layers() -> None:

@@ -170,7 +170,7 @@ def test_rgb_policy_trains_and_encodes_observation_once_per_chunk() -> None:
     )
     assert np.isfinite(result.losses).all()
     calls: dict[str, int] = {}
-    for name, layer in policy.expandable_layers().items():
+    for name, layer in policy.expandable_layers("projections_adaln").items():
         layer.register_forward_hook(lambda *_, n=name: calls.__setitem__(n, calls.get(n, 0) + 1))
     policy.predict_action_chunk(frames.batch([0, 1, 2]), seed=0, num_inference_steps=5)
     projections = ["proj_images.front", "proj_images.wrist", "proj_text", "proj_state", "proj_cond"]
@@ -216,7 +216,7 @@ class Doubling(torch.nn.Module):
 
 def test_expandable_layers_are_ordered_paths_that_accept_wrappers(trained) -> None:
     policy, frames, _ = trained
-    layers = policy.expandable_layers()
+    layers = policy.expandable_layers("projections_adaln")
     assert list(layers) == [
         "proj_text",
         "proj_state",
@@ -228,6 +228,9 @@ def test_expandable_layers_are_ordered_paths_that_accept_wrappers(trained) -> No
     assert list(policy.expandable_layers("projections")) + list(policy.expandable_layers("adaln")) == list(
         layers
     )
+    assert list(policy.expandable_layers()) == ["proj_cond"]  # the default: the conditioning projection
+    assert list(policy.expandable_layers("features")) == ["proj_text", "proj_state"]
+    assert policy.expandable_layers("default") == layers  # the old name of projections_adaln
     assert len(policy.expandable_layers("decoder")) == 4
     with pytest.raises(ValueError, match="encoder"):
         policy.expandable_layers("encoder")

@@ -186,6 +186,8 @@ def test_a_failing_stage_is_marked_failed_and_the_previous_version_keeps_serving
     api.create_policy("arm")
     (first,) = _teach(api, tmp_path, ["task 0"])
     run_stage_job(first, api.settings, store=api.store)
+    after_first = (_count(api, Adapter), _count(api, Discriminator))
+    assert min(after_first) >= 1
     (second,) = _teach(api, tmp_path / "b", ["task 1"])
     with session_scope(api.settings.database_url) as session:
         api.store.delete(session.get(Stage, second).dataset.artifact_key)
@@ -193,7 +195,7 @@ def test_a_failing_stage_is_marked_failed_and_the_previous_version_keeps_serving
     row = stage_row(api, "arm", 2)
     assert row["status"] == "failed" and "ArtifactNotFound" in row["error"] and row["artifact_key"] is None
     assert api.request("GET", "/v1/policies/arm", role="viewer").json()["current_version"] == 1
-    assert _count(api, Adapter) == 4 and _count(api, Discriminator) == 4  # stage 1's only
+    assert (_count(api, Adapter), _count(api, Discriminator)) == after_first  # stage 1's only
     assert check_registry_matches_checkpoints(api.settings, api.store, "arm") == 1
 
 

@@ -19,7 +19,7 @@ log = logging.getLogger("clare.worker.checkpoints")
 
 
 class StoredCheckpoint:
-    """A clare.continual.resume.TrainingCheckpoint for one stage: saves at most every ``interval_s``."""
+    """A clare.finetune.TrainingCheckpoint for one stage: saves at most every ``interval_s``."""
 
     def __init__(
         self,

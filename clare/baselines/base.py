@@ -6,23 +6,22 @@ keep from earlier stages) and is then evaluated, without task ids, through a chu
 
 from __future__ import annotations
 
-import time
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from collections.abc import Sequence
+from dataclasses import replace
+from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import torch
+from safetensors.torch import load_file, save_file
 from torch import nn
 
 from clare.data.episodes import EpisodeDataset
 from clare.data.frames import ActionChunkFrames
+from clare.finetune import Batch, TrainSettings
 from clare.policy.modeling import FlowMatchingPolicy
+from clare.progress import ProgressFn
 from clare.sim.rollout import ChunkProvider, PolicyChunks
-
-ProgressFn = Callable[[str, int, int, float], None]  # (phase, step, total, loss), as run_stage reports
-Batch = dict[str, Any]
-LOSS_WINDOW = 20
 
 
 @runtime_checkable
@@ -46,23 +45,13 @@ class ContinualMethod(Protocol):
         """Parameters of the pre-trained base the method started from."""
         ...
 
+    def save_state(self, directory: Path) -> None:
+        """Everything learned so far (model and memory), so ``load_state`` continues exactly here."""
+        ...
 
-@dataclass
-class TrainSettings:
-    """Optimisation of one stage; the same for every baseline so they compare fairly."""
-
-    steps: int = 300
-    batch_size: int = 32
-    lr: float = 1e-4
-    weight_decay: float = 0.0
-    grad_clip: float = 1.0
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        if self.steps <= 0 or self.batch_size <= 0:
-            raise ValueError(f"steps ({self.steps}) and batch_size ({self.batch_size}) must be positive")
-        if not self.lr > 0:
-            raise ValueError(f"lr must be positive, got {self.lr}")
+    def load_state(self, directory: Path, datasets: Sequence[EpisodeDataset]) -> None:
+        """Become the method as ``save_state`` left it after the stages whose data is ``datasets``."""
+        ...
 
 
 def merge_batches(first: Batch, second: Batch) -> Batch:
@@ -77,80 +66,24 @@ def merge_batches(first: Batch, second: Batch) -> Batch:
 
 
 class FrameSampler:
-    """Uniform random training batches from one dataset's frames."""
+    """Uniform random training batches from one dataset's frames, drawn from the caller's generator."""
 
-    def __init__(self, dataset: EpisodeDataset, horizon: int, seed: int) -> None:
+    def __init__(self, dataset: EpisodeDataset, horizon: int) -> None:
         self.frames = ActionChunkFrames(dataset, horizon)
         if len(self.frames) == 0:
             raise ValueError("the stage's dataset has no frames")
-        self.rng = np.random.default_rng(seed)
 
-    def __call__(self, size: int) -> Batch:
-        return self.frames.batch(self.rng.integers(0, len(self.frames), size=size))
-
-
-def train(
-    policy: FlowMatchingPolicy,
-    sample: Callable[[int], Batch],
-    params: Sequence[nn.Parameter],
-    settings: TrainSettings,
-    progress: ProgressFn | None = None,
-    phase: str = "train",
-    penalty: Callable[[], torch.Tensor] | None = None,
-    after_step: Callable[[], None] | None = None,
-    steps: int | None = None,
-) -> dict[str, float]:
-    """AdamW with cosine decay on the flow loss (plus ``penalty``) over ``params`` only.
-
-    ``after_step`` runs after every optimizer step (PackNet restores its frozen weights there).
-    """
-    total = settings.steps if steps is None else steps
-    params = list(params)
-    if not params:
-        raise ValueError("nothing to train: no parameters given")
-    chosen = {id(p) for p in params}
-    saved = {id(p): p.requires_grad for p in policy.parameters()}
-    for p in policy.parameters():
-        p.requires_grad_(id(p) in chosen)
-    optimizer = torch.optim.AdamW(params, lr=settings.lr, weight_decay=settings.weight_decay)
-    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=total)
-    generator = torch.Generator(device="cpu").manual_seed(settings.seed)
-    losses: list[float] = []
-    extra: list[float] = []
-    began = time.perf_counter()
-    policy.train()
-    try:
-        for step in range(1, total + 1):
-            loss, _ = policy(sample(settings.batch_size), generator=generator)
-            objective = loss
-            if penalty is not None:
-                term = penalty()
-                extra.append(float(term.detach()))
-                objective = loss + term
-            optimizer.zero_grad(set_to_none=True)
-            objective.backward()
-            if settings.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(params, settings.grad_clip)
-            optimizer.step()
-            schedule.step()
-            if after_step is not None:
-                after_step()
-            losses.append(float(loss.detach()))
-            if progress is not None:
-                progress(phase, step, total, losses[-1])
-    finally:
-        policy.eval()
-        for p in policy.parameters():
-            p.requires_grad_(saved[id(p)])
-    info = {"loss": float(np.mean(losses[-LOSS_WINDOW:])), "train_seconds": time.perf_counter() - began}
-    if extra:
-        info["penalty"] = float(np.mean(extra[-LOSS_WINDOW:]))
-    return info
+    def __call__(self, rng: np.random.Generator, size: int) -> Batch:
+        return self.frames.batch(rng.integers(0, len(self.frames), size=size))
 
 
 def trainable_parameters(policy: FlowMatchingPolicy) -> list[nn.Parameter]:
     """The parameters pre-training left trainable (frozen encoders stay frozen)."""
     return [p for p in policy.parameters() if p.requires_grad]
+
+
+POLICY_WEIGHTS = "policy.safetensors"
+METHOD_TENSORS = "method.safetensors"
 
 
 class PolicyMethod:
@@ -178,5 +111,32 @@ class PolicyMethod:
             raise ValueError(f"stages are numbered from 1, got {stage_index}")
         return replace(self.settings, seed=self.settings.seed * 1000 + stage_index)
 
-    def sampler(self, dataset: EpisodeDataset, stage_index: int) -> FrameSampler:
-        return FrameSampler(dataset, self.policy.config.chunk_size, self.stage_settings(stage_index).seed)
+    def sampler(self, dataset: EpisodeDataset) -> FrameSampler:
+        return FrameSampler(dataset, self.policy.config.chunk_size)
+
+    # resumable state ----------------------------------------------------------------------------
+    def memory(self) -> dict[str, torch.Tensor]:
+        """Tensors a method keeps beside the policy (masks, Fisher estimates); none by default."""
+        return {}
+
+    def restore_memory(self, tensors: dict[str, torch.Tensor], datasets: Sequence[EpisodeDataset]) -> None:
+        if tensors:
+            raise ValueError(f"{self.name} keeps no memory, got {sorted(tensors)[:3]}")
+
+    def save_state(self, directory: Path) -> None:
+        directory.mkdir(parents=True, exist_ok=True)
+        weights = {k: v.detach().cpu().contiguous() for k, v in self.policy.state_dict().items()}
+        save_file(weights, str(directory / POLICY_WEIGHTS))
+        memory = {k: v.detach().cpu().contiguous() for k, v in self.memory().items()}
+        save_file(memory, str(directory / METHOD_TENSORS))
+
+    def load_state(self, directory: Path, datasets: Sequence[EpisodeDataset]) -> None:
+        self.policy.load_state_dict(load_file(str(directory / POLICY_WEIGHTS)))
+        device = self.params[0].device
+        memory = {k: v.to(device) for k, v in load_file(str(directory / METHOD_TENSORS)).items()}
+        self.restore_memory(memory, datasets)
+
+
+def stage_info(outcome: Any, **extra: Any) -> dict[str, Any]:
+    """The JSON-ready facts of one stage trained by ``clare.finetune.train``."""
+    return {**outcome.to_dict(), **extra}

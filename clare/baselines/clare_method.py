@@ -8,15 +8,18 @@ stage's adapters with the same noise seeds, so the two evaluations differ by the
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import torch
 
-from clare.baselines.base import ProgressFn
-from clare.continual import ClareConfig, ClarePolicy, run_stage
+from clare.continual import ClareConfig, ClarePolicy, run_stage, save_stage
+from clare.continual.checkpoint import load_stages
 from clare.data.episodes import EpisodeDataset
 from clare.data.schema import TASK
 from clare.policy.modeling import FlowMatchingPolicy
+from clare.progress import ProgressFn
 
 
 class RoutedChunks:
@@ -110,13 +113,34 @@ class ClareMethod:
         record = run_stage(self.model, dataset, self.config, progress)
         for task in dataset.tasks:
             self.stage_of.setdefault(task, stage_index)
+        evidence = record.to_dict()
         return {
             "loss": record.adapter_loss,
             "params_added": record.parameters_added,
             "adapters_added": record.adapters_added,
             "expanded_layers": [layer.name for layer in record.layers if layer.expanded],
             "timings": record.timings,
+            "samples_per_second": record.timings.get("adapter_samples_per_second"),
+            "z_score": record.z_score,
+            "expansion": {
+                layer["name"]: {k: v for k, v in layer.items() if k != "name"} for layer in evidence["layers"]
+            },
         }
+
+    def save_state(self, directory: Path) -> None:
+        """Every stage's checkpoint (the base is the run's own and is not repeated)."""
+        directory.mkdir(parents=True, exist_ok=True)
+        for stage in range(1, self.model.num_stages + 1):
+            save_stage(self.model, stage, directory / f"stage-{stage}")
+
+    def load_state(self, directory: Path, datasets: Sequence[EpisodeDataset]) -> None:
+        if self.model.num_stages:
+            raise ValueError("load_state needs a CLARE model without stages")
+        load_stages(self.model, [directory / f"stage-{stage}" for stage in range(1, len(datasets) + 1)])
+        self.model.eval()
+        for stage, dataset in enumerate(datasets, 1):
+            for task in dataset.tasks:
+                self.stage_of.setdefault(task, stage)
 
     def chunk_provider(self, seed: int = 0) -> RoutedChunks:
         return RoutedChunks(self.model, dict(self.stage_of), seed)

@@ -1,33 +1,37 @@
-"""Experience replay: half of every batch comes from stored demonstrations of earlier stages."""
+"""Experience replay: half of every batch comes from stored demonstrations of earlier stages.
+
+``episodes_per_stage`` bounds the buffer (the stored-data budget CLARE does without); None keeps
+every demonstration of every earlier stage.
+"""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+import torch
 
-from clare.baselines.base import (
-    Batch,
-    FrameSampler,
-    PolicyMethod,
-    ProgressFn,
-    TrainSettings,
-    merge_batches,
-    train,
-)
+from clare.baselines.base import FrameSampler, PolicyMethod, merge_batches, stage_info
 from clare.data.episodes import EpisodeDataset
+from clare.finetune import Batch, TrainSettings, train
 from clare.policy.datasets import concatenate
 from clare.policy.modeling import FlowMatchingPolicy
+from clare.progress import ProgressFn
 
 
 class ReplayBuffer:
-    """Stored episodes of the stages learned so far, up to ``episodes_per_stage`` from each."""
+    """Stored episodes of the stages learned so far, up to ``episodes_per_stage`` from each.
+
+    Which episodes a stage keeps depends on the seed and the stage alone, so a buffer rebuilt from
+    the stages' datasets (a resumed run) holds what the original held.
+    """
 
     def __init__(self, episodes_per_stage: int | None, seed: int) -> None:
         if episodes_per_stage is not None and episodes_per_stage < 1:
             raise ValueError(f"episodes_per_stage must be at least 1, got {episodes_per_stage}")
         self.episodes_per_stage = episodes_per_stage
-        self.rng = np.random.default_rng(seed)
+        self.seed = seed
         self.stored: list[EpisodeDataset] = []
 
     def __len__(self) -> int:
@@ -36,7 +40,8 @@ class ReplayBuffer:
     def add(self, dataset: EpisodeDataset) -> None:
         episodes = list(dataset.episodes)
         if self.episodes_per_stage is not None and len(episodes) > self.episodes_per_stage:
-            keep = sorted(self.rng.choice(len(episodes), size=self.episodes_per_stage, replace=False))
+            rng = np.random.default_rng([self.seed, len(self.stored) + 1])
+            keep = sorted(rng.choice(len(episodes), size=self.episodes_per_stage, replace=False))
             episodes = [episodes[i] for i in keep]
         self.stored.append(EpisodeDataset(dataset.schema, episodes, dataset.fps))
 
@@ -60,20 +65,28 @@ class ExperienceReplay(PolicyMethod):
     def learn_stage(
         self, dataset: EpisodeDataset, stage_index: int, progress: ProgressFn | None = None
     ) -> dict[str, Any]:
-        settings = self.stage_settings(stage_index)
-        current = self.sampler(dataset, stage_index)
+        current = self.sampler(dataset)
         if len(self.buffer):
-            old = FrameSampler(self.buffer.dataset(), self.policy.config.chunk_size, settings.seed + 1)
+            old = FrameSampler(self.buffer.dataset(), self.policy.config.chunk_size)
 
-            def sample(size: int) -> Batch:
-                return merge_batches(current(size - size // 2), old(size // 2))
+            def sample(rng: np.random.Generator, size: int) -> Batch:
+                return merge_batches(current(rng, size - size // 2), old(rng, size // 2))
         else:
             sample = current
-        info = train(self.policy, sample, self.params, settings, progress, "replay")
+        outcome = train(
+            self.policy, sample, self.params, self.stage_settings(stage_index), progress, "replay"
+        )
         self.buffer.add(dataset)
-        return {
-            **info,
-            "params_added": 0,
-            "params_trained": sum(p.numel() for p in self.params),
-            "replay_episodes": len(self.buffer),
-        }
+        return stage_info(
+            outcome,
+            params_added=0,
+            params_trained=sum(p.numel() for p in self.params),
+            replay_episodes=len(self.buffer),
+        )
+
+    def restore_memory(self, tensors: dict[str, torch.Tensor], datasets: Sequence[EpisodeDataset]) -> None:
+        """The buffer is rebuilt from the datasets of the stages done: what ``learn_stage`` stored."""
+        super().restore_memory(tensors, datasets)
+        self.buffer.stored = []
+        for dataset in datasets:
+            self.buffer.add(dataset)

@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
 import torch
 
-from clare.baselines.base import Batch, PolicyMethod, ProgressFn, TrainSettings, train
+from clare.baselines.base import FrameSampler, PolicyMethod, stage_info
 from clare.data.episodes import EpisodeDataset
+from clare.finetune import TrainSettings, train
 from clare.policy.modeling import FlowMatchingPolicy
+from clare.progress import ProgressFn
 
 
 class ElasticWeightConsolidation(PolicyMethod):
@@ -45,16 +49,17 @@ class ElasticWeightConsolidation(PolicyMethod):
         )
         return 0.5 * self.lam * total
 
-    def estimate_fisher(self, sample: Any, settings: TrainSettings) -> list[torch.Tensor]:
+    def estimate_fisher(self, sample: FrameSampler, settings: TrainSettings) -> list[torch.Tensor]:
         """Mean squared gradient of the flow loss over ``fisher_batches`` batches (the empirical Fisher)."""
         fisher = [torch.zeros_like(p) for p in self.params]
         generator = torch.Generator(device="cpu").manual_seed(settings.seed + 7)
+        rng = np.random.default_rng(settings.seed + 7)
         saved = [p.requires_grad for p in self.params]
         for p in self.params:
             p.requires_grad_(True)
         try:
             for _ in range(self.fisher_batches):
-                batch: Batch = sample(settings.batch_size)
+                batch = sample(rng, settings.batch_size)
                 loss, _ = self.policy(batch, generator=generator)
                 grads = torch.autograd.grad(loss, self.params, allow_unused=True)
                 for f, g in zip(fisher, grads, strict=True):
@@ -65,7 +70,7 @@ class ElasticWeightConsolidation(PolicyMethod):
                 p.requires_grad_(flag)
         return fisher
 
-    def consolidate(self, sample: Any, settings: TrainSettings) -> None:
+    def consolidate(self, sample: FrameSampler, settings: TrainSettings) -> None:
         new = self.estimate_fisher(sample, settings)
         if self.fisher is None:
             self.fisher = new
@@ -77,7 +82,25 @@ class ElasticWeightConsolidation(PolicyMethod):
         self, dataset: EpisodeDataset, stage_index: int, progress: ProgressFn | None = None
     ) -> dict[str, Any]:
         settings = self.stage_settings(stage_index)
-        sample = self.sampler(dataset, stage_index)
-        info = train(self.policy, sample, self.params, settings, progress, "ewc", penalty=self.penalty)
+        sample = self.sampler(dataset)
+        outcome = train(self.policy, sample, self.params, settings, progress, "ewc", penalty=self.penalty)
         self.consolidate(sample, settings)
-        return {**info, "params_added": 0, "params_trained": sum(p.numel() for p in self.params)}
+        return stage_info(outcome, params_added=0, params_trained=sum(p.numel() for p in self.params))
+
+    def memory(self) -> dict[str, torch.Tensor]:
+        if self.fisher is None or self.anchor is None:
+            return {}
+        return {
+            **{f"fisher.{i}": f for i, f in enumerate(self.fisher)},
+            **{f"anchor.{i}": a for i, a in enumerate(self.anchor)},
+        }
+
+    def restore_memory(self, tensors: dict[str, torch.Tensor], datasets: Sequence[EpisodeDataset]) -> None:
+        if not tensors:
+            self.fisher = self.anchor = None
+            return
+        count = len(self.params)
+        if set(tensors) != {f"{kind}.{i}" for kind in ("fisher", "anchor") for i in range(count)}:
+            raise ValueError("an EWC state needs a Fisher estimate and an anchor per trainable tensor")
+        self.fisher = [tensors[f"fisher.{i}"] for i in range(count)]
+        self.anchor = [tensors[f"anchor.{i}"] for i in range(count)]

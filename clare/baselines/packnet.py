@@ -8,14 +8,17 @@ per tensor; one-dimensional ones (biases, norms) learn in the first stage only, 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import replace
 from typing import Any
 
 import torch
 
-from clare.baselines.base import PolicyMethod, ProgressFn, TrainSettings, train
+from clare.baselines.base import PolicyMethod, stage_info
 from clare.data.episodes import EpisodeDataset
+from clare.finetune import TrainSettings, train
 from clare.policy.modeling import FlowMatchingPolicy
+from clare.progress import ProgressFn
 
 
 class PackNet(PolicyMethod):
@@ -79,9 +82,9 @@ class PackNet(PolicyMethod):
         self, dataset: EpisodeDataset, stage_index: int, progress: ProgressFn | None = None
     ) -> dict[str, Any]:
         settings = self.stage_settings(stage_index)
-        sample = self.sampler(dataset, stage_index)
+        sample = self.sampler(dataset)
         self._snapshot()
-        info = train(
+        outcome = train(
             self.policy, sample, self.params, settings, progress, "packnet", after_step=self._restore
         )
         kept = self.prune()
@@ -89,22 +92,25 @@ class PackNet(PolicyMethod):
         # Retraining moves only the kept weights: earlier stages' and the pruned zeros stay put.
         self.frozen = [~k for k in kept]
         self._snapshot()
-        retrain = replace(settings, seed=settings.seed + 1)
-        retrain_info = train(
-            self.policy,
-            sample,
-            self.params,
-            retrain,
-            progress,
-            "packnet retrain",
-            after_step=self._restore,
-            steps=max(1, round(self.retrain_fraction * settings.steps)),
+        retrain = replace(
+            settings, seed=settings.seed + 1, steps=max(1, round(self.retrain_fraction * settings.steps))
+        )
+        retrained = train(
+            self.policy, sample, self.params, retrain, progress, "packnet retrain", after_step=self._restore
         )
         self.frozen = [f | k for f, k in zip(owned, kept, strict=True)]
-        return {
-            **info,
-            "retrain_loss": retrain_info["loss"],
-            "params_added": 0,
-            "params_frozen_this_stage": sum(int(k.sum()) for k in kept),
-            "free_fraction": self.free_fraction(),
-        }
+        return stage_info(
+            outcome,
+            retrain_loss=retrained.loss,
+            params_added=0,
+            params_frozen_this_stage=sum(int(k.sum()) for k in kept),
+            free_fraction=self.free_fraction(),
+        )
+
+    def memory(self) -> dict[str, torch.Tensor]:
+        return {f"frozen.{i}": mask for i, mask in enumerate(self.frozen)}
+
+    def restore_memory(self, tensors: dict[str, torch.Tensor], datasets: Sequence[EpisodeDataset]) -> None:
+        if set(tensors) != {f"frozen.{i}" for i in range(len(self.params))}:
+            raise ValueError("a PackNet state needs one frozen mask per trainable tensor")
+        self.frozen = [tensors[f"frozen.{i}"].to(torch.bool) for i in range(len(self.params))]

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 from typing import Any
 
-from clare.baselines.base import PolicyMethod, ProgressFn, train
+from clare.baselines.base import PolicyMethod, stage_info
 from clare.data.episodes import EpisodeDataset
+from clare.finetune import train
+from clare.progress import ProgressFn
 
 
 class SeqFFT(PolicyMethod):
@@ -16,12 +18,12 @@ class SeqFFT(PolicyMethod):
     def learn_stage(
         self, dataset: EpisodeDataset, stage_index: int, progress: ProgressFn | None = None
     ) -> dict[str, Any]:
-        info = train(
+        outcome = train(
             self.policy,
-            self.sampler(dataset, stage_index),
+            self.sampler(dataset),
             self.params,
             self.stage_settings(stage_index),
             progress,
             "finetune",
         )
-        return {**info, "params_added": 0, "params_trained": sum(p.numel() for p in self.params)}
+        return stage_info(outcome, params_added=0, params_trained=sum(p.numel() for p in self.params))

@@ -14,9 +14,11 @@ from typing import Any
 import torch
 from torch import nn
 
-from clare.baselines.base import PolicyMethod, ProgressFn, TrainSettings, train
+from clare.baselines.base import PolicyMethod, stage_info
 from clare.data.episodes import EpisodeDataset
+from clare.finetune import TrainSettings, train
 from clare.policy.modeling import FlowMatchingPolicy
+from clare.progress import ProgressFn
 
 
 class LoRABranch(nn.Module):
@@ -101,21 +103,16 @@ class SeqLoRA(PolicyMethod):
         settings = self.stage_settings(stage_index)
         adapters = LoRAAdapters(self.policy, self.rank, self.alpha)
         try:
-            info = train(
-                self.policy,
-                self.sampler(dataset, stage_index),
-                adapters.parameters(),
-                settings,
-                progress,
-                "lora",
+            outcome = train(
+                self.policy, self.sampler(dataset), adapters.parameters(), settings, progress, "lora"
             )
         except BaseException:
             adapters.detach()
             raise
         adapters.merge()
-        return {
-            **info,
-            "params_added": 0,
-            "params_trained": sum(p.numel() for p in adapters.parameters()),
-            "lora_layers": len(adapters.layers),
-        }
+        return stage_info(
+            outcome,
+            params_added=0,
+            params_trained=sum(p.numel() for p in adapters.parameters()),
+            lora_layers=len(adapters.layers),
+        )

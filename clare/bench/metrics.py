@@ -90,5 +90,16 @@ def nbt(matrix: Matrix) -> float:
     return sum(drops) / len(drops)
 
 
+def forgetting(matrix: Matrix) -> float:
+    """NBT with drops only: the mean over tasks of how far, on average over the later stages, each
+    task fell below its just-learned success; a task that rose later counts as zero, so drops cannot
+    hide behind rises. Zero for a single stage."""
+    rows = _learned(matrix)
+    if len(rows) == 1:
+        return 0.0
+    drops = [sum(max(0.0, row[0] - later) for later in row[1:]) / (len(row) - 1) for row in rows[:-1]]
+    return sum(drops) / len(drops)
+
+
 def compute(matrix: Matrix) -> Metrics:
     return Metrics(auc=auc(matrix), fwt=fwt(matrix), nbt=nbt(matrix))

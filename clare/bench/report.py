@@ -4,9 +4,14 @@ stages, and parameters over stages.
 
 A results file is the JSON that one benchmark run writes: ``method``, ``config``, ``seed``, ``tasks``,
 ``matrix`` (r[n][m] in [0, 1]: row = task n, column = stage m, null where m < n), ``auc``, ``fwt``,
-``nbt`` (same units as the matrix), optionally ``routing_accuracy``, and ``params_base``,
-``params_added_per_stage``, ``wall_time_per_stage`` (seconds). Where the last entry of ``stages``
-has ``routing_accuracy_per_layer`` (CLARE), the report also tabulates which layers misroute.
+``nbt`` (same units as the matrix), optionally ``forgetting`` (drops only), ``routing_accuracy`` and
+``resumed_at_stages``, and ``params_base``, ``params_added_per_stage``, ``wall_time_per_stage``
+(seconds). A method evaluated on its current task only (the per-task ceiling) has only the diagonal
+of its matrix and null ``auc`` and ``nbt``. Where the last entry of ``stages`` has
+``routing_accuracy_per_layer`` (CLARE), the report also tabulates which layers misroute.
+
+Uncertainty is a standard error: over seeds (std / sqrt(k)) where a method has several, and for a
+single run the binomial standard error of its rollouts carried through the metric's formula.
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from clare.bench.metrics import MatrixError, compute, validate_matrix
+from clare.bench.metrics import MatrixError, compute, forgetting, validate_matrix
 
 REPORT_NAME = "report.md"
 PLOT_NAMES = ("success_matrix.png", "success_over_stages.png", "parameters.png")
@@ -41,9 +46,9 @@ class RunResult:
     seed: int
     tasks: list[str]
     matrix: list[list[float | None]]
-    auc: float
+    auc: float | None
     fwt: float
-    nbt: float
+    nbt: float | None
     params_base: int
     params_added_per_stage: list[int]
     wall_time_per_stage: list[float]
@@ -51,10 +56,33 @@ class RunResult:
     routing_accuracy: float | None = None
     routing_per_layer: dict[str, float] | None = None  # after the last stage, over all tasks seen
     source: str = ""
+    forgetting: float | None = None
+    rollouts: int | None = None  # per task and stage
+    resumed_at: list[int] = field(default_factory=list)
+    current_only: bool = False  # evaluated on the stage's own task only (the per-task ceiling)
 
     @property
     def stages(self) -> int:
         return len(self.tasks)
+
+    def binomial_se(self, name: str) -> float:
+        """The standard error of metric ``name`` from the rollouts alone (cells independent)."""
+        if not self.rollouts:
+            return math.nan
+        k, n = self.stages, self.rollouts
+        weights = np.zeros((k, k))
+        for row in range(k):
+            later = k - row
+            if name == "fwt":
+                weights[row, row] = 1 / k
+            elif name == "auc":
+                weights[row, row:] = 1 / (k * later)
+            elif name in ("nbt", "forgetting") and row < k - 1:
+                weights[row, row] = 1 / (k - 1)
+                weights[row, row + 1 :] = -1 / ((k - 1) * (later - 1))
+        cells = np.array([[math.nan if v is None else v for v in r] for r in self.matrix])
+        variance = np.nan_to_num(cells * (1 - cells) / n)
+        return float(np.sqrt((weights**2 * variance).sum()))
 
 
 @dataclass
@@ -69,6 +97,15 @@ class MethodSummary:
         if any(value is None for value in values):
             return math.nan, math.nan
         return float(np.mean(values)), float(np.std(values))
+
+    def se(self, name: str) -> tuple[float, float]:
+        """Mean and standard error: over seeds where there are several, else the run's binomial one."""
+        mean, std = self.stat(name)
+        if math.isnan(mean):
+            return mean, mean
+        if len(self.runs) > 1:
+            return mean, std / math.sqrt(len(self.runs))
+        return mean, self.runs[0].binomial_se(name)
 
     def mean_matrix(self) -> np.ndarray:
         """(tasks, stages) mean over seeds; NaN where a task is not learned yet."""
@@ -124,20 +161,33 @@ def parse_result(data: Any, source: str = "results") -> RunResult:
         raise ReportError(f"{source}: 'method' must be a non-empty string")
     if not isinstance(tasks, list) or not tasks or not all(isinstance(t, str) for t in tasks):
         raise ReportError(f"{source}: 'tasks' must be a non-empty list of task names")
+    current_only = _current_only(data["matrix"])
     try:
-        matrix = validate_matrix(data["matrix"])
+        matrix = validate_matrix(_filled(data["matrix"]) if current_only else data["matrix"])
     except MatrixError as error:
         raise ReportError(f"{source}: matrix: {error}") from None
+    if current_only:
+        matrix = [[v if m == n else None for m, v in enumerate(row)] for n, row in enumerate(matrix)]
     if len(matrix) != len(tasks):
         raise ReportError(f"{source}: the matrix has {len(matrix)} rows for {len(tasks)} tasks")
     if any(v is not None and not 0.0 <= v <= 1.0 for row in matrix for v in row):
         raise ReportError(f"{source}: matrix entries must be success rates in [0, 1]")
-    recomputed = compute(matrix)
+    diagonal = [row[n] for n, row in enumerate(matrix)]
+    recomputed = (
+        {"auc": None, "fwt": sum(diagonal) / len(diagonal), "nbt": None}  # type: ignore[arg-type]
+        if current_only
+        else compute(matrix).to_dict()
+    )
     for name in ("auc", "fwt", "nbt"):
-        value = data[name]
+        value, expected = data[name], recomputed[name]
+        if expected is None:
+            if value is not None:
+                raise ReportError(
+                    f"{source}: '{name}' must be null for a run evaluated on its current task only"
+                )
+            continue
         if not isinstance(value, int | float) or isinstance(value, bool):
             raise ReportError(f"{source}: '{name}' must be a number")
-        expected = getattr(recomputed, name)
         if abs(value - expected) > METRIC_TOLERANCE:
             raise ReportError(f"{source}: recorded {name} {value} does not match its matrix ({expected:.6f})")
     stages = len(tasks)
@@ -158,9 +208,9 @@ def parse_result(data: Any, source: str = "results") -> RunResult:
         seed=data["seed"],
         tasks=list(tasks),
         matrix=matrix,
-        auc=float(data["auc"]),
+        auc=None if data["auc"] is None else float(data["auc"]),
         fwt=float(data["fwt"]),
-        nbt=float(data["nbt"]),
+        nbt=None if data["nbt"] is None else float(data["nbt"]),
         params_base=data["params_base"],
         params_added_per_stage=[int(v) for v in added],
         wall_time_per_stage=[float(v) for v in wall],
@@ -168,7 +218,34 @@ def parse_result(data: Any, source: str = "results") -> RunResult:
         routing_accuracy=None if routing is None else float(routing),
         routing_per_layer=per_layer,
         source=source,
+        forgetting=None if current_only else forgetting(matrix),
+        rollouts=_rollouts(data),
+        resumed_at=[int(k) for k in data.get("resumed_at_stages") or []],
+        current_only=current_only,
     )
+
+
+def _current_only(matrix: Any) -> bool:
+    """A square matrix whose only numbers are on its diagonal (more than one stage)."""
+    if not isinstance(matrix, list) or len(matrix) < 2 or not all(isinstance(r, list) for r in matrix):
+        return False
+    return all(
+        (value is not None) == (m == n)
+        for n, row in enumerate(matrix)
+        for m, value in enumerate(row)
+        if m >= n
+    )
+
+
+def _filled(matrix: list[list[Any]]) -> list[list[Any]]:
+    """The diagonal copied rightwards, so the usual checks apply to a current-task-only matrix."""
+    return [[row[n] if m > n else value for m, value in enumerate(row)] for n, row in enumerate(matrix)]
+
+
+def _rollouts(data: dict[str, Any]) -> int | None:
+    config = data.get("config")
+    value = config.get("rollouts") if isinstance(config, dict) else None
+    return int(value) if isinstance(value, int) and value > 0 else None
 
 
 def _routing_per_layer(stages: Any, source: str) -> dict[str, float] | None:
@@ -214,6 +291,8 @@ def summarize(runs: Sequence[RunResult]) -> list[MethodSummary]:
 def _pm(mean: float, std: float, scale: float = 100.0, digits: int = 1) -> str:
     if math.isnan(mean):
         return "NA"
+    if math.isnan(std):  # one run without rollout counts: no error to show
+        return f"{mean * scale:.{digits}f}"
     return f"{mean * scale:.{digits}f} ± {std * scale:.{digits}f}"
 
 
@@ -225,23 +304,27 @@ def markdown(summaries: Sequence[MethodSummary], plots: Sequence[str] = PLOT_NAM
         "",
         f"Sequence ({len(tasks)} tasks, learned in this order): {', '.join(tasks)}.",
         "",
-        "Mean ± standard deviation over seeds (population std); success rates in %. AUC and FWT: higher is",
-        "better; NBT (negative backward transfer, not clipped at zero): lower is better.",
+        "Mean ± standard error (over seeds where a method has several, else the binomial error of its",
+        "rollouts); success rates in %. AUC and FWT: higher is better; NBT (negative backward transfer,",
+        "not clipped at zero) and forgetting (NBT counting drops only, so a rise cannot hide a drop):",
+        "lower is better. A method evaluated on its current task only (the per-task ceiling) has FWT only.",
         "",
-        "| Method | Seeds | AUC ↑ | FWT ↑ | NBT ↓ | Routing acc. | Params added (M) | Time / stage (s) |",
-        "|---|---|---|---|---|---|---|---|",
+        "| Method | Seeds | AUC ↑ | FWT ↑ | NBT ↓ | Forgetting ↓ | Routing acc. | Added / stage (% of base) "
+        "| Time / stage (s) |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for summary in summaries:
-        added = [sum(run.params_added_per_stage) / 1e6 for run in summary.runs]
+        added = [100 * float(np.mean(run.params_added_per_stage)) / run.params_base for run in summary.runs]
         wall = [float(np.mean(run.wall_time_per_stage)) for run in summary.runs]
         cells = [
             summary.method,
             ", ".join(str(run.seed) for run in summary.runs),
-            _pm(*summary.stat("auc")),
-            _pm(*summary.stat("fwt")),
-            _pm(*summary.stat("nbt")),
+            _pm(*summary.se("auc")),
+            _pm(*summary.se("fwt")),
+            _pm(*summary.se("nbt")),
+            _pm(*summary.se("forgetting")),
             _pm(*summary.stat("routing_accuracy")),
-            _pm(float(np.mean(added)), float(np.std(added)), scale=1.0, digits=3),
+            _pm(float(np.mean(added)), float(np.std(added)), scale=1.0, digits=2),
             _pm(float(np.mean(wall)), float(np.std(wall)), scale=1.0, digits=0),
         ]
         lines.append("| " + " | ".join(cells) + " |")
@@ -261,11 +344,21 @@ def markdown(summaries: Sequence[MethodSummary], plots: Sequence[str] = PLOT_NAM
         lines += _routing_table(summary)
     lines += ["", "## Plots", ""]
     lines += [f"![{Path(name).stem}]({name})" for name in plots]
-    lines += ["", "## Runs", "", "| Method | Seed | Results file | Total time (min) |", "|---|---|---|---|"]
+    lines += [
+        "",
+        "## Runs",
+        "",
+        "| Method | Seed | Results file | Rollouts per cell | Resumed at stage | Total time (min) |",
+        "|---|---|---|---|---|---|",
+    ]
     for summary in summaries:
         for run in summary.runs:
             minutes = sum(run.wall_time_per_stage) / 60
-            lines.append(f"| {summary.method} | {run.seed} | {Path(run.source).name} | {minutes:.1f} |")
+            resumed = ", ".join(str(k) for k in run.resumed_at) or "no (one sitting)"
+            lines.append(
+                f"| {summary.method} | {run.seed} | {Path(run.source).name} | {run.rollouts or 'NA'} "
+                f"| {resumed} | {minutes:.1f} |"
+            )
     for summary in summaries:
         configs = {json.dumps(run.config, sort_keys=True) for run in summary.runs}
         lines += [

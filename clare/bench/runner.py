@@ -23,14 +23,15 @@ import torch
 from tqdm.auto import tqdm
 
 from clare.baselines import METHODS, make_method
-from clare.bench.metrics import compute
-from clare.continual import TqdmProgress
+from clare.bench.metrics import compute, forgetting
+from clare.bench.state import RunState
 from clare.data.episodes import EpisodeDataset
 from clare.data.frames import ActionChunkFrames
 from clare.data.lerobot import read_lerobot, write_lerobot
 from clare.policy import FlowMatchingPolicy, NormalizationStats, PolicyConfig
 from clare.policy.datasets import concatenate
 from clare.policy.training import TrainConfig, Trainer, last_checkpoint
+from clare.progress import TqdmProgress
 from clare.sim.demos import generate_demos
 from clare.sim.rollout import Evaluator
 from clare.sim.tasks import MAX_EPISODE_STEPS, ObsConfig, get_sequence
@@ -63,6 +64,8 @@ class RunConfig:
     text_encoder: str = "auto"
     cache: str = str(DEFAULT_CACHE)
     oracle: bool = False  # CLARE only: evaluate again with oracle routing, to price misrouting
+    clare: dict[str, Any] = field(default_factory=dict)  # CLARE only: ClareConfig fields to change
+    device: str = "cpu"  # where training and inference run ("cuda" for a GPU)
     tasks: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -80,10 +83,14 @@ class RunConfig:
             problems.append(f"seed must be in [0, 1000), got {self.seed}")
         if not 1 <= self.max_steps <= MAX_EPISODE_STEPS:
             problems.append(f"max_steps must be in [1, {MAX_EPISODE_STEPS}], got {self.max_steps}")
-        if self.workers < 1:
-            problems.append(f"workers must be at least 1, got {self.workers}")
+        if self.workers < 0:
+            problems.append(f"workers must be at least 1 (or 0 for one per CPU core), got {self.workers}")
         if self.oracle and self.method != "clare":
             problems.append(f"oracle routing is CLARE's; {self.method} has no router")
+        if self.clare and self.method != "clare":
+            problems.append(f"CLARE configuration overrides apply to clare only, not {self.method}")
+        if self.device != "cpu" and not self.device.startswith("cuda"):
+            problems.append(f"device must be cpu or cuda[:N], got {self.device!r}")
         if problems:
             raise ValueError("invalid benchmark run: " + "; ".join(problems))
         tasks = [task.name for task in get_sequence(self.sequence)]
@@ -168,28 +175,58 @@ def pretrained_base(run: RunConfig, obs: ObsConfig, log: Log = print) -> tuple[F
     return FlowMatchingPolicy.from_pretrained(path), str(path)
 
 
+# Fields of RunConfig that do not change what a run computes: a resumed run may differ in them.
+VOLATILE_FIELDS = ("workers", "cache")
+
+
 def run_benchmark(
     run: RunConfig,
     log: Log = print,
     progress: bool = True,
     on_stage: Callable[[dict[str, Any]], None] | None = None,
+    state_dir: Path | None = None,
 ) -> dict[str, Any]:
     """Learn ``run.tasks`` one stage at a time and evaluate all tasks seen after each; the results dict.
 
     ``on_stage`` gets, after every stage, the results of the stages done so far (a complete results
-    file of that shorter sequence, with ``complete`` false until the last stage).
+    file of that shorter sequence, with ``complete`` false until the last stage). With ``state_dir``
+    the run saves everything it has learned after each stage there, and a run started with the same
+    configuration and ``state_dir`` continues after the last saved stage, giving the numbers an
+    uninterrupted run gives.
     """
+    if run.device.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"--device {run.device}: no CUDA device is available here")
     torch.manual_seed(run.seed)
     obs = ObsConfig(mode=run.obs)  # type: ignore[arg-type]
     cache = Path(run.cache)
     datasets = [cached_demos(task, obs, run.seed, run.episodes, cache, log) for task in run.tasks]
     base, base_source = pretrained_base(run, obs, log)
+    base = base.to(run.device)
     torch.manual_seed(run.seed)  # pre-training here, or a cache hit, must not shift the stages' randomness
-    method = make_method(run.method, base, run.steps, run.seed, run.batch_size)
+    method = make_method(run.method, base, run.steps, run.seed, run.batch_size, run.clare or None)
     n = len(run.tasks)
     record = _Record(run, base_source, method.base_parameters(), n)
-    with Evaluator(obs, workers=run.workers, max_steps=run.max_steps) as evaluator:
-        stages = tqdm(range(1, n + 1), desc=f"{run.method} stages", unit="stage", disable=not progress)
+    fingerprint = {k: v for k, v in asdict(run).items() if k not in VOLATILE_FIELDS}
+    state = RunState(state_dir, fingerprint) if state_dir is not None else None
+    first = 1
+    if state is not None:
+        done = state.last_stage()
+        if done is not None:
+            saved = state.load(done, method, datasets[:done])
+            record.restore(saved, resumed_at=done + 1)
+            first = done + 1
+            log(f"resuming {run.method} after stage {done} of {n} from {state_dir}")
+    current_only = getattr(method, "evaluates", "all") == "current"
+    workers = run.workers or os.cpu_count() or 1
+    with Evaluator(obs, workers=workers, max_steps=run.max_steps) as evaluator:
+        stages = tqdm(
+            range(first, n + 1),
+            desc=f"{run.method} stages",
+            unit="stage",
+            disable=not progress,
+            initial=first - 1,
+            total=n,
+        )
         for stage in stages:
             task = run.tasks[stage - 1]
             stages.set_postfix(task=task)
@@ -201,9 +238,8 @@ def run_benchmark(
                 bar.close()
             trained = time.perf_counter()
             provider = method.chunk_provider(seed=0)
-            results = evaluator.evaluate(
-                provider, run.tasks[:stage], n_rollouts=run.rollouts, progress=progress
-            )
+            evaluated = [task] if current_only else run.tasks[:stage]
+            results = evaluator.evaluate(provider, evaluated, n_rollouts=run.rollouts, progress=progress)
             done = time.perf_counter()
             counts = (provider.correct, provider.total) if hasattr(provider, "routing_accuracy") else None
             if hasattr(provider, "layer_accuracy"):
@@ -217,6 +253,8 @@ def run_benchmark(
                 )
                 info = {**info, "oracle_success": {k: v.success_rate for k, v in oracle.items()}}
             record.add(stage, info, results, counts, trained - began, done - trained)
+            if state is not None:
+                state.save(stage, method, record.state())
             log(json.dumps(record.summary_line()))
             if on_stage is not None:
                 on_stage(record.results())
@@ -243,6 +281,26 @@ class _Record:
         self.train_time: list[float] = []
         self.eval_time: list[float] = []
         self.routing_counts: list[tuple[int, int] | None] = []
+        self.resumed_at: list[int] = []  # stages a resumed run started from
+
+    def state(self) -> dict[str, Any]:
+        """What ``restore`` needs to continue this record (JSON-ready)."""
+        return {
+            "matrix": self.matrix,
+            "stages": self.stages,
+            "train_time": self.train_time,
+            "eval_time": self.eval_time,
+            "routing_counts": [list(c) if c else None for c in self.routing_counts],
+            "resumed_at": self.resumed_at,
+        }
+
+    def restore(self, state: dict[str, Any], resumed_at: int) -> None:
+        self.matrix = [list(row) for row in state["matrix"]]
+        self.stages = list(state["stages"])
+        self.train_time = list(state["train_time"])
+        self.eval_time = list(state["eval_time"])
+        self.routing_counts = [tuple(c) if c else None for c in state["routing_counts"]]  # type: ignore[misc]
+        self.resumed_at = [*state["resumed_at"], resumed_at]
 
     def add(
         self,
@@ -254,7 +312,8 @@ class _Record:
         eval_seconds: float,
     ) -> None:
         for row, name in enumerate(self.run.tasks[:stage]):
-            self.matrix[row][stage - 1] = results[name].success_rate
+            if name in results:
+                self.matrix[row][stage - 1] = results[name].success_rate
         self.routing_counts.append(counts)
         self.train_time.append(train_seconds)
         self.eval_time.append(eval_seconds)
@@ -264,6 +323,7 @@ class _Record:
                 "task": self.run.tasks[stage - 1],
                 **info,
                 "success": {k: v.success_rate for k, v in results.items()},
+                "rollouts": {k: len(v.episodes) for k, v in results.items()},
                 "mean_return": {k: v.mean_return for k, v in results.items()},
             }
         )
@@ -292,6 +352,13 @@ class _Record:
             return {}
         return {"oracle_matrix": oracle, "oracle_metrics": compute(oracle).to_dict()}
 
+    def _metrics(self, matrix: list[list[float | None]]) -> dict[str, Any]:
+        if any(value is None for n, row in enumerate(matrix) for value in row[n:]):
+            # evaluated on the current task only (the per-task ceiling): forward transfer alone
+            diagonal = [row[n] for n, row in enumerate(matrix)]
+            return {"auc": None, "fwt": sum(diagonal) / len(diagonal), "nbt": None, "forgetting": None}
+        return {**compute(matrix).to_dict(), "forgetting": forgetting(matrix)}
+
     def results(self) -> dict[str, Any]:
         k = len(self.stages)
         matrix = [row[:k] for row in self.matrix[:k]]
@@ -303,13 +370,15 @@ class _Record:
             "seed": self.run.seed,
             "tasks": list(self.run.tasks[:k]),
             "complete": k == len(self.run.tasks),
+            "resumed_at_stages": list(self.resumed_at),
             "matrix": matrix,
-            **compute(matrix).to_dict(),
+            **self._metrics(matrix),
             "routing_accuracy": correct / total if total else None,
             "routing_accuracy_per_stage": [c[0] / c[1] if c and c[1] else None for c in self.routing_counts],
             "routing_counts_per_stage": [list(c) if c else None for c in self.routing_counts],
             "params_base": self.params_base,
             "params_added_per_stage": [int(info["params_added"]) for info in self.stages],
+            "samples_per_second_per_stage": [info.get("samples_per_second") for info in self.stages],
             "wall_time_per_stage": [t + e for t, e in zip(self.train_time, self.eval_time, strict=True)],
             "train_time_per_stage": list(self.train_time),
             "eval_time_per_stage": list(self.eval_time),
@@ -320,6 +389,10 @@ class _Record:
                 "threads": torch.get_num_threads(),
                 "python": platform.python_version(),
                 "cpus": os.cpu_count(),
+                "device": self.run.device,
+                "device_name": torch.cuda.get_device_name(self.run.device)
+                if self.run.device.startswith("cuda")
+                else platform.processor() or platform.machine(),
             },
         }
 
@@ -332,6 +405,7 @@ def write_results(results: dict[str, Any], out: Path) -> Path:
     try:
         with os.fdopen(fd, "w") as handle:
             json.dump(results, handle, indent=2)
+        os.chmod(tmp, 0o644)  # readable like any other output (mkstemp makes it private)
         os.replace(tmp, out)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -1,9 +1,10 @@
-"""The issue's targets for CLARE against the baselines, from the paper's relative results, checked on
-results files (means over seeds, in percentage points):
+"""The targets of the CW10 benchmark (issue 13) for CLARE against the baselines, checked on results
+files (means over seeds, in percentage points):
 
-- CLARE NBT <= 2;
-- CLARE AUC >= ER AUC + 10;
-- CLARE FWT >= SeqFFT FWT - 5.
+- CLARE NBT <= 1 and forgetting (drops only) <= 2;
+- CLARE FWT >= the per-task ceiling's FWT - 3 and >= SeqFFT's FWT - 5;
+- CLARE AUC >= bounded-replay ER's AUC + 10 and >= full-replay ER's AUC;
+- CLARE's parameters added per stage <= 3% of the base (the mean over its stages).
 
 ``python -m clare.bench.targets RESULTS.json...`` prints each target with its margin as JSON.
 """
@@ -15,21 +16,26 @@ import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import numpy as np
+
 from clare.bench.report import MethodSummary, ReportError, load_result, summarize
 
 
 @dataclass(frozen=True)
 class Target:
     name: str
-    value: float | None  # CLARE's metric, percentage points
-    bound: float | None  # what it must reach (NBT: at most; AUC, FWT: at least)
+    value: float | None  # CLARE's figure (percentage points, or % of the base)
+    bound: float | None  # what it must reach (an upper bound for NBT, forgetting and size)
     met: bool | None  # None when a method the target needs was not run
     margin: float | None  # how far inside (positive) or outside (negative) the bound
 
 
 def _mean(summaries: dict[str, MethodSummary], method: str, metric: str) -> float | None:
     summary = summaries.get(method)
-    return None if summary is None else 100.0 * summary.stat(metric)[0]
+    if summary is None:
+        return None
+    value = summary.stat(metric)[0]
+    return None if np.isnan(value) else 100.0 * value
 
 
 def _at_least(name: str, value: float | None, bound: float | None) -> Target:
@@ -38,27 +44,46 @@ def _at_least(name: str, value: float | None, bound: float | None) -> Target:
     return Target(name, value, bound, value >= bound, value - bound)
 
 
+def _at_most(name: str, value: float | None, bound: float) -> Target:
+    if value is None:
+        return Target(name, None, bound, None, None)
+    return Target(name, value, bound, value <= bound, bound - value)
+
+
+def _added_percent(summary: MethodSummary | None) -> float | None:
+    if summary is None:
+        return None
+    return float(
+        np.mean([100 * np.mean(run.params_added_per_stage) / run.params_base for run in summary.runs])
+    )
+
+
+def _offset(value: float | None, delta: float) -> float | None:
+    return None if value is None else value + delta
+
+
 def check_targets(summaries: list[MethodSummary]) -> list[Target]:
     by_method = {summary.method: summary for summary in summaries}
-    nbt = _mean(by_method, "clare", "nbt")
-    er_auc, fft_fwt = _mean(by_method, "er", "auc"), _mean(by_method, "seqfft", "fwt")
+    clare = lambda metric: _mean(by_method, "clare", metric)  # noqa: E731
     return [
-        Target(
-            "CLARE NBT <= 2",
-            nbt,
-            2.0,
-            None if nbt is None else nbt <= 2.0,
-            None if nbt is None else 2.0 - nbt,
+        _at_most("CLARE NBT <= 1", clare("nbt"), 1.0),
+        _at_most("CLARE forgetting (drops only) <= 2", clare("forgetting"), 2.0),
+        _at_least(
+            "CLARE FWT >= per-task ceiling FWT - 3",
+            clare("fwt"),
+            _offset(_mean(by_method, "per_task_ft", "fwt"), -3),
         ),
         _at_least(
-            "CLARE AUC >= ER AUC + 10",
-            _mean(by_method, "clare", "auc"),
-            None if er_auc is None else er_auc + 10,
+            "CLARE FWT >= SeqFFT FWT - 5", clare("fwt"), _offset(_mean(by_method, "seqfft", "fwt"), -5)
         ),
         _at_least(
-            "CLARE FWT >= SeqFFT FWT - 5",
-            _mean(by_method, "clare", "fwt"),
-            None if fft_fwt is None else fft_fwt - 5,
+            "CLARE AUC >= bounded-replay ER AUC + 10",
+            clare("auc"),
+            _offset(_mean(by_method, "er_bounded", "auc"), 10),
+        ),
+        _at_least("CLARE AUC >= full-replay ER AUC", clare("auc"), _mean(by_method, "er", "auc")),
+        _at_most(
+            "CLARE parameters added per stage <= 3% of the base", _added_percent(by_method.get("clare")), 3.0
         ),
     ]
 

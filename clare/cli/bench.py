@@ -108,4 +108,31 @@ def report(
     typer.echo(str(path))
 
 
+@app.command()
+def novelty(
+    state: Path = typer.Option(..., help="NAME.state/ of a `clare bench run --method clare --keep-state`"),
+    out: Path = typer.Option(..., help="results JSON file to write"),
+    unseen: str = typer.Option(
+        "", help="comma-separated never-taught tasks (default: CW10's unlearned, then others)"
+    ),
+    episodes: int = typer.Option(5, min=1, help="fresh scripted episodes per task and instruction"),
+    seed: int = typer.Option(900, min=0, max=999, help="demonstration seed of the fresh episodes"),
+) -> None:
+    """Novelty AUROC of learned against never-taught tasks, and how reworded instructions fare."""
+    from clare.bench.novelty import default_unseen, load_run_model, measure
+    from clare.bench.runner import write_results
+    from clare.sim.tasks import ObsConfig
+
+    try:
+        model, run = load_run_model(state)
+        learned = run["tasks"][: run["stages_done"]]
+        never = [t.strip() for t in unseen.split(",") if t.strip()] or default_unseen(learned)
+        result = measure(model, learned, never, ObsConfig(mode=run["obs"]), episodes=episodes, seed=seed)
+    except (ValueError, FileNotFoundError) as error:
+        _fail(str(error))
+    result["state"] = str(state)
+    write_results(result, out)
+    typer.echo(json.dumps({k: result[k] for k in ("auroc", "threshold", "reworded_routed_alike")}))
+
+
 app.command("run")(run_command)

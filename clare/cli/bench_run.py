@@ -1,7 +1,10 @@
 """``clare bench run``: one method on one task sequence, stage by stage, into a results JSON file.
 
 After each stage but the last, ``NAME.partial.json`` beside ``--out`` holds the stages done so far (a
-valid results file of that shorter sequence), so a long run that is stopped still leaves its prefix.
+valid results file of that shorter sequence), and ``NAME.state/`` what the method has learned: the
+same command run again continues after the last finished stage and gives the numbers an
+uninterrupted run gives (the results list the stages it resumed at). The state is removed when the
+run completes, unless ``--keep-state``.
 
 Heavy imports happen inside the command so ``clare --help`` stays fast.
 """
@@ -14,7 +17,9 @@ import typer
 
 
 def run(
-    method: str = typer.Option(..., help="clare, seqfft, seqlora, er, packnet or ewc"),
+    method: str = typer.Option(
+        ..., help="clare, seqfft, seqlora, er, er_bounded, packnet, ewc or per_task_ft (the per-task ceiling)"
+    ),
     sequence: str = typer.Option("cw10", help="a named sequence (cw10) or comma-separated task names"),
     obs: str = typer.Option("state", help="observation mode: state or rgb"),
     config: str = typer.Option("small", help="policy preset of the base: tiny, small or paper"),
@@ -29,21 +34,38 @@ def run(
     base: Path | None = typer.Option(None, help="a saved base policy directory instead of pre-training"),
     batch_size: int = typer.Option(32, min=1, help="training batch per step, for every method"),
     max_steps: int = typer.Option(500, min=1, help="evaluation episode length in environment steps"),
-    workers: int = typer.Option(1, min=1, help="simulator processes for the rollouts"),
+    workers: int = typer.Option(1, min=0, help="simulator processes for the rollouts (0: one per CPU core)"),
     text_encoder: str = typer.Option("auto", help="text encoder of a newly pre-trained base"),
     cache: Path = typer.Option(Path(".clare/bench"), help="cache of demonstrations and pre-trained bases"),
     out: Path = typer.Option(..., help="results JSON file to write"),
     oracle: bool = typer.Option(
         False, help="CLARE only: also evaluate with oracle routing (diagnosis; doubles evaluation time)"
     ),
+    clare_config: str = typer.Option(
+        "{}",
+        help='CLARE only: JSON object of ClareConfig fields to change, e.g. {"layer_kind": "projections"}',
+    ),
+    device: str = typer.Option("cpu", help="where training and inference run: cpu or cuda"),
+    keep_state: bool = typer.Option(
+        False, help="keep NAME.state/ (the learned model) after the run completes"
+    ),
 ) -> None:
     """Learn a task sequence with one method, evaluate after every stage, and write AUC/FWT/NBT and more."""
     import json
+    import shutil
 
     from clare.bench.runner import RunConfig, run_benchmark, write_results
 
     if out.exists() and out.is_dir():
         typer.echo(f"error: --out {out} is a directory; give a file name", err=True)
+        raise typer.Exit(code=1)
+    try:
+        overrides = json.loads(clare_config)
+    except json.JSONDecodeError as error:
+        typer.echo(f"error: --clare-config is not JSON: {error}", err=True)
+        raise typer.Exit(code=1) from None
+    if not isinstance(overrides, dict):
+        typer.echo("error: --clare-config must be a JSON object of ClareConfig fields", err=True)
         raise typer.Exit(code=1)
     try:
         run_config = RunConfig(
@@ -66,18 +88,24 @@ def run(
             text_encoder=text_encoder,
             cache=str(cache),
             oracle=oracle,
+            clare=overrides,
+            device=device,
         )
         partial = out.with_name(f"{out.stem}.partial{out.suffix}")
+        state_dir = out.with_name(f"{out.stem}.state")
         results = run_benchmark(
             run_config,
             log=lambda line: typer.echo(line, err=True),
             on_stage=lambda so_far: None if so_far["complete"] else write_results(so_far, partial),
+            state_dir=state_dir,
         )
     except (ValueError, FileNotFoundError) as error:
         typer.echo(f"error: {error}", err=True)
         raise typer.Exit(code=1) from None
     write_results(results, out)
     partial.unlink(missing_ok=True)
+    if not keep_state:
+        shutil.rmtree(state_dir, ignore_errors=True)
     summary = {
         key: results[key] for key in ("method", "seed", "tasks", "auc", "fwt", "nbt", "routing_accuracy")
     }

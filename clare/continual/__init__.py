@@ -3,14 +3,15 @@
 from clare.continual.checkpoint import CheckpointError, load_version, save_base, save_stage
 from clare.continual.config import ClareConfig
 from clare.continual.expansion import LayerDecisionPlan, LayerEvidence, plan_expansion
-from clare.continual.layer import NO_ADAPTER, ClareLayer, LayerDecision
+from clare.continual.layer import ClareLayer
 from clare.continual.policy import ClarePolicy
-from clare.continual.progress import TqdmProgress
 from clare.continual.record import LayerRecord, StageRecord
 from clare.continual.report import RoutingReport
+from clare.continual.routing import NO_ADAPTER, NOVELTY_SCALE, LayerDecision
 from clare.continual.trainer import collect_features, run_stage
 
 __all__ = [
+    "NOVELTY_SCALE",
     "NO_ADAPTER",
     "CheckpointError",
     "ClareConfig",
@@ -22,7 +23,6 @@ __all__ = [
     "LayerRecord",
     "RoutingReport",
     "StageRecord",
-    "TqdmProgress",
     "collect_features",
     "load_version",
     "plan_expansion",

@@ -41,8 +41,12 @@ class LoRAAdapter(nn.Module):
         return (x @ self.lora_a.t()) @ self.lora_b.t() * self.scale
 
 
-def make_adapter(in_features: int, out_features: int, config: ClareConfig) -> nn.Module:
-    """The adapter type the configuration names, sized for one expandable layer."""
+def make_adapter(layer: str, in_features: int, out_features: int, config: ClareConfig) -> nn.Module:
+    """The adapter type the configuration names, sized for expandable layer ``layer``, frozen: only a
+    stage's own training ever unfreezes its new adapters, and only while it trains them."""
+    width = config.width_for(layer)
     if config.adapter == "lora":
-        return LoRAAdapter(in_features, out_features, config.adapter_width, config.lora_alpha)
-    return MLPAdapter(in_features, out_features, config.adapter_width)
+        adapter: nn.Module = LoRAAdapter(in_features, out_features, width, config.lora_alpha)
+    else:
+        adapter = MLPAdapter(in_features, out_features, width)
+    return adapter.requires_grad_(False)

@@ -66,21 +66,16 @@ def save_base(model: ClarePolicy, directory: str | Path) -> Path:
     return _write_directory(Path(directory), write)
 
 
-def _stage_prefixes(model: ClarePolicy, stage: int) -> dict[str, list[str]]:
-    """State-dict key prefixes of the modules stage ``stage`` added, per layer."""
-    prefixes = {}
-    for key, layer in model.layers.items():
-        own = [f"layers.{key}.adapters.{k}." for k in layer.adapters_of_stage(stage)]  # type: ignore[union-attr]
-        own.append(f"layers.{key}.discriminators.{stage - 1}.")
-        prefixes[layer.name] = own  # type: ignore[union-attr]
-    return prefixes
+def _stage_prefixes(model: ClarePolicy, stage: int) -> tuple[str, ...]:
+    """State-dict key prefixes of the modules stage ``stage`` added."""
+    return tuple(f"{path}." for path in model.stage_modules(stage))
 
 
 def save_stage(model: ClarePolicy, stage: int, directory: str | Path) -> Path:
     """Only stage ``stage``'s new tensors and its manifest."""
     if not 1 <= stage <= model.num_stages:
         raise CheckpointError(f"stage {stage} does not exist (the model has {model.num_stages} stages)")
-    prefixes = tuple(p for group in _stage_prefixes(model, stage).values() for p in group)
+    prefixes = _stage_prefixes(model, stage)
     # copies: a routed model's discriminator tensors are views into its layers' stacks
     tensors = {
         k: v.detach().to("cpu", copy=True).contiguous()
@@ -89,10 +84,9 @@ def save_stage(model: ClarePolicy, stage: int, directory: str | Path) -> Path:
     }
     layers = {}
     for layer in model.expandable():
-        new = layer.adapters_of_stage(stage)
         layers[layer.name] = {
-            "expanded": bool(new),
-            "link": layer.links[stage - 1],
+            "expanded": bool(layer.adapters_of_stage(stage)),
+            "link": layer.link_of(stage),
             "discriminator": stage - 1,
         }
     manifest = {
@@ -134,7 +128,7 @@ def _load_stage(model: ClarePolicy, directory: Path) -> None:
     model.grow(stage, plans)
     try:
         tensors = load_file(str(weights))
-        prefixes = tuple(p for group in _stage_prefixes(model, stage).values() for p in group)
+        prefixes = _stage_prefixes(model, stage)
         expected = {k for k in model.state_dict() if k.startswith(prefixes)}
         missing, unexpected = expected - set(tensors), set(tensors) - expected
         if missing or unexpected:
@@ -146,6 +140,13 @@ def _load_stage(model: ClarePolicy, directory: Path) -> None:
     except BaseException:
         model.shrink(stage)
         raise
+
+
+def load_stages(model: ClarePolicy, stage_dirs: Sequence[str | Path]) -> ClarePolicy:
+    """Add the stages in ``stage_dirs`` (the next ones, in order) to ``model``."""
+    for directory in stage_dirs:
+        _load_stage(model, Path(directory))
+    return model
 
 
 def _default_base_loader(directory: Path) -> nn.Module:
@@ -168,6 +169,4 @@ def load_version(
         raise CheckpointError(
             f"{base_dir}: the base's expandable layers differ from {manifest.get('layers')}"
         )
-    for directory in stage_dirs:
-        _load_stage(model, Path(directory))
-    return model.eval()
+    return load_stages(model, stage_dirs).eval()

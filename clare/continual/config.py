@@ -8,7 +8,19 @@ from dataclasses import dataclass
 from typing import Any
 
 ADAPTER_TYPES = ("mlp", "lora")
-STRUCTURAL_FIELDS = ("layer_kind", "adapter", "adapter_width", "lora_alpha", "discriminator_hidden")
+Z_SCORE_FORMS = ("absolute", "signed")
+STRUCTURAL_FIELDS = (
+    "layer_kind",
+    "adapter",
+    "adapter_width",
+    "adapter_widths",
+    "lora_alpha",
+    "discriminator_hidden",
+)
+# Fields that fix how a model's statistics are read: every stage of one model must agree on them too.
+SCORING_FIELDS = ("z_score", "std_floor_ratio")
+# Fields of earlier versions that no longer mean anything; stored configurations that carry them load.
+RETIRED_FIELDS = ("ema_momentum",)
 
 
 @dataclass
@@ -19,25 +31,33 @@ class ClareConfig:
     (Table I, simulation column, and the reference implementation's module shapes).
     """
 
-    layer_kind: str = "default"
+    layer_kind: str = "cond"
     adapter: str = "mlp"
     adapter_width: int = 64
+    # Per-layer widths by module-path prefix (the longest matching prefix wins), e.g. {"proj_cond": 128}.
+    adapter_widths: dict[str, int] = dataclasses.field(default_factory=dict)
     lora_alpha: float = 16.0
     discriminator_hidden: tuple[int, ...] = (32, 8, 32)
     gamma: float = 2.5
+    # Eq. 6 over |e - mean| / std (the reference implementation; gamma = 0 then expands every layer)
+    # or over the signed (e - mean) / std.
+    z_score: str = "absolute"
+    # The standard deviation a z-score divides by is at least this fraction of the mean error.
+    std_floor_ratio: float = 0.1
     adapter_steps: int = 300
     adapter_lr: float = 1e-3
     adapter_batch: int = 32
+    grad_clip: float = 1.0  # max gradient norm in adapter training, as in every baseline (0: off)
     discriminator_steps: int = 300
     discriminator_lr: float = 2e-3
     discriminator_batch: int = 64
-    ema_momentum: float = 0.1
     max_feature_frames: int = 4096
     feature_batch: int = 256
     seed: int = 0
 
     def __post_init__(self) -> None:
         self.discriminator_hidden = tuple(int(h) for h in self.discriminator_hidden)
+        self.adapter_widths = {str(k): int(v) for k, v in dict(self.adapter_widths).items()}
         problems = []
         if self.adapter not in ADAPTER_TYPES:
             problems.append(f"adapter must be one of {ADAPTER_TYPES}, got {self.adapter!r}")
@@ -62,10 +82,19 @@ class ClareConfig:
         ]
         if not self.discriminator_hidden or min(self.discriminator_hidden) <= 0:
             problems.append(f"discriminator_hidden needs positive sizes, got {self.discriminator_hidden}")
+        if not (math.isfinite(self.grad_clip) and self.grad_clip >= 0):
+            problems.append(f"grad_clip must be a finite number >= 0, got {self.grad_clip}")
         if not math.isfinite(self.gamma):
             problems.append(f"gamma must be finite, got {self.gamma}")
-        if not 0.0 < self.ema_momentum <= 1.0:
-            problems.append(f"ema_momentum must be in (0, 1], got {self.ema_momentum}")
+        if self.z_score not in Z_SCORE_FORMS:
+            problems.append(f"z_score must be one of {Z_SCORE_FORMS}, got {self.z_score!r}")
+        if not (math.isfinite(self.std_floor_ratio) and self.std_floor_ratio >= 0):
+            problems.append(f"std_floor_ratio must be a finite number >= 0, got {self.std_floor_ratio}")
+        problems += [
+            f"adapter_widths[{prefix!r}] must be positive, got {width}"
+            for prefix, width in self.adapter_widths.items()
+            if width <= 0
+        ]
         if problems:
             raise ValueError("invalid ClareConfig: " + "; ".join(problems))
 
@@ -77,8 +106,14 @@ class ClareConfig:
         return cls(**{**PRESETS[name], **overrides})
 
     def structure(self) -> dict[str, Any]:
-        """The fields that fix module shapes; stages and checkpoints of one model must agree on them."""
-        return {name: getattr(self, name) for name in STRUCTURAL_FIELDS}
+        """The fields that fix module shapes and how statistics are read; all stages of one model
+        and its checkpoints must agree on them."""
+        return {name: getattr(self, name) for name in STRUCTURAL_FIELDS + SCORING_FIELDS}
+
+    def width_for(self, layer: str) -> int:
+        """The adapter width of module path ``layer``: the longest matching ``adapter_widths`` prefix."""
+        matches = [prefix for prefix in self.adapter_widths if layer.startswith(prefix)]
+        return self.adapter_widths[max(matches, key=len)] if matches else self.adapter_width
 
     def replace(self, **changes: Any) -> ClareConfig:
         return dataclasses.replace(self, **changes)
@@ -86,15 +121,16 @@ class ClareConfig:
     def to_dict(self) -> dict[str, Any]:
         data = dataclasses.asdict(self)
         data["discriminator_hidden"] = list(self.discriminator_hidden)
+        data["adapter_widths"] = dict(self.adapter_widths)
         return data
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ClareConfig:
         known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(data) - known
+        unknown = set(data) - known - set(RETIRED_FIELDS)
         if unknown:
             raise ValueError(f"unknown ClareConfig fields: {sorted(unknown)}")
-        return cls(**data)
+        return cls(**{k: v for k, v in data.items() if k in known})
 
 
 PRESETS: dict[str, dict[str, Any]] = {

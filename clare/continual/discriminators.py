@@ -10,6 +10,15 @@ import torch
 from torch import nn
 
 STD_FLOOR = 1e-6
+# An error whose standard deviation is below this fraction of its mean comes from an input that did
+# not vary (the text projection of a one-instruction stage): such a layer tells stages apart but says
+# nothing about how familiar a frame is.
+NEAR_CONSTANT_CV = 1e-3
+
+
+def near_constant(mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
+    """Whether errors with this mean and standard deviation came from a (nearly) constant input."""
+    return std < NEAR_CONSTANT_CV * mean.abs().clamp_min(STD_FLOOR)
 
 
 def per_sample_error(x: torch.Tensor, reconstruction: torch.Tensor) -> torch.Tensor:
@@ -18,8 +27,19 @@ def per_sample_error(x: torch.Tensor, reconstruction: torch.Tensor) -> torch.Ten
     return error.flatten(1).mean(-1) if error.dim() > 1 else error
 
 
+def effective_std(mean: torch.Tensor, std: torch.Tensor, ratio: float) -> torch.Tensor:
+    """The spread a z-score divides by: the error's standard deviation, but at least ``ratio`` times
+    its mean (and STD_FLOOR). A layer whose input barely varies within a stage (the text projection
+    sees one instruction per task) has an error std near zero; without the floor any small change
+    of its input, a reworded instruction, would score z of 1e3-1e6."""
+    return torch.maximum(std, mean * ratio).clamp_min(STD_FLOOR)
+
+
 class Discriminator(nn.Module):
-    """A D-h1-...-hk-D ReLU autoencoder with an EMA of its error's mean and standard deviation."""
+    """A D-h1-...-hk-D ReLU autoencoder with the mean and standard deviation of its error on its stage.
+
+    It is created frozen; only its own stage's training unfreezes it, and only while it trains.
+    """
 
     def __init__(self, in_features: int, hidden: Sequence[int]) -> None:
         super().__init__()
@@ -27,7 +47,9 @@ class Discriminator(nn.Module):
         self.linears = nn.ModuleList(nn.Linear(a, b) for a, b in zip(sizes[:-1], sizes[1:], strict=True))
         self.register_buffer("error_mean", torch.zeros(()))
         self.register_buffer("error_std", torch.ones(()))
+        # how many errors the statistics describe (named for the running average it once counted)
         self.register_buffer("num_updates", torch.zeros((), dtype=torch.long))
+        self.requires_grad_(False)
 
     def reconstruct(self, x: torch.Tensor) -> torch.Tensor:
         for index, linear in enumerate(self.linears):
@@ -41,19 +63,15 @@ class Discriminator(nn.Module):
         return per_sample_error(x, self.reconstruct(x))
 
     @torch.no_grad()
-    def update_statistics(self, errors: torch.Tensor, momentum: float) -> None:
-        """EMA of the batch mean and standard deviation; the first batch sets them outright."""
-        errors = errors.detach().float()
-        batch_mean = errors.mean()
-        batch_std = errors.std(unbiased=False) if errors.numel() > 1 else torch.zeros_like(batch_mean)
-        if int(self.num_updates) == 0:
-            self.error_mean.copy_(batch_mean)
-            self.error_std.copy_(batch_std)
-        else:
-            variance = (1 - momentum) * self.error_std**2 + momentum * batch_std**2
-            self.error_mean.mul_(1 - momentum).add_(momentum * batch_mean)
-            self.error_std.copy_(variance.sqrt())
-        self.num_updates.add_(1)
+    def set_statistics(self, errors: torch.Tensor) -> None:
+        """Mean and (population) standard deviation of exactly ``errors``: the errors of the final
+        weights on every feature of the stage, so no batch boundary biases them."""
+        errors = errors.detach().double().flatten()
+        if errors.numel() == 0:
+            raise ValueError("statistics need at least one error")
+        self.error_mean.copy_(errors.mean())
+        self.error_std.copy_(errors.std(unbiased=False) if errors.numel() > 1 else torch.zeros(()))
+        self.num_updates.fill_(errors.numel())
 
 
 @dataclass
@@ -98,6 +116,15 @@ class StackedDiscriminators:
         error = torch.linalg.vector_norm(h.sub_(flat), dim=-1)  # (J, N)
         return error.view(error.shape[0], x.shape[0], -1).mean(-1)
 
-    def z_scores(self, errors: torch.Tensor) -> torch.Tensor:
-        """Per-sample ``(e - mu) / sigma`` (J, B); Eq. 6 is its mean over the data."""
-        return (errors - self.error_mean[:, None]) / self.error_std.clamp_min(STD_FLOOR)[:, None]
+    def near_constant(self) -> bool:
+        """Every discriminator of the layer saw a (nearly) constant input on its own stage."""
+        return bool(near_constant(self.error_mean, self.error_std).all())
+
+    def scale(self, ratio: float) -> torch.Tensor:
+        """The effective standard deviation (J,) of every discriminator (see ``effective_std``)."""
+        return effective_std(self.error_mean, self.error_std, ratio)
+
+    def z_scores(self, errors: torch.Tensor, ratio: float, absolute: bool) -> torch.Tensor:
+        """Per-sample ``(e - mu) / sigma_eff`` (J, B), or its absolute value; Eq. 6 is its mean."""
+        z = (errors - self.error_mean[:, None]) / self.scale(ratio)[:, None]
+        return z.abs() if absolute else z

@@ -14,6 +14,7 @@ class LayerEvidence:
     mean_errors: Sequence[float]  # mean reconstruction error, one per existing discriminator
     links: Sequence[int]  # adapter each existing discriminator is linked to
     num_adapters: int
+    near_constant: bool = False  # the new stage's input to this layer does not vary (one instruction)
 
 
 @dataclass(frozen=True)
@@ -33,7 +34,8 @@ def plan_expansion(
     Stage 1 expands every layer. Later, a layer expands only if every z-score exceeds gamma;
     otherwise its new discriminator links to the adapter of the discriminator with the lowest mean
     error (Eq. 7). If no layer expands, the shallowest one does and its new discriminator links to
-    the new adapter, so every stage adds some parameters.
+    the new adapter, so every stage adds some parameters; a layer whose input is constant within the
+    stage is passed over for that (its adapter could only add a constant bias), unless all are.
     """
     if not evidence:
         raise ValueError("expansion needs at least one expandable layer")
@@ -49,8 +51,12 @@ def plan_expansion(
             nearest = min(range(len(ev.mean_errors)), key=lambda j: ev.mean_errors[j])
             plans[name] = LayerDecisionPlan(False, ev.links[nearest], f"auxiliary: discriminator {nearest}")
     if not any(plan.expand for plan in plans.values()):
-        shallowest = next(iter(evidence))
-        plans[shallowest] = LayerDecisionPlan(
-            True, evidence[shallowest].num_adapters, "shallowest: nothing expanded"
+        varying = [name for name, ev in evidence.items() if not ev.near_constant]
+        shallowest = (varying or list(evidence))[0]
+        reason = (
+            "shallowest: nothing expanded"
+            if shallowest == next(iter(evidence))
+            else ("shallowest with a varying input: nothing expanded")
         )
+        plans[shallowest] = LayerDecisionPlan(True, evidence[shallowest].num_adapters, reason)
     return plans

@@ -1,14 +1,11 @@
-"""One expandable layer under CLARE: the frozen module, its growing adapters and discriminators, the
-link table between them, and the routing of Algorithm 2.
+"""One expandable layer under CLARE: the frozen module, its growing adapters and discriminators, and
+the link table between them, all keyed by the stage that added them.
 
 The frozen module stays where it is in the base policy (so the base saves and loads unchanged); a
-forward hook adds the chosen adapter's output to it (Eq. 3).
+forward hook adds the output of the adapter that routing (``clare.continual.routing``) chose (Eq. 3).
 """
 
 from __future__ import annotations
-
-import threading
-from dataclasses import dataclass, field
 
 import torch
 from torch import nn
@@ -16,71 +13,18 @@ from torch import nn
 from clare.continual.adapters import make_adapter
 from clare.continual.config import ClareConfig
 from clare.continual.discriminators import Discriminator, StackedDiscriminators
-
-NO_ADAPTER = -1
-
-
-@dataclass
-class LayerDecision:
-    """The adapter each sample uses at one layer, and the evidence behind it.
-
-    ``uniform`` is set when every sample uses the same adapter (always so at batch 1): then the
-    layer runs just that adapter on the whole batch. Otherwise ``groups`` lists (adapter, sample
-    indices) and each adapter runs once on its group.
-    """
-
-    adapter: torch.Tensor  # (B,) long, NO_ADAPTER where the frozen module runs alone
-    uniform: int | None
-    groups: list[tuple[int, torch.Tensor]] = field(default_factory=list)
-    discriminator: torch.Tensor | None = None  # (B,) long, argmin of the errors
-    errors: torch.Tensor | None = None  # (J, B)
-    stack: StackedDiscriminators | None = None  # whose running statistics turn errors into z-scores
-
-    @property
-    def z_scores(self) -> torch.Tensor | None:
-        """(J, B), computed when asked for: most calls (a robot's act) never read them."""
-        if self.errors is None or self.stack is None:
-            return None
-        return self.stack.z_scores(self.errors)
-
-    @classmethod
-    def from_adapters(cls, adapter: torch.Tensor, **evidence: object) -> LayerDecision:
-        if adapter.numel() == 1 or bool(adapter.min() == adapter.max()):
-            return cls(adapter, int(adapter[0]), [], **evidence)  # type: ignore[arg-type]
-        groups = [(int(k), (adapter == k).nonzero().squeeze(1)) for k in torch.unique(adapter).tolist()]
-        return cls(adapter, None, groups, **evidence)  # type: ignore[arg-type]
-
-
-@dataclass
-class _Session:
-    """One routing session of one layer: the decision, and for a uniform one the adapter it runs."""
-
-    decision: LayerDecision | None = None
-    uniform: bool = False
-    adapter: nn.Module | None = None
-
-
-class RoutingState(threading.local):
-    """A layer's routing mode and open session, per thread, so concurrent requests do not mix."""
-
-    def __init__(self) -> None:
-        self.forced: int | None = None
-        self.oracle_stages: torch.Tensor | None = None
-        self.session: _Session | None = None
-        self.capture: list[torch.Tensor] | None = None
-
-    def __reduce__(self) -> tuple:
-        return (RoutingState, ())
+from clare.continual.routing import NO_ADAPTER, LayerDecision, RoutingState, route
 
 
 class ClareLayer(nn.Module):
     """Adapters and discriminators of one expandable ``nn.Linear`` (PEFT style, as a side branch).
 
-    Routing modes (per thread, in ``routing``), set by ClarePolicy: ``forced`` (one adapter for
-    every sample: training under a stage's links), ``oracle_stages`` (each sample routed by the stage
-    it came from; diagnosis only), or neither (autonomous, Alg. 2). Inside a routing session the
-    layer decides on its first call and reuses that decision, so a chunk is integrated with one
-    consistent set of adapters.
+    Stage n (1-based) adds exactly one discriminator, ``discriminator_of(n)``, linked to adapter
+    ``link_of(n)``, and at most one adapter (``adapters_of_stage(n)``). Routing modes (per thread, in
+    ``routing``), set by ClarePolicy: ``forced`` (one adapter for every sample: training under a
+    stage's links), ``oracle_stages`` (each sample routed by the stage it came from; diagnosis
+    only), or neither (autonomous, Alg. 2). Inside a routing session the layer decides on its first
+    call and reuses that decision, so a chunk is integrated with one consistent set of adapters.
     """
 
     def __init__(self, name: str, module: nn.Linear, config: ClareConfig) -> None:
@@ -100,30 +44,78 @@ class ClareLayer(nn.Module):
         self.__dict__["routing"] = RoutingState()
         self._stack: StackedDiscriminators | None = None
         self._links_tensor: torch.Tensor | None = None
+        self._near_constant: bool | None = None
         module.register_forward_hook(self._add_adapter_output)
 
-    # growth --------------------------------------------------------------------------------------
-    def add_adapter(self, stage: int) -> int:
-        weight = self.frozen.weight
-        adapter = make_adapter(self.in_features, self.out_features, self.config)
-        self.adapters.append(adapter.to(device=weight.device, dtype=weight.dtype))
-        self.adapter_stages.append(stage)
-        return len(self.adapters) - 1
+    # stages --------------------------------------------------------------------------------------
+    @property
+    def num_stages(self) -> int:
+        return len(self.discriminators)
 
-    def add_discriminator(self, link: int) -> int:
-        if not 0 <= link < len(self.adapters):
-            raise ValueError(f"layer {self.name!r}: no adapter {link} to link a discriminator to")
+    def _check_stage(self, stage: int) -> None:
+        if not 1 <= stage <= self.num_stages:
+            raise ValueError(f"layer {self.name!r} has no stage {stage} (it has {self.num_stages})")
+
+    def discriminator_of(self, stage: int) -> Discriminator:
+        self._check_stage(stage)
+        return self.discriminators[stage - 1]  # type: ignore[return-value]
+
+    def link_of(self, stage: int) -> int:
+        """The adapter stage ``stage``'s discriminator routes to."""
+        self._check_stage(stage)
+        return self.links[stage - 1]
+
+    def adapters_of_stage(self, stage: int) -> list[int]:
+        return [k for k, s in enumerate(self.adapter_stages) if s == stage]
+
+    def stage_modules(self, stage: int) -> dict[str, nn.Module]:
+        """Stage ``stage``'s own modules by their state-dict path below this layer."""
+        modules: dict[str, nn.Module] = {
+            f"adapters.{k}": self.adapters[k] for k in self.adapters_of_stage(stage)
+        }
+        modules[f"discriminators.{stage - 1}"] = self.discriminator_of(stage)
+        return modules
+
+    def is_auxiliary(self, stage: int) -> bool:
+        """Stage ``stage``'s discriminator links to an adapter an earlier stage added."""
+        return self.adapter_stages[self.link_of(stage)] != stage
+
+    # growth --------------------------------------------------------------------------------------
+    def add_stage(self, stage: int, expand: bool, link: int) -> int:
+        """Stage ``stage``'s discriminator, and with ``expand`` a new adapter it links to; the link."""
+        if stage != self.num_stages + 1:
+            raise ValueError(f"layer {self.name!r}: the next stage is {self.num_stages + 1}, not {stage}")
         weight = self.frozen.weight
+        if expand:
+            adapter = make_adapter(self.name, self.in_features, self.out_features, self.config)
+            self.adapters.append(adapter.to(device=weight.device, dtype=weight.dtype))
+            self.adapter_stages.append(stage)
+            if link != len(self.adapters) - 1:
+                raise ValueError(f"layer {self.name!r}: planned adapter {link}, got {len(self.adapters) - 1}")
+        elif not 0 <= link < len(self.adapters):
+            raise ValueError(f"layer {self.name!r}: no adapter {link} to link a discriminator to")
         discriminator = Discriminator(self.in_features, self.config.discriminator_hidden)
         self.discriminators.append(discriminator.to(device=weight.device, dtype=weight.dtype))
         self.links.append(link)
         self.invalidate()
-        return len(self.discriminators) - 1
+        return link
+
+    def remove_stage(self, stage: int) -> None:
+        """Remove the last stage's modules again (after a failed stage)."""
+        if stage != self.num_stages or stage < 1:
+            raise ValueError(f"layer {self.name!r}: only its last stage ({self.num_stages}) can be removed")
+        for index in reversed(self.adapters_of_stage(stage)):
+            del self.adapters[index]
+            del self.adapter_stages[index]
+        del self.discriminators[stage - 1]
+        del self.links[stage - 1]
+        self.invalidate()
 
     def invalidate(self) -> None:
         """Drop the stacks; the next routing call rebuilds them from the current discriminators."""
         self._stack = None
         self._links_tensor = None
+        self._near_constant = None
 
     def _apply(self, fn, recurse=True):  # type: ignore[no-untyped-def]
         self.invalidate()
@@ -134,6 +126,12 @@ class ClareLayer(nn.Module):
         if self._stack is None:
             self._stack = StackedDiscriminators.adopt(list(self.discriminators))
         return self._stack
+
+    def near_constant(self) -> bool:
+        """Every stage fed this layer a (nearly) constant input (see discriminators.near_constant)."""
+        if self._near_constant is None:
+            self._near_constant = bool(self.discriminators) and self.stacked().near_constant()
+        return self._near_constant
 
     def links_tensor(self, device: torch.device) -> torch.Tensor:
         if self._links_tensor is None or self._links_tensor.device != device:
@@ -152,18 +150,14 @@ class ClareLayer(nn.Module):
             return LayerDecision(
                 torch.full((batch,), NO_ADAPTER, dtype=torch.long, device=x.device), NO_ADAPTER
             )
-        stack = self.stacked()
-        errors = stack.errors(x)
-        chosen = errors.argmin(0)
-        links = self.links_tensor(x.device)
-        if state.oracle_stages is not None:
-            stages = state.oracle_stages.to(x.device)
-            if stages.shape != (batch,) or int(stages.min()) < 1 or int(stages.max()) > len(self.links):
-                raise ValueError(f"oracle routing needs one stage in 1..{len(self.links)} per sample")
-            adapter = links[stages - 1]
-        else:
-            adapter = links[chosen]
-        return LayerDecision.from_adapters(adapter, discriminator=chosen, errors=errors, stack=stack)
+        return route(
+            self.stacked(),
+            self.links_tensor(x.device),
+            x,
+            self.config.std_floor_ratio,
+            self.near_constant(),
+            state.oracle_stages,
+        )
 
     def routing_input(self, x: torch.Tensor) -> torch.Tensor:
         """What the discriminators see: x, or for a stepped layer's (B, K, D) the first step's (B, D),
@@ -219,10 +213,6 @@ class ClareLayer(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.frozen(x)
-
-    # bookkeeping ---------------------------------------------------------------------------------
-    def adapters_of_stage(self, stage: int) -> list[int]:
-        return [k for k, s in enumerate(self.adapter_stages) if s == stage]
 
     def extra_repr(self) -> str:
         return f"{self.name}: {self.in_features}->{self.out_features}, links={self.links}"

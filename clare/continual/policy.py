@@ -10,9 +10,11 @@ import torch
 from torch import nn
 
 from clare.continual.config import ClareConfig
+from clare.continual.discriminators import effective_std
 from clare.continual.expansion import LayerDecisionPlan
-from clare.continual.layer import ClareLayer, _Session
+from clare.continual.layer import ClareLayer
 from clare.continual.report import RoutingReport
+from clare.continual.routing import Session
 
 Batch = Mapping[str, Any]
 
@@ -60,7 +62,7 @@ class ClarePolicy(nn.Module):
         """Per layer, the adapter linked to stage ``stage``'s discriminator (the stage's own route)."""
         if not 1 <= stage <= self.num_stages:
             raise ValueError(f"stage {stage} does not exist (the model has {self.num_stages} stages)")
-        return {layer.name: layer.links[stage - 1] for layer in self.expandable()}
+        return {layer.name: layer.link_of(stage) for layer in self.expandable()}
 
     def grow(self, stage: int, plans: Mapping[str, LayerDecisionPlan]) -> None:
         """Add stage ``stage``'s adapters and discriminators as ``plans`` say (see plan_expansion)."""
@@ -70,10 +72,7 @@ class ClarePolicy(nn.Module):
             raise ValueError(f"a plan is needed for exactly the layers {self.layer_names}")
         for layer in self.expandable():
             plan = plans[layer.name]
-            link = layer.add_adapter(stage) if plan.expand else plan.link
-            if plan.expand and link != plan.link:
-                raise ValueError(f"layer {layer.name!r}: planned adapter {plan.link}, got {link}")
-            layer.add_discriminator(link)
+            layer.add_stage(stage, plan.expand, plan.link)
         self.num_stages = stage
 
     def shrink(self, stage: int) -> None:
@@ -81,13 +80,18 @@ class ClarePolicy(nn.Module):
         if stage != self.num_stages or stage < 1:
             raise ValueError(f"only the last stage ({self.num_stages}) can be removed, not {stage}")
         for layer in self.expandable():
-            for index in reversed(layer.adapters_of_stage(stage)):
-                del layer.adapters[index]
-                del layer.adapter_stages[index]
-            del layer.discriminators[stage - 1]
-            del layer.links[stage - 1]
-            layer.invalidate()
+            layer.remove_stage(stage)
         self.num_stages = stage - 1
+
+    def stage_modules(self, stage: int) -> dict[str, nn.Module]:
+        """Every module stage ``stage`` added, by its path in this model's state dict."""
+        if not 1 <= stage <= self.num_stages:
+            raise ValueError(f"stage {stage} does not exist (the model has {self.num_stages} stages)")
+        return {
+            f"layers.{key}.{path}": module
+            for key, layer in self.layers.items()
+            for path, module in layer.stage_modules(stage).items()  # type: ignore[operator]
+        }
 
     # routing modes -------------------------------------------------------------------------------
     @contextmanager
@@ -117,12 +121,12 @@ class ClarePolicy(nn.Module):
                 layer.routing.oracle_stages = None
 
     @contextmanager
-    def routing_session(self) -> Iterator[dict[str, _Session]]:
+    def routing_session(self) -> Iterator[dict[str, Session]]:
         """Within it each layer routes on its first call and reuses that choice afterwards."""
         layers = self.expandable()
         if any(layer.routing.session is not None for layer in layers):
             raise RuntimeError("a routing session is already open")
-        sessions = {layer.name: _Session() for layer in layers}
+        sessions = {layer.name: Session() for layer in layers}
         for layer in layers:
             layer.routing.session = sessions[layer.name]
         try:
@@ -144,9 +148,11 @@ class ClarePolicy(nn.Module):
                 layer.routing.capture = None
 
     # policy API ----------------------------------------------------------------------------------
-    def forward(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
+    def forward(
+        self, batch: Batch, generator: torch.Generator | None = None
+    ) -> tuple[torch.Tensor, dict[str, float]]:
         """The base's flow-matching loss with the adapters of the current routing mode."""
-        return self.base(batch)
+        return self.base(batch, generator=generator)
 
     @torch.no_grad()
     def predict_with_routing(
@@ -203,17 +209,21 @@ class ClarePolicy(nn.Module):
                 }
                 for k, stage in enumerate(layer.adapter_stages)
             ]
-            discriminators = [
-                {
-                    "index": j,
-                    "stage": j + 1,
-                    "adapter": link,
-                    "auxiliary": layer.adapter_stages[link] != j + 1,
-                    "error_mean": float(d.error_mean),
-                    "error_std": float(d.error_std),
-                }
-                for j, (link, d) in enumerate(zip(layer.links, layer.discriminators, strict=True))
-            ]
+            discriminators = []
+            for stage in range(1, layer.num_stages + 1):
+                discriminator = layer.discriminator_of(stage)
+                mean, std = discriminator.error_mean, discriminator.error_std
+                discriminators.append(
+                    {
+                        "index": stage - 1,
+                        "stage": stage,
+                        "adapter": layer.link_of(stage),
+                        "auxiliary": layer.is_auxiliary(stage),
+                        "error_mean": float(mean),
+                        "error_std": float(std),
+                        "error_std_effective": float(effective_std(mean, std, self.config.std_floor_ratio)),
+                    }
+                )
             layers[layer.name] = {"adapters": adapters, "discriminators": discriminators}
         return {"num_stages": self.num_stages, "layers": layers}
 
@@ -224,6 +234,6 @@ class ClarePolicy(nn.Module):
             adapters = sum(
                 p.numel() for k in layer.adapters_of_stage(stage) for p in layer.adapters[k].parameters()
             )
-            discriminator = sum(p.numel() for p in layer.discriminators[stage - 1].parameters())
+            discriminator = sum(p.numel() for p in layer.discriminator_of(stage).parameters())
             counts[layer.name] = (adapters, discriminator)
         return counts

@@ -22,8 +22,12 @@ class LayerRecord:
     adapter_parameters: int
     discriminator_parameters: int
     discriminator_loss: float
-    error_mean: float  # the new discriminator's running statistics
+    error_mean: float  # the new discriminator's error statistics on its stage's features
     error_std: float
+    error_std_effective: float | None = None  # what z-scores divide by (std floored at a share of the mean)
+    near_constant: bool = False  # the stage's input to this layer did not vary (e.g. one instruction)
+    # (mean, std) of the discriminators that existed before the stage: the statistics behind z_scores
+    prior_statistics: list[list[float]] = field(default_factory=list)
 
 
 @dataclass
@@ -36,6 +40,9 @@ class StageRecord:
     layers: list[LayerRecord]
     timings: dict[str, float] = field(default_factory=dict)  # seconds per phase
     adapter_loss: float = float("nan")  # final flow-matching loss (mean of the last steps)
+    z_score: str = (
+        "signed"  # the form of z_scores: "absolute" |e - mean| / std or "signed"; older records are signed
+    )
 
     @property
     def adapters_added(self) -> int:
@@ -55,7 +62,7 @@ class StageRecord:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> StageRecord:
         fields = {f.name for f in dataclasses.fields(cls)}
-        missing = fields - set(data) - {"timings", "adapter_loss"}
+        missing = fields - set(data) - {"timings", "adapter_loss", "z_score"}
         if missing:
             raise ValueError(f"stage record is missing {sorted(missing)}")
         values = {key: data[key] for key in fields if key in data}

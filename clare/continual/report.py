@@ -7,7 +7,7 @@ from typing import Any
 
 import torch
 
-from clare.continual.layer import NO_ADAPTER, LayerDecision
+from clare.continual.routing import NO_ADAPTER, LayerDecision, novelty
 
 
 @dataclass
@@ -25,9 +25,8 @@ class RoutingReport:
         return {name: decision.adapter for name, decision in self.layers.items()}
 
     def novelty(self) -> torch.Tensor | None:
-        """Per sample, the mean over layers of the smallest z-score: high when no learned task fits."""
-        smallest = [d.z_scores.min(0).values for d in self.layers.values() if d.z_scores is not None]
-        return torch.stack(smallest).mean(0) if smallest else None
+        """Per sample, in [0, 1): high when no learned stage fits (``clare.continual.routing.novelty``)."""
+        return novelty(list(self.layers.values()))
 
     def sample(self, index: int) -> dict[str, Any]:
         """JSON-ready decision for sample ``index``."""

@@ -8,22 +8,27 @@ adapters keep receiving the inputs they were trained on.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from contextlib import nullcontext
 
 import numpy as np
 import torch
 
 from clare.continual.config import ClareConfig
+from clare.continual.discriminators import effective_std, near_constant
 from clare.continual.expansion import LayerEvidence, plan_expansion
 from clare.continual.policy import ClarePolicy
 from clare.continual.record import LayerRecord, StageRecord
-from clare.continual.resume import TrainingCheckpoint, restore_training_state, training_state
 from clare.data.episodes import EpisodeDataset
 from clare.data.frames import ActionChunkFrames
+from clare.finetune import LOSS_WINDOW, TrainingCheckpoint, TrainOutcome, TrainSettings, train
+from clare.progress import ProgressFn
 
-ProgressFn = Callable[[str, int, int, float], None]
-LOSS_WINDOW = 20
+
+def stage_seed(seed: int, stage: int, phase: int) -> int:
+    """The seed of one phase of one stage: a function of the run's seed and the stage alone, so a
+    stage trains alike whatever happened before it (and a resumed run draws what a whole one would)."""
+    return (seed * 1000 + stage) * 10 + phase
 
 
 def _device(model: ClarePolicy) -> torch.device:
@@ -73,7 +78,9 @@ def collect_features(
 def _evidence(
     model: ClarePolicy, features: dict[str, torch.Tensor], config: ClareConfig
 ) -> dict[str, LayerEvidence]:
+    """What every existing discriminator says about the new stage's features (Eq. 6, Eq. 7)."""
     evidence = {}
+    absolute = config.z_score == "absolute"
     for layer in model.expandable():
         if not layer.discriminators:
             evidence[layer.name] = LayerEvidence([], [], [], len(layer.adapters))
@@ -83,11 +90,13 @@ def _evidence(
         errors = torch.cat(
             [stack.errors(x[i : i + config.feature_batch]) for i in range(0, len(x), config.feature_batch)], 1
         )
+        z = stack.z_scores(errors, config.std_floor_ratio, absolute)
         evidence[layer.name] = LayerEvidence(
-            z_scores=stack.z_scores(errors).mean(1).tolist(),
+            z_scores=z.mean(1).tolist(),
             mean_errors=errors.mean(1).tolist(),
             links=list(layer.links),
             num_adapters=len(layer.adapters),
+            near_constant=bool(near_constant(errors.mean(1), errors.std(1, unbiased=False)).all()),
         )
     return evidence
 
@@ -99,51 +108,30 @@ def _train_adapters(
     config: ClareConfig,
     progress: ProgressFn | None,
     checkpoint: TrainingCheckpoint | None = None,
-) -> float:
-    """Phase 1: only the stage's new adapters learn, on the flow loss, under the stage's links.
-    With ``checkpoint``, it continues from the last saved state that fits and saves when one is due."""
+) -> TrainOutcome:
+    """Phase 1: only the stage's new adapters learn, on the flow loss, under the stage's links, in
+    the loop every baseline uses. With ``checkpoint`` it resumes from the last state that fits."""
     params = [
         p
-        for layer in model.expandable()
-        for k in layer.adapters_of_stage(stage)
-        for p in layer.adapters[k].parameters()
+        for k, module in model.stage_modules(stage).items()
+        if ".adapters." in k
+        for p in module.parameters()
     ]
-    for p in params:
-        p.requires_grad_(True)
-    optimizer = torch.optim.AdamW(params, lr=config.adapter_lr, weight_decay=0.0)
-    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=config.adapter_steps)
-    rng = np.random.default_rng([config.seed, stage, 1])
+    settings = TrainSettings(
+        steps=config.adapter_steps,
+        batch_size=config.adapter_batch,
+        lr=config.adapter_lr,
+        weight_decay=0.0,
+        grad_clip=config.grad_clip,
+        seed=stage_seed(config.seed, stage, 1),
+    )
     device = _device(model)
-    losses: list[float] = []
-    first = 1
-    try:
-        with model.forced_routing(model.stage_links(stage)), torch.random.fork_rng(devices=[]):
-            torch.manual_seed(config.seed + stage)
-            state = checkpoint.load() if checkpoint is not None else None
-            resumed = None
-            if state is not None:
-                resumed = restore_training_state(state, model, stage, config, optimizer, schedule, rng)
-            if resumed is not None:
-                first, losses = resumed
-            for step in range(first, config.adapter_steps + 1):
-                batch = _to_device(
-                    frames.batch(rng.integers(0, len(frames), size=config.adapter_batch)), device
-                )
-                loss, _ = model(batch)
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                optimizer.step()
-                schedule.step()
-                losses.append(float(loss.detach()))
-                _report(progress, "adapters", step, config.adapter_steps, losses[-1])
-                if checkpoint is not None and step < config.adapter_steps and checkpoint.due(step):
-                    checkpoint.save(
-                        training_state(model, stage, step, config, optimizer, schedule, rng, losses)
-                    )
-    finally:
-        for p in params:
-            p.requires_grad_(False)
-    return float(np.mean(losses[-LOSS_WINDOW:]))
+
+    def sample(rng: np.random.Generator, size: int) -> dict:
+        return _to_device(frames.batch(rng.integers(0, len(frames), size=size)), device)
+
+    with model.forced_routing(model.stage_links(stage)):
+        return train(model, sample, params, settings, progress, "adapters", checkpoint=checkpoint)
 
 
 def _train_discriminators(
@@ -153,17 +141,15 @@ def _train_discriminators(
     config: ClareConfig,
     progress: ProgressFn | None,
 ) -> dict[str, float]:
-    """Phase 2: only the new discriminators learn, on reconstruction of the stage's own features.
-
-    Their running statistics then come from one shuffled pass over all those features with the
-    final weights (an EMA over batches), so they describe the discriminator as it is deployed.
-    """
-    discriminators = {layer.name: layer.discriminators[stage - 1] for layer in model.expandable()}
+    """Phase 2: only the new discriminators learn, on reconstruction of the stage's own features
+    (captured under the stage's links). Their statistics are then the exact mean and standard
+    deviation of the final weights' errors on all those features."""
+    discriminators = {layer.name: layer.discriminator_of(stage) for layer in model.expandable()}
     params = [p for d in discriminators.values() for p in d.parameters()]
     for p in params:
         p.requires_grad_(True)
     optimizer = torch.optim.Adam(params, lr=config.discriminator_lr)
-    rng = np.random.default_rng([config.seed, stage, 2])
+    rng = np.random.default_rng(stage_seed(config.seed, stage, 2))
     num = len(next(iter(features.values())))
     history: dict[str, list[float]] = {name: [] for name in discriminators}
     try:
@@ -178,17 +164,24 @@ def _train_discriminators(
                 history[name].append(float(loss.detach()))
                 total += history[name][-1]
             optimizer.step()
-            _report(progress, "discriminators", step, config.discriminator_steps, total / len(discriminators))
+            if progress is not None:
+                progress("discriminators", step, config.discriminator_steps, total / len(discriminators))
     finally:
         for p in params:
             p.requires_grad_(False)
+            p.grad = None
     with torch.no_grad():
-        order = torch.from_numpy(rng.permutation(num))
-        for start in range(0, num, config.discriminator_batch):
-            index = order[start : start + config.discriminator_batch]
-            for name, discriminator in discriminators.items():
-                x = features[name][index.to(features[name].device)]
-                discriminator.update_statistics(discriminator.error(x), config.ema_momentum)
+        for name, discriminator in discriminators.items():
+            x = features[name]
+            errors = torch.cat(
+                [
+                    discriminator.error(x[i : i + config.feature_batch])
+                    for i in range(0, num, config.feature_batch)
+                ]
+            )
+            discriminator.set_statistics(errors)
+    for layer in model.expandable():
+        layer.invalidate()
     return {name: float(np.mean(values[-LOSS_WINDOW:])) for name, values in history.items()}
 
 
@@ -217,7 +210,7 @@ def run_stage(
         )
     frames = ActionChunkFrames(dataset, model.base.config.chunk_size)
     stage = model.num_stages + 1
-    rng = np.random.default_rng([config.seed, stage, 0])
+    rng = np.random.default_rng(stage_seed(config.seed, stage, 0))
     count = min(len(frames), config.max_feature_frames)
     indices = np.sort(rng.choice(len(frames), size=count, replace=False))
     timings: dict[str, float] = {}
@@ -240,7 +233,7 @@ def run_stage(
     lap("evidence")
     model.grow(stage, plans)
     try:
-        adapter_loss = _train_adapters(model, frames, stage, config, progress, checkpoint)
+        outcome = _train_adapters(model, frames, stage, config, progress, checkpoint)
         lap("adapters")
         features = collect_features(model, frames, indices, config, model.stage_links(stage), progress)
         lap("features")
@@ -252,18 +245,22 @@ def run_stage(
     finally:
         model.train(was_training)
     timings["total"] = time.perf_counter() - began
+    timings["adapter_samples_per_second"] = outcome.samples_per_second
+    if outcome.resumed_after_step is not None:
+        timings["resumed_after_step"] = outcome.resumed_after_step
     sizes = model.stage_parameters(stage)
     layers = []
     for layer in model.expandable():
-        discriminator = layer.discriminators[stage - 1]
+        discriminator = layer.discriminator_of(stage)
+        ev = evidence[layer.name]
         layers.append(
             LayerRecord(
                 name=layer.name,
-                z_scores=list(evidence[layer.name].z_scores),
-                mean_errors=list(evidence[layer.name].mean_errors),
+                z_scores=list(ev.z_scores),
+                mean_errors=list(ev.mean_errors),
                 expanded=plans[layer.name].expand,
                 reason=plans[layer.name].reason,
-                adapter=layer.links[stage - 1],
+                adapter=layer.link_of(stage),
                 discriminator=stage - 1,
                 links=list(layer.links),
                 adapter_parameters=sizes[layer.name][0],
@@ -271,6 +268,14 @@ def run_stage(
                 discriminator_loss=discriminator_losses[layer.name],
                 error_mean=float(discriminator.error_mean),
                 error_std=float(discriminator.error_std),
+                error_std_effective=float(
+                    effective_std(discriminator.error_mean, discriminator.error_std, config.std_floor_ratio)
+                ),
+                near_constant=ev.near_constant,
+                prior_statistics=[
+                    [float(d.error_mean), float(d.error_std)]
+                    for d in (layer.discriminator_of(j) for j in range(1, stage))
+                ],
             )
         )
-    return StageRecord(stage, dataset.tasks, len(frames), layers, timings, adapter_loss)
+    return StageRecord(stage, dataset.tasks, len(frames), layers, timings, outcome.loss, config.z_score)

@@ -219,24 +219,31 @@ class FlowMatchingPolicy(nn.Module):
         self._queue: deque[torch.Tensor] = deque()
 
     # ----------------------------------------------------------------- expandable layers
-    def expandable_layers(self, kind: str = "default") -> dict[str, nn.Linear]:
-        """Module paths of the layers CLARE may expand, shallow to deep.
+    def expandable_layers(self, kind: str = "cond") -> dict[str, nn.Linear]:
+        """Module paths of the layers CLARE may expand, shallow to deep, by named kind (``LAYER_KINDS``).
 
-        Kinds: ``projections`` (per camera, text, state, then the global conditioning projection),
-        ``adaln`` (each decoder block's modulation), ``default`` (both), ``decoder`` (decoder
-        feed-forward Linears), and for DiT-EncDec ``encoder`` and ``encoder_decoder``.
+        ``cond``: the concatenated conditioning projection only (the paper's simulation setup and the
+        reference implementation's released configurations); ``features``: the per-feature projections
+        (each camera, text, state); ``projections``: both; ``projections_adaln``: the projections and
+        each decoder block's AdaLN modulation (the paper's hardware setup; ``default`` is its old name,
+        kept so models saved under it load); ``adaln``; ``decoder``: the decoder's feed-forward
+        Linears; for DiT-EncDec also ``encoder`` (its feed-forward blocks) and ``encoder_decoder``.
         """
-        projections = [f"proj_images.{cam}" for cam in self.cameras]
+        features = [f"proj_images.{cam}" for cam in self.cameras]
         if self.text_encoder is not None:
-            projections.append("proj_text")
-        projections += ["proj_state", "proj_cond"]
+            features.append("proj_text")
+        features.append("proj_state")
+        projections = [*features, "proj_cond"]
         blocks = range(self.config.num_layers)
         adaln = self.step_batched_layers()
         decoder = [f"decoder.blocks.{i}.ffn.{fc}" for i in blocks for fc in ("fc1", "fc2")]
         kinds = {
+            "cond": ["proj_cond"],
+            "features": features,
             "projections": projections,
-            "adaln": adaln,
+            "projections_adaln": projections + adaln,
             "default": projections + adaln,
+            "adaln": adaln,
             "decoder": decoder,
         }
         if self.config.architecture == "dit_encdec":
@@ -338,8 +345,11 @@ class FlowMatchingPolicy(nn.Module):
         if tuple(target.shape) != expected:
             raise ValueError(f"{ACTION} must be {expected}, got {tuple(target.shape)}")
         obs = self.encode_observation(batch)
-        noise = torch.randn(target.shape, generator=generator, device=target.device)
-        s = torch.rand(size, generator=generator, device=target.device)
+        # drawn where the generator lives (the training loops keep theirs on the CPU), so a seed gives
+        # the same noise on every device and a saved generator state resumes it exactly
+        where = generator.device if generator is not None else target.device
+        noise = torch.randn(target.shape, generator=generator, device=where).to(target.device)
+        s = torch.rand(size, generator=generator, device=where).to(target.device)
         noisy = (1 - s)[:, None, None] * noise + s[:, None, None] * target
         error = (self.velocity(noisy, s, obs) - (target - noise)).pow(2).mean(-1)
         is_pad = batch.get("action_is_pad")

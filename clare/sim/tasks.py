@@ -102,6 +102,24 @@ _INSTRUCTIONS: dict[str, str] = {
 
 TASKS: dict[str, TaskSpec] = {name: TaskSpec(name, text) for name, text in sorted(_INSTRUCTIONS.items())}
 
+# Other wordings of the CW10 instructions, as a different operator might say them. They name the same
+# tasks, so a policy should treat them as the task it learned (route alike, not flag them as novel).
+REWORDINGS: dict[str, tuple[str, ...]] = {
+    "hammer": ("grab the hammer and drive the nail into the wall", "use the hammer to knock the nail in"),
+    "push-wall": ("push the puck past the wall to the target", "move the puck around the wall to the goal"),
+    "faucet-close": ("rotate the faucet handle to shut the faucet", "close the tap by turning its handle"),
+    "push-back": (
+        "push the puck back towards the robot onto the goal",
+        "slide the puck backwards to the target",
+    ),
+    "stick-pull": ("take the stick and use it to pull the box", "grab the stick and drag the box with it"),
+    "handle-press-side": ("push the handle down from its side", "press down on the handle from the side"),
+    "push": ("push the puck ahead to the goal", "slide the puck forward onto the target"),
+    "shelf-place": ("pick the puck up and put it on the shelf", "place the puck onto the shelf"),
+    "window-close": ("slide the window shut", "close the window by sliding it"),
+    "peg-unplug-side": ("pull the peg sideways out of its hole", "unplug the peg from the hole to the side"),
+}
+
 # Continual World's CW10, the default continual sequence (as in DESIGN.md).
 CW10: tuple[str, ...] = (
     "hammer",

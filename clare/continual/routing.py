@@ -1,0 +1,130 @@
+"""Autonomous routing (paper Alg. 2, Eq. 8) and the novelty score read off the same errors.
+
+Per expandable layer: every discriminator scores the layer's input (Eq. 4), the one with the
+smallest error wins, and the adapter it is linked to runs beside the frozen module (Eq. 3). Routing
+is decided once per observation inside a routing session, so one chunk is integrated with one
+consistent set of adapters.
+
+Novelty (what ``RoutingReport`` returns per sample) answers "does any learned stage know this
+input?": at each layer, the z-score of the best-fitting discriminator, ``min_j (e_j - mu_j) /
+sigma_j`` with sigma the effective standard deviation, is how many of that stage's own spreads the
+input lies above that stage's typical error; 0 or less is as familiar as the stage's own frames.
+Layers whose input never varied within any stage (``near_constant``) are left out while another
+layer is available, and the median over the remaining layers combines them, so no single layer
+decides. The score is ``tanh(z / NOVELTY_SCALE)``: bounded in [0, 1), monotone in z, 0.5 at
+z = 2.75 and 0.9 at z = 7.4. ``docs/continual.md`` gives the threshold measured on CW10.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+from clare.continual.discriminators import StackedDiscriminators
+
+NO_ADAPTER = -1
+NOVELTY_SCALE = 5.0
+
+
+@dataclass
+class LayerDecision:
+    """The adapter each sample uses at one layer, and the evidence behind it.
+
+    ``uniform`` is set when every sample uses the same adapter (always so at batch 1): then the
+    layer runs just that adapter on the whole batch. Otherwise ``groups`` lists (adapter, sample
+    indices) and each adapter runs once on its group.
+    """
+
+    adapter: torch.Tensor  # (B,) long, NO_ADAPTER where the frozen module runs alone
+    uniform: int | None
+    groups: list[tuple[int, torch.Tensor]] = field(default_factory=list)
+    discriminator: torch.Tensor | None = None  # (B,) long, argmin of the errors
+    errors: torch.Tensor | None = None  # (J, B)
+    stack: StackedDiscriminators | None = None  # whose statistics turn errors into z-scores
+    std_floor_ratio: float = 0.0
+    near_constant: bool = False  # the layer's input never varied within a stage
+
+    def z_scores(self, absolute: bool = False) -> torch.Tensor | None:
+        """(J, B) z-scores, computed when asked for: most calls (a robot's act) never read them."""
+        if self.errors is None or self.stack is None:
+            return None
+        return self.stack.z_scores(self.errors, self.std_floor_ratio, absolute)
+
+    def familiarity(self) -> torch.Tensor | None:
+        """Per sample (B,), the signed z-score of the best-fitting discriminator."""
+        z = self.z_scores()
+        return None if z is None else z.min(0).values
+
+    @classmethod
+    def from_adapters(cls, adapter: torch.Tensor, **evidence: object) -> LayerDecision:
+        if adapter.numel() == 1 or bool(adapter.min() == adapter.max()):
+            return cls(adapter, int(adapter[0]), [], **evidence)  # type: ignore[arg-type]
+        groups = [(int(k), (adapter == k).nonzero().squeeze(1)) for k in torch.unique(adapter).tolist()]
+        return cls(adapter, None, groups, **evidence)  # type: ignore[arg-type]
+
+
+def route(
+    stack: StackedDiscriminators,
+    links: torch.Tensor,
+    x: torch.Tensor,
+    std_floor_ratio: float,
+    near_constant: bool = False,
+    oracle_stages: torch.Tensor | None = None,
+) -> LayerDecision:
+    """Alg. 2 for one layer: errors of every discriminator (J, B), the argmin, its linked adapter.
+
+    With ``oracle_stages`` (1-based, (B,)) each sample takes its own stage's link instead (diagnosis).
+    """
+    errors = stack.errors(x)
+    chosen = errors.argmin(0)
+    if oracle_stages is not None:
+        stages = oracle_stages.to(x.device)
+        if stages.shape != (x.shape[0],) or int(stages.min()) < 1 or int(stages.max()) > len(links):
+            raise ValueError(f"oracle routing needs one stage in 1..{len(links)} per sample")
+        adapter = links[stages - 1]
+    else:
+        adapter = links[chosen]
+    return LayerDecision.from_adapters(
+        adapter,
+        discriminator=chosen,
+        errors=errors,
+        stack=stack,
+        std_floor_ratio=std_floor_ratio,
+        near_constant=near_constant,
+    )
+
+
+def novelty(decisions: list[LayerDecision]) -> torch.Tensor | None:
+    """Per sample, the bounded novelty score described in the module docstring; None without evidence."""
+    scored = [d for d in decisions if d.errors is not None]
+    varying = [d for d in scored if not d.near_constant] or scored
+    z = [d.familiarity() for d in varying]
+    if not z:
+        return None
+    median = torch.stack(z).median(0).values if len(z) > 1 else z[0]
+    return torch.tanh(median.clamp_min(0.0) / NOVELTY_SCALE)
+
+
+@dataclass
+class Session:
+    """One routing session of one layer: the decision, and for a uniform one the adapter it runs."""
+
+    decision: LayerDecision | None = None
+    uniform: bool = False
+    adapter: nn.Module | None = None
+
+
+class RoutingState(threading.local):
+    """A layer's routing mode and open session, per thread, so concurrent requests do not mix."""
+
+    def __init__(self) -> None:
+        self.forced: int | None = None
+        self.oracle_stages: torch.Tensor | None = None
+        self.session: Session | None = None
+        self.capture: list[torch.Tensor] | None = None
+
+    def __reduce__(self) -> tuple:
+        return (RoutingState, ())

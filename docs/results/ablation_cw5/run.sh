@@ -1,0 +1,18 @@
+#!/usr/bin/env bash
+# The layer-placement ablation of issue 12 on the first five CW10 tasks: every row trains 2000 steps per
+# stage on the strong base, seed 0, 30 rollouts per task and stage. Usage, from the repository root:
+#   bash docs/results/ablation_cw5/run.sh ROW [BASE]
+# ROW: cond (the conditioning projection only, a 128-wide adapter), projections (per-feature projections
+# and the conditioning projection), projections_adaln (those and every AdaLN modulation).
+set -euo pipefail
+ROW=$1
+BASE=${2:-.clare/base-small-state}
+case "$ROW" in
+  cond) CONFIG='{"layer_kind": "cond", "adapter_widths": {"proj_cond": 128}}' ;;
+  projections) CONFIG='{"layer_kind": "projections", "adapter_widths": {"proj_cond": 128}}' ;;
+  projections_adaln) CONFIG='{"layer_kind": "projections_adaln", "adapter_widths": {"proj_cond": 128}}' ;;
+  *) echo "unknown row $ROW" >&2; exit 2 ;;
+esac
+OMP_NUM_THREADS=1 .venv/bin/clare bench run --method clare --sequence cw10 --stages 5 --obs state --config small \
+  --steps 2000 --rollouts 30 --seed 0 --episodes 20 --base "$BASE" --max-steps 300 \
+  --clare-config "$CONFIG" --keep-state --out "docs/results/ablation_cw5/${ROW}.json"
