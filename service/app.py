@@ -5,7 +5,6 @@ from __future__ import annotations
 import logging
 
 from fastapi import FastAPI
-from sqlalchemy import func, select
 from starlette.types import Scope
 
 from service.api.deps import Services
@@ -28,8 +27,7 @@ from service.core.security import KeyCache
 from service.dashboard import install as install_dashboard
 from service.jobs import InProcessStageQueue, StageQueue
 from service.metrics import Metrics
-from service.registry import migrate
-from service.registry.models import Stage
+from service.registry import lifecycle, migrate
 from service.registry.session import session_factory
 from service.serving import ServingPool
 from service.store import ArtifactStore, make_store
@@ -62,7 +60,7 @@ def create_app(
 
     def queue_depth() -> int:
         with sessions() as session:
-            return int(session.scalar(select(func.count()).where(Stage.status == "queued")) or 0)
+            return lifecycle.queued_count(session)
 
     metrics = Metrics(queue_depth=queue_depth, served_versions=pool.served_versions)
     services = Services(

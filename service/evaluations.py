@@ -14,6 +14,7 @@ from sqlalchemy.orm import Session
 
 from clare.data import FeatureSchema
 from clare.sim.tasks import TASKS, ObsConfig, TaskSpec, get_task
+from service.registry.lifecycle import StageStatus
 from service.registry.models import Dataset, Policy, Stage
 
 MAX_ROLLOUTS = 100
@@ -98,7 +99,7 @@ def plan_evaluation(session: Session, policy: Policy, version: int | None = None
     rows = session.execute(
         select(Stage.index, Dataset.tasks)
         .join(Dataset, Stage.dataset_id == Dataset.id)
-        .where(Stage.policy_id == policy.id, Stage.status == "ready", Stage.index <= version)
+        .where(Stage.policy_id == policy.id, Stage.status == StageStatus.READY, Stage.index <= version)
         .order_by(Stage.index)
     ).all()
     learned, unknown = [], []

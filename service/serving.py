@@ -19,6 +19,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from clare.data.schema import FeatureSchema
 from service.core.errors import ApiError
+from service.registry.lifecycle import StageStatus
 from service.registry.models import Policy, Stage
 from service.store import ArtifactStore, materialize
 
@@ -69,7 +70,9 @@ class VersionLoader:
                 raise ApiError(404, "unknown_policy", f"policy {policy_id} no longer exists")
             stages = session.scalars(
                 select(Stage)
-                .where(Stage.policy_id == policy_id, Stage.index <= version, Stage.status == "ready")
+                .where(
+                    Stage.policy_id == policy_id, Stage.index <= version, Stage.status == StageStatus.READY
+                )
                 .order_by(Stage.index)
             ).all()
             if version > policy.current_version or len(stages) != version:

@@ -9,10 +9,9 @@ import time
 from typing import Any
 
 import torch
-from sqlalchemy import update
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.registry.models import Stage
+from service.registry import lifecycle
 from service.store import ArtifactNotFound, ArtifactStore
 
 log = logging.getLogger("clare.worker.checkpoints")
@@ -59,11 +58,7 @@ class StoredCheckpoint:
         torch.save(state, buffer)
         key = self.store.put_bytes(buffer.getvalue())
         with self.sessions() as session:
-            recorded = session.execute(
-                update(Stage)
-                .where(Stage.id == self.stage_id, Stage.status == "running")
-                .values(resume_artifact=key)
-            ).rowcount
+            recorded = lifecycle.keep_checkpoint(session, self.stage_id, key)
             session.commit()
         if not recorded:  # the stage left running (cancelled); nobody will resume it
             self.store.delete(key)
@@ -76,7 +71,7 @@ class StoredCheckpoint:
     def discard(self) -> None:
         """Once the stage is published, failed or cancelled: drop the blob and the row's pointer."""
         with self.sessions() as session:
-            session.execute(update(Stage).where(Stage.id == self.stage_id).values(resume_artifact=None))
+            lifecycle.forget_checkpoint(session, self.stage_id)
             session.commit()
         if self.key is not None:
             self.store.delete(self.key)

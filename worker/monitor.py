@@ -7,23 +7,16 @@ training loop never waits on the database; the loop only reads two flags in its 
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
-from typing import Any
 
-from sqlalchemy import update
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.registry.models import Stage
+from service.registry import lifecycle
+from service.registry.lifecycle import StageProgress
 from worker.lease import PolicyLeases
 
 log = logging.getLogger("clare.worker.monitor")
-
-
-def idle_progress(phase: str) -> dict[str, Any]:
-    """The progress record of a phase without steps (queued, loading, saving, ready, ...)."""
-    return {"phase": phase, "step": 0, "total": 0, "loss": None, "eta_s": None}
 
 
 class StageCancelled(Exception):
@@ -52,7 +45,7 @@ class StageMonitor:
         self.lost = threading.Event()
         self._stop = threading.Event()
         self._lock = threading.Lock()
-        self._latest: dict[str, Any] = idle_progress("loading")
+        self._latest = StageProgress("loading")
         self._phase: str | None = None
         self._phase_began = time.monotonic()
         self._phase_first_step = 0
@@ -80,32 +73,22 @@ class StageMonitor:
         done = step - self._phase_first_step
         eta = (total - step) * (now - self._phase_began) / done if done > 0 else None
         with self._lock:
-            self._latest = {
-                "phase": phase,
-                "step": step,
-                "total": total,
-                "loss": None if math.isnan(loss) else loss,
-                "eta_s": None if eta is None else round(eta, 2),
-            }
+            self._latest = StageProgress(phase, step, total, loss, eta)
         self.check()
 
     def set_phase(self, phase: str) -> None:
         """A phase outside run_stage (loading, saving), written at the next tick."""
         with self._lock:
-            self._latest = idle_progress(phase)
+            self._latest = StageProgress(phase)
 
     def _tick(self) -> None:
         with self._lock:
-            latest = dict(self._latest)
-        # Written every tick, changed or not: the row count says whether the stage is still running.
+            latest = self._latest
+        # Written every tick, changed or not: whether it was says whether the stage is still running.
         with self.sessions() as session:
-            written = session.execute(
-                update(Stage)
-                .where(Stage.id == self.stage_id, Stage.status == "running")
-                .values(progress=latest)
-            ).rowcount
+            written = lifecycle.report_progress(session, self.stage_id, latest)
             session.commit()
-        if written == 0:
+        if not written:
             self.cancelled.set()
         if not self.leases.renew(self.stage_id):
             self.lost.set()

@@ -14,7 +14,6 @@ attempt saved (every ``stage_checkpoint_s``), until ``stage_max_attempts`` is sp
 from __future__ import annotations
 
 import logging
-import math
 import shutil
 import tempfile
 import time
@@ -29,18 +28,16 @@ from sqlalchemy.orm import Session, sessionmaker
 from clare.continual import ClareConfig, ClarePolicy, StageRecord, load_version, run_stage, save_stage
 from clare.data import EpisodeDataset, FeatureSchema, load_dataset
 from service.core.config import Settings
-from service.registry.base import utcnow
+from service.registry import lifecycle
+from service.registry.lifecycle import FINAL, StageStatus
 from service.registry.models import Adapter, Dataset, Discriminator, Policy, Stage, StageZScore
 from service.registry.session import session_factory
 from service.store import ArtifactStore, make_store, materialize, put_directory
 from worker.checkpoints import StoredCheckpoint
 from worker.lease import PolicyLeases, worker_identity
-from worker.monitor import LeaseLost, StageCancelled, StageMonitor, idle_progress
+from worker.monitor import LeaseLost, StageCancelled, StageMonitor
 
 log = logging.getLogger("clare.worker.pipeline")
-
-PENDING = ("queued", "running")
-FINAL = ("ready", "failed", "cancelled")
 
 
 @dataclass(frozen=True)
@@ -48,7 +45,7 @@ class JobOutcome:
     """What one job did: the stages it finished (id -> final status), or how long until it may retry."""
 
     stage_id: int
-    finished: dict[int, str] = field(default_factory=dict)
+    finished: dict[int, StageStatus] = field(default_factory=dict)
     retry_in_s: float | None = None
 
 
@@ -95,7 +92,7 @@ def run_stage_job(
         return JobOutcome(stage_id)
     leases = PolicyLeases(sessions, policy_id, worker_identity(), settings.stage_lease_s)
     context = PipelineContext(settings, sessions, store or make_store(settings), leases, progress_interval_s)
-    finished: dict[int, str] = {}
+    finished: dict[int, StageStatus] = {}
     while True:
         if not leases.acquire():
             wait = max(leases.state().expires_at - time.time(), 0.0) + 1.0
@@ -116,12 +113,7 @@ def run_stage_job(
 
 def _next_stage(sessions: sessionmaker[Session], policy_id: int) -> int | None:
     with sessions() as session:
-        return session.scalars(
-            select(Stage.id)
-            .where(Stage.policy_id == policy_id, Stage.status.in_(PENDING))
-            .order_by(Stage.index)
-            .limit(1)
-        ).first()
+        return lifecycle.next_pending(session, policy_id)
 
 
 def _claim(context: PipelineContext, stage_id: int) -> tuple[Stage, Policy, Dataset] | str:
@@ -134,7 +126,7 @@ def _claim(context: PipelineContext, stage_id: int) -> tuple[Stage, Policy, Data
         previous = session.scalars(
             select(Stage).where(Stage.policy_id == policy.id, Stage.index == stage.index - 1)
         ).first()
-        if stage.index > 1 and (previous is None or previous.status != "ready"):
+        if stage.index > 1 and (previous is None or previous.status != StageStatus.READY):
             state = "missing" if previous is None else previous.status
             return f"stage {stage.index - 1} is {state}; stages are learned strictly in order"
         if policy.current_version != stage.index - 1:
@@ -146,23 +138,13 @@ def _claim(context: PipelineContext, stage_id: int) -> tuple[Stage, Policy, Data
                 f"the worker running this stage stopped {stage.attempts} times without finishing "
                 f"(limit {context.settings.stage_max_attempts})"
             )
-        if stage.status == "running":
+        if stage.status == StageStatus.RUNNING:
             log.warning(
                 "stage %s: its worker was lost; running it again, from its checkpoint if any", stage.id
             )
-        claimed = session.execute(
-            update(Stage)
-            .where(Stage.id == stage_id, Stage.status.in_(PENDING))
-            .values(
-                status="running",
-                attempts=Stage.attempts + 1,
-                started_at=utcnow(),
-                error=None,
-                progress=idle_progress("loading"),
-            )
-        ).rowcount
+        claimed = lifecycle.claim(session, stage_id)
         session.commit()
-        if claimed == 0:
+        if not claimed:
             return ""
         session.refresh(stage)
         dataset = session.get(Dataset, stage.dataset_id)
@@ -171,22 +153,16 @@ def _claim(context: PipelineContext, stage_id: int) -> tuple[Stage, Policy, Data
         return stage, policy, dataset
 
 
-def _fail(context: PipelineContext, stage_id: int, reason: str) -> str:
+def _fail(context: PipelineContext, stage_id: int, reason: str) -> StageStatus:
     with context.sessions() as session:
-        failed = session.execute(
-            update(Stage)
-            .where(Stage.id == stage_id, Stage.status.in_(PENDING))
-            .values(status="failed", error=reason, finished_at=utcnow(), progress=idle_progress("failed"))
-        ).rowcount
+        failed = lifecycle.fail(session, stage_id, reason)
         session.commit()
-        status = (
-            "failed" if failed else session.scalars(select(Stage.status).where(Stage.id == stage_id)).one()
-        )
+        status = StageStatus.FAILED if failed else lifecycle.status_of(session, stage_id)
     log.error("stage %s failed: %s", stage_id, reason)
     return status
 
 
-def _run_one(context: PipelineContext, stage_id: int) -> str:
+def _run_one(context: PipelineContext, stage_id: int) -> StageStatus:
     """Train and publish one stage; its final status."""
     claim = _claim(context, stage_id)
     if isinstance(claim, str):
@@ -197,7 +173,7 @@ def _run_one(context: PipelineContext, stage_id: int) -> str:
             StoredCheckpoint(context.sessions, context.store, stage_id, key, 1.0).discard()
             return status
         with context.sessions() as session:
-            return session.scalars(select(Stage.status).where(Stage.id == stage_id)).one()
+            return lifecycle.status_of(session, stage_id)
     stage, policy, dataset = claim
     log.info("stage %s: training policy %s stage %s", stage.id, policy.name, stage.index)
     timings: dict[str, Any] = {"attempt": stage.attempts}
@@ -234,7 +210,7 @@ def _run_one(context: PipelineContext, stage_id: int) -> str:
     except StageCancelled:
         log.info("stage %s was cancelled; nothing published", stage.id)
         checkpoint.discard()
-        return "cancelled"
+        return StageStatus.CANCELLED
     except LeaseLost:
         raise
     except Exception as error:
@@ -245,7 +221,7 @@ def _run_one(context: PipelineContext, stage_id: int) -> str:
         shutil.rmtree(scratch, ignore_errors=True)
     checkpoint.discard()
     log.info("stage %s ready: policy %s is at version %s", stage.id, policy.name, stage.index)
-    return "ready"
+    return StageStatus.READY
 
 
 def load_policy_version(
@@ -253,11 +229,7 @@ def load_policy_version(
 ) -> ClarePolicy:
     """Version ``version`` of the policy, from the base checkpoint and the ready stages' artifacts."""
     with sessions() as session:
-        keys = session.scalars(
-            select(Stage.artifact_key)
-            .where(Stage.policy_id == policy.id, Stage.status == "ready", Stage.index <= version)
-            .order_by(Stage.index)
-        ).all()
+        keys = lifecycle.ready_artifacts(session, policy.id, version)
     if len(keys) != version or not all(keys):
         raise RuntimeError(f"policy {policy.name!r} has no complete version {version} in the registry")
     base = materialize(store, policy.base_artifact, cache_dir)
@@ -284,27 +256,15 @@ def _publish(
     """One transaction: the stage's modules, z-scores and record, and the policy's new version."""
     with context.sessions() as session:
         # The first statement writes, so SQLite takes its write lock here and the reads below are current.
-        flipped = session.execute(
-            update(Stage)
-            .where(Stage.id == stage.id, Stage.status == "running")
-            .values(
-                status="ready",
-                record=record.to_dict(),
-                timings=timings,
-                artifact_key=artifact_key,
-                resume_artifact=None,
-                finished_at=utcnow(),
-                error=None,
-                progress={
-                    "phase": "ready",
-                    "step": 1,
-                    "total": 1,
-                    "loss": _finite(record.adapter_loss),
-                    "eta_s": 0.0,
-                },
-            )
-        ).rowcount
-        if flipped == 0:
+        flipped = lifecycle.publish(
+            session,
+            stage.id,
+            record=record.to_dict(),
+            timings=timings,
+            artifact_key=artifact_key,
+            loss=record.adapter_loss,
+        )
+        if not flipped:
             session.rollback()
             raise StageCancelled(f"stage {stage.id} left 'running' before it was published")
         if context.leases.state(session).owner != context.leases.owner:
@@ -377,7 +337,3 @@ def _record_modules(session: Session, stage: Stage, record: StageRecord) -> None
                 )
             )
     session.flush()
-
-
-def _finite(value: float) -> float | None:
-    return value if math.isfinite(value) else None

@@ -21,6 +21,7 @@ import numpy as np
 from pydantic import BaseModel, TypeAdapter
 
 from service import msgpack_numpy
+from service.registry.lifecycle import FINAL, StageStatus
 from service.schemas.act import ActResponse, Timing
 from service.schemas.datasets import DatasetOut
 from service.schemas.evaluations import EvaluationJobOut
@@ -33,7 +34,6 @@ Encoding = Literal["json", "msgpack"]
 MSGPACK = "application/msgpack"
 STATE_KEY = "observation.state"
 IMAGE_PREFIX = "observation.images."
-FINISHED = ("ready", "failed", "cancelled")
 DEFAULT_TIMEOUT_S = 30.0
 UPLOAD_TIMEOUT_S = 600.0
 
@@ -289,9 +289,9 @@ class ClareClient:
             stage = self.get_stage(policy, n)
             if on_progress is not None:
                 on_progress(stage)
-            if stage.status == "ready":
+            if stage.status == StageStatus.READY:
                 return stage
-            if stage.status in FINISHED:
+            if stage.status in FINAL:
                 raise StageFailedError(stage)
             if deadline is not None and time.monotonic() >= deadline:
                 raise TimeoutError(

@@ -15,6 +15,7 @@ from service.api.deps import Services
 from service.core.security import Role, allows
 from service.dashboard import access, render, view
 from service.dashboard.traffic import ActTraffic, TrafficSummary
+from service.registry.lifecycle import PENDING
 from service.registry.models import Policy
 
 router = APIRouter(prefix="/dashboard", include_in_schema=False)
@@ -116,7 +117,7 @@ async def live(request: Request, name: str) -> Response:
         {
             "policy": name,
             "version": version,
-            "pending": any(s.status in view.ACTIVE for s in stages),
+            "pending": any(s.status in PENDING for s in stages),
             "stages": [s.live(now) for s in stages],
             "traffic": _summary_json(_traffic(request).summary(name)),
         },

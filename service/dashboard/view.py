@@ -12,9 +12,8 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from clare.bench.metrics import Metrics, compute
+from service.registry.lifecycle import PENDING, StageProgress, StageStatus
 from service.registry.models import Adapter, Dataset, Discriminator, Evaluation, Policy, Stage
-
-ACTIVE = ("queued", "running")
 
 
 def as_utc(value: datetime | None) -> datetime | None:
@@ -48,7 +47,7 @@ class StageView:
     @property
     def fraction(self) -> float:
         """How far the current phase is, 0..1 (1 once ready)."""
-        if self.status == "ready":
+        if self.status == StageStatus.READY:
             return 1.0
         return min(max(self.step / self.total, 0.0), 1.0) if self.total > 0 else 0.0
 
@@ -56,7 +55,7 @@ class StageView:
         """Training time: finished - started, or so far while running."""
         if self.started_at is None:
             return None
-        end = self.finished_at or (now if self.status == "running" else None)
+        end = self.finished_at or (now if self.status == StageStatus.RUNNING else None)
         return None if end is None else max((end - self.started_at).total_seconds(), 0.0)
 
     def live(self, now: datetime) -> dict[str, Any]:
@@ -167,11 +166,11 @@ class PolicyPage:
 
     @property
     def pending(self) -> bool:
-        return any(stage.status in ACTIVE for stage in self.stages)
+        return any(stage.status in PENDING for stage in self.stages)
 
 
 def _stage_view(stage: Stage, dataset: Dataset | None) -> StageView:
-    progress = stage.progress or {}
+    progress = StageProgress.from_dict(stage.progress, stage.status)
     record = stage.record or {}
     layers = record.get("layers", [])
     return StageView(
@@ -180,11 +179,11 @@ def _stage_view(stage: Stage, dataset: Dataset | None) -> StageView:
         tasks=list(record.get("tasks") or (dataset.tasks if dataset is not None else [])),
         dataset_id=stage.dataset_id,
         dataset_name=(dataset.filename or f"dataset {dataset.id}") if dataset is not None else "",
-        phase=str(progress.get("phase") or stage.status),
-        step=int(progress.get("step") or 0),
-        total=int(progress.get("total") or 0),
-        loss=progress.get("loss"),
-        eta_s=progress.get("eta_s"),
+        phase=progress.phase,
+        step=progress.step,
+        total=progress.total,
+        loss=progress.loss,
+        eta_s=progress.eta_s,
         created_at=as_utc(stage.created_at) or datetime.now(UTC),
         started_at=as_utc(stage.started_at),
         finished_at=as_utc(stage.finished_at),
@@ -225,7 +224,7 @@ def policy_summaries(session: Session) -> list[PolicySummary]:
     for stage, dataset in session.execute(
         select(Stage, Dataset)
         .join(Dataset, Stage.dataset_id == Dataset.id, isouter=True)
-        .where(Stage.status.in_(ACTIVE))
+        .where(Stage.status.in_(PENDING))
         .order_by(Stage.index.desc())
     ):
         active[stage.policy_id] = _stage_view(stage, dataset)  # the lowest pending index wins
@@ -244,7 +243,7 @@ def policy_summaries(session: Session) -> list[PolicySummary]:
                 description=policy.description,
                 version=policy.current_version,
                 stages_total=sum(per_status.values()),
-                stages_ready=per_status.get("ready", 0),
+                stages_ready=per_status.get(StageStatus.READY, 0),
                 active=active.get(policy.id),
                 created_at=as_utc(policy.created_at) or datetime.now(UTC),
                 metrics=_evaluated(cells.get(policy.id, {})).metrics(),
@@ -262,7 +261,7 @@ def _matrix(session: Session, policy_id: int, stages: list[StageView]) -> Succes
     rows = session.scalars(select(Evaluation).where(Evaluation.policy_id == policy_id)).all()
     tasks: dict[int, str] = {}
     for stage in stages:
-        if stage.status == "ready":
+        if stage.status == StageStatus.READY:
             tasks[stage.index] = ", ".join(stage.tasks)
     cells: dict[tuple[int, int], tuple[float, int]] = {}
     for row in rows:
@@ -296,7 +295,7 @@ def policy_page(session: Session, policy: Policy) -> PolicyPage:
             ],
         )
         for stage in rows
-        if stage.status == "ready" and stage.record is not None
+        if stage.status == StageStatus.READY and stage.record is not None
     ]
     adapters = [
         AdapterView(layer=a.layer, index=a.index, stage=index, num_params=a.num_params)

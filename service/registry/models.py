@@ -26,7 +26,6 @@ from sqlalchemy.orm import Mapped, mapped_column, relationship
 
 from service.registry.base import Base, TimestampMixin
 
-STAGE_STATUSES = ("queued", "running", "ready", "failed", "cancelled")
 ROLES = ("robot", "operator", "admin", "viewer")
 DATASET_FORMATS = ("lerobot", "hdf5")
 
@@ -75,11 +74,14 @@ class Dataset(TimestampMixin, Base):
 
 
 class Stage(TimestampMixin, Base):
-    """One continual-learning stage n of a policy; ``record`` is clare's StageRecord once it is ready."""
+    """One continual-learning stage n of a policy; ``record`` is clare's StageRecord once it is ready.
+
+    Its status changes only through service.registry.lifecycle."""
 
     __tablename__ = "stages"
     __table_args__ = (
         UniqueConstraint("policy_id", "index", name="uq_stages_policy_index"),
+        # The values of service.registry.lifecycle.StageStatus, as migration 0002 wrote them.
         CheckConstraint(
             "status IN ('queued', 'running', 'ready', 'failed', 'cancelled')",
             name="status",

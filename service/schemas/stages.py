@@ -6,6 +6,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from service.registry.lifecycle import StageStatus
 from service.schemas.common import UtcDatetime
 
 
@@ -45,7 +46,7 @@ class StageOut(BaseModel):
 
     id: int
     index: int = Field(description="Stage number n; version n = base + stages 1..n.")
-    status: str = Field(description="queued | running | ready | failed | cancelled")
+    status: str = Field(description=" | ".join(StageStatus))
     progress: dict[str, Any]
     hyperparameters: dict[str, Any]
     dataset_id: int

@@ -6,14 +6,15 @@ import logging
 from typing import Any
 
 from fastapi import APIRouter, Depends, status
-from sqlalchemy import func, select, update
+from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from service.api.deps import Services, audit, get_session, policy_by_name, require, services
 from service.core.errors import ApiError
 from service.core.security import Principal, Role
-from service.registry.base import utcnow
+from service.registry import lifecycle
+from service.registry.lifecycle import StageStatus
 from service.registry.models import Dataset, Stage
 from service.schemas.common import error_responses
 from service.schemas.stages import StageCreate, StageOut
@@ -35,33 +36,6 @@ def check_hyperparameters(policy_config: dict[str, Any], hyperparameters: dict[s
         ) from error
 
 
-def _release_failed_numbers(session: Session, principal: Principal, policy: str, policy_id: int) -> int:
-    """The highest stage number still in use. Stage numbers are version numbers, so failed or cancelled
-    stages after it give their numbers back to the next stage (the audit log keeps what they were);
-    otherwise one failure would stop the policy from ever learning again."""
-    live = (
-        session.scalar(
-            select(func.max(Stage.index)).where(
-                Stage.policy_id == policy_id, Stage.status.in_(("queued", "running", "ready"))
-            )
-        )
-        or 0
-    )
-    for old in session.scalars(select(Stage).where(Stage.policy_id == policy_id, Stage.index > live)):
-        audit(
-            session,
-            principal,
-            "stage.supersede",
-            f"{policy}/stages/{old.index}",
-            status=old.status,
-            error=old.error,
-            dataset_id=old.dataset_id,
-        )
-        session.delete(old)
-    session.flush()
-    return live
-
-
 @router.post(
     "",
     status_code=status.HTTP_202_ACCEPTED,
@@ -81,17 +55,24 @@ def create_stage(
     if dataset is None or dataset.policy_id != row.id or dataset.status != "ready":
         raise ApiError(404, "unknown_dataset", f"policy {policy!r} has no ready dataset {body.dataset_id}")
     check_hyperparameters(row.policy_config, body.hyperparameters)
-    last = _release_failed_numbers(session, principal, policy, row.id)
-    stage = Stage(
+    last, superseded = lifecycle.release_numbers(session, row.id)
+    for old in superseded:  # the audit log keeps what the released numbers were
+        audit(
+            session,
+            principal,
+            "stage.supersede",
+            f"{policy}/stages/{old.index}",
+            status=old.status,
+            error=old.error,
+            dataset_id=old.dataset_id,
+        )
+    stage = lifecycle.create(
+        session,
         policy_id=row.id,
         index=last + 1,
-        status="queued",
-        progress={"phase": "queued", "step": 0, "total": 0, "loss": None, "eta_s": None},
-        hyperparameters=body.hyperparameters,
         dataset_id=dataset.id,
-        timings={},
+        hyperparameters=body.hyperparameters,
     )
-    session.add(stage)
     try:
         session.commit()  # the worker must find the row when the message arrives
     except IntegrityError as error:
@@ -149,20 +130,10 @@ def cancel_stage(
     if stage is None:
         raise ApiError(404, "unknown_stage", f"policy {policy!r} has no stage {n}")
     # Conditional, so a worker publishing at this moment and this request cannot both win.
-    cancelled = session.execute(
-        update(Stage)
-        .where(Stage.id == stage.id, Stage.status.in_(("queued", "running")))
-        .values(
-            status="cancelled",
-            error=f"cancelled by {principal.name}",
-            finished_at=utcnow(),
-            progress={"phase": "cancelled", "step": 0, "total": 0, "loss": None, "eta_s": None},
-        )
-    ).rowcount
-    if cancelled:
+    if lifecycle.cancel(session, stage.id, f"cancelled by {principal.name}"):
         audit(session, principal, "stage.cancel", f"{policy}/stages/{n}")
     session.commit()
     session.refresh(stage)
-    if stage.status != "cancelled":
+    if stage.status != StageStatus.CANCELLED:
         raise ApiError(409, "stage_finished", f"stage {n} of {policy!r} is already {stage.status}")
     return stage

@@ -1,0 +1,267 @@
+"""The stage lifecycle: a stage's statuses, the transitions between them, and its progress record.
+
+    queued --claim--> running --publish--> ready
+      |                  |
+      +--- cancel -------+---> cancelled
+      +--- fail ---------+---> failed
+    failed or cancelled after the last live stage --supersede--> deleted (its number released)
+
+The API routes, the worker, its start-up recovery and the dashboard all go through this module. Each
+transition is one conditional UPDATE of the stage's row, so of two parties racing (a worker
+publishing, an operator cancelling) exactly one wins: the one whose UPDATE matched the row. The
+functions take the caller's session and never commit, so a transition shares a transaction with what
+belongs to it (an audit entry, the policy's new version).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import Any
+
+from sqlalchemy import func, select, update
+from sqlalchemy.orm import Session
+
+from service.registry.base import utcnow
+from service.registry.models import Stage
+
+
+class StageStatus(StrEnum):
+    """What the ``stages.status`` column holds (the table's check constraint admits exactly these)."""
+
+    QUEUED = "queued"
+    RUNNING = "running"
+    READY = "ready"
+    FAILED = "failed"
+    CANCELLED = "cancelled"
+
+
+# A worker still has to act on these.
+PENDING = (StageStatus.QUEUED, StageStatus.RUNNING)
+# These keep their stage number; failed or cancelled stages after the last of them give theirs back.
+LIVE = (*PENDING, StageStatus.READY)
+# Nothing changes a stage in these any more (but superseding a failed or cancelled one).
+FINAL = (StageStatus.READY, StageStatus.FAILED, StageStatus.CANCELLED)
+
+
+@dataclass(frozen=True)
+class StageProgress:
+    """Where a stage is: ``step`` of ``total`` in ``phase`` (queued, loading, adapters,
+    discriminators, saving, ready, failed, cancelled), the latest loss and the seconds left in the
+    phase. A phase without steps (queued, loading, ...) has step and total 0."""
+
+    phase: str
+    step: int = 0
+    total: int = 0
+    loss: float | None = None
+    eta_s: float | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """The row's ``progress`` (JSON): a loss that is not finite is None, the ETA in hundredths."""
+        finite = self.loss is not None and math.isfinite(self.loss)
+        return {
+            "phase": self.phase,
+            "step": self.step,
+            "total": self.total,
+            "loss": self.loss if finite else None,
+            "eta_s": None if self.eta_s is None else round(self.eta_s, 2),
+        }
+
+    @classmethod
+    def from_dict(cls, stored: Mapping[str, Any] | None, status: str) -> StageProgress:
+        """A row's ``progress`` read back; a row without one is in the phase its status names."""
+        stored = stored or {}
+        return cls(
+            phase=str(stored.get("phase") or status),
+            step=int(stored.get("step") or 0),
+            total=int(stored.get("total") or 0),
+            loss=stored.get("loss"),
+            eta_s=stored.get("eta_s"),
+        )
+
+
+@dataclass(frozen=True)
+class Superseded:
+    """A failed or cancelled stage that gave its number back: what the audit log keeps of it."""
+
+    index: int
+    status: str
+    error: str | None
+    dataset_id: int
+
+
+def _move(session: Session, stage_id: int, allowed: tuple[StageStatus, ...], **values: Any) -> bool:
+    """One conditional UPDATE: True when the stage was in one of ``allowed`` and now has ``values``."""
+    result = session.execute(
+        update(Stage).where(Stage.id == stage_id, Stage.status.in_(allowed)).values(**values)
+    )
+    return bool(result.rowcount)
+
+
+def create(
+    session: Session, *, policy_id: int, index: int, dataset_id: int, hyperparameters: dict[str, Any]
+) -> Stage:
+    """A new queued stage ``index`` that will learn the dataset (added to the session)."""
+    stage = Stage(
+        policy_id=policy_id,
+        index=index,
+        status=StageStatus.QUEUED,
+        progress=StageProgress(StageStatus.QUEUED).to_dict(),
+        hyperparameters=hyperparameters,
+        dataset_id=dataset_id,
+        timings={},
+    )
+    session.add(stage)
+    return stage
+
+
+def supersede(session: Session, stage: Stage) -> Superseded:
+    """Delete a failed or cancelled stage so that its number is free again."""
+    if stage.status not in (StageStatus.FAILED, StageStatus.CANCELLED):
+        raise ValueError(f"stage {stage.index} is {stage.status}; only failed or cancelled stages give way")
+    gone = Superseded(stage.index, stage.status, stage.error, stage.dataset_id)
+    session.delete(stage)
+    return gone
+
+
+def release_numbers(session: Session, policy_id: int) -> tuple[int, list[Superseded]]:
+    """The highest stage number still in use, and the failed or cancelled stages after it, superseded.
+
+    Stage numbers are version numbers, so those stages give their numbers back to the next stage;
+    otherwise one failure would stop the policy from ever learning again.
+    """
+    live = (
+        session.scalar(
+            select(func.max(Stage.index)).where(Stage.policy_id == policy_id, Stage.status.in_(LIVE))
+        )
+        or 0
+    )
+    after = session.scalars(select(Stage).where(Stage.policy_id == policy_id, Stage.index > live))
+    superseded = [supersede(session, stage) for stage in after]
+    session.flush()
+    return live, superseded
+
+
+def claim(session: Session, stage_id: int) -> bool:
+    """queued or running (its worker was lost) -> running, one more attempt; False if it is neither."""
+    return _move(
+        session,
+        stage_id,
+        PENDING,
+        status=StageStatus.RUNNING,
+        attempts=Stage.attempts + 1,
+        started_at=utcnow(),
+        error=None,
+        progress=StageProgress("loading").to_dict(),
+    )
+
+
+def report_progress(session: Session, stage_id: int, progress: StageProgress) -> bool:
+    """A running stage's progress; False when it is no longer running (cancelled, say)."""
+    return _move(session, stage_id, (StageStatus.RUNNING,), progress=progress.to_dict())
+
+
+def keep_checkpoint(session: Session, stage_id: int, key: str) -> bool:
+    """Point a running stage at its newest training checkpoint; False when it is no longer running."""
+    return _move(session, stage_id, (StageStatus.RUNNING,), resume_artifact=key)
+
+
+def forget_checkpoint(session: Session, stage_id: int) -> None:
+    """The stage has no training checkpoint to resume from (any status)."""
+    session.execute(update(Stage).where(Stage.id == stage_id).values(resume_artifact=None))
+
+
+def publish(
+    session: Session,
+    stage_id: int,
+    *,
+    record: dict[str, Any],
+    timings: dict[str, Any],
+    artifact_key: str,
+    loss: float,
+) -> bool:
+    """running -> ready with its record and artifacts; False when it left running meanwhile."""
+    return _move(
+        session,
+        stage_id,
+        (StageStatus.RUNNING,),
+        status=StageStatus.READY,
+        record=record,
+        timings=timings,
+        artifact_key=artifact_key,
+        resume_artifact=None,
+        finished_at=utcnow(),
+        error=None,
+        progress=StageProgress(StageStatus.READY, step=1, total=1, loss=loss, eta_s=0.0).to_dict(),
+    )
+
+
+def fail(session: Session, stage_id: int, reason: str) -> bool:
+    """queued or running -> failed, with the reason; False when it had finished already."""
+    return _finish(session, stage_id, StageStatus.FAILED, reason)
+
+
+def cancel(session: Session, stage_id: int, reason: str) -> bool:
+    """queued or running -> cancelled (a running stage stops at its next progress report)."""
+    return _finish(session, stage_id, StageStatus.CANCELLED, reason)
+
+
+def _finish(session: Session, stage_id: int, status: StageStatus, reason: str) -> bool:
+    return _move(
+        session,
+        stage_id,
+        PENDING,
+        status=status,
+        error=reason,
+        finished_at=utcnow(),
+        progress=StageProgress(status).to_dict(),
+    )
+
+
+def status_of(session: Session, stage_id: int) -> StageStatus:
+    return StageStatus(session.scalars(select(Stage.status).where(Stage.id == stage_id)).one())
+
+
+def next_pending(session: Session, policy_id: int) -> int | None:
+    """The policy's lowest pending stage: the one its worker trains next."""
+    return session.scalars(
+        select(Stage.id)
+        .where(Stage.policy_id == policy_id, Stage.status.in_(PENDING))
+        .order_by(Stage.index)
+        .limit(1)
+    ).first()
+
+
+def lowest_pending(session: Session) -> list[int]:
+    """The lowest pending stage of every policy that has one, by policy."""
+    lowest = (
+        select(Stage.policy_id, func.min(Stage.index).label("index"))
+        .where(Stage.status.in_(PENDING))
+        .group_by(Stage.policy_id)
+        .subquery()
+    )
+    return list(
+        session.scalars(
+            select(Stage.id)
+            .join(lowest, (Stage.policy_id == lowest.c.policy_id) & (Stage.index == lowest.c.index))
+            .order_by(Stage.policy_id)
+        )
+    )
+
+
+def ready_artifacts(session: Session, policy_id: int, version: int) -> list[str | None]:
+    """The artifact keys of the policy's ready stages 1..``version``, by index."""
+    return list(
+        session.scalars(
+            select(Stage.artifact_key)
+            .where(Stage.policy_id == policy_id, Stage.status == StageStatus.READY, Stage.index <= version)
+            .order_by(Stage.index)
+        )
+    )
+
+
+def queued_count(session: Session) -> int:
+    """Stages queued and not yet running, over all policies."""
+    return int(session.scalar(select(func.count()).where(Stage.status == StageStatus.QUEUED)) or 0)
