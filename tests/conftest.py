@@ -9,6 +9,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from sqlalchemy.orm import Session
 
 from service.core.config import Settings, get_settings
 
@@ -65,6 +66,20 @@ def postgres_url() -> Iterator[str]:
         with admin.connect() as connection:
             connection.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
         admin.dispose()
+
+
+@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
+def session(request: pytest.FixtureRequest, settings: Settings) -> Iterator[Session]:
+    """A session on a migrated registry: each test that takes it runs on SQLite and on PostgreSQL."""
+    from service.registry import migrate
+    from service.registry.session import make_engine
+
+    url = request.getfixturevalue("postgres_url") if request.param == "postgres" else settings.database_url
+    migrate.upgrade(url)
+    engine = make_engine(url)
+    with Session(engine) as session:
+        yield session
+    engine.dispose()
 
 
 @pytest.fixture

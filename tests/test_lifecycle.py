@@ -4,48 +4,21 @@ says whether it did, and leaves one progress record shape; released numbers come
 from __future__ import annotations
 
 import re
-from collections.abc import Iterator
 
 import pytest
 from sqlalchemy import CheckConstraint, select
 from sqlalchemy.orm import Session
 
-from service.core.config import Settings
-from service.registry import lifecycle, migrate
+from service.registry import lifecycle
 from service.registry.lifecycle import FINAL, LIVE, PENDING, StageProgress, StageStatus
-from service.registry.models import Dataset, Policy, Stage
-from service.registry.session import make_engine
+from service.registry.models import Stage
+from tests.test_registry import policy_with_dataset
 
 PROGRESS_KEYS = {"phase", "step", "total", "loss", "eta_s"}
 
 
-@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
-def session(request: pytest.FixtureRequest, settings: Settings) -> Iterator[Session]:
-    url = request.getfixturevalue("postgres_url") if request.param == "postgres" else settings.database_url
-    migrate.upgrade(url)
-    engine = make_engine(url)
-    with Session(engine) as session:
-        yield session
-    engine.dispose()
-
-
 def _policy(session: Session, name: str = "arm") -> tuple[int, int]:
-    policy = Policy(name=name, feature_schema={"state_dim": 4, "action_dim": 2})
-    session.add(policy)
-    session.flush()
-    dataset = Dataset(
-        policy_id=policy.id,
-        sha256="a" * 64,
-        format="hdf5",
-        tasks=["push"],
-        num_episodes=1,
-        num_frames=10,
-        size_bytes=100,
-        fps=10,
-        artifact_key="a" * 64,
-    )
-    session.add(dataset)
-    session.commit()
+    policy, dataset = policy_with_dataset(session, name)
     return policy.id, dataset.id
 
 

@@ -2,16 +2,12 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-
 import pytest
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from service.core.config import Settings
 from service.core.security import Role, create_api_key, hash_key
-from service.registry import migrate
 from service.registry.models import (
     Adapter,
     ApiKey,
@@ -22,21 +18,11 @@ from service.registry.models import (
     Stage,
     StageZScore,
 )
-from service.registry.session import make_engine
 
 
-@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
-def session(request: pytest.FixtureRequest, settings: Settings) -> Iterator[Session]:
-    url = request.getfixturevalue("postgres_url") if request.param == "postgres" else settings.database_url
-    migrate.upgrade(url)
-    engine = make_engine(url)
-    with Session(engine) as session:
-        yield session
-    engine.dispose()
-
-
-def _world(session: Session) -> tuple[Policy, Dataset, Stage, Adapter]:
-    policy = Policy(name="arm", feature_schema={"state_dim": 4, "action_dim": 2})
+def policy_with_dataset(session: Session, name: str = "arm") -> tuple[Policy, Dataset]:
+    """A policy and one dataset of it, committed."""
+    policy = Policy(name=name, feature_schema={"state_dim": 4, "action_dim": 2})
     session.add(policy)
     session.flush()
     dataset = Dataset(
@@ -51,7 +37,12 @@ def _world(session: Session) -> tuple[Policy, Dataset, Stage, Adapter]:
         artifact_key="a" * 64,
     )
     session.add(dataset)
-    session.flush()
+    session.commit()
+    return policy, dataset
+
+
+def _world(session: Session) -> tuple[Policy, Dataset, Stage, Adapter]:
+    policy, dataset = policy_with_dataset(session)
     stage = Stage(policy_id=policy.id, index=1, dataset_id=dataset.id)
     session.add(stage)
     session.flush()
