@@ -16,6 +16,7 @@ from clare.data import FeatureSchema
 from clare.sim.tasks import TASKS, ObsConfig, TaskSpec, get_task
 from service.registry.lifecycle import StageStatus
 from service.registry.models import Dataset, Policy, Stage
+from service.versions import VersionNotFound
 
 MAX_ROLLOUTS = 100
 
@@ -83,10 +84,8 @@ def plan_evaluation(session: Session, policy: Policy, version: int | None = None
     if version < 1:
         raise EvaluationError("nothing_learned", f"policy {policy.name!r} has no ready stage to evaluate yet")
     if version > policy.current_version:
-        raise EvaluationError(
-            "unknown_version",
-            f"policy {policy.name!r} has no ready version {version} (newest: {policy.current_version})",
-        )
+        missing = VersionNotFound.not_ready(policy.name, version, policy.current_version)
+        raise EvaluationError(missing.code, missing.message)
     schema = FeatureSchema.from_dict(policy.feature_schema)
     obs = sim_observation(schema)
     if obs is None:

@@ -17,11 +17,12 @@ import torch
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
+from clare.continual import ClarePolicy
 from clare.data.schema import FeatureSchema
 from service.core.errors import ApiError
-from service.registry.lifecycle import StageStatus
-from service.registry.models import Policy, Stage
-from service.store import ArtifactStore, materialize
+from service.registry.models import Policy
+from service.store import ArtifactStore
+from service.versions import VersionLoader, VersionNotFound
 
 log = logging.getLogger("clare.service.serving")
 
@@ -52,55 +53,6 @@ class Prediction:
     routing: dict[str, Any]
     novelty: float | None
     inference_ms: float
-
-
-class VersionLoader:
-    """Builds version n of a policy from the store: the base checkpoint plus stages 1..n."""
-
-    def __init__(self, session_factory: sessionmaker[Session], store: ArtifactStore, cache_dir: Path) -> None:
-        self.session_factory = session_factory
-        self.store = store
-        self.cache_dir = cache_dir
-
-    def artifacts(self, policy_id: int, version: int) -> tuple[str, list[str]]:
-        """The base manifest key and the stage manifest keys of ``version``; 404 if it is not ready."""
-        with self.session_factory() as session:
-            policy = session.get(Policy, policy_id)
-            if policy is None:
-                raise ApiError(404, "unknown_policy", f"policy {policy_id} no longer exists")
-            stages = session.scalars(
-                select(Stage)
-                .where(
-                    Stage.policy_id == policy_id, Stage.index <= version, Stage.status == StageStatus.READY
-                )
-                .order_by(Stage.index)
-            ).all()
-            if version > policy.current_version or len(stages) != version:
-                raise ApiError(
-                    404,
-                    "unknown_version",
-                    f"policy {policy.name!r} has no ready version {version} "
-                    f"(newest: {policy.current_version})",
-                )
-            missing = [s.index for s in stages if not s.artifact_key]
-            if missing:
-                raise RuntimeError(f"stages {missing} are ready but have no artifacts")
-            return policy.base_artifact, [s.artifact_key for s in stages if s.artifact_key]
-
-    def load(self, policy_id: int, version: int) -> Any:
-        base_key, stage_keys = self.artifacts(policy_id, version)
-        base_dir = materialize(self.store, base_key, self.cache_dir)
-        stage_dirs = [materialize(self.store, key, self.cache_dir) for key in stage_keys]
-        model = load_model(base_dir, stage_dirs)
-        model.eval()
-        return model
-
-
-def load_model(base_dir: Path, stage_dirs: list[Path]) -> Any:
-    """Version n = the base checkpoint plus stages 1..n, as a ClarePolicy."""
-    from clare.continual import load_version
-
-    return load_version(base_dir, stage_dirs)
 
 
 class ModelHolder:
@@ -273,7 +225,7 @@ class ServingPool:
         refresh_s: float = 1.0,
     ) -> None:
         self.session_factory = session_factory
-        self.loader = VersionLoader(session_factory, store, cache_dir)
+        self.versions = VersionLoader(session_factory, store, cache_dir)
         self.refresh_s = refresh_s
         self._lock = threading.Lock()
         self._info: dict[str, PolicyInfo] = {}
@@ -302,8 +254,14 @@ class ServingPool:
     def holder(self, policy_id: int) -> ModelHolder:
         with self._lock:
             if policy_id not in self._holders:
-                self._holders[policy_id] = ModelHolder(policy_id, self.loader.load)
+                self._holders[policy_id] = ModelHolder(policy_id, self._load)
             return self._holders[policy_id]
+
+    def _load(self, policy_id: int, version: int) -> ClarePolicy:
+        try:
+            return self.versions.load(policy_id, version)
+        except VersionNotFound as error:
+            raise _not_found(error) from error
 
     def model_for(self, info: PolicyInfo, version: int | None) -> LoadedModel:
         holder = self.holder(info.id)
@@ -314,11 +272,7 @@ class ServingPool:
         if version == info.current_version:
             return holder.require(version)
         if version > info.current_version:
-            raise ApiError(
-                404,
-                "unknown_version",
-                f"policy {info.name!r} has no ready version {version} (newest: {info.current_version})",
-            )
+            raise _not_found(VersionNotFound.not_ready(info.name, version, info.current_version))
         return holder.pinned(version)
 
     def served_versions(self) -> dict[str, int]:
@@ -332,3 +286,7 @@ class ServingPool:
 
     def errors(self) -> dict[int, str]:
         return {pid: holder.last_error for pid, holder in self._holders.items() if holder.last_error}
+
+
+def _not_found(error: VersionNotFound) -> ApiError:
+    return ApiError(404, error.code, error.message)

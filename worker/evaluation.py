@@ -14,7 +14,8 @@ from service.jobs import EvaluationRequest
 from service.registry.models import Evaluation, Policy
 from service.registry.session import session_factory
 from service.store import ArtifactStore, make_store
-from worker.pipeline import load_policy_version, worker_cache_dir
+from service.versions import VersionLoader
+from worker.pipeline import worker_cache_dir
 
 log = logging.getLogger("clare.worker.evaluation")
 
@@ -32,8 +33,8 @@ def run_evaluation_job(
             raise EvaluationError("unknown_policy", f"policy {request.policy_id} does not exist")
         plan = plan_evaluation(session, policy, request.version)
         session.expunge(policy)
-    store = store or make_store(settings)
-    model = load_policy_version(sessions, store, worker_cache_dir(settings), policy, plan.version)
+    versions = VersionLoader(sessions, store or make_store(settings), worker_cache_dir(settings))
+    model = versions.load(policy.id, plan.version)
     specs = [spec for learned in plan.learned for spec in learned.tasks]
     log.info("evaluating %s version %s on %s", policy.name, plan.version, [s.name for s in specs])
     with Evaluator(plan.obs, workers=1, max_envs=16, max_steps=request.max_steps) as evaluator:

@@ -25,14 +25,15 @@ import torch
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session, sessionmaker
 
-from clare.continual import ClareConfig, ClarePolicy, StageRecord, load_version, run_stage, save_stage
+from clare.continual import ClareConfig, StageRecord, run_stage, save_stage
 from clare.data import EpisodeDataset, FeatureSchema, load_dataset
 from service.core.config import Settings
 from service.registry import lifecycle
 from service.registry.lifecycle import FINAL, StageStatus
 from service.registry.models import Adapter, Dataset, Discriminator, Policy, Stage, StageZScore
 from service.registry.session import session_factory
-from service.store import ArtifactStore, make_store, materialize, put_directory
+from service.store import ArtifactStore, make_store, put_directory
+from service.versions import VersionLoader
 from worker.checkpoints import StoredCheckpoint
 from worker.lease import PolicyLeases, worker_identity
 from worker.monitor import LeaseLost, StageCancelled, StageMonitor
@@ -58,8 +59,8 @@ class PipelineContext:
     progress_interval_s: float
 
     @property
-    def cache_dir(self) -> Path:
-        return worker_cache_dir(self.settings)
+    def versions(self) -> VersionLoader:
+        return VersionLoader(self.sessions, self.store, worker_cache_dir(self.settings))
 
     @property
     def scratch_dir(self) -> Path:
@@ -184,9 +185,7 @@ def _run_one(context: PipelineContext, stage_id: int) -> StageStatus:
     try:
         with StageMonitor(context.sessions, stage.id, context.leases, context.progress_interval_s) as monitor:
             began = time.perf_counter()
-            model = load_policy_version(
-                context.sessions, context.store, context.cache_dir, policy, stage.index - 1
-            )
+            model = context.versions.load(policy.id, stage.index - 1)
             data = load_stage_dataset(
                 context, dataset, FeatureSchema.from_dict(policy.feature_schema), scratch
             )
@@ -222,19 +221,6 @@ def _run_one(context: PipelineContext, stage_id: int) -> StageStatus:
     checkpoint.discard()
     log.info("stage %s ready: policy %s is at version %s", stage.id, policy.name, stage.index)
     return StageStatus.READY
-
-
-def load_policy_version(
-    sessions: sessionmaker[Session], store: ArtifactStore, cache_dir: Path, policy: Policy, version: int
-) -> ClarePolicy:
-    """Version ``version`` of the policy, from the base checkpoint and the ready stages' artifacts."""
-    with sessions() as session:
-        keys = lifecycle.ready_artifacts(session, policy.id, version)
-    if len(keys) != version or not all(keys):
-        raise RuntimeError(f"policy {policy.name!r} has no complete version {version} in the registry")
-    base = materialize(store, policy.base_artifact, cache_dir)
-    stages = [materialize(store, key, cache_dir) for key in keys if key]
-    return load_version(base, stages)
 
 
 def load_stage_dataset(
