@@ -31,6 +31,7 @@ from service.registry import lifecycle, migrate
 from service.registry.session import session_factory
 from service.serving import ServingPool
 from service.store import ArtifactStore, make_store
+from service.traffic import ActTraffic
 
 log = logging.getLogger("clare.service")
 
@@ -70,6 +71,7 @@ def create_app(
         queue=queue if queue is not None else InProcessStageQueue(),
         pool=pool,
         metrics=metrics,
+        traffic=ActTraffic(),
         keys=KeyCache(),
         auth_enabled=not settings.dev_no_auth,
     )

@@ -15,14 +15,16 @@ from fastapi.testclient import TestClient
 
 from clare.bench.metrics import compute
 from service import msgpack_numpy
+from service.acting import ActResult, ActTiming
 from service.app import create_app
 from service.core.config import Settings
-from service.dashboard import ActTraffic
 from service.dashboard.access import COOKIE, safe_next
 from service.dashboard.charts import colour, count, heatmap, links
 from service.dashboard.view import LinkView, SuccessMatrix
 from service.registry.models import Stage
 from service.registry.session import session_scope
+from service.serving import Prediction
+from service.traffic import ActTraffic
 from tests.test_dashboard_support import ACT_CALLS, SUCCESS, taught  # noqa: F401
 from tests.test_service_support import Api
 from tests.test_worker_support import submit_stage, upload_task
@@ -30,23 +32,26 @@ from tests.test_worker_support import submit_stage, upload_task
 PAGE = "/dashboard/policies/arm"
 
 
-def _result(policy: str, version: int, total_ms: float, novelty: float | None, adapter: int | None) -> dict:
-    return {
-        "policy": policy,
-        "model_version": version,
-        "routing": {"proj_state": {"discriminator": 0, "adapter": adapter, "errors": [0.1]}},
-        "novelty": novelty,
-        "timing": {"decode_ms": 0.1, "inference_ms": total_ms / 2, "total_ms": total_ms},
-    }
+def _result(
+    policy: str,
+    version: int,
+    total_ms: float,
+    novelty: float | None,
+    adapter: int | None,
+    media_type: str = "application/json",
+) -> ActResult:
+    routing = {"proj_state": {"discriminator": 0, "adapter": adapter, "errors": [0.1]}}
+    prediction = Prediction(version, np.zeros((2, 2), np.float32), routing, novelty, total_ms / 2)
+    return ActResult(policy, media_type, prediction, ActTiming(0.1, total_ms / 2, total_ms))
 
 
 def test_act_traffic_keeps_the_newest_calls_of_each_policy_within_its_capacity() -> None:
     traffic = ActTraffic(capacity=3)
     for i in range(5):
-        traffic.record(
-            _result("a", i, total_ms=10.0 * (i + 1), novelty=float(i), adapter=i % 2), "json", at=i
-        )
-    traffic.record(_result("b", 7, total_ms=1.0, novelty=None, adapter=None), "msgpack")
+        traffic.record(_result("a", i, total_ms=10.0 * (i + 1), novelty=float(i), adapter=i % 2), at=i)
+    traffic.record(
+        _result("b", 7, total_ms=1.0, novelty=None, adapter=None, media_type="application/msgpack")
+    )
     recent = traffic.recent("a")
     assert [c.version for c in recent] == [4, 3, 2]  # newest first, the two oldest dropped
     assert traffic.recent("a", limit=1)[0].adapters == {"proj_state": 0}
@@ -68,7 +73,7 @@ def test_act_traffic_records_from_many_threads_without_losing_or_exceeding() -> 
 
     def hammer(offset: int) -> None:
         for i in range(100):
-            traffic.record(_result("a", offset + i, 1.0, 0.0, 0), "json")
+            traffic.record(_result("a", offset + i, 1.0, 0.0, 0))
 
     threads = [threading.Thread(target=hammer, args=(k * 1000,)) for k in range(8)]
     for thread in threads:
@@ -238,14 +243,16 @@ def test_act_calls_appear_in_the_traffic_of_their_policy(taught: Api) -> None:  
         headers={"Content-Type": "application/msgpack"},
     )
     assert response.status_code == 200
-    traffic = taught.app.state.act_traffic.recent("idle")
+    traffic = taught.app.state.services.traffic.recent("idle")
     assert [(c.version, c.encoding) for c in traffic] == [(0, "msgpack"), (0, "json")]
     assert all(c.novelty is None and set(c.adapters.values()) == {None} for c in traffic)
     html = taught.request("GET", "/dashboard/policies/idle", role="viewer").text
     assert (
         html.count('<tr class="act-call">') == 2 and "No stages yet" in html and "No evaluations yet" in html
     )
-    assert len(taught.app.state.act_traffic.recent("arm")) == ACT_CALLS  # another policy's calls stay apart
+    assert (
+        len(taught.app.state.services.traffic.recent("arm")) == ACT_CALLS
+    )  # another policy's calls stay apart
 
 
 @pytest.fixture

@@ -15,6 +15,7 @@ from PIL import Image
 
 from service import msgpack_numpy
 from service.core.errors import ApiError
+from service.schemas.act import ActResponse
 from service.serving import ModelHolder
 from tests.test_service_support import (
     CAMERA_SCHEMA,
@@ -60,6 +61,8 @@ def test_act_on_a_base_only_policy_returns_a_chunk_with_timing(any_db_api: Api) 
     assert body["routing"] and all(layer["adapter"] is None for layer in body["routing"].values())
     timing = body["timing"]
     assert 0 < timing["decode_ms"] <= timing["total_ms"] and 0 < timing["inference_ms"] <= timing["total_ms"]
+    assert list(body) == list(ActResponse.model_fields)  # the declared model is what is returned
+    assert ActResponse.model_validate(body).model_dump() == body
 
     again = _act(api, {"observation": {"observation.state": STATE}, "task": "push", "seed": 3}).json()
     assert again["actions"] == body["actions"]
@@ -78,6 +81,7 @@ def test_msgpack_gives_the_same_chunk_as_json(api: Api) -> None:
     assert body["actions"].dtype == np.float32 and body["actions"].shape == (16, 2)
     np.testing.assert_array_equal(body["actions"], np.asarray(as_json["actions"], np.float32))
     assert body["timing"]["total_ms"] > 0
+    assert list(body) == list(as_json) and list(body["timing"]) == list(as_json["timing"])
 
 
 def _png(image: np.ndarray, fmt: str = "PNG") -> str:

@@ -21,6 +21,7 @@ from service.metrics import Metrics
 from service.registry.models import AuditEntry, Policy
 from service.serving import ServingPool
 from service.store import ArtifactStore
+from service.traffic import ActTraffic
 
 
 @dataclass
@@ -33,6 +34,7 @@ class Services:
     queue: StageQueue
     pool: ServingPool
     metrics: Metrics
+    traffic: ActTraffic
     keys: KeyCache
     auth_enabled: bool
 

@@ -14,9 +14,9 @@ from starlette.responses import RedirectResponse, Response
 from service.api.deps import Services
 from service.core.security import Role, allows
 from service.dashboard import access, render, view
-from service.dashboard.traffic import ActTraffic, TrafficSummary
 from service.registry.lifecycle import PENDING
 from service.registry.models import Policy
+from service.traffic import TrafficSummary
 
 router = APIRouter(prefix="/dashboard", include_in_schema=False)
 
@@ -31,10 +31,6 @@ def _json_refusal(status: int, text: str) -> Response:
 def _login_page(request: Request) -> access.Refusal:
     next_path = access.safe_next(request.url.path)
     return lambda status, text: render.message(status, text, login=status == 401, next_path=next_path)
-
-
-def _traffic(request: Request) -> ActTraffic:
-    return request.app.state.act_traffic
 
 
 def _summary_json(summary: TrafficSummary) -> dict[str, Any]:
@@ -56,11 +52,10 @@ async def index(request: Request) -> Response:
             return view.policy_summaries(session)
 
     policies = await run_in_threadpool(load)
-    traffic = _traffic(request)
     return render.page(
         "index.html",
         policies=policies,
-        calls={p.name: len(traffic.recent(p.name)) for p in policies},
+        calls={p.name: len(svc.traffic.recent(p.name)) for p in policies},
         principal=principal,
         auth=svc.auth_enabled,
     )
@@ -79,7 +74,7 @@ async def policy(request: Request, name: str) -> Response:
     data = await run_in_threadpool(load)
     if data is None:
         return render.message(404, f"there is no policy named {name!r}")
-    summary = _traffic(request).summary(name)
+    summary = svc.traffic.summary(name)
     scored = data.matrix.metrics()
     return render.page(
         "policy.html",
@@ -119,7 +114,7 @@ async def live(request: Request, name: str) -> Response:
             "version": version,
             "pending": any(s.status in PENDING for s in stages),
             "stages": [s.live(now) for s in stages],
-            "traffic": _summary_json(_traffic(request).summary(name)),
+            "traffic": _summary_json(svc.traffic.summary(name)),
         },
         headers={"Cache-Control": "no-store"},
     )
@@ -153,7 +148,6 @@ async def _answer(_: Request, error: Exception) -> Response:
 
 
 def install(app: FastAPI) -> None:
-    """Serve the dashboard from ``app`` and give it the act-traffic buffer the act route fills."""
-    app.state.act_traffic = ActTraffic()
+    """Serve the dashboard from ``app``."""
     app.add_exception_handler(access.DashboardResponse, _answer)
     app.include_router(router)

@@ -5,19 +5,19 @@ Body decoding, the model lookup and inference run in one worker-thread hop, off 
 from __future__ import annotations
 
 import time
-from typing import Any
+from dataclasses import asdict
 
 from fastapi import APIRouter, Depends, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 
-from service import msgpack_numpy
+from service import acting, msgpack_numpy
+from service.acting import ActResult
 from service.api.deps import Services, require
 from service.core.security import Principal, Role
-from service.observations import MSGPACK, decode, media_type
-from service.schemas.act import ActRequest, ActResponse
+from service.observations import MSGPACK, media_type
+from service.schemas.act import ActRequest, ActResponse, Timing
 from service.schemas.common import error_responses
-from service.serving import predict
 
 router = APIRouter(prefix="/v1/policies/{policy}", tags=["act"])
 
@@ -30,22 +30,23 @@ _MSGPACK_SCHEMA = {
 }
 
 
-def _act(svc: Services, policy: str, body: bytes, content_type: str | None, start: float) -> dict[str, Any]:
-    info = svc.pool.info(policy)
-    observation = decode(body, content_type, info.schema)
-    batch = observation.batch(info.schema)
-    decode_ms = (time.perf_counter() - start) * 1000
-    loaded = svc.pool.model_for(info, observation.version)
-    prediction = predict(loaded, batch, observation.seed)
-    total_ms = (time.perf_counter() - start) * 1000
-    return {
-        "policy": info.name,
-        "model_version": prediction.version,
-        "actions": prediction.actions,
-        "routing": prediction.routing,
-        "novelty": prediction.novelty,
-        "timing": {"decode_ms": decode_ms, "inference_ms": prediction.inference_ms, "total_ms": total_ms},
-    }
+def _response(result: ActResult) -> Response:
+    """The one encoding of an act result: an ActResponse, as JSON, or as msgpack with the chunk as a
+    msgpack-numpy array, whichever the request was."""
+    prediction = result.prediction
+    reply = ActResponse(
+        policy=result.policy,
+        model_version=prediction.version,
+        actions=prediction.actions.tolist(),
+        routing=prediction.routing,
+        novelty=prediction.novelty,
+        timing=Timing(**asdict(result.timing)),
+    )
+    payload = reply.model_dump()
+    if result.media_type == MSGPACK:
+        payload["actions"] = prediction.actions
+        return Response(msgpack_numpy.packb(payload), media_type=MSGPACK)
+    return JSONResponse(payload)
 
 
 @router.post(
@@ -69,16 +70,10 @@ def _act(svc: Services, policy: str, body: bytes, content_type: str | None, star
 async def act(policy: str, request: Request, _: Principal = Depends(require(Role.robot))) -> Response:
     start = time.perf_counter()
     svc: Services = request.app.state.services
-    content_type = request.headers.get("content-type")
-    kind = media_type(content_type)
+    kind = media_type(request.headers.get("content-type"))
     body = await request.body()
-    result = await run_in_threadpool(_act, svc, policy, body, content_type, start)
-    svc.metrics.act_latency.labels(result["policy"], "msgpack" if kind == MSGPACK else "json").observe(
-        result["timing"]["total_ms"] / 1000
-    )
-    svc.metrics.inference_latency.labels(result["policy"]).observe(result["timing"]["inference_ms"] / 1000)
-    request.app.state.act_traffic.record(result, "msgpack" if kind == MSGPACK else "json")
-    if kind == MSGPACK:
-        return Response(msgpack_numpy.packb(result), media_type=MSGPACK)
-    result["actions"] = result["actions"].tolist()
-    return JSONResponse(result)
+    result = await run_in_threadpool(acting.act, svc.pool, policy, body, kind, start)
+    svc.metrics.act_latency.labels(result.policy, result.encoding).observe(result.timing.total_ms / 1000)
+    svc.metrics.inference_latency.labels(result.policy).observe(result.timing.inference_ms / 1000)
+    svc.traffic.record(result)
+    return _response(result)

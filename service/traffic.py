@@ -1,4 +1,5 @@
-"""Recent act calls per policy, kept in memory by the serving process for the dashboard.
+"""Recent act calls per policy, kept in memory by the serving process: the act route records each
+answered call, the dashboard reads them. One instance per app, held by its Services.
 
 A bounded ring buffer per policy: recording is one append under a lock, so the act path pays nothing
 noticeable, and memory stays fixed however long the service runs. Each API process sees only the
@@ -10,9 +11,9 @@ import statistics
 import threading
 import time
 from collections import Counter, deque
-from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+
+from service.acting import ActResult
 
 
 @dataclass(frozen=True)
@@ -56,25 +57,21 @@ class ActTraffic:
         self._calls: dict[str, deque[ActCall]] = {}
         self._lock = threading.Lock()
 
-    def record(self, result: Mapping[str, Any], encoding: str, at: float | None = None) -> None:
-        """Keep one act result (the route's response dict before encoding)."""
-        routing = result.get("routing") or {}
+    def record(self, result: ActResult, at: float | None = None) -> None:
+        """Keep one answered act call (``at``: unix seconds, default now)."""
         call = ActCall(
             at=time.time() if at is None else at,
-            version=int(result["model_version"]),
-            encoding=encoding,
-            total_ms=float(result["timing"]["total_ms"]),
-            inference_ms=float(result["timing"]["inference_ms"]),
-            novelty=None if result.get("novelty") is None else float(result["novelty"]),
-            adapters={
-                str(layer): (decision.get("adapter") if isinstance(decision, Mapping) else None)
-                for layer, decision in routing.items()
-            },
+            version=result.prediction.version,
+            encoding=result.encoding,
+            total_ms=result.timing.total_ms,
+            inference_ms=result.timing.inference_ms,
+            novelty=result.prediction.novelty,
+            adapters=result.adapters(),
         )
         with self._lock:
-            calls = self._calls.get(result["policy"])
+            calls = self._calls.get(result.policy)
             if calls is None:
-                calls = self._calls[result["policy"]] = deque(maxlen=self.capacity)
+                calls = self._calls[result.policy] = deque(maxlen=self.capacity)
             calls.append(call)
 
     def recent(self, policy: str, limit: int | None = None) -> list[ActCall]:
