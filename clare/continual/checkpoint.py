@@ -9,10 +9,12 @@ their target and renamed into place, so a reader never sees half a checkpoint.
 from __future__ import annotations
 
 import json
+import shutil
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
+import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
@@ -20,6 +22,9 @@ from clare.continual.config import ClareConfig
 from clare.continual.expansion import LayerDecisionPlan
 from clare.continual.policy import ClarePolicy
 from clare.staging import staged_directory
+
+if TYPE_CHECKING:
+    from clare.policy.configuration import PolicyConfig
 
 FORMAT_VERSION = 1
 CLARE_NAME = "clare.json"
@@ -171,3 +176,30 @@ def load_version(
     for directory in stage_dirs:
         _load_stage(model, Path(directory))
     return model.eval()
+
+
+def new_base(config: PolicyConfig, clare: ClareConfig, *, seed: int = 0) -> ClarePolicy:
+    """A new policy's version 0: a base freshly initialised from ``config`` and wrapped with ``clare``,
+    seeded by ``seed`` without touching torch's global generator. Write it with ``save_base``."""
+    from clare.policy.modeling import FlowMatchingPolicy
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return ClarePolicy(FlowMatchingPolicy(config), clare)
+
+
+def import_base(source: str | Path, directory: str | Path, clare: Callable[[], ClareConfig]) -> ClarePolicy:
+    """Version 0 from a checkpoint directory, written at ``directory``: a CLARE base (``clare.json``
+    beside the policy files) as it is, or a plain policy checkpoint (``save_pretrained``) wrapped with
+    the configuration ``clare()`` gives, asked for only then. Loaded completely either way, so a
+    checkpoint that does not load raises here, before anything is written."""
+    source = Path(source)
+    if (source / CLARE_NAME).is_file():
+        model = load_version(source, [])
+        shutil.copytree(source, directory)
+        return model
+    from clare.policy.modeling import FlowMatchingPolicy
+
+    model = ClarePolicy(FlowMatchingPolicy.from_pretrained(source), clare())
+    save_base(model, directory)
+    return model

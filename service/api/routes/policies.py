@@ -10,14 +10,17 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-import torch
 from fastapi import APIRouter, Depends, File, Form, UploadFile, status
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from clare.continual import ClareConfig, ClarePolicy, save_base
+from clare.continual.checkpoint import import_base, new_base
 from clare.data import FeatureSchema
 from clare.data.archive import archive_kind, safe_extract
+from clare.policy import PolicyConfig
+from clare.policy.modeling import CONFIG_NAME
 from service.api.deps import Services, audit, get_session, policy_by_name, require, services
 from service.api.uploads import receive
 from service.core.errors import ApiError
@@ -29,25 +32,16 @@ from service.store import put_directory
 
 router = APIRouter(prefix="/v1/policies", tags=["policies"])
 
-CLARE_MANIFEST = "clare.json"
-POLICY_CONFIG = "config.json"
 
-
-def _clare_config(preset: str, overrides: dict[str, Any]) -> Any:
-    from clare.continual import ClareConfig
-
+def _clare_config(preset: str, overrides: dict[str, Any]) -> ClareConfig:
     try:
         return ClareConfig.preset(preset, **overrides)
     except (ValueError, TypeError) as error:
         raise ApiError(422, "invalid_policy_config", str(error)) from error
 
 
-def build_base_checkpoint(body: PolicyCreate, directory: Path) -> Any:
-    """Initialise the base policy from its preset (seeded, without touching the global RNG) and save it
-    as a CLARE base checkpoint, the version-0 directory every later stage builds on."""
-    from clare.continual import ClarePolicy, save_base
-    from clare.policy import FlowMatchingPolicy, PolicyConfig
-
+def _new_base(body: PolicyCreate) -> ClarePolicy:
+    """The base the body describes; a setting the model rejects is a 422 that names it."""
     clare_config = _clare_config(body.clare_preset, body.clare_overrides)
     try:
         schema = FeatureSchema(
@@ -56,49 +50,32 @@ def build_base_checkpoint(body: PolicyCreate, directory: Path) -> Any:
             cameras=dict(body.feature_schema.cameras),
         )
         config = PolicyConfig.preset(body.preset, schema, **body.overrides)
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(body.seed)
-            model = ClarePolicy(FlowMatchingPolicy(config), clare_config)
+        return new_base(config, clare_config, seed=body.seed)
     except (ValueError, TypeError) as error:  # the model's own checks name the bad setting
         raise ApiError(422, "invalid_policy_config", str(error)) from error
-    save_base(model, directory)
-    return model
 
 
-def import_base_checkpoint(
+def _import_base(
     root: Path, directory: Path, clare_preset: str, clare_overrides: dict[str, Any]
-) -> Any:
-    """A CLARE base checkpoint as it is, or a plain policy checkpoint (``save_pretrained``, e.g. from
-    ``clare pretrain``) wrapped with the given CLARE configuration; loaded completely either way."""
-    from clare.continual import ClarePolicy, load_version, save_base
-    from clare.policy import FlowMatchingPolicy
-
+) -> ClarePolicy:
     try:
-        if (root / CLARE_MANIFEST).is_file():
-            model = load_version(root, [])
-            shutil.copytree(root, directory)
-        else:
-            model = ClarePolicy(
-                FlowMatchingPolicy.from_pretrained(root), _clare_config(clare_preset, clare_overrides)
-            )
-            save_base(model, directory)
+        return import_base(root, directory, lambda: _clare_config(clare_preset, clare_overrides))
     except ApiError:
         raise
     except Exception as error:  # noqa: BLE001 - any failure to load means the upload is not a checkpoint
         raise ApiError(
             422, "invalid_checkpoint", f"the archive is not a loadable policy checkpoint: {error}"
         ) from error
-    return model
 
 
 def _checkpoint_root(extracted: Path) -> Path:
     """The checkpoint may sit at the archive's top level or inside one top-level folder."""
-    if (extracted / POLICY_CONFIG).is_file():
+    if (extracted / CONFIG_NAME).is_file():
         return extracted
     entries = [p for p in extracted.iterdir() if not p.name.startswith(".")]
-    if len(entries) == 1 and entries[0].is_dir() and (entries[0] / POLICY_CONFIG).is_file():
+    if len(entries) == 1 and entries[0].is_dir() and (entries[0] / CONFIG_NAME).is_file():
         return entries[0]
-    raise ApiError(422, "invalid_checkpoint", f"the archive holds no {POLICY_CONFIG} at its top level")
+    raise ApiError(422, "invalid_checkpoint", f"the archive holds no {CONFIG_NAME} at its top level")
 
 
 def _record(
@@ -108,7 +85,7 @@ def _record(
     name: str,
     description: str,
     base_dir: Path,
-    model: Any,
+    model: ClarePolicy,
 ) -> Policy:
     """Store the checkpoint, then record the policy and its audit entry in one transaction."""
     base_key = put_directory(svc.store, base_dir)
@@ -152,9 +129,10 @@ def create_policy(
     principal: Principal = Depends(require(Role.admin)),
 ) -> Policy:
     _check_new_name(session, body.name)
+    model = _new_base(body)
     scratch = Path(tempfile.mkdtemp(prefix="policy-", dir=svc.scratch_dir))
     try:
-        model = build_base_checkpoint(body, scratch / "base")
+        save_base(model, scratch / "base")
         return _record(session, svc, principal, body.name, body.description, scratch / "base", model)
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
@@ -197,7 +175,7 @@ def import_policy(
     try:
         archive = receive(file, scratch).path
         root = _checkpoint_root(safe_extract(archive, scratch / "content"))
-        model = import_base_checkpoint(root, scratch / "base", clare_preset, overrides)
+        model = _import_base(root, scratch / "base", clare_preset, overrides)
         return _record(session, svc, principal, name, description, scratch / "base", model)
     finally:
         file.file.close()
