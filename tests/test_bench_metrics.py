@@ -68,7 +68,7 @@ def test_malformed_matrix_is_named(matrix: list, message: str) -> None:
 
 
 def test_cli_prints_metrics_as_json(tmp_path) -> None:
-    from service.cli import app
+    from clare_cli import app
 
     path = tmp_path / "matrix.json"
     path.write_text(json.dumps(hardware_matrix(1)))
@@ -81,7 +81,7 @@ def test_cli_prints_metrics_as_json(tmp_path) -> None:
 
 
 def test_cli_accepts_results_file_and_rejects_bad_matrix(tmp_path) -> None:
-    from service.cli import app
+    from clare_cli import app
 
     results = tmp_path / "results.json"
     results.write_text(json.dumps({"method": "er", "matrix": hardware_matrix(0)}))

@@ -146,7 +146,7 @@ def test_missing_fields_and_mixed_sequences(tmp_path: Path) -> None:
 
 
 def test_cli_report(tmp_path: Path) -> None:
-    from service.cli import app
+    from clare_cli import app
 
     out = tmp_path / "cli-report"
     result = CliRunner().invoke(

@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 from clare.bench.metrics import compute
 from clare.bench.prefix import prefix_results
 from clare.bench.report import parse_result
-from service.cli import app
+from clare_cli import app
 from tests.conftest import require
 
 TASKS = ["push", "faucet-close"]

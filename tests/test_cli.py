@@ -5,7 +5,7 @@ import sys
 
 from typer.testing import CliRunner
 
-from service.cli import app
+from clare_cli import app
 from service.core.config import Settings
 from service.registry import migrate
 
@@ -21,7 +21,7 @@ def test_help_lists_the_command_groups() -> None:
 
 def test_installed_entry_point_runs() -> None:
     completed = subprocess.run(
-        [sys.executable, "-c", "from service.cli import app; app()", "--help"],
+        [sys.executable, "-c", "from clare_cli import app; app()", "--help"],
         capture_output=True,
         text=True,
         check=False,

@@ -12,8 +12,8 @@ from typer.testing import CliRunner
 
 from clare.policy import FlowMatchingPolicy, PolicyConfig
 from clare.sim.tasks import ObsConfig
-from service.cli import app
-from service.cli.demo import (
+from clare_cli import app
+from clare_cli.demo import (
     DEFAULT_BASE,
     DemoConfig,
     DemoError,

@@ -14,7 +14,7 @@ from clare.data.frames import ActionChunkFrames
 from clare.data.lerobot import write_lerobot
 from clare.policy import FlowMatchingPolicy
 from clare.policy.training import TrainConfig, Trainer, last_checkpoint
-from service.cli import app
+from clare_cli import app
 from tests.test_policy import HORIZON, make_dataset, make_policy
 
 runner = CliRunner()

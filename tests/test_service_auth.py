@@ -15,8 +15,8 @@ import pytest
 from fastapi.testclient import TestClient
 from typer.testing import CliRunner
 
+from clare_cli import app as cli
 from service.app import create_app
-from service.cli import app as cli
 from service.core.config import Settings
 from service.core.security import GRANTS, Role
 from tests.test_service_support import (
@@ -140,7 +140,7 @@ def test_clare_serve_runs_uvicorn_and_warns_in_dev_mode(tmp_path: Path) -> None:
         [
             sys.executable,
             "-c",
-            "from service.cli import app; app()",
+            "from clare_cli import app; app()",
             "serve",
             "--port",
             str(port),

@@ -11,7 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 from clare.sim.tasks import feature_schema, get_task
-from service.cli import app
+from clare_cli import app
 from tests.conftest import require
 
 

@@ -42,7 +42,7 @@ def _healthy(port: int) -> bool:
 @pytest.mark.slow
 def test_serve_starts_an_embedded_worker_and_stops_it_on_exit(settings: Settings, tmp_path: Path) -> None:
     port, log = _free_port(), tmp_path / "serve.log"
-    command = [sys.executable, "-c", "from service.cli import app; app()", "serve", "--port", str(port)]
+    command = [sys.executable, "-c", "from clare_cli import app; app()", "serve", "--port", str(port)]
     serve = subprocess.Popen(
         command,
         env=worker_env(settings),
@@ -68,7 +68,7 @@ def test_serve_without_a_worker_on_request_or_off_the_embedded_broker(
 ) -> None:
     import uvicorn
 
-    from service.cli import serve as serve_module
+    from clare_cli import serve as serve_module
 
     started: list[Settings] = []
     monkeypatch.setattr(uvicorn, "run", lambda app, **_: None)

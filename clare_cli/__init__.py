@@ -1,12 +1,15 @@
-"""The ``clare`` command line. Each command group lives in its own module and imports heavy
-dependencies (torch, the web stack) inside its commands, so ``clare --help`` stays fast."""
+"""The ``clare`` command line, and the composition root of the project: the one package that imports
+the library (``clare``), the API (``service``) and the worker (``worker``) and puts them together,
+so that ``service`` never needs to know about ``worker``. Each command group lives in its own module
+and imports heavy dependencies (torch, the web stack) inside its commands, so ``clare --help`` stays
+fast."""
 
 from __future__ import annotations
 
 import typer
 
 from clare.cli import bench, pretrain
-from service.cli import db, demo, keys, serve, worker
+from clare_cli import db, demo, keys, serve, worker
 
 app = typer.Typer(
     name="clare",

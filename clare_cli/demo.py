@@ -25,7 +25,7 @@ from typing import Any
 
 import typer
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
+REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_BASE = REPO_ROOT / "assets" / "base-tiny-state"
 DEFAULT_TASKS = "faucet-close,handle-press-side,window-close"
 POLICY = "demo-arm"
@@ -156,7 +156,7 @@ class EmbeddedService:
     def start(self, timeout_s: float) -> None:
         import httpx
 
-        command = [sys.executable, "-c", "from service.cli import app; app()", "serve"]
+        command = [sys.executable, "-c", "from clare_cli import app; app()", "serve"]
         command += ["--host", "127.0.0.1", "--port", str(self.port)]
         with self.log_path.open("wb") as log:
             self.process = subprocess.Popen(
