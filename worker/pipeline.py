@@ -62,12 +62,6 @@ class PipelineContext:
     def versions(self) -> VersionLoader:
         return VersionLoader(self.sessions, self.store, worker_cache_dir(self.settings))
 
-    @property
-    def scratch_dir(self) -> Path:
-        path = self.settings.data_dir.expanduser() / "tmp"
-        path.mkdir(parents=True, exist_ok=True)
-        return path
-
 
 def worker_cache_dir(settings: Settings) -> Path:
     """Where workers unpack checkpoints from the store (shared by every job of this machine)."""
@@ -178,7 +172,7 @@ def _run_one(context: PipelineContext, stage_id: int) -> StageStatus:
     stage, policy, dataset = claim
     log.info("stage %s: training policy %s stage %s", stage.id, policy.name, stage.index)
     timings: dict[str, Any] = {"attempt": stage.attempts}
-    scratch = Path(tempfile.mkdtemp(prefix=f"stage-{stage.id}-", dir=context.scratch_dir))
+    scratch = Path(tempfile.mkdtemp(prefix=f"stage-{stage.id}-", dir=context.settings.scratch_dir))
     checkpoint = StoredCheckpoint(
         context.sessions, context.store, stage.id, stage.resume_artifact, context.settings.stage_checkpoint_s
     )

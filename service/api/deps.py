@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from collections.abc import Callable, Coroutine, Iterator
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 from fastapi import Depends, Request
@@ -37,13 +36,6 @@ class Services:
     traffic: ActTraffic
     keys: KeyCache
     auth_enabled: bool
-
-    @property
-    def scratch_dir(self) -> Path:
-        """Temporary area for uploads and checkpoints being built; cleaned by whoever made the entry."""
-        path = self.settings.data_dir.expanduser() / "tmp"
-        path.mkdir(parents=True, exist_ok=True)
-        return path
 
 
 def services(request: Request) -> Services:

@@ -66,6 +66,14 @@ class Settings(BaseSettings):
         """True when the broker is the SQLite transport, so the API process should start a worker."""
         return self.broker_url.startswith("sqla+sqlite")
 
+    @property
+    def scratch_dir(self) -> Path:
+        """Temporary area for uploads, checkpoints being built and stages being trained, shared by the
+        API and the worker; whoever makes an entry removes it."""
+        path = self.data_dir.expanduser() / "tmp"
+        path.mkdir(parents=True, exist_ok=True)
+        return path
+
     def ensure_dirs(self) -> None:
         """Create the directories the embedded defaults point into."""
         self.data_dir.expanduser().mkdir(parents=True, exist_ok=True)

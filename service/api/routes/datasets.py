@@ -70,7 +70,7 @@ def upload_dataset(
     row = policy_by_name(session, policy)
     filename = file.filename or "upload"
     kind = dataset_format(filename)
-    scratch = Path(tempfile.mkdtemp(prefix="upload-", dir=svc.scratch_dir))
+    scratch = Path(tempfile.mkdtemp(prefix="upload-", dir=svc.settings.scratch_dir))
     try:
         received = receive(file, scratch)
         path, sha256, size = received.path, received.sha256, received.size

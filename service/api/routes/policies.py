@@ -130,7 +130,7 @@ def create_policy(
 ) -> Policy:
     _check_new_name(session, body.name)
     model = _new_base(body)
-    scratch = Path(tempfile.mkdtemp(prefix="policy-", dir=svc.scratch_dir))
+    scratch = Path(tempfile.mkdtemp(prefix="policy-", dir=svc.settings.scratch_dir))
     try:
         save_base(model, scratch / "base")
         return _record(session, svc, principal, body.name, body.description, scratch / "base", model)
@@ -171,7 +171,7 @@ def import_policy(
         raise ApiError(
             415, "unsupported_format", f"{filename!r}: upload the checkpoint as .tar, .tar.gz or .zip"
         )
-    scratch = Path(tempfile.mkdtemp(prefix="import-", dir=svc.scratch_dir))
+    scratch = Path(tempfile.mkdtemp(prefix="import-", dir=svc.settings.scratch_dir))
     try:
         archive = receive(file, scratch).path
         root = _checkpoint_root(safe_extract(archive, scratch / "content"))
