@@ -84,7 +84,8 @@ class StageMonitor:
     def _tick(self) -> None:
         with self._lock:
             latest = self._latest
-        # Written every tick, changed or not: whether it was says whether the stage is still running.
+        # Written every tick, changed or not: a write that finds the stage no longer running means
+        # it was cancelled.
         with self.sessions() as session:
             written = lifecycle.report_progress(session, self.stage_id, latest)
             session.commit()
