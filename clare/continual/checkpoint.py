@@ -188,10 +188,12 @@ def new_base(config: PolicyConfig, clare: ClareConfig, *, seed: int = 0) -> Clar
         return ClarePolicy(FlowMatchingPolicy(config), clare)
 
 
-def import_base(source: str | Path, directory: str | Path, clare: Callable[[], ClareConfig]) -> ClarePolicy:
+def import_base(
+    source: str | Path, directory: str | Path, wrap_config: Callable[[], ClareConfig]
+) -> ClarePolicy:
     """Version 0 from a checkpoint directory, written at ``directory``: a CLARE base (``clare.json``
     beside the policy files) as it is, or a plain policy checkpoint (``save_pretrained``) wrapped with
-    the configuration ``clare()`` gives, asked for only then. Loaded completely either way, so a
+    the configuration ``wrap_config()`` gives, asked for only then. Loaded completely either way, so a
     checkpoint that does not load raises here, before anything is written."""
     source = Path(source)
     if (source / CLARE_NAME).is_file():
@@ -200,6 +202,6 @@ def import_base(source: str | Path, directory: str | Path, clare: Callable[[], C
         return model
     from clare.policy.modeling import FlowMatchingPolicy
 
-    model = ClarePolicy(FlowMatchingPolicy.from_pretrained(source), clare())
+    model = ClarePolicy(FlowMatchingPolicy.from_pretrained(source), wrap_config())
     save_base(model, directory)
     return model
