@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from collections.abc import Callable, Coroutine, Iterator
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 from fastapi import Depends, Request
@@ -21,6 +20,7 @@ from service.metrics import Metrics
 from service.registry.models import AuditEntry, Policy
 from service.serving import ServingPool
 from service.store import ArtifactStore
+from service.traffic import ActTraffic
 
 
 @dataclass
@@ -33,15 +33,9 @@ class Services:
     queue: StageQueue
     pool: ServingPool
     metrics: Metrics
+    traffic: ActTraffic
     keys: KeyCache
     auth_enabled: bool
-
-    @property
-    def scratch_dir(self) -> Path:
-        """Temporary area for uploads and checkpoints being built; cleaned by whoever made the entry."""
-        path = self.settings.data_dir.expanduser() / "tmp"
-        path.mkdir(parents=True, exist_ok=True)
-        return path
 
 
 def services(request: Request) -> Services:
