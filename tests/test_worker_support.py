@@ -15,10 +15,11 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import pytest
 from safetensors.torch import load_file
 from sqlalchemy import func, select
 
-from clare.continual import load_version
+from clare.continual import ClareConfig, load_version
 from clare.data import FeatureSchema
 from service.core.config import Settings
 from service.registry.models import Adapter, Discriminator, Policy, Stage, StageZScore
@@ -107,6 +108,9 @@ def check_registry_matches_checkpoints(settings: Settings, store: Any, policy_na
                 prefix = f"layers.{key}.discriminators.{stage.index - 1}."
                 assert row.running_mean == float(tensors[prefix + "error_mean"])
                 assert row.running_std == float(tensors[prefix + "error_std"])
+                ratio = ClareConfig.from_dict(manifest["config"]).std_floor_ratio
+                floored = max(row.running_std, ratio * row.running_mean, 1e-6)
+                assert row.effective_std == pytest.approx(floored, rel=1e-6)
                 if layer["expanded"]:
                     expected_adapters += 1
                     assert adapters[(name, layer["link"])].stage_id == stage.id

@@ -281,7 +281,6 @@ def _record_modules(session: Session, stage: Stage, record: StageRecord) -> None
         (row.layer, row.index): row.id
         for row in session.scalars(select(Adapter).where(Adapter.policy_id == stage.policy_id))
     }
-    # Discriminator j of a layer belongs to stage j + 1.
     previous = {
         (row.layer, index): row.id
         for row, index in session.execute(
@@ -301,15 +300,16 @@ def _record_modules(session: Session, stage: Stage, record: StageRecord) -> None
                 stage_id=stage.id,
                 running_mean=layer.error_mean,
                 running_std=layer.error_std,
+                effective_std=layer.error_std_effective,
                 adapter_id=adapters[link],
                 auxiliary=not layer.expanded,
             )
         )
-        for j, (z, error) in enumerate(zip(layer.z_scores, layer.mean_errors, strict=True)):
-            discriminator = previous.get((layer.name, j + 1))
+        for earlier, z, error in layer.evidence():
+            discriminator = previous.get((layer.name, earlier))
             if discriminator is None:
                 raise RuntimeError(
-                    f"layer {layer.name!r}: no registry row for the discriminator of stage {j + 1}"
+                    f"layer {layer.name!r}: no registry row for the discriminator of stage {earlier}"
                 )
             session.add(
                 StageZScore(

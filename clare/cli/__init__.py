@@ -1,1 +1,1 @@
-"""Command groups of the ``clare`` CLI that belong to the library (registered by ``service.cli``)."""
+"""Command groups of the ``clare`` CLI that belong to the library (registered by ``clare_cli``)."""

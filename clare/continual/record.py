@@ -29,6 +29,14 @@ class LayerRecord:
     # (mean, std) of the discriminators that existed before the stage: the statistics behind z_scores
     prior_statistics: list[list[float]] = field(default_factory=list)
 
+    def evidence(self) -> list[tuple[int, float, float]]:
+        """(stage, z-score, mean error) of every discriminator that existed before the stage, in order:
+        the discriminator of stage j said z_scores[j - 1] about this stage's data."""
+        return [
+            (stage, z, error)
+            for stage, (z, error) in enumerate(zip(self.z_scores, self.mean_errors, strict=True), 1)
+        ]
+
 
 @dataclass
 class StageRecord:

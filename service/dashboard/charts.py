@@ -205,7 +205,9 @@ def links(layers: Sequence[str], adapters: Sequence[AdapterView], links: Sequenc
                 f'<text x="{dx}" y="{d_y + 4}" text-anchor="middle" font-size="10">D{link.stage}</text>'
                 f"<title>discriminator of stage {link.stage} → adapter {link.adapter}"
                 f"{' (auxiliary)' if link.auxiliary else ''}; error mean {link.running_mean:.4g}, "
-                f"std {link.running_std:.4g}</title></g>"
+                f"std {link.running_std:.4g}"
+                + ("" if link.effective_std is None else f", effective std {link.effective_std:.4g}")
+                + "</title></g>"
             )
         for adapter in (a for a in adapters if a.layer == layer):
             ax = left + col * (adapter.stage - 0.5)

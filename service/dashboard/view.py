@@ -110,6 +110,7 @@ class LinkView:
     auxiliary: bool
     running_mean: float
     running_std: float
+    effective_std: float | None = None
 
 
 @dataclass(frozen=True)
@@ -314,6 +315,7 @@ def policy_page(session: Session, policy: Policy) -> PolicyPage:
             auxiliary=d.auxiliary,
             running_mean=d.running_mean,
             running_std=d.running_std,
+            effective_std=d.effective_std,
         )
         for d, stage_index, adapter_index in session.execute(
             select(Discriminator, Stage.index, Adapter.index)

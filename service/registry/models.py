@@ -155,6 +155,8 @@ class Discriminator(TimestampMixin, Base):
     stage_id: Mapped[int] = mapped_column(ForeignKey("stages.id", ondelete="CASCADE"), nullable=False)
     running_mean: Mapped[float] = mapped_column(Float, nullable=False)
     running_std: Mapped[float] = mapped_column(Float, nullable=False)
+    # what z-scores divide by: running_std floored at a share of running_mean; None before revision 0005
+    effective_std: Mapped[float | None] = mapped_column(Float, nullable=True)
     adapter_id: Mapped[int] = mapped_column(ForeignKey("adapters.id"), nullable=False)
     auxiliary: Mapped[bool] = mapped_column(Boolean, nullable=False)
 

@@ -31,6 +31,7 @@ class DiscriminatorOut(BaseModel):
                     "stage": 2,
                     "running_mean": 0.12,
                     "running_std": 0.03,
+                    "effective_std": 0.03,
                     "adapter_id": 1,
                     "adapter_index": 0,
                     "auxiliary": True,
@@ -44,6 +45,10 @@ class DiscriminatorOut(BaseModel):
     stage: int
     running_mean: float
     running_std: float
+    effective_std: float | None = Field(
+        description="The standard deviation z-scores divide by: running_std, but at least "
+        "std_floor_ratio x running_mean; null for discriminators recorded before it was stored."
+    )
     adapter_id: int
     adapter_index: int = Field(description="Index (within the layer) of the adapter it routes to.")
     auxiliary: bool = Field(description="True when the stage added no adapter here and linked an old one.")

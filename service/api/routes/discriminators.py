@@ -39,6 +39,7 @@ def list_discriminators(
             stage=stage,
             running_mean=d.running_mean,
             running_std=d.running_std,
+            effective_std=d.effective_std,
             adapter_id=d.adapter_id,
             adapter_index=adapter_index,
             auxiliary=d.auxiliary,
