@@ -195,7 +195,7 @@ def test_novelty_is_bounded_and_higher_for_a_new_task(with_text: dict) -> None:
     assert with_text["model"].layer("proj_text").near_constant()  # left out of the novelty score
     for report in (known, new):
         novelty = report.novelty()
-        assert bool(((novelty >= 0) & (novelty < 1)).all()) and bool(torch.isfinite(novelty).all())
+        assert bool(((novelty >= 0) & (novelty <= 1)).all()) and bool(torch.isfinite(novelty).all())
     assert float(new.novelty().median()) > float(known.novelty().quantile(0.9))
 
 

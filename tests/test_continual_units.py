@@ -313,9 +313,10 @@ def test_report_sample_is_json_ready_with_consistent_choices() -> None:
         )
         for n, v in sample["layers"].items()
     ]  # synthetic statistics: std >= 0.5 > 0.1 * mean, so the floor is not in play
-    expected = math.tanh(max(0.0, float(np.sort(familiar)[(len(familiar) - 1) // 2])) / 5.0)
+    middle = float(np.sort(familiar)[(len(familiar) - 1) // 2])
+    expected = math.tanh(math.atanh(0.5) * max(0.0, middle) / 10.0)  # 0.5 at z = 10
     assert sample["novelty"] == pytest.approx(expected, rel=1e-4)
-    assert all(0.0 <= float(v) < 1.0 for v in report.novelty())
+    assert all(0.0 <= float(v) <= 1.0 for v in report.novelty())
     with pytest.raises(IndexError):
         report.sample(8)
 
@@ -493,3 +494,24 @@ def test_a_routed_model_saves_and_loads_every_version(tmp_path: Path) -> None:
     for n in range(1, 4):
         loaded = load_version(tmp_path / "base", dirs[:n])
         assert torch.equal(loaded.predict_action_chunk(batch, seed=1), outputs[n - 1])
+
+
+def test_novelty_is_half_at_the_documented_z_and_ignores_constant_layers() -> None:
+    from clare.continual.routing import NOVELTY_Z, LayerDecision, novelty
+
+    def decision(z: list[float], constant: bool = False) -> LayerDecision:
+        stack = StackedDiscriminators.adopt([Discriminator(2, (2,))])
+        stack.error_mean.fill_(1.0)
+        stack.error_std.fill_(1.0)
+        errors = 1.0 + torch.tensor([z])  # (J=1, B): e = mean + z * std
+        return LayerDecision(
+            torch.zeros(len(z), dtype=torch.long), 0, errors=errors, stack=stack, near_constant=constant
+        )
+
+    scores = novelty([decision([-3.0, 0.0, NOVELTY_Z, 1e6])])
+    assert scores.tolist()[:3] == pytest.approx([0.0, 0.0, 0.5]) and 0.99 < float(scores[3]) <= 1.0
+    # a constant layer's huge z is left out while a varying layer speaks
+    assert novelty([decision([1e4], constant=True), decision([0.0])]).tolist() == [0.0]
+    assert float(novelty([decision([1e4], constant=True)])[0]) > 0.99  # unless it is the only one
+    # the median of three layers: one layer alone cannot make a frame novel
+    assert novelty([decision([50.0]), decision([0.0]), decision([0.0])]).tolist() == [0.0]

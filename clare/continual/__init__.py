@@ -7,11 +7,11 @@ from clare.continual.layer import ClareLayer
 from clare.continual.policy import ClarePolicy
 from clare.continual.record import LayerRecord, StageRecord
 from clare.continual.report import RoutingReport
-from clare.continual.routing import NO_ADAPTER, NOVELTY_SCALE, LayerDecision
+from clare.continual.routing import NO_ADAPTER, NOVELTY_Z, LayerDecision
 from clare.continual.trainer import collect_features, run_stage
 
 __all__ = [
-    "NOVELTY_SCALE",
+    "NOVELTY_Z",
     "NO_ADAPTER",
     "CheckpointError",
     "ClareConfig",

@@ -25,7 +25,7 @@ class RoutingReport:
         return {name: decision.adapter for name, decision in self.layers.items()}
 
     def novelty(self) -> torch.Tensor | None:
-        """Per sample, in [0, 1): high when no learned stage fits (``clare.continual.routing.novelty``)."""
+        """Per sample, in [0, 1]: high when no learned stage fits (``clare.continual.routing.novelty``)."""
         return novelty(list(self.layers.values()))
 
     def sample(self, index: int) -> dict[str, Any]:

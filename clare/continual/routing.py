@@ -10,13 +10,16 @@ input?": at each layer, the z-score of the best-fitting discriminator, ``min_j (
 sigma_j`` with sigma the effective standard deviation, is how many of that stage's own spreads the
 input lies above that stage's typical error; 0 or less is as familiar as the stage's own frames.
 Layers whose input never varied within any stage (``near_constant``) are left out while another
-layer is available, and the median over the remaining layers combines them, so no single layer
-decides. The score is ``tanh(z / NOVELTY_SCALE)``: bounded in [0, 1), monotone in z, 0.5 at
-z = 2.75 and 0.9 at z = 7.4. ``docs/continual.md`` gives the threshold measured on CW10.
+layer is available, and the median over the remaining layers combines them (the lower of the two
+middle values for an even count), so no single layer decides. The score is
+``tanh(atanh(0.5) * z / NOVELTY_Z)`` for z > 0 and 0 otherwise: bounded in [0, 1], monotone in z,
+and 0.5 exactly where the input lies ``NOVELTY_Z`` (10) effective standard deviations above the best
+stage's typical error, which is the threshold ``docs/continual.md`` documents and measures on CW10.
 """
 
 from __future__ import annotations
 
+import math
 import threading
 from dataclasses import dataclass, field
 
@@ -26,7 +29,8 @@ from torch import nn
 from clare.continual.discriminators import StackedDiscriminators
 
 NO_ADAPTER = -1
-NOVELTY_SCALE = 5.0
+NOVELTY_Z = 10.0  # the z-score at which novelty is 0.5, the documented threshold
+_NOVELTY_SLOPE = math.atanh(0.5) / NOVELTY_Z
 
 
 @dataclass
@@ -105,7 +109,7 @@ def novelty(decisions: list[LayerDecision]) -> torch.Tensor | None:
     if not z:
         return None
     median = torch.stack(z).median(0).values if len(z) > 1 else z[0]
-    return torch.tanh(median.clamp_min(0.0) / NOVELTY_SCALE)
+    return torch.tanh(median.clamp_min(0.0) * _NOVELTY_SLOPE)
 
 
 @dataclass
