@@ -3,7 +3,8 @@
 For 1, 10 and 40 synthesised stages (adapters and discriminators of the paper's sizes, random
 weights, no training) it times ``predict_action_chunk`` at batch 1 and 64 and divides by the base
 policy's latency measured in the same run. Beside it runs the reference implementation's scheme:
-samples one by one, re-routed at every integration step. Target: <= 1.10x at 40 stages, batch 1.
+samples one by one, re-routed at every integration step. Target: <= 1.05x by the ratio of medians at
+40 stages, batch 1, with the default CLARE configuration (``--clare small``).
 
 Where the time goes at batch 1 on a CPU: memory traffic, not arithmetic. The one routing call per
 observation reads every discriminator of every layer, so it grows with the stages and with the
@@ -39,7 +40,7 @@ from clare.policy import FlowMatchingPolicy, PolicyConfig
 
 STAGES = (1, 10, 40)
 BATCHES = (1, 64)
-TARGET = 1.10
+TARGET = 1.05  # CLARE / base, ratio of the medians, 40 stages, batch 1
 
 
 def make_base(preset: str, camera: int) -> FlowMatchingPolicy:
@@ -80,7 +81,7 @@ def synthesize_stages(model: ClarePolicy, stages: int, seed: int) -> None:
                 for k in layer.adapters_of_stage(stage):
                     for p in layer.adapters[k].parameters():
                         p.normal_(0.0, 0.02)
-                discriminator = layer.discriminators[stage - 1]
+                discriminator = layer.discriminator_of(stage)
                 discriminator.error_mean.fill_(float(rng.uniform(1, 3)))
                 discriminator.error_std.fill_(float(rng.uniform(0.5, 1)))
 
@@ -271,11 +272,11 @@ def main(argv: list[str] | None = None) -> int:
         print(" ".join(f"{v:>12}" for v in table_row(r)))
     for r in rows:
         if r["stages"] == 40 and r["batch"] == 1:
-            verdict = "meets" if r["clare_ratio"] <= TARGET else "misses"
+            verdict = "meets" if r["clare_ratio_median"] <= TARGET else "misses"
             print(
                 f"camera={r['camera']}px clare={r['clare']}, 40 stages, batch 1: "
-                f"{r['clare_ratio']:.3f}x the base, {r['clare_ratio_median']:.3f}x by medians "
-                f"({verdict} {TARGET:.2f}x)"
+                f"{r['clare_ratio_median']:.3f}x the base by medians, {r['clare_ratio']:.3f}x on the "
+                f"fastest repeat ({verdict} {TARGET:.2f}x by medians)"
             )
     if args.json is not None:
         args.json.write_text(

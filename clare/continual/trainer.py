@@ -231,7 +231,9 @@ def run_stage(
     )
     plans = plan_expansion(stage, evidence, config.gamma)
     lap("evidence")
-    model.grow(stage, plans)
+    with torch.random.fork_rng(devices=[]):  # new modules' initial weights depend on the stage alone
+        torch.manual_seed(stage_seed(config.seed, stage, 3))
+        model.grow(stage, plans)
     try:
         outcome = _train_adapters(model, frames, stage, config, progress, checkpoint)
         lap("adapters")
