@@ -201,9 +201,9 @@ def test_total_frames_must_match_data(written: Path) -> None:
     _raises(written, "corrupt_file", "total_frames=13")
 
 
-def test_video_encoded_feature_is_rejected(written: Path) -> None:
+def test_video_feature_without_its_file_is_named(written: Path) -> None:
     _edit_info(written, lambda info: info["features"]["observation.images.wrist"].update(dtype="video"))
-    _raises(written, "schema_mismatch", "observation.images.wrist", "video")
+    _raises(written, "corrupt_file", "video_path")
 
 
 def test_undecodable_image_is_named(written: Path) -> None:

@@ -144,7 +144,6 @@ def test_missing_path_and_unknown_file_type(tmp_path: Path) -> None:
         (FeatureSchema(3, 7, {"front": (8, 8)}), ("action", "(7,)", "(2,)")),
         (FeatureSchema(3, 2, {"front": (8, 8), "wrist": (8, 8)}), ("observation.images.wrist", "expects")),
         (FeatureSchema(3, 2, {"front": (16, 16)}), ("observation.images.front", "(16, 16, 3)", "(8, 8, 3)")),
-        (FeatureSchema(3, 2, {}), ("observation.images.front", "does not use")),
     ],
 )
 def test_schema_mismatch_names_the_feature(
@@ -155,6 +154,21 @@ def test_schema_mismatch_names_the_feature(
     assert caught.value.code == "schema_mismatch"
     for fragment in fragments:
         assert fragment in str(caught.value), (fragment, str(caught.value))
+
+
+def test_a_camera_the_policy_does_not_use_is_reported_not_refused(lerobot_dir: Path, tmp_path: Path) -> None:
+    state_only = FeatureSchema(3, 2)
+    for source in (lerobot_dir, _hdf5(tmp_path)):
+        loaded = load_dataset(source, schema=state_only)
+        assert loaded.schema == state_only
+        assert all(not episode.images for episode in loaded.episodes)
+        assert loaded.ignored == {"observation.images.front": "a camera the policy does not use"}
+
+
+def _hdf5(tmp_path: Path) -> Path:
+    path = tmp_path / "demo.hdf5"
+    write_hdf5(tiny_dataset(), path)
+    return path
 
 
 def test_matching_schema_passes(lerobot_dir: Path) -> None:

@@ -26,11 +26,16 @@ class Episode:
 
 @dataclass
 class EpisodeDataset:
-    """A set of episodes sharing one feature schema."""
+    """A set of episodes sharing one feature schema.
+
+    ``ignored`` names each feature the file held that the schema does not use, with the reason: what
+    an upload reports back, so nothing is dropped silently.
+    """
 
     schema: FeatureSchema
     episodes: list[Episode]
     fps: int = 20
+    ignored: dict[str, str] = field(default_factory=dict)
 
     @property
     def tasks(self) -> list[str]:

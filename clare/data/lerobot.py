@@ -5,16 +5,22 @@ templates), ``meta/tasks.parquet`` (task strings as the pandas index, ``task_ind
 ``meta/episodes/chunk-000/file-000.parquet`` (one row per episode: length, tasks, where its frames
 are), ``meta/stats.json`` and ``data/chunk-000/file-000.parquet`` with one row per frame.
 
-Camera streams are stored the way LeRobot stores ``dtype: "image"`` features: a struct
-``{"bytes": PNG, "path": null}`` per frame inside the parquet. LeRobot's default, ``dtype: "video"``
-(mp4 files under ``videos/``), needs a video decoder we do not depend on: such datasets are
-rejected with a DatasetError naming the video feature, so re-export them with images.
+Camera streams are written the way LeRobot stores ``dtype: "image"`` features: a struct
+``{"bytes": PNG, "path": null}`` per frame inside the parquet. Reading also takes LeRobot's default,
+``dtype: "video"`` (one mp4 per camera and file under ``videos/``, located by ``info.json``'s
+``video_path`` and each episode's ``videos/<key>/{chunk_index,file_index,from_timestamp}``), decoded
+by :mod:`clare.data.video` at the frames' ``timestamp`` s.
+
+The reader reads what it is asked for: the state is the concatenation of ``state_keys`` (default
+``observation.state``), and only the cameras in ``cameras`` (default: all) are decoded. Every other
+feature is named in the dataset's ``ignored`` map, with the reason, and costs nothing to read.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from io import BytesIO
 from pathlib import Path
 from typing import Any
@@ -28,7 +34,7 @@ from tqdm import tqdm
 
 from clare.data.episodes import Episode, EpisodeDataset
 from clare.data.errors import DatasetError
-from clare.data.schema import ACTION, IMAGE_PREFIX, STATE, FeatureSchema
+from clare.data.schema import ACTION, IMAGE_PREFIX, OBSERVATION_PREFIX, STATE, FeatureSchema
 from clare.staging import staged_directory
 
 CODEBASE_VERSION = "v3.0"
@@ -331,27 +337,42 @@ def _write_json(path: Path, data: dict[str, Any]) -> None:
 
 @dataclass(frozen=True)
 class _Layout:
-    """What info.json promises: the feature schema, the dtypes on disk and the totals."""
+    """What info.json promises for the features read: the schema, dtypes on disk, totals, videos."""
 
     schema: FeatureSchema
     fps: int
     dtypes: dict[str, str]
     total_episodes: int | None
     total_frames: int | None
+    videos: frozenset[str] = frozenset()  # cameras stored as video
+    video_path: str = ""
+    ignored: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def vector_keys(self) -> list[str]:
+        return [*self.schema.state_key_names, ACTION]
 
 
-def read_lerobot(root: Path, *, progress: bool = False, max_bytes: int = DEFAULT_MAX_BYTES) -> EpisodeDataset:
+def read_lerobot(
+    root: Path,
+    *,
+    state_keys: Sequence[str] | None = None,
+    cameras: Sequence[str] | None = None,
+    progress: bool = False,
+    max_bytes: int = DEFAULT_MAX_BYTES,
+) -> EpisodeDataset:
     """Read and validate a LeRobot v3 dataset directory.
 
-    Checks that info.json exists and parses, that ``observation.state`` and ``action`` are present
-    with the declared shapes and float dtypes, that every camera is an ``image`` feature (``video``
-    is rejected), that values are finite and that episode lengths agree with ``meta/episodes``.
+    Checks that info.json exists and parses, that the ``state_keys`` (default ``observation.state``)
+    and ``action`` are present with the declared shapes and float dtypes, that each camera read is an
+    ``image`` or ``video`` feature of (height, width, 3), that values are finite and that episode
+    lengths agree with ``meta/episodes``. ``cameras`` selects the cameras read (default: all).
     ``max_bytes`` bounds the unpacked size of the parquet data, read from its metadata first.
     """
     root = Path(root)
-    layout = _read_info(root)
+    layout = _read_info(root, list(state_keys) if state_keys else [STATE], cameras)
     tasks = _read_tasks(root)
-    episodes_meta = _read_episodes_meta(root)
+    episodes_meta = _read_episodes_meta(root, sorted(layout.videos))
     table = _read_data(root, layout, max_bytes)
     columns = _frame_columns(table, layout)
     order = np.lexsort((columns["frame_index"], columns["episode_index"]))
@@ -378,6 +399,7 @@ def read_lerobot(root: Path, *, progress: bool = False, max_bytes: int = DEFAULT
         )
 
     episodes = []
+    spans: list[tuple[np.ndarray, str]] = []
     for position, episode_index in enumerate(
         tqdm(listed, desc="read LeRobot v3", unit="episode", disable=not progress)
     ):
@@ -405,16 +427,23 @@ def read_lerobot(root: Path, *, progress: bool = False, max_bytes: int = DEFAULT
         images = {
             cam: _decode_images(table.column(layout.schema.image_key(cam)), rows, layout, cam, where)
             for cam in layout.schema.camera_names
+            if cam not in layout.videos
         }
+        spans.append((rows, where))
+        state = np.concatenate([columns[key][rows] for key in layout.schema.state_key_names], axis=1)
         episodes.append(
             Episode(
                 task=tasks[task_id],
-                state=columns[STATE][rows].astype(np.float32),
+                state=state.astype(np.float32),
                 action=columns[ACTION][rows].astype(np.float32),
                 images=images,
             )
         )
-    dataset = EpisodeDataset(schema=layout.schema, episodes=episodes, fps=layout.fps)
+    if layout.videos:
+        _VideoFrames(root, layout, episodes_meta, table).fill(episodes, spans)
+    dataset = EpisodeDataset(
+        schema=layout.schema, episodes=episodes, fps=layout.fps, ignored=dict(layout.ignored)
+    )
     dataset.validate()
     return dataset
 
@@ -428,7 +457,7 @@ def _read_json(path: Path, what: str) -> Any:
         raise DatasetError("corrupt_file", f"{what} is not valid JSON: {error}") from None
 
 
-def _read_info(root: Path) -> _Layout:
+def _read_info(root: Path, state_keys: list[str], wanted_cameras: Sequence[str] | None) -> _Layout:
     info = _read_json(root / INFO_PATH, INFO_PATH)
     if not isinstance(info, dict) or not isinstance(info.get("features"), dict):
         raise DatasetError("corrupt_file", f"{INFO_PATH} has no 'features' object")
@@ -446,10 +475,12 @@ def _read_info(root: Path) -> _Layout:
     features: dict[str, Any] = info["features"]
     dims: dict[str, int] = {}
     dtypes: dict[str, str] = {}
-    for name in (STATE, ACTION):
+    for name in (*state_keys, ACTION):
         spec = features.get(name)
         if not isinstance(spec, dict):
-            raise DatasetError("schema_mismatch", f"{INFO_PATH} has no feature {name!r}")
+            raise DatasetError(
+                "schema_mismatch", f"{INFO_PATH} has no feature {name!r}{_offer(features, name)}"
+            )
         dtype = spec.get("dtype")
         if dtype not in _FLOAT_TYPES:
             raise DatasetError(
@@ -462,19 +493,25 @@ def _read_info(root: Path) -> _Layout:
             )
         dims[name] = shape[0]
         dtypes[name] = dtype
+    all_cameras = {name.removeprefix(IMAGE_PREFIX) for name in features if name.startswith(IMAGE_PREFIX)}
+    read = sorted(all_cameras) if wanted_cameras is None else list(wanted_cameras)
     cameras: dict[str, tuple[int, int]] = {}
-    for name, spec in features.items():
-        if not name.startswith(IMAGE_PREFIX):
-            continue
-        dtype = spec.get("dtype") if isinstance(spec, dict) else None
-        if dtype == "video":
+    videos = set()
+    for cam in read:
+        name = IMAGE_PREFIX + cam
+        spec = features.get(name)
+        if not isinstance(spec, dict):
+            present = sorted(IMAGE_PREFIX + c for c in all_cameras)
             raise DatasetError(
                 "schema_mismatch",
-                f"feature {name!r} is video-encoded (dtype 'video'); only 'image' features stored in the "
-                "parquet files can be read: re-export the dataset without videos",
+                f"{name}: the policy expects this camera, the dataset has {present}; record it, or use a "
+                "policy without it",
             )
-        if dtype != "image":
-            raise DatasetError("schema_mismatch", f"feature {name!r} has dtype {dtype!r}, expected 'image'")
+        dtype = spec.get("dtype")
+        if dtype not in ("image", "video"):
+            raise DatasetError(
+                "schema_mismatch", f"feature {name!r} has dtype {dtype!r}, expected 'image' or 'video'"
+            )
         shape = _shape(spec, name)
         names = spec.get("names") or []
         channel_first = len(names) == 3 and str(names[0]).startswith("channel")
@@ -483,15 +520,60 @@ def _read_info(root: Path) -> _Layout:
             raise DatasetError(
                 "schema_mismatch", f"feature {name!r} has shape {shape}, expected (height, width, 3)"
             )
-        cameras[name.removeprefix(IMAGE_PREFIX)] = (hwc[0], hwc[1])
-    schema = FeatureSchema(state_dim=dims[STATE], action_dim=dims[ACTION], cameras=cameras)
+        cameras[cam] = (hwc[0], hwc[1])
+        if dtype == "video":
+            videos.add(cam)
+    video_path = info.get("video_path")
+    if videos and not isinstance(video_path, str):
+        raise DatasetError("corrupt_file", f"{INFO_PATH} has video features but no 'video_path' template")
+    ignored = _ignored(features, [*state_keys, ACTION], set(cameras))
+    schema = FeatureSchema(
+        state_dim=sum(dims[key] for key in state_keys),
+        action_dim=dims[ACTION],
+        cameras=cameras,
+        state_keys=tuple((key, dims[key]) for key in state_keys),
+    )
     return _Layout(
         schema=schema,
         fps=fps,
         dtypes=dtypes,
         total_episodes=_optional_int(info, "total_episodes"),
         total_frames=_optional_int(info, "total_frames"),
+        videos=frozenset(videos),
+        video_path=video_path if videos else "",
+        ignored=ignored,
     )
+
+
+def _offer(features: dict[str, Any], missing: str) -> str:
+    """A hint naming the dataset's state-like features when one the reader needs is missing."""
+    if not missing.startswith(OBSERVATION_PREFIX):
+        return ""
+    vectors = sorted(
+        name
+        for name, spec in features.items()
+        if name.startswith(OBSERVATION_PREFIX) and not name.startswith(IMAGE_PREFIX)
+    )
+    return f" (its observation vectors: {vectors}); build the state from those keys instead"
+
+
+def _ignored(features: dict[str, Any], used: list[str], cameras: set[str]) -> dict[str, str]:
+    """Every feature of info.json that is neither read nor one of LeRobot's frame indices, with why."""
+    state = [key for key in used if key != ACTION]
+    ignored = {}
+    for name in sorted(features):
+        if name in used or name in _INDEX_FEATURES:
+            continue
+        if name.startswith(IMAGE_PREFIX):
+            if name.removeprefix(IMAGE_PREFIX) in cameras:
+                continue
+            reason = "a camera the policy does not use"
+        elif name.startswith(OBSERVATION_PREFIX):
+            reason = f"not one of the state keys {state}"
+        else:
+            reason = "not an observation, action or frame index"
+        ignored[name] = reason
+    return ignored
 
 
 def _shape(spec: dict[str, Any], name: str) -> tuple[int, ...]:
@@ -531,18 +613,34 @@ def _read_tasks(root: Path) -> dict[int, str]:
     return dict(zip(indices, texts, strict=True))
 
 
-def _read_episodes_meta(root: Path) -> dict[str, list[int]]:
-    """Episode indices and lengths from meta/episodes, checked against their frame spans if given."""
+def _read_episodes_meta(root: Path, video_cameras: list[str]) -> dict[str, list[Any]]:
+    """Episode indices and lengths from meta/episodes, checked against their frame spans if given,
+    and for each video camera where its frames are (``videos/<key>/...`` columns)."""
     paths = sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
     if not paths:
         raise DatasetError("corrupt_file", "meta/episodes/ has no parquet files")
-    listed: dict[str, list[int]] = {"episode_index": [], "length": []}
+    listed: dict[str, list[Any]] = {"episode_index": [], "length": []}
+    video_columns = [
+        f"videos/{IMAGE_PREFIX}{cam}/{part}"
+        for cam in video_cameras
+        for part in ("chunk_index", "file_index", "from_timestamp")
+    ]
+    listed.update({column: [] for column in video_columns})
     span = ("dataset_from_index", "dataset_to_index")
     for path in paths:
         what = str(path.relative_to(root))
         table = _read_parquet(path, what)
+        for column in video_columns:
+            if column not in table.column_names:
+                raise DatasetError("corrupt_file", f"{what} has no {column!r} column for its video")
+            values = table.column(column).to_pylist()
+            number = float if column.endswith("timestamp") else int
+            if not all(isinstance(v, number) and not isinstance(v, bool) and v >= 0 for v in values):
+                kind = "non-negative numbers" if number is float else "non-negative integers"
+                raise DatasetError("corrupt_file", f"{what}: {column!r} must hold {kind}")
+            listed[column].extend(values)
         values = {}
-        for column in (*listed, *span):
+        for column in ("episode_index", "length", *span):
             if column not in table.column_names:
                 if column in span:
                     continue
@@ -560,7 +658,7 @@ def _read_episodes_meta(root: Path) -> dict[str, list[int]]:
                         f"episode {episode}: meta/episodes spans frames {low}..{high} "
                         f"but gives length {length}",
                     )
-        for column in listed:
+        for column in ("episode_index", "length"):
             listed[column].extend(values[column])
     return listed
 
@@ -570,8 +668,10 @@ def _read_data(root: Path, layout: _Layout, max_bytes: int) -> pa.Table:
     if not paths:
         raise DatasetError("corrupt_file", "data/ has no parquet files")
     resolved_root = root.resolve()
-    names = [STATE, *(layout.schema.image_key(c) for c in layout.schema.camera_names), ACTION]
-    names += ["episode_index", "frame_index", "task_index"]
+    images = [layout.schema.image_key(c) for c in layout.schema.camera_names if c not in layout.videos]
+    names = [*layout.vector_keys, *images, "episode_index", "frame_index", "task_index"]
+    if layout.videos:
+        names.append("timestamp")
     tables = []
     total = 0
     for path in paths:
@@ -610,9 +710,9 @@ def _read_data(root: Path, layout: _Layout, max_bytes: int) -> pa.Table:
 
 def _frame_columns(table: pa.Table, layout: _Layout) -> dict[str, np.ndarray]:
     columns = {name: _integer_column(table, name) for name in ("episode_index", "frame_index", "task_index")}
-    for name in (STATE, ACTION):
-        dim = layout.schema.state_dim if name == STATE else layout.schema.action_dim
-        columns[name] = _vector_column(table, name, dim, layout.dtypes[name])
+    dims = dict((*layout.schema.state_keys, (ACTION, layout.schema.action_dim)))
+    for name in layout.vector_keys:
+        columns[name] = _vector_column(table, name, dims[name], layout.dtypes[name])
     return columns
 
 
@@ -689,3 +789,57 @@ def _decode_images(
                     "corrupt_file", f"{where}: {name} frame {i} cannot be decoded: {error}"
                 ) from None
     return frames
+
+
+class _VideoFrames:
+    """The video cameras' frames: each video file is decoded once, for all the episodes it holds."""
+
+    def __init__(
+        self, root: Path, layout: _Layout, episodes_meta: dict[str, list[Any]], table: pa.Table
+    ) -> None:
+        self.root = root
+        self.layout = layout
+        self.meta = episodes_meta
+        self.timestamps = table.column("timestamp").to_numpy().astype(np.float64)
+        self.tolerance_s = 0.25 / layout.fps
+
+    def fill(self, episodes: list[Episode], spans: list[tuple[np.ndarray, str]]) -> None:
+        """Set ``images[cam]`` of every episode (in meta/episodes order, rows ``spans``) for each video."""
+        from clare.data.video import decode_at
+
+        for cam in sorted(self.layout.videos):
+            key = IMAGE_PREFIX + cam
+            files: dict[tuple[int, int], list[int]] = {}
+            for position in range(len(episodes)):
+                location = (
+                    int(self.meta[f"videos/{key}/chunk_index"][position]),
+                    int(self.meta[f"videos/{key}/file_index"][position]),
+                )
+                files.setdefault(location, []).append(position)
+            for (chunk, file), positions in files.items():
+                relative = self._video_file(key, chunk, file)
+                path = self.root / relative
+                where = spans[positions[0]][1]
+                if not path.is_file():
+                    raise DatasetError("corrupt_file", f"{where}: {relative} is missing")
+                if not path.resolve().is_relative_to(self.root.resolve()):
+                    raise DatasetError("unsafe_archive", f"{relative} links outside the dataset directory")
+                times = [
+                    float(self.meta[f"videos/{key}/from_timestamp"][p]) + self.timestamps[spans[p][0]]
+                    for p in positions
+                ]
+                frames = decode_at(
+                    path, np.concatenate(times), self.layout.schema.cameras[cam], self.tolerance_s, relative
+                )
+                offset = 0
+                for position, wanted in zip(positions, times, strict=True):
+                    episodes[position].images[cam] = frames[offset : offset + len(wanted)]
+                    offset += len(wanted)
+
+    def _video_file(self, key: str, chunk: int, file: int) -> str:
+        try:
+            return self.layout.video_path.format(video_key=key, chunk_index=chunk, file_index=file)
+        except (KeyError, IndexError, ValueError) as error:
+            raise DatasetError(
+                "corrupt_file", f"{INFO_PATH}'s video_path cannot be filled in: {error}"
+            ) from None

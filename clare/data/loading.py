@@ -2,12 +2,16 @@
 
 ``load_dataset`` takes a LeRobot v3 directory, an HDF5 file or an archive of either; the result
 is always a validated EpisodeDataset, optionally checked against the schema a policy was built for.
+Given that schema, only what the policy uses is read (its state keys, its cameras); everything else
+the file holds is listed in the dataset's ``ignored`` map.
 """
 
 from __future__ import annotations
 
 import hashlib
 import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -23,31 +27,47 @@ HDF5_SUFFIXES = (".hdf5", ".h5")
 _BLOCK = 1 << 20
 
 
+@dataclass(frozen=True)
+class _Wanted:
+    """What to read: the state keys (None: observation.state) and cameras (None: all)."""
+
+    state_keys: Sequence[str] | None
+    cameras: Sequence[str] | None
+    progress: bool
+
+
 def load_dataset(
     path: Path,
     schema: FeatureSchema | None = None,
     *,
+    state_keys: Sequence[str] | None = None,
+    cameras: Sequence[str] | None = None,
     limits: ArchiveLimits | None = None,
     progress: bool = False,
     workdir: Path | None = None,
 ) -> EpisodeDataset:
     """Read, validate and (given ``schema``) schema-check the dataset at ``path``.
 
-    Archives are extracted with :func:`safe_extract` into a temporary directory under ``workdir``
-    (the system's temporary directory by default) that is removed afterwards; their content may sit
-    at the top level or inside one top-level folder.
+    ``schema``, a policy's, decides what is read: its state keys and its cameras. Without one,
+    ``state_keys`` (default ``observation.state``) and ``cameras`` (default all; ``()`` reads none,
+    so no video is decoded) do. Archives are extracted with :func:`safe_extract` into a temporary
+    directory under ``workdir`` (the system's temporary directory by default) that is removed
+    afterwards; their content may sit at the top level or inside one top-level folder.
     """
+    if schema is not None:
+        state_keys, cameras = schema.state_key_names, schema.camera_names
+    wanted = _Wanted(state_keys, cameras, progress)
     path = Path(path)
     if not path.exists():
         raise DatasetError("corrupt_file", f"{path} does not exist")
     if path.is_dir():
-        dataset = _load_directory(path, progress)
+        dataset = _load_directory(path, wanted)
     elif path.name.lower().endswith(HDF5_SUFFIXES):
-        dataset = read_hdf5(path, progress=progress)
+        dataset = _read_hdf5(path, wanted)
     elif archive_kind(path) is not None:
         with tempfile.TemporaryDirectory(prefix="clare-dataset-", dir=workdir) as scratch:
             root = safe_extract(path, Path(scratch) / "content", limits)
-            dataset = _load_extracted(root, progress)
+            dataset = _load_extracted(root, wanted)
     else:
         raise DatasetError(
             "corrupt_file",
@@ -59,22 +79,48 @@ def load_dataset(
     return dataset
 
 
-def _load_directory(root: Path, progress: bool) -> EpisodeDataset:
+def _read_lerobot(root: Path, wanted: _Wanted) -> EpisodeDataset:
+    return read_lerobot(root, state_keys=wanted.state_keys, cameras=wanted.cameras, progress=wanted.progress)
+
+
+def _read_hdf5(path: Path, wanted: _Wanted) -> EpisodeDataset:
+    """HDF5 files have one state; cameras not wanted are dropped after reading and reported."""
+    if wanted.state_keys and list(wanted.state_keys) != [STATE]:
+        raise DatasetError(
+            "schema_mismatch",
+            f"the state is built from {list(wanted.state_keys)}, but an HDF5 file has only {STATE!r}; "
+            "upload a LeRobot v3 dataset with those keys",
+        )
+    dataset = read_hdf5(path, progress=wanted.progress)
+    if wanted.cameras is None:
+        return dataset
+    keep = set(wanted.cameras)
+    dropped = [cam for cam in dataset.schema.camera_names if cam not in keep]
+    if not dropped:
+        return dataset
+    cameras = {cam: size for cam, size in dataset.schema.cameras.items() if cam in keep}
+    schema = replace(dataset.schema, cameras=cameras)
+    episodes = [replace(e, images={c: a for c, a in e.images.items() if c in keep}) for e in dataset.episodes]
+    ignored = {schema.image_key(cam): "a camera the policy does not use" for cam in dropped}
+    return EpisodeDataset(schema, episodes, dataset.fps, {**dataset.ignored, **ignored})
+
+
+def _load_directory(root: Path, wanted: _Wanted) -> EpisodeDataset:
     if not (root / INFO_PATH).is_file():
         raise DatasetError("corrupt_file", f"{root.name}/{INFO_PATH} is missing: not a LeRobot v3 dataset")
-    return read_lerobot(root, progress=progress)
+    return _read_lerobot(root, wanted)
 
 
-def _load_extracted(root: Path, progress: bool) -> EpisodeDataset:
+def _load_extracted(root: Path, wanted: _Wanted) -> EpisodeDataset:
     entries = [entry for entry in root.iterdir() if not entry.name.startswith(".")]
     if not (root / INFO_PATH).is_file() and len(entries) == 1 and entries[0].is_dir():
         root = entries[0]
         entries = [entry for entry in root.iterdir() if not entry.name.startswith(".")]
     if (root / INFO_PATH).is_file():
-        return read_lerobot(root, progress=progress)
+        return _read_lerobot(root, wanted)
     hdf5 = [entry for entry in entries if entry.is_file() and entry.name.lower().endswith(HDF5_SUFFIXES)]
     if len(hdf5) == 1 and len(entries) == 1:
-        return read_hdf5(hdf5[0], progress=progress)
+        return _read_hdf5(hdf5[0], wanted)
     raise DatasetError(
         "corrupt_file",
         f"the archive holds neither a LeRobot v3 dataset ({INFO_PATH}) nor a single HDF5 file, "
@@ -83,33 +129,53 @@ def _load_extracted(root: Path, progress: bool) -> EpisodeDataset:
 
 
 def check_schema(found: FeatureSchema, expected: FeatureSchema) -> None:
-    """Raise DatasetError("schema_mismatch") naming the first feature where the two schemas differ."""
-    for name, want, got in (
-        (STATE, expected.state_dim, found.state_dim),
-        (ACTION, expected.action_dim, found.action_dim),
-    ):
+    """Raise DatasetError("schema_mismatch") naming the first feature where the dataset (``found``)
+    differs from the policy (``expected``), and what to change. Cameras the dataset has beyond the
+    policy's are not a mismatch: readers skip them and list them as ignored."""
+    found_keys, expected_keys = dict(found.state_keys), dict(expected.state_keys)
+    for key, want in expected.state_keys:
+        got = found_keys.get(key)
+        if got is None:
+            raise DatasetError(
+                "schema_mismatch",
+                f"{key}: the policy builds its state from {list(expected_keys)}, the dataset's state is "
+                f"{list(found_keys)}; upload a dataset with {key!r}",
+            )
         if want != got:
             raise DatasetError(
-                "schema_mismatch", f"{name}: the policy expects shape ({want},), the dataset has ({got},)"
+                "schema_mismatch",
+                f"{key}: the policy expects shape ({want},), the dataset has ({got},); upload data of "
+                "that size, or create a policy for this robot (feature_schema.state_keys)",
             )
+    if found.state_key_names != expected.state_key_names:
+        raise DatasetError(
+            "schema_mismatch",
+            f"the policy's state is {expected.state_key_names} in that order, the dataset's "
+            f"{found.state_key_names}",
+        )
+    if expected.action_dim != found.action_dim:
+        raise DatasetError(
+            "schema_mismatch",
+            f"{ACTION}: the policy expects shape ({expected.action_dim},), the dataset has "
+            f"({found.action_dim},); actions must have the policy's size (a different robot needs its "
+            "own policy)",
+        )
     for cam in expected.camera_names:
         key = expected.image_key(cam)
         if cam not in found.cameras:
             present = [found.image_key(c) for c in found.camera_names]
             raise DatasetError(
-                "schema_mismatch", f"{key}: the policy expects this camera, the dataset has {present}"
+                "schema_mismatch",
+                f"{key}: the policy expects this camera, the dataset has {present}; record it, or "
+                "use a policy without it",
             )
         want_hw, got_hw = expected.cameras[cam], found.cameras[cam]
         if tuple(want_hw) != tuple(got_hw):
             raise DatasetError(
                 "schema_mismatch",
-                f"{key}: the policy expects shape {(*want_hw, 3)}, the dataset has {(*got_hw, 3)}",
+                f"{key}: the policy expects shape {(*want_hw, 3)}, the dataset has {(*got_hw, 3)}; "
+                "resize the images to the policy's size",
             )
-    extra = [found.image_key(cam) for cam in found.camera_names if cam not in expected.cameras]
-    if extra:
-        raise DatasetError(
-            "schema_mismatch", f"{extra[0]}: the dataset has this camera, the policy does not use it"
-        )
 
 
 def file_sha256(path: Path) -> str:
