@@ -90,28 +90,35 @@ def decode(body: bytes, content_type: str | None, schema: FeatureSchema) -> Obse
 
 
 def _state(arrays: dict[str, Any], schema: FeatureSchema) -> np.ndarray:
-    expected = {STATE} | {schema.image_key(cam) for cam in schema.camera_names}
+    """The state vector: each of the policy's state keys, checked, concatenated in its order."""
+    expected = set(schema.state_key_names) | {schema.image_key(cam) for cam in schema.camera_names}
     unknown = sorted(set(arrays) - expected)
     if unknown:
-        raise _invalid("unknown_feature", f"features not in the policy's schema: {unknown}")
-    if STATE not in arrays:
-        raise _invalid("missing_feature", f"observation is missing {STATE!r}")
-    value = arrays[STATE]
+        raise _invalid(
+            "unknown_feature", f"features not in the policy's schema: {unknown}; it takes {sorted(expected)}"
+        )
+    return np.concatenate([_vector(arrays, key, dim) for key, dim in schema.state_keys]).astype(np.float32)
+
+
+def _vector(arrays: dict[str, Any], key: str, dim: int) -> np.ndarray:
+    if key not in arrays:
+        raise _invalid("missing_feature", f"observation is missing {key!r}")
+    value = arrays[key]
     if isinstance(value, np.ndarray):
         if value.dtype.kind != "f":
-            raise _invalid("bad_dtype", f"{STATE} must be floating point, got dtype {value.dtype}")
+            raise _invalid("bad_dtype", f"{key} must be floating point, got dtype {value.dtype}")
         state = value
     else:
         if not isinstance(value, list) or not all(
             isinstance(x, int | float) and not isinstance(x, bool) for x in _flat(value)
         ):
-            raise _invalid("bad_dtype", f"{STATE} must be a list of numbers")
+            raise _invalid("bad_dtype", f"{key} must be a list of numbers")
         state = np.asarray(value, dtype=np.float64)
-    if state.shape != (schema.state_dim,):
-        raise _invalid("bad_shape", f"{STATE} has shape {state.shape}, expected ({schema.state_dim},)")
+    if state.shape != (dim,):
+        raise _invalid("bad_shape", f"{key} has shape {state.shape}, expected ({dim},)")
     if not np.isfinite(state).all():
-        raise _invalid("non_finite", f"{STATE} contains NaN or inf")
-    return state.astype(np.float32)
+        raise _invalid("non_finite", f"{key} contains NaN or inf")
+    return state
 
 
 def _flat(value: list[Any]) -> list[Any]:

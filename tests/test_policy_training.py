@@ -15,6 +15,8 @@ from clare.data.lerobot import write_lerobot
 from clare.policy import FlowMatchingPolicy
 from clare.policy.training import TrainConfig, Trainer, last_checkpoint
 from clare_cli import app
+from tests.lerobot_video import video_dataset
+from tests.test_data_video import add_state_key
 from tests.test_policy import HORIZON, make_dataset, make_policy
 
 runner = CliRunner()
@@ -158,10 +160,64 @@ def test_pretrain_cli_rgb_and_bad_input(dataset_dirs: list[Path], tmp_path: Path
     result = runner.invoke(app, pretrain_args([state_only], tmp_path / "x", "--obs", "rgb", "--steps", "1"))
     assert result.exit_code == 1 and "needs a dataset with camera images" in result.output
     result = runner.invoke(app, pretrain_args([state_only, dataset_dirs[0]], tmp_path / "y", "--steps", "1"))
-    assert result.exit_code == 1 and "dataset 1 has schema" in result.output
+    assert result.exit_code == 0, result.output  # --obs state: the second one's camera is ignored
+    assert "ignoring observation.images.front" in result.output
+    result = runner.invoke(
+        app, pretrain_args([state_only, two_key_dir(tmp_path)], tmp_path / "w", "--steps", "1")
+    )
+    assert result.exit_code == 0, result.output
+    result = runner.invoke(
+        app,
+        pretrain_args(
+            [state_only, two_key_dir(tmp_path)],
+            tmp_path / "v",
+            "--steps",
+            "1",
+            "--state-key",
+            "observation.state",
+            "--state-key",
+            "observation.environment_state",
+        ),
+    )
+    assert result.exit_code == 1 and "observation.environment_state" in result.output
     result = runner.invoke(app, pretrain_args([tmp_path / "missing"], tmp_path / "z", "--steps", "1"))
     assert result.exit_code == 1 and "does not exist" in result.output
     FlowMatchingPolicy.from_pretrained(out).save_pretrained(tmp_path / "finished")
     result = runner.invoke(app, pretrain_args(dataset_dirs[:1], tmp_path / "finished", "--steps", "1"))
     assert result.exit_code == 1 and "already holds a policy" in result.output
     assert not (tmp_path / "x").exists() and not (tmp_path / "z").exists()
+
+
+def two_key_dir(tmp_path: Path) -> Path:
+    """A LeRobot dataset whose state is split over observation.state and observation.environment_state,
+    with its camera stored as AV1 video."""
+    root = tmp_path / "two-keys"
+    if not root.exists():
+        video_dataset(make_dataset({"front": (32, 32)}, episodes=2, length=20), root)
+        add_state_key(
+            root, "observation.environment_state", np.linspace(0, 1, 80, dtype=np.float32).reshape(40, 2)
+        )
+    return root
+
+
+def test_pretrain_cli_trains_a_state_split_over_keys_beside_a_video_camera(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    args = [
+        "--steps",
+        "3",
+        "--state-key",
+        "observation.state",
+        "--state-key",
+        "observation.environment_state",
+    ]
+    result = runner.invoke(app, pretrain_args([two_key_dir(tmp_path)], out, *args))
+    assert result.exit_code == 0, result.output
+    assert "ignoring observation.images.front" in result.output
+    schema = FlowMatchingPolicy.from_pretrained(out).config.schema
+    assert schema.state_keys == (("observation.state", 4), ("observation.environment_state", 2))
+
+    result = runner.invoke(
+        app, pretrain_args([two_key_dir(tmp_path)], tmp_path / "rgb", "--obs", "rgb", *args)
+    )
+    assert result.exit_code == 0, result.output
+    assert FlowMatchingPolicy.from_pretrained(tmp_path / "rgb").config.schema.cameras == {"front": (32, 32)}

@@ -24,7 +24,13 @@ def pretrain(
     data: list[Path] = typer.Option(..., "--data", help="dataset directory or file; repeat to concatenate"),
     out: Path = typer.Option(..., help="run directory: the finished policy and its checkpoints"),
     config: str = typer.Option("small", help="policy preset: tiny, small or paper"),
-    obs: str = typer.Option("state", help="observation mode: state (cameras ignored) or rgb"),
+    obs: str = typer.Option("state", help="observation mode: state (cameras ignored, never decoded) or rgb"),
+    state_key: list[str] = typer.Option(
+        [],
+        "--state-key",
+        help="an observation.* key of the state vector; repeat for several, in order "
+        "(default: observation.state alone)",
+    ),
     steps: int = typer.Option(
         3000, min=1, help="total optimisation steps (a resumed run counts the done ones)"
     ),
@@ -61,7 +67,7 @@ def pretrain(
         train = TrainConfig(
             steps=steps, batch_size=batch_size, lr=lr, seed=seed, checkpoint_every=checkpoint_every
         )
-        dataset = select_observations(concatenate(_load_all(data)), obs)
+        dataset = select_observations(concatenate(_load_all(data, state_key, obs)), obs)
         checkpoint = last_checkpoint(out)
         if checkpoint is not None:
             trainer = Trainer.resume(out, ActionChunkFrames(dataset, _chunk_size(checkpoint)), train)
@@ -94,10 +100,18 @@ def pretrain(
     )
 
 
-def _load_all(paths: list[Path]) -> list[EpisodeDataset]:
+def _load_all(paths: list[Path], state_keys: list[str], obs: str) -> list[EpisodeDataset]:
+    """Each dataset with the state built from ``state_keys``; ``--obs state`` decodes no camera."""
     from clare.data import load_dataset
 
-    return [load_dataset(path, progress=True) for path in paths]
+    cameras = () if obs == "state" else None
+    datasets = []
+    for path in paths:
+        dataset = load_dataset(path, state_keys=state_keys or None, cameras=cameras, progress=True)
+        for name, reason in dataset.ignored.items():
+            typer.echo(f"{path.name}: ignoring {name} ({reason})")
+        datasets.append(dataset)
+    return datasets
 
 
 def _chunk_size(checkpoint: Path) -> int:

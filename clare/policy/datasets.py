@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from clare.data import DatasetError, Episode, EpisodeDataset, FeatureSchema
+from clare.data import DatasetError, Episode, EpisodeDataset
 
 
 def concatenate(datasets: list[EpisodeDataset]) -> EpisodeDataset:
@@ -29,6 +29,6 @@ def select_observations(dataset: EpisodeDataset, obs: str) -> EpisodeDataset:
         return dataset
     if obs != "state":
         raise ValueError(f"observation mode must be state or rgb, got {obs!r}")
-    schema = FeatureSchema(dataset.schema.state_dim, dataset.schema.action_dim)
+    schema = replace(dataset.schema, cameras={})
     episodes: list[Episode] = [replace(episode, images={}) for episode in dataset.episodes]
     return EpisodeDataset(schema, episodes, dataset.fps)

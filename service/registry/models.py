@@ -71,6 +71,9 @@ class Dataset(TimestampMixin, Base):
     fps: Mapped[int] = mapped_column(Integer, nullable=False)
     artifact_key: Mapped[str] = mapped_column(String(64), nullable=False)
     status: Mapped[str] = mapped_column(String(16), default="ready", nullable=False)
+    ignored_features: Mapped[dict[str, str]] = mapped_column(
+        JSON, default=dict, server_default=text("'{}'"), nullable=False
+    )
 
 
 class Stage(TimestampMixin, Base):

@@ -24,6 +24,10 @@ class DatasetOut(BaseModel):
                     "size_bytes": 1048576,
                     "artifact_key": "2c26b46b68ffc68ff99b453c1d30413413422d706483bfa0f98a5e886266e7ae",
                     "status": "ready",
+                    "ignored_features": {
+                        "observation.environment_state": "not one of the state keys ['observation.state']",
+                        "observation.images.top": "a camera the policy does not use",
+                    },
                     "created_at": "2026-12-12T06:00:00Z",
                     "duplicate": False,
                 }
@@ -42,5 +46,10 @@ class DatasetOut(BaseModel):
     size_bytes: int
     artifact_key: str
     status: str
+    ignored_features: dict[str, str] = Field(
+        default_factory=dict,
+        description="Every feature of the file the policy does not use (not read, not stored for training), "
+        "with the reason; to use one, create a policy whose feature_schema names it.",
+    )
     created_at: UtcDatetime
     duplicate: bool = Field(default=False, description="True when this exact file was uploaded before.")

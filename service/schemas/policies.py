@@ -12,10 +12,19 @@ NAME_PATTERN = r"^[a-z0-9][a-z0-9._-]{0,127}$"
 
 
 class FeatureSchemaIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
     state_dim: int = Field(gt=0, le=4096)
     action_dim: int = Field(gt=0, le=1024)
     cameras: dict[str, tuple[int, int]] = Field(
         default_factory=dict, description="Camera name -> (height, width) of its RGB images."
+    )
+    state_keys: list[tuple[str, int]] = Field(
+        default_factory=list,
+        max_length=64,
+        description="The observation.* keys whose values, concatenated in this order, form the state "
+        "vector, each with its size (they add up to state_dim); empty: observation.state alone. "
+        'Example: [["observation.state", 4], ["observation.environment_state", 35]].',
     )
 
 
@@ -72,7 +81,10 @@ class PolicyOut(BaseModel):
     id: int
     name: str
     description: str
-    feature_schema: dict[str, Any]
+    feature_schema: dict[str, Any] = Field(
+        description="state_dim, action_dim, cameras and, when the state is built from several keys, "
+        "state_keys (as in FeatureSchemaIn)."
+    )
     policy_config: dict[str, Any] = Field(description="{'policy': PolicyConfig, 'clare': ClareConfig}")
     base_artifact: str
     current_version: int = Field(description="Newest ready stage; 0 means only the base checkpoint.")

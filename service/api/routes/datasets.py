@@ -6,6 +6,7 @@ from __future__ import annotations
 import logging
 import shutil
 import tempfile
+import time
 from pathlib import Path
 
 from fastapi import APIRouter, Depends, File, Response, UploadFile, status
@@ -51,9 +52,11 @@ def _out(dataset: Dataset, duplicate: bool) -> DatasetOut:
     status_code=status.HTTP_201_CREATED,
     response_model=DatasetOut,
     summary="Upload a demonstration dataset",
-    description="Multipart field `file`: a LeRobot v3 dataset as .tar/.tar.gz/.zip, or an HDF5 file in the "
-    "LIBERO/robomimic layout. It is validated completely before it is recorded. The same file uploaded "
-    "again is answered (200) with the existing dataset.",
+    description="Multipart field `file`: a LeRobot v3 dataset as .tar/.tar.gz/.zip (cameras as images or "
+    "as AV1/H.264/HEVC video), or an HDF5 file in the LIBERO/robomimic layout. Only the features the "
+    "policy uses are read, its state keys and cameras, and validated completely before the dataset is "
+    "recorded; every other feature is listed in `ignored_features`. The same file uploaded again is "
+    "answered (200) with the existing dataset.",
     responses={
         200: {"model": DatasetOut, "description": "Already uploaded"},
         **error_responses(401, 403, 404, 413, 415, 422),
@@ -78,7 +81,16 @@ def upload_dataset(
         if existing is not None:
             response.status_code = status.HTTP_200_OK
             return _out(existing, duplicate=True)
+        started = time.perf_counter()
         dataset = load_dataset(path, schema=FeatureSchema.from_dict(row.feature_schema), workdir=scratch)
+        log.info(
+            "read %r for %s in %.2f s (%d frames; ignored: %s)",
+            filename,
+            policy,
+            time.perf_counter() - started,
+            dataset.num_frames,
+            sorted(dataset.ignored) or "nothing",
+        )
         key = svc.store.put_file(path)
         record = Dataset(
             policy_id=row.id,
@@ -92,6 +104,7 @@ def upload_dataset(
             fps=dataset.fps,
             artifact_key=key,
             status="ready",
+            ignored_features=dataset.ignored,
         )
         try:
             session.add(record)

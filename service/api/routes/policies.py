@@ -48,6 +48,7 @@ def _new_base(body: PolicyCreate) -> ClarePolicy:
             state_dim=body.feature_schema.state_dim,
             action_dim=body.feature_schema.action_dim,
             cameras=dict(body.feature_schema.cameras),
+            state_keys=tuple(body.feature_schema.state_keys),
         )
         config = PolicyConfig.preset(body.preset, schema, **body.overrides)
         return new_base(config, clare_config, seed=body.seed)
