@@ -9,6 +9,7 @@ from starlette.types import Scope
 
 from service.api.deps import Services
 from service.api.middleware import BodyLimitMiddleware, LatencyMiddleware
+from service.api.openapi import install_openapi, operation_id
 from service.api.routes import (
     act,
     adapters,
@@ -85,7 +86,8 @@ def create_app(
         description="Upload demonstrations, teach stages, and act. Every request but /healthz and /readyz "
         "needs `Authorization: Bearer <key>`; roles: robot (act), operator (datasets, stages), "
         "admin (policies, keys, everything), viewer (read). Errors are "
-        '`{"error": {"code": ..., "message": ...}}`.',
+        '`{"error": {"code": ..., "message": ...}}`; `info.x-error-codes` lists every code.',
+        generate_unique_id_function=operation_id,
     )
     app.state.services = services
     install_error_handlers(app)
@@ -104,4 +106,5 @@ def create_app(
     for module in (policies, datasets, stages, adapters, discriminators, evaluations, act, keys):
         app.include_router(module.router)
     install_dashboard(app)
+    install_openapi(app, act.OPENAPI_MODELS)
     return app

@@ -6,6 +6,8 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from service.schemas.records import LayerRouting
+
 
 class ActRequest(BaseModel):
     """The JSON form. ``observation`` uses the policy batch names: ``observation.state`` (a list of
@@ -46,7 +48,7 @@ class ActResponse(BaseModel):
                     "policy": "arm-1",
                     "model_version": 2,
                     "actions": [[0.1, 0.0, -0.3, 1.0]],
-                    "routing": {"proj_state": {"discriminator": 1, "adapter": 1}},
+                    "routing": {"proj_state": {"discriminator": 1, "adapter": 1, "errors": [0.4, 0.1]}},
                     "novelty": 0.4,
                     "timing": {"decode_ms": 0.1, "inference_ms": 4.2, "total_ms": 4.6},
                 }
@@ -57,6 +59,41 @@ class ActResponse(BaseModel):
     policy: str
     model_version: int
     actions: list[list[float]] = Field(description="The chunk, H x action_dim, in dataset units.")
-    routing: dict[str, Any] = Field(description="Per expandable layer: the chosen discriminator and adapter.")
+    routing: dict[str, LayerRouting] = Field(
+        description="Per expandable layer: the chosen discriminator and adapter, and each discriminator's "
+        "error."
+    )
     novelty: float | None = Field(description="How unfamiliar the observation looked; None for a base model.")
+    timing: Timing
+
+
+class MsgpackArray(BaseModel):
+    """A numpy array in a msgpack body (msgpack-numpy, the openpi wire format)."""
+
+    model_config = ConfigDict(populate_by_name=True)
+
+    ndarray: bool = Field(alias="__ndarray__", description="Always true: marks the map as an array.")
+    data: bytes = Field(description="The array's raw bytes, C order (msgpack bin).")
+    dtype: str = Field(description="numpy dtype string, e.g. '<f4' for the state, '|u1' for images.")
+    shape: list[int]
+
+
+class ActRequestMsgpack(BaseModel):
+    """The msgpack form (Content-Type application/msgpack): the JSON form's keys, with each feature a
+    msgpack-numpy array (float state, uint8 H x W x 3 images), image bytes (PNG/JPEG) or a list."""
+
+    observation: dict[str, MsgpackArray | bytes | list[Any]]
+    task: str
+    version: int | None = None
+    seed: int | None = None
+
+
+class ActResponseMsgpack(BaseModel):
+    """The msgpack answer to a msgpack request: ActResponse's keys, ``actions`` as a float32 array."""
+
+    policy: str
+    model_version: int
+    actions: MsgpackArray = Field(description="float32 (H, action_dim).")
+    routing: dict[str, LayerRouting]
+    novelty: float | None
     timing: Timing

@@ -8,6 +8,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from service.registry.lifecycle import StageStatus
 from service.schemas.common import UtcDatetime
+from service.schemas.records import StageProgressOut, StageRecordOut
 
 
 class StageCreate(BaseModel):
@@ -47,10 +48,10 @@ class StageOut(BaseModel):
     id: int
     index: int = Field(description="Stage number n; version n = base + stages 1..n.")
     status: str = Field(description=" | ".join(StageStatus))
-    progress: dict[str, Any]
+    progress: StageProgressOut
     hyperparameters: dict[str, Any]
     dataset_id: int
-    record: dict[str, Any] | None = Field(description="clare's StageRecord once the stage is ready.")
+    record: StageRecordOut | None = Field(description="clare's StageRecord once the stage is ready.")
     error: str | None
     timings: dict[str, Any]
     artifact_key: str | None

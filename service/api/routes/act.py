@@ -10,24 +10,26 @@ from dataclasses import asdict
 from fastapi import APIRouter, Depends, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
+from pydantic import BaseModel
 
 from service import acting, msgpack_numpy
 from service.acting import ActResult
 from service.api.deps import Services, require
 from service.core.security import Principal, Role
 from service.observations import MSGPACK, media_type
-from service.schemas.act import ActRequest, ActResponse, Timing
+from service.schemas.act import ActRequest, ActRequestMsgpack, ActResponse, ActResponseMsgpack, Timing
 from service.schemas.common import error_responses
 
 router = APIRouter(prefix="/v1/policies/{policy}", tags=["act"])
 
-_MSGPACK_SCHEMA = {
-    "type": "string",
-    "format": "binary",
-    "description": "msgpack map with the keys of the JSON form; arrays as msgpack-numpy "
-    "({'__ndarray__': true, 'data': bytes, 'dtype': '<f4', 'shape': [...]}), images as uint8 "
-    "H x W x 3 arrays or PNG/JPEG bytes. The response is msgpack too.",
-}
+
+# Schemas of the body forms FastAPI cannot derive (the route reads the raw body): the app adds them to
+# the document's components (service.api.openapi), the route refers to them.
+OPENAPI_MODELS: tuple[type[BaseModel], ...] = (ActRequest, ActRequestMsgpack, ActResponseMsgpack)
+
+
+def _ref(model: type[BaseModel]) -> dict[str, str]:
+    return {"$ref": f"#/components/schemas/{model.__name__}"}
 
 
 def _response(result: ActResult) -> Response:
@@ -53,16 +55,21 @@ def _response(result: ActResult) -> Response:
     "/act",
     response_model=ActResponse,
     summary="Predict an action chunk",
-    responses=error_responses(401, 403, 404, 413, 415, 422, 503),
+    description="JSON in, JSON out; or msgpack-numpy in (Content-Type application/msgpack), msgpack out, "
+    "with the state and images as arrays and the chunk as a float32 array.",
+    responses={
+        200: {"content": {MSGPACK: {"schema": _ref(ActResponseMsgpack)}}},
+        **error_responses(401, 403, 404, 413, 415, 422, 503),
+    },
     openapi_extra={
         "requestBody": {
             "required": True,
             "content": {
                 "application/json": {
-                    "schema": ActRequest.model_json_schema(),
+                    "schema": _ref(ActRequest),
                     "example": ActRequest.model_config["json_schema_extra"]["examples"][0],  # type: ignore[index]
                 },
-                MSGPACK: {"schema": _MSGPACK_SCHEMA},
+                MSGPACK: {"schema": _ref(ActRequestMsgpack)},
             },
         }
     },

@@ -17,6 +17,7 @@ from sqlalchemy.orm import Session
 from clare.data import DatasetError, FeatureSchema, load_dataset
 from clare.data.archive import archive_kind
 from service.api.deps import Services, audit, get_session, policy_by_name, require, services
+from service.api.openapi import multipart_example
 from service.api.uploads import receive
 from service.core.errors import ApiError
 from service.core.security import Principal, Role
@@ -61,6 +62,7 @@ def _out(dataset: Dataset, duplicate: bool) -> DatasetOut:
         200: {"model": DatasetOut, "description": "Already uploaded"},
         **error_responses(401, 403, 404, 413, 415, 422),
     },
+    openapi_extra=multipart_example("a LeRobot v3 dataset as .tar.gz", file="hammer.tar.gz (binary)"),
 )
 def upload_dataset(
     policy: str,

@@ -22,6 +22,7 @@ from clare.data.archive import archive_kind, safe_extract
 from clare.policy import PolicyConfig
 from clare.policy.modeling import CONFIG_NAME
 from service.api.deps import Services, audit, get_session, policy_by_name, require, services
+from service.api.openapi import multipart_example
 from service.api.uploads import receive
 from service.core.errors import ApiError
 from service.core.security import Principal, Role
@@ -149,6 +150,14 @@ def create_policy(
     "`clare pretrain` writes), which is wrapped with `clare_preset`/`clare_overrides`. The feature schema "
     "comes from the checkpoint.",
     responses=error_responses(401, 403, 409, 413, 415, 422),
+    openapi_extra=multipart_example(
+        "a checkpoint written by clare pretrain, wrapped with the small CLARE preset",
+        name="arm-1",
+        file="run-3000.tar.gz (binary)",
+        description="bench arm, state only",
+        clare_preset="small",
+        clare_overrides='{"adapter_steps": 2000}',
+    ),
 )
 def import_policy(
     name: str = Form(description="URL-safe, unique."),

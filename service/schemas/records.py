@@ -1,0 +1,88 @@
+"""Typed shapes of what the registry stores as JSON: a stage's progress and record, and the per-layer
+routing decision of an act response, so OpenAPI (and a client generated from it) knows their fields.
+
+Losses and statistics that are not finite (a phase without a loss, an old record) are null, never NaN.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Any
+
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
+
+
+def _finite_or_none(value: Any) -> Any:
+    return None if isinstance(value, float) and not math.isfinite(value) else value
+
+
+FiniteFloat = Annotated[float | None, BeforeValidator(_finite_or_none)]
+
+
+class StageProgressOut(BaseModel):
+    """Where a stage is (service.registry.lifecycle.StageProgress); a phase without steps has 0 of 0."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [{"phase": "adapters", "step": 400, "total": 2000, "loss": 0.31, "eta_s": 95.0}]
+        }
+    )
+
+    phase: str | None = Field(
+        default=None,
+        description="queued, loading, adapters, discriminators, saving, ready, failed, cancelled.",
+    )
+    step: int = 0
+    total: int = 0
+    loss: FiniteFloat = Field(default=None, description="Running loss of the phase; null where it has none.")
+    eta_s: FiniteFloat = Field(default=None, description="Seconds left in the current phase.")
+
+
+class LayerRecordOut(BaseModel):
+    """One expandable layer's part of a stage (clare.continual.record.LayerRecord)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    name: str
+    z_scores: list[float] = Field(description="Eq. 6, one per discriminator that existed before the stage.")
+    mean_errors: list[float]
+    expanded: bool = Field(description="Whether the stage added an adapter here.")
+    reason: str
+    adapter: int = Field(description="The adapter the new discriminator links to (new if expanded).")
+    discriminator: int = Field(description="Index of the new discriminator.")
+    links: list[int] = Field(description="The layer's full link table after the stage.")
+    adapter_parameters: int
+    discriminator_parameters: int
+    discriminator_loss: FiniteFloat
+    error_mean: FiniteFloat
+    error_std: FiniteFloat
+    error_std_effective: FiniteFloat = None
+    near_constant: bool = False
+    prior_statistics: list[list[float]] = Field(default_factory=list)
+
+
+class StageRecordOut(BaseModel):
+    """What a ready stage saw, decided and added (clare.continual.record.StageRecord.to_dict)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    stage: int
+    tasks: list[str]
+    num_frames: int
+    layers: list[LayerRecordOut]
+    timings: dict[str, float] = Field(default_factory=dict, description="Seconds per phase.")
+    adapter_loss: FiniteFloat = Field(default=None, description="Final flow-matching loss of the adapters.")
+    z_score: str = Field(default="signed", description="absolute or signed: the form of z_scores.")
+    adapters_added: int | None = None
+    discriminators_added: int | None = None
+    parameters_added: int | None = None
+
+
+class LayerRouting(BaseModel):
+    """The routing decision at one expandable layer for one observation (Alg. 2)."""
+
+    discriminator: int | None = Field(description="The discriminator with the lowest error; null for a base.")
+    adapter: int | None = Field(description="The adapter it links to; null: the frozen layer alone.")
+    errors: list[float] = Field(
+        default_factory=list, description="Each discriminator's reconstruction error."
+    )
