@@ -16,6 +16,7 @@ from service.api.routes import (
     datasets,
     discriminators,
     evaluations,
+    exports,
     health,
     keys,
     policies,
@@ -103,7 +104,7 @@ def create_app(
     app.add_middleware(LatencyMiddleware, metrics=metrics)
 
     app.include_router(health.router)
-    for module in (policies, datasets, stages, adapters, discriminators, evaluations, act, keys):
+    for module in (policies, exports, datasets, stages, adapters, discriminators, evaluations, act, keys):
         app.include_router(module.router)
     install_dashboard(app)
     install_openapi(app, act.OPENAPI_MODELS)

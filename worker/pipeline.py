@@ -30,7 +30,8 @@ from clare.data import EpisodeDataset, FeatureSchema, load_dataset
 from service.core.config import Settings
 from service.registry import lifecycle
 from service.registry.lifecycle import FINAL, StageStatus
-from service.registry.models import Adapter, Dataset, Discriminator, Policy, Stage, StageZScore
+from service.registry.models import Dataset, Policy, Stage
+from service.registry.modules import record_stage_modules
 from service.registry.session import session_factory
 from service.store import ArtifactStore, make_store, put_directory
 from service.versions import VersionLoader
@@ -260,60 +261,5 @@ def _publish(
         if moved == 0:
             session.rollback()
             raise RuntimeError(f"policy {stage.policy_id} moved past version {stage.index - 1} meanwhile")
-        _record_modules(session, stage, record)
+        record_stage_modules(session, stage, record)
         session.commit()
-
-
-def _record_modules(session: Session, stage: Stage, record: StageRecord) -> None:
-    for layer in record.layers:
-        if layer.expanded:
-            session.add(
-                Adapter(
-                    policy_id=stage.policy_id,
-                    layer=layer.name,
-                    index=layer.adapter,
-                    stage_id=stage.id,
-                    num_params=layer.adapter_parameters,
-                )
-            )
-    session.flush()
-    adapters = {
-        (row.layer, row.index): row.id
-        for row in session.scalars(select(Adapter).where(Adapter.policy_id == stage.policy_id))
-    }
-    previous = {
-        (row.layer, index): row.id
-        for row, index in session.execute(
-            select(Discriminator, Stage.index)
-            .join(Stage, Discriminator.stage_id == Stage.id)
-            .where(Discriminator.policy_id == stage.policy_id)
-        )
-    }
-    for layer in record.layers:
-        link = (layer.name, layer.adapter)
-        if link not in adapters:
-            raise RuntimeError(f"layer {layer.name!r} links to adapter {layer.adapter}, which has no row")
-        session.add(
-            Discriminator(
-                policy_id=stage.policy_id,
-                layer=layer.name,
-                stage_id=stage.id,
-                running_mean=layer.error_mean,
-                running_std=layer.error_std,
-                effective_std=layer.error_std_effective,
-                adapter_id=adapters[link],
-                auxiliary=not layer.expanded,
-            )
-        )
-        for earlier, z, error in layer.evidence():
-            discriminator = previous.get((layer.name, earlier))
-            if discriminator is None:
-                raise RuntimeError(
-                    f"layer {layer.name!r}: no registry row for the discriminator of stage {earlier}"
-                )
-            session.add(
-                StageZScore(
-                    stage_id=stage.id, layer=layer.name, discriminator_id=discriminator, z=z, mean_error=error
-                )
-            )
-    session.flush()

@@ -224,7 +224,8 @@ class ClareClient:
         clare_overrides: Mapping[str, Any] | None = None,
         description: str = "",
     ) -> PolicyOut:
-        """A policy from a checkpoint directory or archive, e.g. what ``clare pretrain`` wrote (admin)."""
+        """A policy from a checkpoint directory or archive, e.g. what ``clare pretrain`` wrote, or an
+        export archive of any service (admin)."""
         form = {
             "name": name,
             "description": description,
@@ -238,6 +239,15 @@ class ClareClient:
 
     def get_policy(self, policy: str) -> PolicyOut:
         return self._get(f"/v1/policies/{policy}", PolicyOut)
+
+    def export_version(self, policy: str, version: int, path: Path) -> Path:
+        """Download version ``version`` as an export archive to ``path`` (operator); ``import_policy``
+        of any service takes it back."""
+        timeout = {} if self.upload_timeout is None else {"timeout": self.upload_timeout}
+        response = self._request("GET", f"/v1/policies/{policy}/versions/{version}/export", **timeout)
+        path = Path(path)
+        path.write_bytes(response.content)
+        return path
 
     # -- datasets ----------------------------------------------------------------------------------
 

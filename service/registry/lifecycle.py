@@ -117,6 +117,40 @@ def create(
     return stage
 
 
+def create_imported(
+    session: Session,
+    *,
+    policy_id: int,
+    index: int,
+    dataset_id: int,
+    hyperparameters: dict[str, Any],
+    record: dict[str, Any],
+    timings: dict[str, Any],
+    artifact_key: str,
+) -> Stage:
+    """A stage learned elsewhere and brought in by an export archive: ready from the start, with the
+    record and artifacts it was published with (added to the session)."""
+    now = utcnow()
+    loss = record.get("adapter_loss")
+    stage = Stage(
+        policy_id=policy_id,
+        index=index,
+        status=StageStatus.READY,
+        progress=StageProgress(
+            StageStatus.READY, 1, 1, loss if isinstance(loss, float) else None, 0.0
+        ).to_dict(),
+        hyperparameters=hyperparameters,
+        dataset_id=dataset_id,
+        record=record,
+        timings=timings,
+        artifact_key=artifact_key,
+        started_at=now,
+        finished_at=now,
+    )
+    session.add(stage)
+    return stage
+
+
 def supersede(session: Session, stage: Stage) -> Superseded:
     """Delete a failed or cancelled stage so that its number is free again."""
     if stage.status not in (StageStatus.FAILED, StageStatus.CANCELLED):

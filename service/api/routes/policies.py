@@ -26,6 +26,7 @@ from service.api.openapi import multipart_example
 from service.api.uploads import receive
 from service.core.errors import ApiError
 from service.core.security import Principal, Role
+from service.exports import ExportError, export_root, import_export
 from service.registry.models import Policy
 from service.schemas.common import error_responses
 from service.schemas.policies import NAME_PATTERN, PolicyCreate, PolicyOut
@@ -110,6 +111,26 @@ def _record(
     return policy
 
 
+def _record_export(
+    session: Session, svc: Services, principal: Principal, name: str, description: str | None, root: Path
+) -> Policy:
+    """An export archive's policy, stages, datasets and modules, recorded in one transaction."""
+    try:
+        policy = import_export(session, svc.store, root, name, description)
+        audit(session, principal, "policy.import_export", name, version=policy.current_version)
+        session.commit()
+    except ExportError as error:
+        session.rollback()
+        raise ApiError(422, "invalid_checkpoint", str(error)) from error
+    except IntegrityError as error:
+        session.rollback()
+        raise ApiError(409, "policy_exists", f"a policy named {name!r} already exists") from error
+    except BaseException:
+        session.rollback()
+        raise
+    return policy
+
+
 def _check_new_name(session: Session, name: str) -> None:
     if not re.fullmatch(NAME_PATTERN, name):
         raise ApiError(422, "validation_error", f"name {name!r} must match {NAME_PATTERN}")
@@ -146,9 +167,11 @@ def create_policy(
     response_model=PolicyOut,
     summary="Create a policy from an uploaded base checkpoint",
     description="Multipart: `file`, a .tar/.tar.gz/.zip of a checkpoint directory: either a CLARE base "
-    "(`clare.json` beside the policy files) or a plain policy (`config.json` + `model.safetensors`, as "
-    "`clare pretrain` writes), which is wrapped with `clare_preset`/`clare_overrides`. The feature schema "
-    "comes from the checkpoint.",
+    "(`clare.json` beside the policy files), a plain policy (`config.json` + `model.safetensors`, as "
+    "`clare pretrain` writes), which is wrapped with `clare_preset`/`clare_overrides`, or an export "
+    "(`GET .../versions/{version}/export` of any service: the policy arrives at that version with its "
+    "stages, their records and datasets; an empty `description` keeps the exported one). The feature "
+    "schema comes from the checkpoint.",
     responses=error_responses(401, 403, 409, 413, 415, 422),
     openapi_extra=multipart_example(
         "a checkpoint written by clare pretrain, wrapped with the small CLARE preset",
@@ -184,7 +207,11 @@ def import_policy(
     scratch = Path(tempfile.mkdtemp(prefix="import-", dir=svc.settings.scratch_dir))
     try:
         archive = receive(file, scratch).path
-        root = _checkpoint_root(safe_extract(archive, scratch / "content"))
+        extracted = safe_extract(archive, scratch / "content")
+        exported = export_root(extracted)
+        if exported is not None:
+            return _record_export(session, svc, principal, name, description or None, exported)
+        root = _checkpoint_root(extracted)
         model = _import_base(root, scratch / "base", clare_preset, overrides)
         return _record(session, svc, principal, name, description, scratch / "base", model)
     finally:

@@ -1,0 +1,67 @@
+"""Download any version of a policy as one archive (service.exports), which POST /v1/policies/import
+of this or another service reads back: the same weights, stages, records and datasets."""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+from pathlib import Path
+
+from fastapi import APIRouter, Depends
+from fastapi.responses import FileResponse
+from sqlalchemy.orm import Session
+from starlette.background import BackgroundTask
+
+from service.api.deps import Services, audit, get_session, policy_by_name, require, services
+from service.core.errors import ApiError
+from service.core.security import Principal, Role
+from service.exports import build_export, export_filename
+from service.schemas.common import error_responses
+from service.versions import IncompleteVersion, VersionNotFound
+
+router = APIRouter(prefix="/v1/policies/{policy}/versions", tags=["policies"])
+
+
+@router.get(
+    "/{version}/export",
+    summary="Download a version as an export archive",
+    description="A .tar.gz of version `version` (0 is the base): `export.json` (the version, the policy's "
+    "description, each stage's record, hyperparameters, timings and dataset, and the sha256 of every "
+    "file), `base/`, `stages/1..n/` and `datasets/`. `clare.continual.checkpoint.read_export` loads it "
+    "bit-identically; `POST /v1/policies/import` of any service imports it.",
+    response_class=FileResponse,
+    responses={
+        200: {"content": {"application/gzip": {"schema": {"type": "string", "format": "binary"}}}},
+        **error_responses(401, 403, 404, 503),
+    },
+)
+def export_version(
+    policy: str,
+    version: int,
+    session: Session = Depends(get_session),
+    svc: Services = Depends(services),
+    principal: Principal = Depends(require(Role.operator)),
+) -> FileResponse:
+    row = policy_by_name(session, policy)
+    if version < 0:
+        raise ApiError(404, "unknown_version", f"policy {policy!r} has no version {version}")
+    scratch = Path(tempfile.mkdtemp(prefix="export-", dir=svc.settings.scratch_dir))
+    try:
+        archive = build_export(session, svc.store, row, version, scratch)
+    except VersionNotFound as error:
+        shutil.rmtree(scratch, ignore_errors=True)
+        raise ApiError(404, error.code, error.message) from error
+    except IncompleteVersion as error:
+        shutil.rmtree(scratch, ignore_errors=True)
+        raise ApiError(503, "model_unavailable", str(error)) from error
+    except BaseException:
+        shutil.rmtree(scratch, ignore_errors=True)
+        raise
+    audit(session, principal, "policy.export", policy, version=version)
+    session.commit()
+    return FileResponse(
+        archive,
+        media_type="application/gzip",
+        filename=export_filename(policy, version),
+        background=BackgroundTask(shutil.rmtree, scratch, True),
+    )

@@ -1,0 +1,188 @@
+"""Export archives: any version of a policy (base + stages 1..n) as one .tar.gz another service imports.
+
+The archive is ``clare.continual.checkpoint``'s export directory (``base/``, ``stages/<n>/``,
+``export.json`` with every file's sha256) plus what the registry knows: the policy's name,
+description and configuration, each stage's record, hyperparameters and timings, and the dataset
+each stage learned (the uploaded file itself, under ``datasets/``), so an imported policy is whole:
+it serves the same chunks, shows the same history, and can keep learning. Evaluation results are
+measurements of the source service and stay there.
+"""
+
+from __future__ import annotations
+
+import shutil
+import tarfile
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from clare.continual import StageRecord
+from clare.continual.checkpoint import EXPORT_NAME, CheckpointError, read_export, write_export
+from clare.data.archive import archive_kind
+from service.registry import lifecycle
+from service.registry.lifecycle import StageStatus
+from service.registry.models import Dataset, Policy, Stage
+from service.registry.modules import record_stage_modules
+from service.store import ArtifactStore, materialize, put_directory
+from service.versions import version_artifacts
+
+_DATASET_FIELDS = ("sha256", "format", "filename", "tasks", "num_episodes", "num_frames", "size_bytes", "fps")
+
+
+class ExportError(ValueError):
+    """An archive that is not a loadable, consistent export."""
+
+
+def export_filename(policy: str, version: int) -> str:
+    return f"{policy}-v{version}.clare.tar.gz"
+
+
+def build_export(session: Session, store: ArtifactStore, policy: Policy, version: int, scratch: Path) -> Path:
+    """Write version ``version`` of ``policy`` as a .tar.gz under ``scratch``; VersionNotFound if the
+    policy has no such ready version."""
+    artifacts = version_artifacts(session, policy, version)
+    rows = session.execute(
+        select(Stage, Dataset)
+        .join(Dataset, Stage.dataset_id == Dataset.id)
+        .where(Stage.policy_id == policy.id, Stage.status == StageStatus.READY, Stage.index <= version)
+        .order_by(Stage.index)
+    ).all()
+    cache = scratch / "cache"
+    base_dir = materialize(store, artifacts.base, cache)
+    stage_dirs = [materialize(store, key, cache) for key in artifacts.stages]
+    content = scratch / "export"
+    stages = []
+    for stage, dataset in rows:
+        file = f"datasets/{dataset.sha256}{_suffix(dataset)}"
+        target = content / file
+        if not target.exists():
+            target.parent.mkdir(parents=True, exist_ok=True)
+            with store.open(dataset.artifact_key) as source, target.open("wb") as out:
+                shutil.copyfileobj(source, out, 1 << 20)
+        stages.append(
+            {
+                "index": stage.index,
+                "hyperparameters": stage.hyperparameters,
+                "record": stage.record,
+                "timings": stage.timings,
+                "dataset": {
+                    **{field: getattr(dataset, field) for field in _DATASET_FIELDS},
+                    "ignored_features": dataset.ignored_features,
+                    "file": file,
+                },
+            }
+        )
+    content.mkdir(exist_ok=True)
+    metadata = {
+        "policy": {"name": policy.name, "description": policy.description},
+        "stages": stages,
+    }
+    write_export(base_dir, stage_dirs, content, metadata)
+    archive = scratch / export_filename(policy.name, version)
+    with tarfile.open(archive, "w:gz") as tar:
+        tar.add(content, arcname="export")
+    return archive
+
+
+def _suffix(dataset: Dataset) -> str:
+    if dataset.format == "hdf5":
+        return ".hdf5"
+    return ".zip" if archive_kind(Path(dataset.filename.lower())) == "zip" else ".tar.gz"
+
+
+def export_root(extracted: Path) -> Path | None:
+    """The export directory of an extracted archive (top level or one folder down), or None."""
+    if (extracted / EXPORT_NAME).is_file():
+        return extracted
+    entries = [p for p in extracted.iterdir() if not p.name.startswith(".")]
+    if len(entries) == 1 and entries[0].is_dir() and (entries[0] / EXPORT_NAME).is_file():
+        return entries[0]
+    return None
+
+
+def import_export(
+    session: Session, store: ArtifactStore, root: Path, name: str, description: str | None
+) -> Policy:
+    """Record the export at ``root`` as a new policy ``name`` at the export's version, with its stages,
+    datasets and modules (added to the session, flushed, not committed). The model is loaded completely
+    and every file checked against its recorded hash before anything is stored."""
+    try:
+        model, manifest = read_export(root)
+    except (CheckpointError, ValueError, KeyError, OSError, RuntimeError) as error:
+        raise ExportError(f"the export does not load: {error}") from error
+    version = int(manifest["version"])
+    metadata = manifest.get("metadata") or {}
+    stages = _check_stages(metadata.get("stages"), version)
+    base_key = put_directory(store, root / "base")
+    policy = Policy(
+        name=name,
+        description=(metadata.get("policy") or {}).get("description", "")
+        if description is None
+        else description,
+        feature_schema=model.base.config.schema.to_dict(),
+        policy_config={"policy": model.base.config.to_dict(), "clare": model.config.to_dict()},
+        base_artifact=base_key,
+        current_version=version,
+    )
+    session.add(policy)
+    session.flush()
+    datasets: dict[str, int] = {}
+    for entry in stages:
+        info = entry["dataset"]
+        if info["sha256"] not in datasets:
+            datasets[info["sha256"]] = _import_dataset(session, store, root, policy.id, info)
+        stage = lifecycle.create_imported(
+            session,
+            policy_id=policy.id,
+            index=entry["index"],
+            dataset_id=datasets[info["sha256"]],
+            hyperparameters=entry.get("hyperparameters") or {},
+            record=entry["record"],
+            timings=entry.get("timings") or {},
+            artifact_key=put_directory(store, root / "stages" / str(entry["index"])),
+        )
+        session.flush()
+        record_stage_modules(session, stage, StageRecord.from_dict(entry["record"]))
+    return policy
+
+
+def _check_stages(stages: Any, version: int) -> list[dict[str, Any]]:
+    if not isinstance(stages, list) or [s.get("index") for s in stages if isinstance(s, dict)] != list(
+        range(1, version + 1)
+    ):
+        raise ExportError(f"{EXPORT_NAME} must describe stages 1..{version}, in order")
+    for stage in stages:
+        dataset = stage.get("dataset")
+        if not isinstance(stage.get("record"), dict) or not isinstance(dataset, dict):
+            raise ExportError(f"stage {stage['index']} of the export has no record or dataset")
+        missing = [field for field in (*_DATASET_FIELDS, "file") if field not in dataset]
+        if missing:
+            raise ExportError(f"stage {stage['index']}'s dataset lacks {missing}")
+        try:
+            StageRecord.from_dict(stage["record"])
+        except (TypeError, ValueError) as error:
+            raise ExportError(f"stage {stage['index']} has an unreadable record: {error}") from error
+    return stages
+
+
+def _import_dataset(
+    session: Session, store: ArtifactStore, root: Path, policy_id: int, info: dict[str, Any]
+) -> int:
+    path = root / str(info["file"])
+    if ".." in Path(str(info["file"])).parts or not path.is_file():
+        raise ExportError(f"the export lacks the dataset file {info['file']}")
+    key = store.put_file(path)
+    if key != info["sha256"]:
+        raise ExportError(f"{info['file']} is not the dataset {info['sha256']}")
+    dataset = Dataset(
+        policy_id=policy_id,
+        **{field: info[field] for field in _DATASET_FIELDS},
+        artifact_key=key,
+        status="ready",
+        ignored_features=info.get("ignored_features") or {},
+    )
+    session.add(dataset)
+    session.flush()
+    return dataset.id
