@@ -1,5 +1,9 @@
 """Progress of long work: the one callback type every training phase reports through, and a terminal
 bar for command-line callers that turns into a log line every few seconds when output is not a terminal.
+
+``TqdmProgress`` follows a ``ProgressFn``; ``progress_bar`` is the same rule for loops that count
+items (episodes read, rollouts done, training steps): tqdm on a terminal, otherwise a ``LogBar`` that
+prints one plain line at most every ``LOG_EVERY_S`` and one at the end, so a log stays a few lines.
 """
 
 from __future__ import annotations
@@ -7,8 +11,8 @@ from __future__ import annotations
 import math
 import sys
 import time
-from collections.abc import Callable
-from typing import TextIO
+from collections.abc import Callable, Iterable, Iterator
+from typing import Any, TextIO, TypeVar
 
 from tqdm.auto import tqdm
 
@@ -16,6 +20,7 @@ from tqdm.auto import tqdm
 # the running loss (NaN where a phase has none, e.g. feature capture).
 ProgressFn = Callable[[str, int, int, float], None]
 LOG_EVERY_S = 5.0  # at most one progress line this often when the output is not a terminal
+T = TypeVar("T")
 
 
 class TqdmProgress:
@@ -71,3 +76,97 @@ class TqdmProgress:
             self._bar.close()
         self._bar = None
         self._phase = None
+
+
+class LogBar:
+    """tqdm's counting interface (``update``, ``set_postfix``, ``n``, iteration, ``with``) as plain log
+    lines: one at most every ``log_every_s``, one at ``close``; nothing at all when ``disable``."""
+
+    def __init__(
+        self,
+        iterable: Iterable[Any] | None = None,
+        *,
+        total: int | None = None,
+        desc: str = "",
+        unit: str = "it",
+        initial: int = 0,
+        disable: bool = False,
+        stream: TextIO | None = None,
+        log_every_s: float = LOG_EVERY_S,
+    ) -> None:
+        self.iterable = iterable
+        if total is None and iterable is not None and hasattr(iterable, "__len__"):
+            total = len(iterable)  # type: ignore[arg-type]
+        self.total = total
+        self.desc = desc
+        self.unit = unit
+        self.n = initial
+        self.initial = initial
+        self.disable = disable
+        self.stream = stream if stream is not None else sys.stderr
+        self.log_every_s = log_every_s
+        self.postfix = ""
+        self._started = self._last_line = time.monotonic()
+        self._closed = False
+
+    def __iter__(self) -> Iterator[Any]:
+        assert self.iterable is not None, "LogBar was given nothing to iterate"
+        try:
+            for item in self.iterable:
+                yield item
+                self.update(1)
+        finally:
+            self.close()
+
+    def __enter__(self) -> LogBar:
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        self.close()
+
+    def update(self, n: int = 1) -> None:
+        self.n += n
+        now = time.monotonic()
+        if now - self._last_line >= self.log_every_s:
+            self._last_line = now
+            self._line(now)
+
+    def set_postfix(self, refresh: bool = True, **values: Any) -> None:
+        self.postfix = " ".join(f"{key}={value}" for key, value in values.items())
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self._line(time.monotonic())
+
+    def _line(self, now: float) -> None:
+        if self.disable:
+            return
+        rate = (self.n - self.initial) / max(now - self._started, 1e-9)
+        total = "" if self.total is None else f"/{self.total}"
+        postfix = f" {self.postfix}" if self.postfix else ""
+        print(
+            f"{self.desc}: {self.n}{total} {self.unit} ({rate:.1f}/s){postfix}", file=self.stream, flush=True
+        )
+
+
+def progress_bar(
+    iterable: Iterable[T] | None = None,
+    *,
+    total: int | None = None,
+    desc: str = "",
+    unit: str = "it",
+    initial: int = 0,
+    disable: bool = False,
+    stream: TextIO | None = None,
+) -> Any:
+    """A tqdm bar when ``stream`` (stderr by default) is a terminal, else a ``LogBar``; either iterates
+    ``iterable``, counts ``update(n)`` calls and works as a context manager."""
+    stream = stream if stream is not None else sys.stderr
+    if bool(getattr(stream, "isatty", lambda: False)()):
+        return tqdm(
+            iterable, total=total, desc=desc, unit=unit, initial=initial, disable=disable, file=stream
+        )
+    return LogBar(
+        iterable, total=total, desc=desc, unit=unit, initial=initial, disable=disable, stream=stream
+    )

@@ -10,6 +10,7 @@ time, and stops the service whatever happens.
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import socket
@@ -100,7 +101,7 @@ class DemoConfig:
 class DemoResult:
     tasks: list[str]
     matrix: list[list[float | None]]
-    metrics: dict[str, float]
+    metrics: dict[str, float | None]
     stage_seconds: list[float] = field(default_factory=list)
     eval_seconds: list[float] = field(default_factory=list)
     act_latency_ms: dict[str, float] = field(default_factory=dict)
@@ -208,37 +209,27 @@ def _lerobot_archive(dataset: Any, directory: Path) -> Path:
 
 
 class StageBar:
-    """A tqdm bar that follows a stage's polled progress, one bar per training phase."""
+    """Follows a stage's polled progress through clare.progress.TqdmProgress: a bar per training phase
+    on a terminal, a line every few seconds in a log; a phase without steps is named once."""
 
     def __init__(self, label: str) -> None:
-        self.label = label
-        self.bar: Any = None
+        from clare.progress import TqdmProgress
+
+        self.progress = TqdmProgress(label)
         self.phase = ""
 
     def __call__(self, stage: Any) -> None:
-        from tqdm.auto import tqdm
-
-        progress = stage.progress or {}
-        phase = str(progress.get("phase") or stage.status)
-        total = int(progress.get("total") or 0)
-        if self.bar is None or phase != self.phase:
-            self.close()
-            self.phase = phase
-            self.bar = tqdm(total=total or None, desc=f"{self.label} {phase}", unit="step", leave=False)
-        if total and self.bar.total != total:
-            self.bar.total = total
-        step = int(progress.get("step") or 0)
-        if step >= self.bar.n:
-            self.bar.update(step - self.bar.n)
-        loss = progress.get("loss")
-        if loss is not None:
-            self.bar.set_postfix(loss=f"{loss:.4f}", refresh=False)
-        self.bar.refresh()
+        progress = stage.progress
+        phase = str(progress.phase or stage.status)
+        changed, self.phase = phase != self.phase, phase
+        if progress.total > 0:
+            loss = math.nan if progress.loss is None else progress.loss
+            self.progress(phase, min(progress.step, progress.total), progress.total, loss)
+        elif changed:
+            self.progress(phase, 1, 1, math.nan)
 
     def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
-            self.bar = None
+        self.progress.close()
 
 
 def _upload_demos(client: Any, config: DemoConfig, log: Log) -> list[int]:
@@ -270,21 +261,20 @@ def _teach(client: Any, config: DemoConfig, task: str, dataset_id: int) -> Any:
 
 def _registry_matrix(client: Any, n: int, timeout_s: float) -> list[list[float | None]]:
     """Wait for the worker's own evaluations (what the dashboard shows) of every stage; r[n][m]."""
-    from tqdm.auto import tqdm
+    from clare.progress import TqdmProgress
 
     expected = n * (n + 1) // 2
     deadline = time.monotonic() + timeout_s
-    with tqdm(total=expected, desc="worker evaluations", unit="cell", leave=False) as bar:
-        while True:
-            rows = client.list_evaluations(POLICY)
-            bar.update(len(rows) - bar.n)
-            if len(rows) >= expected:
-                break
-            if time.monotonic() >= deadline:
-                raise DemoError(
-                    f"the worker stored {len(rows)} of {expected} evaluations in {timeout_s:.0f} s"
-                )
-            time.sleep(1.0)
+    progress = TqdmProgress("worker")
+    while True:
+        rows = client.list_evaluations(POLICY)
+        progress("evaluations", min(len(rows), expected), expected, math.nan)
+        if len(rows) >= expected:
+            break
+        if time.monotonic() >= deadline:
+            progress.close()
+            raise DemoError(f"the worker stored {len(rows)} of {expected} evaluations in {timeout_s:.0f} s")
+        time.sleep(1.0)
     matrix: list[list[float | None]] = [[None] * n for _ in range(n)]
     for row in rows:
         matrix[row.task_index - 1][row.stage_index - 1] = row.success_rate
@@ -295,10 +285,10 @@ def run_demo(config: DemoConfig, log: Log = typer.echo) -> DemoResult:
     """Everything between starting and stopping the service; raises DemoError on any failure."""
     import numpy as np
 
-    from clare.bench.metrics import compute
     from clare.sim.rollout import Evaluator
     from service.client import ClareClient, ClientError
     from service.client.sim import ActChunks
+    from service.continual_metrics import continual_metrics
 
     config.data_dir.mkdir(parents=True, exist_ok=True)
     key = admin_key(config.data_dir)
@@ -320,7 +310,7 @@ def run_demo(config: DemoConfig, log: Log = typer.echo) -> DemoResult:
                     began = time.perf_counter()
                     stage = _teach(client, config, task, dataset_id)
                     result.stage_seconds.append(time.perf_counter() - began)
-                    added = (stage.record or {}).get("adapters_added", "?")
+                    added = stage.record.adapters_added if stage.record is not None else "?"
                     log(f"stage {m} ({task}) ready in {result.stage_seconds[-1]:.0f} s, {added} new adapters")
                     began = time.perf_counter()
                     with ActChunks(
@@ -348,7 +338,7 @@ def run_demo(config: DemoConfig, log: Log = typer.echo) -> DemoResult:
         raise DemoError(f"{type(error).__name__}: {error}") from error
     finally:
         service.stop()
-    result.metrics = compute(result.matrix).to_dict()
+    result.metrics = continual_metrics(result.matrix).to_dict()
     result.act_latency_ms = {
         "p50": float(np.percentile(latencies, 50)),
         "p99": float(np.percentile(latencies, 99)),
@@ -359,7 +349,7 @@ def run_demo(config: DemoConfig, log: Log = typer.echo) -> DemoResult:
 
 def format_result(result: DemoResult) -> str:
     """The success matrix r[n][m] (rows: tasks in learning order, columns: after stage m) and metrics."""
-    from clare.bench.metrics import compute
+    from service.continual_metrics import continual_metrics, format_nbt
 
     width = max(len(task) for task in result.tasks) + 2
     header = "task".ljust(width) + "".join(f"stage {m:<4d}" for m in range(1, len(result.tasks) + 1))
@@ -368,12 +358,12 @@ def format_result(result: DemoResult) -> str:
         cells = "".join(("-" if v is None else f"{v:.0%}").ljust(10) for v in row)
         lines.append(task.ljust(width) + cells)
     metrics = result.metrics
-    lines.append(f"AUC {metrics['auc']:.3f}   FWT {metrics['fwt']:.3f}   NBT {metrics['nbt']:.3f}")
+    lines.append(f"AUC {metrics['auc']:.3f}   FWT {metrics['fwt']:.3f}   NBT {format_nbt(metrics['nbt'])}")
     if result.registry_matrix is not None:
-        registry = compute(result.registry_matrix)
+        registry = continual_metrics(result.registry_matrix)
         lines.append(
             f"the worker's own evaluation (in the registry, on the dashboard): AUC {registry.auc:.3f}   "
-            f"FWT {registry.fwt:.3f}   NBT {registry.nbt:.3f}"
+            f"FWT {registry.fwt:.3f}   NBT {format_nbt(registry.nbt)}"
         )
     latency = result.act_latency_ms
     if latency:

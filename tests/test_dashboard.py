@@ -17,6 +17,7 @@ from clare.bench.metrics import compute
 from service import msgpack_numpy
 from service.acting import ActResult, ActTiming
 from service.app import create_app
+from service.continual_metrics import continual_metrics, format_nbt
 from service.core.config import Settings
 from service.dashboard.access import COOKIE, safe_next
 from service.dashboard.charts import colour, count, heatmap, links
@@ -89,10 +90,19 @@ def test_metrics_cover_the_largest_fully_evaluated_prefix_of_the_matrix() -> Non
     matrix = SuccessMatrix(size=3, tasks={1: "a", 2: "b", 3: "c"}, cells=cells)
     assert matrix.complete_prefix() == 2  # r[2][3] is missing
     metrics, stages = matrix.metrics()
-    assert stages == 2 and metrics == compute([[0.9, 0.5], [None, 1.0]])
+    expected = compute([[0.9, 0.5], [None, 1.0]])
+    assert stages == 2
+    assert (metrics.auc, metrics.fwt, metrics.nbt) == (expected.auc, expected.fwt, expected.nbt)
     full = SuccessMatrix(size=3, tasks={}, cells={**cells, (2, 3): (0.8, 10)})
-    assert full.metrics() == (compute([[0.9, 0.5, 0.4], [None, 1.0, 0.8], [None, None, 0.7]]), 3)
+    assert full.metrics() == (continual_metrics([[0.9, 0.5, 0.4], [None, 1.0, 0.8], [None, None, 0.7]]), 3)
     assert SuccessMatrix(size=2, tasks={}, cells={(2, 2): (1.0, 5)}).metrics() is None
+
+
+def test_nbt_of_a_single_stage_is_undefined_not_zero() -> None:
+    one = SuccessMatrix(size=1, tasks={1: "a"}, cells={(1, 1): (0.9, 10)}).metrics()
+    assert one is not None and one[0].nbt is None and one[0].auc == 0.9
+    assert continual_metrics([[0.9]]).to_dict() == {"auc": 0.9, "fwt": 0.9, "nbt": None}
+    assert format_nbt(None) == "undefined (one stage)"
 
 
 def test_charts_colour_scale_numbers_and_escaped_labels() -> None:

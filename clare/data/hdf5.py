@@ -23,11 +23,12 @@ from typing import Any
 
 import h5py
 import numpy as np
-from tqdm import tqdm
 
 from clare.data.episodes import Episode, EpisodeDataset
 from clare.data.errors import DatasetError
 from clare.data.schema import FeatureSchema
+from clare.progress import progress_bar
+from clare.staging import make_readable
 
 DEFAULT_FPS = 20
 DEFAULT_MAX_BYTES = 8 << 30
@@ -72,7 +73,7 @@ def write_hdf5(
             data.attrs["total"] = dataset.num_frames
             data.attrs["num_demos"] = len(dataset.episodes)
             for index, episode in enumerate(
-                tqdm(dataset.episodes, desc="write HDF5", unit="demo", disable=not progress)
+                progress_bar(dataset.episodes, desc="write HDF5", unit="demo", disable=not progress)
             ):
                 demo = data.create_group(f"demo_{index}")
                 demo.attrs["num_samples"] = episode.length
@@ -85,6 +86,7 @@ def write_hdf5(
                     offset += width
                 for cam in dataset.schema.camera_names:
                     obs.create_dataset(f"{cam}_rgb", data=episode.images[cam])
+        make_readable(Path(staging))
         os.replace(staging, path)
     except BaseException:
         Path(staging).unlink(missing_ok=True)
@@ -153,7 +155,7 @@ def _read(
 
     episodes = [
         _read_demo(data[demo_name], demo_name, state_order, camera_map, task, problem_info, env_args)
-        for demo_name in tqdm(demos, desc="read HDF5", unit="demo", disable=not progress)
+        for demo_name in progress_bar(demos, desc="read HDF5", unit="demo", disable=not progress)
     ]
     first_episode = episodes[0]
     schema = FeatureSchema(

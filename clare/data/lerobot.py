@@ -30,11 +30,11 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 from PIL import Image
-from tqdm import tqdm
 
 from clare.data.episodes import Episode, EpisodeDataset
 from clare.data.errors import DatasetError
 from clare.data.schema import ACTION, IMAGE_PREFIX, OBSERVATION_PREFIX, STATE, FeatureSchema
+from clare.progress import progress_bar
 from clare.staging import staged_directory
 
 CODEBASE_VERSION = "v3.0"
@@ -123,7 +123,7 @@ def _write_into(dataset: EpisodeDataset, root: Path, progress: bool, max_file_by
     episode_rows: list[dict[str, Any]] = []
     start = 0
     for index, episode in enumerate(
-        tqdm(dataset.episodes, desc="write LeRobot v3", unit="episode", disable=not progress)
+        progress_bar(dataset.episodes, desc="write LeRobot v3", unit="episode", disable=not progress)
     ):
         length = episode.length
         frame_index = np.arange(length, dtype=np.int64)
@@ -401,7 +401,7 @@ def read_lerobot(
     episodes = []
     spans: list[tuple[np.ndarray, str]] = []
     for position, episode_index in enumerate(
-        tqdm(listed, desc="read LeRobot v3", unit="episode", disable=not progress)
+        progress_bar(listed, desc="read LeRobot v3", unit="episode", disable=not progress)
     ):
         where = f"episode {episode_index}"
         length = int(episodes_meta["length"][position])

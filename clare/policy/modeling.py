@@ -28,6 +28,7 @@ from clare.policy.configuration import PolicyConfig
 from clare.policy.normalize import NormalizationStats, Normalizer
 from clare.policy.text import build_text_encoder, resolve_text_encoder
 from clare.policy.vision import build_vision_encoder
+from clare.staging import make_readable
 
 WEIGHTS_NAME = "model.safetensors"
 CONFIG_NAME = "config.json"
@@ -465,6 +466,7 @@ def _atomic_write(target: Path, write: Any) -> None:
     os.close(fd)
     try:
         write(Path(tmp))
+        make_readable(Path(tmp))
         os.replace(tmp, target)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -17,10 +17,10 @@ from typing import Any
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
 from clare.data.frames import ActionChunkFrames
 from clare.policy.modeling import FlowMatchingPolicy
+from clare.progress import progress_bar
 
 CHECKPOINT_DIR = "checkpoints"
 LAST = "last"
@@ -147,7 +147,9 @@ class Trainer:
         self.policy.train()
         losses: list[float] = []
         began = time.perf_counter()
-        with tqdm(total=self.config.steps, initial=start, desc=description, disable=not progress) as bar:
+        with progress_bar(
+            total=self.config.steps, initial=start, desc=description, disable=not progress
+        ) as bar:
             while self.step < self.config.steps:
                 losses.append(self.train_step())
                 bar.update(1)

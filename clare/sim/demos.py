@@ -5,9 +5,9 @@ from __future__ import annotations
 from typing import Literal
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from clare.data import Episode, EpisodeDataset
+from clare.progress import progress_bar
 from clare.sim.env import SimEnv
 from clare.sim.tasks import MAX_EPISODE_STEPS, ObsConfig, TaskSpec, get_task
 
@@ -59,7 +59,7 @@ def generate_demos(
     rng = np.random.default_rng([seed, 0xDE40])
     episodes: list[Episode] = []
     env = SimEnv(spec, obs, max_steps=max_steps)
-    bar = tqdm(total=n_episodes, desc=f"demos {spec.name}", unit="ep", disable=not progress)
+    bar = progress_bar(total=n_episodes, desc=f"demos {spec.name}", unit="ep", disable=not progress)
     try:
         attempt = 0
         while len(episodes) < n_episodes:

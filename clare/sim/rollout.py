@@ -18,9 +18,9 @@ from typing import Any
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
 from clare.data.schema import STATE, TASK
+from clare.progress import progress_bar
 from clare.sim.env import Observation
 from clare.sim.tasks import ACTION_DIM, MAX_EPISODE_STEPS, ObsConfig, TaskSpec, get_task
 from clare.sim.workers import Job, LocalGroup, RemoteGroup
@@ -163,7 +163,7 @@ class Evaluator:
         instruction = {spec.name: spec.instruction for spec in specs}
         if callable(getattr(chunk_provider, "reset", None)):
             chunk_provider.reset()  # type: ignore[attr-defined]
-        bar = tqdm(total=len(jobs), desc="rollouts", unit="ep", disable=not progress)
+        bar = progress_bar(total=len(jobs), desc="rollouts", unit="ep", disable=not progress)
         try:
             while True:
                 for g, group in enumerate(self._groups):

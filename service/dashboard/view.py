@@ -11,7 +11,7 @@ from typing import Any
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from clare.bench.metrics import Metrics, compute
+from service.continual_metrics import ContinualMetrics, continual_metrics
 from service.registry.lifecycle import PENDING, StageProgress, StageStatus
 from service.registry.models import Adapter, Dataset, Discriminator, Evaluation, Policy, Stage
 
@@ -128,13 +128,13 @@ class SuccessMatrix:
             k += 1
         return k
 
-    def metrics(self) -> tuple[Metrics, int] | None:
+    def metrics(self) -> tuple[ContinualMetrics, int] | None:
         """AUC/FWT/NBT of the complete prefix, and its size; None before any complete evaluation."""
         k = self.complete_prefix()
         if k == 0:
             return None
         rows = [[self.cells[(n, m)][0] if m >= n else None for m in range(1, k + 1)] for n in range(1, k + 1)]
-        return compute(rows), k
+        return continual_metrics(rows), k
 
 
 @dataclass(frozen=True)
@@ -146,7 +146,7 @@ class PolicySummary:
     stages_ready: int
     active: StageView | None
     created_at: datetime
-    metrics: tuple[Metrics, int] | None  # AUC/FWT/NBT of the fully evaluated stages, and how many
+    metrics: tuple[ContinualMetrics, int] | None  # AUC/FWT/NBT of the fully evaluated stages, and how many
 
 
 @dataclass(frozen=True)
