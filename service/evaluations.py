@@ -7,13 +7,14 @@ are a Meta-World observation (the full state, or cameras plus proprioception) ca
 
 from __future__ import annotations
 
+import difflib
 from dataclasses import dataclass
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from clare.data import FeatureSchema
-from clare.sim.tasks import TASKS, ObsConfig, TaskSpec, get_task
+from clare.sim.tasks import REWORDINGS, TASKS, ObsConfig, TaskSpec
 from service.registry.lifecycle import StageStatus
 from service.registry.models import Dataset, Policy, Stage
 from service.versions import VersionNotFound
@@ -50,17 +51,36 @@ class EvaluationPlan:
     learned: tuple[LearnedTask, ...]
 
 
-_BY_INSTRUCTION = {spec.instruction: spec for spec in TASKS.values()}
+def _normal(text: str) -> str:
+    """Case, surrounding space, repeated spaces and trailing punctuation do not change a task's name."""
+    return " ".join(text.lower().split()).rstrip(".!")
+
+
+_BY_NAME = {
+    _normal(text): spec for spec in TASKS.values() for text in (spec.name, spec.env_name, spec.instruction)
+}
+_BY_NAME.update({_normal(text): TASKS[name] for name, texts in REWORDINGS.items() for text in texts})
 
 
 def sim_task(task: str) -> TaskSpec | None:
-    """The Meta-World task a dataset's task string names: a task name (``hammer``) or its instruction."""
-    if task.strip() in _BY_INSTRUCTION:
-        return _BY_INSTRUCTION[task.strip()]
-    try:
-        return get_task(task)
-    except ValueError:
-        return None
+    """The Meta-World task a dataset's task string names: its name (``hammer``), environment id
+    (``hammer-v3``), instruction or one of its rewordings, in any case, with or without a final period."""
+    return _BY_NAME.get(_normal(task))
+
+
+def accepted_tasks(unknown: list[str]) -> str:
+    """What the unknown_sim_task 422 says is accepted: the forms, the closest matches of each unknown
+    task string, and every task name."""
+    hints = []
+    for task in unknown:
+        close = difflib.get_close_matches(_normal(task), list(_BY_NAME), n=2, cutoff=0.6)
+        if close:
+            hints.append(f"{task!r} is closest to {' or '.join(repr(c) for c in close)}")
+    names = ", ".join(sorted(TASKS))
+    return (
+        f"accepted: a Meta-World task name, its -v3 id or its instruction (any case); "
+        f"{'; '.join(hints) + '; ' if hints else ''}the tasks: {names}"
+    )
 
 
 def sim_observation(schema: FeatureSchema) -> ObsConfig | None:
@@ -110,7 +130,7 @@ def plan_evaluation(session: Session, policy: Policy, version: int | None = None
     if unknown:
         raise EvaluationError(
             "unknown_sim_task",
-            f"tasks {sorted(set(unknown))} are not Meta-World tasks (by name or instruction), "
-            "so they cannot be simulated",
+            f"tasks {sorted(set(unknown))} are not Meta-World tasks, so they cannot be simulated; "
+            + accepted_tasks(sorted(set(unknown))),
         )
     return EvaluationPlan(policy.id, version, obs, tuple(learned))

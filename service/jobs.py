@@ -17,6 +17,7 @@ class EvaluationRequest:
     rollouts: int
     max_steps: int
     seed: int = 0
+    job_id: int | None = None  # the registry's job row the worker reports to (GET .../evaluations/jobs/{id})
 
 
 class StageQueue(Protocol):

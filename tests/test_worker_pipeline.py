@@ -264,7 +264,8 @@ def test_evaluation_jobs_store_success_rates_of_every_learned_task(api: Api, tmp
     api.create_policy("sawyer", meta)
     response = api.request("POST", "/v1/policies/sawyer/evaluations", role="operator", json={})
     assert response.status_code == 422 and response.json()["error"]["code"] == "nothing_learned"
-    for seed, task in enumerate(["reach", get_task("button-press").instruction]):
+    # A task by its Meta-World id, another by its instruction as an operator typed it.
+    for seed, task in enumerate(["reach-v3", get_task("button-press").instruction.capitalize() + "."]):
         dataset = upload_task(api, "sawyer", task, seed, tmp_path / task[:8], meta)
         submit_stage(api, "sawyer", dataset)
     run_stage_job(1, api.settings, store=api.store)
@@ -278,8 +279,15 @@ def test_evaluation_jobs_store_success_rates_of_every_learned_task(api: Api, tmp
     assert body["tasks"] == [{"task_index": 1, "task": "reach"}, {"task_index": 2, "task": "button-press"}]
     (request,) = api.queue.evaluations
     assert (request.version, request.rollouts, request.max_steps) == (2, 2, 12)
+    job = f"/v1/policies/sawyer/evaluations/jobs/{body['job_id']}"
+    assert body["status"] == "queued" and request.job_id == body["job_id"]
+    assert api.request("GET", job, role="viewer").json()["status"] == "queued"
     rates = run_evaluation_job(request, api.settings, store=api.store)
     assert set(rates) == {1, 2} and all(0.0 <= r <= 1.0 for r in rates.values())
+    followed = api.request("GET", job, role="viewer").json()
+    assert followed["status"] == "done" and followed["version"] == 2 and followed["finished_at"]
+    assert followed["success_rates"] == {str(n): rate for n, rate in rates.items()}
+    assert api.request("GET", "/v1/policies/sawyer/evaluations/jobs/999", role="viewer").status_code == 404
     run_evaluation_job(request, api.settings, store=api.store)  # a re-run replaces, never duplicates
     listed = api.request("GET", "/v1/policies/sawyer/evaluations", role="viewer").json()
     assert [(e["task"], e["task_index"], e["stage_index"], e["rollouts"]) for e in listed] == [
@@ -311,7 +319,43 @@ def test_evaluations_reject_tasks_and_policies_the_simulator_does_not_have(api: 
         session.execute(update(Policy).where(Policy.id == 2).values(current_version=1))
     response = api.request("POST", "/v1/policies/sawyer/evaluations", role="operator", json={})
     assert response.status_code == 422 and response.json()["error"]["code"] == "unknown_sim_task"
-    assert "fold the laundry" in response.json()["error"]["message"]
+    message = response.json()["error"]["message"]
+    assert "fold the laundry" in message and "accepted" in message and "hammer" in message
     response = api.request("POST", "/v1/policies/sawyer/evaluations", role="robot", json={})
     assert response.status_code == 403
     assert api.queue.evaluations == []
+
+
+def test_sim_task_names_accept_names_ids_and_instructions_in_any_case() -> None:
+    from clare.sim.tasks import get_task
+    from service.evaluations import accepted_tasks, sim_task
+
+    hammer = get_task("hammer")
+    for text in ("hammer", "hammer-v3", " Hammer-V3 ", hammer.instruction, hammer.instruction.upper() + "."):
+        assert sim_task(text) == hammer, text
+    assert sim_task("fold the laundry") is None
+    assert "'hamer' is closest to 'hammer'" in accepted_tasks(["hamer"])
+
+
+def test_a_failed_evaluation_job_says_why(api: Api, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from service.jobs import EvaluationRequest
+    from service.registry import jobs
+    from service.registry.jobs import JobKind
+    from worker import evaluation
+
+    api.create_policy("arm")
+    with session_scope(api.settings.database_url) as session:
+        job = jobs.create(session, JobKind.EVALUATION, {"version": 1}, policy_id=1)
+        session.commit()
+        job_id = job.id
+
+    def broken(*_: object) -> dict[int, float]:
+        raise RuntimeError("the simulator crashed")
+
+    monkeypatch.setattr(evaluation, "_evaluate", broken)
+    with pytest.raises(RuntimeError):
+        evaluation.run_evaluation_job(
+            EvaluationRequest(1, 1, 1, 1, job_id=job_id), api.settings, store=api.store
+        )
+    followed = api.request("GET", f"/v1/policies/arm/evaluations/jobs/{job_id}", role="viewer").json()
+    assert followed["status"] == "failed" and "the simulator crashed" in followed["error"]

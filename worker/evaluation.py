@@ -7,10 +7,12 @@ import logging
 
 import numpy as np
 from sqlalchemy import delete
+from sqlalchemy.orm import Session, sessionmaker
 
 from service.core.config import Settings
 from service.evaluations import EvaluationError, plan_evaluation
 from service.jobs import EvaluationRequest
+from service.registry import jobs
 from service.registry.models import Evaluation, Policy
 from service.registry.session import session_factory
 from service.store import ArtifactStore, make_store
@@ -23,10 +25,38 @@ log = logging.getLogger("clare.worker.evaluation")
 def run_evaluation_job(
     request: EvaluationRequest, settings: Settings, *, store: ArtifactStore | None = None
 ) -> dict[int, float]:
-    """Success rate per learned stage n, for version ``request.version``; also written to the registry."""
+    """Success rate per learned stage n, for version ``request.version``; also written to the registry,
+    and to the request's job row (running, then done with the rates, or failed with the reason)."""
+    sessions = session_factory(settings.database_url)
+    if request.job_id is not None:
+        with sessions() as session:
+            jobs.start(session, request.job_id)
+            session.commit()
+    try:
+        rates = _evaluate(request, settings, sessions, store)
+    except Exception as error:
+        if request.job_id is not None:
+            with sessions() as session:
+                jobs.fail(session, request.job_id, f"{type(error).__name__}: {error}")
+                session.commit()
+        raise
+    if request.job_id is not None:
+        with sessions() as session:
+            jobs.finish(
+                session, request.job_id, {"success_rates": {str(n): rate for n, rate in rates.items()}}
+            )
+            session.commit()
+    return rates
+
+
+def _evaluate(
+    request: EvaluationRequest,
+    settings: Settings,
+    sessions: sessionmaker[Session],
+    store: ArtifactStore | None,
+) -> dict[int, float]:
     from clare.sim.rollout import Evaluator, PolicyChunks
 
-    sessions = session_factory(settings.database_url)
     with sessions() as session:
         policy = session.get(Policy, request.policy_id)
         if policy is None:

@@ -202,6 +202,30 @@ class Evaluation(TimestampMixin, Base):
     rollouts: Mapped[int] = mapped_column(Integer, nullable=False)
 
 
+class Job(TimestampMixin, Base):
+    """A job that is not a stage, followed by its id: an evaluation of a policy version, or a
+    pre-training run that makes a new policy. Its status changes only through service.registry.jobs."""
+
+    __tablename__ = "jobs"
+    __table_args__ = (
+        CheckConstraint("kind IN ('evaluation', 'pretraining')", name="kind"),
+        CheckConstraint("status IN ('queued', 'running', 'done', 'failed')", name="status"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    kind: Mapped[str] = mapped_column(String(16), nullable=False)
+    policy_id: Mapped[int | None] = mapped_column(
+        ForeignKey("policies.id", ondelete="CASCADE"), nullable=True
+    )
+    status: Mapped[str] = mapped_column(String(16), default="queued", nullable=False)
+    params: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict, nullable=False)
+    progress: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict, nullable=False)
+    result: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+    error: Mapped[str | None] = mapped_column(Text, nullable=True)
+    started_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+    finished_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+
+
 class ApiKey(TimestampMixin, Base):
     """A bearer key; only its sha256 is stored, the prefix lets people tell keys apart."""
 

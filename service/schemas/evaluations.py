@@ -5,6 +5,7 @@ from __future__ import annotations
 from pydantic import BaseModel, ConfigDict, Field
 
 from service.evaluations import MAX_ROLLOUTS
+from service.schemas.common import UtcDatetime
 
 
 class EvaluationCreate(BaseModel):
@@ -24,8 +25,44 @@ class EvaluatedTask(BaseModel):
 
 
 class EvaluationJobOut(BaseModel):
+    """The queued evaluation; follow it at GET /v1/policies/{policy}/evaluations/jobs/{job_id}."""
+
+    job_id: int = Field(description="Id of the evaluation job.")
+    status: str = Field(description="queued | running | done | failed")
     policy: str
     version: int = Field(description="The stage m evaluated: column m of r[n][m].")
     rollouts: int
     max_steps: int
     tasks: list[EvaluatedTask]
+
+
+class EvaluationJobStatus(BaseModel):
+    """Where an evaluation job is; ``success_rates`` maps each learned stage n to r[n][version] once done."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "job_id": 4,
+                    "policy": "arm-1",
+                    "version": 2,
+                    "status": "done",
+                    "error": None,
+                    "success_rates": {"1": 0.9, "2": 0.75},
+                    "created_at": "2026-12-12T06:00:00Z",
+                    "started_at": "2026-12-12T06:00:01Z",
+                    "finished_at": "2026-12-12T06:03:00Z",
+                }
+            ]
+        }
+    )
+
+    job_id: int
+    policy: str
+    version: int
+    status: str = Field(description="queued | running | done | failed")
+    error: str | None
+    success_rates: dict[str, float] | None
+    created_at: UtcDatetime
+    started_at: UtcDatetime | None
+    finished_at: UtcDatetime | None

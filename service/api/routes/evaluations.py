@@ -13,9 +13,11 @@ from service.core.errors import ApiError
 from service.core.security import Principal, Role
 from service.evaluations import EvaluationError, plan_evaluation
 from service.jobs import EvaluationRequest
-from service.registry.models import Evaluation
+from service.registry import jobs
+from service.registry.jobs import JobKind, JobStatus
+from service.registry.models import Evaluation, Job
 from service.schemas.common import error_responses
-from service.schemas.evaluations import EvaluatedTask, EvaluationCreate, EvaluationJobOut
+from service.schemas.evaluations import EvaluatedTask, EvaluationCreate, EvaluationJobOut, EvaluationJobStatus
 from service.schemas.modules import EvaluationOut
 
 router = APIRouter(prefix="/v1/policies/{policy}/evaluations", tags=["evaluations"])
@@ -27,9 +29,11 @@ log = logging.getLogger("clare.service.evaluations")
     status_code=status.HTTP_202_ACCEPTED,
     response_model=EvaluationJobOut,
     summary="Evaluate a version in simulation",
-    description="Queues simulated (Meta-World) rollouts of the version on every task learned so far; "
-    "the results appear in the list below as r[n][m]. Tasks must be Meta-World tasks, named or by "
-    "instruction, and the policy's features a Meta-World observation.",
+    description="Queues simulated (Meta-World) rollouts of the version on every task learned so far and "
+    "answers with the job's id (follow it at `GET .../evaluations/jobs/{job_id}`); the results appear in "
+    "the list below as r[n][m]. Each stage's dataset tasks must be Meta-World tasks, by name (`hammer`, "
+    "`hammer-v3`) or by instruction (any case, trailing punctuation ignored); the 422 lists the accepted "
+    "ones. The policy's features must be a Meta-World observation.",
     responses=error_responses(401, 403, 404, 422, 503),
 )
 def create_evaluation(
@@ -45,20 +49,62 @@ def create_evaluation(
     except EvaluationError as error:
         code = 404 if error.code == "unknown_version" else 422
         raise ApiError(code, error.code, error.message) from error
-    request = EvaluationRequest(row.id, plan.version, body.rollouts, body.max_steps, body.seed)
+    params = {
+        "version": plan.version,
+        "rollouts": body.rollouts,
+        "max_steps": body.max_steps,
+        "seed": body.seed,
+    }
+    job = jobs.create(session, JobKind.EVALUATION, params, policy_id=row.id)
+    audit(
+        session, principal, "evaluation.create", f"{policy}/evaluations/jobs/{job.id}", version=plan.version
+    )
+    session.commit()
+    request = EvaluationRequest(row.id, plan.version, body.rollouts, body.max_steps, body.seed, job_id=job.id)
     try:
         svc.queue.enqueue_evaluation(request)
     except Exception as error:
         log.error("could not hand an evaluation of %s to the worker: %s", policy, error)
+        jobs.fail(session, job.id, f"the job queue was unreachable: {error}")
+        session.commit()
         raise ApiError(503, "queue_unavailable", f"the job queue is unreachable: {error}") from error
-    audit(session, principal, "evaluation.create", f"{policy}/evaluations", version=plan.version)
-    session.commit()
     return EvaluationJobOut(
+        job_id=job.id,
+        status=JobStatus.QUEUED,
         policy=policy,
         version=plan.version,
         rollouts=body.rollouts,
         max_steps=body.max_steps,
         tasks=[EvaluatedTask(task_index=t.stage, task=t.label) for t in plan.learned],
+    )
+
+
+@router.get(
+    "/jobs/{job_id}",
+    response_model=EvaluationJobStatus,
+    summary="Follow an evaluation job",
+    responses=error_responses(401, 403, 404),
+)
+def get_evaluation_job(
+    policy: str,
+    job_id: int,
+    session: Session = Depends(get_session),
+    _: Principal = Depends(require(Role.viewer)),
+) -> EvaluationJobStatus:
+    row = policy_by_name(session, policy)
+    job = session.get(Job, job_id)
+    if job is None or job.policy_id != row.id or job.kind != JobKind.EVALUATION:
+        raise ApiError(404, "unknown_evaluation", f"policy {policy!r} has no evaluation job {job_id}")
+    return EvaluationJobStatus(
+        job_id=job.id,
+        policy=policy,
+        version=int(job.params["version"]),
+        status=job.status,
+        error=job.error,
+        success_rates=(job.result or {}).get("success_rates"),
+        created_at=job.created_at,
+        started_at=job.started_at,
+        finished_at=job.finished_at,
     )
 
 
