@@ -292,16 +292,37 @@ def test_signing_in_needs_a_key_that_may_read(taught: Api, browser: TestClient) 
     cookie = signed.headers["set-cookie"]
     assert "HttpOnly" in cookie and "SameSite=strict" in cookie and "Path=/dashboard" in cookie
     assert browser.get(PAGE).status_code == 200 and browser.get(f"{PAGE}/live").status_code == 200
+    token = browser.cookies[COOKIE]
+    assert taught.keys["viewer"] not in cookie and token not in taught.keys.values()
     out = browser.post("/dashboard/logout", follow_redirects=False)
     assert out.status_code == 303 and f'{COOKIE}=""' in out.headers["set-cookie"]
     browser.cookies.clear()
+    assert browser.get(PAGE).status_code == 401
+    # Signing out ended the session on the server: the old cookie no longer opens the page.
+    browser.cookies.set(COOKIE, token, path="/dashboard")
+    assert browser.get(PAGE).status_code == 401
+
+
+def test_revoking_a_key_ends_its_dashboard_sessions(taught: Api, browser: TestClient) -> None:  # noqa: F811
+    from service.core.security import Role as KeyRole
+    from service.core.security import create_api_key, revoke_api_key
+
+    with session_scope(taught.settings.database_url) as session:
+        row, key = create_api_key(session, KeyRole.viewer, "temporary")
+        session.commit()
+        key_id = row.id
+    browser.post("/dashboard/login", data={"key": key, "next": PAGE})
+    assert browser.get(PAGE).status_code == 200
+    with session_scope(taught.settings.database_url) as session:
+        revoke_api_key(session, key_id)
+        session.commit()
     assert browser.get(PAGE).status_code == 401
 
 
 def test_a_key_in_the_link_is_moved_into_a_cookie(taught: Api, browser: TestClient) -> None:  # noqa: F811
     response = browser.get(f"{PAGE}?key={taught.keys['viewer']}&tab=x", follow_redirects=False)
     assert response.status_code == 303 and response.headers["location"] == f"{PAGE}?tab=x"
-    assert taught.keys["viewer"] in response.headers["set-cookie"]
+    assert taught.keys["viewer"] not in response.headers["set-cookie"]  # a session token, not the key
     assert browser.get(f"{PAGE}?tab=x").status_code == 200
     # A revoked or unknown key in the cookie is refused, and the cookie is cleared.
     browser.cookies.clear()

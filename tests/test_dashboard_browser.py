@@ -168,7 +168,8 @@ def test_a_key_in_the_link_becomes_a_cookie_and_leaves_the_address_bar(
     page.goto(f"{base_url}/dashboard/policies/arm?key={taught.keys['viewer']}")
     page.wait_for_selector("svg#success-heatmap")
     assert page.url == f"{base_url}/dashboard/policies/arm"
-    cookie = next(c for c in page.context.cookies() if c["name"] == "clare_dashboard_key")
+    cookie = next(c for c in page.context.cookies() if c["name"] == "clare_dashboard_session")
+    assert cookie["value"] != taught.keys["viewer"]  # a session token, never the key
     assert cookie["httpOnly"] and cookie["sameSite"] == "Strict" and cookie["path"] == "/dashboard"
     assert page.evaluate("document.cookie") == ""  # not readable by scripts
     page.click("header.top form button")  # sign out

@@ -2,8 +2,9 @@
 from a browser.
 
 A browser cannot send ``Authorization`` headers from a link, so a key is accepted once as ``?key=``
-(then moved into an HttpOnly cookie and removed from the address bar by a redirect) or through the
-login form; scripts may still send the bearer header. In dev-no-auth mode the dashboard is open."""
+(then removed from the address bar by a redirect) or through the login form; either opens a
+server-side session (service.dashboard.sessions) whose random token, never the key, is the HttpOnly
+cookie. Scripts may still send the bearer header. In dev-no-auth mode the dashboard is open."""
 
 from __future__ import annotations
 
@@ -16,10 +17,11 @@ from starlette.responses import RedirectResponse, Response
 
 from service.api.deps import Services
 from service.core.security import DEV_PRINCIPAL, KeyCache, Principal, Role, allows
+from service.dashboard import sessions
 
-COOKIE = "clare_dashboard_key"
+COOKIE = "clare_dashboard_session"
 COOKIE_PATH = "/dashboard"
-COOKIE_MAX_AGE_S = 12 * 3600
+COOKIE_MAX_AGE_S = sessions.SESSION_S
 
 
 class DashboardResponse(Exception):
@@ -44,10 +46,13 @@ async def principal_for(svc: Services, key: str) -> Principal | None:
     return principal
 
 
-def key_cookie(response: Response, request: Request, key: str) -> Response:
+async def signed_in(response: Response, request: Request, principal: Principal) -> Response:
+    """``response`` with the cookie of a new session for ``principal``."""
+    svc: Services = request.app.state.services
+    token = await run_in_threadpool(sessions.open_session, svc.session_factory, principal)
     response.set_cookie(
         COOKIE,
-        key,
+        token,
         max_age=COOKIE_MAX_AGE_S,
         path=COOKIE_PATH,
         httponly=True,
@@ -85,15 +90,25 @@ async def check(request: Request, denied: Refusal, login: Refusal | None = None)
         raise DashboardResponse(
             build(401, "sign in with an API key of a role that may read (viewer, operator, admin)")
         )
-    principal = await principal_for(svc, key)
+    if source == "cookie":
+        principal = await run_in_threadpool(sessions.principal_of, svc.session_factory, key)
+    else:
+        principal = await principal_for(svc, key)
     if principal is None:
-        response = build(401, "that API key is unknown or revoked")
+        what = (
+            "the session has ended; sign in again"
+            if source == "cookie"
+            else "that API key is unknown or revoked"
+        )
+        response = build(401, what)
         if source == "cookie":
             response.delete_cookie(COOKIE, path=COOKIE_PATH)
         raise DashboardResponse(response)
     if not allows(principal.role, Role.viewer):
         raise DashboardResponse(denied(403, f"a {principal.role.value} key may not read the dashboard"))
     if source == "query" and request.method == "GET":
-        # Move the key out of the address bar (history, screenshots, Referer) into a cookie.
-        raise DashboardResponse(key_cookie(RedirectResponse(_without_key(request), 303), request, key))
+        # Move the key out of the address bar (history, screenshots, Referer); the cookie holds a session.
+        raise DashboardResponse(
+            await signed_in(RedirectResponse(_without_key(request), 303), request, principal)
+        )
     return principal

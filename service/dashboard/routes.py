@@ -13,7 +13,7 @@ from starlette.responses import RedirectResponse, Response
 
 from service.api.deps import Services
 from service.core.security import Role, allows
-from service.dashboard import access, render, view
+from service.dashboard import access, render, sessions, view
 from service.registry.lifecycle import PENDING
 from service.registry.models import Policy
 from service.traffic import TrafficSummary
@@ -132,11 +132,15 @@ async def login(request: Request) -> Response:
         return render.message(401, text, login=True, next_path=next_path)
     if not allows(principal.role, Role.viewer):
         return render.message(403, f"a {principal.role.value} key may not read the dashboard")
-    return access.key_cookie(RedirectResponse(next_path, 303), request, key)
+    return await access.signed_in(RedirectResponse(next_path, 303), request, principal)
 
 
 @router.post("/logout")
-async def logout() -> Response:
+async def logout(request: Request) -> Response:
+    token = request.cookies.get(access.COOKIE)
+    if token:
+        svc: Services = request.app.state.services
+        await run_in_threadpool(sessions.close_session, svc.session_factory, token)
     response = RedirectResponse(access.COOKIE_PATH, 303)
     response.delete_cookie(access.COOKIE, path=access.COOKIE_PATH)
     return response

@@ -240,6 +240,17 @@ class ApiKey(TimestampMixin, Base):
     revoked_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
 
 
+class DashboardSession(TimestampMixin, Base):
+    """A dashboard sign-in: the sha256 of the cookie's random token, the key it was opened with and
+    when it lapses. Revoking the key (or deleting it) ends its sessions."""
+
+    __tablename__ = "dashboard_sessions"
+
+    token_hash: Mapped[str] = mapped_column(String(64), primary_key=True)
+    key_id: Mapped[int] = mapped_column(ForeignKey("api_keys.id", ondelete="CASCADE"), nullable=False)
+    expires_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), nullable=False)
+
+
 class AuditEntry(TimestampMixin, Base):
     """Who changed what: one row per state-changing request."""
 
