@@ -20,6 +20,7 @@ from service.api.routes import (
     health,
     keys,
     policies,
+    pretraining,
     stages,
 )
 from service.core.config import Settings
@@ -96,7 +97,7 @@ def create_app(
     def body_limit(scope: Scope) -> int:
         path = scope.get("path", "")
         upload = scope.get("method") == "POST" and (
-            path.endswith("/datasets") or path == "/v1/policies/import"
+            path.endswith("/datasets") or path in ("/v1/policies/import", "/v1/pretraining")
         )
         return settings.max_upload_bytes if upload else settings.max_request_bytes
 
@@ -104,7 +105,19 @@ def create_app(
     app.add_middleware(LatencyMiddleware, metrics=metrics)
 
     app.include_router(health.router)
-    for module in (policies, exports, datasets, stages, adapters, discriminators, evaluations, act, keys):
+    routers = (
+        policies,
+        exports,
+        datasets,
+        stages,
+        adapters,
+        discriminators,
+        evaluations,
+        pretraining,
+        act,
+        keys,
+    )
+    for module in routers:
         app.include_router(module.router)
     install_dashboard(app)
     install_openapi(app, act.OPENAPI_MODELS)

@@ -15,12 +15,14 @@ from service.jobs import EvaluationRequest
 
 RUN_STAGE_TASK = "clare.run_stage"
 EVALUATE_TASK = "clare.evaluate"
+PRETRAIN_TASK = "clare.pretrain"
 # An unreachable broker fails the request (503) within seconds instead of hanging it.
 RETRY_POLICY = {"max_retries": 2, "interval_start": 0.2, "interval_step": 0.5, "interval_max": 1.0}
 
 
 class CeleryStageQueue:
-    """Sends ``clare.run_stage(stage_id)`` and ``clare.evaluate(**request)`` to the workers."""
+    """Sends ``clare.run_stage(stage_id)``, ``clare.evaluate(**request)`` and ``clare.pretrain(job_id)``
+    to the workers."""
 
     def __init__(self, settings: Settings) -> None:
         settings.ensure_dirs()
@@ -34,3 +36,6 @@ class CeleryStageQueue:
         self.client.send_task(
             EVALUATE_TASK, kwargs=asdict(request), ignore_result=True, retry_policy=RETRY_POLICY
         )
+
+    def enqueue_pretraining(self, job_id: int) -> None:
+        self.client.send_task(PRETRAIN_TASK, args=[job_id], ignore_result=True, retry_policy=RETRY_POLICY)

@@ -29,6 +29,10 @@ class StageQueue(Protocol):
         """Ask a worker to run an evaluation; raise if the hand-off failed."""
         ...
 
+    def enqueue_pretraining(self, job_id: int) -> None:
+        """Ask a worker to run the pre-training job ``job_id``; raise if the hand-off failed."""
+        ...
+
 
 class InProcessStageQueue:
     """Collects stage ids in memory: the API runs without a worker (tests, read-only replicas)."""
@@ -37,6 +41,7 @@ class InProcessStageQueue:
         self._lock = threading.Lock()
         self._pending: list[int] = []
         self.evaluations: list[EvaluationRequest] = []
+        self.pretraining: list[int] = []
 
     def enqueue(self, stage_id: int) -> None:
         with self._lock:
@@ -45,6 +50,10 @@ class InProcessStageQueue:
     def enqueue_evaluation(self, request: EvaluationRequest) -> None:
         with self._lock:
             self.evaluations.append(request)
+
+    def enqueue_pretraining(self, job_id: int) -> None:
+        with self._lock:
+            self.pretraining.append(job_id)
 
     def drain(self) -> list[int]:
         """The ids handed over since the last drain, in order."""

@@ -123,8 +123,11 @@ def test_typed_records_msgpack_and_multipart_examples(spec: dict[str, Any]) -> N
     for path, method, operation in _operations(spec):
         content = operation.get("requestBody", {}).get("content", {})
         if "multipart/form-data" in content:
-            examples = content["multipart/form-data"].get("examples")
-            assert examples and all("file" in e["value"] for e in examples.values()), (path, method)
+            form = content["multipart/form-data"]
+            name = form["schema"]["$ref"].rsplit("/", 1)[1]
+            required = set(schemas[name].get("required", []))
+            examples = form.get("examples")
+            assert examples and all(required <= set(e["value"]) for e in examples.values()), (path, method)
 
 
 # ------------------------------------------------------------------------------------ generated client

@@ -17,6 +17,7 @@ from service.jobs import EvaluationRequest
 from worker.app import app
 from worker.evaluation import run_evaluation_job
 from worker.pipeline import run_stage_job
+from worker.pretraining import run_pretraining_job
 from worker.recovery import pending_stages
 
 log = logging.getLogger("clare.worker.tasks")
@@ -46,6 +47,12 @@ def evaluate(**request: Any) -> dict[str, Any]:
         log.error("evaluation %s rejected: %s", request, error.message)
         return {"error": {"code": error.code, "message": error.message}}
     return {"success_rates": {str(k): v for k, v in rates.items()}}
+
+
+@app.task(name="clare.pretrain")
+def pretrain(job_id: int) -> dict[str, Any]:
+    """Train a pre-training job's base and create its policy; a failure is recorded on the job."""
+    return {"job_id": job_id, "policy": run_pretraining_job(job_id, get_settings())}
 
 
 @worker_init.connect

@@ -38,7 +38,7 @@ _REASONS = {
 }
 
 
-def multipart_example(summary: str, **fields: str) -> dict[str, Any]:
+def multipart_example(summary: str, **fields: Any) -> dict[str, Any]:
     """``openapi_extra`` of a multipart upload route: an example of its form fields (files as a name)."""
     return {
         "requestBody": {

@@ -10,7 +10,25 @@ from pathlib import Path
 
 from fastapi import UploadFile
 
+from clare.data.archive import archive_kind
+from service.core.errors import ApiError
+
 CHUNK = 1 << 20
+HDF5_SUFFIXES = (".hdf5", ".h5")
+
+
+def dataset_format(filename: str) -> str:
+    """``hdf5`` or ``lerobot`` (an archive) by the file's name; 415 for anything else."""
+    name = filename.lower()
+    if name.endswith(HDF5_SUFFIXES):
+        return "hdf5"
+    if archive_kind(Path(name)) is not None:
+        return "lerobot"
+    raise ApiError(
+        415,
+        "unsupported_format",
+        f"{filename!r}: upload a LeRobot v3 dataset as .tar, .tar.gz or .zip, or an .hdf5 file",
+    )
 
 
 @dataclass(frozen=True)

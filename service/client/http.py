@@ -7,11 +7,12 @@ error code, and a network failure becomes one with the code ``connection_error``
 
 from __future__ import annotations
 
+import contextlib
 import json
 import tarfile
 import tempfile
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, TypeVar
@@ -28,6 +29,7 @@ from service.schemas.evaluations import EvaluationJobOut
 from service.schemas.keys import KeyCreated, KeyOut
 from service.schemas.modules import AdapterOut, DiscriminatorOut, EvaluationOut
 from service.schemas.policies import PolicyOut
+from service.schemas.pretraining import PretrainingOut
 from service.schemas.stages import StageOut
 
 Encoding = Literal["json", "msgpack"]
@@ -249,6 +251,79 @@ class ClareClient:
         path.write_bytes(response.content)
         return path
 
+    # -- pre-training ------------------------------------------------------------------------------
+
+    def start_pretraining(
+        self,
+        name: str,
+        datasets: Sequence[Path],
+        *,
+        preset: str = "tiny",
+        steps: int = 3000,
+        batch_size: int = 64,
+        obs: str = "state",
+        state_keys: Sequence[str] = (),
+        overrides: Mapping[str, Any] | None = None,
+        clare_preset: str = "small",
+        clare_overrides: Mapping[str, Any] | None = None,
+        description: str = "",
+        seed: int = 0,
+    ) -> PretrainingOut:
+        """Queue a worker to pre-train a new base policy ``name`` from ``datasets`` (directories are sent
+        as .tar.gz) for a robot no base fits (admin)."""
+        form = {
+            "name": name,
+            "description": description,
+            "preset": preset,
+            "steps": str(steps),
+            "batch_size": str(batch_size),
+            "obs": obs,
+            "state_keys": ",".join(state_keys),
+            "overrides": json.dumps(dict(overrides or {})),
+            "clare_preset": clare_preset,
+            "clare_overrides": json.dumps(dict(clare_overrides or {})),
+            "seed": str(seed),
+        }
+        timeout = {} if self.upload_timeout is None else {"timeout": self.upload_timeout}
+        with tempfile.TemporaryDirectory(prefix="clare-upload-") as scratch, contextlib.ExitStack() as stack:
+            files = []
+            for index, path in enumerate(Path(p) for p in datasets):
+                if not path.exists():
+                    raise ClientError(None, "file_not_found", f"{path} does not exist")
+                (Path(scratch) / str(index)).mkdir()
+                sent = _archive(path, Path(scratch) / str(index)) if path.is_dir() else path
+                files.append(("files", (sent.name, stack.enter_context(sent.open("rb")))))
+            response = self._request("POST", "/v1/pretraining", data=form, files=files, **timeout)
+        return PretrainingOut.model_validate(response.json())
+
+    def get_pretraining(self, job_id: int) -> PretrainingOut:
+        return self._get(f"/v1/pretraining/{job_id}", PretrainingOut)
+
+    def wait_for_pretraining(
+        self,
+        job_id: int,
+        *,
+        poll: float = 2.0,
+        timeout: float | None = None,
+        on_progress: Callable[[PretrainingOut], None] | None = None,
+    ) -> PretrainingOut:
+        """Poll the job until it is done (its policy exists); ClientError ``pretraining_failed`` if it
+        fails, TimeoutError after ``timeout`` seconds."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            job = self.get_pretraining(job_id)
+            if on_progress is not None:
+                on_progress(job)
+            if job.status == "done":
+                return job
+            if job.status == "failed":
+                raise ClientError(
+                    None, "pretraining_failed", f"pre-training job {job_id} failed: {job.error}"
+                )
+            if deadline is not None and time.monotonic() >= deadline:
+                raise TimeoutError(f"pre-training job {job_id} still {job.status} after {timeout:.0f} s")
+            time.sleep(poll if deadline is None else max(0.0, min(poll, deadline - time.monotonic())))
+
     # -- datasets ----------------------------------------------------------------------------------
 
     def upload_dataset(self, policy: str, path: Path) -> DatasetOut:
@@ -342,15 +417,20 @@ class ClareClient:
         task: str,
         *,
         images: Mapping[str, np.ndarray] | None = None,
+        features: Mapping[str, np.ndarray | list[float]] | None = None,
         version: int | None = None,
         seed: int | None = None,
         encoding: Encoding = "msgpack",
     ) -> ActResult:
-        """One observation in, one action chunk out (robot). msgpack sends arrays as raw bytes."""
+        """One observation in, one action chunk out (robot). msgpack sends arrays as raw bytes.
+
+        ``features`` carries the policy's other state keys (e.g. ``observation.environment_state``)."""
         if encoding not in ("json", "msgpack"):
             raise ValueError(f"encoding must be json or msgpack, got {encoding!r}")
         state_array = np.asarray(state, dtype=np.float32)
         observation: dict[str, Any] = {STATE_KEY: state_array}
+        for key, value in (features or {}).items():
+            observation[key] = np.asarray(value, dtype=np.float32)
         for camera, image in (images or {}).items():
             observation[IMAGE_PREFIX + camera] = np.asarray(image, dtype=np.uint8)
         body = {"observation": observation, "task": task, "version": version, "seed": seed}

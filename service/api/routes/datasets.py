@@ -15,10 +15,9 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from clare.data import DatasetError, FeatureSchema, load_dataset
-from clare.data.archive import archive_kind
 from service.api.deps import Services, audit, get_session, policy_by_name, require, services
 from service.api.openapi import multipart_example
-from service.api.uploads import receive
+from service.api.uploads import dataset_format, receive
 from service.core.errors import ApiError
 from service.core.security import Principal, Role
 from service.registry.models import Dataset
@@ -27,21 +26,6 @@ from service.schemas.datasets import DatasetOut
 
 router = APIRouter(prefix="/v1/policies/{policy}/datasets", tags=["datasets"])
 log = logging.getLogger("clare.service.datasets")
-
-HDF5_SUFFIXES = (".hdf5", ".h5")
-
-
-def dataset_format(filename: str) -> str:
-    name = filename.lower()
-    if name.endswith(HDF5_SUFFIXES):
-        return "hdf5"
-    if archive_kind(Path(name)) is not None:
-        return "lerobot"
-    raise ApiError(
-        415,
-        "unsupported_format",
-        f"{filename!r}: upload a LeRobot v3 dataset as .tar, .tar.gz or .zip, or an .hdf5 file",
-    )
 
 
 def _out(dataset: Dataset, duplicate: bool) -> DatasetOut:

@@ -1,0 +1,212 @@
+"""Pre-training jobs: a new base policy from uploaded datasets, for a robot whose features match no
+base. The datasets are read and checked here, before the job is queued; a worker trains the base
+(stage 0, as ``clare pretrain`` does), reporting progress, and creates the policy at version 0."""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any, Literal
+
+from fastapi import APIRouter, Depends, File, Form, UploadFile, status
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from clare.continual import ClareConfig
+from clare.data.archive import archive_kind
+from clare.policy import PolicyConfig
+from service.api.deps import Services, audit, get_session, require, services
+from service.api.openapi import multipart_example
+from service.api.uploads import dataset_format, receive
+from service.core.errors import ApiError
+from service.core.security import Principal, Role
+from service.pretraining import PretrainingPlan, StoredDataset, read_datasets, training_dataset
+from service.registry import jobs
+from service.registry.jobs import JobKind, JobStatus
+from service.registry.models import Job, Policy
+from service.schemas.common import error_responses
+from service.schemas.policies import NAME_PATTERN
+from service.schemas.pretraining import PretrainingDataset, PretrainingOut
+from service.schemas.records import StageProgressOut
+
+router = APIRouter(prefix="/v1/pretraining", tags=["pretraining"])
+log = logging.getLogger("clare.service.pretraining")
+
+
+def _json_object(field: str, text: str) -> dict[str, Any]:
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as error:
+        raise ApiError(422, "validation_error", f"{field} is not JSON: {error}") from error
+    if not isinstance(value, dict):
+        raise ApiError(422, "validation_error", f"{field} must be a JSON object")
+    return value
+
+
+def _check_name(session: Session, name: str) -> None:
+    if session.scalars(select(Policy.id).where(Policy.name == name)).first() is not None:
+        raise ApiError(409, "policy_exists", f"a policy named {name!r} already exists")
+    pending = session.scalars(
+        select(Job).where(
+            Job.kind == JobKind.PRETRAINING, Job.status.in_([JobStatus.QUEUED, JobStatus.RUNNING])
+        )
+    )
+    if any(job.params.get("plan", {}).get("name") == name for job in pending):
+        raise ApiError(409, "pretraining_exists", f"a pre-training job for {name!r} is under way")
+
+
+def _suffix(filename: str) -> str:
+    if dataset_format(filename) == "hdf5":
+        return ".hdf5"
+    return ".zip" if archive_kind(Path(filename.lower())) == "zip" else ".tar.gz"
+
+
+def _out(job: Job) -> PretrainingOut:
+    plan = PretrainingPlan.from_dict(job.params["plan"])
+    progress = job.progress or {}
+    return PretrainingOut(
+        job_id=job.id,
+        policy=plan.name,
+        status=job.status,
+        progress=StageProgressOut(**{"phase": job.status, **progress}),
+        feature_schema=job.params["feature_schema"],
+        settings=plan.settings,
+        datasets=[PretrainingDataset(**d) for d in job.params["datasets"]],
+        error=job.error,
+        created_at=job.created_at,
+        started_at=job.started_at,
+        finished_at=job.finished_at,
+    )
+
+
+@router.post(
+    "",
+    status_code=status.HTTP_202_ACCEPTED,
+    response_model=PretrainingOut,
+    summary="Pre-train a new base policy from datasets",
+    description="For a robot whose feature schema matches no base. Multipart: `name` (the policy to "
+    "create), one or more `files` (LeRobot v3 archives or HDF5, of one schema), and the settings of "
+    "`clare pretrain`: `preset`, `steps`, `batch_size`, `lr`, `seed`, `obs` (`state` ignores cameras, "
+    "`rgb` uses them), `state_keys` (comma-separated observation.* keys of the state, in order). The "
+    "datasets are read and checked now; a worker trains and then creates the policy at version 0, "
+    "wrapped with `clare_preset`/`clare_overrides`. Follow it at `GET /v1/pretraining/{job_id}`.",
+    responses=error_responses(401, 403, 409, 413, 415, 422, 503),
+    openapi_extra=multipart_example(
+        "a state-only base for a new arm from two datasets",
+        name="arm-7",
+        files=["pick.tar.gz (binary)", "place.tar.gz (binary)"],
+        preset="tiny",
+        steps="3000",
+        obs="state",
+        state_keys="observation.state,observation.environment_state",
+    ),
+)
+def start_pretraining(
+    name: str = Form(pattern=NAME_PATTERN, description="The new policy's name: URL-safe, unique."),
+    files: list[UploadFile] = File(description="The datasets: LeRobot v3 archives or HDF5 files."),
+    description: str = Form("", max_length=2000),
+    preset: Literal["tiny", "small", "paper"] = Form("tiny"),
+    overrides: str = Form("{}", description="JSON object of PolicyConfig fields."),
+    clare_preset: Literal["small", "paper"] = Form("small"),
+    clare_overrides: str = Form("{}", description="JSON object of ClareConfig fields."),
+    obs: Literal["state", "rgb"] = Form("state"),
+    state_keys: str = Form("", description="Comma-separated observation.* keys; empty: observation.state."),
+    steps: int = Form(3000, ge=1, le=1_000_000),
+    batch_size: int = Form(64, ge=1, le=4096),
+    lr: float = Form(3e-4, gt=0, le=1.0),
+    seed: int = Form(0, ge=0),
+    checkpoint_every: int = Form(500, ge=1),
+    session: Session = Depends(get_session),
+    svc: Services = Depends(services),
+    principal: Principal = Depends(require(Role.admin)),
+) -> PretrainingOut:
+    _check_name(session, name)
+    policy_overrides = _json_object("overrides", overrides)
+    wrap_overrides = _json_object("clare_overrides", clare_overrides)
+    try:
+        ClareConfig.preset(clare_preset, **wrap_overrides)
+    except (ValueError, TypeError) as error:
+        raise ApiError(422, "invalid_policy_config", str(error)) from error
+    names = [file.filename or f"dataset-{i}" for i, file in enumerate(files)]
+    suffixes = [_suffix(filename) for filename in names]
+    scratch = Path(tempfile.mkdtemp(prefix="pretrain-", dir=svc.settings.scratch_dir))
+    try:
+        paths = []
+        for i, (file, suffix) in enumerate(zip(files, suffixes, strict=True)):
+            (scratch / str(i)).mkdir()
+            received = receive(file, scratch / str(i))
+            path = received.path.with_name(f"dataset{suffix}")
+            received.path.rename(path)
+            paths.append(path)
+        draft = PretrainingPlan(
+            name=name,
+            datasets=(),
+            description=description,
+            preset=preset,
+            overrides=policy_overrides,
+            clare_preset=clare_preset,
+            clare_overrides=wrap_overrides,
+            obs=obs,
+            state_keys=tuple(key.strip() for key in state_keys.split(",") if key.strip()),
+            steps=steps,
+            batch_size=batch_size,
+            lr=lr,
+            seed=seed,
+            checkpoint_every=checkpoint_every,
+        )
+        datasets = read_datasets(paths, draft, scratch)
+        dataset = training_dataset(datasets, draft)
+        try:
+            PolicyConfig.preset(preset, dataset.schema, **policy_overrides)
+        except (ValueError, TypeError) as error:
+            raise ApiError(422, "invalid_policy_config", str(error)) from error
+        stored = tuple(
+            StoredDataset(svc.store.put_file(path), filename[:256], suffix)
+            for path, filename, suffix in zip(paths, names, suffixes, strict=True)
+        )
+        summaries = [
+            PretrainingDataset(
+                filename=filename[:256],
+                num_episodes=len(d.episodes),
+                num_frames=d.num_frames,
+                tasks=d.tasks,
+                ignored_features=d.ignored,
+            ).model_dump()
+            for filename, d in zip(names, datasets, strict=True)
+        ]
+        plan = PretrainingPlan(**{**draft.__dict__, "datasets": stored})
+        params = {"plan": plan.to_dict(), "feature_schema": dataset.schema.to_dict(), "datasets": summaries}
+        job = jobs.create(session, JobKind.PRETRAINING, params)
+        audit(session, principal, "pretraining.create", f"pretraining/{job.id}", policy=name)
+        session.commit()
+    finally:
+        for file in files:
+            file.file.close()
+        shutil.rmtree(scratch, ignore_errors=True)
+    try:
+        svc.queue.enqueue_pretraining(job.id)
+    except Exception as error:
+        log.error("could not hand pre-training job %s to the worker: %s", job.id, error)
+        jobs.fail(session, job.id, f"the job queue was unreachable: {error}")
+        session.commit()
+        raise ApiError(503, "queue_unavailable", f"the job queue is unreachable: {error}") from error
+    return _out(job)
+
+
+@router.get(
+    "/{job_id}",
+    response_model=PretrainingOut,
+    summary="Follow a pre-training job",
+    responses=error_responses(401, 403, 404),
+)
+def get_pretraining(
+    job_id: int, session: Session = Depends(get_session), _: Principal = Depends(require(Role.viewer))
+) -> PretrainingOut:
+    job = session.get(Job, job_id)
+    if job is None or job.kind != JobKind.PRETRAINING:
+        raise ApiError(404, "unknown_pretraining", f"there is no pre-training job {job_id}")
+    session.refresh(job)
+    return _out(job)

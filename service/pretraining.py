@@ -1,0 +1,74 @@
+"""Pre-training a new base through the API: what a job is asked to do (``PretrainingPlan``, stored as
+the job's params), checked when it is asked for, and read again by the worker that runs it.
+
+The datasets are read with the plan's state keys and observation mode exactly as ``clare pretrain``
+reads them, so a job that is accepted trains, and the new policy's feature schema is known up front.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from clare.data import EpisodeDataset, load_dataset
+from clare.policy.datasets import concatenate, select_observations
+
+PRESETS = ("tiny", "small", "paper")
+OBS_MODES = ("state", "rgb")
+
+
+@dataclass(frozen=True)
+class StoredDataset:
+    """An uploaded dataset file in the artifact store: its key, name and the suffix it is read with."""
+
+    key: str
+    filename: str
+    suffix: str
+
+
+@dataclass(frozen=True)
+class PretrainingPlan:
+    name: str
+    datasets: tuple[StoredDataset, ...]
+    description: str = ""
+    preset: str = "tiny"
+    overrides: dict[str, Any] = field(default_factory=dict)
+    clare_preset: str = "small"
+    clare_overrides: dict[str, Any] = field(default_factory=dict)
+    obs: str = "state"
+    state_keys: tuple[str, ...] = ()
+    steps: int = 3000
+    batch_size: int = 64
+    lr: float = 3e-4
+    seed: int = 0
+    checkpoint_every: int = 500
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PretrainingPlan:
+        values = dict(data)
+        values["datasets"] = tuple(StoredDataset(**d) for d in data["datasets"])
+        values["state_keys"] = tuple(data.get("state_keys") or ())
+        return cls(**values)
+
+    @property
+    def settings(self) -> dict[str, Any]:
+        """What the job response shows of the plan."""
+        keys = ("preset", "overrides", "clare_preset", "clare_overrides", "obs", "state_keys", "steps")
+        keys += ("batch_size", "lr", "seed", "checkpoint_every")
+        return {key: getattr(self, key) for key in keys}
+
+
+def read_datasets(paths: list[Path], plan: PretrainingPlan, workdir: Path) -> list[EpisodeDataset]:
+    """Each file read as the plan says: its state keys, and no camera decoded for ``obs`` state."""
+    cameras = () if plan.obs == "state" else None
+    keys = list(plan.state_keys) or None
+    return [load_dataset(path, state_keys=keys, cameras=cameras, workdir=workdir) for path in paths]
+
+
+def training_dataset(datasets: list[EpisodeDataset], plan: PretrainingPlan) -> EpisodeDataset:
+    """All episodes in one dataset of one schema (DatasetError naming the one that differs)."""
+    return select_observations(concatenate(datasets), plan.obs)
