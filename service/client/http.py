@@ -25,7 +25,7 @@ from service import msgpack_numpy
 from service.registry.lifecycle import FINAL, StageStatus
 from service.schemas.act import ActResponse, Timing
 from service.schemas.datasets import DatasetOut
-from service.schemas.evaluations import EvaluationJobOut
+from service.schemas.evaluations import EvaluationJobOut, EvaluationJobStatus
 from service.schemas.keys import KeyCreated, KeyOut
 from service.schemas.modules import AdapterOut, DiscriminatorOut, EvaluationOut
 from service.schemas.policies import PolicyOut
@@ -407,6 +407,10 @@ class ClareClient:
         """Queue simulated rollouts of a version on every task it learned (run by the worker)."""
         body = {"version": version, "rollouts": rollouts, "max_steps": max_steps, "seed": seed}
         return self._post(f"/v1/policies/{policy}/evaluations", EvaluationJobOut, body)
+
+    def get_evaluation_job(self, policy: str, job_id: int) -> EvaluationJobStatus:
+        """Where an evaluation job is: queued, running, done (with its success rates) or failed."""
+        return self._get(f"/v1/policies/{policy}/evaluations/jobs/{job_id}", EvaluationJobStatus)
 
     # -- act ---------------------------------------------------------------------------------------
 
