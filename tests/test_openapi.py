@@ -207,3 +207,17 @@ def test_a_generated_client_drives_import_upload_stage_act_and_an_error(
     missing = ops["get_policy"].sync_detailed(policy="nope", client=client)
     assert missing.status_code == 404
     assert isinstance(missing.parsed, models.ErrorResponse) and missing.parsed.error.code == "unknown_policy"
+
+
+def test_a_body_that_cannot_be_parsed_is_the_documented_400(api: Api, spec: dict[str, Any]) -> None:
+    api.create_policy("arm")
+    response = api.request(
+        "POST",
+        "/v1/policies/arm/datasets",
+        role="operator",
+        content=b'--x\r\nContent-Disposition: form-data; name="file"; filename="a.tar"\r\n\r\nabc',
+        headers={"Content-Type": "multipart/form-data"},  # no boundary: not parseable at all
+    )
+    assert response.status_code == 400, response.text
+    assert response.json() == {"error": {"code": "bad_request", "message": "Missing boundary in multipart."}}
+    assert "400" in spec["paths"]["/v1/policies/{policy}/datasets"]["post"]["responses"]

@@ -11,7 +11,9 @@ import numpy as np
 from clare.data import FeatureSchema
 from tests.lerobot_video import camera_dataset, video_dataset
 from tests.test_data_video import add_state_key
-from tests.test_service_support import STATE_SCHEMA, Api, api_fixture  # noqa: F401  (fixture)
+from tests.test_service_support import STATE_SCHEMA, TINY, Api, api_fixture  # noqa: F401  (fixture)
+from tests.test_worker_support import submit_stage
+from worker.pipeline import run_stage_job
 
 ENV = "observation.environment_state"
 TWO_KEYS = FeatureSchema(
@@ -51,6 +53,9 @@ def test_a_policy_declares_its_state_keys_learns_from_them_and_acts_on_them(api:
     response = api.upload("two", _video_archive(tmp_path))
     assert response.status_code == 201, response.text
     assert response.json()["ignored_features"] == {}
+    # The worker decodes the video again and learns a stage from both state keys and the camera.
+    stage = submit_stage(api, "two", response.json()["id"])
+    assert run_stage_job(stage["id"], api.settings, store=api.store).finished == {stage["id"]: "ready"}
 
     observation = {
         "observation.state": [0.1, 0.2, 0.3, 0.4],
@@ -61,7 +66,7 @@ def test_a_policy_declares_its_state_keys_learns_from_them_and_acts_on_them(api:
         "POST", "/v1/policies/two/act", role="robot", json={"observation": observation, "task": "t"}
     )
     assert acted.status_code == 200, acted.text
-    assert np.asarray(acted.json()["actions"]).shape[1] == 2
+    assert acted.json()["model_version"] == 1 and np.asarray(acted.json()["actions"]).shape[1] == 2
 
     del observation[ENV]
     missing = api.request(

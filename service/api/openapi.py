@@ -100,14 +100,16 @@ def document_errors(document: dict[str, Any]) -> None:
 def _document_operation(operation: dict[str, Any]) -> None:
     responses = operation.setdefault("responses", {})
     statuses = {int(status) for status in responses if str(status)[0] in "45"}
+    if "requestBody" in operation:
+        statuses.add(400)  # a body that cannot be parsed at all (e.g. broken multipart)
     if "requestBody" in operation or operation.get("parameters"):
-        statuses |= {400, 422}
+        statuses.add(422)
     if operation.get("security"):
         statuses |= {401, 403}
     statuses.add(500)
     for status in sorted(statuses):
         codes = ", ".join(f"`{entry.code}` ({entry.meaning})" for entry in codes_for(status))
         responses[str(status)] = {
-            "description": f"{_REASONS.get(status, 'Error')}. Codes: {codes}." if codes else _REASONS[status],
+            "description": f"{_REASONS.get(status, 'Error')}. Codes: {codes}.",
             "content": {"application/json": {"schema": {"$ref": _REF}}},
         }
