@@ -111,7 +111,8 @@ def import_export(
     try:
         model, manifest = read_export(root)
     except (CheckpointError, ValueError, KeyError, OSError, RuntimeError) as error:
-        raise ExportError(f"the export does not load: {error}") from error
+        reason = str(error).replace(str(root), "export")  # never a server path in a message
+        raise ExportError(f"the export does not load: {reason}") from error
     version = int(manifest["version"])
     metadata = manifest.get("metadata") or {}
     stages = _check_stages(metadata.get("stages"), version)

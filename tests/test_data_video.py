@@ -70,6 +70,7 @@ def test_a_broken_video_file_is_named(tmp_path: Path) -> None:
     with pytest.raises(DatasetError) as caught:
         read_lerobot(root)
     assert caught.value.code == "corrupt_file" and "file-000.mp4" in str(caught.value)
+    assert str(tmp_path) not in str(caught.value)
 
 
 def test_a_state_only_read_never_opens_a_video(tmp_path: Path) -> None:

@@ -63,10 +63,13 @@ def _import(api: Api, archive: Path, name: str) -> object:
 
 def test_an_export_loads_back_bit_identically(taught: Api, tmp_path: Path) -> None:
     archive = _export(taught, 2, tmp_path / "arm.tar.gz")
+    model, manifest = read_export(archive)  # the archive as downloaded
+    assert manifest["version"] == 2 and len(manifest["metadata"]["stages"]) == 2
     with tarfile.open(archive) as tar:
         tar.extractall(tmp_path / "x", filter="data")
-    model, manifest = read_export(tmp_path / "x" / "export")
-    assert manifest["version"] == 2 and len(manifest["metadata"]["stages"]) == 2
+    unpacked, _ = read_export(tmp_path / "x" / "export")  # or unpacked
+    again = unpacked.state_dict()
+    assert all(torch.equal(tensor, again[key]) for key, tensor in model.state_dict().items())
     with session_scope(taught.settings.database_url) as session:
         policy_id = session.query(Policy).filter_by(name="arm").one().id
     served = VersionLoader(taught.app.state.services.session_factory, taught.store, tmp_path / "cache").load(
@@ -129,6 +132,7 @@ def test_a_damaged_export_is_refused_and_records_nothing(taught: Api, other: Api
     assert response.status_code == 422, response.text
     error = response.json()["error"]
     assert error["code"] == "invalid_checkpoint" and "stages/2/stage.safetensors" in error["message"]
+    assert "/tmp" not in error["message"] and str(other.settings.data_dir) not in error["message"]
     assert other.request("GET", "/v1/policies", role="viewer").json() == []
 
 

@@ -235,10 +235,26 @@ def write_export(
     return directory
 
 
-def read_export(directory: str | Path) -> tuple[ClarePolicy, dict[str, Any]]:
-    """The version an export directory holds, loaded completely, and its ``export.json``; raises
-    CheckpointError when a file is missing or altered, or the version does not load."""
-    directory = Path(directory)
+def read_export(source: str | Path) -> tuple[ClarePolicy, dict[str, Any]]:
+    """The version an export holds, loaded completely, and its ``export.json``: ``source`` is the
+    archive the service sends (.tar.gz, unpacked to a temporary directory first) or its directory.
+    Raises CheckpointError when a file is missing or altered, or the version does not load."""
+    import tempfile
+
+    source = Path(source)
+    if source.is_dir():
+        return _read_export_directory(source)
+    from clare.data.archive import safe_extract
+
+    with tempfile.TemporaryDirectory(prefix="clare-export-") as scratch:
+        root = safe_extract(source, Path(scratch) / "content")
+        entries = [p for p in root.iterdir() if not p.name.startswith(".")]
+        if not (root / EXPORT_NAME).is_file() and len(entries) == 1 and entries[0].is_dir():
+            root = entries[0]
+        return _read_export_directory(root)
+
+
+def _read_export_directory(directory: Path) -> tuple[ClarePolicy, dict[str, Any]]:
     path = directory / EXPORT_NAME
     if not path.is_file():
         raise CheckpointError(f"not a CLARE export: {EXPORT_NAME} is missing")

@@ -45,8 +45,9 @@ def decode_at(
                     )
                 times.append(float(frame.time))
                 frames.append(frame.to_ndarray(format="rgb24"))
-    except av.FFmpegError as error:
-        raise DatasetError("corrupt_file", f"{what} cannot be decoded: {error}") from None
+    except av.FFmpegError as error:  # its str() names the file by its full path: say only what failed
+        reason = getattr(error, "strerror", None) or type(error).__name__
+        raise DatasetError("corrupt_file", f"{what} cannot be decoded: {reason}") from None
     if not frames:
         raise DatasetError("corrupt_file", f"{what} holds no video frames")
     shown = np.asarray(times)
