@@ -7,15 +7,30 @@ reads them, so a job that is accepted trains, and the new policy's feature schem
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from clare.data import EpisodeDataset, load_dataset
+from clare.continual import ClareConfig
+from clare.data import EpisodeDataset, FeatureSchema, load_dataset
+from clare.policy import PolicyConfig
 from clare.policy.datasets import concatenate, select_observations
 
 PRESETS = ("tiny", "small", "paper")
 OBS_MODES = ("state", "rgb")
+
+
+class PlanError(ValueError):
+    """A setting the policy or CLARE configuration rejects (``invalid_policy_config``)."""
+
+
+@dataclass(frozen=True)
+class CheckedDatasets:
+    """What reading a plan's datasets showed: the schema the new policy will have, and per file its
+    size, tasks and ignored features (what the job's answer lists)."""
+
+    schema: FeatureSchema
+    summaries: list[dict[str, Any]]
 
 
 @dataclass(frozen=True)
@@ -54,6 +69,9 @@ class PretrainingPlan:
         values["state_keys"] = tuple(data.get("state_keys") or ())
         return cls(**values)
 
+    def with_datasets(self, datasets: tuple[StoredDataset, ...]) -> PretrainingPlan:
+        return replace(self, datasets=datasets)
+
     @property
     def settings(self) -> dict[str, Any]:
         """What the job response shows of the plan."""
@@ -72,3 +90,29 @@ def read_datasets(paths: list[Path], plan: PretrainingPlan, workdir: Path) -> li
 def training_dataset(datasets: list[EpisodeDataset], plan: PretrainingPlan) -> EpisodeDataset:
     """All episodes in one dataset of one schema (DatasetError naming the one that differs)."""
     return select_observations(concatenate(datasets), plan.obs)
+
+
+def check_plan(plan: PretrainingPlan, paths: list[Path], names: list[str], workdir: Path) -> CheckedDatasets:
+    """Read the files at ``paths`` as the job will and check that the configurations accept them;
+    DatasetError for the data, PlanError for a setting."""
+    try:
+        ClareConfig.preset(plan.clare_preset, **plan.clare_overrides)
+    except (ValueError, TypeError) as error:
+        raise PlanError(str(error)) from error
+    datasets = read_datasets(paths, plan, workdir)
+    schema = training_dataset(datasets, plan).schema
+    try:
+        PolicyConfig.preset(plan.preset, schema, **plan.overrides)
+    except (ValueError, TypeError) as error:
+        raise PlanError(str(error)) from error
+    summaries = [
+        {
+            "filename": name,
+            "num_episodes": len(dataset.episodes),
+            "num_frames": dataset.num_frames,
+            "tasks": dataset.tasks,
+            "ignored_features": dataset.ignored,
+        }
+        for name, dataset in zip(names, datasets, strict=True)
+    ]
+    return CheckedDatasets(schema, summaries)

@@ -15,15 +15,13 @@ from fastapi import APIRouter, Depends, File, Form, UploadFile, status
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from clare.continual import ClareConfig
 from clare.data.archive import archive_kind
-from clare.policy import PolicyConfig
 from service.api.deps import Services, audit, get_session, require, services
 from service.api.openapi import multipart_example
 from service.api.uploads import dataset_format, receive
 from service.core.errors import ApiError
 from service.core.security import Principal, Role
-from service.pretraining import PretrainingPlan, StoredDataset, read_datasets, training_dataset
+from service.pretraining import PlanError, PretrainingPlan, StoredDataset, check_plan
 from service.registry import jobs
 from service.registry.jobs import JobKind, JobStatus
 from service.registry.models import Job, Policy
@@ -62,6 +60,13 @@ def _suffix(filename: str) -> str:
     if dataset_format(filename) == "hdf5":
         return ".hdf5"
     return ".zip" if archive_kind(Path(filename.lower())) == "zip" else ".tar.gz"
+
+
+def _receive(file: UploadFile, directory: Path, suffix: str) -> Path:
+    """The upload in ``directory`` under a name with the suffix it is read by."""
+    directory.mkdir()
+    received = receive(file, directory)
+    return received.path.rename(received.path.with_name(f"dataset{suffix}"))
 
 
 def _out(job: Job) -> PretrainingOut:
@@ -124,61 +129,44 @@ def start_pretraining(
     principal: Principal = Depends(require(Role.admin)),
 ) -> PretrainingOut:
     _check_name(session, name)
-    policy_overrides = _json_object("overrides", overrides)
-    wrap_overrides = _json_object("clare_overrides", clare_overrides)
-    try:
-        ClareConfig.preset(clare_preset, **wrap_overrides)
-    except (ValueError, TypeError) as error:
-        raise ApiError(422, "invalid_policy_config", str(error)) from error
-    names = [file.filename or f"dataset-{i}" for i, file in enumerate(files)]
+    draft = PretrainingPlan(
+        name=name,
+        datasets=(),
+        description=description,
+        preset=preset,
+        overrides=_json_object("overrides", overrides),
+        clare_preset=clare_preset,
+        clare_overrides=_json_object("clare_overrides", clare_overrides),
+        obs=obs,
+        state_keys=tuple(key.strip() for key in state_keys.split(",") if key.strip()),
+        steps=steps,
+        batch_size=batch_size,
+        lr=lr,
+        seed=seed,
+        checkpoint_every=checkpoint_every,
+    )
+    names = [(file.filename or f"dataset-{i}")[:256] for i, file in enumerate(files)]
     suffixes = [_suffix(filename) for filename in names]
     scratch = Path(tempfile.mkdtemp(prefix="pretrain-", dir=svc.settings.scratch_dir))
     try:
-        paths = []
-        for i, (file, suffix) in enumerate(zip(files, suffixes, strict=True)):
-            (scratch / str(i)).mkdir()
-            received = receive(file, scratch / str(i))
-            path = received.path.with_name(f"dataset{suffix}")
-            received.path.rename(path)
-            paths.append(path)
-        draft = PretrainingPlan(
-            name=name,
-            datasets=(),
-            description=description,
-            preset=preset,
-            overrides=policy_overrides,
-            clare_preset=clare_preset,
-            clare_overrides=wrap_overrides,
-            obs=obs,
-            state_keys=tuple(key.strip() for key in state_keys.split(",") if key.strip()),
-            steps=steps,
-            batch_size=batch_size,
-            lr=lr,
-            seed=seed,
-            checkpoint_every=checkpoint_every,
-        )
-        datasets = read_datasets(paths, draft, scratch)
-        dataset = training_dataset(datasets, draft)
+        paths = [
+            _receive(file, scratch / str(i), suffix)
+            for i, (file, suffix) in enumerate(zip(files, suffixes, strict=True))
+        ]
         try:
-            PolicyConfig.preset(preset, dataset.schema, **policy_overrides)
-        except (ValueError, TypeError) as error:
+            checked = check_plan(draft, paths, names, scratch)
+        except PlanError as error:
             raise ApiError(422, "invalid_policy_config", str(error)) from error
         stored = tuple(
-            StoredDataset(svc.store.put_file(path), filename[:256], suffix)
+            StoredDataset(svc.store.put_file(path), filename, suffix)
             for path, filename, suffix in zip(paths, names, suffixes, strict=True)
         )
-        summaries = [
-            PretrainingDataset(
-                filename=filename[:256],
-                num_episodes=len(d.episodes),
-                num_frames=d.num_frames,
-                tasks=d.tasks,
-                ignored_features=d.ignored,
-            ).model_dump()
-            for filename, d in zip(names, datasets, strict=True)
-        ]
-        plan = PretrainingPlan(**{**draft.__dict__, "datasets": stored})
-        params = {"plan": plan.to_dict(), "feature_schema": dataset.schema.to_dict(), "datasets": summaries}
+        plan = draft.with_datasets(stored)
+        params = {
+            "plan": plan.to_dict(),
+            "feature_schema": checked.schema.to_dict(),
+            "datasets": checked.summaries,
+        }
         job = jobs.create(session, JobKind.PRETRAINING, params)
         audit(session, principal, "pretraining.create", f"pretraining/{job.id}", policy=name)
         session.commit()
