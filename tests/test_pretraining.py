@@ -7,7 +7,7 @@ import tarfile
 from pathlib import Path
 
 import pytest
-from sqlalchemy import select
+from sqlalchemy import select, update
 
 from clare.data import FeatureSchema
 from clare.policy.training import Trainer
@@ -17,6 +17,7 @@ from tests.pretraining_support import ENV, new_robot_dataset
 from tests.test_service_support import TINY, Api, api_fixture  # noqa: F401  (fixture)
 from worker import pretraining
 from worker.pretraining import run_dir_of, run_pretraining_job
+from worker.recovery import orphaned_pretraining
 
 FORM = {"name": "arm-7", "preset": "tiny", "steps": "6", "batch_size": "8", "checkpoint_every": "3"}
 FORM_TINY = {**FORM, "overrides": __import__("json").dumps(TINY)}
@@ -134,6 +135,13 @@ def test_a_pretraining_job_whose_worker_died_resumes_from_its_checkpoint(
         run_pretraining_job(job_id, api.settings, store=api.store)
     assert api.request("GET", f"/v1/pretraining/{job_id}", role="viewer").json()["status"] == "running"
     monkeypatch.setattr(Trainer, "train_step", real_step)
+    # While the dead worker's lease lasts, a second delivery is refused and the sweep leaves it alone.
+    assert run_pretraining_job(job_id, api.settings, store=api.store) is None
+    assert orphaned_pretraining(api.settings) == []
+    with session_scope(api.settings.database_url) as session:
+        session.execute(update(Job).where(Job.id == job_id).values(lease_expires_at=0.0))
+        session.commit()
+    assert orphaned_pretraining(api.settings) == [job_id]
     resumed: list[int] = []
     real_resume = Trainer.resume.__func__  # type: ignore[attr-defined]
 
@@ -165,3 +173,24 @@ def test_a_failed_pretraining_job_says_why_and_creates_nothing(
         api.request("GET", "/v1/pretraining/999", role="viewer").json()["error"]["code"]
         == "unknown_pretraining"
     )
+
+
+def test_a_worker_that_lost_its_lease_stops_and_records_nothing(
+    api: Api, archives: list[Path], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    job_id = _start(api, archives).json()["job_id"]
+    real_step = Trainer.train_step
+
+    def taken_over(self: Trainer) -> float:
+        if self.step == 2:  # another worker claimed the job meanwhile
+            with session_scope(api.settings.database_url) as session:
+                session.execute(update(Job).where(Job.id == job_id).values(owner="elsewhere"))
+                session.commit()
+        return real_step(self)
+
+    monkeypatch.setattr(Trainer, "train_step", taken_over)
+    monkeypatch.setattr(pretraining, "PROGRESS_EVERY_S", 0.0)
+    assert run_pretraining_job(job_id, api.settings, store=api.store) is None
+    job = api.request("GET", f"/v1/pretraining/{job_id}", role="viewer").json()
+    assert job["status"] == "running" and job["error"] is None
+    assert api.request("GET", "/v1/policies/arm-7", role="viewer").status_code == 404

@@ -1,10 +1,13 @@
 """Pre-training jobs: a new base policy (stage 0) trained from the job's uploaded datasets, as
 ``clare pretrain`` trains it, then recorded as a new policy at version 0.
 
-Progress goes to the job's row at most once a second; the run checkpoints into the worker's scratch
-area every ``checkpoint_every`` steps, so a redelivered job resumes where the last attempt stopped
-(``clare.policy.training.Trainer.resume``) instead of starting over. Nothing is recorded until the
-base is saved and stored; a failure leaves the job failed with the reason and no policy.
+The worker holds the job under a lease (``worker.job_lease``): a second delivery of a job that is
+being run is refused, and a job whose worker died is taken over once the lease lapses (the start-up
+sweep re-sends it). Progress goes to the job's row at most once a second; the run checkpoints into
+the worker's scratch area every ``checkpoint_every`` steps, so a job taken over on the same machine
+resumes where the last attempt stopped (``clare.policy.training.Trainer.resume``) instead of starting
+over. Nothing is recorded until the base is saved and stored; a failure leaves the job failed with
+the reason and no policy.
 """
 
 from __future__ import annotations
@@ -30,6 +33,8 @@ from service.registry.lifecycle import StageProgress
 from service.registry.models import AuditEntry, Job, Policy
 from service.registry.session import session_factory
 from service.store import ArtifactStore, make_store, put_directory
+from worker.job_lease import JobLease
+from worker.monitor import LeaseLost
 
 log = logging.getLogger("clare.worker.pretraining")
 PROGRESS_EVERY_S = 1.0
@@ -44,15 +49,22 @@ def run_pretraining_job(job_id: int, settings: Settings, *, store: ArtifactStore
     """Train the job's base and create its policy; the policy's name, or None if the job had finished."""
     sessions = session_factory(settings.database_url)
     store = store or make_store(settings)
+    lease = JobLease(sessions, job_id, settings.stage_lease_s)
     with sessions() as session:
         job = session.get(Job, job_id)
-        if job is None or not jobs.start(session, job_id):
+        if job is None:
             return None
         plan = PretrainingPlan.from_dict(job.params["plan"])
-        session.commit()
+    if not lease.claim():
+        log.info("pre-training job %s is finished or held by another worker", job_id)
+        return None
     run_dir = run_dir_of(settings, job_id)
     try:
-        name = _train_and_record(sessions, store, job_id, plan, run_dir)
+        with lease:
+            name = _train_and_record(sessions, store, lease, plan, run_dir)
+    except LeaseLost as error:
+        log.warning("pre-training job %s stopped: %s", job_id, error)
+        return None
     except Exception as error:
         log.exception("pre-training job %s failed", job_id)
         with sessions() as session:
@@ -65,8 +77,13 @@ def run_pretraining_job(job_id: int, settings: Settings, *, store: ArtifactStore
 
 
 def _train_and_record(
-    sessions: sessionmaker[Session], store: ArtifactStore, job_id: int, plan: PretrainingPlan, run_dir: Path
+    sessions: sessionmaker[Session],
+    store: ArtifactStore,
+    lease: JobLease,
+    plan: PretrainingPlan,
+    run_dir: Path,
 ) -> str:
+    job_id = lease.job_id
     inputs = run_dir / "inputs"
     inputs.mkdir(parents=True, exist_ok=True)
     paths = []
@@ -75,7 +92,7 @@ def _train_and_record(
         with store.open(stored.key) as source, path.open("wb") as out:
             shutil.copyfileobj(source, out, 1 << 20)
         paths.append(path)
-    _report(sessions, job_id, "loading", 0, 0, math.nan, None)
+    _report(sessions, lease, "loading", 0, 0, math.nan, None)
     dataset = training_dataset(read_datasets(paths, plan, inputs), plan)
     train = TrainConfig(
         steps=plan.steps,
@@ -93,8 +110,8 @@ def _train_and_record(
         trainer = Trainer(
             FlowMatchingPolicy(config, NormalizationStats.from_dataset(dataset)), frames, train, run_dir
         )
-    _train(sessions, job_id, trainer)
-    _report(sessions, job_id, "saving", 0, 0, math.nan, None)
+    _train(sessions, lease, trainer)
+    _report(sessions, lease, "saving", 0, 0, math.nan, None)
     finished = trainer.finish()
     model = import_base(
         finished, run_dir / "base", lambda: ClareConfig.preset(plan.clare_preset, **plan.clare_overrides)
@@ -109,6 +126,7 @@ def _train_and_record(
             base_artifact=base_key,
             current_version=0,
         )
+        lease.renew(session)  # still ours: no other worker records this job's policy
         session.add(policy)
         try:
             session.flush()
@@ -135,13 +153,14 @@ def _train_and_record(
     return plan.name
 
 
-def _train(sessions: sessionmaker[Session], job_id: int, trainer: Trainer) -> None:
+def _train(sessions: sessionmaker[Session], lease: JobLease, trainer: Trainer) -> None:
     """Trainer.run's loop (the same steps and checkpoints), with progress written to the job's row."""
     total = trainer.config.steps
     trainer.policy.train()
     started, start_step, last = time.monotonic(), trainer.step, 0.0
     losses: list[float] = []
     while trainer.step < total:
+        lease.check()
         losses.append(trainer.train_step())
         if trainer.step % trainer.config.checkpoint_every == 0:
             trainer.save_checkpoint()
@@ -152,7 +171,7 @@ def _train(sessions: sessionmaker[Session], job_id: int, trainer: Trainer) -> No
             eta = (total - trainer.step) / rate if rate > 0 else None
             _report(
                 sessions,
-                job_id,
+                lease,
                 "pretrain",
                 trainer.step,
                 total,
@@ -166,14 +185,16 @@ def _train(sessions: sessionmaker[Session], job_id: int, trainer: Trainer) -> No
 
 def _report(
     sessions: sessionmaker[Session],
-    job_id: int,
+    lease: JobLease,
     phase: str,
     step: int,
     total: int,
     loss: float,
     eta_s: float | None,
 ) -> None:
+    """Write the job's progress, renewing its lease on the way (LeaseLost if it is no longer ours)."""
     progress = StageProgress(phase, step=step, total=total, loss=loss, eta_s=eta_s).to_dict()
     with sessions() as session:
-        jobs.report_progress(session, job_id, progress)
+        lease.renew(session)
+        jobs.report_progress(session, lease.job_id, progress)
         session.commit()

@@ -18,7 +18,7 @@ from worker.app import app
 from worker.evaluation import run_evaluation_job
 from worker.pipeline import run_stage_job
 from worker.pretraining import run_pretraining_job
-from worker.recovery import pending_stages
+from worker.recovery import orphaned_pretraining, pending_stages
 
 log = logging.getLogger("clare.worker.tasks")
 
@@ -74,4 +74,7 @@ def recover(**_: Any) -> list[int]:
         run_stage.apply_async(args=[stage_id])
     if stage_ids:
         log.info("start-up sweep re-sent stages %s", stage_ids)
+    for job_id in orphaned_pretraining(get_settings()):
+        pretrain.apply_async(args=[job_id])
+        log.info("start-up sweep re-sent pre-training job %s", job_id)
     return stage_ids

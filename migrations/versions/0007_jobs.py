@@ -1,5 +1,6 @@
 """Jobs that are not stages, each with an id to follow: evaluations (simulated rollouts of a version)
-and pre-training runs (a new base from uploaded datasets). Status, progress, parameters and result.
+and pre-training runs (a new base from uploaded datasets). Status, progress, parameters, result, and
+the worker that holds a running job until its lease lapses.
 
 Revision ID: 0007
 Revises: 0006
@@ -28,6 +29,8 @@ def upgrade() -> None:
         sa.Column("progress", sa.JSON(), nullable=False),
         sa.Column("result", sa.JSON(), nullable=True),
         sa.Column("error", sa.Text(), nullable=True),
+        sa.Column("owner", sa.String(length=128), nullable=True),
+        sa.Column("lease_expires_at", sa.Float(), server_default="0", nullable=False),
         sa.Column("started_at", sa.DateTime(timezone=True), nullable=True),
         sa.Column("finished_at", sa.DateTime(timezone=True), nullable=True),
         sa.Column("created_at", sa.DateTime(timezone=True), nullable=False),

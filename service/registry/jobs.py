@@ -1,13 +1,18 @@
 """The lifecycle of jobs that are not stages (evaluations, pre-training): queued -> running -> done or
-failed, each move one conditional UPDATE of the caller's session (none commits), as for stages."""
+failed, each move one conditional UPDATE of the caller's session (none commits), as for stages.
+
+A worker that ``claim``s a job holds it for ``lease_s`` seconds and keeps it by renewing; a job left
+running by a dead worker can be claimed again once its lease lapses (``orphaned`` lists them), and a
+second delivery of a job someone holds is refused."""
 
 from __future__ import annotations
 
 from enum import StrEnum
 from typing import Any
 
-from sqlalchemy import update
+from sqlalchemy import and_, func, or_, select, update
 from sqlalchemy.orm import Session
+from sqlalchemy.sql.elements import ColumnElement
 
 from service.registry.base import utcnow
 from service.registry.models import Job
@@ -36,9 +41,49 @@ def create(session: Session, kind: JobKind, params: dict[str, Any], policy_id: i
 
 
 def start(session: Session, job_id: int) -> bool:
-    """queued -> running (a redelivered job found running starts again); False when it had finished."""
+    """queued -> running, for a job no one else will run (evaluations); False when it had finished."""
     return _move(
-        session, job_id, (JobStatus.QUEUED, JobStatus.RUNNING), status=JobStatus.RUNNING, started_at=utcnow()
+        session,
+        job_id,
+        (JobStatus.QUEUED, JobStatus.RUNNING),
+        status=JobStatus.RUNNING,
+        started_at=func.coalesce(Job.started_at, utcnow()),
+    )
+
+
+def claim(session: Session, job_id: int, owner: str, now: float, lease_s: float) -> bool:
+    """queued, or running under a lapsed lease -> running, held by ``owner`` until ``now + lease_s``."""
+    moved = session.execute(
+        update(Job)
+        .where(Job.id == job_id, _claimable(now))
+        .values(
+            status=JobStatus.RUNNING,
+            owner=owner,
+            lease_expires_at=now + lease_s,
+            started_at=func.coalesce(Job.started_at, utcnow()),
+        )
+    )
+    return bool(moved.rowcount)
+
+
+def renew(session: Session, job_id: int, owner: str, now: float, lease_s: float) -> bool:
+    """Extend ``owner``'s lease on its running job; False when the job is no longer its own."""
+    moved = session.execute(
+        update(Job)
+        .where(Job.id == job_id, Job.owner == owner, Job.status == JobStatus.RUNNING)
+        .values(lease_expires_at=now + lease_s)
+    )
+    return bool(moved.rowcount)
+
+
+def orphaned(session: Session, kind: JobKind, now: float) -> list[int]:
+    """Jobs of ``kind`` that need a worker: queued, or running under a lapsed lease."""
+    return list(session.scalars(select(Job.id).where(Job.kind == kind, _claimable(now)).order_by(Job.id)))
+
+
+def _claimable(now: float) -> ColumnElement[bool]:
+    return or_(
+        Job.status == JobStatus.QUEUED, and_(Job.status == JobStatus.RUNNING, Job.lease_expires_at < now)
     )
 
 
