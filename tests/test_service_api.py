@@ -567,7 +567,15 @@ def test_bad_checkpoint_uploads_leave_nothing(api: Api, tmp_path: Path) -> None:
     text.write_text("hello")
     before = stored_files(api.settings.artifact_root)
     _error(_import(api, no_config), 422, "invalid_checkpoint")
-    _error(_import(api, broken), 422, "invalid_checkpoint")
+    message = _error(_import(api, broken), 422, "invalid_checkpoint")
+    assert str(api.settings.data_dir) not in message and "/tmp" not in message  # no server path
+    no_weights = tmp_path / "no-weights"
+    no_weights.mkdir()
+    (no_weights / "config.json").write_text('{"format_version": 1, "config": {}}')
+    message = _error(
+        _import(api, _archive_dir(no_weights, tmp_path / "nw.tar.gz")), 422, "invalid_checkpoint"
+    )
+    assert "model.safetensors" in message and str(api.settings.data_dir) not in message
     _error(_import(api, _traversal_tar(tmp_path)), 422, "unsafe_archive")
     _error(_import(api, text), 415, "unsupported_format")
     path, _ = _checkpoint_archive(tmp_path, clare_base=False)

@@ -66,8 +66,9 @@ def _import_base(
     except ApiError:
         raise
     except Exception as error:  # noqa: BLE001 - any failure to load means the upload is not a checkpoint
+        reason = str(error).replace(str(root), "archive").replace(str(directory), "checkpoint")
         raise ApiError(
-            422, "invalid_checkpoint", f"the archive is not a loadable policy checkpoint: {error}"
+            422, "invalid_checkpoint", f"the archive is not a loadable policy checkpoint: {reason}"
         ) from error
 
 
