@@ -9,15 +9,18 @@ from starlette.types import Scope
 
 from service.api.deps import Services
 from service.api.middleware import BodyLimitMiddleware, LatencyMiddleware
+from service.api.openapi import install_openapi, operation_id
 from service.api.routes import (
     act,
     adapters,
     datasets,
     discriminators,
     evaluations,
+    exports,
     health,
     keys,
     policies,
+    pretraining,
     stages,
 )
 from service.core.config import Settings
@@ -85,7 +88,8 @@ def create_app(
         description="Upload demonstrations, teach stages, and act. Every request but /healthz and /readyz "
         "needs `Authorization: Bearer <key>`; roles: robot (act), operator (datasets, stages), "
         "admin (policies, keys, everything), viewer (read). Errors are "
-        '`{"error": {"code": ..., "message": ...}}`.',
+        '`{"error": {"code": ..., "message": ...}}`; `info.x-error-codes` lists every code.',
+        generate_unique_id_function=operation_id,
     )
     app.state.services = services
     install_error_handlers(app)
@@ -93,7 +97,7 @@ def create_app(
     def body_limit(scope: Scope) -> int:
         path = scope.get("path", "")
         upload = scope.get("method") == "POST" and (
-            path.endswith("/datasets") or path == "/v1/policies/import"
+            path.endswith("/datasets") or path in ("/v1/policies/import", "/v1/pretraining")
         )
         return settings.max_upload_bytes if upload else settings.max_request_bytes
 
@@ -101,7 +105,20 @@ def create_app(
     app.add_middleware(LatencyMiddleware, metrics=metrics)
 
     app.include_router(health.router)
-    for module in (policies, datasets, stages, adapters, discriminators, evaluations, act, keys):
+    routers = (
+        policies,
+        exports,
+        datasets,
+        stages,
+        adapters,
+        discriminators,
+        evaluations,
+        pretraining,
+        act,
+        keys,
+    )
+    for module in routers:
         app.include_router(module.router)
     install_dashboard(app)
+    install_openapi(app, act.OPENAPI_MODELS)
     return app

@@ -17,6 +17,7 @@ class EvaluationRequest:
     rollouts: int
     max_steps: int
     seed: int = 0
+    job_id: int | None = None  # the registry's job row the worker reports to (GET .../evaluations/jobs/{id})
 
 
 class StageQueue(Protocol):
@@ -28,6 +29,10 @@ class StageQueue(Protocol):
         """Ask a worker to run an evaluation; raise if the hand-off failed."""
         ...
 
+    def enqueue_pretraining(self, job_id: int) -> None:
+        """Ask a worker to run the pre-training job ``job_id``; raise if the hand-off failed."""
+        ...
+
 
 class InProcessStageQueue:
     """Collects stage ids in memory: the API runs without a worker (tests, read-only replicas)."""
@@ -36,6 +41,7 @@ class InProcessStageQueue:
         self._lock = threading.Lock()
         self._pending: list[int] = []
         self.evaluations: list[EvaluationRequest] = []
+        self.pretraining: list[int] = []
 
     def enqueue(self, stage_id: int) -> None:
         with self._lock:
@@ -44,6 +50,10 @@ class InProcessStageQueue:
     def enqueue_evaluation(self, request: EvaluationRequest) -> None:
         with self._lock:
             self.evaluations.append(request)
+
+    def enqueue_pretraining(self, job_id: int) -> None:
+        with self._lock:
+            self.pretraining.append(job_id)
 
     def drain(self) -> list[int]:
         """The ids handed over since the last drain, in order."""

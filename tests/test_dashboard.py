@@ -17,6 +17,7 @@ from clare.bench.metrics import compute
 from service import msgpack_numpy
 from service.acting import ActResult, ActTiming
 from service.app import create_app
+from service.continual_metrics import continual_metrics, format_nbt
 from service.core.config import Settings
 from service.dashboard.access import COOKIE, safe_next
 from service.dashboard.charts import colour, count, heatmap, links
@@ -89,10 +90,19 @@ def test_metrics_cover_the_largest_fully_evaluated_prefix_of_the_matrix() -> Non
     matrix = SuccessMatrix(size=3, tasks={1: "a", 2: "b", 3: "c"}, cells=cells)
     assert matrix.complete_prefix() == 2  # r[2][3] is missing
     metrics, stages = matrix.metrics()
-    assert stages == 2 and metrics == compute([[0.9, 0.5], [None, 1.0]])
+    expected = compute([[0.9, 0.5], [None, 1.0]])
+    assert stages == 2
+    assert (metrics.auc, metrics.fwt, metrics.nbt) == (expected.auc, expected.fwt, expected.nbt)
     full = SuccessMatrix(size=3, tasks={}, cells={**cells, (2, 3): (0.8, 10)})
-    assert full.metrics() == (compute([[0.9, 0.5, 0.4], [None, 1.0, 0.8], [None, None, 0.7]]), 3)
+    assert full.metrics() == (continual_metrics([[0.9, 0.5, 0.4], [None, 1.0, 0.8], [None, None, 0.7]]), 3)
     assert SuccessMatrix(size=2, tasks={}, cells={(2, 2): (1.0, 5)}).metrics() is None
+
+
+def test_nbt_of_a_single_stage_is_undefined_not_zero() -> None:
+    one = SuccessMatrix(size=1, tasks={1: "a"}, cells={(1, 1): (0.9, 10)}).metrics()
+    assert one is not None and one[0].nbt is None and one[0].auc == 0.9
+    assert continual_metrics([[0.9]]).to_dict() == {"auc": 0.9, "fwt": 0.9, "nbt": None}
+    assert format_nbt(None) == "undefined (one stage)"
 
 
 def test_charts_colour_scale_numbers_and_escaped_labels() -> None:
@@ -282,16 +292,37 @@ def test_signing_in_needs_a_key_that_may_read(taught: Api, browser: TestClient) 
     cookie = signed.headers["set-cookie"]
     assert "HttpOnly" in cookie and "SameSite=strict" in cookie and "Path=/dashboard" in cookie
     assert browser.get(PAGE).status_code == 200 and browser.get(f"{PAGE}/live").status_code == 200
+    token = browser.cookies[COOKIE]
+    assert taught.keys["viewer"] not in cookie and token not in taught.keys.values()
     out = browser.post("/dashboard/logout", follow_redirects=False)
     assert out.status_code == 303 and f'{COOKIE}=""' in out.headers["set-cookie"]
     browser.cookies.clear()
+    assert browser.get(PAGE).status_code == 401
+    # Signing out ended the session on the server: the old cookie no longer opens the page.
+    browser.cookies.set(COOKIE, token, path="/dashboard")
+    assert browser.get(PAGE).status_code == 401
+
+
+def test_revoking_a_key_ends_its_dashboard_sessions(taught: Api, browser: TestClient) -> None:  # noqa: F811
+    from service.core.security import Role as KeyRole
+    from service.core.security import create_api_key, revoke_api_key
+
+    with session_scope(taught.settings.database_url) as session:
+        row, key = create_api_key(session, KeyRole.viewer, "temporary")
+        session.commit()
+        key_id = row.id
+    browser.post("/dashboard/login", data={"key": key, "next": PAGE})
+    assert browser.get(PAGE).status_code == 200
+    with session_scope(taught.settings.database_url) as session:
+        revoke_api_key(session, key_id)
+        session.commit()
     assert browser.get(PAGE).status_code == 401
 
 
 def test_a_key_in_the_link_is_moved_into_a_cookie(taught: Api, browser: TestClient) -> None:  # noqa: F811
     response = browser.get(f"{PAGE}?key={taught.keys['viewer']}&tab=x", follow_redirects=False)
     assert response.status_code == 303 and response.headers["location"] == f"{PAGE}?tab=x"
-    assert taught.keys["viewer"] in response.headers["set-cookie"]
+    assert taught.keys["viewer"] not in response.headers["set-cookie"]  # a session token, not the key
     assert browser.get(f"{PAGE}?tab=x").status_code == 200
     # A revoked or unknown key in the cookie is refused, and the cookie is cleared.
     browser.cookies.clear()

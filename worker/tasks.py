@@ -17,7 +17,8 @@ from service.jobs import EvaluationRequest
 from worker.app import app
 from worker.evaluation import run_evaluation_job
 from worker.pipeline import run_stage_job
-from worker.recovery import pending_stages
+from worker.pretraining import run_pretraining_job
+from worker.recovery import orphaned_pretraining, pending_stages
 
 log = logging.getLogger("clare.worker.tasks")
 
@@ -48,6 +49,12 @@ def evaluate(**request: Any) -> dict[str, Any]:
     return {"success_rates": {str(k): v for k, v in rates.items()}}
 
 
+@app.task(name="clare.pretrain")
+def pretrain(job_id: int) -> dict[str, Any]:
+    """Train a pre-training job's base and create its policy; a failure is recorded on the job."""
+    return {"job_id": job_id, "policy": run_pretraining_job(job_id, get_settings())}
+
+
 @worker_init.connect
 @worker_process_init.connect
 def _logging(**_: Any) -> None:
@@ -67,4 +74,7 @@ def recover(**_: Any) -> list[int]:
         run_stage.apply_async(args=[stage_id])
     if stage_ids:
         log.info("start-up sweep re-sent stages %s", stage_ids)
+    for job_id in orphaned_pretraining(get_settings()):
+        pretrain.apply_async(args=[job_id])
+        log.info("start-up sweep re-sent pre-training job %s", job_id)
     return stage_ids

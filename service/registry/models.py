@@ -71,6 +71,9 @@ class Dataset(TimestampMixin, Base):
     fps: Mapped[int] = mapped_column(Integer, nullable=False)
     artifact_key: Mapped[str] = mapped_column(String(64), nullable=False)
     status: Mapped[str] = mapped_column(String(16), default="ready", nullable=False)
+    ignored_features: Mapped[dict[str, str]] = mapped_column(
+        JSON, default=dict, server_default=text("'{}'"), nullable=False
+    )
 
 
 class Stage(TimestampMixin, Base):
@@ -199,6 +202,34 @@ class Evaluation(TimestampMixin, Base):
     rollouts: Mapped[int] = mapped_column(Integer, nullable=False)
 
 
+class Job(TimestampMixin, Base):
+    """A job that is not a stage, followed by its id: an evaluation of a policy version, or a
+    pre-training run that makes a new policy. Its status changes only through service.registry.jobs."""
+
+    __tablename__ = "jobs"
+    __table_args__ = (
+        CheckConstraint("kind IN ('evaluation', 'pretraining')", name="kind"),
+        CheckConstraint("status IN ('queued', 'running', 'done', 'failed')", name="status"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    kind: Mapped[str] = mapped_column(String(16), nullable=False)
+    policy_id: Mapped[int | None] = mapped_column(
+        ForeignKey("policies.id", ondelete="CASCADE"), nullable=True
+    )
+    status: Mapped[str] = mapped_column(String(16), default="queued", nullable=False)
+    params: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict, nullable=False)
+    progress: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict, nullable=False)
+    result: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+    error: Mapped[str | None] = mapped_column(Text, nullable=True)
+    # The worker running it, until ``lease_expires_at`` (unix seconds) unless renewed: a dead worker's
+    # job can be taken over once its lease lapses.
+    owner: Mapped[str | None] = mapped_column(String(128), nullable=True)
+    lease_expires_at: Mapped[float] = mapped_column(Float, default=0.0, server_default="0", nullable=False)
+    started_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+    finished_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+
+
 class ApiKey(TimestampMixin, Base):
     """A bearer key; only its sha256 is stored, the prefix lets people tell keys apart."""
 
@@ -211,6 +242,17 @@ class ApiKey(TimestampMixin, Base):
     role: Mapped[str] = mapped_column(String(16), nullable=False)
     name: Mapped[str] = mapped_column(String(128), default="", nullable=False)
     revoked_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+
+
+class DashboardSession(TimestampMixin, Base):
+    """A dashboard sign-in: the sha256 of the cookie's random token, the key it was opened with and
+    when it lapses. Revoking the key (or deleting it) ends its sessions."""
+
+    __tablename__ = "dashboard_sessions"
+
+    token_hash: Mapped[str] = mapped_column(String(64), primary_key=True)
+    key_id: Mapped[int] = mapped_column(ForeignKey("api_keys.id", ondelete="CASCADE"), nullable=False)
+    expires_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), nullable=False)
 
 
 class AuditEntry(TimestampMixin, Base):

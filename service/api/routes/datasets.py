@@ -6,6 +6,7 @@ from __future__ import annotations
 import logging
 import shutil
 import tempfile
+import time
 from pathlib import Path
 
 from fastapi import APIRouter, Depends, File, Response, UploadFile, status
@@ -14,9 +15,9 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from clare.data import DatasetError, FeatureSchema, load_dataset
-from clare.data.archive import archive_kind
 from service.api.deps import Services, audit, get_session, policy_by_name, require, services
-from service.api.uploads import receive
+from service.api.openapi import multipart_example
+from service.api.uploads import dataset_format, receive
 from service.core.errors import ApiError
 from service.core.security import Principal, Role
 from service.registry.models import Dataset
@@ -25,21 +26,6 @@ from service.schemas.datasets import DatasetOut
 
 router = APIRouter(prefix="/v1/policies/{policy}/datasets", tags=["datasets"])
 log = logging.getLogger("clare.service.datasets")
-
-HDF5_SUFFIXES = (".hdf5", ".h5")
-
-
-def dataset_format(filename: str) -> str:
-    name = filename.lower()
-    if name.endswith(HDF5_SUFFIXES):
-        return "hdf5"
-    if archive_kind(Path(name)) is not None:
-        return "lerobot"
-    raise ApiError(
-        415,
-        "unsupported_format",
-        f"{filename!r}: upload a LeRobot v3 dataset as .tar, .tar.gz or .zip, or an .hdf5 file",
-    )
 
 
 def _out(dataset: Dataset, duplicate: bool) -> DatasetOut:
@@ -51,13 +37,16 @@ def _out(dataset: Dataset, duplicate: bool) -> DatasetOut:
     status_code=status.HTTP_201_CREATED,
     response_model=DatasetOut,
     summary="Upload a demonstration dataset",
-    description="Multipart field `file`: a LeRobot v3 dataset as .tar/.tar.gz/.zip, or an HDF5 file in the "
-    "LIBERO/robomimic layout. It is validated completely before it is recorded. The same file uploaded "
-    "again is answered (200) with the existing dataset.",
+    description="Multipart field `file`: a LeRobot v3 dataset as .tar/.tar.gz/.zip (cameras as images or "
+    "as AV1/H.264/HEVC video), or an HDF5 file in the LIBERO/robomimic layout. Only the features the "
+    "policy uses are read, its state keys and cameras, and validated completely before the dataset is "
+    "recorded; every other feature is listed in `ignored_features`. The same file uploaded again is "
+    "answered (200) with the existing dataset.",
     responses={
         200: {"model": DatasetOut, "description": "Already uploaded"},
         **error_responses(401, 403, 404, 413, 415, 422),
     },
+    openapi_extra=multipart_example("a LeRobot v3 dataset as .tar.gz", file="hammer.tar.gz (binary)"),
 )
 def upload_dataset(
     policy: str,
@@ -78,7 +67,16 @@ def upload_dataset(
         if existing is not None:
             response.status_code = status.HTTP_200_OK
             return _out(existing, duplicate=True)
+        started = time.perf_counter()
         dataset = load_dataset(path, schema=FeatureSchema.from_dict(row.feature_schema), workdir=scratch)
+        log.info(
+            "read %r for %s in %.2f s (%d frames; ignored: %s)",
+            filename,
+            policy,
+            time.perf_counter() - started,
+            dataset.num_frames,
+            sorted(dataset.ignored) or "nothing",
+        )
         key = svc.store.put_file(path)
         record = Dataset(
             policy_id=row.id,
@@ -92,6 +90,7 @@ def upload_dataset(
             fps=dataset.fps,
             artifact_key=key,
             status="ready",
+            ignored_features=dataset.ignored,
         )
         try:
             session.add(record)

@@ -22,9 +22,11 @@ from clare.data.archive import archive_kind, safe_extract
 from clare.policy import PolicyConfig
 from clare.policy.modeling import CONFIG_NAME
 from service.api.deps import Services, audit, get_session, policy_by_name, require, services
+from service.api.openapi import multipart_example
 from service.api.uploads import receive
 from service.core.errors import ApiError
 from service.core.security import Principal, Role
+from service.exports import ExportError, export_root, import_export
 from service.registry.models import Policy
 from service.schemas.common import error_responses
 from service.schemas.policies import NAME_PATTERN, PolicyCreate, PolicyOut
@@ -48,6 +50,7 @@ def _new_base(body: PolicyCreate) -> ClarePolicy:
             state_dim=body.feature_schema.state_dim,
             action_dim=body.feature_schema.action_dim,
             cameras=dict(body.feature_schema.cameras),
+            state_keys=tuple(body.feature_schema.state_keys),
         )
         config = PolicyConfig.preset(body.preset, schema, **body.overrides)
         return new_base(config, clare_config, seed=body.seed)
@@ -63,8 +66,9 @@ def _import_base(
     except ApiError:
         raise
     except Exception as error:  # noqa: BLE001 - any failure to load means the upload is not a checkpoint
+        reason = str(error).replace(str(root), "archive").replace(str(directory), "checkpoint")
         raise ApiError(
-            422, "invalid_checkpoint", f"the archive is not a loadable policy checkpoint: {error}"
+            422, "invalid_checkpoint", f"the archive is not a loadable policy checkpoint: {reason}"
         ) from error
 
 
@@ -108,6 +112,26 @@ def _record(
     return policy
 
 
+def _record_export(
+    session: Session, svc: Services, principal: Principal, name: str, description: str | None, root: Path
+) -> Policy:
+    """An export archive's policy, stages, datasets and modules, recorded in one transaction."""
+    try:
+        policy = import_export(session, svc.store, root, name, description)
+        audit(session, principal, "policy.import_export", name, version=policy.current_version)
+        session.commit()
+    except ExportError as error:
+        session.rollback()
+        raise ApiError(422, "invalid_checkpoint", str(error)) from error
+    except IntegrityError as error:
+        session.rollback()
+        raise ApiError(409, "policy_exists", f"a policy named {name!r} already exists") from error
+    except BaseException:
+        session.rollback()
+        raise
+    return policy
+
+
 def _check_new_name(session: Session, name: str) -> None:
     if not re.fullmatch(NAME_PATTERN, name):
         raise ApiError(422, "validation_error", f"name {name!r} must match {NAME_PATTERN}")
@@ -144,10 +168,20 @@ def create_policy(
     response_model=PolicyOut,
     summary="Create a policy from an uploaded base checkpoint",
     description="Multipart: `file`, a .tar/.tar.gz/.zip of a checkpoint directory: either a CLARE base "
-    "(`clare.json` beside the policy files) or a plain policy (`config.json` + `model.safetensors`, as "
-    "`clare pretrain` writes), which is wrapped with `clare_preset`/`clare_overrides`. The feature schema "
-    "comes from the checkpoint.",
+    "(`clare.json` beside the policy files), a plain policy (`config.json` + `model.safetensors`, as "
+    "`clare pretrain` writes), which is wrapped with `clare_preset`/`clare_overrides`, or an export "
+    "(`GET .../versions/{version}/export` of any service: the policy arrives at that version with its "
+    "stages, their records and datasets; an empty `description` keeps the exported one). The feature "
+    "schema comes from the checkpoint.",
     responses=error_responses(401, 403, 409, 413, 415, 422),
+    openapi_extra=multipart_example(
+        "a checkpoint written by clare pretrain, wrapped with the small CLARE preset",
+        name="arm-1",
+        file="run-3000.tar.gz (binary)",
+        description="bench arm, state only",
+        clare_preset="small",
+        clare_overrides='{"adapter_steps": 2000}',
+    ),
 )
 def import_policy(
     name: str = Form(description="URL-safe, unique."),
@@ -174,7 +208,11 @@ def import_policy(
     scratch = Path(tempfile.mkdtemp(prefix="import-", dir=svc.settings.scratch_dir))
     try:
         archive = receive(file, scratch).path
-        root = _checkpoint_root(safe_extract(archive, scratch / "content"))
+        extracted = safe_extract(archive, scratch / "content")
+        exported = export_root(extracted)
+        if exported is not None:
+            return _record_export(session, svc, principal, name, description or None, exported)
+        root = _checkpoint_root(extracted)
         model = _import_base(root, scratch / "base", clare_preset, overrides)
         return _record(session, svc, principal, name, description, scratch / "base", model)
     finally:
