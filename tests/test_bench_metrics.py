@@ -40,7 +40,7 @@ def test_paper_hardware_table_gives_paper_metrics(column: int, expected: tuple[f
 def test_one_stage() -> None:
     assert auc([[0.7]]) == pytest.approx(0.7)
     assert fwt([[0.7]]) == pytest.approx(0.7)
-    assert nbt([[0.7]]) == 0.0
+    assert nbt([[0.7]]) is None  # undefined: nothing can have been forgotten after one stage
 
 
 def test_nbt_is_not_clipped_and_units_are_kept() -> None:

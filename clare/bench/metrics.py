@@ -3,7 +3,8 @@
 ``r[n][m]`` is the success rate on task n after stage m (rows = tasks, columns = stages, both in
 learning order); entries with m < n are None, since task n has not been learned yet. The metrics are
 in the matrix's own units (fractions or percentages); NBT is not clipped at zero, so a method whose
-old tasks improve later gets a negative NBT.
+old tasks improve later gets a negative NBT. NBT and forgetting divide by N - 1: with one stage they
+are undefined (None, null in JSON), not a 0 that reads as "forgets nothing".
 """
 
 from __future__ import annotations
@@ -23,9 +24,9 @@ class MatrixError(ValueError):
 class Metrics:
     auc: float
     fwt: float
-    nbt: float
+    nbt: float | None  # None: one stage, nothing can have been forgotten yet
 
-    def to_dict(self) -> dict[str, float]:
+    def to_dict(self) -> dict[str, float | None]:
         return asdict(self)
 
 
@@ -77,26 +78,25 @@ def fwt(matrix: Matrix) -> float:
     return sum(row[0] for row in rows) / len(rows)
 
 
-def nbt(matrix: Matrix) -> float:
+def nbt(matrix: Matrix) -> float | None:
     """Mean drop from a task's just-learned success to its success at later stages.
 
-    The paper's formula divides by N - 1, so it is undefined for a single stage; nothing can have
-    been forgotten then, and 0.0 is returned.
+    The paper's formula divides by N - 1, so it is undefined (None) for a single stage.
     """
     rows = _learned(matrix)
     if len(rows) == 1:
-        return 0.0
+        return None
     drops = [sum(row[0] - later for later in row[1:]) / (len(row) - 1) for row in rows[:-1]]
     return sum(drops) / len(drops)
 
 
-def forgetting(matrix: Matrix) -> float:
+def forgetting(matrix: Matrix) -> float | None:
     """NBT with drops only: the mean over tasks of how far, on average over the later stages, each
     task fell below its just-learned success; a task that rose later counts as zero, so drops cannot
-    hide behind rises. Zero for a single stage."""
+    hide behind rises. Undefined (None) for a single stage."""
     rows = _learned(matrix)
     if len(rows) == 1:
-        return 0.0
+        return None
     drops = [sum(max(0.0, row[0] - later) for later in row[1:]) / (len(row) - 1) for row in rows[:-1]]
     return sum(drops) / len(drops)
 

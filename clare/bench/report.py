@@ -183,7 +183,7 @@ def parse_result(data: Any, source: str = "results") -> RunResult:
         if expected is None:
             if value is not None:
                 raise ReportError(
-                    f"{source}: '{name}' must be null for a run evaluated on its current task only"
+                    f"{source}: '{name}' must be null (one stage, or a run evaluated on its current task only)"
                 )
             continue
         if not isinstance(value, int | float) or isinstance(value, bool):
@@ -218,7 +218,7 @@ def parse_result(data: Any, source: str = "results") -> RunResult:
         routing_accuracy=None if routing is None else float(routing),
         routing_per_layer=per_layer,
         source=source,
-        forgetting=None if current_only else forgetting(matrix),
+        forgetting=None if current_only or len(matrix) < 2 else forgetting(matrix),
         rollouts=_rollouts(data),
         resumed_at=[int(k) for k in data.get("resumed_at_stages") or []],
         current_only=current_only,
