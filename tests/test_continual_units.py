@@ -71,6 +71,10 @@ def test_config_round_trip_and_presets() -> None:
         ClareConfig.from_dict({**paper.to_dict(), "typo": 1})
     # a configuration stored before the statistics became exact still loads
     assert ClareConfig.from_dict({**paper.to_dict(), "ema_momentum": 0.1}) == paper
+    # one stored before bottlenecks were linear keeps the ReLU its discriminators were trained with
+    legacy = {k: v for k, v in paper.to_dict().items() if k != "discriminator_bottleneck"}
+    assert ClareConfig.from_dict(legacy).discriminator_bottleneck == "relu"
+    assert paper.discriminator_bottleneck == "linear"
     assert paper.layer_kind == "cond" and paper.z_score == "absolute"
     with pytest.raises(ValueError, match="unknown CLARE preset"):
         ClareConfig.preset("huge")
@@ -122,6 +126,23 @@ def test_stacked_errors_equal_each_discriminator_alone() -> None:
     z = stack.z_scores(errors, 0.0, absolute=False)
     torch.testing.assert_close(z[2], (errors[2] - discriminators[2].error_mean) / 0.5)
     torch.testing.assert_close(stack.z_scores(errors, 0.0, absolute=True), z.abs())
+
+
+def test_the_bottleneck_is_linear_unless_asked_for_and_the_stack_agrees() -> None:
+    from clare.continual.discriminators import activated
+
+    assert activated((32, 8, 32), "linear") == [True, False, True, False]
+    assert activated((32, 8, 32), "relu") == [True, True, True, False]
+    torch.manual_seed(1)
+    x = torch.randn(7, 6)
+    for bottleneck in ("linear", "relu"):
+        discriminators = [Discriminator(6, (8, 2, 8), bottleneck) for _ in range(3)]
+        alone = torch.stack([d.error(x) for d in discriminators])
+        torch.testing.assert_close(StackedDiscriminators.adopt(discriminators).errors(x), alone)
+    linear = Discriminator(6, (8, 2, 8), "linear")
+    relu = Discriminator(6, (8, 2, 8), "relu")
+    relu.load_state_dict(linear.state_dict())
+    assert not torch.allclose(linear.error(x), relu.error(x))
 
 
 def test_stacks_are_the_storage_of_the_discriminators() -> None:

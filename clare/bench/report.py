@@ -183,7 +183,8 @@ def parse_result(data: Any, source: str = "results") -> RunResult:
         if expected is None:
             if value is not None:
                 raise ReportError(
-                    f"{source}: '{name}' must be null (one stage, or a run evaluated on its current task only)"
+                    f"{source}: '{name}' must be null "
+                    "(one stage, or a run evaluated on its current task only)"
                 )
             continue
         if not isinstance(value, int | float) or isinstance(value, bool):

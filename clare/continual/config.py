@@ -16,11 +16,15 @@ STRUCTURAL_FIELDS = (
     "adapter_widths",
     "lora_alpha",
     "discriminator_hidden",
+    "discriminator_bottleneck",
 )
 # Fields that fix how a model's statistics are read: every stage of one model must agree on them too.
 SCORING_FIELDS = ("z_score", "std_floor_ratio")
 # Fields of earlier versions that no longer mean anything; stored configurations that carry them load.
 RETIRED_FIELDS = ("ema_momentum",)
+# What a stored configuration that lacks a field meant when it was written (not today's default).
+LEGACY_VALUES = {"discriminator_bottleneck": "relu"}
+BOTTLENECKS = ("linear", "relu")
 
 
 @dataclass
@@ -38,6 +42,8 @@ class ClareConfig:
     adapter_widths: dict[str, int] = dataclasses.field(default_factory=dict)
     lora_alpha: float = 16.0
     discriminator_hidden: tuple[int, ...] = (32, 8, 32)
+    # the autoencoders' narrowest layer: linear (a ReLU there can switch a unit off for good) or relu
+    discriminator_bottleneck: str = "linear"
     gamma: float = 2.5
     # Eq. 6 over |e - mean| / std (the reference implementation; gamma = 0 then expands every layer)
     # or over the signed (e - mean) / std.
@@ -86,6 +92,11 @@ class ClareConfig:
             problems.append(f"grad_clip must be a finite number >= 0, got {self.grad_clip}")
         if not math.isfinite(self.gamma):
             problems.append(f"gamma must be finite, got {self.gamma}")
+        if self.discriminator_bottleneck not in BOTTLENECKS:
+            problems.append(
+                f"discriminator_bottleneck must be one of {BOTTLENECKS}, "
+                f"got {self.discriminator_bottleneck!r}"
+            )
         if self.z_score not in Z_SCORE_FORMS:
             problems.append(f"z_score must be one of {Z_SCORE_FORMS}, got {self.z_score!r}")
         if not (math.isfinite(self.std_floor_ratio) and self.std_floor_ratio >= 0):
@@ -130,7 +141,7 @@ class ClareConfig:
         unknown = set(data) - known - set(RETIRED_FIELDS)
         if unknown:
             raise ValueError(f"unknown ClareConfig fields: {sorted(unknown)}")
-        return cls(**{k: v for k, v in data.items() if k in known})
+        return cls(**{**LEGACY_VALUES, **{k: v for k, v in data.items() if k in known}})
 
 
 PRESETS: dict[str, dict[str, Any]] = {

@@ -35,16 +35,27 @@ def effective_std(mean: torch.Tensor, std: torch.Tensor, ratio: float) -> torch.
     return torch.maximum(std, mean * ratio).clamp_min(STD_FLOOR)
 
 
+def activated(hidden: Sequence[int], bottleneck: str) -> list[bool]:
+    """Per linear of a D-h1-...-hk-D autoencoder, whether a ReLU follows it: every hidden layer's, but
+    the bottleneck (the narrowest hidden layer) stays linear unless ``bottleneck="relu"``. A ReLU on a
+    code of a few units can switch one off for every input, and the autoencoder then never learns to
+    reconstruct (the reference implementation's bottleneck has no activation either)."""
+    narrowest = min(range(len(hidden)), key=lambda i: hidden[i]) if hidden else -1
+    return [i < len(hidden) and (bottleneck == "relu" or i != narrowest) for i in range(len(hidden) + 1)]
+
+
 class Discriminator(nn.Module):
-    """A D-h1-...-hk-D ReLU autoencoder with the mean and standard deviation of its error on its stage.
+    """A D-h1-...-hk-D autoencoder (ReLU between layers, see ``activated``) with the mean and standard
+    deviation of its error on its stage.
 
     It is created frozen; only its own stage's training unfreezes it, and only while it trains.
     """
 
-    def __init__(self, in_features: int, hidden: Sequence[int]) -> None:
+    def __init__(self, in_features: int, hidden: Sequence[int], bottleneck: str = "linear") -> None:
         super().__init__()
         sizes = [in_features, *hidden, in_features]
         self.linears = nn.ModuleList(nn.Linear(a, b) for a, b in zip(sizes[:-1], sizes[1:], strict=True))
+        self.relu = activated(hidden, bottleneck)
         self.register_buffer("error_mean", torch.zeros(()))
         self.register_buffer("error_std", torch.ones(()))
         # how many errors the statistics describe (named for the running average it once counted)
@@ -52,9 +63,9 @@ class Discriminator(nn.Module):
         self.requires_grad_(False)
 
     def reconstruct(self, x: torch.Tensor) -> torch.Tensor:
-        for index, linear in enumerate(self.linears):
+        for linear, relu in zip(self.linears, self.relu, strict=True):
             x = linear(x)
-            if index < len(self.linears) - 1:
+            if relu:
                 x = torch.relu(x)
         return x
 
@@ -87,6 +98,7 @@ class StackedDiscriminators:
     biases: list[torch.Tensor]  # (J, 1, out) per linear
     error_mean: torch.Tensor  # (J,)
     error_std: torch.Tensor  # (J,)
+    relu: list[bool]  # per linear, as every discriminator of the layer has it
 
     @classmethod
     @torch.no_grad()
@@ -102,16 +114,15 @@ class StackedDiscriminators:
                 linear.bias.data = biases[i][j, 0]
             d.error_mean = mean[j]
             d.error_std = std[j]
-        return cls(weights, biases, mean, std)
+        return cls(weights, biases, mean, std, list(discriminators[0].relu))
 
     def errors(self, x: torch.Tensor) -> torch.Tensor:
         """Errors (J, B) of every discriminator on x (B, ..., D)."""
         flat = x.reshape(-1, x.shape[-1])
-        last = len(self.weights) - 1
         h = flat.expand(self.error_mean.shape[0], *flat.shape)  # (J, N, D), a view: no copy
-        for index, (weight, bias) in enumerate(zip(self.weights, self.biases, strict=True)):
+        for weight, bias, relu in zip(self.weights, self.biases, self.relu, strict=True):
             h = torch.baddbmm(bias, h, weight)
-            if index < last:
+            if relu:
                 h = h.relu_()
         error = torch.linalg.vector_norm(h.sub_(flat), dim=-1)  # (J, N)
         return error.view(error.shape[0], x.shape[0], -1).mean(-1)

@@ -94,7 +94,9 @@ class ClareLayer(nn.Module):
                 raise ValueError(f"layer {self.name!r}: planned adapter {link}, got {len(self.adapters) - 1}")
         elif not 0 <= link < len(self.adapters):
             raise ValueError(f"layer {self.name!r}: no adapter {link} to link a discriminator to")
-        discriminator = Discriminator(self.in_features, self.config.discriminator_hidden)
+        discriminator = Discriminator(
+            self.in_features, self.config.discriminator_hidden, self.config.discriminator_bottleneck
+        )
         self.discriminators.append(discriminator.to(device=weight.device, dtype=weight.dtype))
         self.links.append(link)
         self.invalidate()
