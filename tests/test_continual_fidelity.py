@@ -183,11 +183,11 @@ def test_a_constant_text_layer_is_flagged_and_never_forced_to_expand(with_text: 
     assert not again["proj_text"].expanded and again["proj_state"].expanded
     assert "varying" in again["proj_state"].reason
     second = {layer.name: layer for layer in with_text["records"][1].layers}
-    # a new instruction is far from the old one; the floor (0.1 x the mean error, since the raw std of
+    # a new instruction is far from the old one; the floor (0.5 x the mean error, since the raw std of
     # a constant input's error is ~0) keeps its z-score finite: large, not the 1e6 of a 1e-6 floor
     text = second["proj_text"]
     assert text.error_std < 1e-3 * text.error_mean
-    assert text.error_std_effective == pytest.approx(0.1 * text.error_mean, rel=1e-6)
+    assert text.error_std_effective == pytest.approx(0.5 * text.error_mean, rel=1e-6)
     assert 2.5 < text.z_scores[0] < 1e4
 
 

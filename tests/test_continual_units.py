@@ -327,15 +327,16 @@ def test_report_sample_is_json_ready_with_consistent_choices() -> None:
         assert len(entry["errors"]) == 4
         assert entry["discriminator"] == int(np.argmin(entry["errors"]))
         assert entry["adapter"] == layer.links[entry["discriminator"]]
+    # synthetic statistics: std in [0.5, 1.5] and mean in [0, 3], so the 0.5 x mean floor is in play
     familiar = [
         min(
-            (e - float(d.error_mean)) / float(d.error_std)
+            (e - float(d.error_mean)) / max(float(d.error_std), 0.5 * float(d.error_mean))
             for e, d in zip(v["errors"], model.layer(n).discriminators, strict=True)
         )
         for n, v in sample["layers"].items()
-    ]  # synthetic statistics: std >= 0.5 > 0.1 * mean, so the floor is not in play
+    ]
     middle = float(np.sort(familiar)[(len(familiar) - 1) // 2])
-    expected = math.tanh(math.atanh(0.5) * max(0.0, middle) / 10.0)  # 0.5 at z = 10
+    expected = math.tanh(math.atanh(0.5) * max(0.0, middle) / 20.0)  # 0.5 at z = 20
     assert sample["novelty"] == pytest.approx(expected, rel=1e-4)
     assert all(0.0 <= float(v) <= 1.0 for v in report.novelty())
     with pytest.raises(IndexError):

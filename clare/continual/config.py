@@ -48,8 +48,9 @@ class ClareConfig:
     # Eq. 6 over |e - mean| / std (the reference implementation; gamma = 0 then expands every layer)
     # or over the signed (e - mean) / std.
     z_score: str = "absolute"
-    # The standard deviation a z-score divides by is at least this fraction of the mean error.
-    std_floor_ratio: float = 0.1
+    # The standard deviation a z-score divides by is at least this fraction of the mean error
+    # (docs/continual.md: why, and why 0.5).
+    std_floor_ratio: float = 0.5
     adapter_steps: int = 300
     adapter_lr: float = 1e-3
     adapter_batch: int = 32

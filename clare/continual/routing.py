@@ -13,7 +13,7 @@ Layers whose input never varied within any stage (``near_constant``) are left ou
 layer is available, and the median over the remaining layers combines them (the lower of the two
 middle values for an even count), so no single layer decides. The score is
 ``tanh(atanh(0.5) * z / NOVELTY_Z)`` for z > 0 and 0 otherwise: bounded in [0, 1], monotone in z,
-and 0.5 exactly where the input lies ``NOVELTY_Z`` (10) effective standard deviations above the best
+and 0.5 exactly where the input lies ``NOVELTY_Z`` (20) effective standard deviations above the best
 stage's typical error, which is the threshold ``docs/continual.md`` documents and measures on CW10.
 """
 
@@ -29,7 +29,7 @@ from torch import nn
 from clare.continual.discriminators import StackedDiscriminators
 
 NO_ADAPTER = -1
-NOVELTY_Z = 10.0  # the z-score at which novelty is 0.5, the documented threshold
+NOVELTY_Z = 20.0  # the z-score at which novelty is 0.5, the documented threshold
 _NOVELTY_SLOPE = math.atanh(0.5) / NOVELTY_Z
 
 

@@ -7,6 +7,7 @@
 set -euo pipefail
 ROW=$1
 BASE=${2:-.clare/base-small-state}
+[ -f "docs/results/ablation_cw5/${ROW}.json" ] && { echo "row $ROW is complete"; exit 0; }
 case "$ROW" in
   cond) CONFIG='{"layer_kind": "cond", "adapter_widths": {"proj_cond": 128}}' ;;
   projections) CONFIG='{"layer_kind": "projections", "adapter_widths": {"proj_cond": 128}}' ;;

@@ -11,6 +11,7 @@ SEED=$1
 METHOD=$2
 BASE=${3:-.clare/base-small-state}
 OUT=docs/results/cw10_strong/${METHOD}_seed${SEED}.json
+if [ -f "$OUT" ]; then echo "$OUT exists: this run is complete"; exit 0; fi
 EXTRA=()
 [ "$METHOD" = clare ] && EXTRA+=(--keep-state)
 OMP_NUM_THREADS=1 .venv/bin/clare bench run --method "$METHOD" --sequence cw10 --obs state --config small \
