@@ -191,6 +191,9 @@ def test_an_interrupted_run_resumes_to_the_numbers_of_an_uninterrupted_one(
         (["--method", "er", "--sequence", "push,reach"], "outside the sequence"),
         (["--method", "er", "--sequence", "hamer"], "did you mean hammer"),
         (["--method", "er", "--oracle"], "oracle routing is CLARE's; er has no router"),
+        (["--method", "er", "--device", "tpu"], "device must be cpu or cuda"),
+        (["--method", "er", "--clare-config", '{"gamma": 1}'], "apply to clare only"),
+        (["--method", "clare", "--clare-config", "[1]"], "must be a JSON object"),
     ],
 )
 def test_bad_arguments_are_named_and_nothing_is_written(
@@ -202,3 +205,25 @@ def test_bad_arguments_are_named_and_nothing_is_written(
     assert result.exit_code == 1
     assert message in result.output
     assert not out.exists() and not (tmp_path / "cache").exists()
+
+
+@pytest.mark.skipif(importlib.util.find_spec("torch") is None or __import__("torch").cuda.is_available(),
+                    reason="this machine has a CUDA device")  # fmt: skip
+def test_cuda_without_a_gpu_is_refused_before_anything_is_written(tmp_path: Path) -> None:
+    out = tmp_path / "results.json"
+    args = [
+        "bench",
+        "run",
+        "--method",
+        "er",
+        *TINY,
+        "--device",
+        "cuda",
+        "--cache",
+        str(tmp_path / "c"),
+        "--out",
+        str(out),
+    ]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 1 and "no CUDA device is available" in result.output
+    assert not out.exists() and not (tmp_path / "c").exists()

@@ -117,6 +117,9 @@ def novelty(
     ),
     episodes: int = typer.Option(5, min=1, help="fresh scripted episodes per task and instruction"),
     seed: int = typer.Option(900, min=0, max=999, help="demonstration seed of the fresh episodes"),
+    std_floor_ratio: float | None = typer.Option(
+        None, min=0.0, help="score with this std floor instead of the model's own (to choose one)"
+    ),
 ) -> None:
     """Novelty AUROC of learned against never-taught tasks, and how reworded instructions fare."""
     from clare.bench.novelty import default_unseen, load_run_model, measure
@@ -125,12 +128,15 @@ def novelty(
 
     try:
         model, run = load_run_model(state)
+        if std_floor_ratio is not None:
+            model.config.std_floor_ratio = std_floor_ratio  # shared by every layer of the model
         learned = run["tasks"][: run["stages_done"]]
         never = [t.strip() for t in unseen.split(",") if t.strip()] or default_unseen(learned)
         result = measure(model, learned, never, ObsConfig(mode=run["obs"]), episodes=episodes, seed=seed)
     except (ValueError, FileNotFoundError) as error:
         _fail(str(error))
     result["state"] = str(state)
+    result["std_floor_ratio"] = model.config.std_floor_ratio
     write_results(result, out)
     typer.echo(json.dumps({k: result[k] for k in ("auroc", "threshold", "reworded_routed_alike")}))
 
