@@ -175,3 +175,13 @@ def test_cli_report(tmp_path: Path) -> None:
     failed = CliRunner().invoke(app, ["bench", "report", str(tmp_path / "nope.json"), "--out", str(out)])
     assert failed.exit_code == 1
     assert "no such results file" in failed.output
+
+
+def test_ablation_rows_are_told_apart_by_their_clare_configuration(tmp_path: Path) -> None:
+    matrix = [[0.8, 0.8, 0.8], [None, 0.6, 0.7], [None, None, 0.9]]
+    paths = []
+    for kind in ("cond", "projections"):  # both would be clare-0.json: keep each under its row's name
+        path = results_file(tmp_path, "clare", 0, matrix, config={"clare": {"layer_kind": kind}})
+        paths.append(path.rename(tmp_path / f"{kind}.json"))
+    text = write_report(paths, tmp_path / "report").read_text()
+    assert '| clare (layer_kind="cond") | 0 |' in text and '| clare (layer_kind="projections") | 0 |' in text

@@ -205,7 +205,7 @@ def parse_result(data: Any, source: str = "results") -> RunResult:
         raise ReportError(f"{source}: 'seed' must be an integer")
     per_layer = _routing_per_layer(data.get("stages"), source)
     return RunResult(
-        method=method,
+        method=_label(method, data.get("config")),
         seed=data["seed"],
         tasks=list(tasks),
         matrix=matrix,
@@ -224,6 +224,15 @@ def parse_result(data: Any, source: str = "results") -> RunResult:
         resumed_at=[int(k) for k in data.get("resumed_at_stages") or []],
         current_only=current_only,
     )
+
+
+def _label(method: str, config: Any) -> str:
+    """The method's name, with the CLARE configuration a run changed (an ablation row) beside it."""
+    overrides = config.get("clare") if isinstance(config, dict) else None
+    if not overrides:
+        return method
+    changed = ", ".join(f"{k}={json.dumps(v, sort_keys=True)}" for k, v in sorted(overrides.items()))
+    return f"{method} ({changed})"
 
 
 def _current_only(matrix: Any) -> bool:
