@@ -80,6 +80,26 @@ def test_config_round_trip_and_presets() -> None:
         ClareConfig.preset("huge")
 
 
+def test_widths_and_discriminator_sizes_per_layer_by_prefix() -> None:
+    config = ClareConfig(
+        adapter_width=8,
+        adapter_widths={"proj_": 4, "proj_cond": 96},
+        discriminator_hiddens={"proj_text": (8, 2, 8)},
+    )
+    assert [config.width_for(n) for n in ("proj_cond", "proj_text", "decoder.blocks.0.adaln")] == [96, 4, 8]
+    assert config.hidden_for("proj_text") == (8, 2, 8) and config.hidden_for("proj_cond") == (32, 8, 32)
+    assert ClareConfig.from_dict(json.loads(json.dumps(config.to_dict()))) == config
+    model = ClarePolicy(tiny_base(), small_config(discriminator_hiddens={"proj_cond": [6, 3, 6]}))
+    synthesize_stage(model, {}, torch.Generator().manual_seed(0))
+    sizes = [linear.out_features for linear in model.layer("proj_cond").discriminator_of(1).linears]
+    assert sizes == [6, 3, 6, model.layer("proj_cond").in_features]
+    assert [lin.out_features for lin in model.layer("proj_state").discriminator_of(1).linears][:3] == [
+        16,
+        4,
+        16,
+    ]
+
+
 @pytest.mark.parametrize(
     ("field", "value", "message"),
     [
@@ -89,6 +109,7 @@ def test_config_round_trip_and_presets() -> None:
         ("std_floor_ratio", -0.1, "std_floor_ratio"),
         ("adapter_widths", {"proj_cond": 0}, "adapter_widths"),
         ("grad_clip", math.inf, "grad_clip"),
+        ("discriminator_hiddens", {"proj_cond": []}, "discriminator_hiddens"),
         ("gamma", math.nan, "gamma must be finite"),
         ("discriminator_hidden", (), "discriminator_hidden"),
         ("adapter_lr", -1.0, "adapter_lr"),

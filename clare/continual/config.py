@@ -16,6 +16,7 @@ STRUCTURAL_FIELDS = (
     "adapter_widths",
     "lora_alpha",
     "discriminator_hidden",
+    "discriminator_hiddens",
     "discriminator_bottleneck",
 )
 # Fields that fix how a model's statistics are read: every stage of one model must agree on them too.
@@ -42,6 +43,8 @@ class ClareConfig:
     adapter_widths: dict[str, int] = dataclasses.field(default_factory=dict)
     lora_alpha: float = 16.0
     discriminator_hidden: tuple[int, ...] = (32, 8, 32)
+    # Per-layer discriminator sizes by module-path prefix (the longest matching prefix wins).
+    discriminator_hiddens: dict[str, tuple[int, ...]] = dataclasses.field(default_factory=dict)
     # the autoencoders' narrowest layer: linear (a ReLU there can switch a unit off for good) or relu
     discriminator_bottleneck: str = "linear"
     gamma: float = 2.5
@@ -65,6 +68,9 @@ class ClareConfig:
     def __post_init__(self) -> None:
         self.discriminator_hidden = tuple(int(h) for h in self.discriminator_hidden)
         self.adapter_widths = {str(k): int(v) for k, v in dict(self.adapter_widths).items()}
+        self.discriminator_hiddens = {
+            str(k): tuple(int(h) for h in v) for k, v in dict(self.discriminator_hiddens).items()
+        }
         problems = []
         if self.adapter not in ADAPTER_TYPES:
             problems.append(f"adapter must be one of {ADAPTER_TYPES}, got {self.adapter!r}")
@@ -89,6 +95,11 @@ class ClareConfig:
         ]
         if not self.discriminator_hidden or min(self.discriminator_hidden) <= 0:
             problems.append(f"discriminator_hidden needs positive sizes, got {self.discriminator_hidden}")
+        problems += [
+            f"discriminator_hiddens[{prefix!r}] needs positive sizes, got {list(sizes)}"
+            for prefix, sizes in self.discriminator_hiddens.items()
+            if not sizes or min(sizes) <= 0
+        ]
         if not (math.isfinite(self.grad_clip) and self.grad_clip >= 0):
             problems.append(f"grad_clip must be a finite number >= 0, got {self.grad_clip}")
         if not math.isfinite(self.gamma):
@@ -124,8 +135,11 @@ class ClareConfig:
 
     def width_for(self, layer: str) -> int:
         """The adapter width of module path ``layer``: the longest matching ``adapter_widths`` prefix."""
-        matches = [prefix for prefix in self.adapter_widths if layer.startswith(prefix)]
-        return self.adapter_widths[max(matches, key=len)] if matches else self.adapter_width
+        return _by_prefix(self.adapter_widths, layer, self.adapter_width)
+
+    def hidden_for(self, layer: str) -> tuple[int, ...]:
+        """The discriminator sizes of ``layer``: the longest matching ``discriminator_hiddens`` prefix."""
+        return _by_prefix(self.discriminator_hiddens, layer, self.discriminator_hidden)
 
     def replace(self, **changes: Any) -> ClareConfig:
         return dataclasses.replace(self, **changes)
@@ -134,6 +148,7 @@ class ClareConfig:
         data = dataclasses.asdict(self)
         data["discriminator_hidden"] = list(self.discriminator_hidden)
         data["adapter_widths"] = dict(self.adapter_widths)
+        data["discriminator_hiddens"] = {k: list(v) for k, v in self.discriminator_hiddens.items()}
         return data
 
     @classmethod
@@ -143,6 +158,11 @@ class ClareConfig:
         if unknown:
             raise ValueError(f"unknown ClareConfig fields: {sorted(unknown)}")
         return cls(**{**LEGACY_VALUES, **{k: v for k, v in data.items() if k in known}})
+
+
+def _by_prefix(table: dict[str, Any], layer: str, default: Any) -> Any:
+    matches = [prefix for prefix in table if layer.startswith(prefix)]
+    return table[max(matches, key=len)] if matches else default
 
 
 PRESETS: dict[str, dict[str, Any]] = {

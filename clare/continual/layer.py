@@ -95,7 +95,7 @@ class ClareLayer(nn.Module):
         elif not 0 <= link < len(self.adapters):
             raise ValueError(f"layer {self.name!r}: no adapter {link} to link a discriminator to")
         discriminator = Discriminator(
-            self.in_features, self.config.discriminator_hidden, self.config.discriminator_bottleneck
+            self.in_features, self.config.hidden_for(self.name), self.config.discriminator_bottleneck
         )
         self.discriminators.append(discriminator.to(device=weight.device, dtype=weight.dtype))
         self.links.append(link)

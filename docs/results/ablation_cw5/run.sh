@@ -3,7 +3,10 @@
 # stage on the strong base, seed 0, 30 rollouts per task and stage. Usage, from the repository root:
 #   bash docs/results/ablation_cw5/run.sh ROW [BASE]
 # ROW: cond (the conditioning projection only, a 128-wide adapter), projections (per-feature projections
-# and the conditioning projection), projections_adaln (those and every AdaLN modulation).
+# and the conditioning projection), projections_adaln (those and every AdaLN modulation),
+# projections_narrow (the projections sized to 3% of the base: a 96-wide conditioning adapter, a
+# 64-wide state one, a 4-wide text one, whose input is one instruction per stage, and a small text
+# discriminator).
 set -euo pipefail
 ROW=$1
 BASE=${2:-.clare/base-small-state}
@@ -12,6 +15,7 @@ case "$ROW" in
   cond) CONFIG='{"layer_kind": "cond", "adapter_widths": {"proj_cond": 128}}' ;;
   projections) CONFIG='{"layer_kind": "projections", "adapter_widths": {"proj_cond": 128}}' ;;
   projections_adaln) CONFIG='{"layer_kind": "projections_adaln", "adapter_widths": {"proj_cond": 128}}' ;;
+  projections_narrow) CONFIG='{"layer_kind": "projections", "adapter_widths": {"proj_cond": 96, "proj_state": 64, "proj_text": 4}, "discriminator_hiddens": {"proj_text": [8, 2, 8]}}' ;;
   *) echo "unknown row $ROW" >&2; exit 2 ;;
 esac
 OMP_NUM_THREADS=1 .venv/bin/clare bench run --method clare --sequence cw10 --stages 5 --obs state --config small \
