@@ -6,7 +6,8 @@
 # and the conditioning projection), projections_adaln (those and every AdaLN modulation),
 # projections_narrow (the projections sized to 3% of the base: a 96-wide conditioning adapter, a
 # 64-wide state one, a 4-wide text one, whose input is one instruction per stage, and a small text
-# discriminator).
+# discriminator), projections_adaln_narrow (projections and AdaLN sized to 3% of the base: 8-wide
+# AdaLN adapters with small discriminators, 32-wide projection adapters).
 set -euo pipefail
 ROW=$1
 BASE=${2:-.clare/base-small-state}
@@ -15,6 +16,7 @@ case "$ROW" in
   cond) CONFIG='{"layer_kind": "cond", "adapter_widths": {"proj_cond": 128}}' ;;
   projections) CONFIG='{"layer_kind": "projections", "adapter_widths": {"proj_cond": 128}}' ;;
   projections_adaln) CONFIG='{"layer_kind": "projections_adaln", "adapter_widths": {"proj_cond": 128}}' ;;
+  projections_adaln_narrow) CONFIG='{"layer_kind": "projections_adaln", "adapter_widths": {"proj_cond": 32, "proj_state": 32, "proj_text": 4, "decoder": 8}, "discriminator_hiddens": {"proj_cond": [16, 4, 16], "proj_state": [16, 4, 16], "proj_text": [8, 2, 8], "decoder": [8, 2, 8]}}' ;;
   projections_narrow) CONFIG='{"layer_kind": "projections", "adapter_widths": {"proj_cond": 96, "proj_state": 64, "proj_text": 4}, "discriminator_hiddens": {"proj_text": [8, 2, 8]}}' ;;
   *) echo "unknown row $ROW" >&2; exit 2 ;;
 esac
