@@ -43,7 +43,8 @@ class StoredCheckpoint:
         if self.key is None:
             return None
         try:
-            state = torch.load(io.BytesIO(self.store.get(self.key)), weights_only=True)
+            # On the CPU first: a stage a GPU worker began may be resumed on a CPU worker, and back.
+            state = torch.load(io.BytesIO(self.store.get(self.key)), map_location="cpu", weights_only=True)
         except (ArtifactNotFound, RuntimeError, ValueError, EOFError) as error:
             log.warning(
                 "stage %s: checkpoint %s unusable (%s); starting over", self.stage_id, self.key, error

@@ -17,6 +17,7 @@ from service.registry.models import Evaluation, Policy
 from service.registry.session import session_factory
 from service.store import ArtifactStore, make_store
 from service.versions import VersionLoader
+from worker.device import resolve_device
 from worker.pipeline import worker_cache_dir
 
 log = logging.getLogger("clare.worker.evaluation")
@@ -64,7 +65,7 @@ def _evaluate(
         plan = plan_evaluation(session, policy, request.version)
         session.expunge(policy)
     versions = VersionLoader(sessions, store or make_store(settings), worker_cache_dir(settings))
-    model = versions.load(policy.id, plan.version)
+    model = versions.load(policy.id, plan.version).to(resolve_device(settings.worker_device))
     specs = [spec for learned in plan.learned for spec in learned.tasks]
     log.info("evaluating %s version %s on %s", policy.name, plan.version, [s.name for s in specs])
     with Evaluator(plan.obs, workers=1, max_envs=16, max_steps=request.max_steps) as evaluator:

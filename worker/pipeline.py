@@ -36,6 +36,7 @@ from service.registry.session import session_factory
 from service.store import ArtifactStore, make_store, put_directory
 from service.versions import VersionLoader
 from worker.checkpoints import StoredCheckpoint
+from worker.device import resolve_device
 from worker.lease import PolicyLeases, worker_identity
 from worker.monitor import LeaseLost, StageCancelled, StageMonitor
 
@@ -180,7 +181,9 @@ def _run_one(context: PipelineContext, stage_id: int) -> StageStatus:
     try:
         with StageMonitor(context.sessions, stage.id, context.leases, context.progress_interval_s) as monitor:
             began = time.perf_counter()
-            model = context.versions.load(policy.id, stage.index - 1)
+            device = resolve_device(context.settings.worker_device)
+            model = context.versions.load(policy.id, stage.index - 1).to(device)
+            timings["device"] = str(device)
             data = load_stage_dataset(
                 context, dataset, FeatureSchema.from_dict(policy.feature_schema), scratch
             )

@@ -18,6 +18,7 @@ import shutil
 import time
 from pathlib import Path
 
+import torch
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -33,6 +34,7 @@ from service.registry.lifecycle import StageProgress
 from service.registry.models import AuditEntry, Job, Policy
 from service.registry.session import session_factory
 from service.store import ArtifactStore, make_store, put_directory
+from worker.device import resolve_device
 from worker.job_lease import JobLease
 from worker.monitor import LeaseLost
 
@@ -61,7 +63,9 @@ def run_pretraining_job(job_id: int, settings: Settings, *, store: ArtifactStore
     run_dir = run_dir_of(settings, job_id)
     try:
         with lease:
-            name = _train_and_record(sessions, store, lease, plan, run_dir)
+            name = _train_and_record(
+                sessions, store, lease, plan, run_dir, resolve_device(settings.worker_device)
+            )
     except LeaseLost as error:
         log.warning("pre-training job %s stopped: %s", job_id, error)
         return None
@@ -82,6 +86,7 @@ def _train_and_record(
     lease: JobLease,
     plan: PretrainingPlan,
     run_dir: Path,
+    device: torch.device,
 ) -> str:
     job_id = lease.job_id
     inputs = run_dir / "inputs"
@@ -104,12 +109,11 @@ def _train_and_record(
     config = PolicyConfig.preset(plan.preset, dataset.schema, **plan.overrides)
     frames = ActionChunkFrames(dataset, config.chunk_size)
     if last_checkpoint(run_dir) is not None:
-        trainer = Trainer.resume(run_dir, frames, train)
+        trainer = Trainer.resume(run_dir, frames, train, device)
         log.info("pre-training job %s resumes at step %s", job_id, trainer.step)
     else:
-        trainer = Trainer(
-            FlowMatchingPolicy(config, NormalizationStats.from_dataset(dataset)), frames, train, run_dir
-        )
+        policy = FlowMatchingPolicy(config, NormalizationStats.from_dataset(dataset)).to(device)
+        trainer = Trainer(policy, frames, train, run_dir)
     _train(sessions, lease, trainer)
     _report(sessions, lease, "saving", 0, 0, math.nan, None)
     finished = trainer.finish()

@@ -108,14 +108,21 @@ class Trainer:
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lambda s: lr_factor(s, config))
 
     @classmethod
-    def resume(cls, run_dir: str | Path, frames: ActionChunkFrames, config: TrainConfig) -> Trainer:
-        """Continue from ``run_dir/checkpoints/last``; the policy comes from that checkpoint."""
+    def resume(
+        cls,
+        run_dir: str | Path,
+        frames: ActionChunkFrames,
+        config: TrainConfig,
+        device: str | torch.device = "cpu",
+    ) -> Trainer:
+        """Continue from ``run_dir/checkpoints/last`` on ``device``; the policy comes from that checkpoint."""
         checkpoint = last_checkpoint(run_dir)
         if checkpoint is None:
             raise FileNotFoundError(f"no checkpoint to resume in {run_dir}")
-        policy = FlowMatchingPolicy.from_pretrained(checkpoint)
+        policy = FlowMatchingPolicy.from_pretrained(checkpoint).to(device)
         trainer = cls(policy, frames, config, run_dir)
-        state = torch.load(checkpoint / TRAINING_STATE, weights_only=False)
+        # The optimizer's state follows its parameters' device when loaded, wherever it was saved.
+        state = torch.load(checkpoint / TRAINING_STATE, map_location="cpu", weights_only=False)
         trainer.optimizer.load_state_dict(state["optimizer"])
         trainer.scheduler.load_state_dict(state["scheduler"])
         trainer.step = int(state["step"])

@@ -47,6 +47,11 @@ class Settings(BaseSettings):
     serving_refresh_s: float = Field(
         default=1.0, ge=0, description="How often act re-reads a policy's current version from the registry."
     )
+    worker_device: str = Field(
+        default="auto",
+        pattern=r"^(auto|cpu|cuda(:\d+)?)$",
+        description="Where a worker trains and evaluates: auto (a GPU when there is one), cpu, cuda[:N].",
+    )
 
     @model_validator(mode="after")
     def _fill_embedded_defaults(self) -> Settings:
