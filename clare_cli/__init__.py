@@ -9,7 +9,7 @@ from __future__ import annotations
 import typer
 
 from clare.cli import bench, pretrain
-from clare_cli import db, demo, keys, serve, worker
+from clare_cli import db, demo, healthcheck, keys, serve, worker
 
 app = typer.Typer(
     name="clare",
@@ -22,5 +22,6 @@ app.command("demo")(demo.demo)
 app.command("worker")(worker.worker)
 app.command("serve")(serve.serve)
 app.add_typer(keys.app, name="keys")
+app.command("healthcheck")(healthcheck.healthcheck)
 app.add_typer(bench.app, name="bench")
 app.command("pretrain")(pretrain.pretrain)
