@@ -199,3 +199,18 @@ def test_the_health_check_probes_the_role_the_process_runs(settings: Settings) -
         assert (done.returncode == 0) == healthy, done.stderr
         if not healthy:
             assert "unhealthy: ConnectError" in done.stderr
+
+
+def test_the_deploy_guide_names_exactly_the_metrics_the_api_exports() -> None:
+    """Alerts written against a metric that does not exist never fire: docs/deploy.md's names are
+    the ones /metrics serves, and it names every one."""
+    from service.metrics import Metrics
+
+    exported = {
+        metric.name.removesuffix("_total")
+        for metric in Metrics(queue_depth=lambda: 0, served_versions=dict).registry.collect()
+    }
+    guide = (REPO / "docs" / "deploy.md").read_text()
+    named = set(re.findall(r"\bclare_[a-z_]+", guide))
+    named = {name.removesuffix("_bucket").removesuffix("_count").removesuffix("_sum") for name in named}
+    assert named == exported
