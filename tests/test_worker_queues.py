@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -156,7 +157,7 @@ def test_a_worker_consumes_only_the_queues_it_is_given(
     try:
         control = make_celery(routed).control
         wait_for(
-            lambda: control.ping(destination=[f"evaluations-{os.getpid()}@{os.uname().nodename}"]),
+            lambda: control.ping(destination=[f"evaluations-{os.getpid()}@{socket.gethostname()}"]),
             90,
             "the worker to answer",
             log,
