@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -166,18 +167,24 @@ def test_a_worker_consumes_only_the_queues_it_is_given(
         queue.enqueue_evaluation(
             EvaluationRequest(policy_id=stage_id, version=1, rollouts=1, max_steps=1, seed=0)
         )
-        wait_for(lambda: "Task clare.evaluate[" in log.read_text(), 60, "the evaluation to be received", log)
+        # Run to the end (it finds no such policy), so stopping the worker gives nothing back.
+        done = re.compile(r"Task clare\.evaluate\[[0-9a-f-]+\] (succeeded|failed|raised)")
+        wait_for(lambda: done.search(log.read_text()), 120, "the evaluation to run", log)
         assert "Task clare.run_stage[" not in log.read_text()
-        assert any(_task_args(message) == [stage_id] for message in broker.lrange("stages", 0, -1))
+        assert any(_ours(message, stage_id) for message in broker.lrange("stages", 0, -1))
     finally:
         stop_worker(process)
-        for message in broker.lrange("stages", 0, -1):
-            if _task_args(message) == [stage_id]:
-                broker.lrem("stages", 1, message)
+        # Leave the shared broker as it was: the next test's workers must not find these messages.
+        for name in ("stages", "evaluations"):
+            for message in broker.lrange(name, 0, -1):
+                if _ours(message, stage_id):
+                    broker.lrem(name, 1, message)
 
 
-def _task_args(message: bytes) -> Any:
-    """The positional arguments of a Celery message as kombu's Redis transport stores it."""
+def _ours(message: bytes, marker: int) -> bool:
+    """Whether a Celery message, as kombu's Redis transport stores it, carries ``marker`` as its
+    positional argument or its ``policy_id``."""
     import base64
 
-    return json.loads(base64.b64decode(json.loads(message)["body"]))[0]
+    args, kwargs, _ = json.loads(base64.b64decode(json.loads(message)["body"]))
+    return args == [marker] or kwargs.get("policy_id") == marker
