@@ -14,7 +14,7 @@ x-clare: &clare
     args:
       TORCH_INDEX_URL: ${TORCH_INDEX_URL:-https://download.pytorch.org/whl/cpu}
   env_file: .env
-  environment: &clare-environment
+  environment:
     CLARE_DATABASE_URL: postgresql+psycopg://${POSTGRES_USER}:${POSTGRES_PASSWORD}@postgres:5432/${POSTGRES_DB}
     CLARE_BROKER_URL: redis://redis:6379/0
     CLARE_RESULT_BACKEND: redis://redis:6379/1
@@ -24,7 +24,7 @@ x-clare: &clare
     AWS_ACCESS_KEY_ID: ${MINIO_ROOT_USER}
     AWS_SECRET_ACCESS_KEY: ${MINIO_ROOT_PASSWORD}
   restart: unless-stopped
-  healthcheck: &clare-healthcheck
+  healthcheck:
     test: ["CMD", "clare", "healthcheck"]
     interval: 15s
     timeout: 10s
