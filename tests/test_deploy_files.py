@@ -201,16 +201,16 @@ def test_the_health_check_probes_the_role_the_process_runs(settings: Settings) -
             assert "unhealthy: ConnectError" in done.stderr
 
 
-def test_the_deploy_guide_names_exactly_the_metrics_the_api_exports() -> None:
+def test_the_deploy_guide_names_exactly_the_metrics_the_api_exports(settings: Settings) -> None:
     """Alerts written against a metric that does not exist never fire: docs/deploy.md's names are
-    the ones /metrics serves, and it names every one."""
-    from service.metrics import Metrics
+    the ones an API process's /metrics serves, and it names every one."""
+    from tests.test_service_support import make_api
 
-    exported = {
-        metric.name.removesuffix("_total")
-        for metric in Metrics(queue_depth=lambda: 0, served_versions=dict).registry.collect()
-    }
+    for api in make_api(settings):
+        response = api.request("GET", "/metrics", role="viewer")
+        assert response.status_code == 200
+        exported = set(re.findall(r"^# TYPE (clare_[a-z_]+) ", response.text, flags=re.MULTILINE))
     guide = (REPO / "docs" / "deploy.md").read_text()
     named = set(re.findall(r"\bclare_[a-z_]+", guide))
     named = {name.removesuffix("_bucket").removesuffix("_count").removesuffix("_sum") for name in named}
-    assert named == exported
+    assert exported and named == exported
