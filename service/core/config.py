@@ -41,16 +41,16 @@ class Settings(BaseSettings):
     stage_checkpoint_s: float = Field(
         default=60.0, gt=0, description="How often a training stage saves a checkpoint to resume from."
     )
+    worker_device: str = Field(
+        default="auto",
+        pattern=r"^(auto|cpu|cuda(:\d+)?)$",
+        description="Where a worker trains and evaluates: auto (a GPU when there is one), cpu, cuda[:N].",
+    )
     stage_max_attempts: int = Field(
         default=3, ge=1, description="Times a stage is started before a stage whose workers keep dying fails."
     )
     serving_refresh_s: float = Field(
         default=1.0, ge=0, description="How often act re-reads a policy's current version from the registry."
-    )
-    worker_device: str = Field(
-        default="auto",
-        pattern=r"^(auto|cpu|cuda(:\d+)?)$",
-        description="Where a worker trains and evaluates: auto (a GPU when there is one), cpu, cuda[:N].",
     )
 
     @model_validator(mode="after")
