@@ -9,18 +9,22 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import Any
 
 from service.observations import MSGPACK, decode
-from service.serving import Prediction, ServingPool, predict
+from service.serving import Prediction, ServingPool
 
 
 @dataclass(frozen=True)
 class ActTiming:
-    """Server-side milliseconds: reading the body, the model, and the whole call."""
+    """Server-side milliseconds: reading the body, the model, and the whole call; how long the request
+    waited for its batch, and how many requests that batch answered."""
 
     decode_ms: float
     inference_ms: float
     total_ms: float
+    queue_ms: float = 0.0
+    batch_size: int = 1
 
 
 @dataclass(frozen=True)
@@ -46,14 +50,39 @@ class ActResult:
 
 
 def act(pool: ServingPool, policy: str, body: bytes, media_type: str, start: float) -> ActResult:
-    """Decode ``body`` against the policy's schema, pick the model version and predict one chunk;
-    ``start`` is when the request arrived (``time.perf_counter``)."""
+    """Decode ``body`` against the policy's schema, pick the model version and predict one chunk in
+    that version's next batch; ``start`` is when the request arrived (``time.perf_counter``)."""
     info = pool.info(policy)
     observation = decode(body, media_type, info.schema)
     batch = observation.batch(info.schema)
     decode_ms = (time.perf_counter() - start) * 1000
-    prediction = predict(pool.model_for(info, observation.version), batch, observation.seed)
+    prediction = pool.model_for(info, observation.version).batcher.predict(batch, observation.seed)
     total_ms = (time.perf_counter() - start) * 1000
     return ActResult(
-        info.name, media_type, prediction, ActTiming(decode_ms, prediction.inference_ms, total_ms)
+        info.name,
+        media_type,
+        prediction,
+        ActTiming(decode_ms, prediction.inference_ms, total_ms, prediction.queue_ms, prediction.batch_size),
+    )
+
+
+@dataclass(frozen=True)
+class Handshake:
+    """What a persistent (websocket) connection announces first, as openpi-style robot clients expect:
+    the policy, the version serving now, its feature schema and the chunk it answers with."""
+
+    policy: str
+    model_version: int
+    feature_schema: dict[str, Any]
+    chunk_size: int
+    n_action_steps: int
+
+
+def handshake(pool: ServingPool, policy: str) -> Handshake:
+    """The policy's metadata, with its current version loaded (so the first act does not wait for it)."""
+    info = pool.info(policy)
+    loaded = pool.model_for(info, None)
+    config = getattr(loaded.model, "base", loaded.model).config
+    return Handshake(
+        info.name, loaded.version, info.schema.to_dict(), config.chunk_size, config.n_action_steps
     )

@@ -23,6 +23,7 @@ from service.api.routes import (
     pretraining,
     stages,
 )
+from service.batching import BatchSettings, ServingObserver
 from service.core.config import Settings
 from service.core.errors import install_error_handlers
 from service.core.logging import configure_logging
@@ -60,13 +61,20 @@ def create_app(
         migrate.upgrade(settings.database_url)
     sessions = session_factory(settings.database_url)
     store = store if store is not None else make_store(settings)
-    pool = ServingPool(sessions, store, settings.data_dir.expanduser() / "models", settings.serving_refresh_s)
 
     def queue_depth() -> int:
         with sessions() as session:
             return lifecycle.queued_count(session)
 
-    metrics = Metrics(queue_depth=queue_depth, served_versions=pool.served_versions)
+    metrics = Metrics(queue_depth=queue_depth)
+    pool = ServingPool(
+        sessions,
+        store,
+        settings.data_dir.expanduser() / "models",
+        settings.serving_refresh_s,
+        batching=BatchSettings(settings.act_batch_window_ms / 1000, settings.act_max_batch),
+        observer=ServingObserver(metrics.observe_queue, metrics.observe_batch, metrics.observe_served),
+    )
     services = Services(
         settings=settings,
         session_factory=sessions,

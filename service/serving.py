@@ -12,13 +12,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-import torch
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from clare.continual import ClarePolicy
 from clare.data.schema import FeatureSchema
+from service.batching import (
+    Batcher,
+    BatchSettings,
+    Prediction,
+    ServingObserver,
+    check_finite,
+    predict_batch,
+)
 from service.core.errors import ApiError
 from service.registry.models import Policy
 from service.store import ArtifactStore
@@ -40,19 +46,27 @@ class PolicyInfo:
 
 @dataclass
 class LoadedModel:
+    """One version in memory and the batcher that serves it (versions never share a batch)."""
+
     version: int
     model: Any  # FlowMatchingPolicy or clare.continual.ClarePolicy
     loaded_at: float = field(default_factory=time.time)
     lock: threading.Lock = field(default_factory=threading.Lock)
+    batching: BatchSettings = field(default_factory=BatchSettings)
+    policy: str = ""
+    observer: ServingObserver | None = None
+    _batcher: Batcher | None = field(default=None, repr=False)
 
-
-@dataclass(frozen=True)
-class Prediction:
-    version: int
-    actions: np.ndarray  # (H, A)
-    routing: dict[str, Any]
-    novelty: float | None
-    inference_ms: float
+    @property
+    def batcher(self) -> Batcher:
+        """Made on the first request, so a model that is loaded but never asked starts no thread."""
+        if self._batcher is None:
+            with self.lock:
+                if self._batcher is None:
+                    self._batcher = Batcher(
+                        self.model, self.version, self.batching, self.policy, self.observer, self.lock
+                    )
+        return self._batcher
 
 
 class ModelHolder:
@@ -69,8 +83,14 @@ class ModelHolder:
         loader: Callable[[int, int], Any],
         pinned_capacity: int = 2,
         retry_s: float = 30.0,
+        batching: BatchSettings | None = None,
+        observer: ServingObserver | None = None,
+        name: str = "",
     ) -> None:
         self.policy_id = policy_id
+        self.name = name or str(policy_id)
+        self.batching = batching or BatchSettings()
+        self.observer = observer
         self.retry_s = retry_s
         self._failed_at: dict[int, float] = {}
         self._loader = loader
@@ -167,10 +187,15 @@ class ModelHolder:
             if isinstance(error, ApiError):
                 raise
             raise ApiError(503, "model_unavailable", self.last_error) from error
-        self.current = LoadedModel(version, model)
+        self.current = self._loaded(version, model)
+        if self.observer is not None:
+            self.observer.served(self.name, version)
         self.last_error = None
         self._failed_at.pop(version, None)
         log.info("policy %s: now serving version %s", self.policy_id, version)
+
+    def _loaded(self, version: int, model: Any) -> LoadedModel:
+        return LoadedModel(version, model, batching=self.batching, policy=self.name, observer=self.observer)
 
     def pinned(self, version: int) -> LoadedModel:
         """An explicitly requested version, loaded beside the current one without replacing it."""
@@ -182,7 +207,7 @@ class ModelHolder:
                 self._pinned.move_to_end(version)
                 return self._pinned[version]
             try:
-                loaded = LoadedModel(version, self._loader(self.policy_id, version))
+                loaded = self._loaded(version, self._loader(self.policy_id, version))
             except ApiError:
                 raise
             except Exception as error:
@@ -197,21 +222,9 @@ class ModelHolder:
 
 
 def predict(loaded: LoadedModel, batch: dict[str, Any], seed: int | None) -> Prediction:
-    """One chunk, with routing when the model is a continual one. Calls on one model are serialised:
-    on a few CPU cores parallel torch calls only fight over threads."""
-    model = loaded.model
-    with loaded.lock, torch.inference_mode():
-        start = time.perf_counter()
-        if hasattr(model, "predict_with_routing"):
-            chunk, report = model.predict_with_routing(batch, seed=seed)
-            sample = report.sample(0)
-        else:
-            chunk, sample = model.predict_action_chunk(batch, seed=seed), {}
-        inference_ms = (time.perf_counter() - start) * 1000
-    actions = chunk[0].detach().cpu().numpy()
-    novelty = sample.get("novelty") if isinstance(sample, dict) else None
-    routing = sample.get("layers", sample) if isinstance(sample, dict) else {}
-    return Prediction(loaded.version, actions, routing, novelty, inference_ms)
+    """One chunk from ``loaded`` directly, outside its batcher (a caller with a model of its own)."""
+    with loaded.lock:
+        return check_finite(predict_batch(loaded.model, loaded.version, [batch], [seed])[0])
 
 
 class ServingPool:
@@ -223,10 +236,14 @@ class ServingPool:
         store: ArtifactStore,
         cache_dir: Path,
         refresh_s: float = 1.0,
+        batching: BatchSettings | None = None,
+        observer: ServingObserver | None = None,
     ) -> None:
         self.session_factory = session_factory
         self.versions = VersionLoader(session_factory, store, cache_dir)
         self.refresh_s = refresh_s
+        self.batching = batching or BatchSettings()
+        self.observer = observer
         self._lock = threading.Lock()
         self._info: dict[str, PolicyInfo] = {}
         self._holders: dict[int, ModelHolder] = {}
@@ -251,10 +268,13 @@ class ServingPool:
         self._info[name] = info
         return info
 
-    def holder(self, policy_id: int) -> ModelHolder:
+    def holder(self, policy_id: int, name: str = "") -> ModelHolder:
+        """The holder of one policy's models; ``name`` labels its batchers' metrics."""
         with self._lock:
             if policy_id not in self._holders:
-                self._holders[policy_id] = ModelHolder(policy_id, self._load)
+                self._holders[policy_id] = ModelHolder(
+                    policy_id, self._load, batching=self.batching, observer=self.observer, name=name
+                )
             return self._holders[policy_id]
 
     def _load(self, policy_id: int, version: int) -> ClarePolicy:
@@ -264,7 +284,7 @@ class ServingPool:
             raise _not_found(error) from error
 
     def model_for(self, info: PolicyInfo, version: int | None) -> LoadedModel:
-        holder = self.holder(info.id)
+        holder = self.holder(info.id, info.name)
         if version is not None and version > info.current_version:
             info = self.info(info.name, fresh=True)  # published since the cached read?
         if version is None:
@@ -274,15 +294,6 @@ class ServingPool:
         if version > info.current_version:
             raise _not_found(VersionNotFound.not_ready(info.name, version, info.current_version))
         return holder.pinned(version)
-
-    def served_versions(self) -> dict[str, int]:
-        """Policy name -> version currently served (for /metrics)."""
-        names = {info.id: name for name, info in self._info.items()}
-        return {
-            names.get(pid, str(pid)): holder.current.version
-            for pid, holder in self._holders.items()
-            if holder.current is not None
-        }
 
     def errors(self) -> dict[int, str]:
         return {pid: holder.last_error for pid, holder in self._holders.items() if holder.last_error}

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from typing import Any
 
@@ -162,11 +162,17 @@ class ClarePolicy(nn.Module):
         seed: int | None = None,
         generator: torch.Generator | None = None,
         num_inference_steps: int | None = None,
+        seeds: Sequence[int | None] | None = None,
     ) -> tuple[torch.Tensor, RoutingReport]:
-        """An action chunk (B, H, A) and, per layer, which discriminator and adapter each sample used."""
+        """An action chunk (B, H, A) and, per layer, which discriminator and adapter each sample used.
+
+        Each sample is routed on its own observation; with ``seeds`` (one per sample) each also gets the
+        noise a call on it alone would, so a batch of requests answers each as if it were alone."""
         options: dict[str, Any] = {"seed": seed, "generator": generator}
         if num_inference_steps is not None:
             options["num_inference_steps"] = num_inference_steps
+        if seeds is not None:
+            options["seeds"] = seeds
         with self.routing_session() as sessions:
             chunk = self.base.predict_action_chunk(batch, **options)
         decisions = {name: s.decision for name, s in sessions.items() if s.decision is not None}
@@ -180,9 +186,11 @@ class ClarePolicy(nn.Module):
         seed: int | None = None,
         generator: torch.Generator | None = None,
         num_inference_steps: int | None = None,
+        seeds: Sequence[int | None] | None = None,
     ) -> torch.Tensor:
+        """The chunk of ``predict_with_routing`` without its report."""
         chunk, _ = self.predict_with_routing(
-            batch, seed=seed, generator=generator, num_inference_steps=num_inference_steps
+            batch, seed=seed, generator=generator, num_inference_steps=num_inference_steps, seeds=seeds
         )
         return chunk
 

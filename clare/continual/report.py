@@ -32,6 +32,14 @@ class RoutingReport:
         """JSON-ready decision for sample ``index``."""
         if not 0 <= index < self.batch_size:
             raise IndexError(f"sample {index} is outside a batch of {self.batch_size}")
+        return self._sample(index, self.novelty())
+
+    def samples(self) -> list[dict[str, Any]]:
+        """``sample(i)`` of every sample, the novelty computed once for the batch (a served batch)."""
+        novelty = self.novelty()
+        return [self._sample(index, novelty) for index in range(self.batch_size)]
+
+    def _sample(self, index: int, novelty: torch.Tensor | None) -> dict[str, Any]:
         layers: dict[str, Any] = {}
         for name, decision in self.layers.items():
             adapter = int(decision.adapter[index])
@@ -42,5 +50,4 @@ class RoutingReport:
                 "adapter": None if adapter == NO_ADAPTER else adapter,
                 "errors": [] if decision.errors is None else [float(e) for e in decision.errors[:, index]],
             }
-        novelty = self.novelty()
         return {"layers": layers, "novelty": None if novelty is None else float(novelty[index])}

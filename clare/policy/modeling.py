@@ -13,7 +13,7 @@ import math
 import os
 import tempfile
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -370,22 +370,21 @@ class FlowMatchingPolicy(nn.Module):
         seed: int | None = None,
         generator: torch.Generator | None = None,
         num_inference_steps: int | None = None,
+        seeds: Sequence[int | None] | None = None,
     ) -> torch.Tensor:
-        """Euler integration of the vector field from CPU-seeded noise; (B, H, A) in dataset units."""
+        """Euler integration of the vector field from CPU-seeded noise; (B, H, A) in dataset units.
+
+        ``seeds`` (one per sample, instead of ``seed``/``generator``) draws each sample's noise from its
+        own seed, exactly as a call on that sample alone with ``seed`` would: a server batching several
+        robots' requests then answers each as if it had been alone (None: a fresh random seed)."""
         size = self._check_batch(batch)
         steps = num_inference_steps or self.config.num_inference_steps
         if steps <= 0:
             raise ValueError(f"num_inference_steps must be positive, got {steps}")
-        if generator is None:
-            generator = torch.Generator(device="cpu")
-            if seed is None:
-                generator.seed()
-            else:
-                generator.manual_seed(int(seed))
         device = self._device()
         obs = self.encode_observation(batch)
         shape = (size, self.config.chunk_size, self.config.schema.action_dim)
-        x = torch.randn(shape, generator=generator, device="cpu").to(device)
+        x = initial_noise(shape, seed=seed, generator=generator, seeds=seeds).to(device)
         dt = 1.0 / steps
         # The conditioning of every step is known before the loop, so each AdaLN module runs once
         # per chunk on all K steps (reading its weights once, not K times).
@@ -459,6 +458,35 @@ class FlowMatchingPolicy(nn.Module):
 
     def num_parameters(self, trainable_only: bool = False) -> int:
         return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable_only)
+
+
+def _seeded(seed: int | None) -> torch.Generator:
+    generator = torch.Generator(device="cpu")
+    if seed is None:
+        generator.seed()
+    else:
+        generator.manual_seed(int(seed))
+    return generator
+
+
+def initial_noise(
+    shape: tuple[int, int, int],
+    *,
+    seed: int | None = None,
+    generator: torch.Generator | None = None,
+    seeds: Sequence[int | None] | None = None,
+) -> torch.Tensor:
+    """The flow's starting point (B, H, A), drawn on the CPU so a seed means the same noise on every
+    device: from ``generator``, or one generator seeded by ``seed`` for the whole batch, or with
+    ``seeds`` one generator per sample, so sample i's noise is what a batch of one with ``seeds[i]``
+    gets whatever else shares its batch."""
+    if seeds is None:
+        return torch.randn(shape, generator=generator or _seeded(seed), device="cpu")
+    if seed is not None or generator is not None:
+        raise ValueError("pass seeds (one per sample) or seed/generator, not both")
+    if len(seeds) != shape[0]:
+        raise ValueError(f"seeds must hold one seed per sample ({shape[0]}), got {len(seeds)}")
+    return torch.cat([torch.randn((1, *shape[1:]), generator=_seeded(s), device="cpu") for s in seeds])
 
 
 def _atomic_write(target: Path, write: Any) -> None:

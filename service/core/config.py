@@ -47,6 +47,15 @@ class Settings(BaseSettings):
     serving_refresh_s: float = Field(
         default=1.0, ge=0, description="How often act re-reads a policy's current version from the registry."
     )
+    act_batch_window_ms: float = Field(
+        default=2.0,
+        ge=0,
+        le=1000,
+        description="How long the first act request of a batch may wait for others to share its model call.",
+    )
+    act_max_batch: int = Field(
+        default=32, ge=1, le=1024, description="Most act requests one batched model call answers (1: none)."
+    )
 
     @model_validator(mode="after")
     def _fill_embedded_defaults(self) -> Settings:

@@ -48,6 +48,7 @@ CATALOGUE: tuple[ErrorCode, ...] = (
     ErrorCode("bad_shape", 422, "a feature has the wrong shape"),
     ErrorCode("bad_image", 422, "an image cannot be decoded"),
     ErrorCode("non_finite", 422, "values contain NaN or inf"),
+    ErrorCode("non_finite_actions", 422, "the model's chunk for this observation is not finite"),
     ErrorCode("invalid_policy_config", 422, "a PolicyConfig or ClareConfig setting is rejected"),
     ErrorCode("invalid_checkpoint", 422, "the archive is not a loadable checkpoint or export"),
     ErrorCode("invalid_hyperparameters", 422, "a stage's ClareConfig overrides are rejected"),
@@ -67,6 +68,7 @@ CATALOGUE: tuple[ErrorCode, ...] = (
     ErrorCode("internal_error", 500, "a bug; the message names only the exception type"),
     ErrorCode("queue_unavailable", 503, "the job queue cannot be reached"),
     ErrorCode("model_unavailable", 503, "the version cannot be loaded right now"),
+    ErrorCode("inference_failed", 503, "the model raised on this observation; its batch-mates were answered"),
     ErrorCode("not_ready", 503, "the registry or store cannot be reached"),
 )
 

@@ -35,9 +35,13 @@ class ActRequest(BaseModel):
 
 
 class Timing(BaseModel):
+    """Server-side milliseconds of one act call; requests arriving together share one batched call."""
+
     decode_ms: float
-    inference_ms: float
+    inference_ms: float = Field(description="The batched model call that answered this request.")
     total_ms: float
+    queue_ms: float = Field(default=0.0, description="Waiting for the batch: other requests, the window.")
+    batch_size: int = Field(default=1, description="Requests the batched call answered, this one included.")
 
 
 class ActResponse(BaseModel):
@@ -50,7 +54,13 @@ class ActResponse(BaseModel):
                     "actions": [[0.1, 0.0, -0.3, 1.0]],
                     "routing": {"proj_state": {"discriminator": 1, "adapter": 1, "errors": [0.4, 0.1]}},
                     "novelty": 0.4,
-                    "timing": {"decode_ms": 0.1, "inference_ms": 4.2, "total_ms": 4.6},
+                    "timing": {
+                        "decode_ms": 0.1,
+                        "inference_ms": 4.2,
+                        "total_ms": 4.6,
+                        "queue_ms": 0.0,
+                        "batch_size": 1,
+                    },
                 }
             ]
         }
@@ -97,3 +107,15 @@ class ActResponseMsgpack(BaseModel):
     routing: dict[str, LayerRouting]
     novelty: float | None
     timing: Timing
+
+
+class ActSocketMetadata(BaseModel):
+    """The first frame of ``/v1/policies/{policy}/act/ws`` (msgpack): what the policy takes and answers
+    with. Every later frame from the client is an ActRequestMsgpack (binary) or ActRequest (text, JSON)
+    and is answered by an ActResponseMsgpack or ActResponse, or by an ErrorResponse frame."""
+
+    policy: str
+    model_version: int = Field(description="The version serving when the connection opened.")
+    feature_schema: dict[str, Any]
+    chunk_size: int = Field(description="Actions per chunk (H).")
+    n_action_steps: int = Field(description="Actions of a chunk the policy was trained to execute.")

@@ -1,0 +1,272 @@
+"""Dynamic batching of act requests: a batch answers every request as the request alone would be
+answered (each sample routed on its own, noise from its own seed), versions never share a batch, and a
+failing, non-finite, cancelled or slow request leaves its batch-mates' answers alone."""
+
+from __future__ import annotations
+
+import threading
+from concurrent.futures import Future
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+from clare.continual import ClarePolicy
+from clare.policy import FlowMatchingPolicy, PolicyConfig
+from service import acting
+from service.batching import Batcher, BatchSettings, Prediction, ServingObserver, merge
+from service.core.errors import ApiError
+from service.serving import ModelHolder
+from tests.test_continual_support import HORIZON, SCHEMA, held_out_batch, small_config, synthesize_stage
+from tests.test_service_support import (
+    STATE_SCHEMA,
+    Api,
+    api_fixture,  # noqa: F401  (fixture)
+)
+
+# Batched and single calls run different matrix shapes, so float32 sums may round differently: at most
+# a few ulps of the O(1) actions here (measured 6e-7); the routing decisions are identical.
+ATOL = 1e-5
+LIVENESS_S = 30  # only a bound against hanging; nothing is timed
+
+
+def _model(stages: int = 3) -> ClarePolicy:
+    torch.manual_seed(0)
+    config = PolicyConfig.preset(
+        "tiny",
+        SCHEMA,
+        dim=32,
+        num_layers=2,
+        num_heads=2,
+        text_encoder="hashed",
+        chunk_size=HORIZON,
+        n_action_steps=4,
+        num_inference_steps=5,
+    )
+    model = ClarePolicy(FlowMatchingPolicy(config).eval(), small_config())
+    generator = torch.Generator().manual_seed(0)
+    for _ in range(stages):
+        synthesize_stage(model, {name: True for name in model.layer_names}, generator)
+    return model
+
+
+def _singles(count: int = 6) -> list[dict[str, Any]]:
+    """Batches of one from three tasks' frames, each with an instruction of its own."""
+    states = torch.cat([torch.as_tensor(held_out_batch(task, 2)["observation.state"]) for task in range(3)])
+    return [{"observation.state": states[i : i + 1], "task": [f"task {i % 3}"]} for i in range(count)]
+
+
+def _same_routing(got: dict[str, Any], alone: dict[str, Any]) -> None:
+    """Per layer the same discriminator and adapter; errors equal to float tolerance (relative: they
+    are norms of layer inputs, tens here)."""
+    assert got.keys() == alone.keys()
+    for layer, decision in alone.items():
+        assert (got[layer]["discriminator"], got[layer]["adapter"]) == (
+            decision["discriminator"],
+            decision["adapter"],
+        )
+        np.testing.assert_allclose(got[layer]["errors"], decision["errors"], rtol=1e-5)
+
+
+def _adapters(report: Any, index: int) -> list[int]:
+    return [int(decision.adapter[index]) for decision in report.layers.values()]
+
+
+def test_a_batch_gives_each_sample_the_chunk_and_routing_it_gets_alone() -> None:
+    model = _model()
+    singles = _singles()
+    seeds = [11, 3, 3, 7, 0, 5]
+    with torch.inference_mode():
+        chunk, report = model.predict_with_routing(merge(singles), seeds=seeds)
+        for i, (single, seed) in enumerate(zip(singles, seeds, strict=True)):
+            alone, alone_report = model.predict_with_routing(single, seed=seed)
+            torch.testing.assert_close(chunk[i : i + 1], alone, atol=ATOL, rtol=0)
+            assert _adapters(report, i) == _adapters(alone_report, 0)
+            batched, single_sample = report.samples()[i], alone_report.sample(0)
+            _same_routing(batched["layers"], single_sample["layers"])
+            assert batched["novelty"] == pytest.approx(single_sample["novelty"], abs=ATOL)
+    # the batch really mixed routes, so each sample was routed on its own
+    assert len({tuple(_adapters(report, i)) for i in range(len(singles))}) > 1
+    # the same observation with the same seed twice in a batch: one chunk; another seed: another chunk
+    torch.testing.assert_close(chunk[1], model.predict_action_chunk(singles[1], seed=3)[0], atol=ATOL, rtol=0)
+    assert not torch.allclose(chunk[0], model.predict_action_chunk(singles[0], seed=12)[0], atol=1e-3)
+
+
+def test_per_sample_seeds_are_checked() -> None:
+    model = _model(stages=0)
+    batch = merge(_singles(2))
+    with pytest.raises(ValueError, match="one seed per sample"):
+        model.predict_action_chunk(batch, seeds=[1])
+    with pytest.raises(ValueError, match="not both"):
+        model.predict_action_chunk(batch, seed=1, seeds=[1, 2])
+
+
+class Gate:
+    """A model wrapper whose first call waits until the test opens it, so later requests queue up; it
+    records each call's batch size and the requests' first state value (their tag)."""
+
+    def __init__(self, model: Any, fail_tag: float | None = None, nan_tag: float | None = None) -> None:
+        self.model = model
+        self.entered = threading.Event()
+        self.open = threading.Event()
+        self.calls: list[list[float]] = []
+        self.fail_tag = fail_tag
+        self.nan_tag = nan_tag
+
+    def predict_with_routing(self, batch: dict[str, Any], **options: Any) -> Any:
+        tags = [float(v) for v in batch["observation.state"][:, 0]]
+        self.calls.append(tags)
+        self.entered.set()
+        assert self.open.wait(LIVENESS_S)
+        if self.fail_tag in tags:
+            raise RuntimeError("this observation breaks the model")
+        chunk, report = self.model.predict_with_routing(batch, **options)
+        if self.nan_tag in tags:
+            chunk[tags.index(self.nan_tag)] = float("nan")
+        return chunk, report
+
+
+def _tagged(tag: float, index: int) -> dict[str, Any]:
+    single = _singles()[index]
+    state = single["observation.state"].clone()
+    state[0, 0] = tag
+    return {**single, "observation.state": state}
+
+
+def _queue_behind_a_primer(
+    batcher: Batcher, gate: Gate, requests: list[tuple[dict[str, Any], int]]
+) -> list[Future[Prediction]]:
+    """One request enters the model and waits there; ``requests`` queue behind it, then it goes on."""
+    primer = batcher.submit(_tagged(-1.0, 0), 0)
+    assert gate.entered.wait(LIVENESS_S)
+    futures = [batcher.submit(batch, seed) for batch, seed in requests]
+    gate.open.set()
+    primer.result(LIVENESS_S)
+    return futures
+
+
+def test_queued_requests_share_one_call_and_each_gets_its_own_answer() -> None:
+    model = _model()
+    gate = Gate(model)
+    sizes: list[int] = []
+    depth: list[int] = []
+    observer = ServingObserver(
+        queued=lambda policy, delta: depth.append(delta), batched=lambda policy, size: sizes.append(size)
+    )
+    batcher = Batcher(gate, 4, BatchSettings(window_s=0.0, max_batch=4), "arm", observer)
+    requests = [(_tagged(float(i), i), 10 + i) for i in range(5)]
+    futures = _queue_behind_a_primer(batcher, gate, requests)
+    answers = [future.result(LIVENESS_S) for future in futures]
+    assert sizes == [1, 4, 1]  # the primer, then max_batch, then the rest
+    assert sum(depth) == 0 and max(np.cumsum(depth)) == 5  # the queue depth went up to 5 and back
+    for (batch, seed), answer in zip(requests, answers, strict=True):
+        with torch.inference_mode():
+            alone, report = model.predict_with_routing(batch, seed=seed)
+        np.testing.assert_allclose(answer.actions, alone[0].numpy(), atol=ATOL, rtol=0)
+        _same_routing(answer.routing, report.sample(0)["layers"])
+        assert answer.version == 4
+    assert [a.batch_size for a in answers] == [4, 4, 4, 4, 1]
+    assert all(a.queue_ms > 0 for a in answers)
+
+
+def test_a_failing_or_non_finite_request_fails_alone() -> None:
+    model = _model()
+    gate = Gate(model, fail_tag=2.0, nan_tag=3.0)
+    batcher = Batcher(gate, 0, BatchSettings(window_s=0.0, max_batch=8))
+    requests = [(_tagged(float(i), i), i) for i in range(5)]
+    futures = _queue_behind_a_primer(batcher, gate, requests)
+    for i, future in enumerate(futures):
+        if i == 2:
+            with pytest.raises(ApiError) as failed:
+                future.result(LIVENESS_S)
+            assert failed.value.status == 503 and failed.value.code == "inference_failed"
+        elif i == 3:
+            with pytest.raises(ApiError) as nan:
+                future.result(LIVENESS_S)
+            assert nan.value.status == 422 and nan.value.code == "non_finite_actions"
+        else:
+            with torch.inference_mode():
+                alone = model.predict_action_chunk(requests[i][0], seed=i)
+            np.testing.assert_allclose(future.result(LIVENESS_S).actions, alone[0].numpy(), atol=ATOL)
+    assert gate.calls[1] == [0.0, 1.0, 2.0, 3.0, 4.0]  # they were batched, then retried one by one
+    assert sorted(map(tuple, gate.calls[2:])) == [(0.0,), (1.0,), (2.0,), (3.0,), (4.0,)]
+
+
+def test_a_cancelled_request_is_skipped_and_its_batch_mates_answered() -> None:
+    model = _model()
+    gate = Gate(model)
+    batcher = Batcher(gate, 0, BatchSettings(window_s=0.0, max_batch=8))
+    primer = batcher.submit(_tagged(-1.0, 0), 0)
+    assert gate.entered.wait(LIVENESS_S)
+    futures = [batcher.submit(_tagged(float(i), i), i) for i in range(3)]
+    assert futures[1].cancel()  # its client gave up while it waited
+    gate.open.set()
+    primer.result(LIVENESS_S)
+    assert futures[0].result(LIVENESS_S).batch_size == 2 and futures[2].result(LIVENESS_S).batch_size == 2
+    assert gate.calls[1] == [0.0, 2.0]
+
+
+def test_versions_never_share_a_batch() -> None:
+    models = {version: Gate(_model(stages=version)) for version in (1, 2)}
+    holder = ModelHolder(7, lambda policy_id, version: models[version], batching=BatchSettings(0.05, 16))
+    current = holder.ensure_current(2)
+    pinned = holder.pinned(1)
+    for gate in models.values():
+        gate.open.set()
+    answers: dict[int, list[Prediction]] = {1: [], 2: []}
+
+    def ask(loaded: Any, tag: float) -> None:
+        answers[loaded.version].append(loaded.batcher.predict(_tagged(tag, int(tag) % 6), int(tag)))
+
+    threads = [threading.Thread(target=ask, args=(current if i % 2 else pinned, float(i))) for i in range(12)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(LIVENESS_S)
+    assert {a.version for a in answers[1]} == {1} and {a.version for a in answers[2]} == {2}
+    assert len(answers[1]) == len(answers[2]) == 6
+    # each version's model saw exactly the requests pinned to it
+    assert sorted(t for call in models[1].calls for t in call) == [float(i) for i in range(0, 12, 2)]
+    assert sorted(t for call in models[2].calls for t in call) == [float(i) for i in range(1, 12, 2)]
+
+
+def test_a_slow_request_does_not_hold_up_the_others(api: Api, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A request whose body is still being read (decoded) joins a later batch; the others are answered
+    meanwhile, and it is answered too once it is read."""
+    api.create_policy("arm", STATE_SCHEMA)
+    pool = api.app.state.services.pool
+    release = threading.Event()
+    decode = acting.decode
+
+    def slow_decode(body: bytes, media_type: str, schema: Any) -> Any:
+        if b"slow" in body:
+            assert release.wait(LIVENESS_S)
+        return decode(body, media_type, schema)
+
+    monkeypatch.setattr(acting, "decode", slow_decode)
+
+    def body(task: str, seed: int) -> bytes:
+        return (
+            f'{{"observation": {{"observation.state": [0.1, -0.2, 0.3, 0.0]}}, "task": "{task}", '
+            f'"seed": {seed}}}'
+        ).encode()
+
+    results: dict[str, acting.ActResult] = {}
+
+    def ask(task: str, seed: int) -> None:
+        results[task] = acting.act(pool, "arm", body(task, seed), "application/json", 0.0)
+
+    slow = threading.Thread(target=ask, args=("slow", 1))
+    slow.start()
+    fast = [threading.Thread(target=ask, args=(f"fast {i}", i)) for i in range(4)]
+    for thread in fast:
+        thread.start()
+    for thread in fast:
+        thread.join(LIVENESS_S)
+    assert sorted(results) == [f"fast {i}" for i in range(4)]  # answered while the slow one is read
+    release.set()
+    slow.join(LIVENESS_S)
+    assert "slow" in results and np.isfinite(results["slow"].prediction.actions).all()
+    alone = acting.act(pool, "arm", body("slow", 1), "application/json", 0.0)
+    np.testing.assert_allclose(results["slow"].prediction.actions, alone.prediction.actions, atol=ATOL)
