@@ -1,11 +1,17 @@
-"""HTTP act latency (p50/p99; JSON and msgpack; 1 and 8 concurrent clients) beside in-process
-inference of the same model, in one run.
+"""Act latency and throughput with 1, 8 and 32 concurrent robots (HTTP msgpack and the websocket),
+beside in-process inference of the same model, in one run, for each preset asked.
 
-Run: ``.venv/bin/python benchmarks/act_latency.py [--requests 200] [--preset tiny] [--obs state|rgb]``.
-The API runs as its own process under uvicorn on loopback (auth on, a robot key), so client and
-server do not share a GIL. Inference is a CLARE base model (version 0) with random weights; the
-target is a p50 HTTP overhead under 3 ms over in-process ``predict_with_routing`` (what act runs) for
-state observations with one client.
+Run: ``.venv/bin/python benchmarks/act_latency.py [--requests 200] [--presets tiny,small] [--obs state]``.
+The API runs as its own process under uvicorn on loopback (auth on, a robot key), so clients and
+server do not share a GIL; every client is a thread with its own connection, sending its next
+observation as soon as it has the answer to the last one (a robot's control loop). A second API
+process with batching off (``CLARE_ACT_MAX_BATCH=1``, how act was served before) runs the same
+clients, side by side. Inference is a CLARE base model (version 0) with random weights.
+
+Targets (issue 16), as ratios within this run: with 8 clients, p50 <= 1.5x and throughput >= 4x the
+single client's (HTTP msgpack); 32 clients without errors; the p50 msgpack HTTP overhead over
+in-process ``predict_with_routing`` (what act runs) < 2 ms for state observations on a quiet machine,
+the websocket's beside it. The machine's load average is printed with the figures.
 """
 
 from __future__ import annotations
@@ -19,12 +25,14 @@ import sys
 import tempfile
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import httpx
 import numpy as np
 import torch
 from tqdm import tqdm
+from websockets.sync.client import ClientConnection, connect
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -34,7 +42,10 @@ from clare.data import FeatureSchema  # noqa: E402
 from service import msgpack_numpy  # noqa: E402
 
 SCHEMAS = {"state": FeatureSchema(39, 4), "rgb": FeatureSchema(18, 4, {"corner3": (64, 64)})}
-TARGET_OVERHEAD_MS = 3.0
+TARGET_OVERHEAD_MS = 2.0
+TARGET_P50_RATIO = 1.5
+TARGET_THROUGHPUT_RATIO = 4.0
+MSGPACK = "application/msgpack"
 SERVER = """
 import sys, torch, uvicorn
 from service.app import create_app
@@ -51,9 +62,9 @@ def free_port() -> int:
         return int(sock.getsockname()[1])
 
 
-def percentiles(samples_s: list[float]) -> tuple[float, float]:
-    ms = np.asarray(samples_s) * 1e3
-    return float(np.percentile(ms, 50)), float(np.percentile(ms, 99))
+def load() -> str:
+    one, five, fifteen = os.getloadavg()
+    return f"load average {one:.2f} {five:.2f} {fifteen:.2f} on {os.cpu_count()} cpus"
 
 
 def observation(schema: FeatureSchema, rng: np.random.Generator) -> dict:
@@ -66,15 +77,16 @@ def observation(schema: FeatureSchema, rng: np.random.Generator) -> dict:
 def encode(obs: dict, encoding: str) -> tuple[bytes, str]:
     body = {"task": "push the puck past the wall", "seed": 0}
     if encoding == "msgpack":
-        return msgpack_numpy.packb({**body, "observation": obs}), "application/msgpack"
+        return msgpack_numpy.packb({**body, "observation": obs}), MSGPACK
     return json.dumps(
         {**body, "observation": {k: v.tolist() for k, v in obs.items()}}
     ).encode(), "application/json"
 
 
-def start_server(data_dir: Path, port: int, threads: int) -> subprocess.Popen:
+def start_server(data_dir: Path, port: int, threads: int, **settings: str) -> subprocess.Popen:
     env = {k: v for k, v in os.environ.items() if not k.startswith("CLARE_")}
     env.update(CLARE_DATA_DIR=str(data_dir), CLARE_LOG_LEVEL="WARNING", PYTHONPATH=str(ROOT))
+    env.update({f"CLARE_{k.upper()}": v for k, v in settings.items()})
     process = subprocess.Popen([sys.executable, "-c", SERVER, str(port), str(threads)], env=env, cwd=ROOT)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
@@ -89,96 +101,165 @@ def start_server(data_dir: Path, port: int, threads: int) -> subprocess.Popen:
     raise RuntimeError("the API did not come up within 120 s")
 
 
-def http_run(
-    url: str, key: str, body: bytes, content_type: str, requests: int, clients: int, label: str
-) -> list[float]:
-    headers = {"Authorization": f"Bearer {key}", "Content-Type": content_type}
-    latencies: list[float] = []
-    lock = threading.Lock()
-    bar = tqdm(total=requests, desc=label, leave=False)
+class Robot:
+    """One client with its own persistent connection: HTTP keep-alive, or the act websocket."""
 
-    def client(count: int) -> None:
-        with httpx.Client(headers=headers, timeout=60) as session:
-            session.post(url, content=body).raise_for_status()  # warm connection
-            for _ in range(count):
-                start = time.perf_counter()
-                response = session.post(url, content=body)
-                elapsed = time.perf_counter() - start
-                response.raise_for_status()
-                with lock:
-                    latencies.append(elapsed)
-                    bar.update()
+    def __init__(self, base: str, policy: str, key: str, transport: str) -> None:
+        self.transport = transport
+        self.url = f"{base}/v1/policies/{policy}/act"
+        auth = {"Authorization": f"Bearer {key}"}
+        self.http: httpx.Client | None = None
+        self.socket: ClientConnection | None = None
+        if transport == "websocket":
+            self.socket = connect(
+                "ws" + self.url[len("http") :] + "/ws", additional_headers=auth, max_size=None
+            )
+            self.metadata = msgpack_numpy.unpackb(self.socket.recv())
+        else:
+            self.http = httpx.Client(headers=auth, timeout=120)
 
-    share = [requests // clients + (i < requests % clients) for i in range(clients)]
-    threads = [threading.Thread(target=client, args=(n,)) for n in share]
-    for thread in threads:
-        thread.start()
-    for thread in threads:
-        thread.join()
-    bar.close()
-    return latencies
+    def act(self, body: bytes, content_type: str) -> dict:
+        """One round trip; raises on any error answer."""
+        if self.socket is not None:
+            self.socket.send(body)
+            reply = msgpack_numpy.unpackb(self.socket.recv())
+            if "error" in reply:
+                raise RuntimeError(reply["error"])
+            return reply
+        assert self.http is not None
+        response = self.http.post(self.url, content=body, headers={"Content-Type": content_type})
+        response.raise_for_status()
+        return msgpack_numpy.unpackb(response.content) if content_type == MSGPACK else response.json()
+
+    def close(self) -> None:
+        if self.socket is not None:
+            self.socket.close()
+        if self.http is not None:
+            self.http.close()
 
 
-def paired(
-    model: ClarePolicy,
-    batch: dict,
-    url: str,
+@dataclass
+class Run:
+    latencies: list[float]
+    wall_s: float
+    errors: int
+    batch_sizes: list[int]
+
+    def row(self) -> dict[str, float]:
+        ms = np.asarray(self.latencies) * 1e3
+        return {
+            "p50_ms": float(np.percentile(ms, 50)) if len(ms) else float("nan"),
+            "p99_ms": float(np.percentile(ms, 99)) if len(ms) else float("nan"),
+            "throughput_per_s": len(ms) / self.wall_s,
+            "errors": float(self.errors),
+            "mean_batch": float(np.mean(self.batch_sizes)) if self.batch_sizes else float("nan"),
+        }
+
+
+def concurrent(
+    base: str,
+    policy: str,
     key: str,
+    transport: str,
     body: bytes,
     content_type: str,
     requests: int,
-    label: str,
-) -> tuple[list[float], list[float], list[dict[str, float]]]:
-    """One client: each round runs the in-process call, then the same observation over HTTP, so load
-    from other processes hits both alike. Returns in-process and HTTP latencies and the server's timing."""
-    headers = {"Authorization": f"Bearer {key}", "Content-Type": content_type}
-    local: list[float] = []
-    remote: list[float] = []
-    server: list[dict[str, float]] = []
-    with httpx.Client(headers=headers, timeout=60) as session, torch.inference_mode():
-        for _ in range(5):
-            model.predict_with_routing(batch, seed=0)
-            session.post(url, content=body).raise_for_status()
-        for _ in tqdm(range(requests), desc=label, leave=False):
+    clients: int,
+) -> Run:
+    """``clients`` robots in closed loop, ``requests`` answers in all (each sends one first, uncounted)."""
+    robots = [Robot(base, policy, key, transport) for _ in range(clients)]
+    latencies: list[float] = []
+    batch_sizes: list[int] = []
+    errors = 0
+    lock = threading.Lock()
+    barrier = threading.Barrier(clients + 1)
+    bar = tqdm(total=requests, desc=f"{policy} {transport} {clients} clients", leave=False)
+
+    def drive(robot: Robot, count: int) -> None:
+        nonlocal errors
+        robot.act(body, content_type)  # warm
+        barrier.wait()
+        for _ in range(count):
             start = time.perf_counter()
-            model.predict_with_routing(batch, seed=0)
-            local.append(time.perf_counter() - start)
-            start = time.perf_counter()
-            response = session.post(url, content=body)
-            remote.append(time.perf_counter() - start)
-            response.raise_for_status()
-            decoded = (
-                msgpack_numpy.unpackb(response.content) if "msgpack" in content_type else response.json()
-            )
-            server.append(decoded["timing"])
-    return local, remote, server
+            try:
+                reply = robot.act(body, content_type)
+            except (httpx.HTTPError, RuntimeError, OSError):
+                with lock:
+                    errors += 1
+                continue
+            elapsed = time.perf_counter() - start
+            with lock:
+                latencies.append(elapsed)
+                batch_sizes.append(int(reply["timing"].get("batch_size", 1)))
+                bar.update()
+
+    share = [requests // clients + (i < requests % clients) for i in range(clients)]
+    threads = [threading.Thread(target=drive, args=(r, n)) for r, n in zip(robots, share, strict=True)]
+    for thread in threads:
+        thread.start()
+    barrier.wait()
+    start = time.perf_counter()
+    for thread in threads:
+        thread.join()
+    wall = time.perf_counter() - start
+    bar.close()
+    for robot in robots:
+        robot.close()
+    return Run(latencies, wall, errors, batch_sizes)
 
 
-def chunk_only(model: ClarePolicy, batch: dict, requests: int) -> list[float]:
-    latencies = []
+def paired(
+    model: ClarePolicy, batch: dict, base: str, policy: str, key: str, body: bytes, requests: int
+) -> dict[str, list[float]]:
+    """One client: each round runs the in-process call, then the same observation over HTTP msgpack and
+    over the websocket, so load from other processes hits all three alike."""
+    http, ws = Robot(base, policy, key, "http"), Robot(base, policy, key, "websocket")
+    times: dict[str, list[float]] = {
+        "local": [],
+        "http": [],
+        "websocket": [],
+        "server_total": [],
+        "server_inf": [],
+    }
     with torch.inference_mode():
         for _ in range(5):
-            model.predict_action_chunk(batch, seed=0)
-        for _ in tqdm(range(requests), desc="in-process predict_action_chunk", leave=False):
+            model.predict_with_routing(batch, seed=0)
+            http.act(body, MSGPACK)
+            ws.act(body, MSGPACK)
+        for _ in tqdm(range(requests), desc=f"{policy} paired", leave=False):
             start = time.perf_counter()
-            model.predict_action_chunk(batch, seed=0)
-            latencies.append(time.perf_counter() - start)
-    return latencies
+            model.predict_with_routing(batch, seed=0)
+            times["local"].append(time.perf_counter() - start)
+            start = time.perf_counter()
+            reply = http.act(body, MSGPACK)
+            times["http"].append(time.perf_counter() - start)
+            times["server_total"].append(reply["timing"]["total_ms"] / 1e3)
+            times["server_inf"].append(reply["timing"]["inference_ms"] / 1e3)
+            start = time.perf_counter()
+            ws.act(body, MSGPACK)
+            times["websocket"].append(time.perf_counter() - start)
+    http.close()
+    ws.close()
+    return times
 
 
-def row(latencies: list[float], **extra: float) -> dict[str, float]:
-    p50, p99 = percentiles(latencies)
-    return {"p50_ms": p50, "p99_ms": p99, **extra}
+def p50_ms(samples: list[float]) -> float:
+    return float(np.median(samples) * 1e3)
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--requests", type=int, default=200, help="Requests per configuration.")
-    parser.add_argument("--preset", default="tiny", choices=["tiny", "small", "paper"])
+    parser.add_argument("--requests", type=int, default=200, help="Answers per configuration.")
+    parser.add_argument(
+        "--presets", default="tiny,small", help="Comma-separated presets (tiny, small, paper)."
+    )
     parser.add_argument("--obs", default="state", choices=sorted(SCHEMAS))
+    parser.add_argument("--clients", default="1,8,32", help="Comma-separated numbers of concurrent robots.")
     parser.add_argument("--threads", type=int, default=1, help="torch threads in client and server.")
     parser.add_argument("--json-out", type=Path, default=None, help="Also write the results here.")
     args = parser.parse_args()
+    presets = args.presets.split(",")
+    counts = [int(c) for c in args.clients.split(",")]
 
     from clare.continual import load_version
     from service.core.config import Settings
@@ -190,9 +271,9 @@ def main() -> int:
 
     torch.set_num_threads(args.threads)
     schema = SCHEMAS[args.obs]
+    load_before = load()
     results: dict[str, dict[str, float]] = {}
-    overheads: dict[str, float] = {}
-    in_server: dict[str, float] = {}  # decode + validation + lookup, inside the server's own timing
+    verdicts: list[str] = []
     with tempfile.TemporaryDirectory(prefix="clare-bench-") as scratch:
         data_dir = Path(scratch) / "clare"
         settings = Settings(data_dir=data_dir)
@@ -201,72 +282,143 @@ def main() -> int:
         with session_scope(settings.database_url) as session:
             admin = create_api_key(session, Role.admin, "bench-admin")[1]
             robot = create_api_key(session, Role.robot, "bench-robot")[1]
-        port = free_port()
-        server = start_server(data_dir, port, args.threads)
+        ports = {"batched": free_port(), "unbatched": free_port()}
+        servers = {"batched": start_server(data_dir, ports["batched"], args.threads)}
+        servers["unbatched"] = start_server(data_dir, ports["unbatched"], args.threads, act_max_batch="1")
         try:
-            base = f"http://127.0.0.1:{port}"
-            created = httpx.post(
-                f"{base}/v1/policies",
-                headers={"Authorization": f"Bearer {admin}"},
-                json={
-                    "name": "bench",
-                    "feature_schema": schema.to_dict(),
-                    "preset": args.preset,
-                    "overrides": {"text_encoder": "hashed"},
-                },
-                timeout=300,
-            )
-            created.raise_for_status()
-            base_key = created.json()["base_artifact"]
-            model = load_version(
-                materialize(LocalStore(settings.artifact_root), base_key, Path(scratch) / "m"), []
-            )
+            bases = {name: f"http://127.0.0.1:{port}" for name, port in ports.items()}
             obs = observation(schema, np.random.default_rng(0))
-            images = {cam: obs[schema.image_key(cam)] for cam in schema.camera_names}
-            batch = Observation(obs["observation.state"], "push the puck past the wall", images).batch(schema)
-            url = f"{base}/v1/policies/bench/act"
-
-            results["in-process predict_action_chunk"] = row(chunk_only(model, batch, args.requests))
-            for encoding in ("json", "msgpack"):
-                body, content_type = encode(obs, encoding)
-                label = f"HTTP {encoding}, 1 client"
-                local, remote, timing = paired(
-                    model, batch, url, robot, body, content_type, args.requests, label
+            body, _ = encode(obs, "msgpack")
+            json_body, json_type = encode(obs, "json")
+            for preset in presets:
+                policy = f"bench-{preset}"
+                created = httpx.post(
+                    f"{bases['batched']}/v1/policies",
+                    headers={"Authorization": f"Bearer {admin}"},
+                    json={
+                        "name": policy,
+                        "feature_schema": schema.to_dict(),
+                        "preset": preset,
+                        "overrides": {"text_encoder": "hashed"},
+                    },
+                    timeout=300,
                 )
-                results[f"in-process predict_with_routing ({encoding} pairs)"] = row(local)
-                results[label] = row(remote, body_bytes=float(len(body)))
-                for part in ("inference_ms", "total_ms"):
-                    results[f"  server-reported {part} ({encoding})"] = row([t[part] / 1e3 for t in timing])
-                overheads[encoding] = float(np.median(np.asarray(remote) - np.asarray(local)) * 1e3)
-                in_server[encoding] = float(np.median([t["total_ms"] - t["inference_ms"] for t in timing]))
-                label = f"HTTP {encoding}, 8 clients"
-                latencies = http_run(url, robot, body, content_type, args.requests, 8, label)
-                results[label] = row(latencies, body_bytes=float(len(body)))
+                created.raise_for_status()
+                model = load_version(
+                    materialize(
+                        LocalStore(settings.artifact_root),
+                        created.json()["base_artifact"],
+                        Path(scratch) / policy,
+                    ),
+                    [],
+                )
+                images = {cam: obs[schema.image_key(cam)] for cam in schema.camera_names}
+                batch = Observation(obs["observation.state"], "push the puck past the wall", images).batch(
+                    schema
+                )
+
+                times = paired(model, batch, bases["batched"], policy, robot, body, args.requests)
+                results[f"{preset}: in-process predict_with_routing"] = Run(times["local"], 1, 0, []).row()
+                http_overhead = float(np.median(np.subtract(times["http"], times["local"])) * 1e3)
+                ws_overhead = float(np.median(np.subtract(times["websocket"], times["local"])) * 1e3)
+                in_server = p50_ms(np.subtract(times["server_total"], times["server_inf"]).tolist())
+                json_run = concurrent(
+                    bases["batched"], policy, robot, "http", json_body, json_type, args.requests, 1
+                )
+                results[f"{preset}: HTTP json, 1 client"] = json_run.row()
+                runs: dict[tuple[str, str, int], Run] = {}
+                for server, transport in (
+                    ("batched", "http"),
+                    ("batched", "websocket"),
+                    ("unbatched", "http"),
+                ):
+                    for clients in counts:
+                        if server == "unbatched" and clients == max(counts) and len(counts) > 2:
+                            continue  # the old behaviour needs no 32-client row to be understood
+                        requests = max(args.requests, 10 * clients)
+                        run = concurrent(
+                            bases[server], policy, robot, transport, body, MSGPACK, requests, clients
+                        )
+                        runs[(server, transport, clients)] = run
+                        label = f"{preset}: {transport} msgpack, {clients} clients"
+                        results[label + (", batching off" if server == "unbatched" else "")] = run.row()
+                verdicts += summarise(preset, runs, counts, http_overhead, ws_overhead, in_server, args.obs)
+                results[f"{preset}: overhead"] = {
+                    "http_msgpack_p50_ms": http_overhead,
+                    "websocket_p50_ms": ws_overhead,
+                    "in_server_p50_ms": in_server,
+                }
         finally:
-            server.terminate()
-            server.wait(timeout=30)
+            for process in servers.values():
+                process.terminate()
+                process.wait(timeout=30)
 
     print(
-        f"\nact latency: preset={args.preset}, obs={args.obs}, {args.requests} requests each, "
-        f"torch threads={args.threads} (client and server), cpus={os.cpu_count()}"
+        f"\nact latency: presets={args.presets}, obs={args.obs}, >= {args.requests} answers per row, "
+        f"torch threads={args.threads} (client and server)\n"
+        f"before: {load_before}; after: {load()}"
     )
-    print(f"{'configuration':48s} {'p50 ms':>9s} {'p99 ms':>9s}")
+    print(f"{'configuration':52s} {'p50 ms':>8s} {'p99 ms':>8s} {'req/s':>8s} {'batch':>6s} {'errors':>6s}")
     for label, values in results.items():
-        print(f"{label:48s} {values['p50_ms']:9.2f} {values['p99_ms']:9.2f}")
-    verdict = all(v < TARGET_OVERHEAD_MS for v in overheads.values())
-    print(
-        "p50 HTTP overhead over in-process predict_with_routing (median of paired differences, 1 client): "
-        + ", ".join(f"{enc} {ms:.2f} ms" for enc, ms in overheads.items())
-        + f"; target < {TARGET_OVERHEAD_MS} ms for state observations: {'MET' if verdict else 'MISSED'}"
-    )
-    print(
-        "of which inside the server (total_ms - inference_ms, median): "
-        + ", ".join(f"{enc} {ms:.2f} ms" for enc, ms in in_server.items())
-    )
+        if "p50_ms" in values:
+            print(
+                f"{label:52s} {values['p50_ms']:8.2f} {values['p99_ms']:8.2f} "
+                f"{values['throughput_per_s']:8.1f} {values['mean_batch']:6.1f} {values['errors']:6.0f}"
+            )
+    for line in verdicts:
+        print(line)
     if args.json_out:
-        summary = {"results": results, "overhead_p50_ms": overheads, "in_server_p50_ms": in_server}
-        args.json_out.write_text(json.dumps(summary, indent=2))
+        args.json_out.write_text(
+            json.dumps({"results": results, "verdicts": verdicts, "load": load()}, indent=2)
+        )
     return 0
+
+
+def summarise(
+    preset: str,
+    runs: dict[tuple[str, str, int], Run],
+    counts: list[int],
+    http_overhead: float,
+    ws_overhead: float,
+    in_server: float,
+    obs: str,
+) -> list[str]:
+    """The issue's ratios for one preset, each with its target and whether it was met."""
+    lines = []
+    one = runs.get(("batched", "http", 1))
+    for clients in counts:
+        run = runs.get(("batched", "http", clients))
+        if one is None or run is None or clients == 1:
+            continue
+        p50 = run.row()["p50_ms"] / one.row()["p50_ms"]
+        throughput = run.row()["throughput_per_s"] / one.row()["throughput_per_s"]
+        line = (
+            f"{preset}: {clients} clients vs 1 (HTTP msgpack): p50 {p50:.2f}x, throughput {throughput:.2f}x"
+        )
+        if clients == 8:
+            met = p50 <= TARGET_P50_RATIO and throughput >= TARGET_THROUGHPUT_RATIO
+            line += (
+                f"; target p50 <= {TARGET_P50_RATIO}x and throughput >= {TARGET_THROUGHPUT_RATIO}x: "
+                f"{'MET' if met else 'MISSED'}"
+            )
+        line += f"; errors {run.errors}, p99 {run.row()['p99_ms']:.1f} ms"
+        lines.append(line)
+        off, off_one = runs.get(("unbatched", "http", clients)), runs.get(("unbatched", "http", 1))
+        if off is not None and off_one is not None:
+            lines.append(
+                f"{preset}: batching off, {clients} clients vs 1: p50 "
+                f"{off.row()['p50_ms'] / off_one.row()['p50_ms']:.2f}x, throughput "
+                f"{off.row()['throughput_per_s'] / off_one.row()['throughput_per_s']:.2f}x"
+            )
+    met = http_overhead < TARGET_OVERHEAD_MS
+    lines.append(
+        f"{preset}: p50 overhead over in-process predict_with_routing (median of paired differences, "
+        "1 client): "
+        f"HTTP msgpack {http_overhead:.2f} ms ({'MET' if met else 'MISSED'} < {TARGET_OVERHEAD_MS} ms for "
+        f"{obs} observations on a quiet machine), websocket {ws_overhead:.2f} ms; inside the server "
+        f"(total_ms - inference_ms) {in_server:.2f} ms"
+    )
+    return lines
 
 
 if __name__ == "__main__":

@@ -3,10 +3,10 @@
 Robots of a fleet send observations to one policy at the same time; run one at a time, their
 requests queue behind each other and throughput stays that of a single robot. A ``Batcher`` belongs
 to one ``LoadedModel`` (one version of one policy), so requests pinned to different versions never
-share a batch. Its thread takes the first queued request, collects companions for at most
-``window_s`` (or until ``max_batch``), and answers them all with one ``predict_with_routing`` call in
-which each sample is routed on its own observation and draws its noise from its own seed: every
-answer is what the request alone would have got.
+share a batch. The first queued request waits for companions at most ``window_s`` (or until
+``max_batch``), and all are answered by one ``predict_with_routing`` call in which each sample is
+routed on its own observation and draws its noise from its own seed: every answer is what the
+request alone would have got.
 
 It waits for companions only while it expects some: as many requests as the previous batch had. A
 lone robot therefore never waits for the window, and a fleet's requests, which come back together
@@ -17,9 +17,9 @@ request by request, so one request the model cannot serve fails alone.
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future
 from dataclasses import dataclass, replace
@@ -33,7 +33,7 @@ from service.core.errors import ApiError
 
 log = logging.getLogger("clare.service.batching")
 
-IDLE_EXIT_S = 30.0  # a batcher's thread stops after this long without requests (a swapped-out version)
+WAKE_S = 1.0  # a waiting request re-checks this often, whatever it was told
 
 
 @dataclass(frozen=True)
@@ -136,7 +136,13 @@ def check_finite(prediction: Prediction) -> Prediction:
 
 
 class Batcher:
-    """The queue and the thread that serve one loaded model version in batches (see the module)."""
+    """The queue of one loaded model version and its batches (see the module).
+
+    No thread of its own: the calling thread that finds the model free leads, collects the queued
+    requests (its own among them), runs their batch and answers them; the others wait, and one of
+    them leads the next batch. A lone robot thus runs its own request at once, with no hand-over
+    between threads, and a fleet's requests are served by whichever of their threads is free.
+    """
 
     def __init__(
         self,
@@ -152,75 +158,68 @@ class Batcher:
         self.settings = settings
         self.policy = policy
         self.observer = observer or ServingObserver()
-        self._lock = lock or threading.Lock()  # held while the model runs
-        self._queue: queue.SimpleQueue[Pending] = queue.SimpleQueue()
-        self._state = threading.Lock()  # guards _thread
-        self._thread: threading.Thread | None = None
+        self._lead = lock or threading.Lock()  # held by the thread that runs the model
+        self._mutex = threading.Lock()  # guards _pending and _expected
+        self._arrived = threading.Condition(self._mutex)  # a request was queued (the leader waits)
+        self._finished = threading.Condition(self._mutex)  # a batch was answered (the others wait)
+        self._pending: deque[Pending] = deque()
         self._expected = 1
 
-    def submit(self, batch: dict[str, Any], seed: int | None) -> Future[Prediction]:
-        """Queue one request (a batch of one); its future gets the Prediction or the ApiError."""
-        future: Future[Prediction] = Future()
-        with self._state:
-            self._queue.put(Pending(batch, seed, future, time.perf_counter()))
-            self.observer.queued(self.policy, 1)
-            if self._thread is None:
-                self._thread = threading.Thread(
-                    target=self._run, name=f"batcher-{self.policy}-v{self.version}", daemon=True
-                )
-                self._thread.start()
-        return future
+    def queued(self) -> int:
+        """Requests waiting for a batch now."""
+        with self._mutex:
+            return len(self._pending)
 
     def predict(self, batch: dict[str, Any], seed: int | None) -> Prediction:
-        """Submit and wait for the answer (the act path, run off the event loop)."""
-        return self.submit(batch, seed).result()
-
-    def _take(self, timeout: float) -> Pending | None:
-        try:
-            item = self._queue.get(timeout=timeout) if timeout > 0 else self._queue.get_nowait()
-        except queue.Empty:
-            return None
-        self.observer.queued(self.policy, -1)
-        return item
-
-    def _collect(self, first: Pending) -> list[Pending]:
-        """``first`` and the requests that join it within the window, up to max_batch."""
-        items = [first]
-        deadline = first.queued_at + self.settings.window_s
-        while len(items) < self.settings.max_batch:
-            item = self._take(0)
-            if item is None:
-                left = deadline - time.perf_counter()
-                if len(items) >= self._expected or left <= 0:
-                    break
-                item = self._take(left)
-                if item is None:
-                    break
-            items.append(item)
-        self._expected = len(items)
-        return items
-
-    def _run(self) -> None:
-        while True:
-            first = self._take(IDLE_EXIT_S)
-            if first is None:
-                with self._state:
-                    if self._queue.empty():
-                        self._thread = None
-                        return
+        """The answer to one request (a batch of one), from the batch it joins; raises its ApiError."""
+        item = Pending(batch, seed, Future(), time.perf_counter())
+        with self._mutex:
+            self._pending.append(item)
+            self._arrived.notify()
+        self.observer.queued(self.policy, 1)
+        while not item.future.done():
+            if self._lead.acquire(blocking=False):
+                try:
+                    if not item.future.done():
+                        self._serve(self._collect())
+                finally:
+                    self._lead.release()
+                    with self._mutex:
+                        self._finished.notify_all()
                 continue
-            items = [i for i in self._collect(first) if i.future.set_running_or_notify_cancel()]
-            if items:
-                self._serve(items)
+            with self._mutex:
+                if not item.future.done() and self._lead.locked():
+                    self._finished.wait(WAKE_S)
+        return item.future.result()
+
+    def _collect(self) -> list[Pending]:
+        """The oldest queued requests, up to max_batch, after waiting at most the window (counted from
+        the oldest one's arrival) for as many as the previous batch held."""
+        with self._mutex:
+            wanted = min(self._expected, self.settings.max_batch)
+            if self._pending:
+                deadline = self._pending[0].queued_at + self.settings.window_s
+                while len(self._pending) < wanted:
+                    left = deadline - time.perf_counter()
+                    if left <= 0:
+                        break
+                    self._arrived.wait(left)
+            count = min(len(self._pending), self.settings.max_batch)
+            items = [self._pending.popleft() for _ in range(count)]
+            self._expected = max(count, 1)
+        if items:
+            self.observer.queued(self.policy, -count)
+        return items
 
     def _serve(self, items: list[Pending]) -> None:
         """Answer every item; a batch whose call fails is retried item by item so only the culprit fails."""
+        if not items:
+            return
         started = time.perf_counter()
         try:
-            with self._lock:
-                predictions = predict_batch(
-                    self.model, self.version, [i.batch for i in items], [i.seed for i in items]
-                )
+            predictions = predict_batch(
+                self.model, self.version, [i.batch for i in items], [i.seed for i in items]
+            )
         except Exception as error:  # the model failed: find out whose request it could not serve
             if len(items) > 1:
                 for item in items:

@@ -1,11 +1,11 @@
 """Dynamic batching of act requests: a batch answers every request as the request alone would be
 answered (each sample routed on its own, noise from its own seed), versions never share a batch, and a
-failing, non-finite, cancelled or slow request leaves its batch-mates' answers alone."""
+failing, non-finite or slow request leaves its batch-mates' answers alone."""
 
 from __future__ import annotations
 
 import threading
-from concurrent.futures import Future
+import time
 from typing import Any
 
 import numpy as np
@@ -134,16 +134,46 @@ def _tagged(tag: float, index: int) -> dict[str, Any]:
     return {**single, "observation.state": state}
 
 
+class Requests:
+    """Requests sent from threads of their own, as the act route's worker threads send them."""
+
+    def __init__(self, batcher: Batcher) -> None:
+        self.batcher = batcher
+        self.answers: dict[int, Prediction | ApiError] = {}
+        self.threads: list[threading.Thread] = []
+
+    def send(self, key: int, batch: dict[str, Any], seed: int) -> None:
+        def ask() -> None:
+            try:
+                self.answers[key] = self.batcher.predict(batch, seed)
+            except ApiError as error:
+                self.answers[key] = error
+
+        thread = threading.Thread(target=ask)
+        thread.start()
+        self.threads.append(thread)
+
+    def wait(self) -> dict[int, Prediction | ApiError]:
+        for thread in self.threads:
+            thread.join(LIVENESS_S)
+        return self.answers
+
+
 def _queue_behind_a_primer(
     batcher: Batcher, gate: Gate, requests: list[tuple[dict[str, Any], int]]
-) -> list[Future[Prediction]]:
+) -> dict[int, Prediction | ApiError]:
     """One request enters the model and waits there; ``requests`` queue behind it, then it goes on."""
-    primer = batcher.submit(_tagged(-1.0, 0), 0)
+    sent = Requests(batcher)
+    sent.send(-1, _tagged(-1.0, 0), 0)
     assert gate.entered.wait(LIVENESS_S)
-    futures = [batcher.submit(batch, seed) for batch, seed in requests]
+    for key, (batch, seed) in enumerate(requests):
+        sent.send(key, batch, seed)
+    while batcher.queued() < len(requests):  # synchronisation only: every request is queued
+        time.sleep(0.001)
     gate.open.set()
-    primer.result(LIVENESS_S)
-    return futures
+    answers = sent.wait()
+    del answers[-1]
+    return answers
 
 
 def test_queued_requests_share_one_call_and_each_gets_its_own_answer() -> None:
@@ -156,8 +186,8 @@ def test_queued_requests_share_one_call_and_each_gets_its_own_answer() -> None:
     )
     batcher = Batcher(gate, 4, BatchSettings(window_s=0.0, max_batch=4), "arm", observer)
     requests = [(_tagged(float(i), i), 10 + i) for i in range(5)]
-    futures = _queue_behind_a_primer(batcher, gate, requests)
-    answers = [future.result(LIVENESS_S) for future in futures]
+    answered = _queue_behind_a_primer(batcher, gate, requests)
+    answers = [answered[key] for key in range(len(requests))]
     assert sizes == [1, 4, 1]  # the primer, then max_batch, then the rest
     assert sum(depth) == 0 and max(np.cumsum(depth)) == 5  # the queue depth went up to 5 and back
     for (batch, seed), answer in zip(requests, answers, strict=True):
@@ -175,36 +205,18 @@ def test_a_failing_or_non_finite_request_fails_alone() -> None:
     gate = Gate(model, fail_tag=2.0, nan_tag=3.0)
     batcher = Batcher(gate, 0, BatchSettings(window_s=0.0, max_batch=8))
     requests = [(_tagged(float(i), i), i) for i in range(5)]
-    futures = _queue_behind_a_primer(batcher, gate, requests)
-    for i, future in enumerate(futures):
-        if i == 2:
-            with pytest.raises(ApiError) as failed:
-                future.result(LIVENESS_S)
-            assert failed.value.status == 503 and failed.value.code == "inference_failed"
-        elif i == 3:
-            with pytest.raises(ApiError) as nan:
-                future.result(LIVENESS_S)
-            assert nan.value.status == 422 and nan.value.code == "non_finite_actions"
-        else:
-            with torch.inference_mode():
-                alone = model.predict_action_chunk(requests[i][0], seed=i)
-            np.testing.assert_allclose(future.result(LIVENESS_S).actions, alone[0].numpy(), atol=ATOL)
+    answers = _queue_behind_a_primer(batcher, gate, requests)
+    failed, nan = answers[2], answers[3]
+    assert isinstance(failed, ApiError) and (failed.status, failed.code) == (503, "inference_failed")
+    assert isinstance(nan, ApiError) and (nan.status, nan.code) == (422, "non_finite_actions")
+    for i in (0, 1, 4):
+        with torch.inference_mode():
+            alone = model.predict_action_chunk(requests[i][0], seed=i)
+        answer = answers[i]
+        assert isinstance(answer, Prediction)
+        np.testing.assert_allclose(answer.actions, alone[0].numpy(), atol=ATOL)
     assert gate.calls[1] == [0.0, 1.0, 2.0, 3.0, 4.0]  # they were batched, then retried one by one
     assert sorted(map(tuple, gate.calls[2:])) == [(0.0,), (1.0,), (2.0,), (3.0,), (4.0,)]
-
-
-def test_a_cancelled_request_is_skipped_and_its_batch_mates_answered() -> None:
-    model = _model()
-    gate = Gate(model)
-    batcher = Batcher(gate, 0, BatchSettings(window_s=0.0, max_batch=8))
-    primer = batcher.submit(_tagged(-1.0, 0), 0)
-    assert gate.entered.wait(LIVENESS_S)
-    futures = [batcher.submit(_tagged(float(i), i), i) for i in range(3)]
-    assert futures[1].cancel()  # its client gave up while it waited
-    gate.open.set()
-    primer.result(LIVENESS_S)
-    assert futures[0].result(LIVENESS_S).batch_size == 2 and futures[2].result(LIVENESS_S).batch_size == 2
-    assert gate.calls[1] == [0.0, 2.0]
 
 
 def test_versions_never_share_a_batch() -> None:

@@ -56,26 +56,38 @@ def require(role: Role) -> Callable[..., Coroutine[Any, Any, Principal]]:
     async def check(
         request: Request, credentials: HTTPAuthorizationCredentials | None = Depends(_bearer)
     ) -> Principal:
-        svc: Services = request.app.state.services
-        if not svc.auth_enabled:
-            return DEV_PRINCIPAL
-        if credentials is None or credentials.scheme.lower() != "bearer" or not credentials.credentials:
-            raise ApiError(401, "missing_key", "send the API key as 'Authorization: Bearer <key>'")
-        principal = svc.keys.cached(credentials.credentials)
-        if principal is KeyCache.MISS:
-            principal = await run_in_threadpool(svc.keys.lookup, svc.session_factory, credentials.credentials)
-        if principal is None:
-            raise ApiError(401, "invalid_key", "the API key is unknown or revoked")
-        if not allows(principal.role, role):
-            raise ApiError(
-                403,
-                "forbidden",
-                f"a {principal.role.value} key may not do this; it needs the {role.value} role",
-            )
-        return principal
+        key = credentials.credentials if credentials and credentials.scheme.lower() == "bearer" else None
+        return await authenticate(request.app.state.services, key, role)
 
     check.__name__ = f"require_{role.value}"
     return check
+
+
+def bearer_key(authorization: str | None) -> str | None:
+    """The key of an ``Authorization: Bearer <key>`` header (a websocket's, where no dependency runs)."""
+    scheme, _, key = (authorization or "").partition(" ")
+    return (key.strip() or None) if scheme.lower() == "bearer" else None
+
+
+async def authenticate(svc: Services, key: str | None, role: Role) -> Principal:
+    """The principal of ``key`` if its role grants ``role``; the 401 or 403 otherwise. Lookups are
+    cached (``KeyCache``), so a long-lived connection may re-check its key on every message."""
+    if not svc.auth_enabled:
+        return DEV_PRINCIPAL
+    if not key:
+        raise ApiError(401, "missing_key", "send the API key as 'Authorization: Bearer <key>'")
+    principal = svc.keys.cached(key)
+    if principal is KeyCache.MISS:
+        principal = await run_in_threadpool(svc.keys.lookup, svc.session_factory, key)
+    if principal is None:
+        raise ApiError(401, "invalid_key", "the API key is unknown or revoked")
+    if not allows(principal.role, role):
+        raise ApiError(
+            403,
+            "forbidden",
+            f"a {principal.role.value} key may not do this; it needs the {role.value} role",
+        )
+    return principal
 
 
 def policy_by_name(session: Session, name: str) -> Policy:

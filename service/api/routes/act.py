@@ -1,40 +1,64 @@
-"""The robot's endpoint: an observation in, an action chunk out, with routing and server timing.
+"""The robot's endpoint: an observation in, an action chunk out, with routing and server timing; as an
+HTTP POST, or as frames on a persistent websocket.
 
-Body decoding, the model lookup and inference run in one worker-thread hop, off the event loop."""
+Body decoding and the model lookup run in one worker-thread hop, off the event loop; the request then
+waits there for its version's next batched model call (service.batching)."""
 
 from __future__ import annotations
 
+import json
+import logging
 import time
 from dataclasses import asdict
+from typing import Any
 
-from fastapi import APIRouter, Depends, Request, Response
+from fastapi import APIRouter, Depends, Request, Response, WebSocket, WebSocketDisconnect
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel
 
 from service import acting, msgpack_numpy
 from service.acting import ActResult
-from service.api.deps import Services, require
+from service.api.deps import Services, authenticate, bearer_key, require
+from service.core.errors import ApiError, error_body
 from service.core.security import Principal, Role
-from service.observations import MSGPACK, media_type
-from service.schemas.act import ActRequest, ActRequestMsgpack, ActResponse, ActResponseMsgpack, Timing
+from service.observations import JSON, MSGPACK, media_type
+from service.schemas.act import (
+    ActRequest,
+    ActRequestMsgpack,
+    ActResponse,
+    ActResponseMsgpack,
+    ActSocketMetadata,
+    Timing,
+)
 from service.schemas.common import error_responses
 
+log = logging.getLogger("clare.service.act")
+
 router = APIRouter(prefix="/v1/policies/{policy}", tags=["act"])
+
+# Close codes of the websocket (RFC 6455): a refused connection, and a server that cannot serve now.
+CLOSE_POLICY_VIOLATION = 1008
+CLOSE_TRY_AGAIN_LATER = 1013
 
 
 # Schemas of the body forms FastAPI cannot derive (the route reads the raw body): the app adds them to
 # the document's components (service.api.openapi), the route refers to them.
-OPENAPI_MODELS: tuple[type[BaseModel], ...] = (ActRequest, ActRequestMsgpack, ActResponseMsgpack)
+OPENAPI_MODELS: tuple[type[BaseModel], ...] = (
+    ActRequest,
+    ActRequestMsgpack,
+    ActResponseMsgpack,
+    ActSocketMetadata,
+)
 
 
 def _ref(model: type[BaseModel]) -> dict[str, str]:
     return {"$ref": f"#/components/schemas/{model.__name__}"}
 
 
-def _response(result: ActResult) -> Response:
-    """The one encoding of an act result: an ActResponse, as JSON, or as msgpack with the chunk as a
-    msgpack-numpy array, whichever the request was."""
+def _payload(result: ActResult) -> dict[str, Any]:
+    """The one encoding of an act result: an ActResponse's fields, with the chunk as a float32 array
+    for a msgpack request and as lists for a JSON one."""
     prediction = result.prediction
     reply = ActResponse(
         policy=result.policy,
@@ -47,8 +71,19 @@ def _response(result: ActResult) -> Response:
     payload = reply.model_dump()
     if result.media_type == MSGPACK:
         payload["actions"] = prediction.actions
-        return Response(msgpack_numpy.packb(payload), media_type=MSGPACK)
-    return JSONResponse(payload)
+    return payload
+
+
+def _response(result: ActResult) -> Response:
+    if result.media_type == MSGPACK:
+        return Response(msgpack_numpy.packb(_payload(result)), media_type=MSGPACK)
+    return JSONResponse(_payload(result))
+
+
+def _record(svc: Services, result: ActResult) -> None:
+    svc.metrics.act_latency.labels(result.policy, result.encoding).observe(result.timing.total_ms / 1000)
+    svc.metrics.inference_latency.labels(result.policy).observe(result.timing.inference_ms / 1000)
+    svc.traffic.record(result)
 
 
 @router.post(
@@ -80,7 +115,64 @@ async def act(policy: str, request: Request, _: Principal = Depends(require(Role
     kind = media_type(request.headers.get("content-type"))
     body = await request.body()
     result = await run_in_threadpool(acting.act, svc.pool, policy, body, kind, start)
-    svc.metrics.act_latency.labels(result.policy, result.encoding).observe(result.timing.total_ms / 1000)
-    svc.metrics.inference_latency.labels(result.policy).observe(result.timing.inference_ms / 1000)
-    svc.traffic.record(result)
+    _record(svc, result)
     return _response(result)
+
+
+async def _send_error(websocket: WebSocket, error: ApiError, binary: bool) -> None:
+    body = error_body(error.code, error.message)
+    if binary:
+        await websocket.send_bytes(msgpack_numpy.packb(body))
+    else:
+        await websocket.send_text(json.dumps(body))
+
+
+@router.websocket("/act/ws")
+async def act_websocket(policy: str, websocket: WebSocket) -> None:
+    """A persistent act connection (openpi-style). Send ``Authorization: Bearer <key>`` (robot role)
+    with the upgrade. The server's first frame is an ActSocketMetadata (msgpack); then every binary frame
+    is an ActRequestMsgpack answered by an ActResponseMsgpack, and every text frame an ActRequest (JSON)
+    answered by an ActResponse, each like the POST. A bad observation is answered by an ErrorResponse
+    frame and the connection stays open; a refused key or an unknown policy gets an ErrorResponse frame
+    and close code 1008 (so does a key revoked meanwhile), a model that cannot be loaded 1013."""
+    svc: Services = websocket.app.state.services
+    key = bearer_key(websocket.headers.get("authorization"))
+    await websocket.accept()
+    try:
+        await authenticate(svc, key, Role.robot)
+        metadata = await run_in_threadpool(acting.handshake, svc.pool, policy)
+    except ApiError as error:
+        await _send_error(websocket, error, binary=True)
+        code = CLOSE_TRY_AGAIN_LATER if error.status == 503 else CLOSE_POLICY_VIOLATION
+        await websocket.close(code=code, reason=error.code)
+        return
+    await websocket.send_bytes(msgpack_numpy.packb(ActSocketMetadata(**asdict(metadata)).model_dump()))
+    limit = svc.settings.max_request_bytes
+    try:
+        while True:
+            message = await websocket.receive()
+            if message["type"] == "websocket.disconnect":
+                return
+            start = time.perf_counter()
+            binary = message.get("bytes") is not None
+            body = message["bytes"] if binary else (message.get("text") or "").encode()
+            try:
+                if len(body) > limit:
+                    raise ApiError(413, "body_too_large", f"frame exceeds the limit of {limit} bytes")
+                await authenticate(svc, key, Role.robot)  # a revoked key stops within the cache's TTL
+                kind = MSGPACK if binary else JSON
+                result = await run_in_threadpool(acting.act, svc.pool, policy, body, kind, start)
+            except ApiError as error:
+                await _send_error(websocket, error, binary)
+                if error.status in (401, 403):
+                    await websocket.close(code=CLOSE_POLICY_VIOLATION, reason=error.code)
+                    return
+                continue
+            _record(svc, result)
+            payload = _payload(result)
+            if binary:
+                await websocket.send_bytes(msgpack_numpy.packb(payload))
+            else:
+                await websocket.send_text(json.dumps(payload))
+    except WebSocketDisconnect:
+        log.debug("act websocket of %s closed by the client", policy)
