@@ -17,6 +17,7 @@ the websocket's beside it. The machine's load average is printed with the figure
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import socket
@@ -110,9 +111,10 @@ class Robot:
         auth = {"Authorization": f"Bearer {key}"}
         self.http: httpx.Client | None = None
         self.socket: ClientConnection | None = None
+        self._stack = contextlib.ExitStack()
         if transport == "websocket":
-            self.socket = connect(
-                "ws" + self.url[len("http") :] + "/ws", additional_headers=auth, max_size=None
+            self.socket = self._stack.enter_context(
+                connect("ws" + self.url[len("http") :] + "/ws", additional_headers=auth, max_size=None)
             )
             self.metadata = msgpack_numpy.unpackb(self.socket.recv())
         else:
@@ -132,8 +134,7 @@ class Robot:
         return msgpack_numpy.unpackb(response.content) if content_type == MSGPACK else response.json()
 
     def close(self) -> None:
-        if self.socket is not None:
-            self.socket.close()
+        self._stack.close()
         if self.http is not None:
             self.http.close()
 

@@ -1,4 +1,9 @@
-"""``clare serve``: the HTTP API under uvicorn and, on the embedded default, a worker process beside it."""
+"""``clare serve``: the HTTP API under uvicorn and, on the embedded default, a worker process beside it.
+
+With ``--workers N`` uvicorn runs N API processes on one port. They share nothing but the registry and
+the artifact store: each loads and hot-swaps its own models, batches its own act requests, and writes
+its metrics to prometheus_client's multiprocess directory, so a scrape of any of them reports all.
+"""
 
 from __future__ import annotations
 
@@ -8,10 +13,15 @@ import os
 import signal
 import subprocess
 import sys
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from service.core.config import Settings, get_settings
+
+if TYPE_CHECKING:
+    from fastapi import FastAPI
 
 log = logging.getLogger("clare.service.serve")
 
@@ -50,6 +60,29 @@ def stop_embedded_worker(process: subprocess.Popen[bytes], timeout_s: float = WO
         process.wait()
 
 
+def multiprocess_metrics_dir(settings: Settings) -> Path:
+    """prometheus_client's multiprocess directory for this run, emptied of an earlier run's files and
+    exported as ``PROMETHEUS_MULTIPROC_DIR`` before any API process starts (as the library requires)."""
+    from service.metrics import MULTIPROCESS_ENV
+
+    directory = Path(os.environ.get(MULTIPROCESS_ENV) or settings.data_dir.expanduser() / "prometheus")
+    directory.mkdir(parents=True, exist_ok=True)
+    for stale in directory.glob("*.db"):
+        stale.unlink()
+    os.environ[MULTIPROCESS_ENV] = str(directory)
+    return directory
+
+
+def api_process() -> FastAPI:
+    """The app of one of several API processes (uvicorn's factory): settings from the environment
+    ``clare serve`` left, the registry migrated by ``clare serve`` already."""
+    from service.app import create_app
+    from service.celery_queue import CeleryStageQueue
+
+    settings = get_settings()
+    return create_app(settings, queue=CeleryStageQueue(settings), migrate_db=False)
+
+
 def serve(
     host: str = typer.Option("127.0.0.1", help="Interface to listen on."),
     port: int = typer.Option(8000, help="TCP port."),
@@ -59,22 +92,45 @@ def serve(
     worker: bool = typer.Option(
         True, help="On the embedded (SQLite) broker, run a worker process beside the API."
     ),
+    workers: Annotated[
+        int,
+        typer.Option(
+            min=1,
+            help="API processes on this port, sharing only the registry and the artifact store "
+            "(metrics in prometheus_client's multiprocess mode).",
+        ),
+    ] = 1,
 ) -> None:
     """Run the API; with the embedded defaults also the worker that trains stages and runs evaluations."""
     import uvicorn
 
-    from service.app import create_app
-    from service.celery_queue import CeleryStageQueue
-
     settings = get_settings()
     if dev_no_auth:
         settings = settings.model_copy(update={"dev_no_auth": True})
-    app = create_app(settings, queue=CeleryStageQueue(settings))
+        os.environ["CLARE_DEV_NO_AUTH"] = "true"  # for the API processes of --workers
+    options = {
+        "host": host,
+        "port": port,
+        "log_level": settings.log_level.lower(),
+        "ws_max_size": settings.max_request_bytes,
+    }
+    if workers > 1:
+        from service.registry import migrate
+
+        migrate.upgrade(settings.database_url)  # once, not by N processes at the same time
+        multiprocess_metrics_dir(settings)
+        target: object = "clare_cli.serve:api_process"
+        options.update(factory=True, workers=workers)
+    else:
+        from service.app import create_app
+        from service.celery_queue import CeleryStageQueue
+
+        target = create_app(settings, queue=CeleryStageQueue(settings))
     process = start_embedded_worker(settings) if worker and settings.is_embedded else None
     if process is not None:
         signal.signal(signal.SIGTERM, _exit_cleanly)
     try:
-        uvicorn.run(app, host=host, port=port, log_level=settings.log_level.lower())
+        uvicorn.run(target, **options)  # type: ignore[arg-type]
     finally:
         if process is not None:
             stop_embedded_worker(process)

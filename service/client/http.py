@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import tarfile
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -22,8 +24,9 @@ import numpy as np
 from pydantic import BaseModel, TypeAdapter
 
 from service import msgpack_numpy
+from service.client.socket import ActSocket, SocketRefused, SocketTimeout, SocketUnavailable, socket_url
 from service.registry.lifecycle import FINAL, StageStatus
-from service.schemas.act import ActResponse, Timing
+from service.schemas.act import ActResponse, ActSocketMetadata, Timing
 from service.schemas.datasets import DatasetOut
 from service.schemas.evaluations import EvaluationJobOut, EvaluationJobStatus
 from service.schemas.keys import KeyCreated, KeyOut
@@ -33,6 +36,7 @@ from service.schemas.pretraining import PretrainingOut
 from service.schemas.stages import StageOut
 
 Encoding = Literal["json", "msgpack"]
+ActTransport = Literal["http", "websocket"]
 MSGPACK = "application/msgpack"
 STATE_KEY = "observation.state"
 IMAGE_PREFIX = "observation.images."
@@ -40,6 +44,8 @@ DEFAULT_TIMEOUT_S = 30.0
 UPLOAD_TIMEOUT_S = 600.0
 
 Model = TypeVar("Model", bound=BaseModel)
+
+log = logging.getLogger("clare.client")
 
 
 class ClientError(Exception):
@@ -100,6 +106,8 @@ class ClareClient:
 
     ``transport`` replaces the network (an ``httpx.MockTransport``, or the app's ASGI transport in
     tests); ``timeout`` bounds every request except uploads, which get ``upload_timeout``.
+    ``act_transport="websocket"`` sends msgpack ``act`` calls over one persistent connection per
+    policy (``act_metadata`` then holds its handshake), and over HTTP when it cannot be opened.
     """
 
     def __init__(
@@ -110,21 +118,36 @@ class ClareClient:
         timeout: float = DEFAULT_TIMEOUT_S,
         upload_timeout: float | None = UPLOAD_TIMEOUT_S,
         transport: httpx.BaseTransport | None = None,
+        act_transport: ActTransport = "http",
     ) -> None:
         self.upload_timeout = upload_timeout
         self._auth = _auth_header(api_key)
         self._http = httpx.Client(base_url=base_url.rstrip("/"), timeout=timeout, transport=transport)
         self._owns_http = True
+        self._init_sockets(act_transport, timeout)
 
     @classmethod
-    def from_httpx(cls, http: httpx.Client, api_key: str | None = None) -> ClareClient:
+    def from_httpx(
+        cls, http: httpx.Client, api_key: str | None = None, act_transport: ActTransport = "http"
+    ) -> ClareClient:
         """Send through an existing httpx client (e.g. FastAPI's TestClient), which stays the caller's."""
         client = cls.__new__(cls)
         client.upload_timeout = None  # the wrapped client's own timeout applies
         client._auth = _auth_header(api_key)
         client._http = http
         client._owns_http = False
+        timeout = http.timeout.read
+        client._init_sockets(act_transport, DEFAULT_TIMEOUT_S if timeout is None else timeout)
         return client
+
+    def _init_sockets(self, act_transport: ActTransport, timeout: float) -> None:
+        if act_transport not in ("http", "websocket"):
+            raise ValueError(f"act_transport must be http or websocket, got {act_transport!r}")
+        self.act_transport = act_transport
+        self._socket_timeout = timeout
+        self._sockets: dict[str, ActSocket] = {}
+        self._sockets_lock = threading.Lock()
+        self._http_only = act_transport == "http"
 
     def __enter__(self) -> ClareClient:
         return self
@@ -133,6 +156,10 @@ class ClareClient:
         self.close()
 
     def close(self) -> None:
+        with self._sockets_lock:
+            for socket in self._sockets.values():
+                socket.close()
+            self._sockets.clear()
         if self._owns_http:
             self._http.close()
 
@@ -426,7 +453,8 @@ class ClareClient:
         seed: int | None = None,
         encoding: Encoding = "msgpack",
     ) -> ActResult:
-        """One observation in, one action chunk out (robot). msgpack sends arrays as raw bytes.
+        """One observation in, one action chunk out (robot). msgpack sends arrays as raw bytes, over the
+        persistent connection when the client was made with ``act_transport="websocket"``.
 
         ``features`` carries the policy's other state keys (e.g. ``observation.environment_state``)."""
         if encoding not in ("json", "msgpack"):
@@ -440,12 +468,13 @@ class ClareClient:
         body = {"observation": observation, "task": task, "version": version, "seed": seed}
         path = f"/v1/policies/{policy}/act"
         start = time.perf_counter()
-        if encoding == "msgpack":
+        payload = self._act_on_socket(policy, body) if encoding == "msgpack" else None
+        if payload is None and encoding == "msgpack":
             response = self._request(
                 "POST", path, content=msgpack_numpy.packb(body), headers={"Content-Type": MSGPACK}
             )
             payload = msgpack_numpy.unpackb(response.content)
-        else:
+        elif payload is None:
             body["observation"] = {key: value.tolist() for key, value in observation.items()}
             payload = self._request("POST", path, json=body).json()
         latency_ms = (time.perf_counter() - start) * 1000
@@ -460,6 +489,55 @@ class ClareClient:
             timing=reply.timing,
             latency_ms=latency_ms,
         )
+
+    def act_metadata(self, policy: str) -> ActSocketMetadata | None:
+        """The handshake of the open act connection to ``policy`` (None: none is open, acts go by HTTP)."""
+        socket = self._sockets.get(policy)
+        return None if socket is None else socket.metadata
+
+    def _socket(self, policy: str) -> ActSocket | None:
+        """The open connection to ``policy``, opened on first use; None once the server cannot give one."""
+        with self._sockets_lock:
+            socket = self._sockets.get(policy)
+            if socket is not None or self._http_only:
+                return socket
+            url = socket_url(str(self._http.base_url), policy)
+            try:
+                socket = ActSocket(url, self._auth, self._socket_timeout)
+            except SocketRefused as refused:
+                error = refused.error
+                raise ClientError(None, str(error.get("code")), str(error.get("message"))) from refused
+            except SocketUnavailable as error:
+                log.warning("act over the websocket is unavailable (%s); using HTTP", error)
+                self._http_only = True
+                return None
+            self._sockets[policy] = socket
+            return socket
+
+    def _act_on_socket(self, policy: str, body: dict[str, Any]) -> dict[str, Any] | None:
+        """The answer over the persistent connection, reopened once if it broke; None: use HTTP."""
+        for _ in range(2):
+            socket = self._socket(policy)
+            if socket is None:
+                return None
+            try:
+                payload = socket.act(body)
+            except SocketTimeout as error:
+                self._drop(policy)
+                raise ClientError(None, "timeout", f"act on {policy!r}: {error}") from error
+            except SocketUnavailable:
+                self._drop(policy)
+                continue
+            if "error" in payload:
+                raise ClientError(None, str(payload["error"]["code"]), str(payload["error"]["message"]))
+            return payload
+        return None
+
+    def _drop(self, policy: str) -> None:
+        with self._sockets_lock:
+            socket = self._sockets.pop(policy, None)
+        if socket is not None:
+            socket.close()
 
     # -- keys --------------------------------------------------------------------------------------
 

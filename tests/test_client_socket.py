@@ -1,0 +1,70 @@
+"""The Python client's persistent act connection: used when asked (the handshake is kept, the answers
+are the POST's), reopened after the server closed it, and HTTP when no websocket can be opened."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+import uvicorn
+
+from service.client import ClareClient, ClientError
+from tests.test_service_support import (
+    STATE_SCHEMA,
+    Api,
+    api_fixture,  # noqa: F401  (fixture)
+)
+from tests.test_worker_serve import _free_port, _healthy
+from tests.test_worker_support import wait_for
+
+STATE = [0.1, -0.2, 0.3, 0.0]
+
+
+@pytest.fixture(name="served")
+def served_fixture(api: Api) -> Iterator[str]:
+    """The test app on a real loopback port (websockets need a socket), as its base URL."""
+    port = _free_port()
+    server = uvicorn.Server(uvicorn.Config(api.app, host="127.0.0.1", port=port, log_level="warning"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    wait_for(lambda: _healthy(port), 30, "the test server")
+    yield f"http://127.0.0.1:{port}"
+    server.should_exit = True
+    thread.join(30)
+
+
+def test_act_over_the_websocket_when_asked(api: Api, served: str) -> None:
+    api.create_policy("arm", STATE_SCHEMA)
+    with ClareClient(served, api.keys["robot"], act_transport="websocket") as robot:
+        assert robot.act_metadata("arm") is None
+        chunk = robot.act("arm", STATE, "push", seed=2)
+        metadata = robot.act_metadata("arm")
+        assert metadata is not None and metadata.model_version == 0 and metadata.chunk_size == 16
+        over_http = ClareClient(served, api.keys["robot"]).act("arm", STATE, "push", seed=2)
+        np.testing.assert_array_equal(chunk.actions, over_http.actions)
+        assert chunk.routing == over_http.routing and chunk.model_version == 0
+        with pytest.raises(ClientError) as error:
+            robot.act("arm", STATE[:2], "push")
+        assert error.value.code == "bad_shape"
+        assert robot.act("arm", STATE, "push", seed=2).actions.tolist() == chunk.actions.tolist()
+
+        robot._sockets["arm"]._connection.close()  # the server went away meanwhile
+        assert robot.act("arm", STATE, "push", seed=2).actions.tolist() == chunk.actions.tolist()
+        assert robot.act_metadata("arm") is not metadata  # a new connection, with a new handshake
+
+        with pytest.raises(ClientError) as unknown:
+            robot.act("nope", STATE, "push")
+        assert unknown.value.code == "unknown_policy"
+
+
+def test_falls_back_to_http_without_a_websocket(api: Api) -> None:
+    api.create_policy("arm", STATE_SCHEMA)
+    robot = ClareClient.from_httpx(api.client, api.keys["robot"], act_transport="websocket")
+    chunk = robot.act("arm", STATE, "push", seed=2)  # the TestClient's host has no socket to open
+    assert robot.act_metadata("arm") is None and chunk.actions.shape == (16, 2)
+    reference = ClareClient.from_httpx(api.client, api.keys["robot"]).act("arm", STATE, "push", seed=2)
+    np.testing.assert_array_equal(chunk.actions, reference.actions)
+    with pytest.raises(ValueError, match="act_transport"):
+        ClareClient.from_httpx(api.client, act_transport="carrier-pigeon")  # type: ignore[arg-type]
