@@ -8,6 +8,9 @@ observation as soon as it has the answer to the last one (a robot's control loop
 process with batching off (``CLARE_ACT_MAX_BATCH=1``, how act was served before) runs the same
 clients, side by side. Inference is a CLARE base model (version 0) with random weights.
 
+Beside them, the model's own cost of one batched call of each size, in process: with n clients in one
+batch, p50 cannot be below cost(n)/cost(1) of a single call's, nor throughput above n*cost(1)/cost(n).
+
 Targets (issue 16), as ratios within this run: with 8 clients, p50 <= 1.5x and throughput >= 4x the
 single client's (HTTP msgpack); 32 clients without errors; the p50 msgpack HTTP overhead over
 in-process ``predict_with_routing`` (what act runs) < 2 ms for state observations on a quiet machine,
@@ -75,8 +78,8 @@ def observation(schema: FeatureSchema, rng: np.random.Generator) -> dict:
     return obs
 
 
-def encode(obs: dict, encoding: str) -> tuple[bytes, str]:
-    body = {"task": "push the puck past the wall", "seed": 0}
+def encode(obs: dict, encoding: str, seed: int = 0) -> tuple[bytes, str]:
+    body = {"task": "push the puck past the wall", "seed": seed}
     if encoding == "msgpack":
         return msgpack_numpy.packb({**body, "observation": obs}), MSGPACK
     return json.dumps(
@@ -162,12 +165,13 @@ def concurrent(
     policy: str,
     key: str,
     transport: str,
-    body: bytes,
+    bodies: list[bytes],
     content_type: str,
     requests: int,
     clients: int,
 ) -> Run:
-    """``clients`` robots in closed loop, ``requests`` answers in all (each sends one first, uncounted)."""
+    """``clients`` robots in closed loop, ``requests`` answers in all (each sends one first, uncounted);
+    robot i sends ``bodies[i % len(bodies)]`` (its own observation and seed)."""
     robots = [Robot(base, policy, key, transport) for _ in range(clients)]
     latencies: list[float] = []
     batch_sizes: list[int] = []
@@ -176,7 +180,7 @@ def concurrent(
     barrier = threading.Barrier(clients + 1)
     bar = tqdm(total=requests, desc=f"{policy} {transport} {clients} clients", leave=False)
 
-    def drive(robot: Robot, count: int) -> None:
+    def drive(robot: Robot, count: int, body: bytes) -> None:
         nonlocal errors
         robot.act(body, content_type)  # warm
         barrier.wait()
@@ -195,7 +199,10 @@ def concurrent(
                 bar.update()
 
     share = [requests // clients + (i < requests % clients) for i in range(clients)]
-    threads = [threading.Thread(target=drive, args=(r, n)) for r, n in zip(robots, share, strict=True)]
+    threads = [
+        threading.Thread(target=drive, args=(robot, count, bodies[i % len(bodies)]))
+        for i, (robot, count) in enumerate(zip(robots, share, strict=True))
+    ]
     for thread in threads:
         thread.start()
     barrier.wait()
@@ -212,36 +219,83 @@ def concurrent(
 def paired(
     model: ClarePolicy, batch: dict, base: str, policy: str, key: str, body: bytes, requests: int
 ) -> dict[str, list[float]]:
-    """One client: each round runs the in-process call, then the same observation over HTTP msgpack and
-    over the websocket, so load from other processes hits all three alike."""
+    """One client: each remote call (HTTP msgpack, then the websocket) comes right after an in-process
+    call on the same observation, so load from other processes, and waking the server after the
+    client computed, hit each pair alike. Returns the latencies and the server's own timing."""
     http, ws = Robot(base, policy, key, "http"), Robot(base, policy, key, "websocket")
     times: dict[str, list[float]] = {
-        "local": [],
-        "http": [],
-        "websocket": [],
-        "server_total": [],
-        "server_inf": [],
+        key: [] for key in ("local", "http", "local_ws", "websocket", "server_total", "server_inf")
     }
+
+    def local() -> float:
+        start = time.perf_counter()
+        model.predict_with_routing(batch, seed=0)
+        return time.perf_counter() - start
+
     with torch.inference_mode():
         for _ in range(5):
             model.predict_with_routing(batch, seed=0)
             http.act(body, MSGPACK)
             ws.act(body, MSGPACK)
         for _ in tqdm(range(requests), desc=f"{policy} paired", leave=False):
-            start = time.perf_counter()
-            model.predict_with_routing(batch, seed=0)
-            times["local"].append(time.perf_counter() - start)
+            times["local"].append(local())
             start = time.perf_counter()
             reply = http.act(body, MSGPACK)
             times["http"].append(time.perf_counter() - start)
             times["server_total"].append(reply["timing"]["total_ms"] / 1e3)
             times["server_inf"].append(reply["timing"]["inference_ms"] / 1e3)
+            times["local_ws"].append(local())
             start = time.perf_counter()
             ws.act(body, MSGPACK)
             times["websocket"].append(time.perf_counter() - start)
     http.close()
     ws.close()
     return times
+
+
+def batch_scaling(
+    model: ClarePolicy, schema: FeatureSchema, counts: list[int], requests: int
+) -> dict[int, list[float]]:
+    """The model's own cost of one batched ``predict_with_routing`` of each size (distinct observations
+    and seeds), in process: what batching can win at most on this machine."""
+    from service.batching import merge
+    from service.observations import Observation
+
+    rng = np.random.default_rng(2)
+    singles = []
+    for _ in range(max(counts)):
+        obs = observation(schema, rng)
+        images = {cam: obs[schema.image_key(cam)] for cam in schema.camera_names}
+        singles.append(
+            Observation(obs["observation.state"], "push the puck past the wall", images).batch(schema)
+        )
+    latencies: dict[int, list[float]] = {}
+    with torch.inference_mode():
+        for size in counts:
+            batch, seeds = merge(singles[:size]), list(range(size))
+            model.predict_with_routing(batch, seeds=seeds)
+            latencies[size] = []
+            for _ in tqdm(range(max(5, requests // size)), desc=f"in-process batch of {size}", leave=False):
+                start = time.perf_counter()
+                model.predict_with_routing(batch, seeds=seeds)
+                latencies[size].append(time.perf_counter() - start)
+    return latencies
+
+
+def ceiling(preset: str, scaling: dict[int, list[float]]) -> list[str]:
+    """What the model's own batch costs allow: n clients in one batch at best take cost(n)/cost(1) of a
+    single call's p50 and give n*cost(1)/cost(n) its throughput."""
+    one = float(np.median(scaling[1])) if 1 in scaling else None
+    lines = []
+    for size, latencies in scaling.items():
+        if one is None or size == 1:
+            continue
+        cost = float(np.median(latencies)) / one
+        lines.append(
+            f"{preset}: in-process, a batch of {size} costs {cost:.2f}x a batch of 1: the best {size} "
+            f"clients can get is p50 {cost:.2f}x and throughput {size / cost:.2f}x"
+        )
+    return lines
 
 
 def p50_ms(samples: list[float]) -> float:
@@ -257,6 +311,11 @@ def main() -> int:
     parser.add_argument("--obs", default="state", choices=sorted(SCHEMAS))
     parser.add_argument("--clients", default="1,8,32", help="Comma-separated numbers of concurrent robots.")
     parser.add_argument("--threads", type=int, default=1, help="torch threads in client and server.")
+    parser.add_argument(
+        "--window-ms",
+        default=None,
+        help="CLARE_ACT_BATCH_WINDOW_MS of the batched server (default: its own).",
+    )
     parser.add_argument("--json-out", type=Path, default=None, help="Also write the results here.")
     args = parser.parse_args()
     presets = args.presets.split(",")
@@ -284,13 +343,16 @@ def main() -> int:
             admin = create_api_key(session, Role.admin, "bench-admin")[1]
             robot = create_api_key(session, Role.robot, "bench-robot")[1]
         ports = {"batched": free_port(), "unbatched": free_port()}
-        servers = {"batched": start_server(data_dir, ports["batched"], args.threads)}
+        window = {"act_batch_window_ms": args.window_ms} if args.window_ms is not None else {}
+        servers = {"batched": start_server(data_dir, ports["batched"], args.threads, **window)}
         servers["unbatched"] = start_server(data_dir, ports["unbatched"], args.threads, act_max_batch="1")
         try:
             bases = {name: f"http://127.0.0.1:{port}" for name, port in ports.items()}
             obs = observation(schema, np.random.default_rng(0))
             body, _ = encode(obs, "msgpack")
             json_body, json_type = encode(obs, "json")
+            rng = np.random.default_rng(1)
+            fleet = [encode(observation(schema, rng), "msgpack", seed=i)[0] for i in range(max(counts))]
             for preset in presets:
                 policy = f"bench-{preset}"
                 created = httpx.post(
@@ -318,13 +380,20 @@ def main() -> int:
                     schema
                 )
 
+                scaling = batch_scaling(model, schema, counts, args.requests)
+                for size, latencies in scaling.items():
+                    results[f"{preset}: in-process batch of {size}"] = Run(
+                        latencies, sum(latencies) / size, 0, [size]
+                    ).row()
                 times = paired(model, batch, bases["batched"], policy, robot, body, args.requests)
-                results[f"{preset}: in-process predict_with_routing"] = Run(times["local"], 1, 0, []).row()
+                results[f"{preset}: in-process predict_with_routing"] = Run(
+                    times["local"], sum(times["local"]), 0, [1]
+                ).row()
                 http_overhead = float(np.median(np.subtract(times["http"], times["local"])) * 1e3)
-                ws_overhead = float(np.median(np.subtract(times["websocket"], times["local"])) * 1e3)
+                ws_overhead = float(np.median(np.subtract(times["websocket"], times["local_ws"])) * 1e3)
                 in_server = p50_ms(np.subtract(times["server_total"], times["server_inf"]).tolist())
                 json_run = concurrent(
-                    bases["batched"], policy, robot, "http", json_body, json_type, args.requests, 1
+                    bases["batched"], policy, robot, "http", [json_body], json_type, args.requests, 1
                 )
                 results[f"{preset}: HTTP json, 1 client"] = json_run.row()
                 runs: dict[tuple[str, str, int], Run] = {}
@@ -338,12 +407,13 @@ def main() -> int:
                             continue  # the old behaviour needs no 32-client row to be understood
                         requests = max(args.requests, 10 * clients)
                         run = concurrent(
-                            bases[server], policy, robot, transport, body, MSGPACK, requests, clients
+                            bases[server], policy, robot, transport, fleet, MSGPACK, requests, clients
                         )
                         runs[(server, transport, clients)] = run
                         label = f"{preset}: {transport} msgpack, {clients} clients"
                         results[label + (", batching off" if server == "unbatched" else "")] = run.row()
                 verdicts += summarise(preset, runs, counts, http_overhead, ws_overhead, in_server, args.obs)
+                verdicts += ceiling(preset, scaling)
                 results[f"{preset}: overhead"] = {
                     "http_msgpack_p50_ms": http_overhead,
                     "websocket_p50_ms": ws_overhead,

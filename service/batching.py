@@ -8,9 +8,10 @@ share a batch. The first queued request waits for companions at most ``window_s`
 routed on its own observation and draws its noise from its own seed: every answer is what the
 request alone would have got.
 
-It waits for companions only while it expects some: as many requests as the previous batch had. A
-lone robot therefore never waits for the window, and a fleet's requests, which come back together
-once their answers went out, are gathered into one batch. A batch whose call fails is answered
+It waits for companions only while it expects some: the requests of the previous batch, whose
+robots send their next observations as soon as they have their answers, and those that queued while
+it ran. A lone robot therefore never waits for the window, and a fleet's requests are gathered into
+one batch instead of settling into groups that take turns. A batch whose call fails is answered
 request by request, so one request the model cannot serve fails alone.
 """
 
@@ -53,7 +54,7 @@ class Prediction:
 class BatchSettings:
     """How long the first request of a batch may wait for companions, and the most a batch holds."""
 
-    window_s: float = 0.002
+    window_s: float = 0.005
     max_batch: int = 32
 
     def __post_init__(self) -> None:
@@ -181,7 +182,10 @@ class Batcher:
             if self._lead.acquire(blocking=False):
                 try:
                     if not item.future.done():
-                        self._serve(self._collect())
+                        items = self._collect()
+                        self._serve(items)
+                        with self._mutex:  # the next batch expects these back, and those that waited
+                            self._expected = len(items) + len(self._pending)
                 finally:
                     self._lead.release()
                     with self._mutex:
@@ -193,20 +197,19 @@ class Batcher:
         return item.future.result()
 
     def _collect(self) -> list[Pending]:
-        """The oldest queued requests, up to max_batch, after waiting at most the window (counted from
-        the oldest one's arrival) for as many as the previous batch held."""
+        """The oldest queued requests, up to max_batch, after waiting at most the window for as many as
+        are expected: the previous batch's requests (their robots send the next ones as soon as they
+        have their answers) and those that queued while it ran."""
         with self._mutex:
             wanted = min(self._expected, self.settings.max_batch)
-            if self._pending:
-                deadline = self._pending[0].queued_at + self.settings.window_s
-                while len(self._pending) < wanted:
-                    left = deadline - time.perf_counter()
-                    if left <= 0:
-                        break
-                    self._arrived.wait(left)
+            deadline = time.perf_counter() + self.settings.window_s
+            while len(self._pending) < wanted:
+                left = deadline - time.perf_counter()
+                if left <= 0:
+                    break
+                self._arrived.wait(left)
             count = min(len(self._pending), self.settings.max_batch)
             items = [self._pending.popleft() for _ in range(count)]
-            self._expected = max(count, 1)
         if items:
             self.observer.queued(self.policy, -count)
         return items

@@ -48,7 +48,7 @@ class Settings(BaseSettings):
         default=1.0, ge=0, description="How often act re-reads a policy's current version from the registry."
     )
     act_batch_window_ms: float = Field(
-        default=2.0,
+        default=5.0,
         ge=0,
         le=1000,
         description="How long the first act request of a batch may wait for others to share its model call.",
