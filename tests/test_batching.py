@@ -282,3 +282,30 @@ def test_a_slow_request_does_not_hold_up_the_others(api: Api, monkeypatch: pytes
     assert "slow" in results and np.isfinite(results["slow"].prediction.actions).all()
     alone = acting.act(pool, "arm", body("slow", 1), "application/json", 0.0)
     np.testing.assert_allclose(results["slow"].prediction.actions, alone.prediction.actions, atol=ATOL)
+
+
+def test_the_next_batch_waits_for_the_robots_of_the_last_one() -> None:
+    """After a batch, the batcher expects its robots back (and those that queued meanwhile) and gathers
+    them into one batch instead of running whoever came first; the window only bounds the wait."""
+    model = _model(stages=1)
+    gate = Gate(model)
+    sizes: list[int] = []
+    observer = ServingObserver(batched=lambda policy, size: sizes.append(size))
+    batcher = Batcher(gate, 0, BatchSettings(window_s=LIVENESS_S, max_batch=8), "arm", observer)
+    sent = Requests(batcher)
+    sent.send(-1, _tagged(-1.0, 0), 0)
+    assert gate.entered.wait(LIVENESS_S)
+    for key in range(3):
+        sent.send(key, _tagged(float(key), key), key)
+    while batcher.queued() < 3:  # synchronisation only
+        time.sleep(0.001)
+    gate.open.set()
+    sent.threads[0].join(LIVENESS_S)  # the primer's answer is out: its robot comes back
+    sent.send(3, _tagged(3.0, 3), 3)
+    sent.wait()
+    assert sizes == [1, 4]  # the three that waited, joined by the primer's robot
+    second = Requests(batcher)
+    for key in range(4):
+        second.send(key, _tagged(float(key), key), key)
+    assert all(isinstance(answer, Prediction) for answer in second.wait().values())
+    assert sizes == [1, 4, 4]
