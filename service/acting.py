@@ -11,8 +11,9 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+from service.batching import Prediction
 from service.observations import MSGPACK, decode
-from service.serving import Prediction, ServingPool
+from service.serving import ServingPool
 
 
 @dataclass(frozen=True)

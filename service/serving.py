@@ -17,14 +17,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from clare.continual import ClarePolicy
 from clare.data.schema import FeatureSchema
-from service.batching import (
-    Batcher,
-    BatchSettings,
-    Prediction,
-    ServingObserver,
-    check_finite,
-    predict_batch,
-)
+from service.batching import Batcher, BatchSettings, ServingObserver
 from service.core.errors import ApiError
 from service.registry.models import Policy
 from service.store import ArtifactStore
@@ -219,12 +212,6 @@ class ModelHolder:
             while len(self._pinned) > self._pinned_capacity:
                 self._pinned.popitem(last=False)
             return loaded
-
-
-def predict(loaded: LoadedModel, batch: dict[str, Any], seed: int | None) -> Prediction:
-    """One chunk from ``loaded`` directly, outside its batcher (a caller with a model of its own)."""
-    with loaded.lock:
-        return check_finite(predict_batch(loaded.model, loaded.version, [batch], [seed])[0])
 
 
 class ServingPool:

@@ -17,6 +17,7 @@ from clare.bench.metrics import compute
 from service import msgpack_numpy
 from service.acting import ActResult, ActTiming
 from service.app import create_app
+from service.batching import Prediction
 from service.continual_metrics import continual_metrics, format_nbt
 from service.core.config import Settings
 from service.dashboard.access import COOKIE, safe_next
@@ -24,7 +25,6 @@ from service.dashboard.charts import colour, count, heatmap, links
 from service.dashboard.view import LinkView, SuccessMatrix
 from service.registry.models import Stage
 from service.registry.session import session_scope
-from service.serving import Prediction
 from service.traffic import ActTraffic
 from tests.test_dashboard_support import ACT_CALLS, SUCCESS, taught  # noqa: F401
 from tests.test_service_support import Api

@@ -91,7 +91,10 @@ def _record(svc: Services, result: ActResult) -> None:
     response_model=ActResponse,
     summary="Predict an action chunk",
     description="JSON in, JSON out; or msgpack-numpy in (Content-Type application/msgpack), msgpack out, "
-    "with the state and images as arrays and the chunk as a float32 array.",
+    "with the state and images as arrays and the chunk as a float32 array. Requests arriving together "
+    "share one batched model call (timing.batch_size, timing.queue_ms), each answered as if alone. The "
+    "same exchange runs over a persistent websocket at /v1/policies/{policy}/act/ws: its first frame is "
+    "an ActSocketMetadata, then each msgpack (or JSON text) frame is answered like this POST.",
     responses={
         200: {"content": {MSGPACK: {"schema": _ref(ActResponseMsgpack)}}},
         **error_responses(401, 403, 404, 413, 415, 422, 503),
