@@ -107,3 +107,34 @@ def test_an_oversized_frame_is_refused_and_the_connection_goes_on(api: Api) -> N
         assert msgpack_numpy.unpackb(socket.receive_bytes())["error"]["code"] == "body_too_large"
         socket.send_bytes(msgpack_numpy.packb(_observation(1)))
         assert msgpack_numpy.unpackb(socket.receive_bytes())["model_version"] == 0
+
+
+def test_a_key_revoked_meanwhile_closes_the_connection(api: Api) -> None:
+    api.create_policy("arm", STATE_SCHEMA)
+    robot = next(k for k in api.request("GET", "/v1/keys").json() if k["role"] == "robot")
+    with api.client.websocket_connect(PATH, headers=api.auth("robot")) as socket:
+        socket.receive_bytes()
+        socket.send_bytes(msgpack_numpy.packb(_observation(1)))
+        assert msgpack_numpy.unpackb(socket.receive_bytes())["model_version"] == 0
+        assert api.request("DELETE", f"/v1/keys/{robot['id']}").status_code == 200
+        socket.send_bytes(msgpack_numpy.packb(_observation(1)))
+        assert msgpack_numpy.unpackb(socket.receive_bytes())["error"]["code"] == "invalid_key"
+        with pytest.raises(WebSocketDisconnect) as closed:
+            socket.receive_bytes()
+    assert closed.value.code == 1008
+
+
+def test_a_bug_behind_a_frame_is_an_internal_error_frame(api: Api, monkeypatch: pytest.MonkeyPatch) -> None:
+    from service import acting
+
+    api.create_policy("arm", STATE_SCHEMA)
+    with api.client.websocket_connect(PATH, headers=api.auth("robot")) as socket:
+        socket.receive_bytes()
+        real = acting.act
+        monkeypatch.setattr(acting, "act", lambda *args: {}["boom"])
+        socket.send_bytes(msgpack_numpy.packb(_observation(1)))
+        error = msgpack_numpy.unpackb(socket.receive_bytes())["error"]
+        assert error == {"code": "internal_error", "message": "internal error (KeyError)"}
+        monkeypatch.setattr(acting, "act", real)
+        socket.send_bytes(msgpack_numpy.packb(_observation(1)))
+        assert msgpack_numpy.unpackb(socket.receive_bytes())["model_version"] == 0

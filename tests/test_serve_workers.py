@@ -16,10 +16,7 @@ import httpx
 import pytest
 
 from service.core.config import Settings
-from service.core.security import Role, create_api_key
-from service.registry import migrate
-from service.registry.session import session_scope
-from tests.test_service_support import STATE_SCHEMA, TINY
+from tests.test_service_support import STATE_SCHEMA, Api
 from tests.test_worker_serve import _free_port, _healthy
 from tests.test_worker_support import wait_for, worker_env
 
@@ -72,41 +69,77 @@ def test_metrics_of_a_single_process_have_no_pid(tmp_path: Path, monkeypatch: py
     assert 'clare_model_version_served{policy="arm"} 3.0' in metrics.render().decode()
 
 
+def _act_on_a_new_connection(base: str, key: str) -> dict:
+    """One act on a connection of its own, so the kernel may hand it to either process."""
+    observation = {"observation": {"observation.state": [0.1, -0.2, 0.3, 0.0]}, "task": "push", "seed": 1}
+    with httpx.Client(base_url=base, headers={"Authorization": f"Bearer {key}"}, timeout=120) as client:
+        response = client.post("/v1/policies/arm/act", json=observation)
+    assert response.status_code == 200, response.text
+    return response.json()
+
+
+def _served(base: str, key: str) -> tuple[str, list[tuple[str, str]]]:
+    with httpx.Client(base_url=base, headers={"Authorization": f"Bearer {key}"}, timeout=60) as client:
+        text = client.get("/metrics").text
+    return text, re.findall(r'clare_model_version_served\{pid="(\d+)",policy="arm"\} (\S+)', text)
+
+
 @pytest.mark.slow
-def test_serve_with_two_api_processes(settings: Settings, tmp_path: Path) -> None:
-    migrate.upgrade(settings.database_url)
-    with session_scope(settings.database_url) as session:
-        admin = create_api_key(session, Role.admin, "admin")[1]
+def test_serve_with_two_api_processes_that_swap_versions_on_their_own(
+    settings: Settings, tmp_path: Path
+) -> None:
+    from tests.test_service_support import make_api
+
+    for api in make_api(settings):  # the registry and store the processes share, set up in-process
+        _two_api_processes(api, settings, tmp_path)
+
+
+def _two_api_processes(api: Api, settings: Settings, tmp_path: Path) -> None:
+    from clare.continual import ClareConfig, load_version, run_stage, save_stage
+    from service.store import materialize, put_directory
+    from tests.test_service_act import _publish_stage
+    from tests.test_service_support import episodes, hdf5_file
+
+    policy = api.create_policy("arm", STATE_SCHEMA, clare_overrides={"adapter_width": 8})
+    demos = episodes(STATE_SCHEMA, count=2, length=20, task="push")
+    assert api.upload("arm", hdf5_file(demos, tmp_path)).status_code == 201
+    robot, viewer = api.keys["robot"], api.keys["viewer"]
     port, log = _free_port(), tmp_path / "serve.log"
     command = [sys.executable, "-c", "from clare_cli import app; app()", "serve", "--port", str(port)]
     command += ["--workers", "2", "--no-worker"]
+    env = worker_env(
+        settings, PROMETHEUS_MULTIPROC_DIR=str(tmp_path / "metrics"), CLARE_SERVING_REFRESH_S="0"
+    )
     serve = subprocess.Popen(
-        command,
-        env=worker_env(settings, PROMETHEUS_MULTIPROC_DIR=str(tmp_path / "metrics")),
-        stdout=log.open("wb"),
-        stderr=subprocess.STDOUT,
-        start_new_session=True,
+        command, env=env, stdout=log.open("wb"), stderr=subprocess.STDOUT, start_new_session=True
     )
     base = f"http://127.0.0.1:{port}"
-    auth = {"Authorization": f"Bearer {admin}"}
     try:
         wait_for(lambda: _healthy(port), 120, "the API processes to answer", log)
-        body = {"name": "arm", "feature_schema": STATE_SCHEMA.to_dict(), "preset": "tiny", "overrides": TINY}
-        assert httpx.post(f"{base}/v1/policies", json=body, headers=auth, timeout=120).status_code == 201
-        observation = {"observation": {"observation.state": [0.1, -0.2, 0.3, 0.0]}, "task": "t", "seed": 1}
-        chunks = []
-        for _ in range(12):  # a new connection each time, so the kernel spreads them over the processes
-            with httpx.Client(base_url=base, headers=auth, timeout=120) as client:
-                response = client.post("/v1/policies/arm/act", json=observation)
-                assert response.status_code == 200, response.text
-                chunks.append(response.json()["actions"])
-        assert all(chunk == chunks[0] for chunk in chunks)  # every process answers alike
+        first = [_act_on_a_new_connection(base, robot) for _ in range(12)]
+        assert {a["model_version"] for a in first} == {0}
+        assert all(a["actions"] == first[0]["actions"] for a in first)  # every process answers alike
         for _ in range(4):  # whichever process is scraped reports all twelve
-            with httpx.Client(base_url=base, headers=auth, timeout=60) as client:
-                text = client.get("/metrics").text
+            text, served = _served(base, viewer)
             assert 'clare_act_duration_seconds_count{encoding="json",policy="arm"} 12.0' in text, text
-        served = re.findall(r'clare_model_version_served\{pid="(\d+)",policy="arm"\} 0.0', text)
-        assert 1 <= len(served) <= 2 and serve.pid not in map(int, served)
+        assert 1 <= len(served) <= 2 and {version for _, version in served} == {"0.0"}
+        assert serve.pid not in [int(pid) for pid, _ in served]
+
+        model = load_version(materialize(api.store, policy["base_artifact"], tmp_path / "cache"), [])
+        config = ClareConfig.from_dict(
+            {**policy["policy_config"]["clare"], "adapter_steps": 2, "discriminator_steps": 2}
+        )
+        run_stage(model, demos, config)
+        key = put_directory(api.store, save_stage(model, 1, tmp_path / "stage1"))
+        _publish_stage(api, policy, tmp_path, 1, key)
+
+        # each process notices version 1 itself and swaps it in once loaded, answering with version 0
+        # until then, never with an error
+        def swapped() -> bool:
+            answers = [_act_on_a_new_connection(base, robot)["model_version"] for _ in range(12)]
+            return answers == [1] * 12 and {v for _, v in _served(base, viewer)[1]} == {"1.0"}
+
+        wait_for(swapped, 120, "both processes to serve version 1", log)
     finally:
         os.killpg(serve.pid, signal.SIGTERM)
         try:

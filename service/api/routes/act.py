@@ -171,6 +171,11 @@ async def act_websocket(policy: str, websocket: WebSocket) -> None:
                     await websocket.close(code=CLOSE_POLICY_VIOLATION, reason=error.code)
                     return
                 continue
+            except Exception as error:  # a bug: the frame gets what the POST's 500 would, the link stays
+                log.exception("act websocket of %s", policy)
+                internal = ApiError(500, "internal_error", f"internal error ({type(error).__name__})")
+                await _send_error(websocket, internal, binary)
+                continue
             _record(svc, result)
             payload = _payload(result)
             if binary:
