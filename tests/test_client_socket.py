@@ -66,5 +66,25 @@ def test_falls_back_to_http_without_a_websocket(api: Api) -> None:
     assert robot.act_metadata("arm") is None and chunk.actions.shape == (16, 2)
     reference = ClareClient.from_httpx(api.client, api.keys["robot"]).act("arm", STATE, "push", seed=2)
     np.testing.assert_array_equal(chunk.actions, reference.actions)
+
+
+def test_goes_back_to_the_websocket_once_the_server_offers_it(
+    api: Api, served: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from service.client import http
+
+    api.create_policy("arm", STATE_SCHEMA)
+    robot = ClareClient(served, api.keys["robot"], act_transport="websocket")
+    opened = http.ActSocket
+    monkeypatch.setattr(http, "ActSocket", lambda *a: (_ for _ in ()).throw(http.SocketUnavailable("down")))
+    assert robot.act("arm", STATE, "push", seed=2).actions.shape == (16, 2)  # by HTTP meanwhile
+    assert robot.act_metadata("arm") is None
+    monkeypatch.setattr(http, "ActSocket", opened)
+    robot.act("arm", STATE, "push", seed=2)
+    assert robot.act_metadata("arm") is None  # not retried on every call
+    robot._socket_retry_at = 0.0  # the retry time has come
+    robot.act("arm", STATE, "push", seed=2)
+    assert robot.act_metadata("arm") is not None
+    robot.close()
     with pytest.raises(ValueError, match="act_transport"):
         ClareClient.from_httpx(api.client, act_transport="carrier-pigeon")  # type: ignore[arg-type]

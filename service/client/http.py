@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import math
 import tarfile
 import tempfile
 import threading
@@ -42,6 +43,7 @@ STATE_KEY = "observation.state"
 IMAGE_PREFIX = "observation.images."
 DEFAULT_TIMEOUT_S = 30.0
 UPLOAD_TIMEOUT_S = 600.0
+SOCKET_RETRY_S = 30.0  # after a websocket could not be opened, acts go by HTTP this long
 
 Model = TypeVar("Model", bound=BaseModel)
 
@@ -147,7 +149,7 @@ class ClareClient:
         self._socket_timeout = timeout
         self._sockets: dict[str, ActSocket] = {}
         self._sockets_lock = threading.Lock()
-        self._http_only = act_transport == "http"
+        self._socket_retry_at = math.inf if act_transport == "http" else 0.0  # monotonic seconds
 
     def __enter__(self) -> ClareClient:
         return self
@@ -496,10 +498,11 @@ class ClareClient:
         return None if socket is None else socket.metadata
 
     def _socket(self, policy: str) -> ActSocket | None:
-        """The open connection to ``policy``, opened on first use; None once the server cannot give one."""
+        """The open connection to ``policy``, opened on first use; None (HTTP) for SOCKET_RETRY_S after
+        one could not be opened, so a robot goes back to the websocket once the server offers it."""
         with self._sockets_lock:
             socket = self._sockets.get(policy)
-            if socket is not None or self._http_only:
+            if socket is not None or time.monotonic() < self._socket_retry_at:
                 return socket
             url = socket_url(str(self._http.base_url), policy)
             try:
@@ -508,8 +511,10 @@ class ClareClient:
                 error = refused.error
                 raise ClientError(None, str(error.get("code")), str(error.get("message"))) from refused
             except SocketUnavailable as error:
-                log.warning("act over the websocket is unavailable (%s); using HTTP", error)
-                self._http_only = True
+                log.warning(
+                    "act over the websocket is unavailable (%s); using HTTP for %.0f s", error, SOCKET_RETRY_S
+                )
+                self._socket_retry_at = time.monotonic() + SOCKET_RETRY_S
                 return None
             self._sockets[policy] = socket
             return socket
