@@ -160,6 +160,28 @@ class Run:
         }
 
 
+def merged(runs: list[Run]) -> Run:
+    """The rounds of one row as one run: all latencies, the wall times added up."""
+    return Run(
+        [x for r in runs for x in r.latencies],
+        sum(r.wall_s for r in runs),
+        sum(r.errors for r in runs),
+        [x for r in runs for x in r.batch_sizes],
+    )
+
+
+def ratios(runs: list[Run], ones: list[Run]) -> tuple[float, float, str]:
+    """Median over rounds of p50(n)/p50(1) and throughput(n)/throughput(1), and their ranges."""
+    p50 = [r.row()["p50_ms"] / o.row()["p50_ms"] for r, o in zip(runs, ones, strict=True)]
+    throughput = [
+        r.row()["throughput_per_s"] / o.row()["throughput_per_s"] for r, o in zip(runs, ones, strict=True)
+    ]
+    spread = (
+        f"rounds: p50 {min(p50):.2f}-{max(p50):.2f}x, throughput {min(throughput):.2f}-{max(throughput):.2f}x"
+    )
+    return float(np.median(p50)), float(np.median(throughput)), spread
+
+
 def concurrent(
     base: str,
     policy: str,
@@ -312,6 +334,9 @@ def main() -> int:
     parser.add_argument("--clients", default="1,8,32", help="Comma-separated numbers of concurrent robots.")
     parser.add_argument("--threads", type=int, default=1, help="torch threads in client and server.")
     parser.add_argument(
+        "--rounds", type=int, default=3, help="Rounds of the concurrent rows; ratios are per-round medians."
+    )
+    parser.add_argument(
         "--window-ms",
         default=None,
         help="CLARE_ACT_BATCH_WINDOW_MS of the batched server (default: its own).",
@@ -396,22 +421,26 @@ def main() -> int:
                     bases["batched"], policy, robot, "http", [json_body], json_type, args.requests, 1
                 )
                 results[f"{preset}: HTTP json, 1 client"] = json_run.row()
-                runs: dict[tuple[str, str, int], Run] = {}
-                for server, transport in (
-                    ("batched", "http"),
-                    ("batched", "websocket"),
-                    ("unbatched", "http"),
-                ):
-                    for clients in counts:
-                        if server == "unbatched" and clients == max(counts) and len(counts) > 2:
-                            continue  # the old behaviour needs no 32-client row to be understood
-                        requests = max(args.requests, 10 * clients)
-                        run = concurrent(
-                            bases[server], policy, robot, transport, fleet, MSGPACK, requests, clients
-                        )
-                        runs[(server, transport, clients)] = run
-                        label = f"{preset}: {transport} msgpack, {clients} clients"
-                        results[label + (", batching off" if server == "unbatched" else "")] = run.row()
+                runs: dict[tuple[str, str, int], list[Run]] = {}
+                for _ in range(args.rounds):  # every row once per round, so load drift hits all alike
+                    for server, transport in (
+                        ("batched", "http"),
+                        ("batched", "websocket"),
+                        ("unbatched", "http"),
+                    ):
+                        for clients in counts:
+                            if server == "unbatched" and clients == max(counts) and len(counts) > 2:
+                                continue  # the old behaviour needs no 32-client row to be understood
+                            requests = max(args.requests // args.rounds, 4 * clients)
+                            run = concurrent(
+                                bases[server], policy, robot, transport, fleet, MSGPACK, requests, clients
+                            )
+                            runs.setdefault((server, transport, clients), []).append(run)
+                for (server, transport, clients), rounds in runs.items():
+                    label = f"{preset}: {transport} msgpack, {clients} clients"
+                    results[label + (", batching off" if server == "unbatched" else "")] = merged(
+                        rounds
+                    ).row()
                 verdicts += summarise(preset, runs, counts, http_overhead, ws_overhead, in_server, args.obs)
                 verdicts += ceiling(preset, scaling)
                 results[f"{preset}: overhead"] = {
@@ -447,22 +476,21 @@ def main() -> int:
 
 def summarise(
     preset: str,
-    runs: dict[tuple[str, str, int], Run],
+    runs: dict[tuple[str, str, int], list[Run]],
     counts: list[int],
     http_overhead: float,
     ws_overhead: float,
     in_server: float,
     obs: str,
 ) -> list[str]:
-    """The issue's ratios for one preset, each with its target and whether it was met."""
+    """The issue's ratios for one preset (medians over rounds), each with its target and verdict."""
     lines = []
     one = runs.get(("batched", "http", 1))
     for clients in counts:
         run = runs.get(("batched", "http", clients))
         if one is None or run is None or clients == 1:
             continue
-        p50 = run.row()["p50_ms"] / one.row()["p50_ms"]
-        throughput = run.row()["throughput_per_s"] / one.row()["throughput_per_s"]
+        p50, throughput, spread = ratios(run, one)
         line = (
             f"{preset}: {clients} clients vs 1 (HTTP msgpack): p50 {p50:.2f}x, throughput {throughput:.2f}x"
         )
@@ -472,15 +500,20 @@ def summarise(
                 f"; target p50 <= {TARGET_P50_RATIO}x and throughput >= {TARGET_THROUGHPUT_RATIO}x: "
                 f"{'MET' if met else 'MISSED'}"
             )
-        line += f"; errors {run.errors}, p99 {run.row()['p99_ms']:.1f} ms"
+        whole = merged(run)
+        line += f"; errors {whole.errors}, p99 {whole.row()['p99_ms']:.1f} ms ({spread})"
         lines.append(line)
-        off, off_one = runs.get(("unbatched", "http", clients)), runs.get(("unbatched", "http", 1))
-        if off is not None and off_one is not None:
-            lines.append(
-                f"{preset}: batching off, {clients} clients vs 1: p50 "
-                f"{off.row()['p50_ms'] / off_one.row()['p50_ms']:.2f}x, throughput "
-                f"{off.row()['throughput_per_s'] / off_one.row()['throughput_per_s']:.2f}x"
-            )
+        for server, transport, what in (
+            ("batched", "websocket", "websocket"),
+            ("unbatched", "http", "batching off"),
+        ):
+            other, other_one = runs.get((server, transport, clients)), runs.get((server, transport, 1))
+            if other is not None and other_one is not None:
+                p50, throughput, spread = ratios(other, other_one)
+                lines.append(
+                    f"{preset}: {what}, {clients} clients vs 1: p50 {p50:.2f}x, throughput {throughput:.2f}x "
+                    f"({spread})"
+                )
     met = http_overhead < TARGET_OVERHEAD_MS
     lines.append(
         f"{preset}: p50 overhead over in-process predict_with_routing (median of paired differences, "
