@@ -49,7 +49,8 @@ class Metrics:
 
     def __init__(self, queue_depth: Callable[[], int]) -> None:
         self.registry = CollectorRegistry()
-        self.multiprocess = multiprocess_dir() is not None
+        directory = multiprocess_dir()
+        self.multiprocess = directory is not None
         self.request_latency = Histogram(
             "clare_http_request_duration_seconds",
             "HTTP request latency by route template.",
@@ -99,8 +100,8 @@ class Metrics:
             lambda: {(): float(queue_depth())},
         )
         self.registry.register(self.scrape_time)
-        if self.multiprocess:
-            atexit.register(multiprocess.mark_process_dead, os.getpid())
+        if directory is not None:  # this process's live gauges leave the sums when it exits
+            atexit.register(multiprocess.mark_process_dead, os.getpid(), directory)
 
     def observe_queue(self, policy: str, delta: int) -> None:
         self.act_queue_depth.labels(policy).inc(delta)

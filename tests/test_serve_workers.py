@@ -147,3 +147,30 @@ def _two_api_processes(api: Api, settings: Settings, tmp_path: Path) -> None:
         except subprocess.TimeoutExpired:
             os.killpg(serve.pid, signal.SIGKILL)
             serve.wait()
+
+
+def test_serve_workers_migrates_once_and_hands_uvicorn_the_factory(
+    settings: Settings, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import uvicorn
+
+    from clare_cli import serve as serve_module
+    from service.core.config import get_settings
+
+    metrics = tmp_path / "metrics"
+    metrics.mkdir()
+    (metrics / "counter_123.db").write_bytes(b"an earlier run's samples")
+    monkeypatch.setenv("PROMETHEUS_MULTIPROC_DIR", str(metrics))
+    monkeypatch.setenv("CLARE_DEV_NO_AUTH", "false")
+    calls: list[tuple[object, dict]] = []
+    monkeypatch.setattr(uvicorn, "run", lambda target, **options: calls.append((target, options)))
+    serve_module.serve(host="127.0.0.1", port=0, dev_no_auth=True, worker=False, workers=3)
+    [(target, options)] = calls
+    assert target == "clare_cli.serve:api_process"
+    assert options["workers"] == 3 and options["factory"] is True
+    assert options["ws_max_size"] == settings.max_request_bytes
+    assert list(metrics.iterdir()) == []  # samples of an earlier run would be added to this one's
+    get_settings.cache_clear()  # what a fresh API process reads from the environment left for it
+    app = serve_module.api_process()
+    assert app.state.services.auth_enabled is False  # --dev-no-auth reached the processes
+    assert app.state.services.metrics.multiprocess
