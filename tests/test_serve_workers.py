@@ -162,8 +162,13 @@ def test_serve_workers_migrates_once_and_hands_uvicorn_the_factory(
     (metrics / "counter_123.db").write_bytes(b"an earlier run's samples")
     monkeypatch.setenv("PROMETHEUS_MULTIPROC_DIR", str(metrics))
     monkeypatch.setenv("CLARE_DEV_NO_AUTH", "false")
+    from service.registry import migrate
+
     calls: list[tuple[object, dict]] = []
     monkeypatch.setattr(uvicorn, "run", lambda target, **options: calls.append((target, options)))
+    migrated: list[str] = []
+    upgrade = migrate.upgrade
+    monkeypatch.setattr(migrate, "upgrade", lambda url: (migrated.append(url), upgrade(url)))
     serve_module.serve(host="127.0.0.1", port=0, dev_no_auth=True, worker=False, workers=3)
     [(target, options)] = calls
     assert target == "clare_cli.serve:api_process"
@@ -174,3 +179,4 @@ def test_serve_workers_migrates_once_and_hands_uvicorn_the_factory(
     app = serve_module.api_process()
     assert app.state.services.auth_enabled is False  # --dev-no-auth reached the processes
     assert app.state.services.metrics.multiprocess
+    assert migrated == [settings.database_url]  # by clare serve, once; not by each API process
