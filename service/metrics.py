@@ -15,6 +15,7 @@ import os
 from collections.abc import Callable, Iterator
 
 from prometheus_client import CollectorRegistry, Gauge, Histogram, generate_latest, multiprocess
+from prometheus_client import values as sample_values
 from prometheus_client.core import GaugeMetricFamily
 from prometheus_client.registry import Collector
 
@@ -24,8 +25,10 @@ MULTIPROCESS_ENV = "PROMETHEUS_MULTIPROC_DIR"
 
 
 def multiprocess_dir() -> str | None:
-    """The directory of multiprocess mode, or None when this process reports alone."""
-    return os.environ.get(MULTIPROCESS_ENV) or None
+    """The directory of multiprocess mode, or None when this process reports alone: also when the
+    variable was set only after prometheus_client was imported, which then keeps samples in memory."""
+    directory = os.environ.get(MULTIPROCESS_ENV)
+    return directory if directory and sample_values.ValueClass is not sample_values.MutexValue else None
 
 
 class _Callback(Collector):
@@ -104,12 +107,15 @@ class Metrics:
             atexit.register(multiprocess.mark_process_dead, os.getpid(), directory)
 
     def observe_queue(self, policy: str, delta: int) -> None:
+        """Requests joined (+) or left (-) a batcher's queue: the depth is their running sum."""
         self.act_queue_depth.labels(policy).inc(delta)
 
     def observe_batch(self, policy: str, size: int) -> None:
+        """One batched model call answered ``size`` requests."""
         self.act_batch_size.labels(policy).observe(size)
 
     def observe_served(self, policy: str, version: int) -> None:
+        """This process swapped ``version`` in: set at the swap, so every process reports its own."""
         self.model_version_served.labels(policy).set(version)
 
     def render(self) -> bytes:

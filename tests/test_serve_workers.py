@@ -178,5 +178,4 @@ def test_serve_workers_migrates_once_and_hands_uvicorn_the_factory(
     get_settings.cache_clear()  # what a fresh API process reads from the environment left for it
     app = serve_module.api_process()
     assert app.state.services.auth_enabled is False  # --dev-no-auth reached the processes
-    assert app.state.services.metrics.multiprocess
     assert migrated == [settings.database_url]  # by clare serve, once; not by each API process
