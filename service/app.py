@@ -8,7 +8,7 @@ from fastapi import FastAPI
 from starlette.types import Scope
 
 from service.api.deps import Services
-from service.api.middleware import BodyLimitMiddleware, LatencyMiddleware
+from service.api.middleware import BodyLimitMiddleware, LatencyMiddleware, UploadGateMiddleware
 from service.api.openapi import install_openapi, operation_id
 from service.api.routes import (
     act,
@@ -26,7 +26,7 @@ from service.api.routes import (
 from service.core.config import Settings
 from service.core.errors import install_error_handlers
 from service.core.logging import configure_logging
-from service.core.security import KeyCache
+from service.core.security import KeyCache, Role
 from service.dashboard import install as install_dashboard
 from service.jobs import InProcessStageQueue, StageQueue
 from service.metrics import Metrics
@@ -43,6 +43,19 @@ DEV_MODE_BANNER = """
 #  DEVELOPMENT MODE: authentication is OFF (--dev-no-auth).                    #
 #  Every request is treated as an admin. Never expose this server to a network. #
 ################################################################################"""
+
+
+def upload_role(scope: Scope) -> Role | None:
+    """The role an upload route needs (its body may be as large as ``max_upload_bytes``), or None for
+    every other request."""
+    if scope.get("method") != "POST":
+        return None
+    path = scope.get("path", "")
+    if path in ("/v1/policies/import", "/v1/pretraining"):
+        return Role.admin
+    if path.startswith("/v1/policies/") and path.endswith("/datasets"):
+        return Role.operator
+    return None
 
 
 def create_app(
@@ -95,13 +108,10 @@ def create_app(
     install_error_handlers(app)
 
     def body_limit(scope: Scope) -> int:
-        path = scope.get("path", "")
-        upload = scope.get("method") == "POST" and (
-            path.endswith("/datasets") or path in ("/v1/policies/import", "/v1/pretraining")
-        )
-        return settings.max_upload_bytes if upload else settings.max_request_bytes
+        return settings.max_upload_bytes if upload_role(scope) is not None else settings.max_request_bytes
 
     app.add_middleware(BodyLimitMiddleware, limit_for=body_limit)
+    app.add_middleware(UploadGateMiddleware, role_for=upload_role)
     app.add_middleware(LatencyMiddleware, metrics=metrics)
 
     app.include_router(health.router)

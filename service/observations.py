@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from PIL import Image, UnidentifiedImageError
+from PIL import Image, PngImagePlugin, UnidentifiedImageError
 from pydantic import ValidationError
 
 from clare.data.schema import STATE, TASK, FeatureSchema
@@ -24,6 +24,12 @@ from service.schemas.act import ActRequest
 JSON = "application/json"
 MSGPACK = "application/msgpack"
 MSGPACK_TYPES = frozenset({MSGPACK, "application/x-msgpack", "application/vnd.msgpack"})
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+# An observation's image metadata is never read: a PNG whose text chunks inflate past these is refused
+# (PIL raises ValueError) instead of growing the process by PIL's defaults of 1 MiB a chunk, 64 MiB in all.
+PngImagePlugin.MAX_TEXT_CHUNK = 64 << 10
+PngImagePlugin.MAX_TEXT_MEMORY = 256 << 10
 
 
 @dataclass
@@ -67,15 +73,21 @@ def decode(body: bytes, content_type: str | None, schema: FeatureSchema) -> Obse
     else:
         try:
             raw = json.loads(body)
-        except (json.JSONDecodeError, UnicodeDecodeError) as error:
-            raise _invalid("malformed_body", f"body is not valid JSON: {error}") from error
+        except (ValueError, RecursionError) as error:  # JSONDecodeError, UnicodeDecodeError, digit limits
+            raise _invalid("malformed_body", f"body is not valid JSON: {_reason(error)}") from error
     if not isinstance(raw, dict):
         raise _invalid("malformed_body", "the body must be an object with 'observation' and 'task'")
     arrays = raw.get("observation")
+    if not all(isinstance(key, str) for key in raw) or (
+        isinstance(arrays, dict) and not all(isinstance(key, str) for key in arrays)
+    ):
+        raise _invalid("validation_error", "every key of the body and of observation must be a string")
     try:
         # Validate everything except the arrays with the HTTP model; arrays are checked below.
         meta = ActRequest.model_validate({**raw, "observation": {}})
-    except ValidationError as error:
+    except (ValidationError, RecursionError) as error:
+        if isinstance(error, RecursionError):
+            raise _invalid("validation_error", "the body is nested too deeply") from error
         where = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in error.errors()[:5])
         raise _invalid("validation_error", where) from error
     if not isinstance(arrays, dict):
@@ -87,6 +99,13 @@ def decode(body: bytes, content_type: str | None, schema: FeatureSchema) -> Obse
         version=meta.version,
         seed=meta.seed,
     )
+
+
+def _reason(error: BaseException) -> str:
+    """A parser's complaint, short: RecursionError says nothing useful, digit limits say too much."""
+    if isinstance(error, RecursionError):
+        return "nested too deeply"
+    return str(error)[:200]
 
 
 def _state(arrays: dict[str, Any], schema: FeatureSchema) -> np.ndarray:
@@ -113,11 +132,18 @@ def _vector(arrays: dict[str, Any], key: str, dim: int) -> np.ndarray:
             isinstance(x, int | float) and not isinstance(x, bool) for x in _flat(value)
         ):
             raise _invalid("bad_dtype", f"{key} must be a list of numbers")
-        state = np.asarray(value, dtype=np.float64)
+        try:
+            state = np.asarray(value, dtype=np.float64)
+        except OverflowError as error:  # an integer beyond float64
+            raise _invalid("out_of_range", f"{key} holds a number beyond float32") from error
+        except ValueError as error:  # ragged, or nested past numpy's dimension limit
+            raise _invalid("bad_shape", f"{key} must be a flat list of {dim} numbers") from error
     if state.shape != (dim,):
         raise _invalid("bad_shape", f"{key} has shape {state.shape}, expected ({dim},)")
     if not np.isfinite(state).all():
         raise _invalid("non_finite", f"{key} contains NaN or inf")
+    if np.abs(state).max(initial=0.0) > FLOAT32_MAX:  # finite here, inf for the float32 model
+        raise _invalid("out_of_range", f"{key} holds a value beyond float32's range (±{FLOAT32_MAX:.3g})")
     return state
 
 
@@ -157,7 +183,10 @@ def _image(key: str, value: Any, height: int, width: int) -> np.ndarray:
         items = _flat(value)
         if not all(isinstance(x, int) and not isinstance(x, bool) and 0 <= x <= 255 for x in items):
             raise _invalid("bad_dtype", f"{key} as nested lists must hold integers 0..255")
-        value = np.asarray(value, dtype=np.uint8) if items else np.zeros((0,), np.uint8)
+        try:
+            value = np.asarray(value, dtype=np.uint8) if items else np.zeros((0,), np.uint8)
+        except ValueError as error:  # ragged, or nested past numpy's dimension limit
+            raise _invalid("bad_shape", f"{key} must be {height} x {width} x 3 nested lists") from error
     elif isinstance(value, np.ndarray):
         if value.dtype != np.uint8:
             raise _invalid("bad_dtype", f"{key} must be uint8, got dtype {value.dtype}")
@@ -170,7 +199,7 @@ def _image(key: str, value: Any, height: int, width: int) -> np.ndarray:
 
 def _decode_image(key: str, data: bytes, height: int, width: int) -> np.ndarray:
     try:
-        with Image.open(io.BytesIO(data)) as image:
+        with Image.open(io.BytesIO(data), formats=("PNG", "JPEG")) as image:
             # Check the header's size before decoding any pixels: no decompression bombs.
             if image.size != (width, height):
                 raise _invalid(
@@ -179,5 +208,6 @@ def _decode_image(key: str, data: bytes, height: int, width: int) -> np.ndarray:
             if image.format not in ("PNG", "JPEG"):
                 raise _invalid("bad_image", f"{key} is {image.format}; send PNG or JPEG")
             return np.asarray(image.convert("RGB"), dtype=np.uint8)
-    except (UnidentifiedImageError, OSError, Image.DecompressionBombError, SyntaxError) as error:
-        raise _invalid("bad_image", f"{key} could not be decoded as PNG or JPEG: {error}") from error
+    except (UnidentifiedImageError, OSError, Image.DecompressionBombError, SyntaxError, ValueError) as error:
+        # ValueError: PIL's refusal of metadata chunks that inflate past the limits above.
+        raise _invalid("bad_image", f"{key} could not be decoded as PNG or JPEG: {_reason(error)}") from error

@@ -15,11 +15,12 @@ from typing import Any
 import numpy as np
 import torch
 from sqlalchemy import select
+from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
 from clare.continual import ClarePolicy
 from clare.data.schema import FeatureSchema
-from service.core.errors import ApiError
+from service.core.errors import ApiError, registry_unreachable
 from service.registry.models import Policy
 from service.store import ArtifactStore
 from service.versions import VersionLoader, VersionNotFound
@@ -236,6 +237,18 @@ class ServingPool:
         now = time.monotonic()
         if cached is not None and not fresh and now - cached.read_at < self.refresh_s:
             return cached
+        try:
+            return self._read_info(name, now)
+        except SQLAlchemyError as error:
+            if cached is None or not registry_unreachable(error):
+                raise
+            # The registry is down: the versions this process has loaded keep serving, as last read.
+            log.warning(
+                "registry unreachable; serving %s as last read (version %s)", name, cached.current_version
+            )
+            return cached
+
+    def _read_info(self, name: str, now: float) -> PolicyInfo:
         with self.session_factory() as session:
             policy = session.scalars(select(Policy).where(Policy.name == name)).first()
             if policy is None:

@@ -14,6 +14,7 @@ upside down; a policy trained on them sees them that way).
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import tempfile
@@ -31,6 +32,7 @@ from clare.progress import progress_bar
 from clare.staging import make_readable
 
 DEFAULT_FPS = 20
+MAX_FPS = 10_000
 DEFAULT_MAX_BYTES = 8 << 30
 STATE_KEYS_ATTR = "clare_state_keys"
 _CAMERA_SUFFIXES = ("_rgb", "_image")
@@ -102,19 +104,25 @@ def read_hdf5(
     cameras: Sequence[str] | None = None,
     progress: bool = False,
     max_bytes: int = DEFAULT_MAX_BYTES,
+    max_ratio: float | None = None,
+    ratio_grace_bytes: int = 16 << 20,
 ) -> EpisodeDataset:
     """Read and validate a LIBERO / robomimic HDF5 file.
 
     The instruction is ``task`` if given, else the demo's ``language_instruction`` attribute, else
     LIBERO's ``problem_info``, else robomimic's ``env_args`` environment name (robomimic files
     carry no language). ``cameras`` selects cameras by name; ``max_bytes`` bounds what is loaded,
-    checked from the declared dataset shapes before anything is read.
+    checked from the declared dataset shapes before anything is read; with ``max_ratio`` they may also
+    declare at most that many times the file's size once past ``ratio_grace_bytes`` (an 8 KiB file
+    of unallocated chunks can declare gigabytes of fill values).
     """
     path = Path(path)
     try:
         file = h5py.File(path, "r")
     except OSError as error:
         raise DatasetError("corrupt_file", f"{path.name} is not a readable HDF5 file: {error}") from None
+    if max_ratio is not None:
+        max_bytes = min(max_bytes, max(int(max_ratio * path.stat().st_size), ratio_grace_bytes))
     try:
         with file:
             return _read(file, path.name, task, state_keys, cameras, progress, max_bytes)
@@ -151,7 +159,11 @@ def _read(
         for dataset in _datasets(demo, demo_name):
             total += dataset.size * dataset.dtype.itemsize
         if total > max_bytes:
-            raise DatasetError("too_large", f"{name} holds more than {max_bytes} bytes of demonstrations")
+            raise DatasetError(
+                "too_large",
+                f"{name} declares more than {max_bytes} bytes of demonstrations "
+                f"(the limit for a file of {file.id.get_filesize()} bytes)",
+            )
 
     episodes = [
         _read_demo(data[demo_name], demo_name, state_order, camera_map, task, problem_info, env_args)
@@ -196,10 +208,10 @@ def _read_demo(
     length = actions.shape[0]
     if length == 0:
         raise DatasetError("empty", f"{name} has no frames")
-    num_samples = demo.attrs.get("num_samples")
-    if num_samples is not None and int(num_samples) != length:
+    num_samples = _int_attr(demo.attrs, "num_samples", name)
+    if num_samples is not None and num_samples != length:
         raise DatasetError(
-            "corrupt_file", f"{name}: num_samples is {int(num_samples)} but actions has {length} rows"
+            "corrupt_file", f"{name}: num_samples is {num_samples} but actions has {length} rows"
         )
     obs = _child(demo, "obs", name, h5py.Group)
     parts = []
@@ -257,6 +269,33 @@ def _datasets(group: h5py.Group, where: str) -> list[h5py.Dataset]:
     return found
 
 
+def _int_attr(attrs: h5py.AttributeManager, key: str, where: str) -> int | None:
+    """An integer attribute, or None; a string, an array, a fraction or a non-finite number is refused."""
+    raw = attrs.get(key)
+    if raw is None:
+        return None
+    value = raw.item() if isinstance(raw, np.ndarray) and raw.size == 1 else raw
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and value.is_integer():
+        value = int(value)
+    if not isinstance(value, int) or isinstance(value, bool):
+        raise DatasetError("corrupt_file", f"{where}.attrs[{key!r}] is not an integer: {str(raw)[:40]}")
+    return value
+
+
+def _loads(text: str) -> Any:
+    """``json.loads``, with every way hostile text fails (nesting, digit limits) as JSONDecodeError."""
+    try:
+        return json.loads(text)
+    except RecursionError:
+        raise json.JSONDecodeError("nested too deeply", text[:40], 0) from None
+    except json.JSONDecodeError:
+        raise
+    except ValueError as error:  # integers past Python's digit limit
+        raise json.JSONDecodeError(str(error)[:120], text[:40], 0) from None
+
+
 def _json_attr(attrs: h5py.AttributeManager, key: str) -> dict[str, Any]:
     raw = attrs.get(key)
     if raw is None:
@@ -264,7 +303,7 @@ def _json_attr(attrs: h5py.AttributeManager, key: str) -> dict[str, Any]:
     if isinstance(raw, bytes):
         raw = raw.decode("utf-8", errors="replace")
     try:
-        value = json.loads(str(raw))
+        value = _loads(str(raw))
     except json.JSONDecodeError as error:
         raise DatasetError("corrupt_file", f"data.attrs[{key!r}] is not valid JSON: {error}") from None
     if not isinstance(value, dict):
@@ -277,8 +316,16 @@ def _fps(env_args: dict[str, Any]) -> int:
     value = kwargs.get("control_freq") if isinstance(kwargs, dict) else None
     if value is None:
         return DEFAULT_FPS
-    if not isinstance(value, int | float) or value <= 0 or int(value) != value:
-        raise DatasetError("corrupt_file", f"env_args control_freq {value!r} is not a positive integer")
+    if (
+        not isinstance(value, int | float)
+        or isinstance(value, bool)
+        or not math.isfinite(value)
+        or not 0 < value <= MAX_FPS
+        or int(value) != value
+    ):
+        raise DatasetError(
+            "corrupt_file", f"env_args control_freq {str(value)[:40]} is not an integer in 1..{MAX_FPS}"
+        )
     return int(value)
 
 
@@ -318,7 +365,7 @@ def _state_order(
 
 def _json_list(raw: Any) -> list[str]:
     try:
-        value = json.loads(raw.decode() if isinstance(raw, bytes) else str(raw))
+        value = _loads(raw.decode("utf-8", errors="replace") if isinstance(raw, bytes) else str(raw))
     except json.JSONDecodeError:
         value = None
     if not isinstance(value, list) or not all(isinstance(v, str) for v in value):

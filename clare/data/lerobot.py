@@ -56,6 +56,9 @@ _INDEX_FEATURES = {
 }
 _FLOAT_TYPES = {"float32": pa.float32(), "float64": pa.float64()}
 _IMAGE_FORMATS = {"PNG", "JPEG"}
+# Sanity bounds on what info.json may declare, checked before any array of that size is allocated.
+MAX_DIMENSION = 1 << 16
+MAX_FPS = 10_000
 
 
 # ----------------------------------------------------------------------------------------------- writing
@@ -453,8 +456,10 @@ def _read_json(path: Path, what: str) -> Any:
         raise DatasetError("corrupt_file", f"{what} is missing: not a LeRobot v3 dataset")
     try:
         return json.loads(path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise DatasetError("corrupt_file", f"{what} is not valid JSON: {error}") from None
+    except RecursionError:
+        raise DatasetError("corrupt_file", f"{what} is nested too deeply") from None
+    except ValueError as error:  # UnicodeDecodeError, JSONDecodeError, integers past the digit limit
+        raise DatasetError("corrupt_file", f"{what} is not valid JSON: {str(error)[:200]}") from None
 
 
 def _read_info(root: Path, state_keys: list[str], wanted_cameras: Sequence[str] | None) -> _Layout:
@@ -470,8 +475,10 @@ def _read_info(root: Path, state_keys: list[str], wanted_cameras: Sequence[str] 
     fps = info.get("fps")
     if isinstance(fps, float) and fps.is_integer():
         fps = int(fps)
-    if not isinstance(fps, int) or isinstance(fps, bool) or fps <= 0:
-        raise DatasetError("corrupt_file", f"{INFO_PATH} has no positive integer 'fps' (got {fps!r})")
+    if not isinstance(fps, int) or isinstance(fps, bool) or not 0 < fps <= MAX_FPS:
+        raise DatasetError(
+            "corrupt_file", f"{INFO_PATH} has no integer 'fps' in 1..{MAX_FPS} (got {str(fps)[:40]})"
+        )
     features: dict[str, Any] = info["features"]
     dims: dict[str, int] = {}
     dtypes: dict[str, str] = {}
@@ -578,8 +585,13 @@ def _ignored(features: dict[str, Any], used: list[str], cameras: set[str]) -> di
 
 def _shape(spec: dict[str, Any], name: str) -> tuple[int, ...]:
     shape = spec.get("shape")
-    if not isinstance(shape, list | tuple) or not all(isinstance(d, int) and d > 0 for d in shape):
-        raise DatasetError("schema_mismatch", f"feature {name!r} has an invalid shape {shape!r}")
+    if not isinstance(shape, list | tuple) or not all(
+        isinstance(d, int) and not isinstance(d, bool) and 0 < d <= MAX_DIMENSION for d in shape
+    ):
+        raise DatasetError(
+            "schema_mismatch",
+            f"feature {name!r} has an invalid shape {str(shape)[:80]} (sizes are 1..{MAX_DIMENSION})",
+        )
     return tuple(shape)
 
 
@@ -587,8 +599,8 @@ def _optional_int(info: dict[str, Any], key: str) -> int | None:
     value = info.get(key)
     if value is None:
         return None
-    if not isinstance(value, int) or value < 0:
-        raise DatasetError("corrupt_file", f"{INFO_PATH} has an invalid {key!r}: {value!r}")
+    if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+        raise DatasetError("corrupt_file", f"{INFO_PATH} has an invalid {key!r}: {str(value)[:40]}")
     return value
 
 
@@ -767,7 +779,7 @@ def _decode_images(
             raise DatasetError("corrupt_file", f"{where}: {name} frame {i} has no embedded image bytes")
         try:
             image = Image.open(BytesIO(data))
-        except (OSError, Image.DecompressionBombError) as error:
+        except (OSError, Image.DecompressionBombError, ValueError) as error:  # ValueError: metadata bombs
             raise DatasetError(
                 "corrupt_file", f"{where}: {name} frame {i} is not a readable image: {error}"
             ) from None

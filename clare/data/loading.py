@@ -34,6 +34,7 @@ class _Wanted:
     state_keys: Sequence[str] | None
     cameras: Sequence[str] | None
     progress: bool
+    limits: ArchiveLimits
 
 
 def load_dataset(
@@ -50,13 +51,15 @@ def load_dataset(
 
     ``schema``, a policy's, decides what is read: its state keys and its cameras. Without one,
     ``state_keys`` (default ``observation.state``) and ``cameras`` (default all; ``()`` reads none,
-    so no video is decoded) do. Archives are extracted with :func:`safe_extract` into a temporary
-    directory under ``workdir`` (the system's temporary directory by default) that is removed
-    afterwards; their content may sit at the top level or inside one top-level folder.
+    so no video is decoded) do. ``limits`` bound what an archive unpacks to and what a file's
+    declared shapes may make the reader load (an HDF5 file by the same ratio to its size). Archives
+    are extracted with :func:`safe_extract` into a temporary directory under ``workdir`` (the
+    system's temporary directory by default) that is removed afterwards; their content may sit at
+    the top level or inside one top-level folder.
     """
     if schema is not None:
         state_keys, cameras = schema.state_key_names, schema.camera_names
-    wanted = _Wanted(state_keys, cameras, progress)
+    wanted = _Wanted(state_keys, cameras, progress, limits or ArchiveLimits())
     path = Path(path)
     if not path.exists():
         raise DatasetError("corrupt_file", f"{path} does not exist")
@@ -80,7 +83,13 @@ def load_dataset(
 
 
 def _read_lerobot(root: Path, wanted: _Wanted) -> EpisodeDataset:
-    return read_lerobot(root, state_keys=wanted.state_keys, cameras=wanted.cameras, progress=wanted.progress)
+    return read_lerobot(
+        root,
+        state_keys=wanted.state_keys,
+        cameras=wanted.cameras,
+        progress=wanted.progress,
+        max_bytes=wanted.limits.max_total_bytes,
+    )
 
 
 def _read_hdf5(path: Path, wanted: _Wanted) -> EpisodeDataset:
@@ -91,7 +100,14 @@ def _read_hdf5(path: Path, wanted: _Wanted) -> EpisodeDataset:
             f"the state is built from {list(wanted.state_keys)}, but an HDF5 file has only {STATE!r}; "
             "upload a LeRobot v3 dataset with those keys",
         )
-    dataset = read_hdf5(path, progress=wanted.progress)
+    limits = wanted.limits
+    dataset = read_hdf5(
+        path,
+        progress=wanted.progress,
+        max_bytes=limits.max_total_bytes,
+        max_ratio=limits.max_ratio,
+        ratio_grace_bytes=limits.ratio_grace_bytes,
+    )
     if wanted.cameras is None:
         return dataset
     keep = set(wanted.cameras)

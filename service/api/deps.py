@@ -50,6 +50,27 @@ def get_session(svc: Services = Depends(services)) -> Iterator[Session]:
 _bearer = HTTPBearer(auto_error=False, description="An API key from `clare keys create --role R`.")
 
 
+async def authorize(svc: Services, scheme: str | None, key: str | None, role: Role) -> Principal:
+    """The caller of key ``key`` (sent as ``Authorization: <scheme> <key>``) if its role grants
+    ``role``, else the 401/403 ApiError; shared by the route dependency and the upload gate."""
+    if not svc.auth_enabled:
+        return DEV_PRINCIPAL
+    if scheme is None or scheme.lower() != "bearer" or not key:
+        raise ApiError(401, "missing_key", "send the API key as 'Authorization: Bearer <key>'")
+    principal = svc.keys.cached(key)
+    if principal is KeyCache.MISS:
+        principal = await run_in_threadpool(svc.keys.lookup, svc.session_factory, key)
+    if principal is None:
+        raise ApiError(401, "invalid_key", "the API key is unknown or revoked")
+    if not allows(principal.role, role):
+        raise ApiError(
+            403,
+            "forbidden",
+            f"a {principal.role.value} key may not do this; it needs the {role.value} role",
+        )
+    return principal
+
+
 def require(role: Role) -> Callable[..., Coroutine[Any, Any, Principal]]:
     """A dependency that admits callers whose key's role grants ``role`` (admin grants everything)."""
 
@@ -57,22 +78,9 @@ def require(role: Role) -> Callable[..., Coroutine[Any, Any, Principal]]:
         request: Request, credentials: HTTPAuthorizationCredentials | None = Depends(_bearer)
     ) -> Principal:
         svc: Services = request.app.state.services
-        if not svc.auth_enabled:
-            return DEV_PRINCIPAL
-        if credentials is None or credentials.scheme.lower() != "bearer" or not credentials.credentials:
-            raise ApiError(401, "missing_key", "send the API key as 'Authorization: Bearer <key>'")
-        principal = svc.keys.cached(credentials.credentials)
-        if principal is KeyCache.MISS:
-            principal = await run_in_threadpool(svc.keys.lookup, svc.session_factory, credentials.credentials)
-        if principal is None:
-            raise ApiError(401, "invalid_key", "the API key is unknown or revoked")
-        if not allows(principal.role, role):
-            raise ApiError(
-                403,
-                "forbidden",
-                f"a {principal.role.value} key may not do this; it needs the {role.value} role",
-            )
-        return principal
+        if credentials is None:
+            return await authorize(svc, None, None, role)
+        return await authorize(svc, credentials.scheme, credentials.credentials, role)
 
     check.__name__ = f"require_{role.value}"
     return check

@@ -1,4 +1,5 @@
-"""ASGI middleware: request body limits (declared and streamed) and per-route latency."""
+"""ASGI middleware: uploads authorised before their body is read, request body limits (declared and
+streamed) and per-route latency."""
 
 from __future__ import annotations
 
@@ -8,7 +9,9 @@ from collections.abc import Callable
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service.core.errors import error_body
+from service.api.deps import Services, authorize
+from service.core.errors import ApiError, error_body
+from service.core.security import Role
 from service.metrics import Metrics
 
 
@@ -16,11 +19,47 @@ class BodyTooLarge(Exception):
     """Raised from ``receive`` once the streamed body passes the limit."""
 
 
-async def _send_error(send: Send, status: int, code: str, message: str) -> None:
+async def _send_error(
+    send: Send, status: int, code: str, message: str, extra: list[tuple[bytes, bytes]] | None = None
+) -> None:
     body = json.dumps(error_body(code, message)).encode()
     headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
-    await send({"type": "http.response.start", "status": status, "headers": headers})
+    await send({"type": "http.response.start", "status": status, "headers": headers + (extra or [])})
     await send({"type": "http.response.body", "body": body})
+
+
+class UploadGateMiddleware:
+    """Answers an upload whose key is missing, wrong or under-privileged before one byte of its body
+    is read: FastAPI parses a multipart body, spooling it to disk, before any route dependency runs.
+    ``role_for(scope)`` names the role an upload needs, None for requests that are not uploads (the
+    route's own dependency checks those, and checks uploads again, from the key cache)."""
+
+    def __init__(self, app: ASGIApp, role_for: Callable[[Scope], Role | None]) -> None:
+        self.app = app
+        self.role_for = role_for
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        role = self.role_for(scope) if scope["type"] == "http" else None
+        if role is None:
+            await self.app(scope, receive, send)
+            return
+        svc: Services = scope["app"].state.services
+        header = _header(scope, b"authorization")
+        scheme, _, key = (header or "").partition(" ")
+        try:
+            await authorize(svc, scheme if header else None, key.strip() or None, role)
+        except ApiError as error:
+            extra = [(b"www-authenticate", b"Bearer")] if error.status == 401 else None
+            await _send_error(send, error.status, error.code, error.message, extra)
+            return
+        await self.app(scope, receive, send)
+
+
+def _header(scope: Scope, name: bytes) -> str | None:
+    for key, value in scope.get("headers", ()):
+        if key == name:
+            return value.decode("latin-1")
+    return None
 
 
 class BodyLimitMiddleware:

@@ -4,9 +4,11 @@ hashed on the way in."""
 from __future__ import annotations
 
 import hashlib
+import json
 import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from fastapi import UploadFile
 
@@ -54,3 +56,16 @@ def receive(upload: UploadFile, directory: Path) -> Received:
             size += len(chunk)
             out.write(chunk)
     return Received(path, digest.hexdigest(), size)
+
+
+def json_form_object(field: str, text: str) -> dict[str, Any]:
+    """A multipart field holding a JSON object; anything else, however hostile, is a 422 naming it."""
+    try:
+        value = json.loads(text)
+    except RecursionError as error:
+        raise ApiError(422, "validation_error", f"{field} is nested too deeply") from error
+    except ValueError as error:  # JSONDecodeError, and integers past Python's digit limit
+        raise ApiError(422, "validation_error", f"{field} is not JSON: {str(error)[:200]}") from error
+    if not isinstance(value, dict):
+        raise ApiError(422, "validation_error", f"{field} must be a JSON object")
+    return value

@@ -33,7 +33,11 @@ class Settings(BaseSettings):
     s3_endpoint_url: str = Field(default="", description="S3-compatible endpoint; empty means AWS.")
     s3_region: str = Field(default="us-east-1", description="Region of the S3 artifact store.")
     max_request_bytes: int = Field(default=16 << 20, gt=0, description="Body limit except uploads.")
-    max_upload_bytes: int = Field(default=4 << 30, gt=0, description="Body limit of dataset uploads.")
+    max_upload_bytes: int = Field(
+        default=1 << 30,
+        gt=0,
+        description="Body limit of dataset, checkpoint and pre-training uploads; larger only by choice.",
+    )
     dev_no_auth: bool = Field(default=False, description="Serve without API keys (development only).")
     stage_lease_s: float = Field(
         default=30.0, gt=0, description="How long a worker's claim on a policy lasts unless it renews it."

@@ -48,6 +48,7 @@ CATALOGUE: tuple[ErrorCode, ...] = (
     ErrorCode("bad_shape", 422, "a feature has the wrong shape"),
     ErrorCode("bad_image", 422, "an image cannot be decoded"),
     ErrorCode("non_finite", 422, "values contain NaN or inf"),
+    ErrorCode("out_of_range", 422, "a number is beyond what the model computes in (float32)"),
     ErrorCode("invalid_policy_config", 422, "a PolicyConfig or ClareConfig setting is rejected"),
     ErrorCode("invalid_checkpoint", 422, "the archive is not a loadable checkpoint or export"),
     ErrorCode("invalid_hyperparameters", 422, "a stage's ClareConfig overrides are rejected"),
@@ -68,6 +69,9 @@ CATALOGUE: tuple[ErrorCode, ...] = (
     ErrorCode("queue_unavailable", 503, "the job queue cannot be reached"),
     ErrorCode("model_unavailable", 503, "the version cannot be loaded right now"),
     ErrorCode("not_ready", 503, "the registry or store cannot be reached"),
+    ErrorCode(
+        "registry_unavailable", 503, "the registry database cannot be reached right now; retry (Retry-After)"
+    ),
 )
 
 BY_CODE = {entry.code: entry for entry in CATALOGUE}

@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import logging
+import re
 from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from sqlalchemy.exc import DBAPIError, InterfaceError, OperationalError
+from sqlalchemy.exc import TimeoutError as PoolTimeout
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 from clare.data import DatasetError
 
@@ -40,8 +44,38 @@ class ApiError(Exception):
         self.message = message
 
 
+# An absolute path of two or more components: a file on the server (API routes are kept, below).
+_PATH = re.compile(r"(?<![\w.:/~-])/(?:[^\s'\"()<>,;:/]+/)+[^\s'\"()<>,;:/]*")
+_ROUTES = ("/v1/", "/dashboard", "/healthz", "/readyz", "/metrics", "/docs", "/openapi.json")
+_METHODS = ("DELETE", "GET", "PATCH", "POST", "PUT")
+# How many seconds a client should wait before retrying a 503 of an unreachable registry.
+RETRY_AFTER_S = 5
+
+
+def scrub_paths(message: str) -> str:
+    """``message`` with every server file path replaced by its last component: a reader's or
+    parser's complaint names the file the client sent, never where the server keeps it."""
+
+    def keep_name(match: re.Match[str]) -> str:
+        path = match.group(0)
+        if path.startswith(_ROUTES):
+            return path
+        return path.rstrip("/").rsplit("/", 1)[-1] or path
+
+    return _PATH.sub(keep_name, message)
+
+
+def registry_unreachable(error: BaseException) -> bool:
+    """True for a database error that says the registry cannot be reached (down, restarting, the
+    connection cut or the pool exhausted), as opposed to a query the database refused."""
+    if isinstance(error, OperationalError | InterfaceError | PoolTimeout):
+        return True
+    return isinstance(error, DBAPIError) and bool(error.connection_invalidated)
+
+
 def error_body(code: str, message: str) -> dict[str, Any]:
-    return {"error": {"code": code, "message": message}}
+    """The one error shape; the message never carries a server path."""
+    return {"error": {"code": code, "message": scrub_paths(message)}}
 
 
 def error_response(
@@ -56,6 +90,18 @@ def _describe(errors: list[Any]) -> str:
         where = ".".join(str(p) for p in error.get("loc", ()) if p != "body")
         parts.append(f"{where or 'body'}: {error.get('msg', 'invalid')}")
     return "; ".join(parts)
+
+
+def allowed_methods(request: Request) -> list[str]:
+    """Every method some route takes at the request's path: the router names only the first route
+    whose path matched (``POST /v1/policies``), although another takes GET there."""
+    routes = request.app.router.routes
+    methods = [
+        method
+        for method in _METHODS
+        if any(route.matches({**request.scope, "method": method})[0] == Match.FULL for route in routes)
+    ]
+    return [*methods, "HEAD"] if "GET" in methods else methods
 
 
 def install_error_handlers(app: FastAPI) -> None:
@@ -73,9 +119,28 @@ def install_error_handlers(app: FastAPI) -> None:
         return error_response(422, "validation_error", _describe(list(error.errors())))
 
     @app.exception_handler(StarletteHTTPException)
-    async def _http_error(_request: Request, error: StarletteHTTPException) -> JSONResponse:
+    async def _http_error(request: Request, error: StarletteHTTPException) -> JSONResponse:
         code = _HTTP_CODES.get(error.status_code, "http_error")
-        return error_response(error.status_code, code, str(error.detail))
+        headers = dict(error.headers or {})  # WWW-Authenticate on a 401, the router's Allow on a 405
+        if error.status_code == 405:
+            headers["Allow"] = ", ".join(allowed_methods(request))
+        return error_response(error.status_code, code, str(error.detail), headers or None)
+
+    @app.exception_handler(DBAPIError)
+    @app.exception_handler(PoolTimeout)
+    async def _registry_down(request: Request, error: Exception) -> JSONResponse:
+        if not registry_unreachable(error):
+            return await _unexpected(request, error)
+        # The registry (or the connection to it) failed: retryable, and no bug of the request's.
+        log.warning(
+            "registry unavailable on %s %s: %s", request.method, request.url.path, type(error).__name__
+        )
+        return error_response(
+            503,
+            "registry_unavailable",
+            "the registry database cannot be reached; retry shortly",
+            {"Retry-After": str(RETRY_AFTER_S)},
+        )
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, error: Exception) -> JSONResponse:

@@ -12,8 +12,10 @@ from enum import StrEnum
 from typing import Any
 
 from sqlalchemy import select
+from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session
 
+from service.core.errors import registry_unreachable
 from service.registry.base import utcnow
 from service.registry.models import ApiKey
 
@@ -93,15 +95,25 @@ class KeyCache:
         return self.MISS
 
     def lookup(self, session_factory: Callable[[], Session], key: str) -> Principal | None:
+        """The key's principal from the registry. While the registry cannot be reached, a key this
+        process has admitted before is admitted as it was (robots keep acting through an outage); any
+        other key gets the database's error, which the API answers with a retryable 503."""
         digest = hash_key(key)
         now = time.monotonic()
-        with session_factory() as session:
-            row = session.scalars(select(ApiKey).where(ApiKey.key_hash == digest)).first()
-            principal = (
-                Principal(key_id=row.id, role=Role(row.role), name=row.name or row.prefix)
-                if row is not None and row.revoked_at is None
-                else None
-            )
+        try:
+            with session_factory() as session:
+                row = session.scalars(select(ApiKey).where(ApiKey.key_hash == digest)).first()
+                principal = (
+                    Principal(key_id=row.id, role=Role(row.role), name=row.name or row.prefix)
+                    if row is not None and row.revoked_at is None
+                    else None
+                )
+        except SQLAlchemyError as error:
+            with self._lock:
+                known = self._entries.get(digest)
+            if known is None or known[1] is None or not registry_unreachable(error):
+                raise
+            return known[1]
         with self._lock:
             if len(self._entries) > 10_000:
                 self._entries.clear()

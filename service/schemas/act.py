@@ -6,6 +6,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from service.schemas.common import DB_INT_MAX, SEED_MAX
 from service.schemas.records import LayerRouting
 
 
@@ -30,8 +31,12 @@ class ActRequest(BaseModel):
 
     observation: dict[str, Any]
     task: str = Field(min_length=1, max_length=1000)
-    version: int | None = Field(default=None, ge=0, description="Pin a model version; default: newest.")
-    seed: int | None = Field(default=None, ge=0, description="Seeds the noise: same seed, same chunk.")
+    version: int | None = Field(
+        default=None, ge=0, le=DB_INT_MAX, description="Pin a model version; default: newest."
+    )
+    seed: int | None = Field(
+        default=None, ge=0, le=SEED_MAX, description="Seeds the noise: same seed, same chunk."
+    )
 
 
 class Timing(BaseModel):

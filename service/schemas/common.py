@@ -1,11 +1,24 @@
-"""Shapes shared by every route: the error body."""
+"""Shapes shared by every route: the error body, and the bounds of ids, versions and seeds."""
 
 from __future__ import annotations
 
 from datetime import UTC, datetime
 from typing import Annotated
 
-from pydantic import AfterValidator, BaseModel, ConfigDict
+from fastapi import Path
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+
+# The registry's integer columns are 32-bit on PostgreSQL: an id or version past this cannot exist, and
+# asking the database about it is an error there (and on SQLite past 64 bits), so the edge refuses it.
+DB_INT_MAX = 2**31 - 1
+# torch's generators take seeds below 2**64; one bound for every seed keeps them all representable.
+SEED_MAX = 2**63 - 1
+
+DbId = Annotated[int, Field(ge=0, le=DB_INT_MAX)]
+Seed = Annotated[int, Field(ge=0, le=SEED_MAX)]
+# A path's id or number: anything the column could hold (a negative one is simply not found), nothing
+# beyond (a 422 validation_error, never a database error).
+PathId = Annotated[int, Path(ge=-DB_INT_MAX - 1, le=DB_INT_MAX)]
 
 
 def _as_utc(value: datetime) -> datetime:

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pydantic import BaseModel, ConfigDict, Field
 
 from service.evaluations import MAX_ROLLOUTS
-from service.schemas.common import UtcDatetime
+from service.schemas.common import DB_INT_MAX, SEED_MAX, UtcDatetime
 
 
 class EvaluationCreate(BaseModel):
@@ -13,10 +13,12 @@ class EvaluationCreate(BaseModel):
         extra="forbid", json_schema_extra={"examples": [{"rollouts": 20, "max_steps": 300}]}
     )
 
-    version: int | None = Field(None, ge=1, description="Version to evaluate; the current one by default.")
+    version: int | None = Field(
+        None, ge=1, le=DB_INT_MAX, description="Version to evaluate; the current one by default."
+    )
     rollouts: int = Field(10, ge=1, le=MAX_ROLLOUTS, description="Episodes per task, on fixed seeds.")
     max_steps: int = Field(300, ge=1, le=500, description="Simulator steps per episode.")
-    seed: int = Field(0, ge=0, description="Seed of the policy's sampling noise.")
+    seed: int = Field(0, ge=0, le=SEED_MAX, description="Seed of the policy's sampling noise.")
 
 
 class EvaluatedTask(BaseModel):

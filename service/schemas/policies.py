@@ -6,7 +6,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.schemas.common import UtcDatetime
+from service.schemas.common import SEED_MAX, UtcDatetime
 
 NAME_PATTERN = r"^[a-z0-9][a-z0-9._-]{0,127}$"
 
@@ -56,7 +56,7 @@ class PolicyCreate(BaseModel):
     overrides: dict[str, Any] = Field(default_factory=dict, description="PolicyConfig fields to change.")
     clare_preset: Literal["small", "paper"] = "small"
     clare_overrides: dict[str, Any] = Field(default_factory=dict, description="ClareConfig fields to change.")
-    seed: int = Field(default=0, description="Seed of the base model's initialisation.")
+    seed: int = Field(default=0, ge=0, le=SEED_MAX, description="Seed of the base model's initialisation.")
 
 
 class PolicyOut(BaseModel):

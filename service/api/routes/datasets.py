@@ -21,7 +21,7 @@ from service.api.uploads import dataset_format, receive
 from service.core.errors import ApiError
 from service.core.security import Principal, Role
 from service.registry.models import Dataset
-from service.schemas.common import error_responses
+from service.schemas.common import PathId, error_responses
 from service.schemas.datasets import DatasetOut
 
 router = APIRouter(prefix="/v1/policies/{policy}/datasets", tags=["datasets"])
@@ -148,7 +148,7 @@ def list_datasets(
 )
 def get_dataset(
     policy: str,
-    dataset_id: int,
+    dataset_id: PathId,
     session: Session = Depends(get_session),
     _: Principal = Depends(require(Role.viewer)),
 ) -> DatasetOut:

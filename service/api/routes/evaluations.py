@@ -16,7 +16,7 @@ from service.jobs import EvaluationRequest
 from service.registry import jobs
 from service.registry.jobs import JobKind, JobStatus
 from service.registry.models import Evaluation, Job
-from service.schemas.common import error_responses
+from service.schemas.common import PathId, error_responses
 from service.schemas.evaluations import EvaluatedTask, EvaluationCreate, EvaluationJobOut, EvaluationJobStatus
 from service.schemas.modules import EvaluationOut
 
@@ -87,7 +87,7 @@ def create_evaluation(
 )
 def get_evaluation_job(
     policy: str,
-    job_id: int,
+    job_id: PathId,
     session: Session = Depends(get_session),
     _: Principal = Depends(require(Role.viewer)),
 ) -> EvaluationJobStatus:

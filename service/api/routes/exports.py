@@ -16,7 +16,7 @@ from service.api.deps import Services, audit, get_session, policy_by_name, requi
 from service.core.errors import ApiError
 from service.core.security import Principal, Role
 from service.exports import build_export, export_filename
-from service.schemas.common import error_responses
+from service.schemas.common import PathId, error_responses
 from service.versions import IncompleteVersion, VersionNotFound
 
 router = APIRouter(prefix="/v1/policies/{policy}/versions", tags=["policies"])
@@ -37,7 +37,7 @@ router = APIRouter(prefix="/v1/policies/{policy}/versions", tags=["policies"])
 )
 def export_version(
     policy: str,
-    version: int,
+    version: PathId,
     session: Session = Depends(get_session),
     svc: Services = Depends(services),
     principal: Principal = Depends(require(Role.operator)),

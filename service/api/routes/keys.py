@@ -10,7 +10,7 @@ from service.api.deps import Services, audit, get_session, require, services
 from service.core.errors import ApiError
 from service.core.security import Principal, Role, create_api_key, revoke_api_key
 from service.registry.models import ApiKey
-from service.schemas.common import error_responses
+from service.schemas.common import PathId, error_responses
 from service.schemas.keys import KeyCreate, KeyCreated, KeyOut
 
 router = APIRouter(prefix="/v1/keys", tags=["keys"])
@@ -45,7 +45,7 @@ def list_keys(
     "/{key_id}", response_model=KeyOut, summary="Revoke an API key", responses=error_responses(401, 403, 404)
 )
 def revoke_key(
-    key_id: int,
+    key_id: PathId,
     session: Session = Depends(get_session),
     svc: Services = Depends(services),
     principal: Principal = Depends(require(Role.admin)),

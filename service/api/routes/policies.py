@@ -3,7 +3,6 @@ them, read one."""
 
 from __future__ import annotations
 
-import json
 import re
 import shutil
 import tempfile
@@ -23,10 +22,11 @@ from clare.policy import PolicyConfig
 from clare.policy.modeling import CONFIG_NAME
 from service.api.deps import Services, audit, get_session, policy_by_name, require, services
 from service.api.openapi import multipart_example
-from service.api.uploads import receive
+from service.api.uploads import json_form_object, receive
 from service.core.errors import ApiError
 from service.core.security import Principal, Role
 from service.exports import ExportError, export_root, import_export
+from service.model_limits import check_served_config, check_uploaded_configs
 from service.registry.models import Policy
 from service.schemas.common import error_responses
 from service.schemas.policies import NAME_PATTERN, PolicyCreate, PolicyOut
@@ -35,11 +35,16 @@ from service.store import put_directory
 router = APIRouter(prefix="/v1/policies", tags=["policies"])
 
 
+# What a configuration rejected by the model's constructors raises: its own checks (ValueError,
+# TypeError), torch's (RuntimeError: negative sizes), arithmetic on huge numbers (OverflowError).
+_CONFIG_ERRORS = (ValueError, TypeError, RuntimeError, OverflowError, IndexError, KeyError)
+
+
 def _clare_config(preset: str, overrides: dict[str, Any]) -> ClareConfig:
     try:
         return ClareConfig.preset(preset, **overrides)
-    except (ValueError, TypeError) as error:
-        raise ApiError(422, "invalid_policy_config", str(error)) from error
+    except _CONFIG_ERRORS as error:
+        raise ApiError(422, "invalid_policy_config", str(error)[:500]) from error
 
 
 def _new_base(body: PolicyCreate) -> ClarePolicy:
@@ -53,9 +58,13 @@ def _new_base(body: PolicyCreate) -> ClarePolicy:
             state_keys=tuple(body.feature_schema.state_keys),
         )
         config = PolicyConfig.preset(body.preset, schema, **body.overrides)
+    except _CONFIG_ERRORS as error:  # the model's own checks name the bad setting
+        raise ApiError(422, "invalid_policy_config", str(error)[:500]) from error
+    check_served_config(config.to_dict())
+    try:
         return new_base(config, clare_config, seed=body.seed)
-    except (ValueError, TypeError) as error:  # the model's own checks name the bad setting
-        raise ApiError(422, "invalid_policy_config", str(error)) from error
+    except _CONFIG_ERRORS as error:
+        raise ApiError(422, "invalid_policy_config", str(error)[:500]) from error
 
 
 def _import_base(
@@ -194,12 +203,7 @@ def import_policy(
     principal: Principal = Depends(require(Role.admin)),
 ) -> Policy:
     _check_new_name(session, name)
-    try:
-        overrides = json.loads(clare_overrides)
-    except json.JSONDecodeError as error:
-        raise ApiError(422, "validation_error", f"clare_overrides is not JSON: {error}") from error
-    if not isinstance(overrides, dict):
-        raise ApiError(422, "validation_error", "clare_overrides must be a JSON object")
+    overrides = json_form_object("clare_overrides", clare_overrides)
     filename = file.filename or "upload"
     if archive_kind(Path(filename.lower())) is None:
         raise ApiError(
@@ -209,6 +213,7 @@ def import_policy(
     try:
         archive = receive(file, scratch).path
         extracted = safe_extract(archive, scratch / "content")
+        check_uploaded_configs(extracted)
         exported = export_root(extracted)
         if exported is not None:
             return _record_export(session, svc, principal, name, description or None, exported)

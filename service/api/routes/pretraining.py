@@ -4,12 +4,11 @@ base. The datasets are read and checked here, before the job is queued; a worker
 
 from __future__ import annotations
 
-import json
 import logging
 import shutil
 import tempfile
 from pathlib import Path
-from typing import Any, Literal
+from typing import Literal
 
 from fastapi import APIRouter, Depends, File, Form, UploadFile, status
 from sqlalchemy import select
@@ -18,30 +17,20 @@ from sqlalchemy.orm import Session
 from clare.data.archive import archive_kind
 from service.api.deps import Services, audit, get_session, require, services
 from service.api.openapi import multipart_example
-from service.api.uploads import dataset_format, receive
+from service.api.uploads import dataset_format, json_form_object, receive
 from service.core.errors import ApiError
 from service.core.security import Principal, Role
 from service.pretraining import PlanError, PretrainingPlan, StoredDataset, check_plan
 from service.registry import jobs
 from service.registry.jobs import JobKind, JobStatus
 from service.registry.models import Job, Policy
-from service.schemas.common import error_responses
+from service.schemas.common import SEED_MAX, PathId, error_responses
 from service.schemas.policies import NAME_PATTERN
 from service.schemas.pretraining import PretrainingDataset, PretrainingOut
 from service.schemas.records import StageProgressOut
 
 router = APIRouter(prefix="/v1/pretraining", tags=["pretraining"])
 log = logging.getLogger("clare.service.pretraining")
-
-
-def _json_object(field: str, text: str) -> dict[str, Any]:
-    try:
-        value = json.loads(text)
-    except json.JSONDecodeError as error:
-        raise ApiError(422, "validation_error", f"{field} is not JSON: {error}") from error
-    if not isinstance(value, dict):
-        raise ApiError(422, "validation_error", f"{field} must be a JSON object")
-    return value
 
 
 def _check_name(session: Session, name: str) -> None:
@@ -122,7 +111,7 @@ def start_pretraining(
     steps: int = Form(3000, ge=1, le=1_000_000),
     batch_size: int = Form(64, ge=1, le=4096),
     lr: float = Form(3e-4, gt=0, le=1.0),
-    seed: int = Form(0, ge=0),
+    seed: int = Form(0, ge=0, le=SEED_MAX),
     checkpoint_every: int = Form(500, ge=1),
     session: Session = Depends(get_session),
     svc: Services = Depends(services),
@@ -134,9 +123,9 @@ def start_pretraining(
         datasets=(),
         description=description,
         preset=preset,
-        overrides=_json_object("overrides", overrides),
+        overrides=json_form_object("overrides", overrides),
         clare_preset=clare_preset,
-        clare_overrides=_json_object("clare_overrides", clare_overrides),
+        clare_overrides=json_form_object("clare_overrides", clare_overrides),
         obs=obs,
         state_keys=tuple(key.strip() for key in state_keys.split(",") if key.strip()),
         steps=steps,
@@ -191,7 +180,7 @@ def start_pretraining(
     responses=error_responses(401, 403, 404),
 )
 def get_pretraining(
-    job_id: int, session: Session = Depends(get_session), _: Principal = Depends(require(Role.viewer))
+    job_id: PathId, session: Session = Depends(get_session), _: Principal = Depends(require(Role.viewer))
 ) -> PretrainingOut:
     job = session.get(Job, job_id)
     if job is None or job.kind != JobKind.PRETRAINING:

@@ -16,7 +16,7 @@ from service.core.security import Principal, Role
 from service.registry import lifecycle
 from service.registry.lifecycle import StageStatus
 from service.registry.models import Dataset, Stage
-from service.schemas.common import error_responses
+from service.schemas.common import PathId, error_responses
 from service.schemas.stages import StageCreate, StageOut
 
 router = APIRouter(prefix="/v1/policies/{policy}/stages", tags=["stages"])
@@ -102,7 +102,10 @@ def list_stages(
 
 @router.get("/{n}", response_model=StageOut, summary="Read stage n", responses=error_responses(401, 403, 404))
 def get_stage(
-    policy: str, n: int, session: Session = Depends(get_session), _: Principal = Depends(require(Role.viewer))
+    policy: str,
+    n: PathId,
+    session: Session = Depends(get_session),
+    _: Principal = Depends(require(Role.viewer)),
 ) -> Stage:
     row = policy_by_name(session, policy)
     stage = session.scalars(select(Stage).where(Stage.policy_id == row.id, Stage.index == n)).first()
@@ -121,7 +124,7 @@ def get_stage(
 )
 def cancel_stage(
     policy: str,
-    n: int,
+    n: PathId,
     session: Session = Depends(get_session),
     principal: Principal = Depends(require(Role.operator)),
 ) -> Stage:
