@@ -8,7 +8,12 @@ from fastapi import FastAPI
 from starlette.types import Scope
 
 from service.api.deps import Services
-from service.api.middleware import BodyLimitMiddleware, LatencyMiddleware, UploadGateMiddleware
+from service.api.middleware import (
+    BodyLimitMiddleware,
+    HostAndHeadersMiddleware,
+    LatencyMiddleware,
+    UploadGateMiddleware,
+)
 from service.api.openapi import install_openapi, operation_id
 from service.api.routes import (
     act,
@@ -112,6 +117,7 @@ def create_app(
 
     app.add_middleware(BodyLimitMiddleware, limit_for=body_limit)
     app.add_middleware(UploadGateMiddleware, role_for=upload_role)
+    app.add_middleware(HostAndHeadersMiddleware, trusted=settings.trusted_host_list)
     app.add_middleware(LatencyMiddleware, metrics=metrics)
 
     app.include_router(health.router)

@@ -1,5 +1,5 @@
-"""ASGI middleware: uploads authorised before their body is read, request body limits (declared and
-streamed) and per-route latency."""
+"""ASGI middleware: trusted hosts and security headers, uploads authorised before their body is read,
+request body limits (declared and streamed) and per-route latency."""
 
 from __future__ import annotations
 
@@ -26,6 +26,46 @@ async def _send_error(
     headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
     await send({"type": "http.response.start", "status": status, "headers": headers + (extra or [])})
     await send({"type": "http.response.body", "body": body})
+
+
+class HostAndHeadersMiddleware:
+    """Refuses a Host header outside ``trusted`` (400 ``untrusted_host``; ``*`` trusts any, and
+    ``*.example.com`` its subdomains) and gives every response ``X-Content-Type-Options: nosniff`` and,
+    unless the route chose its own, ``Cache-Control: no-store``: answers carry keys, models and
+    private data that no shared cache may keep."""
+
+    def __init__(self, app: ASGIApp, trusted: list[str]) -> None:
+        self.app = app
+        self.trusted = trusted
+
+    def _trusts(self, host: str) -> bool:
+        name = host.rsplit(":", 1)[0] if not host.endswith("]") else host
+        name = name.lower()
+        return any(
+            pattern == "*" or pattern == name or (pattern.startswith("*.") and name.endswith(pattern[1:]))
+            for pattern in self.trusted
+        )
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+
+        async def with_headers(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                headers = list(message.get("headers", []))
+                names = {name.lower() for name, _ in headers}
+                headers.append((b"x-content-type-options", b"nosniff"))
+                if b"cache-control" not in names:
+                    headers.append((b"cache-control", b"no-store"))
+                message = {**message, "headers": headers}
+            await send(message)
+
+        if not self._trusts(_header(scope, b"host") or ""):
+            message = "the Host header names no host this API serves"
+            await _send_error(with_headers, 400, "untrusted_host", message)
+            return
+        await self.app(scope, receive, with_headers)
 
 
 class UploadGateMiddleware:

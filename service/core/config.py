@@ -39,6 +39,11 @@ class Settings(BaseSettings):
         description="Body limit of dataset, checkpoint and pre-training uploads; larger only by choice.",
     )
     dev_no_auth: bool = Field(default=False, description="Serve without API keys (development only).")
+    trusted_hosts: str = Field(
+        default="*",
+        description="Comma-separated Host header values the API answers (`*.example.com` matches "
+        "subdomains); `*`, the default, answers any. Others get 400 untrusted_host.",
+    )
     stage_lease_s: float = Field(
         default=30.0, gt=0, description="How long a worker's claim on a policy lasts unless it renews it."
     )
@@ -64,6 +69,11 @@ class Settings(BaseSettings):
         if self.artifact_root is None:
             self.artifact_root = data_dir / "artifacts"
         return self
+
+    @property
+    def trusted_host_list(self) -> list[str]:
+        """``trusted_hosts`` as a list of patterns, lower case."""
+        return [host.strip().lower() for host in self.trusted_hosts.split(",") if host.strip()]
 
     @property
     def is_embedded(self) -> bool:

@@ -18,6 +18,7 @@ class ErrorCode:
 
 CATALOGUE: tuple[ErrorCode, ...] = (
     ErrorCode("bad_request", 400, "the request could not be parsed (e.g. a malformed multipart body)"),
+    ErrorCode("untrusted_host", 400, "the Host header is not one of CLARE_TRUSTED_HOSTS"),
     ErrorCode("missing_key", 401, "no `Authorization: Bearer <key>` header"),
     ErrorCode("invalid_key", 401, "the API key is unknown or revoked"),
     ErrorCode("unauthorized", 401, "not authenticated"),

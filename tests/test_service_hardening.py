@@ -1,0 +1,169 @@
+"""The API's defences outside the decoders: uploads refused before their body is read, trusted hosts,
+security headers, server paths kept out of messages, and a registry outage answered with a retryable
+503 while act keeps serving from what the process already holds."""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+from sqlalchemy.exc import OperationalError
+
+from service.app import create_app
+from service.core.config import Settings
+from service.core.errors import scrub_paths
+from tests.test_service_support import (
+    STATE_SCHEMA,
+    Api,
+    api_fixture,  # noqa: F401  (fixture)
+    make_api,
+)
+
+STATE = [0.1, -0.2, 0.3, 0.0]
+
+
+def _asgi_post(app: Any, path: str, headers: list[tuple[bytes, bytes]]) -> tuple[int, int]:
+    """POST ``path`` straight through ASGI; the answer's status and how often the app pulled the body."""
+    pulls = 0
+    status = 0
+
+    async def receive() -> dict[str, Any]:
+        nonlocal pulls
+        pulls += 1
+        return {"type": "http.request", "body": b"x" * 1024, "more_body": pulls < 1000}
+
+    async def send(message: dict[str, Any]) -> None:
+        nonlocal status
+        if message["type"] == "http.response.start":
+            status = message["status"]
+
+    scope = {
+        "type": "http",
+        "asgi": {"version": "3.0"},
+        "http_version": "1.1",
+        "method": "POST",
+        "scheme": "http",
+        "path": path,
+        "raw_path": path.encode(),
+        "root_path": "",
+        "query_string": b"",
+        "headers": [
+            (b"host", b"testserver"),
+            (b"content-type", b"multipart/form-data; boundary=x"),
+            *headers,
+        ],
+        "client": ("127.0.0.1", 1),
+        "server": ("testserver", 80),
+    }
+    asyncio.run(app(scope, receive, send))
+    return status, pulls
+
+
+@pytest.mark.parametrize(
+    ("path", "role", "status"),
+    [
+        ("/v1/policies/arm/datasets", None, 401),
+        ("/v1/policies/arm/datasets", "wrong", 401),
+        ("/v1/policies/arm/datasets", "viewer", 403),
+        ("/v1/policies/arm/datasets", "robot", 403),
+        ("/v1/policies/import", "operator", 403),
+        ("/v1/pretraining", "viewer", 403),
+        ("/v1/pretraining", None, 401),
+    ],
+)
+def test_an_upload_without_the_right_key_is_answered_before_its_body_is_read(
+    api: Api, path: str, role: str | None, status: int
+) -> None:
+    if role is None:
+        headers = []
+    else:
+        key = "not-a-key" if role == "wrong" else api.keys[role]
+        headers = [(b"authorization", f"Bearer {key}".encode())]
+    assert _asgi_post(api.app, path, headers) == (status, 0)
+
+
+def test_an_authorised_upload_is_read(api: Api) -> None:
+    headers = [(b"authorization", f"Bearer {api.keys['operator']}".encode())]
+    status, pulls = _asgi_post(api.app, "/v1/policies/arm/datasets", headers)
+    assert pulls > 0 and 400 <= status < 500  # read, then refused: there is no such policy
+
+
+def test_untrusted_hosts_are_refused_and_every_answer_has_the_security_headers(settings: Settings) -> None:
+    trusted = settings.model_copy(update={"trusted_hosts": "api.example.com, *.internal"})
+    for api in make_api(trusted):
+        ok = api.client.get("/healthz", headers={"Host": "api.example.com"})
+        sub = api.client.get("/healthz", headers={"Host": "clare.internal:8000"})
+        bad = api.client.get("/healthz", headers={"Host": "evil.example.org"})
+        assert (ok.status_code, sub.status_code) == (200, 200)
+        assert bad.status_code == 400 and bad.json()["error"]["code"] == "untrusted_host"
+        for response in (ok, bad):
+            assert response.headers["X-Content-Type-Options"] == "nosniff"
+            assert response.headers["Cache-Control"] == "no-store"
+
+
+def test_any_host_is_answered_by_default(api: Api) -> None:
+    response = api.client.get("/healthz", headers={"Host": "whatever.example"})
+    assert response.status_code == 200 and response.headers["Cache-Control"] == "no-store"
+
+
+@pytest.mark.parametrize(
+    ("message", "expected"),
+    [
+        (
+            "Could not open '/srv/clare/tmp/upload-x/data/file-000.parquet'",
+            "Could not open 'file-000.parquet'",
+        ),
+        ("/tmp/a/b.hdf5 cannot be read", "b.hdf5 cannot be read"),
+        ("send application/json or application/msgpack", "send application/json or application/msgpack"),
+        ("see GET /v1/policies/arm/stages", "see GET /v1/policies/arm/stages"),
+        ("a/b/c is relative", "a/b/c is relative"),
+    ],
+)
+def test_server_paths_are_scrubbed_from_messages(message: str, expected: str) -> None:
+    assert scrub_paths(message) == expected
+
+
+class _Down:
+    """A session factory for a registry that cannot be reached."""
+
+    def __call__(self) -> Any:
+        raise OperationalError("SELECT 1", {}, Exception("connection refused"))
+
+
+@pytest.fixture
+def outage_api(api: Api) -> Iterator[tuple[Api, Any]]:
+    svc = api.app.state.services
+    api.create_policy("arm", STATE_SCHEMA)
+    yield api, svc
+
+
+def test_a_registry_outage_is_a_retryable_503_and_act_keeps_serving(outage_api: tuple[Api, Any]) -> None:
+    api, svc = outage_api
+    body = {"observation": {"observation.state": STATE}, "task": "push", "seed": 1}
+    before = api.request("POST", "/v1/policies/arm/act", role="robot", json=body)
+    assert before.status_code == 200
+    healthy = (svc.session_factory, svc.pool.session_factory, svc.pool.refresh_s)
+    svc.session_factory = svc.pool.session_factory = _Down()
+    svc.pool.refresh_s = 0.0  # every act asks the registry again, and finds it down
+    try:
+        during = api.request("POST", "/v1/policies/arm/act", role="robot", json=body)
+        assert during.status_code == 200 and during.json()["actions"] == before.json()["actions"]
+        svc.keys.ttl_s = 0.0  # the key cache has expired too: the key was admitted before, so it still is
+        assert api.request("POST", "/v1/policies/arm/act", role="robot", json=body).status_code == 200
+        listed = api.request("GET", "/v1/policies", role="viewer")
+        assert listed.status_code == 503 and listed.headers["Retry-After"]
+        assert listed.json()["error"]["code"] == "registry_unavailable"
+        unknown = api.request("POST", "/v1/policies/other/act", role="robot", json=body)
+        assert unknown.status_code == 503
+        stranger = api.client.post(
+            "/v1/policies/arm/act", json=body, headers={"Authorization": "Bearer never-seen"}
+        )
+        assert stranger.status_code == 503  # an unknown key is neither admitted nor called invalid
+    finally:
+        svc.session_factory, svc.pool.session_factory, svc.pool.refresh_s = healthy
+
+
+def test_create_app_accepts_the_default_settings(settings: Settings) -> None:
+    assert create_app(settings, migrate_db=True).state.services.settings.trusted_host_list == ["*"]
