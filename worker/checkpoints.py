@@ -9,8 +9,10 @@ import time
 from typing import Any
 
 import torch
+from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
+from service.core.errors import registry_unreachable
 from service.registry import lifecycle
 from service.store import ArtifactNotFound, ArtifactStore
 
@@ -57,9 +59,22 @@ class StoredCheckpoint:
         buffer = io.BytesIO()
         torch.save(state, buffer)
         key = self.store.put_bytes(buffer.getvalue())
-        with self.sessions() as session:
-            recorded = lifecycle.keep_checkpoint(session, self.stage_id, key)
-            session.commit()
+        try:
+            with self.sessions() as session:
+                recorded = lifecycle.keep_checkpoint(session, self.stage_id, key)
+                session.commit()
+        except SQLAlchemyError as error:
+            if not registry_unreachable(error):
+                raise
+            # Training goes on; the newest recorded checkpoint stays the one to resume from, and the
+            # blob no row names is not kept.
+            log.warning(
+                "stage %s: checkpoint not recorded (registry unreachable); next one later", self.stage_id
+            )
+            if key != self.key:
+                self.store.delete(key)
+            self._last = time.monotonic()
+            return
         if not recorded:  # the stage left running (cancelled); nobody will resume it
             self.store.delete(key)
             return

@@ -8,7 +8,13 @@ stage record and moves the policy to version n. Anything short of that leaves ve
 
 A stage found ``running`` under a lapsed lease lost its worker; it runs again from version n-1 (the
 model is reloaded), with adapter training resumed from the newest training checkpoint the dead
-attempt saved (every ``stage_checkpoint_s``), until ``stage_max_attempts`` is spent.
+attempt saved (every ``stage_checkpoint_s``), until ``stage_max_attempts`` is spent; the dead
+attempt's scratch directory on this machine is removed.
+
+Registry writes (claim, publish, failure, lease release) are retried while the database cannot be
+reached (``worker.retry``, up to ``registry_retry_s``). An attempt that still cannot reach it is not
+marked failed, since the stage did nothing wrong: it stays ``running``, its checkpoint kept, its lease
+lapses, and the periodic sweep of a live worker (``worker.sweep``) resumes it once the registry is back.
 """
 
 from __future__ import annotations
@@ -17,17 +23,20 @@ import logging
 import shutil
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import torch
 from sqlalchemy import select, update
+from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
 from clare.continual import ClareConfig, StageRecord, run_stage, save_stage
 from clare.data import EpisodeDataset, FeatureSchema, load_dataset
 from service.core.config import Settings
+from service.core.errors import registry_unreachable
 from service.registry import lifecycle
 from service.registry.lifecycle import FINAL, StageStatus
 from service.registry.models import Dataset, Policy, Stage
@@ -38,8 +47,10 @@ from service.versions import VersionLoader
 from worker.checkpoints import StoredCheckpoint
 from worker.lease import PolicyLeases, worker_identity
 from worker.monitor import LeaseLost, StageCancelled, StageMonitor
+from worker.retry import with_registry_retry
 
 log = logging.getLogger("clare.worker.pipeline")
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -58,6 +69,10 @@ class PipelineContext:
     store: ArtifactStore
     leases: PolicyLeases
     progress_interval_s: float
+
+    def retry(self, call: Callable[[], T], what: str) -> T:
+        """``call``, retried while the registry is unreachable (``settings.registry_retry_s``)."""
+        return with_registry_retry(call, what, self.settings.registry_retry_s)
 
     @property
     def versions(self) -> VersionLoader:
@@ -95,16 +110,28 @@ def run_stage_job(
             log.info("policy %s is being trained by another worker; stage %s retries", policy_id, stage_id)
             return JobOutcome(stage_id, finished, retry_in_s=wait)
         try:
-            while (next_id := _next_stage(sessions, policy_id)) is not None:
+            while (
+                next_id := context.retry(lambda: _next_stage(sessions, policy_id), "next stage")
+            ) is not None:
                 finished[next_id] = _run_one(context, next_id)
         except LeaseLost as error:
             log.warning("%s; stopping", error)
             return JobOutcome(stage_id, finished)
         finally:
-            leases.release()
+            _release(context)
         # A stage queued while the lease was held found it busy; look once more now it is free.
-        if _next_stage(sessions, policy_id) is None:
+        if context.retry(lambda: _next_stage(sessions, policy_id), "next stage") is None:
             return JobOutcome(stage_id, finished)
+
+
+def _release(context: PipelineContext) -> None:
+    """Give the lease back; if the registry stays unreachable it simply lapses (``stage_lease_s``)."""
+    try:
+        context.retry(context.leases.release, "lease release")
+    except Exception as error:  # noqa: BLE001 - an unreleased lease only delays the next job
+        log.warning(
+            "policy %s: lease not released (%s); it lapses by itself", context.leases.policy_id, error
+        )
 
 
 def _next_stage(sessions: sessionmaker[Session], policy_id: int) -> int | None:
@@ -150,17 +177,26 @@ def _claim(context: PipelineContext, stage_id: int) -> tuple[Stage, Policy, Data
 
 
 def _fail(context: PipelineContext, stage_id: int, reason: str) -> StageStatus:
-    with context.sessions() as session:
-        failed = lifecycle.fail(session, stage_id, reason)
-        session.commit()
-        status = StageStatus.FAILED if failed else lifecycle.status_of(session, stage_id)
+    def record() -> StageStatus:
+        with context.sessions() as session:
+            failed = lifecycle.fail(session, stage_id, reason)
+            session.commit()
+            return StageStatus.FAILED if failed else lifecycle.status_of(session, stage_id)
+
+    status = context.retry(record, f"stage {stage_id} failure")
     log.error("stage %s failed: %s", stage_id, reason)
     return status
 
 
+def _clean_dead_scratch(context: PipelineContext, stage_id: int) -> None:
+    """Remove what an earlier attempt of the stage left in this machine's scratch area."""
+    for leftover in context.settings.scratch_dir.glob(f"stage-{stage_id}-*"):
+        shutil.rmtree(leftover, ignore_errors=True)
+
+
 def _run_one(context: PipelineContext, stage_id: int) -> StageStatus:
     """Train and publish one stage; its final status."""
-    claim = _claim(context, stage_id)
+    claim = context.retry(lambda: _claim(context, stage_id), f"stage {stage_id} claim")
     if isinstance(claim, str):
         if claim:
             status = _fail(context, stage_id, claim)
@@ -171,6 +207,8 @@ def _run_one(context: PipelineContext, stage_id: int) -> StageStatus:
         with context.sessions() as session:
             return lifecycle.status_of(session, stage_id)
     stage, policy, dataset = claim
+    if stage.attempts > 1:
+        _clean_dead_scratch(context, stage.id)
     log.info("stage %s: training policy %s stage %s", stage.id, policy.name, stage.index)
     timings: dict[str, Any] = {"attempt": stage.attempts}
     scratch = Path(tempfile.mkdtemp(prefix=f"stage-{stage.id}-", dir=context.settings.scratch_dir))
@@ -200,12 +238,23 @@ def _run_one(context: PipelineContext, stage_id: int) -> StageStatus:
             timings["save"] = time.perf_counter() - began
             monitor.check()
         timings.update(record.timings)
-        _publish(context, stage, record, artifact_key, timings)
+        context.retry(
+            lambda: _publish(context, stage, record, artifact_key, timings), f"stage {stage.id} publish"
+        )
     except StageCancelled:
         log.info("stage %s was cancelled; nothing published", stage.id)
         checkpoint.discard()
         return StageStatus.CANCELLED
     except LeaseLost:
+        raise
+    except SQLAlchemyError as error:
+        if not registry_unreachable(error):
+            status = _fail(context, stage.id, f"{type(error).__name__}: {error}")
+            checkpoint.discard()
+            return status
+        # Retried for registry_retry_s and still unreachable: not the stage's fault. It stays running
+        # with its checkpoint; its lease lapses and a live worker's sweep resumes it.
+        log.error("stage %s: registry unreachable; left for the sweep to resume", stage.id)
         raise
     except Exception as error:
         status = _fail(context, stage.id, f"{type(error).__name__}: {error}")

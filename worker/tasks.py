@@ -8,17 +8,20 @@ import socket
 from typing import Any
 
 from celery import Task
-from celery.signals import worker_init, worker_process_init, worker_ready
+from celery.signals import worker_init, worker_process_init, worker_ready, worker_shutdown
+from celery.worker import state as worker_state
 from sqlalchemy.exc import SQLAlchemyError
 
 from service.core.config import get_settings
 from service.evaluations import EvaluationError
 from service.jobs import EvaluationRequest
+from service.registry.session import session_factory
 from worker.app import app
 from worker.evaluation import run_evaluation_job
 from worker.pipeline import run_stage_job
 from worker.pretraining import run_pretraining_job
 from worker.recovery import orphaned_pretraining, pending_stages
+from worker.sweep import Sweeper, SweepThread
 
 log = logging.getLogger("clare.worker.tasks")
 
@@ -78,3 +81,31 @@ def recover(**_: Any) -> list[int]:
         pretrain.apply_async(args=[job_id])
         log.info("start-up sweep re-sent pre-training job %s", job_id)
     return stage_ids
+
+
+_sweeps: list[SweepThread] = []
+
+
+def _idle() -> bool:
+    """True while this worker runs and holds no task (the main process's own bookkeeping)."""
+    return not worker_state.active_requests and not worker_state.reserved_requests
+
+
+@worker_ready.connect
+def start_sweep(**_: Any) -> None:
+    """Every running worker keeps looking for stranded stages, not only when it starts."""
+    settings = get_settings()
+    sweeper = Sweeper(
+        session_factory(settings.database_url),
+        send_stage=lambda stage_id: run_stage.apply_async(args=[stage_id]),
+        send_pretraining=lambda job_id: pretrain.apply_async(args=[job_id]),
+        idle=_idle,
+        resend_after_s=max(settings.stage_lease_s, 2 * settings.stage_sweep_s),
+    )
+    _sweeps.append(SweepThread(sweeper, settings.stage_sweep_s).start())
+
+
+@worker_shutdown.connect
+def stop_sweep(**_: Any) -> None:
+    while _sweeps:
+        _sweeps.pop().stop()

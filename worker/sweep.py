@@ -1,0 +1,107 @@
+"""The periodic sweep: every running worker, while it is idle, looks for work that nothing will do.
+
+A stage is stranded when it is pending (queued or running) and no live lease covers its policy: its
+worker was killed (``running`` under a lapsed lease) or its broker message is gone (Redis restarted
+with the message in memory, a SIGKILLed consumer of kombu's SQLite transport). The start-up sweep
+(``worker.recovery``) finds those once; this one finds them every ``CLARE_STAGE_SWEEP_S`` seconds
+for as long as the worker runs, so no stage waits for some worker to restart.
+
+A stage seen stranded by one sweep may only be a message on its way; it is re-sent when the next
+sweep, a whole interval later, still finds it stranded while this worker is idle (an idle worker
+would have been handed a message that existed), and then at most once per ``resend_after_s``.
+Pre-training jobs queued or running under a lapsed lease are re-sent by the same rule. The jobs
+themselves take leases and sort out order, so a message too many costs one no-op.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from sqlalchemy import select
+from sqlalchemy.exc import SQLAlchemyError
+from sqlalchemy.orm import Session, sessionmaker
+
+from service.registry import jobs, lifecycle
+from service.registry.jobs import JobKind
+from service.registry.models import PolicyLease, Stage
+
+log = logging.getLogger("clare.worker.sweep")
+
+
+def stranded_stages(session: Session, now: float) -> list[int]:
+    """The lowest pending stage of every policy whose lease is free or lapsed."""
+    stranded = []
+    for stage_id in lifecycle.lowest_pending(session):
+        policy_id = session.scalars(select(Stage.policy_id).where(Stage.id == stage_id)).one()
+        lease = session.get(PolicyLease, policy_id)
+        if lease is None or lease.owner is None or float(lease.expires_at) < now:
+            stranded.append(stage_id)
+    return stranded
+
+
+@dataclass
+class Sweeper:
+    """One worker's sweep. ``send_stage`` / ``send_pretraining`` put a job on the broker; ``idle`` says
+    whether this worker runs nothing (a busy worker could not take the work anyway)."""
+
+    sessions: sessionmaker[Session]
+    send_stage: Callable[[int], None]
+    send_pretraining: Callable[[int], None]
+    idle: Callable[[], bool]
+    resend_after_s: float
+    clock: Callable[[], float] = time.time
+    _seen: dict[tuple[str, int], float] = field(default_factory=dict)
+    _sent: dict[tuple[str, int], float] = field(default_factory=dict)
+
+    def sweep(self) -> list[tuple[str, int]]:
+        """One look at the registry; the (kind, id) pairs it re-sent."""
+        if not self.idle():
+            self._seen.clear()  # a busy worker's observations say nothing about lost messages
+            return []
+        now = self.clock()
+        with self.sessions() as session:
+            found = [("stage", i) for i in stranded_stages(session, now)]
+            found += [("pretraining", i) for i in jobs.orphaned(session, JobKind.PRETRAINING, now)]
+        self._seen = {item: self._seen.get(item, now) for item in found}
+        resent = []
+        for item, first_seen in self._seen.items():
+            if first_seen == now or now - self._sent.get(item, -float("inf")) < self.resend_after_s:
+                continue
+            (self.send_stage if item[0] == "stage" else self.send_pretraining)(item[1])
+            self._sent[item] = now
+            resent.append(item)
+        if resent:
+            log.info("sweep re-sent %s", resent)
+        return resent
+
+
+class SweepThread:
+    """Runs ``sweeper.sweep()`` every ``interval_s`` on a daemon thread until ``stop()``; a sweep that
+    fails (the registry is down) is logged and tried again at the next interval."""
+
+    def __init__(self, sweeper: Sweeper, interval_s: float) -> None:
+        self.sweeper = sweeper
+        self.interval_s = interval_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="clare-sweep", daemon=True)
+
+    def start(self) -> SweepThread:
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=self.interval_s + 5)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.interval_s):
+            try:
+                self.sweeper.sweep()
+            except SQLAlchemyError as error:
+                log.warning("sweep skipped: %s", type(error).__name__)
+            except Exception:  # noqa: BLE001 - the sweep must outlive any one failure
+                log.exception("sweep failed")
