@@ -32,6 +32,8 @@ MAX_CNN_CHANNELS = 2048
 MAX_MLP_RATIO = 16.0
 MAX_CAMERA_SIDE = 2048
 MAX_CAMERAS = 16
+# About 400 MB of float32 weights in the transformer blocks; the paper preset needs about 20 M.
+MAX_BLOCK_PARAMETERS = 100_000_000
 
 
 def _refuse(message: str) -> ApiError:
@@ -71,9 +73,24 @@ def check_served_config(config: dict[str, Any]) -> None:
         not isinstance(dropout, int | float) or not math.isfinite(dropout) or not 0 <= dropout < 1
     ):
         raise _refuse(f"dropout must be a number in [0, 1), got {str(dropout)[:40]}")
+    blocks = block_parameters(config)
+    if blocks > MAX_BLOCK_PARAMETERS:
+        raise _refuse(
+            f"dim, num_layers, num_encoder_layers and mlp_ratio ask for about {blocks:.3g} parameters in the "
+            f"transformer blocks; the limit is {MAX_BLOCK_PARAMETERS:.3g}"
+        )
     schema = config.get("schema")
     cameras = schema.get("cameras", {}) if isinstance(schema, dict) else {}
     check_cameras(cameras if isinstance(cameras, dict) else {})
+
+
+def block_parameters(config: dict[str, Any]) -> float:
+    """An estimate of the transformer blocks' weights: per layer attention (4 d^2), the MLP
+    (2 r d^2) and the AdaLN modulation (6 d^2). Bounds memory before anything is allocated."""
+    dim = config.get("dim", 0) or 0
+    layers = (config.get("num_layers", 0) or 0) + (config.get("num_encoder_layers", 0) or 0)
+    ratio = config.get("mlp_ratio", 4.0) or 0.0
+    return float(layers) * (10 + 2 * float(ratio)) * float(dim) ** 2
 
 
 def check_cameras(cameras: dict[str, Any]) -> None:

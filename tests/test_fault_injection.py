@@ -84,8 +84,16 @@ def _api(settings: Settings) -> Iterator[Api]:
 @contextmanager
 def _workers(settings: Settings, directory: Path, count: int = 2) -> Iterator[list[subprocess.Popen[bytes]]]:
     env = worker_env(settings, **WORKER_SETTINGS)
-    workers = [start_worker(env, directory / f"worker-{i}.log") for i in range(count)]
+    logs = [directory / f"worker-{i}.log" for i in range(count)]
+    workers = [start_worker(env, log) for log in logs]
     try:
+        # Ready (start-up sweep done) before the test submits anything: from then on only the periodic
+        # sweep can find what a fault strands.
+        wait_for(
+            lambda: all(log.exists() and " ready." in log.read_text(errors="replace") for log in logs),
+            120,
+            "the workers to be ready",
+        )
         yield workers
     finally:
         for worker in workers:

@@ -541,6 +541,12 @@ REGISTRY = [
         "invalid_policy_config",
     ),
     Case(
+        "create-too-many-parameters",
+        _create(overrides={"dim": 4096, "num_layers": 48, "num_heads": 64}),
+        422,
+        "invalid_policy_config",
+    ),
+    Case(
         "create-absurd-camera",
         _create(feature_schema={"state_dim": 4, "action_dim": 2, "cameras": {"front": [100_000, 100_000]}}),
         422,

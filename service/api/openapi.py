@@ -1,8 +1,8 @@
 """The OpenAPI document, made truthful in one place: every operation's error responses carry the real
 body (``ErrorResponse``, never FastAPI's ``{"detail": ...}``) and the list of codes each status may
-carry (service.core.error_codes), 400 is documented wherever a body is parsed, 401/403 wherever a key
-is needed and 500 everywhere; operation ids are the route functions' names, so a generated client has
-``create_policy``, ``upload_dataset``, ``act``.
+carry (service.core.error_codes), 400 and 500 everywhere, 401/403/503 wherever a key is needed;
+operation ids are the route functions' names, so a generated client has ``create_policy``,
+``upload_dataset``, ``act``.
 
 Routes keep declaring their own statuses with ``error_responses(...)``; what every route shares is
 added here, once, so a new status or error code reaches every route's documentation at the same time.
@@ -100,12 +100,12 @@ def document_errors(document: dict[str, Any]) -> None:
 def _document_operation(operation: dict[str, Any]) -> None:
     responses = operation.setdefault("responses", {})
     statuses = {int(status) for status in responses if str(status)[0] in "45"}
-    if "requestBody" in operation:
-        statuses.add(400)  # a body that cannot be parsed at all (e.g. broken multipart)
+    # 400 everywhere: a Host outside CLARE_TRUSTED_HOSTS, or a body that cannot be parsed at all.
+    statuses.add(400)
     if "requestBody" in operation or operation.get("parameters"):
         statuses.add(422)
     if operation.get("security"):
-        statuses |= {401, 403}
+        statuses |= {401, 403, 503}  # 503: the key is looked up in a registry that may be down
     statuses.add(500)
     for status in sorted(statuses):
         codes = ", ".join(f"`{entry.code}` ({entry.meaning})" for entry in codes_for(status))
