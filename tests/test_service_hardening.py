@@ -167,3 +167,60 @@ def test_a_registry_outage_is_a_retryable_503_and_act_keeps_serving(outage_api: 
 
 def test_create_app_accepts_the_default_settings(settings: Settings) -> None:
     assert create_app(settings, migrate_db=True).state.services.settings.trusted_host_list == ["*"]
+
+
+def _stage_request(api: Api, dataset_id: int) -> Any:
+    body = {"dataset_id": dataset_id, "hyperparameters": {}}
+    return api.request("POST", "/v1/policies/arm/stages", role="operator", json=body)
+
+
+def test_a_stage_request_that_loses_the_race_for_its_number_takes_the_next(
+    api: Api, tmp_path: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from service.registry import lifecycle
+    from tests.test_worker_support import upload_task
+
+    api.create_policy("arm", STATE_SCHEMA)
+    dataset = upload_task(api, "arm", "push", 0, tmp_path)
+    assert _stage_request(api, dataset).json()["index"] == 1
+    real = lifecycle.release_numbers
+    stale = [True]
+
+    def racing(session: Any, policy_id: int) -> Any:
+        last, superseded = real(session, policy_id)
+        if stale.pop() if stale else False:
+            return last - 1, superseded  # read before the concurrent request's stage 1 committed
+        return last, superseded
+
+    monkeypatch.setattr(lifecycle, "release_numbers", racing)
+    second = _stage_request(api, dataset)
+    assert second.status_code == 202 and second.json()["index"] == 2
+
+
+def _send(api: Api, dataset: int, barrier: Any, answers: list[Any]) -> None:
+    barrier.wait()
+    answers.append(_stage_request(api, dataset))
+
+
+@pytest.mark.parametrize("db", ["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
+def test_concurrent_stage_requests_for_one_policy_are_both_accepted_in_order(
+    settings: Settings, tmp_path: Any, request: pytest.FixtureRequest, db: str
+) -> None:
+    import threading
+
+    from tests.test_worker_support import upload_task
+
+    if db == "postgres":
+        settings = settings.model_copy(update={"database_url": request.getfixturevalue("postgres_url")})
+    for api in make_api(settings):
+        api.create_policy("arm", STATE_SCHEMA)
+        dataset = upload_task(api, "arm", "push", 0, tmp_path)
+        barrier = threading.Barrier(4)
+        answers: list[Any] = []
+        threads = [threading.Thread(target=_send, args=(api, dataset, barrier, answers)) for _ in range(4)]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join()
+        assert [a.status_code for a in answers] == [202] * 4, [a.text for a in answers]
+        assert sorted(a.json()["index"] for a in answers) == [1, 2, 3, 4]

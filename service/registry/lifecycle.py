@@ -172,7 +172,11 @@ def release_numbers(session: Session, policy_id: int) -> tuple[int, list[Superse
         )
         or 0
     )
-    after = session.scalars(select(Stage).where(Stage.policy_id == policy_id, Stage.index > live))
+    # Not LIVE: one committed by a concurrent request since ``live`` was read is left alone (the caller's
+    # stage then collides with its number, and the caller numbers again).
+    after = session.scalars(
+        select(Stage).where(Stage.policy_id == policy_id, Stage.index > live, Stage.status.not_in(LIVE))
+    )
     superseded = [supersede(session, stage) for stage in after]
     session.flush()
     return live, superseded

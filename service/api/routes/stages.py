@@ -7,7 +7,7 @@ from typing import Any
 
 from fastapi import APIRouter, Depends, status
 from sqlalchemy import select
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy.exc import IntegrityError, OperationalError
 from sqlalchemy.orm import Session
 
 from service.api.deps import Services, audit, get_session, policy_by_name, require, services
@@ -36,6 +36,37 @@ def check_hyperparameters(policy_config: dict[str, Any], hyperparameters: dict[s
         ) from error
 
 
+# Concurrent requests for one policy are numbered one after the other; each lost race costs one try.
+NUMBERING_TRIES = 20
+
+
+def _number_and_create(
+    session: Session, principal: Principal, policy: str, policy_id: int, dataset_id: int, body: StageCreate
+) -> Stage:
+    """Release the numbers of failed or cancelled stages after the last live one and add the new stage
+    after it (not committed)."""
+    last, superseded = lifecycle.release_numbers(session, policy_id)
+    for old in superseded:  # the audit log keeps what the released numbers were
+        audit(
+            session,
+            principal,
+            "stage.supersede",
+            f"{policy}/stages/{old.index}",
+            status=old.status,
+            error=old.error,
+            dataset_id=old.dataset_id,
+        )
+    stage = lifecycle.create(
+        session,
+        policy_id=policy_id,
+        index=last + 1,
+        dataset_id=dataset_id,
+        hyperparameters=body.hyperparameters,
+    )
+    session.flush()
+    return stage
+
+
 @router.post(
     "",
     status_code=status.HTTP_202_ACCEPTED,
@@ -55,29 +86,22 @@ def create_stage(
     if dataset is None or dataset.policy_id != row.id or dataset.status != "ready":
         raise ApiError(404, "unknown_dataset", f"policy {policy!r} has no ready dataset {body.dataset_id}")
     check_hyperparameters(row.policy_config, body.hyperparameters)
-    last, superseded = lifecycle.release_numbers(session, row.id)
-    for old in superseded:  # the audit log keeps what the released numbers were
-        audit(
-            session,
-            principal,
-            "stage.supersede",
-            f"{policy}/stages/{old.index}",
-            status=old.status,
-            error=old.error,
-            dataset_id=old.dataset_id,
-        )
-    stage = lifecycle.create(
-        session,
-        policy_id=row.id,
-        index=last + 1,
-        dataset_id=dataset.id,
-        hyperparameters=body.hyperparameters,
-    )
-    try:
-        session.commit()  # the worker must find the row when the message arrives
-    except IntegrityError as error:
-        session.rollback()
-        raise ApiError(409, "stage_conflict", "another stage was created at the same time; retry") from error
+    policy_id, dataset_id = row.id, dataset.id
+    for attempt in range(NUMBERING_TRIES):
+        try:
+            stage = _number_and_create(session, principal, policy, policy_id, dataset_id, body)
+            session.commit()  # the worker must find the row when the message arrives
+            break
+        except (IntegrityError, OperationalError) as error:
+            # A concurrent request took the number first (or, on SQLite, held the write lock when this
+            # transaction's snapshot was taken): number again, after it, in a new transaction.
+            session.rollback()
+            if attempt == NUMBERING_TRIES - 1:
+                if isinstance(error, OperationalError):
+                    raise
+                raise ApiError(
+                    409, "stage_conflict", "other stages kept taking the next number; retry"
+                ) from error
     try:
         svc.queue.enqueue(stage.id)
     except Exception as error:
@@ -85,7 +109,7 @@ def create_stage(
         session.delete(stage)
         session.commit()
         raise ApiError(503, "queue_unavailable", f"the job queue is unreachable: {error}") from error
-    audit(session, principal, "stage.create", f"{policy}/stages/{stage.index}", dataset_id=dataset.id)
+    audit(session, principal, "stage.create", f"{policy}/stages/{stage.index}", dataset_id=dataset_id)
     session.commit()
     return stage
 
