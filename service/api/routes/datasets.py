@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 from fastapi import APIRouter, Depends, File, Response, UploadFile, status
+from fastapi.responses import JSONResponse
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
@@ -17,10 +18,11 @@ from sqlalchemy.orm import Session
 from clare.data import DatasetError, FeatureSchema, load_dataset
 from service.api.deps import Services, audit, get_session, policy_by_name, require, services
 from service.api.openapi import multipart_example
-from service.api.uploads import dataset_format, receive
+from service.api.uploads import Received, dataset_format, receive
 from service.core.errors import ApiError
 from service.core.security import Principal, Role
-from service.registry.models import Dataset
+from service.idempotency import IdempotencyKey, fingerprint, idempotent
+from service.registry.models import Dataset, Policy
 from service.schemas.common import PathId, error_responses
 from service.schemas.datasets import DatasetOut
 
@@ -44,7 +46,7 @@ def _out(dataset: Dataset, duplicate: bool) -> DatasetOut:
     "answered (200) with the existing dataset.",
     responses={
         200: {"model": DatasetOut, "description": "Already uploaded"},
-        **error_responses(401, 403, 404, 413, 415, 422),
+        **error_responses(401, 403, 404, 409, 413, 415, 422),
     },
     openapi_extra=multipart_example("a LeRobot v3 dataset as .tar.gz", file="hammer.tar.gz (binary)"),
 )
@@ -55,66 +57,93 @@ def upload_dataset(
     session: Session = Depends(get_session),
     svc: Services = Depends(services),
     principal: Principal = Depends(require(Role.operator)),
-) -> DatasetOut:
+    idempotency_key: IdempotencyKey = None,
+) -> DatasetOut | JSONResponse:
     row = policy_by_name(session, policy)
     filename = file.filename or "upload"
     kind = dataset_format(filename)
     scratch = Path(tempfile.mkdtemp(prefix="upload-", dir=svc.settings.scratch_dir))
     try:
         received = receive(file, scratch)
-        path, sha256, size = received.path, received.sha256, received.size
-        existing = _existing(session, row.id, sha256)
-        if existing is not None:
-            response.status_code = status.HTTP_200_OK
-            return _out(existing, duplicate=True)
-        started = time.perf_counter()
-        dataset = load_dataset(path, schema=FeatureSchema.from_dict(row.feature_schema), workdir=scratch)
-        log.info(
-            "read %r for %s in %.2f s (%d frames; ignored: %s)",
-            filename,
-            policy,
-            time.perf_counter() - started,
-            dataset.num_frames,
-            sorted(dataset.ignored) or "nothing",
-        )
-        key = svc.store.put_file(path)
-        record = Dataset(
-            policy_id=row.id,
-            sha256=sha256,
-            format=kind,
-            filename=filename[:256],
-            tasks=dataset.tasks,
-            num_episodes=len(dataset.episodes),
-            num_frames=dataset.num_frames,
-            size_bytes=size,
-            fps=dataset.fps,
-            artifact_key=key,
-            status="ready",
-            ignored_features=dataset.ignored,
-        )
-        try:
-            session.add(record)
-            session.flush()
-            audit(session, principal, "dataset.upload", f"{policy}/datasets/{record.id}", sha256=sha256)
+        print_ = fingerprint(received.sha256, filename)
+        with idempotent(session, principal, idempotency_key, f"datasets:{policy}", print_) as guard:
+            if guard.replay is not None:
+                return guard.replay
+            out = _record_upload(
+                policy, row, filename, kind, received, scratch, response, session, svc, principal
+            )
+            guard.complete(response.status_code or status.HTTP_201_CREATED, out.model_dump(mode="json"))
             session.commit()
-        except IntegrityError:
-            session.rollback()
-            existing = _existing(session, row.id, sha256)
-            if existing is None:
-                raise
-            response.status_code = status.HTTP_200_OK
-            return _out(existing, duplicate=True)
-        except BaseException:
-            session.rollback()
-            _forget_blob(session, svc, key)
-            raise
-        return _out(record, duplicate=False)
+            return out
     except DatasetError as error:
         log.info("rejected upload %r for %s: %s (%s)", filename, policy, error.message, error.code)
         raise
     finally:
         file.file.close()
         shutil.rmtree(scratch, ignore_errors=True)
+
+
+def _record_upload(
+    policy: str,
+    row: Policy,
+    filename: str,
+    kind: str,
+    received: Received,
+    scratch: Path,
+    response: Response,
+    session: Session,
+    svc: Services,
+    principal: Principal,
+) -> DatasetOut:
+    """Validate the received file against the policy's schema, store it and record it (or find the
+    same file recorded already: 200)."""
+    path, sha256, size = received.path, received.sha256, received.size
+    existing = _existing(session, row.id, sha256)
+    if existing is not None:
+        response.status_code = status.HTTP_200_OK
+        return _out(existing, duplicate=True)
+    started = time.perf_counter()
+    dataset = load_dataset(path, schema=FeatureSchema.from_dict(row.feature_schema), workdir=scratch)
+    log.info(
+        "read %r for %s in %.2f s (%d frames; ignored: %s)",
+        filename,
+        policy,
+        time.perf_counter() - started,
+        dataset.num_frames,
+        sorted(dataset.ignored) or "nothing",
+    )
+    key = svc.store.put_file(path)
+    record = Dataset(
+        policy_id=row.id,
+        sha256=sha256,
+        format=kind,
+        filename=filename[:256],
+        tasks=dataset.tasks,
+        num_episodes=len(dataset.episodes),
+        num_frames=dataset.num_frames,
+        size_bytes=size,
+        fps=dataset.fps,
+        artifact_key=key,
+        status="ready",
+        ignored_features=dataset.ignored,
+    )
+    try:
+        session.add(record)
+        session.flush()
+        audit(session, principal, "dataset.upload", f"{policy}/datasets/{record.id}", sha256=sha256)
+        session.commit()
+    except IntegrityError:
+        session.rollback()
+        existing = _existing(session, row.id, sha256)
+        if existing is None:
+            raise
+        response.status_code = status.HTTP_200_OK
+        return _out(existing, duplicate=True)
+    except BaseException:
+        session.rollback()
+        _forget_blob(session, svc, key)
+        raise
+    return _out(record, duplicate=False)
 
 
 def _existing(session: Session, policy_id: int, sha256: str) -> Dataset | None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 
 from fastapi import APIRouter, Depends, status
+from fastapi.responses import JSONResponse
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
@@ -12,6 +13,7 @@ from service.api.deps import Services, audit, get_session, policy_by_name, requi
 from service.core.errors import ApiError
 from service.core.security import Principal, Role
 from service.evaluations import EvaluationError, plan_evaluation
+from service.idempotency import IdempotencyKey, fingerprint, idempotent
 from service.jobs import EvaluationRequest
 from service.registry import jobs
 from service.registry.jobs import JobKind, JobStatus
@@ -34,7 +36,7 @@ log = logging.getLogger("clare.service.evaluations")
     "the list below as r[n][m]. Each stage's dataset tasks must be Meta-World tasks, by name (`hammer`, "
     "`hammer-v3`) or by instruction (any case, trailing punctuation ignored); the 422 lists the accepted "
     "ones. The policy's features must be a Meta-World observation.",
-    responses=error_responses(401, 403, 404, 422, 503),
+    responses=error_responses(401, 403, 404, 409, 422, 503),
 )
 def create_evaluation(
     policy: str,
@@ -42,6 +44,20 @@ def create_evaluation(
     session: Session = Depends(get_session),
     svc: Services = Depends(services),
     principal: Principal = Depends(require(Role.operator)),
+    idempotency_key: IdempotencyKey = None,
+) -> EvaluationJobOut | JSONResponse:
+    print_ = fingerprint(body.model_dump())
+    with idempotent(session, principal, idempotency_key, f"evaluations:{policy}", print_) as guard:
+        if guard.replay is not None:
+            return guard.replay
+        out = _create_evaluation(policy, body, session, svc, principal)
+        guard.complete(status.HTTP_202_ACCEPTED, out.model_dump(mode="json"))
+        session.commit()
+        return out
+
+
+def _create_evaluation(
+    policy: str, body: EvaluationCreate, session: Session, svc: Services, principal: Principal
 ) -> EvaluationJobOut:
     row = policy_by_name(session, policy)
     try:

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from fastapi import APIRouter, Depends, File, Form, UploadFile, status
+from fastapi.responses import JSONResponse
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
@@ -26,6 +27,7 @@ from service.api.uploads import json_form_object, receive
 from service.core.errors import ApiError
 from service.core.security import Principal, Role
 from service.exports import ExportError, export_root, import_export
+from service.idempotency import IdempotencyKey, fingerprint, idempotent
 from service.model_limits import check_served_config, check_uploaded_configs
 from service.registry.models import Policy
 from service.schemas.common import error_responses
@@ -201,8 +203,8 @@ def import_policy(
     session: Session = Depends(get_session),
     svc: Services = Depends(services),
     principal: Principal = Depends(require(Role.admin)),
-) -> Policy:
-    _check_new_name(session, name)
+    idempotency_key: IdempotencyKey = None,
+) -> Policy | JSONResponse:
     overrides = json_form_object("clare_overrides", clare_overrides)
     filename = file.filename or "upload"
     if archive_kind(Path(filename.lower())) is None:
@@ -211,15 +213,24 @@ def import_policy(
         )
     scratch = Path(tempfile.mkdtemp(prefix="import-", dir=svc.settings.scratch_dir))
     try:
-        archive = receive(file, scratch).path
-        extracted = safe_extract(archive, scratch / "content")
-        check_uploaded_configs(extracted)
-        exported = export_root(extracted)
-        if exported is not None:
-            return _record_export(session, svc, principal, name, description or None, exported)
-        root = _checkpoint_root(extracted)
-        model = _import_base(root, scratch / "base", clare_preset, overrides)
-        return _record(session, svc, principal, name, description, scratch / "base", model)
+        received = receive(file, scratch)
+        print_ = fingerprint(received.sha256, name, description, clare_preset, overrides)
+        with idempotent(session, principal, idempotency_key, "import", print_) as guard:
+            if guard.replay is not None:
+                return guard.replay
+            _check_new_name(session, name)
+            extracted = safe_extract(received.path, scratch / "content")
+            check_uploaded_configs(extracted)
+            exported = export_root(extracted)
+            if exported is not None:
+                policy = _record_export(session, svc, principal, name, description or None, exported)
+            else:
+                root = _checkpoint_root(extracted)
+                model = _import_base(root, scratch / "base", clare_preset, overrides)
+                policy = _record(session, svc, principal, name, description, scratch / "base", model)
+            guard.complete(status.HTTP_201_CREATED, PolicyOut.model_validate(policy).model_dump(mode="json"))
+            session.commit()
+            return policy
     finally:
         file.file.close()
         shutil.rmtree(scratch, ignore_errors=True)

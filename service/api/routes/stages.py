@@ -6,6 +6,7 @@ import logging
 from typing import Any
 
 from fastapi import APIRouter, Depends, status
+from fastapi.responses import JSONResponse
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError, OperationalError
 from sqlalchemy.orm import Session
@@ -13,6 +14,7 @@ from sqlalchemy.orm import Session
 from service.api.deps import Services, audit, get_session, policy_by_name, require, services
 from service.core.errors import ApiError
 from service.core.security import Principal, Role
+from service.idempotency import IdempotencyKey, fingerprint, idempotent
 from service.registry import lifecycle
 from service.registry.lifecycle import StageStatus
 from service.registry.models import Dataset, Stage
@@ -80,6 +82,20 @@ def create_stage(
     session: Session = Depends(get_session),
     svc: Services = Depends(services),
     principal: Principal = Depends(require(Role.operator)),
+    idempotency_key: IdempotencyKey = None,
+) -> Stage | JSONResponse:
+    print_ = fingerprint(body.model_dump())
+    with idempotent(session, principal, idempotency_key, f"stages:{policy}", print_) as guard:
+        if guard.replay is not None:
+            return guard.replay
+        stage = _create_stage(policy, body, session, svc, principal)
+        guard.complete(status.HTTP_202_ACCEPTED, StageOut.model_validate(stage).model_dump(mode="json"))
+        session.commit()
+        return stage
+
+
+def _create_stage(
+    policy: str, body: StageCreate, session: Session, svc: Services, principal: Principal
 ) -> Stage:
     row = policy_by_name(session, policy)
     dataset = session.get(Dataset, body.dataset_id)
