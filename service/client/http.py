@@ -154,7 +154,17 @@ class ClareClient:
         return model.model_validate(self._request("GET", path).json())
 
     def _list(self, path: str, model: type[Model]) -> list[Model]:
-        return TypeAdapter(list[model]).validate_python(self._request("GET", path).json())  # type: ignore[valid-type]
+        """Every item of a list route, page after page (``X-Next-Cursor``)."""
+        adapter = TypeAdapter(list[model])  # type: ignore[valid-type]
+        items: list[Model] = []
+        params: dict[str, str] = {}
+        while True:
+            response = self._request("GET", path, params=params)
+            items += adapter.validate_python(response.json())
+            cursor = response.headers.get("X-Next-Cursor")
+            if not cursor:
+                return items
+            params = {"cursor": cursor}
 
     def _post(self, path: str, model: type[Model], body: Mapping[str, Any] | None = None) -> Model:
         return model.model_validate(self._request("POST", path, json=body or {}).json())

@@ -18,6 +18,7 @@ from sqlalchemy.orm import Session
 from clare.data import DatasetError, FeatureSchema, load_dataset
 from service.api.deps import Services, audit, get_session, policy_by_name, require, services
 from service.api.openapi import multipart_example
+from service.api.pagination import Page, page
 from service.api.uploads import Received, dataset_format, receive
 from service.core.errors import ApiError
 from service.core.security import Principal, Role
@@ -162,11 +163,17 @@ def _forget_blob(session: Session, svc: Services, key: str) -> None:
     "", response_model=list[DatasetOut], summary="List datasets", responses=error_responses(401, 403, 404)
 )
 def list_datasets(
-    policy: str, session: Session = Depends(get_session), _: Principal = Depends(require(Role.viewer))
+    policy: str,
+    response: Response,
+    pg: Page = Depends(page),
+    session: Session = Depends(get_session),
+    _: Principal = Depends(require(Role.viewer)),
 ) -> list[DatasetOut]:
     row = policy_by_name(session, policy)
-    datasets = session.scalars(select(Dataset).where(Dataset.policy_id == row.id).order_by(Dataset.id))
-    return [_out(d, duplicate=False) for d in datasets]
+    datasets = session.scalars(
+        pg.select(select(Dataset).where(Dataset.policy_id == row.id).order_by(Dataset.id))
+    )
+    return pg.finish([_out(d, duplicate=False) for d in datasets], response)
 
 
 @router.get(

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends
+from fastapi import APIRouter, Depends, Response
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service.api.deps import get_session, policy_by_name, require
+from service.api.pagination import Page, page
 from service.core.security import Principal, Role
 from service.registry.models import Adapter, Discriminator, Stage
 from service.schemas.common import error_responses
@@ -22,17 +23,23 @@ router = APIRouter(prefix="/v1/policies/{policy}/discriminators", tags=["discrim
     responses=error_responses(401, 403, 404),
 )
 def list_discriminators(
-    policy: str, session: Session = Depends(get_session), _: Principal = Depends(require(Role.viewer))
+    policy: str,
+    response: Response,
+    pg: Page = Depends(page),
+    session: Session = Depends(get_session),
+    _: Principal = Depends(require(Role.viewer)),
 ) -> list[DiscriminatorOut]:
     row = policy_by_name(session, policy)
     rows = session.execute(
-        select(Discriminator, Stage.index, Adapter.index)
-        .join(Stage, Discriminator.stage_id == Stage.id)
-        .join(Adapter, Discriminator.adapter_id == Adapter.id)
-        .where(Discriminator.policy_id == row.id)
-        .order_by(Discriminator.layer, Stage.index)
+        pg.select(
+            select(Discriminator, Stage.index, Adapter.index)
+            .join(Stage, Discriminator.stage_id == Stage.id)
+            .join(Adapter, Discriminator.adapter_id == Adapter.id)
+            .where(Discriminator.policy_id == row.id)
+            .order_by(Discriminator.layer, Stage.index)
+        )
     )
-    return [
+    out = [
         DiscriminatorOut(
             id=d.id,
             layer=d.layer,
@@ -46,3 +53,4 @@ def list_discriminators(
         )
         for d, stage, adapter_index in rows
     ]
+    return pg.finish(out, response)

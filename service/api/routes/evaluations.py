@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import logging
 
-from fastapi import APIRouter, Depends, status
+from fastapi import APIRouter, Depends, Response, status
 from fastapi.responses import JSONResponse
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service.api.deps import Services, audit, get_session, policy_by_name, require, services
+from service.api.pagination import Page, page
 from service.core.errors import ApiError
 from service.core.security import Principal, Role
 from service.evaluations import EvaluationError, plan_evaluation
@@ -131,13 +132,16 @@ def get_evaluation_job(
     responses=error_responses(401, 403, 404),
 )
 def list_evaluations(
-    policy: str, session: Session = Depends(get_session), _: Principal = Depends(require(Role.viewer))
+    policy: str,
+    response: Response,
+    pg: Page = Depends(page),
+    session: Session = Depends(get_session),
+    _: Principal = Depends(require(Role.viewer)),
 ) -> list[Evaluation]:
     row = policy_by_name(session, policy)
-    return list(
-        session.scalars(
-            select(Evaluation)
-            .where(Evaluation.policy_id == row.id)
-            .order_by(Evaluation.task_index, Evaluation.stage_index)
-        )
+    statement = (
+        select(Evaluation)
+        .where(Evaluation.policy_id == row.id)
+        .order_by(Evaluation.task_index, Evaluation.stage_index)
     )
+    return pg.finish(list(session.scalars(pg.select(statement))), response)

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends, status
+from fastapi import APIRouter, Depends, Response, status
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service.api.deps import Services, audit, get_session, require, services
+from service.api.pagination import Page, page
 from service.core.errors import ApiError
 from service.core.security import Principal, Role, create_api_key, revoke_api_key
 from service.registry.models import ApiKey
@@ -36,9 +37,12 @@ def create_key(
 
 @router.get("", response_model=list[KeyOut], summary="List API keys", responses=error_responses(401, 403))
 def list_keys(
-    session: Session = Depends(get_session), _: Principal = Depends(require(Role.admin))
+    response: Response,
+    pg: Page = Depends(page),
+    session: Session = Depends(get_session),
+    _: Principal = Depends(require(Role.admin)),
 ) -> list[ApiKey]:
-    return list(session.scalars(select(ApiKey).order_by(ApiKey.id)))
+    return pg.finish(list(session.scalars(pg.select(select(ApiKey).order_by(ApiKey.id)))), response)
 
 
 @router.delete(

@@ -9,7 +9,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from fastapi import APIRouter, Depends, File, Form, UploadFile, status
+from fastapi import APIRouter, Depends, File, Form, Response, UploadFile, status
 from fastapi.responses import JSONResponse
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
@@ -23,6 +23,7 @@ from clare.policy import PolicyConfig
 from clare.policy.modeling import CONFIG_NAME
 from service.api.deps import Services, audit, get_session, policy_by_name, require, services
 from service.api.openapi import multipart_example
+from service.api.pagination import Page, page
 from service.api.uploads import json_form_object, receive
 from service.core.errors import ApiError
 from service.core.security import Principal, Role
@@ -238,9 +239,12 @@ def import_policy(
 
 @router.get("", response_model=list[PolicyOut], summary="List policies", responses=error_responses(401, 403))
 def list_policies(
-    session: Session = Depends(get_session), _: Principal = Depends(require(Role.viewer))
+    response: Response,
+    pg: Page = Depends(page),
+    session: Session = Depends(get_session),
+    _: Principal = Depends(require(Role.viewer)),
 ) -> list[Policy]:
-    return list(session.scalars(select(Policy).order_by(Policy.id)))
+    return pg.finish(list(session.scalars(pg.select(select(Policy).order_by(Policy.id)))), response)
 
 
 @router.get(

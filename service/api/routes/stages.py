@@ -5,13 +5,14 @@ from __future__ import annotations
 import logging
 from typing import Any
 
-from fastapi import APIRouter, Depends, status
+from fastapi import APIRouter, Depends, Response, status
 from fastapi.responses import JSONResponse
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError, OperationalError
 from sqlalchemy.orm import Session
 
 from service.api.deps import Services, audit, get_session, policy_by_name, require, services
+from service.api.pagination import Page, page
 from service.core.errors import ApiError
 from service.core.security import Principal, Role
 from service.idempotency import IdempotencyKey, fingerprint, idempotent
@@ -134,10 +135,15 @@ def _create_stage(
     "", response_model=list[StageOut], summary="List stages", responses=error_responses(401, 403, 404)
 )
 def list_stages(
-    policy: str, session: Session = Depends(get_session), _: Principal = Depends(require(Role.viewer))
+    policy: str,
+    response: Response,
+    pg: Page = Depends(page),
+    session: Session = Depends(get_session),
+    _: Principal = Depends(require(Role.viewer)),
 ) -> list[Stage]:
     row = policy_by_name(session, policy)
-    return list(session.scalars(select(Stage).where(Stage.policy_id == row.id).order_by(Stage.index)))
+    statement = select(Stage).where(Stage.policy_id == row.id).order_by(Stage.index)
+    return pg.finish(list(session.scalars(pg.select(statement))), response)
 
 
 @router.get("/{n}", response_model=StageOut, summary="Read stage n", responses=error_responses(401, 403, 404))
