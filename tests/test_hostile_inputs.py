@@ -639,6 +639,27 @@ IMPORT = [
     Case("import-not-an-archive", _import(("c.txt", b"hello")), 415, "unsupported_format"),
 ]
 
+
+def _lerobot_with_episodes(count: int) -> Callable[[Path], Path]:
+    """A LeRobot archive whose meta/episodes parquet declares ``count`` episodes (a constant column,
+    a few KiB on disk)."""
+
+    def build(tmp: Path) -> Path:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        archive = lerobot_archive(episodes(CAMERA_SCHEMA), tmp, suffix=".tar")
+        meta = next((tmp / "lerobot" / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+        column = pa.repeat(pa.scalar(0, pa.int64()), count)
+        pq.write_table(pa.table({"episode_index": column, "length": column}), meta, compression="zstd")
+        archive.unlink()
+        with tarfile.open(archive, "w") as out:
+            out.add(tmp / "lerobot", arcname="lerobot")
+        return archive
+
+    return build
+
+
 UPLOADS = [
     Case(
         "lerobot-fps-beyond-64-bits",
@@ -678,6 +699,7 @@ UPLOADS = [
         422,
         "corrupt_file",
     ),
+    Case("lerobot-declares-2m-episodes", _upload(_lerobot_with_episodes(2_000_000)), 413, "too_large"),
     Case(
         "hdf5-num-samples-string",
         _upload(_hdf5_with(_set_attr("data/demo_0", "num_samples", "many"))),

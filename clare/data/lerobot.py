@@ -59,6 +59,8 @@ _IMAGE_FORMATS = {"PNG", "JPEG"}
 # Sanity bounds on what info.json may declare, checked before any array of that size is allocated.
 MAX_DIMENSION = 1 << 16
 MAX_FPS = 10_000
+MAX_EPISODES = 1_000_000
+MAX_EPISODES_META_BYTES = 1 << 30
 
 
 # ----------------------------------------------------------------------------------------------- writing
@@ -639,8 +641,26 @@ def _read_episodes_meta(root: Path, video_cameras: list[str]) -> dict[str, list[
     ]
     listed.update({column: [] for column in video_columns})
     span = ("dataset_from_index", "dataset_to_index")
+    declared = 0
     for path in paths:
         what = str(path.relative_to(root))
+        # What the file declares is checked before it is read: its episode count and unpacked size.
+        try:
+            metadata = pq.read_metadata(path)
+        except (pa.ArrowException, OSError) as error:
+            raise DatasetError("corrupt_file", f"{what} cannot be read: {error}") from None
+        declared += metadata.num_rows
+        unpacked = sum(
+            metadata.row_group(g).column(c).total_uncompressed_size
+            for g in range(metadata.num_row_groups)
+            for c in range(metadata.row_group(g).num_columns)
+        )
+        if declared > MAX_EPISODES or unpacked > MAX_EPISODES_META_BYTES:
+            raise DatasetError(
+                "too_large",
+                f"meta/episodes declares more than {MAX_EPISODES} episodes "
+                f"or {MAX_EPISODES_META_BYTES} bytes",
+            )
         table = _read_parquet(path, what)
         for column in video_columns:
             if column not in table.column_names:
