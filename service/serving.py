@@ -212,7 +212,27 @@ def predict(loaded: LoadedModel, batch: dict[str, Any], seed: int | None) -> Pre
     actions = chunk[0].detach().cpu().numpy()
     novelty = sample.get("novelty") if isinstance(sample, dict) else None
     routing = sample.get("layers", sample) if isinstance(sample, dict) else {}
-    return Prediction(loaded.version, actions, routing, novelty, inference_ms)
+    return finite(Prediction(loaded.version, actions, routing, novelty, inference_ms))
+
+
+def finite(prediction: Prediction) -> Prediction:
+    """``prediction``, if every number it holds is finite; an observation whose values are finite but
+    so large that the model's arithmetic overflows gets a 422 instead of a chunk of NaN."""
+    numbers = [
+        prediction.actions,
+        np.asarray([] if prediction.novelty is None else [prediction.novelty], float),
+    ]
+    for decision in prediction.routing.values():
+        errors = decision.get("errors") if isinstance(decision, dict) else None
+        if errors is not None:
+            numbers.append(np.asarray(errors, dtype=float))
+    if not all(np.isfinite(values).all() for values in numbers):
+        raise ApiError(
+            422,
+            "out_of_range",
+            "the observation's values are too large for the model: its output is not finite",
+        )
+    return prediction
 
 
 class ServingPool:

@@ -27,6 +27,7 @@ from sqlalchemy import create_engine, func, inspect, select, table
 from service import msgpack_numpy
 from tests.test_service_support import (
     CAMERA_SCHEMA,
+    STATE_SCHEMA,
     TINY,
     Api,
     api_fixture,  # noqa: F401  (fixture)
@@ -38,6 +39,9 @@ from tests.test_service_support import (
 POLICY = "cam"
 STATE = [0.1, -0.2, 0.3, 0.0]
 ACT = f"/v1/policies/{POLICY}/act"
+# A state-only policy too: its model, given finite values near float32's limit, overflows to NaN.
+STATE_POLICY = "arm"
+STATE_ACT = f"/v1/policies/{STATE_POLICY}/act"
 BIG = 2**64  # one past every 64-bit integer
 MSGPACK = {"Content-Type": "application/msgpack"}
 # Tables a failed request must not have written to (keys and sessions are the fixture's own).
@@ -304,6 +308,17 @@ ACT_JSON = [
         422,
         "out_of_range",
     ),
+    Case(
+        "json-output-overflows",
+        lambda api, _: api.request(
+            "POST",
+            STATE_ACT,
+            role="robot",
+            json={"observation": {"observation.state": [3e38, -3e38, 3e38, 0]}, "task": "t"},
+        ),
+        422,
+        "out_of_range",
+    ),
     Case("json-nan", _raw(_act_text("[NaN, 0, 0, 0]")), 422, "non_finite"),
     Case("json-infinity", _raw(_act_text("[Infinity, 0, 0, 0]")), 422, "non_finite"),
     Case("json-top-level-array", _raw("[1, 2]"), 422, "malformed_body"),
@@ -380,6 +395,23 @@ ACT_MSGPACK = [
     Case(
         "msgpack-float32-overflow",
         _msgpack({"observation": _mp_obs(np.asarray([1e300, 0, 0, 0])), "task": "t"}),
+        422,
+        "out_of_range",
+    ),
+    Case(
+        "msgpack-output-overflows",
+        lambda api, _: api.request(
+            "POST",
+            STATE_ACT,
+            role="robot",
+            content=msgpack_numpy.packb(
+                {
+                    "observation": {"observation.state": np.asarray([3e38, -3e38, 3e38, 0], np.float32)},
+                    "task": "t",
+                }
+            ),
+            headers=MSGPACK,
+        ),
         422,
         "out_of_range",
     ),
@@ -850,6 +882,7 @@ def _refuse_constant(constant: str) -> None:
 @pytest.mark.parametrize("case", CASES, ids=str)
 def test_hostile_input_gets_its_4xx_and_leaves_nothing(api: Api, tmp_path: Path, case: Case) -> None:
     api.create_policy(POLICY, CAMERA_SCHEMA)
+    api.create_policy(STATE_POLICY, STATE_SCHEMA)
     before = _footprint(api)
     response = case.send(api, tmp_path)
     assert response.status_code == case.status, response.text[:500]

@@ -19,7 +19,7 @@ from tests.test_service_support import (
     api_fixture,  # noqa: F401  (fixture)
 )
 
-MAX_EXAMPLES = 15
+MAX_EXAMPLES = 50  # enough to find a 64-bit id reaching the database (the old code fails at 60)
 
 
 def _refuse_constant(constant: str) -> None:
