@@ -11,7 +11,7 @@ from sqlalchemy.exc import IntegrityError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.registry.lifecycle import StageStatus
-from service.registry.models import PolicyLease
+from service.registry.models import PolicyLease, Stage
 from tests.test_lifecycle import _policy, _stage
 from worker.lease import PolicyLeases
 from worker.retry import with_registry_retry
@@ -127,3 +127,24 @@ def test_the_retry_gives_up_after_its_budget_and_never_retries_a_refusal() -> No
     with pytest.raises(IntegrityError):
         with_registry_retry(refused, "publish", 60.0, sleep=sleep, clock=clock)
     assert refused.calls == 1
+
+
+def test_a_publish_retried_after_its_commit_went_through_is_not_a_cancellation(
+    session: Session, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The connection may break after the database committed the publish but before it said so; the
+    retry then finds the stage ready with this attempt's artifact and must not report it cancelled."""
+    from types import SimpleNamespace
+
+    from worker import pipeline
+
+    policy_id, dataset_id = _policy(session)
+    stage_id = _stage(session, policy_id, dataset_id, 1, StageStatus.READY)
+    session.execute(Stage.__table__.update().where(Stage.id == stage_id).values(artifact_key="abc"))
+    session.commit()
+    context = SimpleNamespace(sessions=sessionmaker(bind=session.get_bind()))
+    stage = SimpleNamespace(id=stage_id, policy_id=policy_id, index=1)
+    record = SimpleNamespace(to_dict=lambda: {}, adapter_loss=0.0)
+    pipeline._publish(context, stage, record, "abc", {})  # type: ignore[arg-type]
+    with pytest.raises(pipeline.StageCancelled):
+        pipeline._publish(context, stage, record, "another-attempt", {})  # type: ignore[arg-type]

@@ -296,6 +296,11 @@ def _publish(
         )
         if not flipped:
             session.rollback()
+            published = session.execute(
+                select(Stage.status, Stage.artifact_key).where(Stage.id == stage.id)
+            ).one()
+            if tuple(published) == (StageStatus.READY, artifact_key):
+                return  # a retry of a publish whose commit went through before the connection broke
             raise StageCancelled(f"stage {stage.id} left 'running' before it was published")
         if context.leases.state(session).owner != context.leases.owner:
             session.rollback()
