@@ -229,7 +229,7 @@ def finite(prediction: Prediction) -> Prediction:
     if not all(np.isfinite(values).all() for values in numbers):
         raise ApiError(
             422,
-            "out_of_range",
+            "non_finite_actions",
             "the observation's values are too large for the model: its output is not finite",
         )
     return prediction

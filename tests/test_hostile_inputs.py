@@ -317,7 +317,7 @@ ACT_JSON = [
             json={"observation": {"observation.state": [3e38, -3e38, 3e38, 0]}, "task": "t"},
         ),
         422,
-        "out_of_range",
+        "non_finite_actions",
     ),
     Case("json-nan", _raw(_act_text("[NaN, 0, 0, 0]")), 422, "non_finite"),
     Case("json-infinity", _raw(_act_text("[Infinity, 0, 0, 0]")), 422, "non_finite"),
@@ -413,7 +413,7 @@ ACT_MSGPACK = [
             headers=MSGPACK,
         ),
         422,
-        "out_of_range",
+        "non_finite_actions",
     ),
     Case(
         "msgpack-nan",

@@ -50,12 +50,31 @@ def get_session(svc: Services = Depends(services)) -> Iterator[Session]:
 _bearer = HTTPBearer(auto_error=False, description="An API key from `clare keys create --role R`.")
 
 
-async def authorize(svc: Services, scheme: str | None, key: str | None, role: Role) -> Principal:
-    """The caller of key ``key`` (sent as ``Authorization: <scheme> <key>``) if its role grants
-    ``role``, else the 401/403 ApiError; shared by the route dependency and the upload gate."""
+def require(role: Role) -> Callable[..., Coroutine[Any, Any, Principal]]:
+    """A dependency that admits callers whose key's role grants ``role`` (admin grants everything)."""
+
+    async def check(
+        request: Request, credentials: HTTPAuthorizationCredentials | None = Depends(_bearer)
+    ) -> Principal:
+        key = credentials.credentials if credentials and credentials.scheme.lower() == "bearer" else None
+        return await authenticate(request.app.state.services, key, role)
+
+    check.__name__ = f"require_{role.value}"
+    return check
+
+
+def bearer_key(authorization: str | None) -> str | None:
+    """The key of an ``Authorization: Bearer <key>`` header (a websocket's, where no dependency runs)."""
+    scheme, _, key = (authorization or "").partition(" ")
+    return (key.strip() or None) if scheme.lower() == "bearer" else None
+
+
+async def authenticate(svc: Services, key: str | None, role: Role) -> Principal:
+    """The principal of ``key`` if its role grants ``role``; the 401 or 403 otherwise. Lookups are
+    cached (``KeyCache``), so a long-lived connection may re-check its key on every message."""
     if not svc.auth_enabled:
         return DEV_PRINCIPAL
-    if scheme is None or scheme.lower() != "bearer" or not key:
+    if not key:
         raise ApiError(401, "missing_key", "send the API key as 'Authorization: Bearer <key>'")
     principal = svc.keys.cached(key)
     if principal is KeyCache.MISS:
@@ -69,21 +88,6 @@ async def authorize(svc: Services, scheme: str | None, key: str | None, role: Ro
             f"a {principal.role.value} key may not do this; it needs the {role.value} role",
         )
     return principal
-
-
-def require(role: Role) -> Callable[..., Coroutine[Any, Any, Principal]]:
-    """A dependency that admits callers whose key's role grants ``role`` (admin grants everything)."""
-
-    async def check(
-        request: Request, credentials: HTTPAuthorizationCredentials | None = Depends(_bearer)
-    ) -> Principal:
-        svc: Services = request.app.state.services
-        if credentials is None:
-            return await authorize(svc, None, None, role)
-        return await authorize(svc, credentials.scheme, credentials.credentials, role)
-
-    check.__name__ = f"require_{role.value}"
-    return check
 
 
 def policy_by_name(session: Session, name: str) -> Policy:

@@ -9,7 +9,7 @@ from collections.abc import Callable
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service.api.deps import Services, authorize
+from service.api.deps import Services, authenticate, bearer_key
 from service.core.errors import ApiError, error_body
 from service.core.security import Role
 from service.metrics import Metrics
@@ -84,10 +84,8 @@ class UploadGateMiddleware:
             await self.app(scope, receive, send)
             return
         svc: Services = scope["app"].state.services
-        header = _header(scope, b"authorization")
-        scheme, _, key = (header or "").partition(" ")
         try:
-            await authorize(svc, scheme if header else None, key.strip() or None, role)
+            await authenticate(svc, bearer_key(_header(scope, b"authorization")), role)
         except ApiError as error:
             extra = [(b"www-authenticate", b"Bearer")] if error.status == 401 else None
             await _send_error(send, error.status, error.code, error.message, extra)

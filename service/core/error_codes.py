@@ -47,11 +47,12 @@ CATALOGUE: tuple[ErrorCode, ...] = (
     ErrorCode("malformed_body", 422, "the body is not valid JSON or msgpack"),
     ErrorCode("missing_feature", 422, "the observation lacks a feature of the policy's schema"),
     ErrorCode("unknown_feature", 422, "the observation holds a feature the policy does not take"),
+    ErrorCode("out_of_range", 422, "a number is beyond what the model computes in (float32)"),
     ErrorCode("bad_dtype", 422, "a feature has the wrong type"),
     ErrorCode("bad_shape", 422, "a feature has the wrong shape"),
     ErrorCode("bad_image", 422, "an image cannot be decoded"),
     ErrorCode("non_finite", 422, "values contain NaN or inf"),
-    ErrorCode("out_of_range", 422, "a number is beyond what the model computes in (float32)"),
+    ErrorCode("non_finite_actions", 422, "the model's chunk for this observation is not finite"),
     ErrorCode("invalid_policy_config", 422, "a PolicyConfig or ClareConfig setting is rejected"),
     ErrorCode("invalid_checkpoint", 422, "the archive is not a loadable checkpoint or export"),
     ErrorCode("invalid_hyperparameters", 422, "a stage's ClareConfig overrides are rejected"),
@@ -69,12 +70,12 @@ CATALOGUE: tuple[ErrorCode, ...] = (
         "unknown_sim_task", 422, "a task is not a Meta-World task; the message lists the accepted ones"
     ),
     ErrorCode("internal_error", 500, "a bug; the message names only the exception type"),
-    ErrorCode("queue_unavailable", 503, "the job queue cannot be reached"),
-    ErrorCode("model_unavailable", 503, "the version cannot be loaded right now"),
-    ErrorCode("not_ready", 503, "the registry or store cannot be reached"),
     ErrorCode(
         "registry_unavailable", 503, "the registry database cannot be reached right now; retry (Retry-After)"
     ),
+    ErrorCode("queue_unavailable", 503, "the job queue cannot be reached"),
+    ErrorCode("model_unavailable", 503, "the version cannot be loaded right now"),
+    ErrorCode("not_ready", 503, "the registry or store cannot be reached"),
 )
 
 BY_CODE = {entry.code: entry for entry in CATALOGUE}
