@@ -125,8 +125,17 @@ def predict_batch(
 
 
 def check_finite(prediction: Prediction) -> Prediction:
-    """The prediction itself, or the 422 a chunk with NaN or inf gets (never a NaN in an answer)."""
-    if not np.isfinite(prediction.actions).all():
+    """The prediction itself, or the 422 a chunk with NaN or inf gets (never a NaN in an answer): the
+    actions, the novelty score and every discriminator error of the routing report must be finite."""
+    numbers = [
+        np.asarray(prediction.actions, dtype=float),
+        np.asarray([] if prediction.novelty is None else [prediction.novelty], dtype=float),
+    ]
+    for decision in prediction.routing.values():
+        errors = decision.get("errors") if isinstance(decision, dict) else None
+        if errors is not None:
+            numbers.append(np.asarray(errors, dtype=float))
+    if not all(np.isfinite(values).all() for values in numbers):
         raise ApiError(
             422,
             "non_finite_actions",

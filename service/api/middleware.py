@@ -1,4 +1,5 @@
-"""ASGI middleware: request body limits (declared and streamed) and per-route latency."""
+"""ASGI middleware: trusted hosts and security headers, uploads authorised before their body is read,
+request body limits (declared and streamed) and per-route latency."""
 
 from __future__ import annotations
 
@@ -8,7 +9,9 @@ from collections.abc import Callable
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service.core.errors import error_body
+from service.api.deps import Services, authenticate, bearer_key
+from service.core.errors import ApiError, error_body
+from service.core.security import Role
 from service.metrics import Metrics
 
 
@@ -16,11 +19,85 @@ class BodyTooLarge(Exception):
     """Raised from ``receive`` once the streamed body passes the limit."""
 
 
-async def _send_error(send: Send, status: int, code: str, message: str) -> None:
+async def _send_error(
+    send: Send, status: int, code: str, message: str, extra: list[tuple[bytes, bytes]] | None = None
+) -> None:
     body = json.dumps(error_body(code, message)).encode()
     headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
-    await send({"type": "http.response.start", "status": status, "headers": headers})
+    await send({"type": "http.response.start", "status": status, "headers": headers + (extra or [])})
     await send({"type": "http.response.body", "body": body})
+
+
+class HostAndHeadersMiddleware:
+    """Refuses a Host header outside ``trusted`` (400 ``untrusted_host``; ``*`` trusts any, and
+    ``*.example.com`` its subdomains) and gives every response ``X-Content-Type-Options: nosniff`` and,
+    unless the route chose its own, ``Cache-Control: no-store``: answers carry keys, models and
+    private data that no shared cache may keep."""
+
+    def __init__(self, app: ASGIApp, trusted: list[str]) -> None:
+        self.app = app
+        self.trusted = trusted
+
+    def _trusts(self, host: str) -> bool:
+        name = host.rsplit(":", 1)[0] if not host.endswith("]") else host
+        name = name.lower()
+        return any(
+            pattern == "*" or pattern == name or (pattern.startswith("*.") and name.endswith(pattern[1:]))
+            for pattern in self.trusted
+        )
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+
+        async def with_headers(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                headers = list(message.get("headers", []))
+                names = {name.lower() for name, _ in headers}
+                headers.append((b"x-content-type-options", b"nosniff"))
+                if b"cache-control" not in names:
+                    headers.append((b"cache-control", b"no-store"))
+                message = {**message, "headers": headers}
+            await send(message)
+
+        if not self._trusts(_header(scope, b"host") or ""):
+            message = "the Host header names no host this API serves"
+            await _send_error(with_headers, 400, "untrusted_host", message)
+            return
+        await self.app(scope, receive, with_headers)
+
+
+class UploadGateMiddleware:
+    """Answers an upload whose key is missing, wrong or under-privileged before one byte of its body
+    is read: FastAPI parses a multipart body, spooling it to disk, before any route dependency runs.
+    ``role_for(scope)`` names the role an upload needs, None for requests that are not uploads (the
+    route's own dependency checks those, and checks uploads again, from the key cache)."""
+
+    def __init__(self, app: ASGIApp, role_for: Callable[[Scope], Role | None]) -> None:
+        self.app = app
+        self.role_for = role_for
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        role = self.role_for(scope) if scope["type"] == "http" else None
+        if role is None:
+            await self.app(scope, receive, send)
+            return
+        svc: Services = scope["app"].state.services
+        try:
+            await authenticate(svc, bearer_key(_header(scope, b"authorization")), role)
+        except ApiError as error:
+            extra = [(b"www-authenticate", b"Bearer")] if error.status == 401 else None
+            await _send_error(send, error.status, error.code, error.message, extra)
+            return
+        await self.app(scope, receive, send)
+
+
+def _header(scope: Scope, name: bytes) -> str | None:
+    for key, value in scope.get("headers", ()):
+        if key == name:
+            return value.decode("latin-1")
+    return None
 
 
 class BodyLimitMiddleware:

@@ -33,8 +33,17 @@ class Settings(BaseSettings):
     s3_endpoint_url: str = Field(default="", description="S3-compatible endpoint; empty means AWS.")
     s3_region: str = Field(default="us-east-1", description="Region of the S3 artifact store.")
     max_request_bytes: int = Field(default=16 << 20, gt=0, description="Body limit except uploads.")
-    max_upload_bytes: int = Field(default=4 << 30, gt=0, description="Body limit of dataset uploads.")
+    max_upload_bytes: int = Field(
+        default=1 << 30,
+        gt=0,
+        description="Body limit of dataset, checkpoint and pre-training uploads; larger only by choice.",
+    )
     dev_no_auth: bool = Field(default=False, description="Serve without API keys (development only).")
+    trusted_hosts: str = Field(
+        default="*",
+        description="Comma-separated Host header values the API answers (`*.example.com` matches "
+        "subdomains); `*`, the default, answers any. Others get 400 untrusted_host.",
+    )
     stage_lease_s: float = Field(
         default=30.0, gt=0, description="How long a worker's claim on a policy lasts unless it renews it."
     )
@@ -48,6 +57,16 @@ class Settings(BaseSettings):
     )
     stage_max_attempts: int = Field(
         default=3, ge=1, description="Times a stage is started before a stage whose workers keep dying fails."
+    )
+    stage_sweep_s: float = Field(
+        default=15.0,
+        gt=0,
+        description="How often every idle worker looks for stages whose worker or broker message is gone.",
+    )
+    registry_retry_s: float = Field(
+        default=120.0,
+        ge=0,
+        description="How long a worker retries a registry write while the database cannot be reached.",
     )
     serving_refresh_s: float = Field(
         default=1.0, ge=0, description="How often act re-reads a policy's current version from the registry."
@@ -74,6 +93,11 @@ class Settings(BaseSettings):
         if self.artifact_root is None:
             self.artifact_root = data_dir / "artifacts"
         return self
+
+    @property
+    def trusted_host_list(self) -> list[str]:
+        """``trusted_hosts`` as a list of patterns, lower case."""
+        return [host.strip().lower() for host in self.trusted_hosts.split(",") if host.strip()]
 
     @property
     def is_embedded(self) -> bool:

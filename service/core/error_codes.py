@@ -18,6 +18,7 @@ class ErrorCode:
 
 CATALOGUE: tuple[ErrorCode, ...] = (
     ErrorCode("bad_request", 400, "the request could not be parsed (e.g. a malformed multipart body)"),
+    ErrorCode("untrusted_host", 400, "the Host header is not one of CLARE_TRUSTED_HOSTS"),
     ErrorCode("missing_key", 401, "no `Authorization: Bearer <key>` header"),
     ErrorCode("invalid_key", 401, "the API key is unknown or revoked"),
     ErrorCode("unauthorized", 401, "not authenticated"),
@@ -35,15 +36,18 @@ CATALOGUE: tuple[ErrorCode, ...] = (
     ErrorCode("policy_exists", 409, "a policy of that name exists already"),
     ErrorCode("pretraining_exists", 409, "a pre-training job for that policy name exists already"),
     ErrorCode("stage_conflict", 409, "another stage took that number first; retry"),
+    ErrorCode("idempotency_in_progress", 409, "a request with this Idempotency-Key is still running; retry"),
     ErrorCode("stage_finished", 409, "the stage has finished and cannot be cancelled"),
     ErrorCode("body_too_large", 413, "the body is over the size limit"),
     ErrorCode("too_large", 413, "the dataset unpacks to more than the limit"),
     ErrorCode("unsupported_media_type", 415, "the Content-Type is not one the route takes"),
     ErrorCode("unsupported_format", 415, "the uploaded file is not of a format the route takes"),
     ErrorCode("validation_error", 422, "a field is missing or invalid; the message names it"),
+    ErrorCode("idempotency_key_reused", 422, "the Idempotency-Key was first sent with a different request"),
     ErrorCode("malformed_body", 422, "the body is not valid JSON or msgpack"),
     ErrorCode("missing_feature", 422, "the observation lacks a feature of the policy's schema"),
     ErrorCode("unknown_feature", 422, "the observation holds a feature the policy does not take"),
+    ErrorCode("out_of_range", 422, "a number is beyond what the model computes in (float32)"),
     ErrorCode("bad_dtype", 422, "a feature has the wrong type"),
     ErrorCode("bad_shape", 422, "a feature has the wrong shape"),
     ErrorCode("bad_image", 422, "an image cannot be decoded"),
@@ -66,6 +70,9 @@ CATALOGUE: tuple[ErrorCode, ...] = (
         "unknown_sim_task", 422, "a task is not a Meta-World task; the message lists the accepted ones"
     ),
     ErrorCode("internal_error", 500, "a bug; the message names only the exception type"),
+    ErrorCode(
+        "registry_unavailable", 503, "the registry database cannot be reached right now; retry (Retry-After)"
+    ),
     ErrorCode("queue_unavailable", 503, "the job queue cannot be reached"),
     ErrorCode("model_unavailable", 503, "the version cannot be loaded right now"),
     ErrorCode("inference_failed", 503, "the model raised on this observation; its batch-mates were answered"),

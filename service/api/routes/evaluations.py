@@ -4,19 +4,22 @@ from __future__ import annotations
 
 import logging
 
-from fastapi import APIRouter, Depends, status
+from fastapi import APIRouter, Depends, Response, status
+from fastapi.responses import JSONResponse
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service.api.deps import Services, audit, get_session, policy_by_name, require, services
+from service.api.pagination import Page, page
 from service.core.errors import ApiError
 from service.core.security import Principal, Role
 from service.evaluations import EvaluationError, plan_evaluation
+from service.idempotency import IdempotencyKey, fingerprint, idempotent
 from service.jobs import EvaluationRequest
 from service.registry import jobs
 from service.registry.jobs import JobKind, JobStatus
 from service.registry.models import Evaluation, Job
-from service.schemas.common import error_responses
+from service.schemas.common import PathId, error_responses
 from service.schemas.evaluations import EvaluatedTask, EvaluationCreate, EvaluationJobOut, EvaluationJobStatus
 from service.schemas.modules import EvaluationOut
 
@@ -34,7 +37,7 @@ log = logging.getLogger("clare.service.evaluations")
     "the list below as r[n][m]. Each stage's dataset tasks must be Meta-World tasks, by name (`hammer`, "
     "`hammer-v3`) or by instruction (any case, trailing punctuation ignored); the 422 lists the accepted "
     "ones. The policy's features must be a Meta-World observation.",
-    responses=error_responses(401, 403, 404, 422, 503),
+    responses=error_responses(401, 403, 404, 409, 422, 503),
 )
 def create_evaluation(
     policy: str,
@@ -42,6 +45,20 @@ def create_evaluation(
     session: Session = Depends(get_session),
     svc: Services = Depends(services),
     principal: Principal = Depends(require(Role.operator)),
+    idempotency_key: IdempotencyKey = None,
+) -> EvaluationJobOut | JSONResponse:
+    print_ = fingerprint(body.model_dump())
+    with idempotent(session, principal, idempotency_key, f"evaluations:{policy}", print_) as guard:
+        if guard.replay is not None:
+            return guard.replay
+        out = _create_evaluation(policy, body, session, svc, principal)
+        guard.complete(status.HTTP_202_ACCEPTED, out.model_dump(mode="json"))
+        session.commit()
+        return out
+
+
+def _create_evaluation(
+    policy: str, body: EvaluationCreate, session: Session, svc: Services, principal: Principal
 ) -> EvaluationJobOut:
     row = policy_by_name(session, policy)
     try:
@@ -87,7 +104,7 @@ def create_evaluation(
 )
 def get_evaluation_job(
     policy: str,
-    job_id: int,
+    job_id: PathId,
     session: Session = Depends(get_session),
     _: Principal = Depends(require(Role.viewer)),
 ) -> EvaluationJobStatus:
@@ -115,13 +132,16 @@ def get_evaluation_job(
     responses=error_responses(401, 403, 404),
 )
 def list_evaluations(
-    policy: str, session: Session = Depends(get_session), _: Principal = Depends(require(Role.viewer))
+    policy: str,
+    response: Response,
+    pg: Page = Depends(page),
+    session: Session = Depends(get_session),
+    _: Principal = Depends(require(Role.viewer)),
 ) -> list[Evaluation]:
     row = policy_by_name(session, policy)
-    return list(
-        session.scalars(
-            select(Evaluation)
-            .where(Evaluation.policy_id == row.id)
-            .order_by(Evaluation.task_index, Evaluation.stage_index)
-        )
+    statement = (
+        select(Evaluation)
+        .where(Evaluation.policy_id == row.id)
+        .order_by(Evaluation.task_index, Evaluation.stage_index)
     )
+    return pg.finish(list(session.scalars(pg.select(statement))), response)

@@ -3,14 +3,14 @@ them, read one."""
 
 from __future__ import annotations
 
-import json
 import re
 import shutil
 import tempfile
 from pathlib import Path
 from typing import Any
 
-from fastapi import APIRouter, Depends, File, Form, UploadFile, status
+from fastapi import APIRouter, Depends, File, Form, Response, UploadFile, status
+from fastapi.responses import JSONResponse
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
@@ -23,10 +23,13 @@ from clare.policy import PolicyConfig
 from clare.policy.modeling import CONFIG_NAME
 from service.api.deps import Services, audit, get_session, policy_by_name, require, services
 from service.api.openapi import multipart_example
-from service.api.uploads import receive
+from service.api.pagination import Page, page
+from service.api.uploads import json_form_object, receive
 from service.core.errors import ApiError
 from service.core.security import Principal, Role
 from service.exports import ExportError, export_root, import_export
+from service.idempotency import IdempotencyKey, fingerprint, idempotent
+from service.model_limits import check_served_config, check_uploaded_configs
 from service.registry.models import Policy
 from service.schemas.common import error_responses
 from service.schemas.policies import NAME_PATTERN, PolicyCreate, PolicyOut
@@ -35,11 +38,16 @@ from service.store import put_directory
 router = APIRouter(prefix="/v1/policies", tags=["policies"])
 
 
+# What a configuration rejected by the model's constructors raises: its own checks (ValueError,
+# TypeError), torch's (RuntimeError: negative sizes), arithmetic on huge numbers (OverflowError).
+_CONFIG_ERRORS = (ValueError, TypeError, RuntimeError, OverflowError, IndexError, KeyError)
+
+
 def _clare_config(preset: str, overrides: dict[str, Any]) -> ClareConfig:
     try:
         return ClareConfig.preset(preset, **overrides)
-    except (ValueError, TypeError) as error:
-        raise ApiError(422, "invalid_policy_config", str(error)) from error
+    except _CONFIG_ERRORS as error:
+        raise ApiError(422, "invalid_policy_config", str(error)[:500]) from error
 
 
 def _new_base(body: PolicyCreate) -> ClarePolicy:
@@ -53,9 +61,13 @@ def _new_base(body: PolicyCreate) -> ClarePolicy:
             state_keys=tuple(body.feature_schema.state_keys),
         )
         config = PolicyConfig.preset(body.preset, schema, **body.overrides)
+    except _CONFIG_ERRORS as error:  # the model's own checks name the bad setting
+        raise ApiError(422, "invalid_policy_config", str(error)[:500]) from error
+    check_served_config(config.to_dict())
+    try:
         return new_base(config, clare_config, seed=body.seed)
-    except (ValueError, TypeError) as error:  # the model's own checks name the bad setting
-        raise ApiError(422, "invalid_policy_config", str(error)) from error
+    except _CONFIG_ERRORS as error:
+        raise ApiError(422, "invalid_policy_config", str(error)[:500]) from error
 
 
 def _import_base(
@@ -192,14 +204,9 @@ def import_policy(
     session: Session = Depends(get_session),
     svc: Services = Depends(services),
     principal: Principal = Depends(require(Role.admin)),
-) -> Policy:
-    _check_new_name(session, name)
-    try:
-        overrides = json.loads(clare_overrides)
-    except json.JSONDecodeError as error:
-        raise ApiError(422, "validation_error", f"clare_overrides is not JSON: {error}") from error
-    if not isinstance(overrides, dict):
-        raise ApiError(422, "validation_error", "clare_overrides must be a JSON object")
+    idempotency_key: IdempotencyKey = None,
+) -> Policy | JSONResponse:
+    overrides = json_form_object("clare_overrides", clare_overrides)
     filename = file.filename or "upload"
     if archive_kind(Path(filename.lower())) is None:
         raise ApiError(
@@ -207,14 +214,24 @@ def import_policy(
         )
     scratch = Path(tempfile.mkdtemp(prefix="import-", dir=svc.settings.scratch_dir))
     try:
-        archive = receive(file, scratch).path
-        extracted = safe_extract(archive, scratch / "content")
-        exported = export_root(extracted)
-        if exported is not None:
-            return _record_export(session, svc, principal, name, description or None, exported)
-        root = _checkpoint_root(extracted)
-        model = _import_base(root, scratch / "base", clare_preset, overrides)
-        return _record(session, svc, principal, name, description, scratch / "base", model)
+        received = receive(file, scratch)
+        print_ = fingerprint(received.sha256, name, description, clare_preset, overrides)
+        with idempotent(session, principal, idempotency_key, "import", print_) as guard:
+            if guard.replay is not None:
+                return guard.replay
+            _check_new_name(session, name)
+            extracted = safe_extract(received.path, scratch / "content")
+            check_uploaded_configs(extracted)
+            exported = export_root(extracted)
+            if exported is not None:
+                policy = _record_export(session, svc, principal, name, description or None, exported)
+            else:
+                root = _checkpoint_root(extracted)
+                model = _import_base(root, scratch / "base", clare_preset, overrides)
+                policy = _record(session, svc, principal, name, description, scratch / "base", model)
+            guard.complete(status.HTTP_201_CREATED, PolicyOut.model_validate(policy).model_dump(mode="json"))
+            session.commit()
+            return policy
     finally:
         file.file.close()
         shutil.rmtree(scratch, ignore_errors=True)
@@ -222,9 +239,12 @@ def import_policy(
 
 @router.get("", response_model=list[PolicyOut], summary="List policies", responses=error_responses(401, 403))
 def list_policies(
-    session: Session = Depends(get_session), _: Principal = Depends(require(Role.viewer))
+    response: Response,
+    pg: Page = Depends(page),
+    session: Session = Depends(get_session),
+    _: Principal = Depends(require(Role.viewer)),
 ) -> list[Policy]:
-    return list(session.scalars(select(Policy).order_by(Policy.id)))
+    return pg.finish(list(session.scalars(pg.select(select(Policy).order_by(Policy.id)))), response)
 
 
 @router.get(

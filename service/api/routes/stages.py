@@ -5,18 +5,21 @@ from __future__ import annotations
 import logging
 from typing import Any
 
-from fastapi import APIRouter, Depends, status
+from fastapi import APIRouter, Depends, Response, status
+from fastapi.responses import JSONResponse
 from sqlalchemy import select
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy.exc import IntegrityError, OperationalError
 from sqlalchemy.orm import Session
 
 from service.api.deps import Services, audit, get_session, policy_by_name, require, services
+from service.api.pagination import Page, page
 from service.core.errors import ApiError
 from service.core.security import Principal, Role
+from service.idempotency import IdempotencyKey, fingerprint, idempotent
 from service.registry import lifecycle
 from service.registry.lifecycle import StageStatus
 from service.registry.models import Dataset, Stage
-from service.schemas.common import error_responses
+from service.schemas.common import PathId, error_responses
 from service.schemas.stages import StageCreate, StageOut
 
 router = APIRouter(prefix="/v1/policies/{policy}/stages", tags=["stages"])
@@ -36,6 +39,37 @@ def check_hyperparameters(policy_config: dict[str, Any], hyperparameters: dict[s
         ) from error
 
 
+# Concurrent requests for one policy are numbered one after the other; each lost race costs one try.
+NUMBERING_TRIES = 20
+
+
+def _number_and_create(
+    session: Session, principal: Principal, policy: str, policy_id: int, dataset_id: int, body: StageCreate
+) -> Stage:
+    """Release the numbers of failed or cancelled stages after the last live one and add the new stage
+    after it (not committed)."""
+    last, superseded = lifecycle.release_numbers(session, policy_id)
+    for old in superseded:  # the audit log keeps what the released numbers were
+        audit(
+            session,
+            principal,
+            "stage.supersede",
+            f"{policy}/stages/{old.index}",
+            status=old.status,
+            error=old.error,
+            dataset_id=old.dataset_id,
+        )
+    stage = lifecycle.create(
+        session,
+        policy_id=policy_id,
+        index=last + 1,
+        dataset_id=dataset_id,
+        hyperparameters=body.hyperparameters,
+    )
+    session.flush()
+    return stage
+
+
 @router.post(
     "",
     status_code=status.HTTP_202_ACCEPTED,
@@ -49,35 +83,42 @@ def create_stage(
     session: Session = Depends(get_session),
     svc: Services = Depends(services),
     principal: Principal = Depends(require(Role.operator)),
+    idempotency_key: IdempotencyKey = None,
+) -> Stage | JSONResponse:
+    print_ = fingerprint(body.model_dump())
+    with idempotent(session, principal, idempotency_key, f"stages:{policy}", print_) as guard:
+        if guard.replay is not None:
+            return guard.replay
+        stage = _create_stage(policy, body, session, svc, principal)
+        guard.complete(status.HTTP_202_ACCEPTED, StageOut.model_validate(stage).model_dump(mode="json"))
+        session.commit()
+        return stage
+
+
+def _create_stage(
+    policy: str, body: StageCreate, session: Session, svc: Services, principal: Principal
 ) -> Stage:
     row = policy_by_name(session, policy)
     dataset = session.get(Dataset, body.dataset_id)
     if dataset is None or dataset.policy_id != row.id or dataset.status != "ready":
         raise ApiError(404, "unknown_dataset", f"policy {policy!r} has no ready dataset {body.dataset_id}")
     check_hyperparameters(row.policy_config, body.hyperparameters)
-    last, superseded = lifecycle.release_numbers(session, row.id)
-    for old in superseded:  # the audit log keeps what the released numbers were
-        audit(
-            session,
-            principal,
-            "stage.supersede",
-            f"{policy}/stages/{old.index}",
-            status=old.status,
-            error=old.error,
-            dataset_id=old.dataset_id,
-        )
-    stage = lifecycle.create(
-        session,
-        policy_id=row.id,
-        index=last + 1,
-        dataset_id=dataset.id,
-        hyperparameters=body.hyperparameters,
-    )
-    try:
-        session.commit()  # the worker must find the row when the message arrives
-    except IntegrityError as error:
-        session.rollback()
-        raise ApiError(409, "stage_conflict", "another stage was created at the same time; retry") from error
+    policy_id, dataset_id = row.id, dataset.id
+    for attempt in range(NUMBERING_TRIES):
+        try:
+            stage = _number_and_create(session, principal, policy, policy_id, dataset_id, body)
+            session.commit()  # the worker must find the row when the message arrives
+            break
+        except (IntegrityError, OperationalError) as error:
+            # A concurrent request took the number first (or, on SQLite, held the write lock when this
+            # transaction's snapshot was taken): number again, after it, in a new transaction.
+            session.rollback()
+            if attempt == NUMBERING_TRIES - 1:
+                if isinstance(error, OperationalError):
+                    raise
+                raise ApiError(
+                    409, "stage_conflict", "other stages kept taking the next number; retry"
+                ) from error
     try:
         svc.queue.enqueue(stage.id)
     except Exception as error:
@@ -85,7 +126,7 @@ def create_stage(
         session.delete(stage)
         session.commit()
         raise ApiError(503, "queue_unavailable", f"the job queue is unreachable: {error}") from error
-    audit(session, principal, "stage.create", f"{policy}/stages/{stage.index}", dataset_id=dataset.id)
+    audit(session, principal, "stage.create", f"{policy}/stages/{stage.index}", dataset_id=dataset_id)
     session.commit()
     return stage
 
@@ -94,15 +135,23 @@ def create_stage(
     "", response_model=list[StageOut], summary="List stages", responses=error_responses(401, 403, 404)
 )
 def list_stages(
-    policy: str, session: Session = Depends(get_session), _: Principal = Depends(require(Role.viewer))
+    policy: str,
+    response: Response,
+    pg: Page = Depends(page),
+    session: Session = Depends(get_session),
+    _: Principal = Depends(require(Role.viewer)),
 ) -> list[Stage]:
     row = policy_by_name(session, policy)
-    return list(session.scalars(select(Stage).where(Stage.policy_id == row.id).order_by(Stage.index)))
+    statement = select(Stage).where(Stage.policy_id == row.id).order_by(Stage.index)
+    return pg.finish(list(session.scalars(pg.select(statement))), response)
 
 
 @router.get("/{n}", response_model=StageOut, summary="Read stage n", responses=error_responses(401, 403, 404))
 def get_stage(
-    policy: str, n: int, session: Session = Depends(get_session), _: Principal = Depends(require(Role.viewer))
+    policy: str,
+    n: PathId,
+    session: Session = Depends(get_session),
+    _: Principal = Depends(require(Role.viewer)),
 ) -> Stage:
     row = policy_by_name(session, policy)
     stage = session.scalars(select(Stage).where(Stage.policy_id == row.id, Stage.index == n)).first()
@@ -121,7 +170,7 @@ def get_stage(
 )
 def cancel_stage(
     policy: str,
-    n: int,
+    n: PathId,
     session: Session = Depends(get_session),
     principal: Principal = Depends(require(Role.operator)),
 ) -> Stage:
