@@ -227,3 +227,26 @@ def test_cuda_without_a_gpu_is_refused_before_anything_is_written(tmp_path: Path
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 1 and "no CUDA device is available" in result.output
     assert not out.exists() and not (tmp_path / "c").exists()
+
+
+def test_runs_sharing_a_cache_read_the_demos_another_run_wrote_meanwhile(tmp_path: Path, monkeypatch) -> None:
+    """Two benchmark runs started together generate the same demonstrations; the one whose copy
+    lands second reads the first's instead of failing (as a two-lane ablation once did)."""
+    import clare.bench.runner as runner
+    from clare.bench.runner import ObsConfig
+    from clare.data import FeatureSchema
+    from clare.data.lerobot import write_lerobot
+    from tests.datasets import random_dataset
+
+    theirs = random_dataset(FeatureSchema(5, 2), (4, 3), seed=1)
+    ours = random_dataset(FeatureSchema(5, 2), (4, 3), seed=2)
+    monkeypatch.setattr(runner, "generate_demos", lambda *args, **kwargs: ours)
+
+    def other_run_first(dataset: object, path: Path) -> Path:
+        write_lerobot(theirs, path)  # the other run's copy moves into place first
+        return write_lerobot(dataset, path)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(runner, "write_lerobot", other_run_first)
+    got = runner.cached_demos("push", ObsConfig(mode="state"), 0, 2, tmp_path, log=lambda message: None)
+    assert [e.length for e in got.episodes] == [4, 3]
+    assert all((a.state == b.state).all() for a, b in zip(got.episodes, theirs.episodes, strict=True))

@@ -120,7 +120,15 @@ def cached_demos(
         return read_lerobot(path)
     log(f"generating {episodes} demonstrations of {task} ({obs.mode}, seed {seed}) into {path}")
     dataset = generate_demos(task, episodes, obs, seed=seed)
-    write_lerobot(dataset, path)
+    try:
+        write_lerobot(dataset, path)
+    except OSError:
+        # Runs sharing a cache may generate the same demonstrations at once (they are a function of
+        # the key); the one that moved its copy into place first wins and the others read it.
+        if not (path / "meta" / "info.json").is_file():
+            raise
+        log(f"another run wrote {path} meanwhile; reading that copy")
+        return read_lerobot(path)
     return dataset
 
 
