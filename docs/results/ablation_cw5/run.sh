@@ -10,7 +10,7 @@
 # AdaLN adapters with small discriminators, 32-wide projection adapters).
 set -euo pipefail
 ROW=$1
-BASE=${2:-.clare/base-small-state}
+BASE=${2:-docs/results/base_small_state/policy}
 [ -f "docs/results/ablation_cw5/${ROW}.json" ] && { echo "row $ROW is complete"; exit 0; }
 case "$ROW" in
   cond) CONFIG='{"layer_kind": "cond", "adapter_widths": {"proj_cond": 128}}' ;;

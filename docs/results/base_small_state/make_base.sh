@@ -3,6 +3,8 @@
 # outside CW10 whose scripted experts succeed reliably (clare.sim.tasks.PRETRAIN_ALL), 20 scripted
 # demonstrations each. Run from the repository root after `make venv`; OUT defaults to .clare/base-small-state.
 # Rerunning the same command resumes an interrupted pre-training from its last checkpoint.
+# Its result is committed in policy/ (model.safetensors and config.json, checksums in policy/SHA256SUMS;
+# made at commit 88254f3 in 85 minutes on one core), so the benchmarks need not pay for it again.
 set -euo pipefail
 OUT=${1:-.clare/base-small-state}
 DEMOS=${DEMOS:-$OUT-demos}

@@ -4,12 +4,12 @@
 # 300 steps. Usage, from the repository root after `make venv`:
 #   bash docs/results/cw10_strong/run.sh SEED METHOD [BASE]
 # METHOD: clare, er, er_bounded, seqfft, per_task_ft (or seqlora, packnet, ewc). BASE defaults to
-# .clare/base-small-state (made by docs/results/base_small_state/make_base.sh). Rerunning an interrupted
+# docs/results/base_small_state/policy (the committed base; make_base.sh makes it again). Rerunning an interrupted
 # command continues after its last finished stage (METHOD_seedSEED.state/ holds what it learned).
 set -euo pipefail
 SEED=$1
 METHOD=$2
-BASE=${3:-.clare/base-small-state}
+BASE=${3:-docs/results/base_small_state/policy}
 OUT=docs/results/cw10_strong/${METHOD}_seed${SEED}.json
 if [ -f "$OUT" ]; then echo "$OUT exists: this run is complete"; exit 0; fi
 EXTRA=()
