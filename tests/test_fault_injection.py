@@ -42,6 +42,7 @@ pytestmark = [pytest.mark.celery, pytest.mark.postgres, pytest.mark.redis, pytes
 
 TIMEOUT_S = 300
 LONG_STEPS = 800  # long enough to be killed, or cut off, mid-stage
+BUSY_STEPS = 4 * LONG_STEPS  # keeps both workers busy however fast the machine trains
 OUTAGE_S = 60
 WORKER_SETTINGS = {"CLARE_STAGE_SWEEP_S": "1", "CLARE_REGISTRY_RETRY_S": "240", "CLARE_LOG_LEVEL": "INFO"}
 STATE = [0.1, -0.2, 0.3, 0.0]
@@ -173,11 +174,14 @@ def test_a_stage_whose_message_redis_lost_on_a_restart_still_runs(
     settings = _settings(settings, postgres_url, broker.url)
     with _api(settings) as api, _workers(settings, tmp_path):
         for policy in ("busy-a", "busy-b"):
-            _start(api, policy, tmp_path)
+            _start(api, policy, tmp_path, steps=BUSY_STEPS)
         for policy in ("busy-a", "busy-b"):
             _wait_status(settings, policy, 1, "running", tmp_path)
         _start(api, "waiting", tmp_path, steps=12)  # both workers are busy: its message waits in Redis
         time.sleep(1.0)
+        # The premise: neither busy stage finished meanwhile (on a fast machine one could, and the
+        # waiting stage would simply run), so the message really is waiting when Redis goes down.
+        assert [_stage(settings, p, 1).status for p in ("busy-a", "busy-b")] == ["running", "running"]
         assert _stage(settings, "waiting", 1).status == "queued"
         broker.restart()  # no persistence: the waiting message is gone
         for policy in ("busy-a", "busy-b", "waiting"):
