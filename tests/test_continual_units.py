@@ -558,3 +558,24 @@ def test_novelty_is_half_at_the_documented_z_and_ignores_constant_layers() -> No
     assert float(novelty([decision([1e4], constant=True)])[0]) > 0.99  # unless it is the only one
     # the median of three layers: one layer alone cannot make a frame novel
     assert novelty([decision([50.0]), decision([0.0]), decision([0.0])]).tolist() == [0.0]
+
+
+def test_the_small_default_grows_a_stage_by_at_most_three_percent_of_the_small_base() -> None:
+    """The budget the default was chosen under (docs/results/ablation_cw5/): a stage in which every
+    expandable layer expands adds adapters and discriminators worth at most 3% of the base."""
+    from clare.continual.config import PRESETS
+    from clare.policy import FlowMatchingPolicy, PolicyConfig
+
+    base = FlowMatchingPolicy(PolicyConfig.preset("small", FeatureSchema(39, 4), text_encoder="hashed"))
+    size = base.num_parameters()
+    config = ClareConfig.preset("small")
+    model = ClarePolicy(base, config)
+    for layer in model.expandable():
+        layer.add_stage(1, expand=True, link=0)
+    added = sum(a + d for a, d in model.stage_parameters(1).values())
+    assert 0 < added <= 0.03 * size, f"{added} parameters per stage, {100 * added / size:.2f}% of the base"
+    # and the budget is the preset's doing: the plain dataclass widths on the same layers exceed it
+    wide = ClarePolicy(copy.deepcopy(base), ClareConfig(layer_kind=PRESETS["small"]["layer_kind"]))
+    for layer in wide.expandable():
+        layer.add_stage(1, expand=True, link=0)
+    assert sum(a + d for a, d in wide.stage_parameters(1).values()) > added
