@@ -563,7 +563,6 @@ def test_novelty_is_half_at_the_documented_z_and_ignores_constant_layers() -> No
 def test_the_small_default_grows_a_stage_by_at_most_three_percent_of_the_small_base() -> None:
     """The budget the default was chosen under (docs/results/ablation_cw5/): a stage in which every
     expandable layer expands adds adapters and discriminators worth at most 3% of the base."""
-    from clare.continual.config import PRESETS
     from clare.policy import FlowMatchingPolicy, PolicyConfig
 
     base = FlowMatchingPolicy(PolicyConfig.preset("small", FeatureSchema(39, 4), text_encoder="hashed"))
@@ -574,8 +573,3 @@ def test_the_small_default_grows_a_stage_by_at_most_three_percent_of_the_small_b
         layer.add_stage(1, expand=True, link=0)
     added = sum(a + d for a, d in model.stage_parameters(1).values())
     assert 0 < added <= 0.03 * size, f"{added} parameters per stage, {100 * added / size:.2f}% of the base"
-    # and the budget is the preset's doing: the plain dataclass widths on the same layers exceed it
-    wide = ClarePolicy(copy.deepcopy(base), ClareConfig(layer_kind=PRESETS["small"]["layer_kind"]))
-    for layer in wide.expandable():
-        layer.add_stage(1, expand=True, link=0)
-    assert sum(a + d for a, d in wide.stage_parameters(1).values()) > added

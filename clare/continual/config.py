@@ -165,16 +165,10 @@ def _by_prefix(table: dict[str, Any], layer: str, default: Any) -> Any:
     return table[max(matches, key=len)] if matches else default
 
 
-# The default, chosen from the layer-placement ablation (docs/results/ablation_cw5/): the cheapest
-# placement that keeps a stage within 3% of the small base. The per-feature projections and the
-# conditioning projection, a 96-wide conditioning adapter, a 64-wide state one and a 4-wide text one
-# (whose input is one instruction per stage) with a small text discriminator: 2.7% of the base per
-# stage where every layer expands.
-SMALL_DEFAULT: dict[str, Any] = {
-    "layer_kind": "projections",
-    "adapter_widths": {"proj_cond": 96, "proj_state": 64, "proj_text": 4},
-    "discriminator_hiddens": {"proj_text": (8, 2, 8)},
-}
+# The default, chosen from the layer-placement ablation (docs/results/ablation_cw5/): the placement
+# with the best FWT among those that keep a stage within 3% of the small base. The conditioning
+# projection alone (the paper's simulation setup), with a 128-wide adapter: 2.6% of the base a stage.
+SMALL_DEFAULT: dict[str, Any] = {"layer_kind": "cond", "adapter_widths": {"proj_cond": 128}}
 
 PRESETS: dict[str, dict[str, Any]] = {
     "small": SMALL_DEFAULT,
