@@ -13,12 +13,16 @@ import pytest
 import torch
 
 from clare.continual import ClarePolicy
-from clare.policy import FlowMatchingPolicy, PolicyConfig
 from service import acting
 from service.batching import Batcher, BatchSettings, Prediction, ServingObserver, merge
 from service.core.errors import ApiError
 from service.serving import ModelHolder
-from tests.test_continual_support import HORIZON, SCHEMA, held_out_batch, small_config, synthesize_stage
+from tests.test_continual_support import (
+    held_out_batch,
+    small_config,
+    synthesize_stage,
+    tiny_base,
+)
 from tests.test_service_support import (
     STATE_SCHEMA,
     Api,
@@ -32,19 +36,7 @@ LIVENESS_S = 30  # only a bound against hanging; nothing is timed
 
 
 def _model(stages: int = 3) -> ClarePolicy:
-    torch.manual_seed(0)
-    config = PolicyConfig.preset(
-        "tiny",
-        SCHEMA,
-        dim=32,
-        num_layers=2,
-        num_heads=2,
-        text_encoder="hashed",
-        chunk_size=HORIZON,
-        n_action_steps=4,
-        num_inference_steps=5,
-    )
-    model = ClarePolicy(FlowMatchingPolicy(config).eval(), small_config())
+    model = ClarePolicy(tiny_base(text_encoder="hashed"), small_config())
     generator = torch.Generator().manual_seed(0)
     for _ in range(stages):
         synthesize_stage(model, {name: True for name in model.layer_names}, generator)

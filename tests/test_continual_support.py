@@ -14,7 +14,7 @@ SCHEMA = FeatureSchema(state_dim=4, action_dim=2)
 HORIZON = 8
 
 
-def tiny_base(seed: int = 0) -> FlowMatchingPolicy:
+def tiny_base(seed: int = 0, text_encoder: str = "none") -> FlowMatchingPolicy:
     torch.manual_seed(seed)
     config = PolicyConfig.preset(
         "tiny",
@@ -22,7 +22,7 @@ def tiny_base(seed: int = 0) -> FlowMatchingPolicy:
         dim=32,
         num_layers=2,
         num_heads=2,
-        text_encoder="none",
+        text_encoder=text_encoder,
         chunk_size=HORIZON,
         n_action_steps=4,
         num_inference_steps=5,
