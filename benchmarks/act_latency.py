@@ -4,7 +4,9 @@ beside in-process inference of the same model, in one run, for each preset asked
 Run: ``.venv/bin/python benchmarks/act_latency.py [--requests 200] [--presets tiny,small] [--obs state]``.
 The API runs as its own process under uvicorn on loopback (auth on, a robot key), so clients and
 server do not share a GIL; every client is a thread with its own connection, sending its next
-observation as soon as it has the answer to the last one (a robot's control loop). A second API
+observation as soon as it has the answer to the last one (a robot's control loop). HTTP clients use
+what ``ClareClient`` uses for act (service.client.keepalive: one kept-alive http.client connection);
+the overhead of the same POSTs through an httpx.Client is measured beside it. A second API
 process with batching off (``CLARE_ACT_MAX_BATCH=1``, how act was served before) runs the same
 clients, side by side. Inference is a CLARE base model (version 0) with random weights.
 
@@ -44,6 +46,7 @@ sys.path.insert(0, str(ROOT))
 from clare.continual import ClarePolicy  # noqa: E402
 from clare.data import FeatureSchema  # noqa: E402
 from service import msgpack_numpy  # noqa: E402
+from service.client.keepalive import KeepAlive, KeepAliveTimeout, KeepAliveUnavailable  # noqa: E402
 
 SCHEMAS = {"state": FeatureSchema(39, 4), "rgb": FeatureSchema(18, 4, {"corner3": (64, 64)})}
 TARGET_OVERHEAD_MS = 2.0
@@ -106,13 +109,16 @@ def start_server(data_dir: Path, port: int, threads: int, **settings: str) -> su
 
 
 class Robot:
-    """One client with its own persistent connection: HTTP keep-alive, or the act websocket."""
+    """One client with its own persistent connection: the client's kept-alive HTTP connection
+    (``http``), an httpx.Client (``httpx``), or the act websocket."""
 
     def __init__(self, base: str, policy: str, key: str, transport: str) -> None:
         self.transport = transport
-        self.url = f"{base}/v1/policies/{policy}/act"
+        self.path = f"/v1/policies/{policy}/act"
+        self.url = base + self.path
         auth = {"Authorization": f"Bearer {key}"}
         self.http: httpx.Client | None = None
+        self.lean: KeepAlive | None = None
         self.socket: ClientConnection | None = None
         self._stack = contextlib.ExitStack()
         if transport == "websocket":
@@ -120,8 +126,10 @@ class Robot:
                 connect("ws" + self.url[len("http") :] + "/ws", additional_headers=auth, max_size=None)
             )
             self.metadata = msgpack_numpy.unpackb(self.socket.recv())
-        else:
+        elif transport == "httpx":
             self.http = httpx.Client(headers=auth, timeout=120)
+        else:
+            self.lean = KeepAlive(base, auth, timeout=120)
 
     def act(self, body: bytes, content_type: str) -> dict:
         """One round trip; raises on any error answer."""
@@ -131,6 +139,11 @@ class Robot:
             if "error" in reply:
                 raise RuntimeError(reply["error"])
             return reply
+        if self.lean is not None:
+            answer = self.lean.post(self.path, body, content_type)
+            if answer.status >= 400:
+                raise RuntimeError(f"HTTP {answer.status}: {answer.body[:200]!r}")
+            return msgpack_numpy.unpackb(answer.body) if content_type == MSGPACK else json.loads(answer.body)
         assert self.http is not None
         response = self.http.post(self.url, content=body, headers={"Content-Type": content_type})
         response.raise_for_status()
@@ -140,6 +153,8 @@ class Robot:
         self._stack.close()
         if self.http is not None:
             self.http.close()
+        if self.lean is not None:
+            self.lean.close()
 
 
 @dataclass
@@ -210,7 +225,7 @@ def concurrent(
             start = time.perf_counter()
             try:
                 reply = robot.act(body, content_type)
-            except (httpx.HTTPError, RuntimeError, OSError):
+            except (httpx.HTTPError, KeepAliveTimeout, KeepAliveUnavailable, RuntimeError, OSError):
                 with lock:
                     errors += 1
                 continue
@@ -241,12 +256,24 @@ def concurrent(
 def paired(
     model: ClarePolicy, batch: dict, base: str, policy: str, key: str, body: bytes, requests: int
 ) -> dict[str, list[float]]:
-    """One client: each remote call (HTTP msgpack, then the websocket) comes right after an in-process
-    call on the same observation, so load from other processes, and waking the server after the
-    client computed, hit each pair alike. Returns the latencies and the server's own timing."""
+    """One client: each remote call (HTTP msgpack, the same through httpx, then the websocket) comes
+    right after an in-process call on the same observation, so load from other processes, and waking
+    the server after the client computed, hit each pair alike. Returns the latencies and the server's
+    own timing."""
     http, ws = Robot(base, policy, key, "http"), Robot(base, policy, key, "websocket")
+    via_httpx = Robot(base, policy, key, "httpx")
     times: dict[str, list[float]] = {
-        key: [] for key in ("local", "http", "local_ws", "websocket", "server_total", "server_inf")
+        key: []
+        for key in (
+            "local",
+            "http",
+            "local_httpx",
+            "httpx",
+            "local_ws",
+            "websocket",
+            "server_total",
+            "server_inf",
+        )
     }
 
     def local() -> float:
@@ -258,6 +285,7 @@ def paired(
         for _ in range(5):
             model.predict_with_routing(batch, seed=0)
             http.act(body, MSGPACK)
+            via_httpx.act(body, MSGPACK)
             ws.act(body, MSGPACK)
         for _ in tqdm(range(requests), desc=f"{policy} paired", leave=False):
             times["local"].append(local())
@@ -266,11 +294,16 @@ def paired(
             times["http"].append(time.perf_counter() - start)
             times["server_total"].append(reply["timing"]["total_ms"] / 1e3)
             times["server_inf"].append(reply["timing"]["inference_ms"] / 1e3)
+            times["local_httpx"].append(local())
+            start = time.perf_counter()
+            via_httpx.act(body, MSGPACK)
+            times["httpx"].append(time.perf_counter() - start)
             times["local_ws"].append(local())
             start = time.perf_counter()
             ws.act(body, MSGPACK)
             times["websocket"].append(time.perf_counter() - start)
     http.close()
+    via_httpx.close()
     ws.close()
     return times
 
@@ -416,6 +449,7 @@ def main() -> int:
                 ).row()
                 http_overhead = float(np.median(np.subtract(times["http"], times["local"])) * 1e3)
                 ws_overhead = float(np.median(np.subtract(times["websocket"], times["local_ws"])) * 1e3)
+                httpx_overhead = float(np.median(np.subtract(times["httpx"], times["local_httpx"])) * 1e3)
                 in_server = p50_ms(np.subtract(times["server_total"], times["server_inf"]).tolist())
                 json_run = concurrent(
                     bases["batched"], policy, robot, "http", [json_body], json_type, args.requests, 1
@@ -441,10 +475,13 @@ def main() -> int:
                     results[label + (", batching off" if server == "unbatched" else "")] = merged(
                         rounds
                     ).row()
-                verdicts += summarise(preset, runs, counts, http_overhead, ws_overhead, in_server, args.obs)
+                verdicts += summarise(
+                    preset, runs, counts, (http_overhead, httpx_overhead, ws_overhead), in_server, args.obs
+                )
                 verdicts += ceiling(preset, scaling)
                 results[f"{preset}: overhead"] = {
                     "http_msgpack_p50_ms": http_overhead,
+                    "httpx_msgpack_p50_ms": httpx_overhead,
                     "websocket_p50_ms": ws_overhead,
                     "in_server_p50_ms": in_server,
                 }
@@ -478,8 +515,7 @@ def summarise(
     preset: str,
     runs: dict[tuple[str, str, int], list[Run]],
     counts: list[int],
-    http_overhead: float,
-    ws_overhead: float,
+    overheads: tuple[float, float, float],
     in_server: float,
     obs: str,
 ) -> list[str]:
@@ -514,12 +550,14 @@ def summarise(
                     f"{preset}: {what}, {clients} clients vs 1: p50 {p50:.2f}x, throughput {throughput:.2f}x "
                     f"({spread})"
                 )
+    http_overhead, httpx_overhead, ws_overhead = overheads
     met = http_overhead < TARGET_OVERHEAD_MS
     lines.append(
         f"{preset}: p50 overhead over in-process predict_with_routing (median of paired differences, "
         "1 client): "
         f"HTTP msgpack {http_overhead:.2f} ms ({'MET' if met else 'MISSED'} < {TARGET_OVERHEAD_MS} ms for "
-        f"{obs} observations on a quiet machine), websocket {ws_overhead:.2f} ms; inside the server "
+        f"{obs} observations on a quiet machine), the same POSTs through httpx {httpx_overhead:.2f} ms, "
+        f"websocket {ws_overhead:.2f} ms; inside the server "
         f"(total_ms - inference_ms) {in_server:.2f} ms"
     )
     return lines

@@ -25,6 +25,7 @@ import numpy as np
 from pydantic import BaseModel, TypeAdapter
 
 from service import msgpack_numpy
+from service.client.keepalive import KeepAlive, KeepAliveTimeout, KeepAliveUnavailable
 from service.client.socket import ActSocket, SocketRefused, SocketTimeout, SocketUnavailable, socket_url
 from service.registry.lifecycle import FINAL, StageStatus
 from service.schemas.act import ActResponse, ActSocketMetadata, Timing
@@ -82,13 +83,14 @@ class ActResult:
     latency_ms: float = 0.0
 
 
-def _error_from(response: httpx.Response) -> ClientError:
+def _error_from(status: int, reason: str, body: bytes) -> ClientError:
+    """The ClientError of a non-2xx answer: the server's error code, or ``http_error`` and the text."""
     try:
-        detail = response.json()["error"]
-        return ClientError(response.status_code, str(detail["code"]), str(detail["message"]))
+        detail = json.loads(body)["error"]
+        return ClientError(status, str(detail["code"]), str(detail["message"]))
     except (ValueError, KeyError, TypeError):
-        text = response.text[:300] or response.reason_phrase
-        return ClientError(response.status_code, "http_error", text)
+        text = body[:300].decode("utf-8", "replace") or reason
+        return ClientError(status, "http_error", text)
 
 
 def _auth_header(api_key: str | None) -> dict[str, str]:
@@ -109,7 +111,9 @@ class ClareClient:
     ``transport`` replaces the network (an ``httpx.MockTransport``, or the app's ASGI transport in
     tests); ``timeout`` bounds every request except uploads, which get ``upload_timeout``.
     ``act_transport="websocket"`` sends msgpack ``act`` calls over one persistent connection per
-    policy (``act_metadata`` then holds its handshake), and over HTTP when it cannot be opened.
+    policy (``act_metadata`` then holds its handshake), and over HTTP when it cannot be opened. Over
+    HTTP, act POSTs go on a kept-alive connection per thread without httpx (service.client.keepalive:
+    about 0.5 ms less per call), unless ``transport`` replaces the network.
     """
 
     def __init__(
@@ -126,6 +130,9 @@ class ClareClient:
         self._auth = _auth_header(api_key)
         self._http = httpx.Client(base_url=base_url.rstrip("/"), timeout=timeout, transport=transport)
         self._owns_http = True
+        # act POSTs on a lean kept-alive connection (service.client.keepalive), unless the network is
+        # replaced, in which case they go where everything else goes
+        self._keepalive = None if transport is not None else KeepAlive(base_url, self._auth, timeout)
         self._init_sockets(act_transport, timeout)
 
     @classmethod
@@ -138,6 +145,7 @@ class ClareClient:
         client._auth = _auth_header(api_key)
         client._http = http
         client._owns_http = False
+        client._keepalive = None
         timeout = http.timeout.read
         client._init_sockets(act_transport, DEFAULT_TIMEOUT_S if timeout is None else timeout)
         return client
@@ -162,6 +170,8 @@ class ClareClient:
             for socket in self._sockets.values():
                 socket.close()
             self._sockets.clear()
+        if self._keepalive is not None:
+            self._keepalive.close()
         if self._owns_http:
             self._http.close()
 
@@ -176,7 +186,7 @@ class ClareClient:
         except httpx.TransportError as error:
             raise ClientError(None, "connection_error", f"{method} {path}: {error}") from error
         if response.status_code >= 400:
-            raise _error_from(response)
+            raise _error_from(response.status_code, response.reason_phrase, response.content)
         return response
 
     def _get(self, path: str, model: type[Model]) -> Model:
@@ -482,13 +492,10 @@ class ClareClient:
         start = time.perf_counter()
         payload = self._act_on_socket(policy, body) if encoding == "msgpack" else None
         if payload is None and encoding == "msgpack":
-            response = self._request(
-                "POST", path, content=msgpack_numpy.packb(body), headers={"Content-Type": MSGPACK}
-            )
-            payload = msgpack_numpy.unpackb(response.content)
+            payload = msgpack_numpy.unpackb(self._post_act(path, msgpack_numpy.packb(body), MSGPACK))
         elif payload is None:
             body["observation"] = {key: value.tolist() for key, value in observation.items()}
-            payload = self._request("POST", path, json=body).json()
+            payload = json.loads(self._post_act(path, json.dumps(body).encode(), "application/json"))
         latency_ms = (time.perf_counter() - start) * 1000
         actions = np.array(payload.pop("actions"), dtype=np.float32)
         reply = ActResponse.model_validate({**payload, "actions": []})
@@ -501,6 +508,21 @@ class ClareClient:
             timing=reply.timing,
             latency_ms=latency_ms,
         )
+
+    def _post_act(self, path: str, content: bytes, content_type: str) -> bytes:
+        """The body of a 2xx answer to an act POST, on the kept-alive connection where there is one."""
+        if self._keepalive is None:
+            headers = {"Content-Type": content_type}
+            return self._request("POST", path, content=content, headers=headers).content
+        try:
+            reply = self._keepalive.post(path, content, content_type)
+        except KeepAliveTimeout as error:
+            raise ClientError(None, "timeout", f"POST {path} timed out: {error}") from error
+        except KeepAliveUnavailable as error:
+            raise ClientError(None, "connection_error", f"POST {path}: {error}") from error
+        if reply.status >= 400:
+            raise _error_from(reply.status, reply.reason, reply.body)
+        return reply.body
 
     def act_metadata(self, policy: str) -> ActSocketMetadata | None:
         """The handshake of the open act connection to ``policy`` (None: none is open, acts go by HTTP)."""

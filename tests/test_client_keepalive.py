@@ -1,0 +1,146 @@
+"""The client's act POSTs on a kept-alive connection: the answers are the POST's through httpx, a
+connection the server closed while idle is replaced without the caller seeing it, each thread has its
+own, and every failure is a ClientError with the server's code (or connection_error, timeout)."""
+
+from __future__ import annotations
+
+import socket
+import threading
+from collections.abc import Iterator
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+import numpy as np
+import pytest
+
+from service.client import ClareClient, ClientError
+from service.client.keepalive import KeepAlive, KeepAliveTimeout, KeepAliveUnavailable
+from tests.test_client_socket import served_fixture  # noqa: F401  (fixture)
+from tests.test_service_support import (
+    STATE_SCHEMA,
+    Api,
+    api_fixture,  # noqa: F401  (fixture)
+)
+
+STATE = [0.1, -0.2, 0.3, 0.0]
+
+
+class Recorder(BaseHTTPRequestHandler):
+    """Answers every POST with its path; ``server.drop_after`` makes it close the connection after an
+    answer without saying so (as a server does with an idle kept-alive connection)."""
+
+    protocol_version = "HTTP/1.1"
+
+    def do_POST(self) -> None:  # noqa: N802 (http.server's name)
+        length = int(self.headers["Content-Length"])
+        self.rfile.read(length)
+        self.server.seen.append((self.path, self.headers.get("Authorization"), self.client_address))  # type: ignore[attr-defined]
+        body = self.path.encode()
+        self.send_response(200)
+        self.send_header("Content-Type", "text/plain")
+        self.send_header("Content-Length", str(len(body)))
+        self.end_headers()
+        self.wfile.write(body)
+        self.wfile.flush()
+        if self.server.drop_after:  # type: ignore[attr-defined]
+            self.close_connection = True
+
+    def log_message(self, *args: object) -> None:
+        pass
+
+
+@pytest.fixture(name="recorder")
+def recorder_fixture() -> Iterator[ThreadingHTTPServer]:
+    server = ThreadingHTTPServer(("127.0.0.1", 0), Recorder)
+    server.seen = []  # type: ignore[attr-defined]
+    server.drop_after = False  # type: ignore[attr-defined]
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    yield server
+    server.shutdown()
+    server.server_close()
+
+
+def _url(server: ThreadingHTTPServer, prefix: str = "") -> str:
+    return f"http://127.0.0.1:{server.server_address[1]}{prefix}"
+
+
+def test_one_connection_is_kept_and_the_prefix_and_key_are_sent(recorder: ThreadingHTTPServer) -> None:
+    lean = KeepAlive(_url(recorder, "/robots"), {"Authorization": "Bearer k"}, timeout=5)
+    replies = [lean.post("/v1/policies/arm/act", b"x", "application/msgpack") for _ in range(3)]
+    assert [r.body for r in replies] == [b"/robots/v1/policies/arm/act"] * 3
+    assert {seen[1] for seen in recorder.seen} == {"Bearer k"}  # type: ignore[attr-defined]
+    assert len({seen[2] for seen in recorder.seen}) == 1  # type: ignore[attr-defined]  (one client port)
+    lean.close()
+
+
+def test_a_connection_the_server_closed_is_replaced(recorder: ThreadingHTTPServer) -> None:
+    recorder.drop_after = True  # type: ignore[attr-defined]
+    lean = KeepAlive(_url(recorder), {}, timeout=5)
+    for _ in range(3):
+        assert lean.post("/act", b"x", "application/json").status == 200
+    assert len({seen[2] for seen in recorder.seen}) == 3  # type: ignore[attr-defined]  (a new one each time)
+    lean.close()
+
+
+def test_each_thread_has_its_own_connection(recorder: ThreadingHTTPServer) -> None:
+    lean = KeepAlive(_url(recorder), {}, timeout=5)
+    barrier = threading.Barrier(4)
+
+    def robot() -> None:
+        barrier.wait()
+        for _ in range(5):
+            assert lean.post("/act", b"x", "application/json").status == 200
+
+    threads = [threading.Thread(target=robot) for _ in range(4)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(30)
+    assert len(recorder.seen) == 20  # type: ignore[attr-defined]
+    assert len({seen[2] for seen in recorder.seen}) == 4  # type: ignore[attr-defined]
+    lean.close()
+
+
+def test_no_server_and_a_silent_server_are_told_apart() -> None:
+    with socket.socket() as closed:
+        closed.bind(("127.0.0.1", 0))
+        port = closed.getsockname()[1]
+    with pytest.raises(KeepAliveUnavailable):
+        KeepAlive(f"http://127.0.0.1:{port}", {}, timeout=5).post("/act", b"x", "application/json")
+    with socket.socket() as silent:
+        silent.bind(("127.0.0.1", 0))
+        silent.listen()
+        lean = KeepAlive(f"http://127.0.0.1:{silent.getsockname()[1]}", {}, timeout=0.3)
+        with pytest.raises(KeepAliveTimeout):
+            lean.post("/act", b"x", "application/json")
+    with pytest.raises(ValueError, match="http"):
+        KeepAlive("ftp://robot-server", {}, timeout=1)
+
+
+def test_the_client_acts_on_the_kept_alive_connection(api: Api, served: str, monkeypatch) -> None:
+    api.create_policy("arm", STATE_SCHEMA)
+    reference = ClareClient.from_httpx(api.client, api.keys["robot"]).act("arm", STATE, "push", seed=2)
+    with ClareClient(served, api.keys["robot"]) as robot:
+        monkeypatch.setattr(robot._http, "request", lambda *a, **k: pytest.fail("act went through httpx"))
+        for encoding in ("msgpack", "json"):
+            result = robot.act("arm", STATE, "push", seed=2, encoding=encoding)
+            np.testing.assert_allclose(result.actions, reference.actions, atol=1e-6)
+            assert result.model_version == reference.model_version
+        with pytest.raises(ClientError) as unknown:
+            robot.act("no-such-policy", STATE, "push")
+        assert (unknown.value.status, unknown.value.code) == (404, "unknown_policy")
+        with pytest.raises(ClientError) as malformed:
+            robot.act("arm", [0.1], "push")
+        assert malformed.value.status == 422
+    with pytest.raises(ClientError) as refused:
+        ClareClient(served, "not-a-key").act("arm", STATE, "push")
+    assert (refused.value.status, refused.value.code) == (401, "invalid_key")
+
+
+def test_the_client_reports_an_unreachable_server_as_a_connection_error() -> None:
+    with socket.socket() as closed:
+        closed.bind(("127.0.0.1", 0))
+        port = closed.getsockname()[1]
+    with pytest.raises(ClientError) as error:
+        ClareClient(f"http://127.0.0.1:{port}", "k").act("arm", STATE, "push")
+    assert (error.value.status, error.value.code) == (None, "connection_error")
