@@ -273,6 +273,7 @@ def paired(
             "websocket",
             "server_total",
             "server_inf",
+            "server_decode",
         )
     }
 
@@ -294,6 +295,7 @@ def paired(
             times["http"].append(time.perf_counter() - start)
             times["server_total"].append(reply["timing"]["total_ms"] / 1e3)
             times["server_inf"].append(reply["timing"]["inference_ms"] / 1e3)
+            times["server_decode"].append(reply["timing"]["decode_ms"] / 1e3)
             times["local_httpx"].append(local())
             start = time.perf_counter()
             via_httpx.act(body, MSGPACK)
@@ -451,6 +453,13 @@ def main() -> int:
                 ws_overhead = float(np.median(np.subtract(times["websocket"], times["local_ws"])) * 1e3)
                 httpx_overhead = float(np.median(np.subtract(times["httpx"], times["local_httpx"])) * 1e3)
                 in_server = p50_ms(np.subtract(times["server_total"], times["server_inf"]).tolist())
+                # decode_ms runs from the route's first line: the body, the thread hop and decoding
+                to_model = p50_ms(times["server_decode"])
+                after_model = p50_ms(
+                    np.subtract(
+                        np.subtract(times["server_total"], times["server_inf"]), times["server_decode"]
+                    ).tolist()
+                )
                 json_run = concurrent(
                     bases["batched"], policy, robot, "http", [json_body], json_type, args.requests, 1
                 )
@@ -476,7 +485,12 @@ def main() -> int:
                         rounds
                     ).row()
                 verdicts += summarise(
-                    preset, runs, counts, (http_overhead, httpx_overhead, ws_overhead), in_server, args.obs
+                    preset,
+                    runs,
+                    counts,
+                    (http_overhead, httpx_overhead, ws_overhead),
+                    (in_server, to_model, after_model),
+                    args.obs,
                 )
                 verdicts += ceiling(preset, scaling)
                 results[f"{preset}: overhead"] = {
@@ -484,6 +498,8 @@ def main() -> int:
                     "httpx_msgpack_p50_ms": httpx_overhead,
                     "websocket_p50_ms": ws_overhead,
                     "in_server_p50_ms": in_server,
+                    "in_server_before_model_p50_ms": to_model,
+                    "in_server_after_model_p50_ms": after_model,
                 }
         finally:
             for process in servers.values():
@@ -516,7 +532,7 @@ def summarise(
     runs: dict[tuple[str, str, int], list[Run]],
     counts: list[int],
     overheads: tuple[float, float, float],
-    in_server: float,
+    in_server: tuple[float, float, float],
     obs: str,
 ) -> list[str]:
     """The issue's ratios for one preset (medians over rounds), each with its target and verdict."""
@@ -551,6 +567,7 @@ def summarise(
                     f"({spread})"
                 )
     http_overhead, httpx_overhead, ws_overhead = overheads
+    in_server_ms, before_model, after_model = in_server
     met = http_overhead < TARGET_OVERHEAD_MS
     lines.append(
         f"{preset}: p50 overhead over in-process predict_with_routing (median of paired differences, "
@@ -558,7 +575,8 @@ def summarise(
         f"HTTP msgpack {http_overhead:.2f} ms ({'MET' if met else 'MISSED'} < {TARGET_OVERHEAD_MS} ms for "
         f"{obs} observations on a quiet machine), the same POSTs through httpx {httpx_overhead:.2f} ms, "
         f"websocket {ws_overhead:.2f} ms; inside the server "
-        f"(total_ms - inference_ms) {in_server:.2f} ms"
+        f"(total_ms - inference_ms) {in_server_ms:.2f} ms: {before_model:.2f} ms from the route's first "
+        f"line to the model (the body, the thread hop, decoding), {after_model:.2f} ms after it"
     )
     return lines
 
