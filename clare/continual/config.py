@@ -166,9 +166,21 @@ def _by_prefix(table: dict[str, Any], layer: str, default: Any) -> Any:
 
 
 # The default, chosen from the layer-placement ablation (docs/results/ablation_cw5/): the placement
-# with the best FWT among those that keep a stage within 3% of the small base. The conditioning
-# projection alone (the paper's simulation setup), with a 128-wide adapter: 2.6% of the base a stage.
-SMALL_DEFAULT: dict[str, Any] = {"layer_kind": "cond", "adapter_widths": {"proj_cond": 128}}
+# with the best FWT among those that keep a stage within 3% of the small base. The per-feature
+# projections and every AdaLN modulation (the paper's hardware setup), sized to fit: 32-wide
+# projection adapters, a 4-wide text one (its input is one instruction per stage), 8-wide AdaLN ones,
+# and small discriminators; 2.8% of the base a stage, FWT 88.0 against 89.3 for the same placement
+# at five times the size.
+SMALL_DEFAULT: dict[str, Any] = {
+    "layer_kind": "projections_adaln",
+    "adapter_widths": {"proj_cond": 32, "proj_state": 32, "proj_text": 4, "decoder": 8},
+    "discriminator_hiddens": {
+        "proj_cond": (16, 4, 16),
+        "proj_state": (16, 4, 16),
+        "proj_text": (8, 2, 8),
+        "decoder": (8, 2, 8),
+    },
+}
 
 PRESETS: dict[str, dict[str, Any]] = {
     "small": SMALL_DEFAULT,
