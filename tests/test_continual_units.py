@@ -558,6 +558,23 @@ def test_novelty_is_half_at_the_documented_z_and_ignores_constant_layers() -> No
     assert float(novelty([decision([1e4], constant=True)])[0]) > 0.99  # unless it is the only one
     # the median of three layers: one layer alone cannot make a frame novel
     assert novelty([decision([50.0]), decision([0.0]), decision([0.0])]).tolist() == [0.0]
+    # a configuration's own calibration moves the 0.5 point to its z
+    assert novelty([decision([2.5, NOVELTY_Z])], novelty_z=2.5).tolist()[0] == pytest.approx(0.5)
+
+
+def test_a_models_novelty_score_uses_its_configurations_calibration() -> None:
+    """The act answer's novelty is squashed at the model's ``novelty_z``, not the module default."""
+    scores = {}
+    for novelty_z in (2.5, 20.0):
+        model = ClarePolicy(tiny_base(), small_config(novelty_z=novelty_z))
+        synthesize_stage(model, {name: True for name in model.layer_names}, torch.Generator().manual_seed(4))
+        _, report = model.predict_with_routing(mixed_batch(8), seed=0)
+        z = report.combined_z()
+        assert z is not None and bool((z > 0).any())  # the premise: some frames lie above the stage
+        expected = torch.tanh(z.clamp_min(0.0) * math.atanh(0.5) / novelty_z)
+        assert torch.allclose(report.novelty(), expected)
+        scores[novelty_z] = report.novelty()
+    assert bool((scores[2.5] > scores[20.0]).any())
 
 
 def test_the_small_default_grows_a_stage_by_at_most_three_percent_of_the_small_base() -> None:

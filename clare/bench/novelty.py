@@ -8,8 +8,10 @@ Three sets of frames, all from fresh scripted episodes (seeds no stage trained o
   are not new tasks, so they should neither be flagged as novel nor be routed differently.
 
 The result holds the AUROC of novelty for seen against unseen frames, the share of each set flagged
-at the documented threshold (and at others), quantiles per task, routing accuracy of the seen frames
-and how often a reworded frame is routed exactly like its original.
+at the documented threshold (and at others), the share whose combined z-score reaches each of a grid
+of values (what calibrating ``ClareConfig.novelty_z`` reads: novelty is 0.5 where z = novelty_z),
+quantiles per task, routing accuracy of the seen frames and how often a reworded frame is routed
+exactly like its original.
 """
 
 from __future__ import annotations
@@ -30,8 +32,9 @@ from clare.policy import FlowMatchingPolicy
 from clare.sim.demos import generate_demos
 from clare.sim.tasks import CW10, PRETRAIN_ALL, REWORDINGS, ObsConfig, get_task
 
-NOVELTY_THRESHOLD = 0.5  # the documented operating point (docs/continual.md): z of about 2.75
+NOVELTY_THRESHOLD = 0.5  # the documented operating point (docs/continual.md): z = novelty_z
 THRESHOLDS = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
+Z_GRID = (1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0, 15.0, 20.0, 30.0)
 MIN_UNSEEN = 5
 
 
@@ -42,6 +45,7 @@ class Frames:
     task: str
     instruction: str
     novelty: np.ndarray
+    z: np.ndarray  # the combined z-score the novelty squashes
     adapters: dict[str, np.ndarray]
 
 
@@ -84,26 +88,33 @@ def _frames(
 ) -> Frames:
     dataset = generate_demos(task, episodes, obs, seed=seed, progress=False)
     frames = ActionChunkFrames(dataset, model.base.config.chunk_size)
-    novelty, adapters = [], {name: [] for name in model.layer_names}
+    novelty, z, adapters = [], [], {name: [] for name in model.layer_names}
     for start in range(0, len(frames), batch):
         part = frames.batch(np.arange(start, min(len(frames), start + batch)))
         part["task"] = [instruction] * len(part["task"])
         with torch.no_grad():
             _, report = model.predict_with_routing(part, seed=0, num_inference_steps=1)
         novelty.append(report.novelty().cpu().numpy())
+        z.append(report.combined_z().cpu().numpy())
         for name, chosen in report.adapters().items():
             adapters[name].append(chosen.cpu().numpy())
     return Frames(
-        task, instruction, np.concatenate(novelty), {k: np.concatenate(v) for k, v in adapters.items()}
+        task,
+        instruction,
+        np.concatenate(novelty),
+        np.concatenate(z),
+        {k: np.concatenate(v) for k, v in adapters.items()},
     )
 
 
 def _summary(frames: Sequence[Frames], threshold: float) -> dict[str, Any]:
     scores = np.concatenate([f.novelty for f in frames])
+    z = np.concatenate([f.z for f in frames])
     return {
         "frames": int(len(scores)),
         "flagged": float(np.mean(scores >= threshold)),
         "flagged_at": {f"{t:.1f}": float(np.mean(scores >= t)) for t in THRESHOLDS},
+        "flagged_at_z": {f"{t:g}": float(np.mean(z >= t)) for t in Z_GRID},
         "quantiles": {q: float(np.quantile(scores, float(q))) for q in ("0.1", "0.5", "0.9")},
     }
 

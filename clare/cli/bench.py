@@ -120,6 +120,9 @@ def novelty(
     std_floor_ratio: float | None = typer.Option(
         None, min=0.0, help="score with this std floor instead of the model's own (to choose one)"
     ),
+    novelty_z: float | None = typer.Option(
+        None, min=0.1, help="the z of novelty 0.5 instead of the model's own (to calibrate one)"
+    ),
 ) -> None:
     """Novelty AUROC of learned against never-taught tasks, and how reworded instructions fare."""
     from clare.bench.novelty import default_unseen, load_run_model, measure
@@ -130,6 +133,8 @@ def novelty(
         model, run = load_run_model(state)
         if std_floor_ratio is not None:
             model.config.std_floor_ratio = std_floor_ratio  # shared by every layer of the model
+        if novelty_z is not None:
+            model.config.novelty_z = novelty_z
         learned = run["tasks"][: run["stages_done"]]
         never = [t.strip() for t in unseen.split(",") if t.strip()] or default_unseen(learned)
         result = measure(model, learned, never, ObsConfig(mode=run["obs"]), episodes=episodes, seed=seed)
@@ -137,6 +142,7 @@ def novelty(
         _fail(str(error))
     result["state"] = str(state)
     result["std_floor_ratio"] = model.config.std_floor_ratio
+    result["novelty_z"] = model.config.novelty_z
     write_results(result, out)
     typer.echo(json.dumps({k: result[k] for k in ("auroc", "threshold", "reworded_routed_alike")}))
 

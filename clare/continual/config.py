@@ -20,7 +20,7 @@ STRUCTURAL_FIELDS = (
     "discriminator_bottleneck",
 )
 # Fields that fix how a model's statistics are read: every stage of one model must agree on them too.
-SCORING_FIELDS = ("z_score", "std_floor_ratio")
+SCORING_FIELDS = ("z_score", "std_floor_ratio", "novelty_z")
 # Fields of earlier versions that no longer mean anything; stored configurations that carry them load.
 RETIRED_FIELDS = ("ema_momentum",)
 # What a stored configuration that lacks a field meant when it was written (not today's default).
@@ -54,6 +54,10 @@ class ClareConfig:
     # The standard deviation a z-score divides by is at least this fraction of the mean error
     # (docs/continual.md: why, and why 0.5).
     std_floor_ratio: float = 0.5
+    # The combined z-score at which an act's novelty is 0.5, the documented threshold. How far a new
+    # task's frames lie from every learned stage, in z, depends on the layers and the discriminators'
+    # size, so each configuration is calibrated on CW10 frames (docs/results/novelty/).
+    novelty_z: float = 20.0
     adapter_steps: int = 300
     adapter_lr: float = 1e-3
     adapter_batch: int = 32
@@ -90,7 +94,7 @@ class ClareConfig:
         ]
         problems += [
             f"{name} must be a positive finite number, got {getattr(self, name)}"
-            for name in ("adapter_lr", "discriminator_lr", "lora_alpha")
+            for name in ("adapter_lr", "discriminator_lr", "lora_alpha", "novelty_z")
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0)
         ]
         if not self.discriminator_hidden or min(self.discriminator_hidden) <= 0:
@@ -170,9 +174,11 @@ def _by_prefix(table: dict[str, Any], layer: str, default: Any) -> Any:
 # projections and every AdaLN modulation (the paper's hardware setup), sized to fit: 32-wide
 # projection adapters, a 4-wide text one (its input is one instruction per stage), 8-wide AdaLN ones,
 # and small discriminators; 2.8% of the base a stage, FWT 88.0 against 89.3 for the same placement
-# at five times the size.
+# at five times the size. Novelty is 0.5 at a combined z of 2.5 (gamma), calibrated on CW10 frames of
+# another seed than the one it is measured on (docs/results/novelty/).
 SMALL_DEFAULT: dict[str, Any] = {
     "layer_kind": "projections_adaln",
+    "novelty_z": 2.5,
     "adapter_widths": {"proj_cond": 32, "proj_state": 32, "proj_text": 4, "decoder": 8},
     "discriminator_hiddens": {
         "proj_cond": (16, 4, 16),

@@ -7,14 +7,16 @@ from typing import Any
 
 import torch
 
-from clare.continual.routing import NO_ADAPTER, LayerDecision, novelty
+from clare.continual.routing import NO_ADAPTER, NOVELTY_Z, LayerDecision, combined_z, novelty
 
 
 @dataclass
 class RoutingReport:
-    """Decisions of every layer that ran in one routing session, shallow to deep."""
+    """Decisions of every layer that ran in one routing session, shallow to deep; ``novelty_z`` is the
+    model's calibration of the novelty score (``ClareConfig.novelty_z``)."""
 
     layers: dict[str, LayerDecision]
+    novelty_z: float = NOVELTY_Z
 
     @property
     def batch_size(self) -> int:
@@ -26,7 +28,11 @@ class RoutingReport:
 
     def novelty(self) -> torch.Tensor | None:
         """Per sample, in [0, 1]: high when no learned stage fits (``clare.continual.routing.novelty``)."""
-        return novelty(list(self.layers.values()))
+        return novelty(list(self.layers.values()), self.novelty_z)
+
+    def combined_z(self) -> torch.Tensor | None:
+        """Per sample, the z-score the novelty score squashes (``clare.continual.routing.combined_z``)."""
+        return combined_z(list(self.layers.values()))
 
     def sample(self, index: int) -> dict[str, Any]:
         """JSON-ready decision for sample ``index``."""

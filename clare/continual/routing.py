@@ -12,9 +12,12 @@ input lies above that stage's typical error; 0 or less is as familiar as the sta
 Layers whose input never varied within any stage (``near_constant``) are left out while another
 layer is available, and the median over the remaining layers combines them (the lower of the two
 middle values for an even count), so no single layer decides. The score is
-``tanh(atanh(0.5) * z / NOVELTY_Z)`` for z > 0 and 0 otherwise: bounded in [0, 1], monotone in z,
-and 0.5 exactly where the input lies ``NOVELTY_Z`` (20) effective standard deviations above the best
-stage's typical error, which is the threshold ``docs/continual.md`` documents and measures on CW10.
+``tanh(atanh(0.5) * z / novelty_z)`` for z > 0 and 0 otherwise: bounded in [0, 1], monotone in z,
+and 0.5 exactly where the input lies ``novelty_z`` effective standard deviations above the best
+stage's typical error, which is the threshold ``docs/continual.md`` documents. ``novelty_z`` is part of
+the model's configuration (``ClareConfig.novelty_z``, ``NOVELTY_Z`` = 20 unless set), because how many
+spreads a new task's frames lie away depends on the layers and the discriminators' size; each
+configuration's value is chosen and measured on CW10 frames (docs/results/novelty/).
 """
 
 from __future__ import annotations
@@ -29,8 +32,7 @@ from torch import nn
 from clare.continual.discriminators import StackedDiscriminators
 
 NO_ADAPTER = -1
-NOVELTY_Z = 20.0  # the z-score at which novelty is 0.5, the documented threshold
-_NOVELTY_SLOPE = math.atanh(0.5) / NOVELTY_Z
+NOVELTY_Z = 20.0  # the z-score at which novelty is 0.5 where a configuration does not set its own
 
 
 @dataclass
@@ -101,15 +103,23 @@ def route(
     )
 
 
-def novelty(decisions: list[LayerDecision]) -> torch.Tensor | None:
-    """Per sample, the bounded novelty score described in the module docstring; None without evidence."""
+def combined_z(decisions: list[LayerDecision]) -> torch.Tensor | None:
+    """Per sample, the median over the varying layers of the best discriminator's z-score (the module
+    docstring); None without evidence."""
     scored = [d for d in decisions if d.errors is not None]
     varying = [d for d in scored if not d.near_constant] or scored
     z = [d.familiarity() for d in varying]
     if not z:
         return None
-    median = torch.stack(z).median(0).values if len(z) > 1 else z[0]
-    return torch.tanh(median.clamp_min(0.0) * _NOVELTY_SLOPE)
+    return torch.stack(z).median(0).values if len(z) > 1 else z[0]
+
+
+def novelty(decisions: list[LayerDecision], novelty_z: float = NOVELTY_Z) -> torch.Tensor | None:
+    """Per sample, the bounded novelty score described in the module docstring; None without evidence."""
+    z = combined_z(decisions)
+    if z is None:
+        return None
+    return torch.tanh(z.clamp_min(0.0) * (math.atanh(0.5) / novelty_z))
 
 
 @dataclass
