@@ -2,6 +2,7 @@
 # The layer-placement ablation of issue 12 on the first five CW10 tasks: every row trains 2000 steps per
 # stage on the strong base, seed 0, 30 rollouts per task and stage. Usage, from the repository root:
 #   bash docs/results/ablation_cw5/run.sh ROW [BASE]
+# SEED=1 bash ... runs another seed of a row into ROW_seed1.json (the report averages a row's seeds).
 # ROW: cond (the conditioning projection only, a 128-wide adapter), projections (per-feature projections
 # and the conditioning projection), projections_adaln (those and every AdaLN modulation),
 # projections_narrow (the projections sized to 3% of the base: a 96-wide conditioning adapter, a
@@ -13,7 +14,10 @@
 set -euo pipefail
 ROW=$1
 BASE=${2:-docs/results/base_small_state/policy}
-[ -f "docs/results/ablation_cw5/${ROW}.json" ] && { echo "row $ROW is complete"; exit 0; }
+SEED=${SEED:-0}
+NAME=$ROW
+[ "$SEED" != 0 ] && NAME=${ROW}_seed${SEED}
+[ -f "docs/results/ablation_cw5/${NAME}.json" ] && { echo "row $NAME is complete"; exit 0; }
 case "$ROW" in
   cond) CONFIG='{"layer_kind": "cond", "adapter_widths": {"proj_cond": 128}, "discriminator_hiddens": {}}' ;;
   projections) CONFIG='{"layer_kind": "projections", "adapter_widths": {"proj_cond": 128}, "discriminator_hiddens": {}}' ;;
@@ -23,5 +27,5 @@ case "$ROW" in
   *) echo "unknown row $ROW" >&2; exit 2 ;;
 esac
 OMP_NUM_THREADS=1 .venv/bin/clare bench run --method clare --sequence cw10 --stages 5 --obs state --config small \
-  --steps 2000 --rollouts 30 --seed 0 --episodes 20 --base "$BASE" --max-steps 300 \
-  --clare-config "$CONFIG" --keep-state --out "docs/results/ablation_cw5/${ROW}.json"
+  --steps 2000 --rollouts 30 --seed "$SEED" --episodes 20 --base "$BASE" --max-steps 300 \
+  --clare-config "$CONFIG" --keep-state --out "docs/results/ablation_cw5/${NAME}.json"
