@@ -327,14 +327,14 @@ def test_routing_is_decided_once_per_observation(monkeypatch: pytest.MonkeyPatch
     monkeypatch.setattr(StackedDiscriminators, "errors", counting)
     batch = mixed_batch(8)
     model.predict_action_chunk(batch, seed=0, num_inference_steps=7)
-    assert calls["n"] == len(model.layer_names)
+    adaln = sum("adaln" in name for name in model.layer_names)
+    assert calls["n"] == len(model.layer_names) - adaln + 1  # the AdaLN layers score in one call
     calls["n"] = 0
     with torch.no_grad():  # no session, one velocity call per step: every call of a layer routes
         obs = model.base.encode_observation(batch)
         noisy = torch.zeros(8, model.base.config.chunk_size, model.base.config.schema.action_dim)
         for k in range(7):
             model.base.velocity(noisy, torch.full((8,), k / 7), obs)
-    adaln = sum("adaln" in name for name in model.layer_names)
     assert calls["n"] == len(model.layer_names) - adaln + 7 * adaln
 
 
@@ -590,3 +590,60 @@ def test_the_small_default_grows_a_stage_by_at_most_three_percent_of_the_small_b
         layer.add_stage(1, expand=True, link=0)
     added = sum(a + d for a, d in model.stage_parameters(1).values())
     assert 0 < added <= 0.03 * size, f"{added} parameters per stage, {100 * added / size:.2f}% of the base"
+
+
+def test_layers_that_read_one_input_route_in_one_call_as_they_would_alone(monkeypatch) -> None:
+    """The AdaLN modulations route together (clare.continual.shared_routing): the same chunk, choices
+    and errors as routing each alone, in fewer discriminator calls, and never from stale weights."""
+    from clare.continual.routing import SessionShare
+
+    model = ClarePolicy(tiny_base(), small_config())
+    adaln = [name for name in model.layer_names if name.endswith(".adaln")]
+    assert len(adaln) > 1 and [group.layers for group in model.groups] == [
+        [model.layer(name) for name in adaln]
+    ]
+    generator = torch.Generator().manual_seed(5)
+    for _ in range(3):
+        synthesize_stage(
+            model, {name: bool(torch.rand((), generator=generator) < 0.5) for name in adaln}, generator
+        )
+    batch = mixed_batch(8)
+    calls = []
+    real_errors = StackedDiscriminators.errors
+    monkeypatch.setattr(
+        StackedDiscriminators, "errors", lambda self, x: calls.append(1) or real_errors(self, x)
+    )
+
+    group = model.groups[0]
+
+    def routed(grouped: bool) -> tuple[torch.Tensor, dict]:
+        for layer in model.expandable():
+            layer.__dict__["group"] = group if grouped and layer.name in adaln else None
+            layer.forget_stack()  # each stacks its discriminators again, alone or through the group
+        group.invalidate()
+        saved, model.groups = model.groups, (model.groups if grouped else [])
+        calls.clear()
+        chunk, report = model.predict_with_routing(batch, seed=3)
+        model.groups = saved
+        return chunk, {name: (d.discriminator, d.errors) for name, d in report.layers.items()}
+
+    alone_chunk, alone = routed(False)
+    alone_calls = len(calls)
+    together_chunk, together = routed(True)
+    assert len(calls) == alone_calls - len(adaln) + 1
+    assert torch.equal(alone_chunk, together_chunk)
+    for name, (chosen, errors) in alone.items():
+        assert torch.equal(together[name][0], chosen) and torch.allclose(together[name][1], errors)
+    # a discriminator changed in place (training, loading) is seen at once, not a cached copy's
+    before = together[adaln[-1]][1]
+    with torch.no_grad():
+        model.layer(adaln[-1]).discriminator_of(1).linears[0].weight.mul_(3.0)
+    alone_chunk, alone = routed(False)
+    together_chunk, together = routed(True)
+    assert torch.allclose(together[adaln[-1]][1], alone[adaln[-1]][1])
+    assert not torch.allclose(together[adaln[-1]][1], before)
+    # another input than the group scored: that layer routes alone
+    share = SessionShare()
+    x = torch.randn(4, group.layers[0].in_features)
+    first = group.decide(group.layers[0], x, share)
+    assert first is not None and group.decide(group.layers[1], x + 1.0, share) is None

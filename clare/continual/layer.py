@@ -41,6 +41,8 @@ class ClareLayer(nn.Module):
         self.adapter_stages: list[int] = []
         self.links: list[int] = []
         self.stepped = False  # set by ClarePolicy: inference inputs are (B, K, D), K integration steps
+        # set by ClarePolicy: the layers that read the same input and route in one call with this one
+        self.__dict__["group"] = None
         self.__dict__["routing"] = RoutingState()
         self._stack: StackedDiscriminators | None = None
         self._links_tensor: torch.Tensor | None = None
@@ -115,6 +117,12 @@ class ClareLayer(nn.Module):
 
     def invalidate(self) -> None:
         """Drop the stacks; the next routing call rebuilds them from the current discriminators."""
+        if self.group is not None:
+            self.group.invalidate()  # the group's stack holds this layer's discriminators too
+        else:
+            self.forget_stack()
+
+    def forget_stack(self) -> None:
         self._stack = None
         self._links_tensor = None
         self._near_constant = None
@@ -126,7 +134,11 @@ class ClareLayer(nn.Module):
     # routing -------------------------------------------------------------------------------------
     def stacked(self) -> StackedDiscriminators:
         if self._stack is None:
-            self._stack = StackedDiscriminators.adopt(list(self.discriminators))
+            group = self.group
+            discriminators = list(self.discriminators)
+            self._stack = (
+                group.member_stack(self) if group is not None else StackedDiscriminators.adopt(discriminators)
+            )
         return self._stack
 
     def near_constant(self) -> bool:
@@ -175,7 +187,10 @@ class ClareLayer(nn.Module):
             routed = self.routing_input(x)
             if state.capture is not None:
                 state.capture.append(routed.detach())
-            decision = session.decision = self.decide(routed)
+            decision = None
+            if session.share is not None and state.forced is None and state.oracle_stages is None:
+                decision = self.group.decide(self, routed, session.share)
+            decision = session.decision = decision or self.decide(routed)
             if decision.uniform is not None:
                 session.uniform = True
                 session.adapter = None if decision.uniform == NO_ADAPTER else self.adapters[decision.uniform]

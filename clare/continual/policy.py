@@ -14,7 +14,8 @@ from clare.continual.discriminators import effective_std
 from clare.continual.expansion import LayerDecisionPlan
 from clare.continual.layer import ClareLayer
 from clare.continual.report import RoutingReport
-from clare.continual.routing import Session
+from clare.continual.routing import Session, SessionShare
+from clare.continual.shared_routing import SharedInputGroup
 
 Batch = Mapping[str, Any]
 
@@ -44,6 +45,18 @@ class ClarePolicy(nn.Module):
         stepped = set(getattr(base, "step_batched_layers", list)())
         for layer in self.expandable():
             layer.stepped = layer.name in stepped
+        # the step-batched layers (the AdaLN modulations) all read the conditioning vector
+        self.groups: list[SharedInputGroup] = []
+        by_width: dict[int, list[ClareLayer]] = {}
+        for layer in self.expandable():
+            if layer.stepped:
+                by_width.setdefault(layer.in_features, []).append(layer)
+        for members in by_width.values():
+            if len(members) > 1:
+                group = SharedInputGroup(members)
+                self.groups.append(group)
+                for layer in members:
+                    layer.__dict__["group"] = group
         self.num_stages = 0
 
     # structure -----------------------------------------------------------------------------------
@@ -127,6 +140,10 @@ class ClarePolicy(nn.Module):
         if any(layer.routing.session is not None for layer in layers):
             raise RuntimeError("a routing session is already open")
         sessions = {layer.name: Session() for layer in layers}
+        for group in self.groups:
+            share = SessionShare()
+            for member in group.layers:
+                sessions[member.name].share = share
         for layer in layers:
             layer.routing.session = sessions[layer.name]
         try:

@@ -84,11 +84,22 @@ def route(
 
     With ``oracle_stages`` (1-based, (B,)) each sample takes its own stage's link instead (diagnosis).
     """
-    errors = stack.errors(x)
+    return route_errors(stack.errors(x), stack, links, std_floor_ratio, near_constant, oracle_stages)
+
+
+def route_errors(
+    errors: torch.Tensor,
+    stack: StackedDiscriminators,
+    links: torch.Tensor,
+    std_floor_ratio: float,
+    near_constant: bool = False,
+    oracle_stages: torch.Tensor | None = None,
+) -> LayerDecision:
+    """``route`` from the errors (J, B) of ``stack``'s discriminators, however they were computed."""
     chosen = errors.argmin(0)
     if oracle_stages is not None:
-        stages = oracle_stages.to(x.device)
-        if stages.shape != (x.shape[0],) or int(stages.min()) < 1 or int(stages.max()) > len(links):
+        stages = oracle_stages.to(errors.device)
+        if stages.shape != (errors.shape[1],) or int(stages.min()) < 1 or int(stages.max()) > len(links):
             raise ValueError(f"oracle routing needs one stage in 1..{len(links)} per sample")
         adapter = links[stages - 1]
     else:
@@ -129,6 +140,16 @@ class Session:
     decision: LayerDecision | None = None
     uniform: bool = False
     adapter: nn.Module | None = None
+    share: SessionShare | None = None  # shared by the layers of one SharedInputGroup in this session
+
+
+class SessionShare:
+    """What one session's call of a ``SharedInputGroup`` left for the group's other layers: the input
+    it scored and each layer's decision, each taken once (clare.continual.shared_routing)."""
+
+    def __init__(self) -> None:
+        self.input: torch.Tensor | None = None
+        self.decisions: dict[str, LayerDecision] = {}
 
 
 class RoutingState(threading.local):
