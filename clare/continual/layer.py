@@ -135,9 +135,10 @@ class ClareLayer(nn.Module):
     def stacked(self) -> StackedDiscriminators:
         if self._stack is None:
             group = self.group
-            discriminators = list(self.discriminators)
             self._stack = (
-                group.member_stack(self) if group is not None else StackedDiscriminators.adopt(discriminators)
+                group.member_stack(self)
+                if group is not None
+                else StackedDiscriminators.adopt(list(self.discriminators))
             )
         return self._stack
 
