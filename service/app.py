@@ -7,6 +7,7 @@ import logging
 from fastapi import FastAPI
 from starlette.types import Scope
 
+from service.api.act_path import ActPathMiddleware
 from service.api.deps import Services
 from service.api.middleware import (
     BodyLimitMiddleware,
@@ -123,6 +124,7 @@ def create_app(
     def body_limit(scope: Scope) -> int:
         return settings.max_upload_bytes if upload_role(scope) is not None else settings.max_request_bytes
 
+    app.add_middleware(ActPathMiddleware, route=act.post_route(), endpoint=act.act, role=act.ACT_ROLE)
     app.add_middleware(BodyLimitMiddleware, limit_for=body_limit)
     app.add_middleware(UploadGateMiddleware, role_for=upload_role)
     app.add_middleware(HostAndHeadersMiddleware, trusted=settings.trusted_host_list)

@@ -2,7 +2,10 @@
 HTTP POST, or as frames on a persistent websocket.
 
 Body decoding and the model lookup run in one worker-thread hop, off the event loop; the request then
-waits there for its version's next batched model call (service.batching)."""
+waits there for its version's next batched model call (service.batching). The POST's endpoint is
+called by service.api.act_path ahead of the router (FastAPI's routing and dependency resolution cost
+as much as the rest of the HTTP edge); its route here is the act operation of the OpenAPI document.
+The act metrics are recorded once the answer is sent."""
 
 from __future__ import annotations
 
@@ -15,7 +18,9 @@ from typing import Any
 from fastapi import APIRouter, Depends, Request, Response, WebSocket, WebSocketDisconnect
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
+from fastapi.routing import APIRoute
 from pydantic import BaseModel
+from starlette.background import BackgroundTask
 
 from service import acting, msgpack_numpy
 from service.acting import ActResult
@@ -29,13 +34,13 @@ from service.schemas.act import (
     ActResponse,
     ActResponseMsgpack,
     ActSocketMetadata,
-    Timing,
 )
 from service.schemas.common import error_responses
 
 log = logging.getLogger("clare.service.act")
 
 router = APIRouter(prefix="/v1/policies/{policy}", tags=["act"])
+ACT_ROLE = Role.robot  # the role an act key must hold, on the POST, the websocket and the fast path
 
 # Close codes of the websocket (RFC 6455): a refused connection, and a server that cannot serve now.
 CLOSE_POLICY_VIOLATION = 1008
@@ -57,27 +62,34 @@ def _ref(model: type[BaseModel]) -> dict[str, str]:
 
 
 def _payload(result: ActResult) -> dict[str, Any]:
-    """The one encoding of an act result: an ActResponse's fields, with the chunk as a float32 array
-    for a msgpack request and as lists for a JSON one."""
+    """The one encoding of an act result: an ActResponse's fields (tests hold it to that schema), with
+    the chunk as a float32 array for a msgpack request and as lists for a JSON one. Built as a plain
+    dict, not through the pydantic model: validating values the server made itself cost 0.1 ms of
+    every act."""
     prediction = result.prediction
-    reply = ActResponse(
-        policy=result.policy,
-        model_version=prediction.version,
-        actions=prediction.actions.tolist(),
-        routing=prediction.routing,
-        novelty=prediction.novelty,
-        timing=Timing(**asdict(result.timing)),
-    )
-    payload = reply.model_dump()
-    if result.media_type == MSGPACK:
-        payload["actions"] = prediction.actions
-    return payload
+    timing = result.timing
+    return {
+        "policy": result.policy,
+        "model_version": prediction.version,
+        "actions": prediction.actions if result.media_type == MSGPACK else prediction.actions.tolist(),
+        "routing": prediction.routing,
+        "novelty": None if prediction.novelty is None else float(prediction.novelty),
+        "timing": {
+            "decode_ms": timing.decode_ms,
+            "inference_ms": timing.inference_ms,
+            "total_ms": timing.total_ms,
+            "queue_ms": timing.queue_ms,
+            "batch_size": timing.batch_size,
+        },
+    }
 
 
-def _response(result: ActResult) -> Response:
+def _response(svc: Services, result: ActResult) -> Response:
+    """The answer, with the act's metrics recorded once it is sent (off the robot's wait)."""
+    record = BackgroundTask(_record, svc, result)
     if result.media_type == MSGPACK:
-        return Response(msgpack_numpy.packb(_payload(result)), media_type=MSGPACK)
-    return JSONResponse(_payload(result))
+        return Response(msgpack_numpy.packb(_payload(result)), media_type=MSGPACK, background=record)
+    return JSONResponse(_payload(result), background=record)
 
 
 def _record(svc: Services, result: ActResult) -> None:
@@ -112,14 +124,18 @@ def _record(svc: Services, result: ActResult) -> None:
         }
     },
 )
-async def act(policy: str, request: Request, _: Principal = Depends(require(Role.robot))) -> Response:
+async def act(policy: str, request: Request, _: Principal = Depends(require(ACT_ROLE))) -> Response:
     start = time.perf_counter()
     svc: Services = request.app.state.services
     kind = media_type(request.headers.get("content-type"))
     body = await request.body()
     result = await run_in_threadpool(acting.act, svc.pool, policy, body, kind, start)
-    _record(svc, result)
-    return _response(result)
+    return _response(svc, result)
+
+
+def post_route() -> APIRoute:
+    """The act POST's route: its path pattern for the fast path (service.api.act_path)."""
+    return next(r for r in router.routes if isinstance(r, APIRoute) and r.endpoint is act)
 
 
 async def _send_error(websocket: WebSocket, error: ApiError, binary: bool) -> None:
@@ -142,7 +158,7 @@ async def act_websocket(policy: str, websocket: WebSocket) -> None:
     key = bearer_key(websocket.headers.get("authorization"))
     await websocket.accept()
     try:
-        await authenticate(svc, key, Role.robot)
+        await authenticate(svc, key, ACT_ROLE)
         metadata = await run_in_threadpool(acting.handshake, svc.pool, policy)
     except ApiError as error:
         await _send_error(websocket, error, binary=True)
@@ -162,7 +178,7 @@ async def act_websocket(policy: str, websocket: WebSocket) -> None:
             try:
                 if len(body) > limit:
                     raise ApiError(413, "body_too_large", f"frame exceeds the limit of {limit} bytes")
-                await authenticate(svc, key, Role.robot)  # a revoked key stops within the cache's TTL
+                await authenticate(svc, key, ACT_ROLE)  # a revoked key stops within the cache's TTL
                 kind = MSGPACK if binary else JSON
                 result = await run_in_threadpool(acting.act, svc.pool, policy, body, kind, start)
             except ApiError as error:
@@ -176,11 +192,11 @@ async def act_websocket(policy: str, websocket: WebSocket) -> None:
                 internal = ApiError(500, "internal_error", f"internal error ({type(error).__name__})")
                 await _send_error(websocket, internal, binary)
                 continue
-            _record(svc, result)
             payload = _payload(result)
             if binary:
                 await websocket.send_bytes(msgpack_numpy.packb(payload))
             else:
                 await websocket.send_text(json.dumps(payload))
+            _record(svc, result)
     except WebSocketDisconnect:
         log.debug("act websocket of %s closed by the client", policy)
