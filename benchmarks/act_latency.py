@@ -5,7 +5,7 @@ Run: ``.venv/bin/python benchmarks/act_latency.py [--requests 200] [--presets ti
 The API runs as its own process under uvicorn on loopback (auth on, a robot key), so clients and
 server do not share a GIL; every client is a thread with its own connection, sending its next
 observation as soon as it has the answer to the last one (a robot's control loop). HTTP clients use
-what ``ClareClient`` uses for act (service.client.keepalive: one kept-alive http.client connection);
+what ``ClareClient`` uses for act (service.client.keepalive: one kept-alive HTTP/1.1 connection);
 the overhead of the same POSTs through an httpx.Client is measured beside it. A second API
 process with batching off (``CLARE_ACT_MAX_BATCH=1``, how act was served before) runs the same
 clients, side by side. Inference is a CLARE base model (version 0) with random weights.

@@ -144,3 +144,82 @@ def test_the_client_reports_an_unreachable_server_as_a_connection_error() -> Non
     with pytest.raises(ClientError) as error:
         ClareClient(f"http://127.0.0.1:{port}", "k").act("arm", STATE, "push")
     assert (error.value.status, error.value.code) == (None, "connection_error")
+
+
+def _canned(*answers: bytes) -> tuple[socket.socket, list[bytes]]:
+    """A server that answers the requests of one connection, in turn, with ``answers`` (written as
+    they are), then closes it; returns its listening socket and the requests it read."""
+    listener = socket.socket()
+    listener.bind(("127.0.0.1", 0))
+    listener.listen()
+    requests: list[bytes] = []
+
+    def serve() -> None:
+        conn, _ = listener.accept()
+        with conn:
+            for answer in answers:
+                data = b""
+                while b"\r\n\r\n" not in data:
+                    data += conn.recv(65536)
+                head, _, body = data.partition(b"\r\n\r\n")
+                length = int(head.lower().split(b"content-length: ")[1].split(b"\r\n")[0])
+                while len(body) < length:
+                    body += conn.recv(65536)
+                requests.append(data)
+                conn.sendall(answer)
+
+    threading.Thread(target=serve, daemon=True).start()
+    return listener, requests
+
+
+def _lean(listener: socket.socket, **headers: str) -> KeepAlive:
+    return KeepAlive(f"http://127.0.0.1:{listener.getsockname()[1]}/api", headers, timeout=5)
+
+
+def test_answers_framed_by_length_by_chunks_or_by_the_close_are_read_whole() -> None:
+    listener, requests = _canned(
+        b"HTTP/1.1 100 Continue\r\n\r\n"
+        b"HTTP/1.1 200 OK\r\nContent-Type: a/b\r\nContent-Length: 5\r\n\r\nhello",
+        b"HTTP/1.1 404 Not Found\r\nTransfer-Encoding: chunked\r\n\r\n"
+        b"3;ext=1\r\nabc\r\n0a\r\n0123456789\r\n0\r\nX-Trailer: t\r\n\r\n",
+        b"HTTP/1.1 200 OK\r\nContent-Type: text/plain\r\n\r\nto the end",
+    )
+    with listener:
+        lean = _lean(listener, Authorization="Bearer k")
+        first = lean.post("/act", b"{}", "application/json")
+        assert (first.status, first.reason, first.content_type, first.body) == (200, "OK", "a/b", b"hello")
+        second = lean.post("/act", b"xyz", "application/msgpack")
+        assert (second.status, second.reason, second.body) == (404, "Not Found", b"abc0123456789")
+        third = lean.post("/act", b"", "application/json")
+        assert third.body == b"to the end"
+        lean.close()
+    assert len(requests) == 3  # one connection carried all three
+    head = requests[1].split(b"\r\n\r\n")[0].split(b"\r\n")
+    assert head[0] == b"POST /api/act HTTP/1.1"
+    assert {b"Authorization: Bearer k", b"Content-Type: application/msgpack", b"Content-Length: 3"} <= set(
+        head
+    )
+    assert requests[1].endswith(b"\r\n\r\nxyz")
+
+
+def test_a_connection_the_server_will_close_is_not_reused() -> None:
+    closing = b"HTTP/1.1 200 OK\r\nConnection: close\r\nContent-Length: 2\r\n\r\nok"
+    listener, requests = _canned(closing)
+    with listener:
+        lean = _lean(listener)
+        assert lean.post("/act", b"{}", "application/json").body == b"ok"
+        assert getattr(lean._local, "connection", None) is None and lean._all == []
+    assert len(requests) == 1
+
+
+def test_a_broken_or_garbled_answer_is_unavailable_and_bad_headers_are_refused() -> None:
+    for answer in (
+        b"SSH-2.0-OpenSSH\r\n\r\n",
+        b"HTTP/1.1 200 OK\r\nContent-Length: 10\r\n\r\nshort",
+        b"HTTP/1.1 200 OK\r\nTransfer-Encoding: chunked\r\n\r\nzz\r\n",
+    ):
+        listener, _ = _canned(answer)
+        with listener, pytest.raises(KeepAliveUnavailable):
+            _lean(listener).post("/act", b"{}", "application/json")
+    with pytest.raises(ValueError, match="header"):
+        KeepAlive("http://robot-server", {"Authorization": "Bearer k\r\nX-Evil: 1"}, timeout=1)
