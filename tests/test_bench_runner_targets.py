@@ -71,3 +71,18 @@ def test_a_missing_baseline_leaves_its_target_open(tmp_path: Path, capsys: pytes
     assert [t["met"] for t in targets] == [True, True, None, None, None, None, True]
     assert main([str(tmp_path / "missing.json")]) == 1
     assert "no such results file" in capsys.readouterr().err
+
+
+def test_nbt_and_forgetting_carry_the_no_change_floor_of_clares_runs() -> None:
+    certain = [[1.0, 1.0], [None, 1.0]]
+    uncertain = [[0.5, 0.5], [None, 0.5]]
+    nbt, drops, *rest = check_targets(summarize([parse_result(result("clare", s, certain)) for s in (0, 1)]))
+    assert nbt.noise == drops.noise == {"no_change_mean": 0.0, "no_change_sd": 0.0, "runs": 2, "rollouts": 30}
+    nbt, drops, *rest = check_targets(summarize([parse_result(result("clare", 0, uncertain))]))
+    # one later stage: NBT = X0 - X1, sd sqrt(2 p (1 - p) / n) = 12.9 points; forgetting its positive part
+    assert nbt.noise is not None and nbt.noise["no_change_sd"] == pytest.approx(12.9, rel=0.06)
+    assert drops.noise is not None and 4.0 < drops.noise["no_change_mean"] < 6.0
+    assert all(target.noise is None for target in rest)
+    unrolled = result("clare", 0, uncertain)
+    del unrolled["config"]
+    assert check_targets(summarize([parse_result(unrolled)]))[0].noise is None
