@@ -34,8 +34,10 @@ def make_batch(schema: FeatureSchema, size: int, horizon: int) -> dict:
     return batch
 
 
-def median_seconds(fn: Callable[[], object], repeats: int) -> float:
-    fn()
+def median_seconds(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float:
+    """The median of ``repeats`` timed calls of ``fn``, after ``warmup`` untimed ones."""
+    for _ in range(warmup):
+        fn()
     times = []
     for _ in range(repeats):
         start = time.perf_counter()

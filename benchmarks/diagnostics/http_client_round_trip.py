@@ -2,12 +2,14 @@
 """Decompose HTTP round-trip cost: httpx vs http.client against a bare Starlette app and uvicorn."""
 
 import http.client
-import statistics
 import subprocess
 import sys
 import time
 
 import httpx
+
+sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1]))
+from policy_inference import median_seconds
 
 SERVER = r"""
 import sys, uvicorn
@@ -23,14 +25,7 @@ uvicorn.run(app, host="127.0.0.1", port=int(sys.argv[1]), log_level="warning", a
 
 
 def bench(fn, n=2000):
-    for _ in range(100):
-        fn()
-    xs = []
-    for _ in range(n):
-        t = time.perf_counter()
-        fn()
-        xs.append(time.perf_counter() - t)
-    return statistics.median(xs) * 1e6
+    return median_seconds(fn, n, warmup=100) * 1e6
 
 
 body = b"x" * 400

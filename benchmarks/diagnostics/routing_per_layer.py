@@ -4,9 +4,7 @@
 Run: OMP_NUM_THREADS=1 .venv/bin/python benchmarks/diagnostics/routing_per_layer.py
 """
 
-import statistics
 import sys
-import time
 
 ROOT = __import__("pathlib").Path(__file__).resolve().parents[2]
 sys.path[:0] = [str(ROOT), str(ROOT / "benchmarks")]
@@ -14,6 +12,7 @@ import torch
 
 torch.set_num_threads(1)
 import routing_overhead as ro
+from policy_inference import median_seconds
 
 from clare.continual import ClareConfig, ClarePolicy
 
@@ -24,14 +23,7 @@ batch = ro.make_batch(base, 1, 0)
 
 
 def med(fn, n=2000):
-    for _ in range(50):
-        fn()
-    xs = []
-    for _ in range(n):
-        t = time.perf_counter()
-        fn()
-        xs.append(time.perf_counter() - t)
-    return statistics.median(xs) * 1e6
+    return median_seconds(fn, n, warmup=50) * 1e6
 
 
 with torch.inference_mode():
