@@ -67,20 +67,13 @@ def _payload(result: ActResult) -> dict[str, Any]:
     dict, not through the pydantic model: validating values the server made itself cost 0.1 ms of
     every act."""
     prediction = result.prediction
-    timing = result.timing
     return {
         "policy": result.policy,
         "model_version": prediction.version,
         "actions": prediction.actions if result.media_type == MSGPACK else prediction.actions.tolist(),
         "routing": prediction.routing,
         "novelty": None if prediction.novelty is None else float(prediction.novelty),
-        "timing": {
-            "decode_ms": timing.decode_ms,
-            "inference_ms": timing.inference_ms,
-            "total_ms": timing.total_ms,
-            "queue_ms": timing.queue_ms,
-            "batch_size": timing.batch_size,
-        },
+        "timing": dict(vars(result.timing)),  # ActTiming's fields are Timing's
     }
 
 
