@@ -19,7 +19,7 @@ import time
 import numpy as np
 import torch
 
-from clare.baselines.registry import METHODS, make_method
+from clare.baselines.registry import METHODS, MethodSettings, make_method
 from clare.data import Episode, EpisodeDataset, FeatureSchema
 from clare.policy import FlowMatchingPolicy, PolicyConfig
 from clare.policy.normalize import NormalizationStats
@@ -50,7 +50,7 @@ def measure(method_name: str, steps: int, batch_size: int, profile: bool) -> dic
     config = PolicyConfig.preset("small", SCHEMA, text_encoder="hashed")
     torch.manual_seed(0)
     base = FlowMatchingPolicy(config, NormalizationStats.from_dataset(first))
-    method = make_method(method_name, base, steps=steps, seed=0, batch_size=batch_size)
+    method = make_method(method_name, base, MethodSettings(steps=steps, seed=0, batch_size=batch_size))
     method.learn_stage(first, 1)
     began = time.perf_counter()
     if profile:
@@ -70,7 +70,7 @@ def measure(method_name: str, steps: int, batch_size: int, profile: bool) -> dic
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--methods", default="clare,seqfft,er,er_bounded,per_task_ft")
+    parser.add_argument("--methods", default="clare,seqfft,er,er_bounded,per_task_ref")
     parser.add_argument("--steps", type=int, default=60, help="optimisation steps per stage")
     parser.add_argument("--batch-size", type=int, default=32, help="the benchmark runner's batch")
     parser.add_argument("--profile", default=None, help="a method whose second stage to profile")

@@ -313,10 +313,10 @@ def run_demo(config: DemoConfig, log: Log = typer.echo) -> DemoResult:
                     added = stage.record.adapters_added if stage.record is not None else "?"
                     log(f"stage {m} ({task}) ready in {result.stage_seconds[-1]:.0f} s, {added} new adapters")
                     began = time.perf_counter()
-                    with ActChunks(
-                        client, POLICY, version=m, seed=config.seed, concurrency=config.concurrency
-                    ) as provider:
-                        scores = evaluator.evaluate(provider, config.tasks[:m], n_rollouts=config.rollouts)
+                    with ActChunks(client, POLICY, version=m, concurrency=config.concurrency) as provider:
+                        scores = evaluator.evaluate(
+                            provider, config.tasks[:m], n_rollouts=config.rollouts, seed=config.seed
+                        )
                     if provider.versions != {m}:
                         raise DemoError(f"act served versions {sorted(provider.versions)}, not {m}")
                     latencies += provider.latencies_ms

@@ -8,23 +8,29 @@ import torch
 
 from clare.baselines import (
     METHODS,
+    REGISTRY,
     ClareMethod,
     ContinualMethod,
     ElasticWeightConsolidation,
     ExperienceReplay,
     LoRAAdapters,
+    MethodSettings,
     OracleChunks,
     PackNet,
     SeqFFT,
     SeqLoRA,
     TrainSettings,
+    canonical_name,
     make_method,
+    method_label,
 )
 from clare.baselines.base import merge_batches
+from clare.baselines.registry import register
 from clare.continual import ClareConfig
 from clare.data import Episode, EpisodeDataset, FeatureSchema
 from clare.data.frames import ActionChunkFrames
 from clare.policy import FlowMatchingPolicy, NormalizationStats, PolicyConfig
+from clare.sim.rollout import padded
 
 SCHEMA = FeatureSchema(state_dim=6, action_dim=3)
 TASK_A = "press the red button"
@@ -83,16 +89,36 @@ def flow_loss(policy: FlowMatchingPolicy, dataset: EpisodeDataset) -> float:
 SETTINGS = TrainSettings(steps=25, batch_size=8, lr=1e-3, seed=0)
 
 
+def run_settings(steps: int = 2, seed: int = 0, **options) -> MethodSettings:
+    return MethodSettings(steps=steps, seed=seed, batch_size=4, **options)
+
+
 def test_every_method_builds_and_follows_the_protocol(data) -> None:
     for name in METHODS:
-        method = make_method(name, tiny_policy(data), steps=2, seed=0, batch_size=4)
+        method = make_method(name, tiny_policy(data), run_settings())
         assert isinstance(method, ContinualMethod)
         assert method.name == name
         assert method.base_parameters() == tiny_policy(data).num_parameters()
     with pytest.raises(ValueError, match="unknown method 'gem'"):
-        make_method("gem", tiny_policy(data), steps=2, seed=0)
+        make_method("gem", tiny_policy(data), run_settings())
+    with pytest.raises(ValueError, match="replay-episodes applies to er_bounded only"):
+        make_method("er", tiny_policy(data), run_settings(replay_episodes=1))
+    with pytest.raises(ValueError, match="apply to clare only"):
+        make_method("seqfft", tiny_policy(data), run_settings(clare={"gamma": 1.0}))
     with pytest.raises(ValueError, match="steps"):
         TrainSettings(steps=0)
+
+
+def test_methods_are_registered_by_name_once() -> None:
+    assert tuple(REGISTRY) == METHODS
+    assert {"clare", "er", "er_bounded", "seqfft", "per_task_ref", "zero_shot"} <= set(METHODS)
+    assert canonical_name("per_task_ft") == "per_task_ref"  # older results files
+    assert (
+        method_label("er_bounded", 1) == "er_bounded_1" and method_label("er_bounded", None) == "er_bounded_5"
+    )
+    assert method_label("er", None) == "er"
+    with pytest.raises(ValueError, match="registered twice"):
+        register("er", "again")(lambda base, run: None)
 
 
 def test_seqfft_learns_the_stage_and_adds_nothing(data) -> None:
@@ -218,15 +244,16 @@ def test_clare_method_routes_and_scores_its_routing(data) -> None:
     assert infos[0]["params_added"] > 0 and infos[0]["adapters_added"] == len(method.model.layer_names)
     with pytest.raises(ValueError, match="next CLARE stage is 3"):
         method.learn_stage(data[0], 1)
-    provider = method.chunk_provider(seed=0)
+    provider = method.chunk_provider()
     batches = [observation(data[0]), observation(data[1]), observation(task_dataset("unseen task", 0.1, 9))]
+    noise = list(range(6))
     expected_correct = 0
     expected_layer = dict.fromkeys(method.model.layer_names, 0)
     for stage, batch in enumerate(batches, 1):
-        chunk = provider(batch)
+        chunk = provider(batch, noise)
         assert chunk.shape == (6, 4, SCHEMA.action_dim)
         if stage <= 2:
-            _, report = method.model.predict_with_routing(batch, seed=0)
+            _, report = method.model.predict_with_routing(batch, seeds=noise)
             links = method.model.stage_links(stage)
             agree = torch.ones(6, dtype=torch.bool)
             for name, adapters in report.adapters().items():
@@ -239,40 +266,55 @@ def test_clare_method_routes_and_scores_its_routing(data) -> None:
     assert provider.layer_accuracy == {name: count / 12 for name, count in expected_layer.items()}
     assert min(provider.layer_accuracy.values()) >= provider.routing_accuracy
 
-    oracle = method.oracle_provider(seed=0)
+    def predict(rows: dict, seeds: list[int]) -> torch.Tensor:
+        return method.model.predict_action_chunk(rows, seeds=seeds)
+
+    oracle = method.oracle_provider()
     for stage, batch in enumerate(batches[:2], 1):
         with method.model.forced_routing(method.model.stage_links(stage)):
-            forced = method.model.predict_action_chunk(batch, seed=stage - 1)  # the provider's call count
-        assert torch.equal(oracle(batch), forced)
+            forced = padded(predict, batch, noise)[:6]  # providers compute on at least MIN_ROWS rows
+        assert torch.equal(oracle(batch, noise), forced)
     with pytest.raises(ValueError, match="no stage learned"):
-        oracle(batches[2])
-    swapped = OracleChunks(method.model, {TASK_A: 2, TASK_B: 1}, seed=0)  # the router's choice overruled
+        oracle(batches[2], noise)
+    swapped = OracleChunks(method.model, {TASK_A: 2, TASK_B: 1})  # the router's choice overruled
     with method.model.forced_routing(method.model.stage_links(2)):
-        forced = method.model.predict_action_chunk(batches[0], seed=0)
-    assert torch.equal(swapped(batches[0]), forced)
-    assert not torch.equal(forced, method.model.predict_action_chunk(batches[0], seed=0))
+        forced = padded(predict, batches[0], noise)[:6]
+    assert torch.equal(swapped(batches[0], noise), forced)
+    assert not torch.equal(forced, padded(predict, batches[0], noise)[:6])
 
 
 def test_bounded_replay_keeps_five_episodes_of_each_earlier_stage(data) -> None:
     many = task_dataset(TASK_A, 0.5, 1, episodes=8)
-    method = make_method("er_bounded", tiny_policy(data), steps=2, seed=0, batch_size=4)
+    method = make_method("er_bounded", tiny_policy(data), run_settings())
     assert method.name == "er_bounded" and method.buffer.episodes_per_stage == 5
     method.learn_stage(many, 1)
     info = method.learn_stage(data[1], 2)
     assert info["replay_episodes"] == 5 + len(data[1].episodes)
-    full = make_method("er", tiny_policy(data), steps=2, seed=0, batch_size=4)
+    one = make_method("er_bounded", tiny_policy(data), run_settings(replay_episodes=1))
+    one.learn_stage(many, 1)
+    assert one.learn_stage(data[1], 2)["replay_episodes"] == 2  # one of each stage's episodes
+    full = make_method("er", tiny_policy(data), run_settings())
     full.learn_stage(many, 1)
     assert len(full.buffer) == 8
 
 
-def test_the_per_task_ceiling_starts_every_stage_from_the_base(data) -> None:
+def test_zero_shot_never_changes_the_base(data) -> None:
+    method = make_method("zero_shot", tiny_policy(data), run_settings())
+    before = {k: v.clone() for k, v in method.policy.state_dict().items()}
+    info = method.learn_stage(data[0], 1)
+    assert info["params_added"] == 0 and info["loss"] is None
+    for key, value in method.policy.state_dict().items():
+        assert torch.equal(before[key], value), key
+
+
+def test_the_per_task_reference_starts_every_stage_from_the_base(data) -> None:
     base = tiny_policy(data)
-    method = make_method("per_task_ft", tiny_policy(data), steps=5, seed=0, batch_size=4)
+    method = make_method("per_task_ref", tiny_policy(data), run_settings(steps=5))
     assert method.evaluates == "current"
     method.learn_stage(data[0], 1)
     second = method.learn_stage(data[1], 2)
     alone = SeqFFT(base, TrainSettings(steps=5, batch_size=4, lr=1e-4, seed=0))
-    alone_info = alone.learn_stage(data[1], 2)  # the same seed as stage 2 of the ceiling
+    alone_info = alone.learn_stage(data[1], 2)  # the same seed as stage 2 of the reference
     assert second["loss"] == pytest.approx(alone_info["loss"])
     for key, value in alone.policy.state_dict().items():
         assert torch.equal(method.policy.state_dict()[key], value), key
@@ -281,25 +323,22 @@ def test_the_per_task_ceiling_starts_every_stage_from_the_base(data) -> None:
 @pytest.mark.parametrize("name", [m for m in METHODS if m != "clare"] + ["clare"])
 def test_a_saved_method_state_continues_exactly_like_the_method_itself(name: str, data, tmp_path) -> None:
     """learn 1, save, learn 2 == learn 1, save, load into a fresh method, learn 2."""
-    overrides = {"discriminator_hidden": [8, 4, 8]} if name == "clare" else None
-    steps = 4
+    overrides = {"discriminator_hidden": [8, 4, 8]} if name == "clare" else {}
+    settings = run_settings(steps=4, seed=1, clare=overrides)
     torch.manual_seed(0)
-    original = make_method(
-        name, tiny_policy(data), steps=steps, seed=1, batch_size=4, clare_overrides=overrides
-    )
+    original = make_method(name, tiny_policy(data), settings)
     original.learn_stage(data[0], 1)
     original.save_state(tmp_path / "state")
     rng = torch.get_rng_state()
     expected = original.learn_stage(data[1], 2)
-    resumed = make_method(
-        name, tiny_policy(data), steps=steps, seed=1, batch_size=4, clare_overrides=overrides
-    )
+    resumed = make_method(name, tiny_policy(data), settings)
     resumed.load_state(tmp_path / "state", [data[0]])
     torch.set_rng_state(rng)
     got = resumed.learn_stage(data[1], 2)
     assert got["loss"] == expected["loss"]
     batch = observation(data[0])
-    assert torch.equal(original.chunk_provider(seed=0)(batch), resumed.chunk_provider(seed=0)(batch)), (
+    noise = list(range(len(batch["task"])))
+    assert torch.equal(original.chunk_provider()(batch, noise), resumed.chunk_provider()(batch, noise)), (
         "the resumed method answers differently"
     )
 

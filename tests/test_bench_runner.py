@@ -36,7 +36,7 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict:
     root = tmp_path_factory.mktemp("bench")
     cache = root / "cache"
     outcome = {"cache": cache}
-    for method, extra in (("clare", ["--oracle"]), ("er", [])):
+    for method, extra in (("clare", ["--oracle"]), ("er", []), ("zero_shot", [])):
         code, output = bench_run(method, cache, root / f"{method}.json", *extra)
         assert code == 0, output
         outcome[method] = json.loads((root / f"{method}.json").read_text())
@@ -63,6 +63,39 @@ def test_results_have_every_field_and_a_valid_matrix(runs: dict) -> None:
         assert [stage["task"] for stage in results["stages"]] == TASKS
         parsed = parse_result(results, method)  # exactly what clare bench report accepts
         assert parsed.stages == 2
+
+
+@pytest.mark.sim
+def test_every_run_starts_with_the_base_on_every_task_and_is_paired(runs: dict) -> None:
+    """Stage 0 evaluates the base on the whole sequence before anything is learned; the same base and
+    run seed give the same episodes in every method's run, and a model that never changes replays
+    each task's episodes exactly at every stage."""
+    for method in ("clare", "er", "zero_shot"):
+        assert set(runs[method]["zero_shot"]) == set(TASKS) and runs[method]["paired"] is True
+    assert runs["clare"]["zero_shot_episode_digest"] == runs["er"]["zero_shot_episode_digest"]
+    frozen = runs["zero_shot"]
+    assert frozen["params_added_per_stage"] == [0, 0] and frozen["nbt"] == 0.0
+    digests = [stage["episode_digest"] for stage in frozen["stages"]]
+    assert digests[0][TASKS[0]] == digests[1][TASKS[0]] == frozen["zero_shot_episode_digest"][TASKS[0]]
+    assert frozen["matrix"][0] == [frozen["zero_shot"][TASKS[0]]] * 2
+
+
+@pytest.mark.sim
+def test_clare_cells_say_whether_routing_changed_and_nbt_splits_by_it(runs: dict) -> None:
+    clare = runs["clare"]
+    changed = clare["routing_changed"]
+    assert changed[0][0] is None and isinstance(changed[0][1], bool) and changed[1] == [None, None]
+    first, second = (stage["episode_digest"][TASKS[0]] for stage in clare["stages"])
+    if not changed[0][1]:  # the same routing of every chunk: the same episodes, exactly
+        assert first == second
+    split = clare["nbt_by_routing"]
+    assert split["routing_changed"] + split["routing_unchanged"] == pytest.approx(clare["nbt"])
+    assert runs["er"]["routing_changed"] is None and runs["er"]["nbt_by_routing"] is None
+    for results in (clare, runs["er"]):
+        matrix = results["matrix"]
+        assert results["forgetting"] == pytest.approx(matrix[0][0] - matrix[0][1])  # best earlier - final
+        assert results["drops"] == pytest.approx(max(0.0, matrix[0][0] - matrix[0][1]))
+        assert results["rollouts_matrix"] == [[2, 2], [None, 2]]
 
 
 @pytest.mark.sim
@@ -130,6 +163,7 @@ def test_stages_done_so_far_are_reported_after_each_stage(runs: dict, tmp_path: 
 
 
 VOLATILE = (
+    "zero_shot_time",
     "wall_time_per_stage",
     "train_time_per_stage",
     "eval_time_per_stage",
@@ -193,6 +227,9 @@ def test_an_interrupted_run_resumes_to_the_numbers_of_an_uninterrupted_one(
         (["--method", "er", "--oracle"], "oracle routing is CLARE's; er has no router"),
         (["--method", "er", "--device", "tpu"], "device must be cpu or cuda"),
         (["--method", "er", "--clare-config", '{"gamma": 1}'], "apply to clare only"),
+        (["--method", "er", "--replay-episodes", "1"], "replay_episodes applies to er_bounded only"),
+        (["--method", "er", "--goal", "secret"], "goal must be one of visible, hidden"),
+        (["--method", "er", "--obs", "rgb", "--cameras", "nowhere"], "unknown camera"),
         (["--method", "clare", "--clare-config", "[1]"], "must be a JSON object"),
     ],
 )

@@ -179,15 +179,14 @@ def test_act_chunks_serve_a_simulator_batch_one_request_per_row(api: Api) -> Non
         "observation.state": torch.tensor([STATE, STATE, [0.0, 0.0, 0.0, 1.0]]),
         "task": ["push", "push", "push"],
     }
-    with ActChunks(_client(api, "robot"), "arm", version=0, seed=5, concurrency=2) as provider:
-        first = provider(batch)
-        second = provider(batch)
-        provider.reset()
-        again = provider(batch)
+    with ActChunks(_client(api, "robot"), "arm", version=0, concurrency=2) as provider:
+        first = provider(batch, [5, 5, 6])
+        second = provider(batch, [7, 8, 9])
+        again = provider(batch, [5, 5, 6])
     assert first.shape == (3, 16, STATE_SCHEMA.action_dim)
-    np.testing.assert_array_equal(first[0], first[1])  # one round, one seed: same observation, same chunk
-    assert not np.array_equal(first, second)  # the next round draws the next seed
-    np.testing.assert_array_equal(first, again)  # reset: the evaluation repeats exactly
+    np.testing.assert_array_equal(first[0], first[1])  # one seed, one observation: the same chunk
+    assert not np.array_equal(first[:2], second[:2])  # other seeds, other chunks
+    np.testing.assert_array_equal(first, again)  # the same seeds: the evaluation repeats exactly
     expected = _client(api, "robot").act("arm", STATE, "push", seed=5).actions
     np.testing.assert_array_equal(first[0], expected)
     assert provider.versions == {0} and len(provider.latencies_ms) == 9

@@ -40,7 +40,7 @@ class ExpertProvider:
             t.instruction: getattr(metaworld.policies, t.expert_class_name)() for t in TASKS.values()
         }
 
-    def __call__(self, batch: dict) -> np.ndarray:
+    def __call__(self, batch: dict, seeds: list[int]) -> np.ndarray:
         state = batch["observation.state"].numpy()
         self.calls.append(len(state))
         with warnings.catch_warnings():
@@ -172,7 +172,7 @@ def test_receding_horizon_executes_n_action_steps_per_chunk() -> None:
 
     calls = []
 
-    def still(batch: dict) -> np.ndarray:
+    def still(batch: dict, seeds: list[int]) -> np.ndarray:
         calls.append(len(batch["task"]))
         return np.zeros((len(batch["task"]), 16, 4), dtype=np.float32)
 
@@ -187,7 +187,7 @@ def test_more_rollouts_than_environments_all_run_when_a_whole_round_ends_togethe
     needs_simulator()
     from clare.sim.rollout import Evaluator
 
-    def still(batch: dict) -> np.ndarray:
+    def still(batch: dict, seeds: list[int]) -> np.ndarray:
         return np.zeros((len(batch["task"]), 16, 4), dtype=np.float32)
 
     # 5 rollouts on 2 environments: every round's rollouts hit max_steps together, leaving none running
@@ -203,9 +203,9 @@ def test_bad_chunks_get_clear_errors() -> None:
     from clare.sim.rollout import evaluate
 
     with pytest.raises(ValueError, match=r"shape \(batch=1, horizon, 4\)"):
-        evaluate(lambda b: np.zeros((1, 8, 3)), "reach", seeds=[1], max_steps=10, progress=False)
+        evaluate(lambda b, s: np.zeros((1, 8, 3)), "reach", seeds=[1], max_steps=10, progress=False)
     with pytest.raises(ValueError, match="NaN"):
-        evaluate(lambda b: np.full((1, 8, 4), np.nan), "reach", seeds=[1], max_steps=10, progress=False)
+        evaluate(lambda b, s: np.full((1, 8, 4), np.nan), "reach", seeds=[1], max_steps=10, progress=False)
 
 
 @sim
@@ -225,11 +225,10 @@ def test_worker_processes_match_in_process_results() -> None:
 
 
 class NoisyPolicy:
-    """A stand-in policy whose chunks depend on the seed it is given, as a flow-matching policy's do."""
+    """A stand-in policy whose chunks depend on the seeds it is given, as a flow-matching policy's do."""
 
-    def predict_action_chunk(self, batch: dict, *, seed: int) -> np.ndarray:
-        rng = np.random.default_rng(seed)
-        return rng.uniform(-1, 1, size=(len(batch["task"]), 16, 4))
+    def predict_action_chunk(self, batch: dict, *, seeds: list[int]) -> np.ndarray:
+        return np.stack([np.random.default_rng(seed).uniform(-1, 1, size=(16, 4)) for seed in seeds])
 
 
 @sim
@@ -238,12 +237,10 @@ def test_seeded_policy_rollouts_are_reproducible() -> None:
     from clare.sim.rollout import Evaluator, PolicyChunks
 
     with Evaluator("state", max_steps=40) as evaluator:
-        provider = PolicyChunks(NoisyPolicy(), seed=7)
-        first = evaluator.evaluate(provider, ["reach", "push"], n_rollouts=2, progress=False)
-        again = evaluator.evaluate(provider, ["reach", "push"], n_rollouts=2, progress=False)
-        other = evaluator.evaluate(
-            PolicyChunks(NoisyPolicy(), seed=8), ["reach", "push"], n_rollouts=2, progress=False
-        )
+        provider = PolicyChunks(NoisyPolicy())
+        first = evaluator.evaluate(provider, ["reach", "push"], n_rollouts=2, progress=False, seed=7)
+        again = evaluator.evaluate(provider, ["reach", "push"], n_rollouts=2, progress=False, seed=7)
+        other = evaluator.evaluate(provider, ["reach", "push"], n_rollouts=2, progress=False, seed=8)
     assert {k: v.to_dict() for k, v in again.items()} == {k: v.to_dict() for k, v in first.items()}
     returns = [e.episode_return for result in first.values() for e in result.episodes]
     assert len(set(returns)) == len(returns)  # every seed is a different configuration
@@ -262,7 +259,7 @@ def test_flow_matching_policy_runs_in_closed_loop() -> None:
     torch.manual_seed(0)
     policy = FlowMatchingPolicy(PolicyConfig.preset("tiny", feature_schema("state"))).eval()
     results = [
-        evaluate(PolicyChunks(policy, seed=1), "reach", n_rollouts=2, max_steps=24, progress=False).to_dict()
+        evaluate(PolicyChunks(policy), "reach", n_rollouts=2, max_steps=24, progress=False, seed=1).to_dict()
         for _ in range(2)
     ]
     assert results[0] == results[1]
@@ -277,7 +274,7 @@ def test_rgb_rollouts_give_the_policy_fresh_frames_and_no_object_state() -> None
     obs = ObsConfig("rgb", cameras=("corner3",), image_size=(32, 32))
     frames: list[np.ndarray] = []
 
-    def provider(batch: dict) -> np.ndarray:
+    def provider(batch: dict, seeds: list[int]) -> np.ndarray:
         assert batch["observation.state"].shape == (2, 4)
         images = batch["observation.images.corner3"].numpy()
         assert images.shape == (2, 32, 32, 3) and images.dtype == np.uint8

@@ -70,7 +70,7 @@ def _evaluate(
     log.info("evaluating %s version %s on %s", policy.name, plan.version, [s.name for s in specs])
     with Evaluator(plan.obs, workers=1, max_envs=16, max_steps=request.max_steps) as evaluator:
         results = evaluator.evaluate(
-            PolicyChunks(model, seed=request.seed), specs, request.rollouts, progress=False
+            PolicyChunks(model), specs, request.rollouts, progress=False, seed=request.seed
         )
     rates = {
         learned.stage: float(np.mean([results[spec.name].success_rate for spec in learned.tasks]))

@@ -37,8 +37,8 @@ class ContinualMethod(Protocol):
         with at least ``params_added`` (parameters the deployed model grew by) and ``loss``."""
         ...
 
-    def chunk_provider(self, seed: int = 0) -> ChunkProvider:
-        """The current model as a reproducible, task-id-free chunk provider for evaluation."""
+    def chunk_provider(self) -> ChunkProvider:
+        """The current model as a task-id-free chunk provider for (paired) evaluation."""
         ...
 
     def base_parameters(self) -> int:
@@ -102,8 +102,8 @@ class PolicyMethod:
     def base_parameters(self) -> int:
         return self._base_parameters
 
-    def chunk_provider(self, seed: int = 0) -> ChunkProvider:
-        return PolicyChunks(self.policy, seed)
+    def chunk_provider(self) -> ChunkProvider:
+        return PolicyChunks(self.policy)
 
     def stage_settings(self, stage_index: int) -> TrainSettings:
         """The run's settings with a seed of its own per stage."""

@@ -2,12 +2,16 @@
 
 Its chunk provider also scores the router: an evaluation observation counts as correctly routed when
 every expandable layer picked the adapter the oracle (the observation's own stage links) would pick;
-per-layer counts say which layers misroute. The oracle provider routes every observation to its own
-stage's adapters with the same noise seeds, so the two evaluations differ by the routing alone.
+per-layer counts say which layers misroute. It also keeps, per task, a digest of every chunk's
+routing (``routing_digest``): under paired evaluation a task whose digest did not change between two
+stages replayed its episodes exactly, so a change in its success is the routing's doing. The oracle
+provider routes every observation to its own stage's adapters with the same noise seeds, so the two
+evaluations differ by the routing alone.
 """
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -20,6 +24,7 @@ from clare.data.episodes import EpisodeDataset
 from clare.data.schema import TASK
 from clare.policy.modeling import FlowMatchingPolicy
 from clare.progress import ProgressFn
+from clare.sim.rollout import padded
 
 
 class RoutedChunks:
@@ -28,17 +33,21 @@ class RoutedChunks:
     Observations of instructions no stage has learned are not counted.
     """
 
-    def __init__(self, model: ClarePolicy, stage_of: dict[str, int], seed: int = 0) -> None:
+    def __init__(self, model: ClarePolicy, stage_of: dict[str, int]) -> None:
         self.model = model
         self.stage_of = stage_of
-        self.seed = seed
-        self.calls = 0
         self.correct = 0
         self.total = 0
         self.layer_correct: dict[str, int] = {}
+        self.routes: dict[str, dict[int, tuple[int, ...]]] = {}  # task -> noise seed -> adapter per layer
 
-    def reset(self) -> None:
-        self.calls = 0
+    def routing_digest(self, task: str) -> str | None:
+        """A digest of the adapters every chunk of ``task`` was routed to, keyed by the chunk's noise seed
+        (which names the episode and the chunk); None if the task was not evaluated."""
+        routes = self.routes.get(task)
+        if routes is None:
+            return None
+        return hashlib.sha256(repr(sorted(routes.items())).encode()).hexdigest()[:16]
 
     @property
     def routing_accuracy(self) -> float | None:
@@ -49,46 +58,47 @@ class RoutedChunks:
         """Per expandable layer, the fraction of scored observations routed to the oracle's adapter."""
         return {name: count / self.total for name, count in self.layer_correct.items()} if self.total else {}
 
-    def __call__(self, batch: dict[str, Any]) -> torch.Tensor:
-        chunk, report = self.model.predict_with_routing(batch, seed=self.seed + self.calls)
-        self.calls += 1
+    def __call__(self, batch: dict[str, Any], seeds: Sequence[int]) -> torch.Tensor:
+        rows = len(seeds)
+        chunk, report = padded(lambda b, s: self.model.predict_with_routing(b, seeds=s), batch, seeds)
+        adapters = {name: chosen[:rows].cpu() for name, chosen in report.adapters().items()}
+        names = sorted(adapters)
+        for row, (task, noise) in enumerate(zip(batch[TASK], seeds, strict=True)):
+            self.routes.setdefault(task, {})[noise] = tuple(int(adapters[name][row]) for name in names)
         known = [i for i, task in enumerate(batch[TASK]) if task in self.stage_of]
         if known:
             index = torch.tensor(known)
             stages = [self.stage_of[batch[TASK][i]] for i in known]
             match = torch.ones(len(known), dtype=torch.bool)
-            for name, adapters in report.adapters().items():
+            for name, chosen in adapters.items():
                 links = self.model.layer(name).links
                 oracle = torch.tensor([links[s - 1] for s in stages])
-                layer_match = adapters.cpu().index_select(0, index) == oracle
+                layer_match = chosen.index_select(0, index) == oracle
                 self.layer_correct[name] = self.layer_correct.get(name, 0) + int(layer_match.sum())
                 match &= layer_match
             self.correct += int(match.sum())
             self.total += len(known)
-        return chunk
+        return chunk[:rows]
 
 
 class OracleChunks:
     """Seeded chunks routed by the stage that learned each observation's instruction; diagnosis only."""
 
-    def __init__(self, model: ClarePolicy, stage_of: dict[str, int], seed: int = 0) -> None:
+    def __init__(self, model: ClarePolicy, stage_of: dict[str, int]) -> None:
         self.model = model
         self.stage_of = stage_of
-        self.seed = seed
-        self.calls = 0
 
-    def reset(self) -> None:
-        self.calls = 0
-
-    def __call__(self, batch: dict[str, Any]) -> torch.Tensor:
+    def __call__(self, batch: dict[str, Any], seeds: Sequence[int]) -> torch.Tensor:
         unknown = sorted({task for task in batch[TASK] if task not in self.stage_of})
         if unknown:
             raise ValueError(f"oracle routing needs a learned instruction; no stage learned {unknown}")
-        stages = torch.tensor([self.stage_of[task] for task in batch[TASK]])
-        with self.model.oracle_routing(stages):
-            chunk = self.model.predict_action_chunk(batch, seed=self.seed + self.calls)
-        self.calls += 1
-        return chunk
+
+        def predict(rows: dict[str, Any], noise: list[int]) -> torch.Tensor:
+            stages = torch.tensor([self.stage_of[task] for task in rows[TASK]])
+            with self.model.oracle_routing(stages):
+                return self.model.predict_action_chunk(rows, seeds=noise)
+
+        return padded(predict, batch, seeds)[: len(seeds)]
 
 
 class ClareMethod:
@@ -142,8 +152,8 @@ class ClareMethod:
             for task in dataset.tasks:
                 self.stage_of.setdefault(task, stage)
 
-    def chunk_provider(self, seed: int = 0) -> RoutedChunks:
-        return RoutedChunks(self.model, dict(self.stage_of), seed)
+    def chunk_provider(self) -> RoutedChunks:
+        return RoutedChunks(self.model, dict(self.stage_of))
 
-    def oracle_provider(self, seed: int = 0) -> OracleChunks:
-        return OracleChunks(self.model, dict(self.stage_of), seed)
+    def oracle_provider(self) -> OracleChunks:
+        return OracleChunks(self.model, dict(self.stage_of))

@@ -5,6 +5,12 @@ learning order); entries with m < n are None, since task n has not been learned 
 in the matrix's own units (fractions or percentages); NBT is not clipped at zero, so a method whose
 old tasks improve later gets a negative NBT. NBT and forgetting divide by N - 1: with one stage they
 are undefined (None, null in JSON), not a 0 that reads as "forgets nothing".
+
+Beside the paper's three: ``forgetting`` as the continual-learning literature defines it (Chaudhry
+et al. 2018: per task, its best score before the last stage minus its final score, averaged over all
+tasks but the last), and ``drops``, NBT with rises counted as zero, under its own name.
+``routing_split`` divides NBT exactly between the stages at which a task's routing changed and the
+others (NBT is a sum of stage-to-stage changes, so the two parts add up to it).
 """
 
 from __future__ import annotations
@@ -91,6 +97,15 @@ def nbt(matrix: Matrix) -> float | None:
 
 
 def forgetting(matrix: Matrix) -> float | None:
+    """The standard forgetting measure: the mean over tasks 1..N-1 of the task's best success at any
+    stage before the last minus its success after the last stage. Undefined (None) for one stage."""
+    rows = _learned(matrix)
+    if len(rows) == 1:
+        return None
+    return sum(max(row[:-1]) - row[-1] for row in rows[:-1]) / (len(rows) - 1)
+
+
+def drops(matrix: Matrix) -> float | None:
     """NBT with drops only: the mean over tasks of how far, on average over the later stages, each
     task fell below its just-learned success; a task that rose later counts as zero, so drops cannot
     hide behind rises. Undefined (None) for a single stage."""
@@ -99,6 +114,27 @@ def forgetting(matrix: Matrix) -> float | None:
         return None
     drops = [sum(max(0.0, row[0] - later) for later in row[1:]) / (len(row) - 1) for row in rows[:-1]]
     return sum(drops) / len(drops)
+
+
+def routing_split(matrix: Matrix, changed: Sequence[Sequence[bool | None]]) -> dict[str, float] | None:
+    """NBT split by cause: ``changed[n][m]`` says whether task n's routing changed between stages m-1
+    and m. NBT is the mean over tasks n < N of the mean over m > n of sum_{k=n+1..m} (r[n][k-1] -
+    r[n][k]); each stage's change counts towards ``routing_changed`` or ``routing_unchanged``, and the
+    two add up to NBT. None for one stage."""
+    rows = _learned(matrix)
+    if len(rows) == 1:
+        return None
+    parts = {"routing_changed": 0.0, "routing_unchanged": 0.0}
+    for n, row in enumerate(rows[:-1]):
+        later = len(row) - 1
+        for k in range(1, len(row)):
+            flag = changed[n][n + k]
+            if flag is None:
+                raise MatrixError(f"routing change of task {n} at stage {n + k} is unknown")
+            # the change at stage n+k counts in every later entry m >= n+k: (later - k + 1) times
+            share = (row[k - 1] - row[k]) * (later - k + 1) / later
+            parts["routing_changed" if flag else "routing_unchanged"] += share
+    return {name: value / (len(rows) - 1) for name, value in parts.items()}
 
 
 def compute(matrix: Matrix) -> Metrics:

@@ -1,6 +1,12 @@
 """One continual-learning benchmark run: demonstrations, a pre-trained base, the sequence stage by
 stage, and after every stage an evaluation of every task seen so far.
 
+Before the first stage every task of the sequence is evaluated on the base (stage 0, the zero-shot
+row). Evaluation is paired (``clare.sim.rollout``): a run seed fixes every episode's environment and
+noise, so a model whose answers on a task did not change replays its episodes exactly; CLARE's cells
+record whether the task's routing changed since the previous stage, so its forgetting splits into
+what routing changes caused and the rest.
+
 Demonstrations and pre-trained bases are cached on disk (keyed by everything that shapes them), so
 the methods and seeds of one benchmark share them and a rerun skips straight to the stages. The
 result is the JSON ``clare.bench.report`` reads.
@@ -22,8 +28,8 @@ from typing import Any
 import torch
 from tqdm.auto import tqdm
 
-from clare.baselines import METHODS, make_method
-from clare.bench.metrics import compute, forgetting
+from clare.baselines import METHODS, MethodSettings, make_method, method_label
+from clare.bench.metrics import compute, drops, forgetting, routing_split
 from clare.bench.state import RunState
 from clare.data.episodes import EpisodeDataset
 from clare.data.frames import ActionChunkFrames
@@ -33,8 +39,8 @@ from clare.policy.datasets import concatenate
 from clare.policy.training import TrainConfig, Trainer, last_checkpoint
 from clare.progress import TqdmProgress
 from clare.sim.demos import generate_demos
-from clare.sim.rollout import Evaluator
-from clare.sim.tasks import MAX_EPISODE_STEPS, ObsConfig, get_sequence
+from clare.sim.rollout import Evaluator, TaskResult
+from clare.sim.tasks import GOAL_MODES, MAX_EPISODE_STEPS, ObsConfig, get_sequence, get_task
 
 DEFAULT_CACHE = Path(".clare") / "bench"
 Log = Callable[[str], None]
@@ -47,6 +53,10 @@ class RunConfig:
     method: str
     sequence: str = "cw10"
     obs: str = "state"
+    goal: str = "visible"  # "hidden": the state's goal position zeroed (ObsConfig.goal)
+    cameras: list[str] = field(default_factory=lambda: ["corner3"])  # rgb only
+    image_size: int = 64  # rgb only: square images of this many pixels
+    replay_episodes: int | None = None  # er_bounded only: demonstrations kept per earlier task
     config: str = "small"
     stages: int | None = None  # the first N tasks of the sequence (all when None)
     steps: int = 300  # optimisation steps per stage
@@ -74,6 +84,12 @@ class RunConfig:
             problems.append(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
         if self.obs not in ("state", "rgb"):
             problems.append(f"obs must be state or rgb, got {self.obs!r}")
+        if self.goal not in GOAL_MODES:
+            problems.append(f"goal must be one of {', '.join(GOAL_MODES)}, got {self.goal!r}")
+        if self.replay_episodes is not None and self.method != "er_bounded":
+            problems.append(f"replay_episodes applies to er_bounded only, not {self.method}")
+        if self.replay_episodes is not None and self.replay_episodes < 1:
+            problems.append(f"replay_episodes must be at least 1, got {self.replay_episodes}")
         for name in ("steps", "rollouts", "episodes", "pretrain_episodes", "pretrain_steps", "batch_size"):
             if getattr(self, name) < 1:
                 problems.append(f"{name} must be at least 1, got {getattr(self, name)}")
@@ -93,6 +109,8 @@ class RunConfig:
             problems.append(f"device must be cpu or cuda[:N], got {self.device!r}")
         if problems:
             raise ValueError("invalid benchmark run: " + "; ".join(problems))
+        self.cameras = list(self.cameras)
+        self.observation()  # checks the cameras and the image size
         tasks = [task.name for task in get_sequence(self.sequence)]
         if self.stages is not None:
             if self.stages > len(tasks):
@@ -105,6 +123,20 @@ class RunConfig:
         if overlap and self.base is None:
             raise ValueError(f"pre-training tasks must lie outside the sequence; both hold {overlap}")
         self.tasks = tasks
+
+    def observation(self) -> ObsConfig:
+        """What the run's policies observe."""
+        return ObsConfig(
+            mode=self.obs,  # type: ignore[arg-type]
+            cameras=tuple(self.cameras),
+            image_size=(self.image_size, self.image_size),
+            goal=self.goal,  # type: ignore[arg-type]
+        )
+
+    @property
+    def label(self) -> str:
+        """The method as reports name it (``method_label``)."""
+        return method_label(self.method, self.replay_episodes)
 
 
 def _key(*parts: Any) -> str:
@@ -194,7 +226,8 @@ def run_benchmark(
     on_stage: Callable[[dict[str, Any]], None] | None = None,
     state_dir: Path | None = None,
 ) -> dict[str, Any]:
-    """Learn ``run.tasks`` one stage at a time and evaluate all tasks seen after each; the results dict.
+    """Evaluate the base on every task (stage 0), then learn ``run.tasks`` one stage at a time and
+    evaluate all tasks seen after each; the results dict.
 
     ``on_stage`` gets, after every stage, the results of the stages done so far (a complete results
     file of that shorter sequence, with ``complete`` false until the last stage). With ``state_dir``
@@ -205,18 +238,19 @@ def run_benchmark(
     if run.device.startswith("cuda") and not torch.cuda.is_available():
         raise ValueError(f"--device {run.device}: no CUDA device is available here")
     torch.manual_seed(run.seed)
-    obs = ObsConfig(mode=run.obs)  # type: ignore[arg-type]
+    obs = run.observation()
     cache = Path(run.cache)
     datasets = [cached_demos(task, obs, run.seed, run.episodes, cache, log) for task in run.tasks]
     base, base_source = pretrained_base(run, obs, log)
     base = base.to(run.device)
     torch.manual_seed(run.seed)  # pre-training here, or a cache hit, must not shift the stages' randomness
-    method = make_method(run.method, base, run.steps, run.seed, run.batch_size, run.clare or None)
+    settings = MethodSettings(run.steps, run.seed, run.batch_size, run.clare, run.replay_episodes)
+    method = make_method(run.method, base, settings)
     n = len(run.tasks)
     record = _Record(run, base_source, method.base_parameters(), n)
     fingerprint = {k: v for k, v in asdict(run).items() if k not in VOLATILE_FIELDS}
     state = RunState(state_dir, fingerprint) if state_dir is not None else None
-    first = 1
+    first = 0
     if state is not None:
         done = state.last_stage()
         if done is not None:
@@ -227,15 +261,30 @@ def run_benchmark(
     current_only = getattr(method, "evaluates", "all") == "current"
     workers = run.workers or os.cpu_count() or 1
     with Evaluator(obs, workers=workers, max_steps=run.max_steps) as evaluator:
+
+        def evaluate(provider: Any, tasks: list[str]) -> dict[str, Any]:
+            return evaluator.evaluate(
+                provider, tasks, n_rollouts=run.rollouts, progress=progress, seed=run.seed
+            )
+
         stages = tqdm(
             range(first, n + 1),
             desc=f"{run.method} stages",
             unit="stage",
             disable=not progress,
-            initial=first - 1,
-            total=n,
+            initial=first,
+            total=n + 1,
         )
         for stage in stages:
+            if stage == 0:
+                began = time.perf_counter()
+                record.add_zero_shot(
+                    evaluate(method.chunk_provider(), run.tasks), time.perf_counter() - began
+                )
+                if state is not None:
+                    state.save(0, method, record.state())
+                log(json.dumps({"stage": 0, "zero_shot": record.zero_shot}))
+                continue
             task = run.tasks[stage - 1]
             stages.set_postfix(task=task)
             began = time.perf_counter()
@@ -245,20 +294,22 @@ def run_benchmark(
             finally:
                 bar.close()
             trained = time.perf_counter()
-            provider = method.chunk_provider(seed=0)
+            provider = method.chunk_provider()
             evaluated = [task] if current_only else run.tasks[:stage]
-            results = evaluator.evaluate(provider, evaluated, n_rollouts=run.rollouts, progress=progress)
+            results = evaluate(provider, evaluated)
             done = time.perf_counter()
             counts = (provider.correct, provider.total) if hasattr(provider, "routing_accuracy") else None
             if hasattr(provider, "layer_accuracy"):
                 info = {**info, "routing_accuracy_per_layer": provider.layer_accuracy}
+            if hasattr(provider, "routing_digest"):
+                info = {
+                    **info,
+                    "routing_digest": {
+                        name: provider.routing_digest(get_task(name).instruction) for name in evaluated
+                    },
+                }
             if run.oracle:
-                oracle = evaluator.evaluate(
-                    method.oracle_provider(seed=0),
-                    run.tasks[:stage],
-                    n_rollouts=run.rollouts,
-                    progress=progress,
-                )
+                oracle = evaluate(method.oracle_provider(), run.tasks[:stage])
                 info = {**info, "oracle_success": {k: v.success_rate for k, v in oracle.items()}}
             record.add(stage, info, results, counts, trained - began, done - trained)
             if state is not None:
@@ -290,10 +341,16 @@ class _Record:
         self.eval_time: list[float] = []
         self.routing_counts: list[tuple[int, int] | None] = []
         self.resumed_at: list[int] = []  # stages a resumed run started from
+        self.zero_shot: dict[str, float] = {}  # stage 0: the base on every task
+        self.zero_shot_episodes: dict[str, str] = {}  # and the digests of its episodes
+        self.zero_shot_time = 0.0
 
     def state(self) -> dict[str, Any]:
         """What ``restore`` needs to continue this record (JSON-ready)."""
         return {
+            "zero_shot": self.zero_shot,
+            "zero_shot_episodes": self.zero_shot_episodes,
+            "zero_shot_time": self.zero_shot_time,
             "matrix": self.matrix,
             "stages": self.stages,
             "train_time": self.train_time,
@@ -303,12 +360,20 @@ class _Record:
         }
 
     def restore(self, state: dict[str, Any], resumed_at: int) -> None:
+        self.zero_shot = dict(state["zero_shot"])
+        self.zero_shot_episodes = dict(state["zero_shot_episodes"])
+        self.zero_shot_time = float(state["zero_shot_time"])
         self.matrix = [list(row) for row in state["matrix"]]
         self.stages = list(state["stages"])
         self.train_time = list(state["train_time"])
         self.eval_time = list(state["eval_time"])
         self.routing_counts = [tuple(c) if c else None for c in state["routing_counts"]]  # type: ignore[misc]
         self.resumed_at = [*state["resumed_at"], resumed_at]
+
+    def add_zero_shot(self, results: dict[str, TaskResult], seconds: float) -> None:
+        self.zero_shot = {name: result.success_rate for name, result in results.items()}
+        self.zero_shot_episodes = {name: episode_digest(result) for name, result in results.items()}
+        self.zero_shot_time = seconds
 
     def add(
         self,
@@ -333,8 +398,23 @@ class _Record:
                 "success": {k: v.success_rate for k, v in results.items()},
                 "rollouts": {k: len(v.episodes) for k, v in results.items()},
                 "mean_return": {k: v.mean_return for k, v in results.items()},
+                "episode_digest": {k: episode_digest(v) for k, v in results.items()},
             }
         )
+
+    def routing_changed(self) -> list[list[bool | None]] | None:
+        """Per cell (n, m > n), whether task n's routing differed from stage m-1's; None for a method
+        without a router. The cell where a task is learned has no earlier routing (None)."""
+        if not self.stages or any("routing_digest" not in info for info in self.stages):
+            return None
+        k = len(self.stages)
+        changed: list[list[bool | None]] = [[None] * k for _ in range(k)]
+        for n, task in enumerate(self.run.tasks[:k]):
+            for m in range(n + 1, k):
+                before = self.stages[m - 1]["routing_digest"].get(task)
+                after = self.stages[m]["routing_digest"].get(task)
+                changed[n][m] = None if before is None or after is None else before != after
+        return changed
 
     def summary_line(self) -> dict[str, Any]:
         k = len(self.stages)
@@ -362,10 +442,23 @@ class _Record:
 
     def _metrics(self, matrix: list[list[float | None]]) -> dict[str, Any]:
         if any(value is None for n, row in enumerate(matrix) for value in row[n:]):
-            # evaluated on the current task only (the per-task ceiling): forward transfer alone
+            # evaluated on the current task only (the per-task reference): forward transfer alone
             diagonal = [row[n] for n, row in enumerate(matrix)]
-            return {"auc": None, "fwt": sum(diagonal) / len(diagonal), "nbt": None, "forgetting": None}
-        return {**compute(matrix).to_dict(), "forgetting": forgetting(matrix)}
+            return {
+                "auc": None,
+                "fwt": sum(diagonal) / len(diagonal),
+                "nbt": None,
+                "forgetting": None,
+                "drops": None,
+                "nbt_by_routing": None,
+            }
+        changed = self.routing_changed()
+        return {
+            **compute(matrix).to_dict(),
+            "forgetting": forgetting(matrix),
+            "drops": drops(matrix),
+            "nbt_by_routing": None if changed is None else routing_split(matrix, changed),
+        }
 
     def results(self) -> dict[str, Any]:
         k = len(self.stages)
@@ -374,12 +467,22 @@ class _Record:
         correct, total = sum(c for c, _ in counted), sum(t for _, t in counted)
         return {
             "method": self.run.method,
+            "label": self.run.label,
             "config": {**asdict(self.run), "base": self.base_source},
             "seed": self.run.seed,
             "tasks": list(self.run.tasks[:k]),
             "complete": k == len(self.run.tasks),
             "resumed_at_stages": list(self.resumed_at),
+            "paired": True,
+            "zero_shot": dict(self.zero_shot),
+            "zero_shot_episode_digest": dict(self.zero_shot_episodes),
+            "zero_shot_time": self.zero_shot_time,
             "matrix": matrix,
+            "rollouts_matrix": [
+                [None if m < n else self.stages[m]["rollouts"].get(task) for m in range(k)]
+                for n, task in enumerate(self.run.tasks[:k])
+            ],
+            "routing_changed": self.routing_changed(),
             **self._metrics(matrix),
             "routing_accuracy": correct / total if total else None,
             "routing_accuracy_per_stage": [c[0] / c[1] if c and c[1] else None for c in self.routing_counts],
@@ -403,6 +506,12 @@ class _Record:
                 else platform.processor() or platform.machine(),
             },
         }
+
+
+def episode_digest(result: TaskResult) -> str:
+    """A digest of a task's episodes (seed, success, steps, return): equal digests, identical episodes."""
+    episodes = [(e.seed, e.success, e.steps, e.episode_return.hex()) for e in result.episodes]
+    return hashlib.sha256(repr(episodes).encode()).hexdigest()[:16]
 
 
 def write_results(results: dict[str, Any], out: Path) -> Path:

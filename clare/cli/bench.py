@@ -42,6 +42,7 @@ def demos(
     action_noise: float = typer.Option(0.1, min=0.0, help="std of the noise on executed actions"),
     cameras: str = typer.Option("corner3", help="rgb mode: comma-separated Meta-World camera names"),
     image_size: int = typer.Option(64, min=8, help="rgb mode: square image size in pixels"),
+    goal: str = typer.Option("visible", help="visible, or hidden: the state's goal position zeroed"),
 ) -> None:
     """Generate successful scripted demonstrations of one task and write them as a LeRobot v3 dataset."""
     from clare.data.lerobot import write_lerobot
@@ -55,6 +56,7 @@ def demos(
             mode=obs,  # type: ignore[arg-type]
             cameras=tuple(c.strip() for c in cameras.split(",") if c.strip()),
             image_size=(image_size, image_size),
+            goal=goal,  # type: ignore[arg-type]
         )
         dataset = generate_demos(task, episodes, obs_config, seed=seed, action_noise=action_noise)
     except ValueError as error:

@@ -18,10 +18,18 @@ import typer
 
 def run(
     method: str = typer.Option(
-        ..., help="clare, seqfft, seqlora, er, er_bounded, packnet, ewc or per_task_ft (the per-task ceiling)"
+        ...,
+        help="clare, seqfft, seqlora, er, er_bounded, packnet, ewc, per_task_ref (the base fine-tuned on "
+        "each task alone) or zero_shot (the base unchanged)",
     ),
-    sequence: str = typer.Option("cw10", help="a named sequence (cw10) or comma-separated task names"),
+    sequence: str = typer.Option("cw10", help="a named sequence (cw10, twins) or comma-separated task names"),
     obs: str = typer.Option("state", help="observation mode: state or rgb"),
+    goal: str = typer.Option("visible", help="visible, or hidden: the state's goal position zeroed"),
+    cameras: str = typer.Option("corner3", help="rgb mode: comma-separated Meta-World camera names"),
+    image_size: int = typer.Option(64, min=8, help="rgb mode: square image size in pixels"),
+    replay_episodes: int | None = typer.Option(
+        None, min=1, help="er_bounded only: demonstrations kept per earlier task (default 5)"
+    ),
     config: str = typer.Option("small", help="policy preset of the base: tiny, small or paper"),
     stages: int | None = typer.Option(None, min=1, help="learn only the first N tasks of the sequence"),
     steps: int = typer.Option(300, min=1, help="optimisation steps per stage"),
@@ -72,6 +80,10 @@ def run(
             method=method,
             sequence=sequence,
             obs=obs,
+            goal=goal,
+            cameras=[c.strip() for c in cameras.split(",") if c.strip()],
+            image_size=image_size,
+            replay_episodes=replay_episodes,
             config=config,
             stages=stages,
             steps=steps,
@@ -107,6 +119,7 @@ def run(
     if not keep_state:
         shutil.rmtree(state_dir, ignore_errors=True)
     summary = {
-        key: results[key] for key in ("method", "seed", "tasks", "auc", "fwt", "nbt", "routing_accuracy")
+        key: results[key]
+        for key in ("label", "seed", "tasks", "auc", "fwt", "nbt", "forgetting", "routing_accuracy")
     }
     typer.echo(json.dumps({"out": str(out), **summary}))

@@ -15,6 +15,11 @@ from clare.continual.config import ClareConfig
 from clare.continual.discriminators import Discriminator, StackedDiscriminators
 from clare.continual.routing import NO_ADAPTER, LayerDecision, RoutingState, route
 
+# An adapter runs on at least this many rows of its group (the first repeated): below it the CPU's
+# matrix kernels round differently, and a sample's answer would depend on how many others share its
+# adapter (clare.sim.rollout.MIN_ROWS says why that matters).
+MIN_GROUP_ROWS = 8
+
 
 class ClareLayer(nn.Module):
     """Adapters and discriminators of one expandable ``nn.Linear`` (PEFT style, as a side branch).
@@ -204,14 +209,22 @@ class ClareLayer(nn.Module):
         return decision
 
     def delta(self, x: torch.Tensor, decision: LayerDecision) -> torch.Tensor | None:
-        """The chosen adapters' output, one adapter call per group of samples, or None for none."""
+        """The chosen adapters' output, one adapter call per group of samples, or None for none.
+
+        A group of fewer than MIN_GROUP_ROWS samples runs padded to that many, so each sample's output
+        is the same whatever else shares the batch."""
         if decision.uniform is not None:
             return None if decision.uniform == NO_ADAPTER else self.adapters[decision.uniform](x)
         out = None
         for k, index in decision.groups:
             if k == NO_ADAPTER:
                 continue
-            part = self.adapters[k](x.index_select(0, index))
+            rows = x.index_select(0, index)
+            if rows.shape[0] < MIN_GROUP_ROWS:
+                pad = rows[:1].expand(MIN_GROUP_ROWS - rows.shape[0], *rows.shape[1:])
+                part = self.adapters[k](torch.cat([rows, pad]))[: index.numel()]
+            else:
+                part = self.adapters[k](rows)
             if out is None:
                 out = part.new_zeros((x.shape[0], *part.shape[1:]))
             out = out.index_copy(0, index, part)

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from clare.sim.tasks import MAX_EPISODE_STEPS, PROPRIO_DIM, ObsConfig, TaskSpec, get_task
+from clare.sim.tasks import GOAL_DIMS, MAX_EPISODE_STEPS, PROPRIO_DIM, ObsConfig, TaskSpec, get_task
 
 
 @dataclass
@@ -101,7 +101,10 @@ class SimEnv:
     def _observe(self, full: np.ndarray, render: bool = True) -> Observation:
         self._last = np.asarray(full, dtype=np.float64)
         if self._renderer is None:
-            return Observation(self._last.astype(np.float32), {}, self._last)
+            state = self._last.astype(np.float32)
+            if self.obs.goal == "hidden":
+                state[GOAL_DIMS] = 0.0
+            return Observation(state, {}, self._last)
         images = (
             {cam: self._renderer.render(self._env.data, cam) for cam in self.obs.cameras} if render else {}
         )

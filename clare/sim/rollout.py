@@ -5,14 +5,22 @@ running rollout (of every task being evaluated), and the first ``n_action_steps`
 chunk are executed (receding horizon). The simulators live in ``workers`` spawned processes (or in
 this process when ``workers`` is 1), so the provider never has to be pickled and a policy is called
 once per round for all rollouts, not once per rollout.
+
+Evaluation is paired: an episode's environment is seeded from (run seed, task, episode) and every
+chunk's flow noise from (run seed, task, episode, chunk), one seed per row of the provider's batch,
+and providers compute each row as if it were alone (``padded``). So an episode does not depend on
+what else shares its batch: the same model gives the same episodes of a task whether the task is
+evaluated alone, after others, or with another number of simulators, and a model whose answers on
+a task's observations did not change replays that task's episodes exactly.
 """
 
 from __future__ import annotations
 
+import hashlib
 import multiprocessing as mp
-import zlib
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -25,18 +33,69 @@ from clare.sim.env import Observation
 from clare.sim.tasks import ACTION_DIM, MAX_EPISODE_STEPS, ObsConfig, TaskSpec, get_task
 from clare.sim.workers import Job, LocalGroup, RemoteGroup
 
-ChunkProvider = Callable[[dict[str, Any]], Any]  # batch -> (B, H, A) array or tensor
+# batch -> (B, H, A) array or tensor, given one noise seed per row of the batch
+ChunkProvider = Callable[[dict[str, Any], Sequence[int]], Any]
 EVAL_SEED_BASE = 1_000_000_000  # evaluation seeds lie above every demonstration seed
+EVAL_SEED_SPAN = 2**32 - EVAL_SEED_BASE  # Meta-World seeds are 32-bit
 MAX_ROLLOUTS_PER_TASK = 1000
+# Below this many rows the CPU's matrix kernels take another path, whose rounding differs in the last
+# bits from a larger batch's, and several threads split a product by the batch's size; a closed loop
+# amplifies such a difference into another episode. Providers therefore compute at least this many
+# rows on one thread (``padded``), which makes every row's answer independent of the batch it shares
+# (checked by tests/test_paired_evaluation.py).
+MIN_ROWS = 8
 
 
-def evaluation_seeds(task: TaskSpec | str, n: int) -> list[int]:
-    """The fixed evaluation seeds of a task: the same every run, distinct per task and from demo seeds."""
+def _hash(*parts: object) -> int:
+    digest = hashlib.sha256("/".join(str(part) for part in parts).encode()).digest()
+    return int.from_bytes(digest[:8], "little")
+
+
+def evaluation_seeds(task: TaskSpec | str, n: int, seed: int = 0) -> list[int]:
+    """The environment seeds of a task's ``n`` evaluation episodes under run seed ``seed``: the same
+    every run, distinct per task and run seed, and above every demonstration seed."""
     spec = task if isinstance(task, TaskSpec) else get_task(task)
     if not 1 <= n <= MAX_ROLLOUTS_PER_TASK:
         raise ValueError(f"number of rollouts must be in [1, {MAX_ROLLOUTS_PER_TASK}], got {n}")
-    offset = (zlib.crc32(spec.name.encode()) % 1_000_000) * MAX_ROLLOUTS_PER_TASK
-    return [EVAL_SEED_BASE + offset + i for i in range(n)]
+    return [EVAL_SEED_BASE + _hash("episode", seed, spec.name, i) % EVAL_SEED_SPAN for i in range(n)]
+
+
+def noise_seed(seed: int, task: str, episode_seed: int, chunk: int) -> int:
+    """The flow-noise seed of chunk ``chunk`` of one episode (its environment seed names it)."""
+    return _hash("noise", seed, task, episode_seed, chunk) >> 1  # torch seeds are below 2**63
+
+
+@contextmanager
+def one_thread() -> Iterator[None]:
+    """torch's intra-op threads set to one for the block, and back after it."""
+    before = torch.get_num_threads()
+    if before == 1:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def padded(
+    predict: Callable[[dict[str, Any], list[int]], Any], batch: dict[str, Any], seeds: Sequence[int]
+) -> Any:
+    """``predict(batch, seeds)`` on one thread and on at least MIN_ROWS rows (the first row repeated):
+    its output for the padded batch, whose first ``len(seeds)`` rows are the batch's own."""
+    rows = len(seeds)
+    if rows < MIN_ROWS:
+        extra = MIN_ROWS - rows
+        grown: dict[str, Any] = {}
+        for key, value in batch.items():
+            if isinstance(value, torch.Tensor):
+                grown[key] = torch.cat([value, value[:1].expand(extra, *value.shape[1:])])
+            else:
+                grown[key] = [*value, *[value[0]] * extra]
+        batch, seeds = grown, [*seeds, *[seeds[0]] * extra]
+    with one_thread():
+        return predict(batch, list(seeds))
 
 
 @dataclass
@@ -64,24 +123,15 @@ class TaskResult:
 
 
 class PolicyChunks:
-    """A policy's ``predict_action_chunk(batch, seed=...)`` as a reproducible chunk provider.
+    """A policy's ``predict_action_chunk(batch, seeds=...)`` as a chunk provider, each row computed as
+    if it were alone."""
 
-    Round k of an evaluation draws its noise from ``seed + k``, so one policy, seed set and task list
-    always give the same rollouts; evaluators call ``reset()`` when an evaluation starts.
-    """
-
-    def __init__(self, policy: Any, seed: int = 0) -> None:
+    def __init__(self, policy: Any) -> None:
         self.policy = policy
-        self.seed = seed
-        self.calls = 0
 
-    def reset(self) -> None:
-        self.calls = 0
-
-    def __call__(self, batch: dict[str, Any]) -> Any:
-        chunk = self.policy.predict_action_chunk(batch, seed=self.seed + self.calls)
-        self.calls += 1
-        return chunk
+    def __call__(self, batch: dict[str, Any], seeds: Sequence[int]) -> Any:
+        chunk = padded(lambda b, s: self.policy.predict_action_chunk(b, seeds=s), batch, seeds)
+        return chunk[: len(seeds)]
 
 
 class Evaluator:
@@ -132,11 +182,13 @@ class Evaluator:
         seeds: Sequence[int] | None = None,
         n_action_steps: int = 8,
         progress: bool = True,
+        seed: int = 0,
     ) -> dict[str, TaskResult]:
-        """Roll out ``chunk_provider`` on every task; each task on ``seeds`` or its evaluation seeds.
+        """Roll out ``chunk_provider`` on every task; each task on the environment seeds ``seeds`` or
+        on its evaluation seeds under run seed ``seed``, with the noise seeds of ``noise_seed``.
 
-        A provider with a ``reset()`` method (a policy's action queue, PolicyChunks' noise seeds) is
-        reset first, so repeated evaluations of one provider are alike.
+        A provider with a ``reset()`` method (a policy's action queue) is reset first, so repeated
+        evaluations of one provider are alike.
         """
         if not self._groups:
             raise RuntimeError("this Evaluator is closed")
@@ -149,17 +201,18 @@ class Evaluator:
             raise ValueError("a task is listed twice")
         jobs: list[Job] = []
         for spec in specs:
-            task_seeds = list(seeds) if seeds is not None else evaluation_seeds(spec, n_rollouts)
+            task_seeds = list(seeds) if seeds is not None else evaluation_seeds(spec, n_rollouts, seed)
             if not task_seeds:
                 raise ValueError("no evaluation seeds given")
             first = len(jobs)
-            jobs.extend(Job(first + i, spec.name, int(seed)) for i, seed in enumerate(task_seeds))
+            jobs.extend(Job(first + i, spec.name, int(env_seed)) for i, env_seed in enumerate(task_seeds))
         pending = [deque(jobs[g :: len(self._groups)]) for g in range(len(self._groups))]
         results: dict[int, EpisodeResult] = {}
         running: dict[int, Observation] = {}
         owner: dict[int, int] = {}
         actions: list[dict[int, np.ndarray]] = [{} for _ in self._groups]
         job_by_id = {job.job_id: job for job in jobs}
+        chunks = dict.fromkeys(job_by_id, 0)  # chunks each rollout has asked for so far
         instruction = {spec.name: spec.instruction for spec in specs}
         if callable(getattr(chunk_provider, "reset", None)):
             chunk_provider.reset()  # type: ignore[attr-defined]
@@ -194,7 +247,10 @@ class Evaluator:
                 batch = _batch(
                     [running[j] for j in order], [instruction[job_by_id[j].task] for j in order], self.obs
                 )
-                chunk = _check_chunk(chunk_provider(batch), len(order))[:, :n_action_steps]
+                noise = [noise_seed(seed, job_by_id[j].task, job_by_id[j].seed, chunks[j]) for j in order]
+                for job_id in order:
+                    chunks[job_id] += 1
+                chunk = _check_chunk(chunk_provider(batch, noise), len(order))[:, :n_action_steps]
                 actions = [{} for _ in self._groups]
                 for row, job_id in enumerate(order):
                     actions[owner[job_id]][job_id] = chunk[row]
@@ -222,10 +278,13 @@ def evaluate(
     max_envs: int = 64,
     max_steps: int = MAX_EPISODE_STEPS,
     progress: bool = True,
+    seed: int = 0,
 ) -> TaskResult:
     """Success rate of ``chunk_provider`` on one task (see Evaluator to evaluate several at once)."""
     with Evaluator(obs_mode, workers=workers, max_envs=max_envs, max_steps=max_steps) as evaluator:
-        results = evaluator.evaluate(chunk_provider, [task], n_rollouts, seeds, n_action_steps, progress)
+        results = evaluator.evaluate(
+            chunk_provider, [task], n_rollouts, seeds, n_action_steps, progress, seed=seed
+        )
     return next(iter(results.values()))
 
 

@@ -14,11 +14,14 @@ from clare.data import FeatureSchema
 
 ObsMode = Literal["state", "rgb"]
 OBS_MODES: tuple[str, ...] = ("state", "rgb")
+GoalMode = Literal["visible", "hidden"]
+GOAL_MODES: tuple[str, ...] = ("visible", "hidden")
 
 STATE_DIM = 39  # Meta-World's observation: hand, gripper, objects, the previous frame of both, goal
 PROPRIO_DIM = 4  # hand position (3) and gripper opening (1): all an rgb-mode policy may read
 ACTION_DIM = 4  # hand displacement (3) and gripper effort (1), each in [-1, 1]
 MAX_EPISODE_STEPS = 500
+GOAL_DIMS = slice(36, 39)  # where the 39-dim state holds the goal position
 CAMERAS: tuple[str, ...] = (
     "corner",
     "corner2",
@@ -195,7 +198,50 @@ PRETRAIN_ALL: tuple[str, ...] = (
     "window-open",
 )
 
-SEQUENCES: dict[str, tuple[str, ...]] = {"cw10": CW10, "pretrain": PRETRAIN, "pretrain-all": PRETRAIN_ALL}
+# Same-scene twins: two tasks in one scene whose actions conflict (open/close, press/pull, push/pull),
+# so that with the goal hidden their instructions are what tells them apart (issue 24).
+TWIN_PAIRS: tuple[tuple[str, str], ...] = (
+    ("faucet-open", "faucet-close"),
+    ("window-open", "window-close"),
+    ("drawer-open", "drawer-close"),
+    ("door-lock", "door-unlock"),
+    ("handle-press", "handle-pull"),
+    ("handle-press-side", "handle-pull-side"),
+    ("door-open", "door-close"),
+    ("plate-slide", "plate-slide-back"),
+    ("plate-slide-side", "plate-slide-back-side"),
+    ("coffee-push", "coffee-pull"),
+    ("stick-push", "stick-pull"),
+    ("push", "push-back"),
+)
+TWIN_TASKS: frozenset[str] = frozenset(name for pair in TWIN_PAIRS for name in pair)
+
+# The twin pairs whose goal follows from the scene, so they stay solvable with the goal hidden: the
+# candidates the per-task reference was run on before the twins sequence was fixed.
+TWINS_CANDIDATES: tuple[str, ...] = (
+    "faucet-open",
+    "faucet-close",
+    "window-open",
+    "window-close",
+    "drawer-open",
+    "drawer-close",
+    "door-lock",
+    "door-unlock",
+    "handle-press",
+    "handle-pull",
+)
+
+# The twins base's pre-training set: the reliable tasks (PRETRAIN_ALL) that are neither member of any
+# twin pair, so the base knows no task of the twins sequence and no near-twin of one.
+PRETRAIN_TWINS: tuple[str, ...] = tuple(name for name in PRETRAIN_ALL if name not in TWIN_TASKS)
+
+SEQUENCES: dict[str, tuple[str, ...]] = {
+    "cw10": CW10,
+    "pretrain": PRETRAIN,
+    "pretrain-all": PRETRAIN_ALL,
+    "twins-candidates": TWINS_CANDIDATES,
+    "pretrain-twins": PRETRAIN_TWINS,
+}
 
 
 def get_task(name: str) -> TaskSpec:
@@ -227,17 +273,23 @@ class ObsConfig:
     """What a policy observes: the full Meta-World state, or cameras plus proprioception only.
 
     ``image_size`` is (height, width) for every camera; ``cameras`` are Meta-World camera names.
+    ``goal="hidden"`` zeroes the goal position in the state, as Meta-World's partially observable
+    environments do, so a task's goal must follow from the scene and the instruction; the scripted
+    experts still read the full state.
     """
 
     mode: ObsMode = "state"
     cameras: tuple[str, ...] = ("corner3",)
     image_size: tuple[int, int] = (64, 64)
+    goal: GoalMode = "visible"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "cameras", tuple(self.cameras))
         object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
         if self.mode not in OBS_MODES:
             raise ValueError(f"observation mode must be one of {OBS_MODES}, got {self.mode!r}")
+        if self.goal not in GOAL_MODES:
+            raise ValueError(f"goal must be one of {GOAL_MODES}, got {self.goal!r}")
         if self.mode == "rgb":
             if not self.cameras:
                 raise ValueError("rgb observations need at least one camera")

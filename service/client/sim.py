@@ -3,6 +3,7 @@ endpoint, one request per environment of the batch (act takes one observation), 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -15,8 +16,9 @@ from service.client.http import IMAGE_PREFIX, ClareClient, Encoding
 class ActChunks:
     """Chunks of ``policy`` at a pinned ``version`` (None: the newest) for every row of a batch.
 
-    Round k of an evaluation seeds every request with ``seed + k``, like ``PolicyChunks``, so an
-    evaluation through HTTP repeats exactly. ``latencies_ms`` keeps every request's round trip.
+    Each request carries its row's noise seed from the evaluation (``clare.sim.rollout.noise_seed``),
+    so an evaluation through HTTP is paired with an in-process one and repeats exactly.
+    ``latencies_ms`` keeps every request's round trip.
     """
 
     def __init__(
@@ -25,7 +27,6 @@ class ActChunks:
         policy: str,
         *,
         version: int | None = None,
-        seed: int = 0,
         concurrency: int = 2,
         encoding: Encoding = "msgpack",
     ) -> None:
@@ -34,15 +35,10 @@ class ActChunks:
         self.client = client
         self.policy = policy
         self.version = version
-        self.seed = seed
         self.encoding: Encoding = encoding
-        self.calls = 0
         self.latencies_ms: list[float] = []
         self.versions: set[int] = set()
         self._pool = ThreadPoolExecutor(concurrency, thread_name_prefix="act")
-
-    def reset(self) -> None:
-        self.calls = 0
 
     def close(self) -> None:
         self._pool.shutdown(wait=True)
@@ -53,15 +49,13 @@ class ActChunks:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def __call__(self, batch: dict[str, Any]) -> np.ndarray:
+    def __call__(self, batch: dict[str, Any], seeds: Sequence[int]) -> np.ndarray:
         states = np.asarray(batch[STATE], dtype=np.float32)
         cameras = {
             key[len(IMAGE_PREFIX) :]: np.asarray(v)
             for key, v in batch.items()
             if key.startswith(IMAGE_PREFIX)
         }
-        seed = self.seed + self.calls
-        self.calls += 1
 
         def one(row: int) -> np.ndarray:
             result = self.client.act(
@@ -70,7 +64,7 @@ class ActChunks:
                 batch[TASK][row],
                 images={camera: images[row] for camera, images in cameras.items()},
                 version=self.version,
-                seed=seed,
+                seed=seeds[row],
                 encoding=self.encoding,
             )
             self.latencies_ms.append(result.latency_ms)

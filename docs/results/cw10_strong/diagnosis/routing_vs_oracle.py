@@ -1,6 +1,7 @@
 """Diagnosis of CLARE's drops on CW10: the final model of a `--keep-state` run, evaluated on the tasks
 it lost ground on with its own routing and with oracle routing (each observation routed by the stage
 that learned its instruction), on the benchmark's evaluation seeds, with per-task routing accuracy.
+The committed figures came from the unpaired evaluation of 98071a0; today the script evaluates paired.
 
 Usage, from the repository root: .venv/bin/python docs/results/cw10_strong/diagnosis/routing_vs_oracle.py
     docs/results/cw10_strong/clare_seed0.state TASK [TASK ...] > docs/results/cw10_strong/diagnosis/X.json
@@ -28,10 +29,10 @@ def main(state: Path, tasks: list[str]) -> dict:
     out: dict = {"state": str(state), "stages": run["stages_done"], "rollouts": run["rollouts"], "tasks": {}}
     with Evaluator(ObsConfig(mode=run["obs"]), max_steps=run["max_steps"]) as evaluator:
         for task in tasks:
-            routed = RoutedChunks(model, stage_of, seed=0)
+            routed = RoutedChunks(model, stage_of)
             own = evaluator.evaluate(routed, [task], n_rollouts=run["rollouts"], progress=False)[task]
             oracle = evaluator.evaluate(
-                OracleChunks(model, stage_of, seed=0), [task], n_rollouts=run["rollouts"], progress=False
+                OracleChunks(model, stage_of), [task], n_rollouts=run["rollouts"], progress=False
             )[task]
             out["tasks"][task] = {
                 "success_routed": own.success_rate,

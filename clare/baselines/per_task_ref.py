@@ -1,8 +1,9 @@
-"""The per-task ceiling: each stage fine-tunes the pre-trained base afresh on that task alone.
+"""The per-task reference: each stage fine-tunes the pre-trained base afresh on that task alone.
 
 It is no continual learner (stage n's model knows only task n), so it is evaluated on the current
-task only: r[n][n] is the best a method that starts each task from the frozen base, with the same
-steps, can be expected to reach, the yardstick for CLARE's forward transfer beside SeqFFT's.
+task only: r[n][n] is what whole-network fine-tuning from the base reaches on task n with the same
+steps, the yardstick for CLARE's forward transfer beside SeqFFT's. It is a reference, not a ceiling:
+a method that shares what earlier tasks taught can score above it.
 """
 
 from __future__ import annotations
@@ -16,8 +17,8 @@ from clare.policy.modeling import FlowMatchingPolicy
 from clare.progress import ProgressFn
 
 
-class PerTaskFineTune(PolicyMethod):
-    name = "per_task_ft"
+class PerTaskReference(PolicyMethod):
+    name = "per_task_ref"
     evaluates = "current"  # the runner evaluates only the stage's own task
 
     def __init__(self, policy: FlowMatchingPolicy, settings: TrainSettings) -> None:
