@@ -24,6 +24,7 @@ from clare.progress import ProgressFn
 Batch = dict[str, Any]
 Sampler = Callable[[np.random.Generator, int], Batch]  # (rng, batch size) -> training batch
 LOSS_WINDOW = 20  # a phase's loss is the mean of its last LOSS_WINDOW steps
+CURVE_EVERY = 50  # a phase's loss curve holds the mean loss of every CURVE_EVERY steps
 STATE_FORMAT = 2
 
 
@@ -66,8 +67,16 @@ class TrainOutcome:
     resumed_after_step: int | None = None
     losses: list[float] | None = None
 
+    def curve(self) -> list[float]:
+        """The mean loss of each CURVE_EVERY steps (the last window may be shorter)."""
+        losses = self.losses or []
+        return [float(np.mean(losses[i : i + CURVE_EVERY])) for i in range(0, len(losses), CURVE_EVERY)]
+
     def to_dict(self) -> dict[str, Any]:
         data = {k: v for k, v in asdict(self).items() if v is not None and k != "losses"}
+        if self.losses:
+            data["loss_curve"] = self.curve()
+            data["loss_curve_every"] = CURVE_EVERY
         return data
 
 

@@ -78,25 +78,30 @@ def test_report_table_has_means_and_standard_errors(tmp_path: Path) -> None:
             rows.setdefault(line.split("|")[1].strip(), line)
     clare = [cell.strip() for cell in rows["clare"].split("|")[1:-1]]
     er = [cell.strip() for cell in rows["er"].split("|")[1:-1]]
-    # clare seed 0: auc (0.8 + 0.65 + 0.9)/3 = 78.3, seed 1: 58.3 -> 68.3, std 10 over 2 seeds: SE 7.1
-    assert clare[:5] == ["clare", "0, 1", "68.3 ± 7.1", "66.7 ± 7.1", "-5.0 ± 0.0"]
-    assert clare[5] == "0.0 ± 0.0"  # it only rose: no drops to forget
-    assert clare[6] == "85.0 ± 5.0"
-    assert er[6] == "NA"
+    # clare seed 0: auc (0.8 + 0.65 + 0.9)/3 = 78.3, seed 1: 58.3 -> 68.3; sample std 14.1 over 2 seeds:
+    # SE 10.0. No stage-0 row in these files: no FWT above zero-shot.
+    assert clare[:6] == ["clare", "0, 1", "68.3 ± 10.0", "66.7 ± 10.0", "NA", "-5.0 ± 0.0"]
+    assert clare[6] == "-5.0 ± 0.0"  # forgetting: task 2 ended above its best earlier score
+    assert clare[7] == "0.0 ± 0.0"  # it only rose: no drops
+    assert clare[8] == "85.0 ± 5.0"
+    assert er[8] == "NA"
     # er nbt seed 0: ((0.9-0.5 + 0.9-0.3)/2 + 0.4)/2 = 45.0; seed 1: ((0.6+0.8)/2 + 0.2)/2 = 45.0
-    assert er[4] == "45.0 ± 0.0" and er[5] == "45.0 ± 0.0"
-    assert clare[7] == "2.33 ± 0.00"  # (50k + 20k + 0) / 3 stages of a 1 M base
+    # er forgetting seed 0: (0.9-0.3 + 0.8-0.4)/2 = 50.0; seed 1: (0.9-0.1 + 0.8-0.6)/2 = 50.0
+    assert er[5] == "45.0 ± 0.0" and er[6] == "50.0 ± 0.0" and er[7] == "45.0 ± 0.0"
+    assert clare[9] == "2.33 ± 0.00"  # (50k + 20k + 0) / 3 stages of a 1 M base
     assert "| 2. push-wall | – | 50 | 60 |" in text
     for name in PLOT_NAMES:
         assert f"]({name})" in text
-    assert "| er | 1 | er-1.json | NA | no (one sitting) | 0.6 |" in text  # 36 s over three stages
+    assert "| er | 1 | er-1.json | NA | no | no (one sitting) | 0.6 |" in text  # 36 s over three stages
     assert '{"obs": "state", "preset": "small"}' in text
     assert "## clare: routing accuracy per layer after the last stage, %" in text
     assert "| proj_state | 85.0 ± 5.0 |" in text and "| adaln.0 | 98.0 ± 2.0 |" in text
     assert "## er: routing accuracy per layer" not in text
 
 
-def test_a_single_run_shows_the_binomial_error_and_the_ceiling_its_fwt(tmp_path: Path) -> None:
+def test_a_single_run_has_no_seed_error_its_binomial_error_apart_and_the_reference_its_fwt(
+    tmp_path: Path,
+) -> None:
     paths = [results_file(tmp_path, "seqfft", 0, [[0.5, 0.1, 0.0], [None, 0.5, 0.2], [None, None, 0.9]],
                           config={"rollouts": 30}, resumed_at_stages=[2])]  # fmt: skip
     ceiling = results_file(tmp_path, "per_task_ft", 0, [[0.5, 0.5, 0.5], [None, 0.5, 0.5], [None, None, 0.9]])
@@ -105,12 +110,33 @@ def test_a_single_run_shows_the_binomial_error_and_the_ceiling_its_fwt(tmp_path:
     data["matrix"] = [[0.5, None, None], [None, 0.5, None], [None, None, 0.9]]  # its own task only
     ceiling.write_text(json.dumps(data))
     text = write_report([*paths, ceiling], tmp_path / "report").read_text()
-    row = next(line for line in text.splitlines() if line.startswith("| seqfft |"))
-    # FWT's binomial SE: sqrt(0.25 + 0.25 + 0.09) / 30) / 3 = 4.68 points
-    assert "63.3 ± 4.7" in row
-    assert "| seqfft | 0 | seqfft-0.json | 30 | 2 |" in text
-    ceiling_row = next(line for line in text.splitlines() if line.startswith("| per_task_ft |"))
-    assert [c.strip() for c in ceiling_row.split("|")[3:7]] == ["NA", "63.3", "NA", "NA"]
+    rows = [line for line in text.splitlines() if line.startswith("| seqfft |")]
+    assert "| 63.3 |" in rows[0] and "±" not in rows[0].split("|")[4]  # one seed: no error bar
+    # FWT's binomial SE: sqrt(0.25 + 0.25 + 0.09) / 30) / 3 = 4.68 points, in the table of its own
+    assert rows[1].split("|")[4].strip() == "4.7"
+    assert "| seqfft | 0 | seqfft-0.json | 30 | no | 2 |" in text
+    reference = next(line for line in text.splitlines() if line.startswith("| per_task_ref |"))  # legacy name
+    assert [c.strip() for c in reference.split("|")[3:7]] == ["NA", "63.3", "NA", "NA"]
+
+
+def test_the_zero_shot_row_and_the_routing_split_of_paired_runs(tmp_path: Path) -> None:
+    zero = {"hammer": 0.2, "push-wall": 0.5, "faucet-close": 0.0}
+    digest = {"hammer": "a1", "push-wall": "b2", "faucet-close": "c3"}
+    matrix = [[0.8, 0.7, 0.7], [None, 0.6, 0.6], [None, None, 0.9]]  # NBT (0.1 + 0) / 2 = 5 points
+    split = {"routing_changed": 0.05, "routing_unchanged": 0.0}
+    paired = {"zero_shot": zero, "zero_shot_episode_digest": digest, "paired": True, "nbt_by_routing": split}
+    paths = [
+        results_file(tmp_path, "clare", 0, matrix, **paired),
+        results_file(tmp_path, "er", 0, [[0.9, 0.5, 0.3], [None, 0.8, 0.4], [None, None, 0.9]], **paired),
+    ]
+    other = {**paired, "zero_shot_episode_digest": {**digest, "hammer": "zz"}}
+    forgot = [[0.9, 0.1, 0.0], [None, 0.8, 0.1], [None, None, 0.9]]
+    paths.append(results_file(tmp_path, "seqfft", 0, forgot, **other))
+    text = write_report(paths, tmp_path / "report").read_text()
+    clare = next(line for line in text.splitlines() if line.startswith("| clare |")).split("|")
+    assert clare[5].strip() == "53.3"  # FWT 76.7, above the base's mean of 23.3 on the same tasks
+    assert "| 0 | 20 | 50 | 0 | 23.3 | NO (3 runs) |" in text  # seqfft's stage-0 episodes differ
+    assert "| clare | 5.0 | 5.0 | 0.0 |" in text
 
 
 def test_report_writes_readable_pngs(tmp_path: Path) -> None:

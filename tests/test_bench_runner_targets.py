@@ -1,4 +1,5 @@
-"""The CW10 targets (issue 13) on synthetic results: margins, bounds, and targets left open."""
+"""The benchmark targets on synthetic results: the CW10 suite (issue 13), the twins suite (issue 24),
+margins, bounds, targets left open and the no-change floor."""
 
 from __future__ import annotations
 
@@ -7,17 +8,19 @@ from pathlib import Path
 
 import pytest
 
-from clare.bench.metrics import compute, forgetting
+from clare.bench.metrics import compute, drops, forgetting
 from clare.bench.report import parse_result, summarize
 from clare.bench.targets import check_targets, main
 
 
-def result(method: str, seed: int, matrix: list[list[float | None]], added: int = 0) -> dict:
+def result(
+    method: str, seed: int, matrix: list[list[float | None]], added: int = 0, sequence: str = "cw10", **extra
+) -> dict:
     metrics = compute(matrix).to_dict()
     return {
         "method": method, "seed": seed, "tasks": ["a", "b"], "matrix": matrix, **metrics,
         "params_base": 100, "params_added_per_stage": [added, added], "wall_time_per_stage": [1.0, 1.0],
-        "config": {"rollouts": 30},
+        "config": {"rollouts": 30, "sequence": sequence}, **extra,
     }  # fmt: skip
 
 
@@ -56,11 +59,35 @@ def test_targets_report_margins() -> None:
     assert size.met and size.value == pytest.approx(2.0)
 
 
-def test_forgetting_counts_drops_and_ignores_rises() -> None:
-    # task a drops 20 points at stage 2 and rises 20 at stage 3: NBT 0 hides it, forgetting does not
+def test_drops_count_drops_and_ignore_rises_and_forgetting_is_best_earlier_minus_final() -> None:
+    # task a drops 20 points at stage 2 and rises 20 at stage 3: NBT 0 hides it, drops do not
     matrix = [[0.6, 0.4, 0.8], [None, 0.5, 0.5], [None, None, 0.9]]
     assert compute(matrix).nbt == pytest.approx((0.0 + 0.0) / 2)
-    assert forgetting(matrix) == pytest.approx((0.1 + 0.0) / 2)
+    assert drops(matrix) == pytest.approx((0.1 + 0.0) / 2)
+    # a ended above its best earlier score (-0.2), b where it began (0)
+    assert forgetting(matrix) == pytest.approx((-0.2 + 0.0) / 2)
+    lost = [[0.9, 0.3, 0.5], [None, 0.8, 0.1], [None, None, 0.7]]
+    assert forgetting(lost) == pytest.approx((0.4 + 0.7) / 2)
+
+
+def test_the_twins_suite_follows_the_clare_runs_sequence() -> None:
+    clare = [
+        parse_result(result("clare", s, CLARE, added=2, sequence="twins", routing_accuracy=0.95))
+        for s in (0, 1)
+    ]
+    runs = clare + [
+        parse_result(result("er", 0, ER, sequence="twins")),
+        parse_result(result("er_bounded", 0, ER_BOUNDED, sequence="twins", label="er_bounded_1")),
+        parse_result(ceiling([0.8, 0.7])),
+    ]
+    nbt, forget, bounded, full, per_task, size, routing = check_targets(summarize(runs))
+    assert nbt.name == "CLARE NBT <= 1" and nbt.met and forget.name == "CLARE forgetting <= 2" and forget.met
+    assert bounded.bound == pytest.approx(60.0) and bounded.met and full.met
+    assert per_task.met is False and per_task.margin == pytest.approx(-2.0)
+    assert size.met and routing.met and routing.value == pytest.approx(95.0)
+    assert check_targets(summarize(clare), "cw10")[1].name.startswith("CLARE drops")
+    with pytest.raises(ValueError, match="unknown suite"):
+        check_targets(summarize(clare), "libero")
 
 
 def test_a_missing_baseline_leaves_its_target_open(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
@@ -77,7 +104,9 @@ def test_nbt_and_forgetting_carry_the_no_change_floor_of_clares_runs() -> None:
     certain = [[1.0, 1.0], [None, 1.0]]
     uncertain = [[0.5, 0.5], [None, 0.5]]
     nbt, drops, *rest = check_targets(summarize([parse_result(result("clare", s, certain)) for s in (0, 1)]))
-    assert nbt.noise == drops.noise == {"no_change_mean": 0.0, "no_change_sd": 0.0, "runs": 2, "rollouts": 30}
+    assert nbt.noise == drops.noise == {
+        "no_change_mean": 0.0, "no_change_sd": 0.0, "runs": 2, "rollouts": 30, "redrawn_cells": 1,
+    }  # fmt: skip
     nbt, drops, *rest = check_targets(summarize([parse_result(result("clare", 0, uncertain))]))
     # one later stage: NBT = X0 - X1, sd sqrt(2 p (1 - p) / n) = 12.9 points; forgetting its positive part
     assert nbt.noise is not None and nbt.noise["no_change_sd"] == pytest.approx(12.9, rel=0.06)

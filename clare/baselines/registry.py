@@ -19,14 +19,24 @@ from clare.baselines.per_task_ref import PerTaskReference
 from clare.baselines.seqfft import SeqFFT
 from clare.baselines.seqlora import SeqLoRA
 from clare.baselines.zero_shot import ZeroShot
+from clare.bench.labels import BOUNDED_REPLAY_EPISODES, canonical_name, method_label
 from clare.continual import ClareConfig
 from clare.finetune import TrainSettings
 from clare.policy.modeling import FlowMatchingPolicy
 
+__all__ = [
+    "BOUNDED_REPLAY_EPISODES",
+    "METHODS",
+    "REGISTRY",
+    "MethodSettings",
+    "MethodSpec",
+    "canonical_name",
+    "make_method",
+    "method_label",
+]
+
 FINETUNE_LR = 1e-4  # whole-network fine-tuning of a pre-trained policy
 LORA_LR = 1e-3  # low-rank branches start at zero and need a larger step
-BOUNDED_REPLAY_EPISODES = 5  # er_bounded keeps this many demonstrations of each earlier task by default
-LEGACY_NAMES = {"per_task_ft": "per_task_ref"}  # names older results files carry
 
 
 @dataclass(frozen=True)
@@ -121,11 +131,6 @@ def _zero_shot(base: FlowMatchingPolicy, run: MethodSettings) -> ContinualMethod
 METHODS: tuple[str, ...] = tuple(REGISTRY)
 
 
-def canonical_name(name: str) -> str:
-    """A method's registered name, for names older results files carry too."""
-    return LEGACY_NAMES.get(name, name)
-
-
 def make_method(name: str, base: FlowMatchingPolicy, run: MethodSettings) -> ContinualMethod:
     """``name`` on ``base`` (which it then owns and changes), with the run's shared settings."""
     spec = REGISTRY.get(name)
@@ -136,10 +141,3 @@ def make_method(name: str, base: FlowMatchingPolicy, run: MethodSettings) -> Con
     if run.replay_episodes is not None and name != "er_bounded":
         raise ValueError(f"--replay-episodes applies to er_bounded only, not {name}")
     return spec.build(base, run)
-
-
-def method_label(name: str, replay_episodes: int | None) -> str:
-    """How reports name a run's method: er_bounded carries its buffer size (er_bounded_1)."""
-    if name == "er_bounded":
-        return f"er_bounded_{replay_episodes if replay_episodes is not None else BOUNDED_REPLAY_EPISODES}"
-    return canonical_name(name)

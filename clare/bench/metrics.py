@@ -139,3 +139,16 @@ def routing_split(matrix: Matrix, changed: Sequence[Sequence[bool | None]]) -> d
 
 def compute(matrix: Matrix) -> Metrics:
     return Metrics(auc=auc(matrix), fwt=fwt(matrix), nbt=nbt(matrix))
+
+
+def all_metrics(
+    matrix: Matrix, changed: Sequence[Sequence[bool | None]] | None = None
+) -> dict[str, float | dict[str, float] | None]:
+    """Every metric a results file records: the paper's three, forgetting, drops and, given a router's
+    ``changed`` cells, NBT split by routing."""
+    return {
+        **compute(matrix).to_dict(),
+        "forgetting": forgetting(matrix),
+        "drops": drops(matrix),
+        "nbt_by_routing": None if changed is None else routing_split(matrix, changed),
+    }

@@ -8,20 +8,25 @@ average out: a policy whose every task keeps its rate still shows a positive for
 E[max(0, X - Y)] per comparison. ``no_change`` draws matrices under that null hypothesis (task n's rate
 is the mean of its row, every cell an independent draw) and returns both metrics' mean and spread, so
 a target such as "forgetting <= 2" can be read against the floor the evaluation itself sets.
+
+Under paired evaluation a cell whose episodes replayed the previous stage's exactly (``replayed``) is
+no new draw: the null copies the previous cell there, so only cells that were redrawn add noise.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from clare.bench.metrics import Matrix, forgetting, nbt, validate_matrix
+from clare.bench.metrics import Matrix, drops, forgetting, nbt, validate_matrix
 
 
 @dataclass(frozen=True)
 class NoChange:
-    """NBT and forgetting of matrices drawn under "nothing forgotten" (fractions, like the metrics)."""
+    """NBT, forgetting and drops of matrices drawn under "nothing forgotten" (fractions, like the
+    metrics)."""
 
     rollouts: int
     draws: int
@@ -29,15 +34,25 @@ class NoChange:
     nbt_sd: float
     forgetting_mean: float
     forgetting_sd: float
+    drops_mean: float
+    drops_sd: float
+    redrawn_cells: int  # cells after the one where a task was learned that were drawn anew
 
     def to_dict(self) -> dict[str, float | int]:
         return asdict(self)
 
 
-def no_change(matrix: Matrix, rollouts: int, draws: int = 4000, seed: int = 0) -> NoChange:
-    """The null distribution of NBT and forgetting for ``matrix``'s tasks (see the module): each task's
-    rate is the mean of its row, each cell ``Binomial(rollouts, rate) / rollouts``, ``draws`` matrices
-    from ``numpy.random.default_rng(seed)``. The matrix needs at least two stages."""
+def no_change(
+    matrix: Matrix,
+    rollouts: int,
+    draws: int = 4000,
+    seed: int = 0,
+    replayed: Sequence[Sequence[bool | None]] | None = None,
+) -> NoChange:
+    """The null distribution of NBT, forgetting and drops for ``matrix``'s tasks (see the module): each
+    task's rate is the mean of its row, each cell ``Binomial(rollouts, rate) / rollouts`` or, where
+    ``replayed[n][m]``, the cell before it; ``draws`` matrices from ``numpy.random.default_rng(seed)``.
+    The matrix needs at least two stages."""
     if rollouts < 1 or draws < 2:
         raise ValueError(f"rollouts must be >= 1 and draws >= 2, got {rollouts} and {draws}")
     rows = validate_matrix(matrix)
@@ -45,14 +60,21 @@ def no_change(matrix: Matrix, rollouts: int, draws: int = 4000, seed: int = 0) -
     if size < 2:
         raise ValueError("NBT and forgetting need at least two stages")
     rates = [float(np.mean([v for v in row if v is not None])) for row in rows]
+    copies = [[bool(replayed and replayed[n][m]) for m in range(size)] for n in range(size)]
     rng = np.random.default_rng(seed)
-    nbts, forgets = [], []
+    nbts, forgets, dropped = [], [], []
     for _ in range(draws):
-        drawn: list[list[float | None]] = [
-            [None] * n + list(rng.binomial(rollouts, rates[n], size - n) / rollouts) for n in range(size)
-        ]
+        drawn: list[list[float | None]] = []
+        for n in range(size):
+            row: list[float | None] = [None] * n + list(rng.binomial(rollouts, rates[n], size - n) / rollouts)
+            for m in range(n + 1, size):
+                if copies[n][m]:
+                    row[m] = row[m - 1]
+            drawn.append(row)
         nbts.append(nbt(drawn))
         forgets.append(forgetting(drawn))
+        dropped.append(drops(drawn))
+    redrawn = sum(1 for n in range(size) for m in range(n + 1, size) if not copies[n][m])
     return NoChange(
         rollouts,
         draws,
@@ -60,4 +82,7 @@ def no_change(matrix: Matrix, rollouts: int, draws: int = 4000, seed: int = 0) -
         float(np.std(nbts)),
         float(np.mean(forgets)),
         float(np.std(forgets)),
+        float(np.mean(dropped)),
+        float(np.std(dropped)),
+        redrawn,
     )

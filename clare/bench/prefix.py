@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from clare.bench.metrics import compute
+from clare.bench.metrics import all_metrics, compute
 from clare.bench.report import ReportError, load_result
 from clare.bench.runner import oracle_matrix, write_results
 
@@ -37,7 +37,21 @@ def prefix_results(results: dict[str, Any], k: int) -> dict[str, Any]:
     if not 1 <= k <= stages:
         raise ValueError(f"k must be in [1, {stages}] for a run of {stages} stages, got {k}")
     matrix = [row[:k] for row in results["matrix"][:k]]
-    cut = {**results, "tasks": results["tasks"][:k], "matrix": matrix, **compute(matrix).to_dict()}
+    cells = {
+        name: [row[:k] for row in results[name][:k]]
+        for name in ("rollouts_matrix", "routing_changed", "episodes_replayed")
+        if results.get(name) is not None
+    }
+    current_only = results.get("auc") is None and results.get("nbt") is None and k > 1
+    diagonal = [row[n] for n, row in enumerate(matrix)]
+    metrics = (
+        {"fwt": sum(diagonal) / k}  # evaluated on the current task only: forward transfer alone
+        if current_only
+        else all_metrics(matrix, cells.get("routing_changed"))
+    )
+    if "forgetting" not in results:  # files older than the standard forgetting carry the paper's three
+        metrics = compute(matrix).to_dict()
+    cut = {**results, "tasks": results["tasks"][:k], "matrix": matrix, **cells, **metrics}
     cut.update({name: results[name][:k] for name in PER_STAGE if name in results})
     cut["complete"] = k == stages and results.get("complete", True)
     cut["prefix_of"] = {"stages": stages, "tasks": results["tasks"]}

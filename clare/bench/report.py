@@ -1,17 +1,21 @@
 """Benchmark reports: results files of several methods and seeds -> a Table II-style Markdown table
-(mean ± standard deviation over seeds) and PNG plots of the success matrices, per-task success over
+(mean ± standard error over seeds) and PNG plots of the success matrices, per-task success over
 stages, and parameters over stages.
 
-A results file is the JSON that one benchmark run writes: ``method``, ``config``, ``seed``, ``tasks``,
-``matrix`` (r[n][m] in [0, 1]: row = task n, column = stage m, null where m < n), ``auc``, ``fwt``,
-``nbt`` (same units as the matrix), optionally ``forgetting`` (drops only), ``routing_accuracy`` and
-``resumed_at_stages``, and ``params_base``, ``params_added_per_stage``, ``wall_time_per_stage``
-(seconds). A method evaluated on its current task only (the per-task ceiling) has only the diagonal
+A results file is the JSON that one benchmark run writes: ``method`` (and ``label``, how reports name
+it), ``config``, ``seed``, ``tasks``, ``matrix`` (r[n][m] in [0, 1]: row = task n, column = stage m,
+null where m < n), ``auc``, ``fwt``, ``nbt`` (same units as the matrix), optionally
+``routing_accuracy``, ``resumed_at_stages``, the stage-0 ``zero_shot`` row and the routing split of
+NBT ``nbt_by_routing``, and ``params_base``, ``params_added_per_stage``, ``wall_time_per_stage``
+(seconds). A method evaluated on its current task only (the per-task reference) has only the diagonal
 of its matrix and null ``auc`` and ``nbt``. Where the last entry of ``stages`` has
-``routing_accuracy_per_layer`` (CLARE), the report also tabulates which layers misroute.
+``routing_accuracy_per_layer`` (CLARE), the report also tabulates which layers misroute. Forgetting
+(the standard measure) and drops (NBT counting drops only) are recomputed from the matrix, so files
+written before either was recorded report them alike.
 
-Uncertainty is a standard error: over seeds (std / sqrt(k)) where a method has several, and for a
-single run the binomial standard error of its rollouts carried through the metric's formula.
+Every method's error bar is one kind, the standard error over its seeds (sample std / sqrt(k)); a
+method run with one seed has none. The binomial error of the rollouts, carried through each metric's
+formula (cells independent), is shown apart.
 """
 
 from __future__ import annotations
@@ -27,7 +31,8 @@ from typing import Any
 
 import numpy as np
 
-from clare.bench.metrics import MatrixError, compute, forgetting, validate_matrix
+from clare.bench.labels import method_label
+from clare.bench.metrics import MatrixError, compute, drops, forgetting, validate_matrix
 
 REPORT_NAME = "report.md"
 PLOT_NAMES = ("success_matrix.png", "success_over_stages.png", "parameters.png")
@@ -56,10 +61,37 @@ class RunResult:
     routing_accuracy: float | None = None
     routing_per_layer: dict[str, float] | None = None  # after the last stage, over all tasks seen
     source: str = ""
-    forgetting: float | None = None
+    forgetting: float | None = None  # the standard measure: best earlier minus final, per task
+    drops: float | None = None  # NBT counting drops only
     rollouts: int | None = None  # per task and stage
     resumed_at: list[int] = field(default_factory=list)
-    current_only: bool = False  # evaluated on the stage's own task only (the per-task ceiling)
+    current_only: bool = False  # evaluated on the stage's own task only (the per-task reference)
+    zero_shot: dict[str, float] | None = None  # stage 0: the base on every task
+    zero_shot_digest: dict[str, str] | None = None
+    nbt_by_routing: dict[str, float] | None = None  # CLARE: NBT from routing changes and the rest
+    paired: bool = False
+    replayed: list[list[bool | None]] | None = None  # cells whose episodes were the previous stage's
+
+    @property
+    def zero_shot_mean(self) -> float | None:
+        """The base's mean success over the sequence's tasks (the zero-shot FWT)."""
+        if not self.zero_shot:
+            return None
+        return float(np.mean([self.zero_shot[task] for task in self.tasks]))
+
+    @property
+    def fwt_gain(self) -> float | None:
+        """FWT above what the base already does on the same tasks."""
+        base = self.zero_shot_mean
+        return None if base is None else self.fwt - base
+
+    @property
+    def nbt_routing(self) -> float | None:
+        return None if self.nbt_by_routing is None else self.nbt_by_routing["routing_changed"]
+
+    @property
+    def nbt_rest(self) -> float | None:
+        return None if self.nbt_by_routing is None else self.nbt_by_routing["routing_unchanged"]
 
     @property
     def stages(self) -> int:
@@ -77,7 +109,7 @@ class RunResult:
                 weights[row, row] = 1 / k
             elif name == "auc":
                 weights[row, row:] = 1 / (k * later)
-            elif name in ("nbt", "forgetting") and row < k - 1:
+            elif name in ("nbt", "drops") and row < k - 1:
                 weights[row, row] = 1 / (k - 1)
                 weights[row, row + 1 :] = -1 / ((k - 1) * (later - 1))
         cells = np.array([[math.nan if v is None else v for v in r] for r in self.matrix])
@@ -99,13 +131,28 @@ class MethodSummary:
         return float(np.mean(values)), float(np.std(values))
 
     def se(self, name: str) -> tuple[float, float]:
-        """Mean and standard error: over seeds where there are several, else the run's binomial one."""
-        mean, std = self.stat(name)
-        if math.isnan(mean):
-            return mean, mean
-        if len(self.runs) > 1:
-            return mean, std / math.sqrt(len(self.runs))
-        return mean, self.runs[0].binomial_se(name)
+        """Mean and standard error over seeds (sample std / sqrt(k)); NaN error for one seed."""
+        values = [getattr(run, name) for run in self.runs]
+        if any(value is None for value in values):
+            return math.nan, math.nan
+        if len(values) < 2:
+            return float(values[0]), math.nan
+        return float(np.mean(values)), float(np.std(values, ddof=1) / math.sqrt(len(values)))
+
+    def binomial(self, name: str) -> float:
+        """The binomial standard error of the seed mean of ``name``, from the rollouts alone."""
+        errors = [run.binomial_se(name) for run in self.runs]
+        return float(np.sqrt(np.sum(np.square(errors))) / len(errors))
+
+    def cell_binomial(self) -> float:
+        """The mean over evaluated cells and runs of a cell's binomial standard error."""
+        errors = []
+        for run in self.runs:
+            if not run.rollouts:
+                return math.nan
+            cells = [v for row in run.matrix for v in row if v is not None]
+            errors += [math.sqrt(v * (1 - v) / run.rollouts) for v in cells]
+        return float(np.mean(errors)) if errors else math.nan
 
     def mean_matrix(self) -> np.ndarray:
         """(tasks, stages) mean over seeds; NaN where a task is not learned yet."""
@@ -204,8 +251,15 @@ def parse_result(data: Any, source: str = "results") -> RunResult:
     if not isinstance(data["seed"], int):
         raise ReportError(f"{source}: 'seed' must be an integer")
     per_layer = _routing_per_layer(data.get("stages"), source)
+    zero_shot = data.get("zero_shot") or None
+    if zero_shot is not None and (
+        not isinstance(zero_shot, dict)
+        or set(zero_shot) != set(tasks)
+        or not all(isinstance(v, int | float) and 0.0 <= v <= 1.0 for v in zero_shot.values())
+    ):
+        raise ReportError(f"{source}: 'zero_shot' must map every task of the sequence to a rate in [0, 1]")
     return RunResult(
-        method=_label(method, data.get("config")),
+        method=_label(data.get("label") or _legacy_label(method, data.get("config")), data.get("config")),
         seed=data["seed"],
         tasks=list(tasks),
         matrix=matrix,
@@ -220,10 +274,22 @@ def parse_result(data: Any, source: str = "results") -> RunResult:
         routing_per_layer=per_layer,
         source=source,
         forgetting=None if current_only or len(matrix) < 2 else forgetting(matrix),
+        drops=None if current_only or len(matrix) < 2 else drops(matrix),
         rollouts=_rollouts(data),
         resumed_at=[int(k) for k in data.get("resumed_at_stages") or []],
         current_only=current_only,
+        zero_shot=None if zero_shot is None else {k: float(v) for k, v in zero_shot.items()},
+        zero_shot_digest=data.get("zero_shot_episode_digest") or None,
+        nbt_by_routing=data.get("nbt_by_routing"),
+        paired=bool(data.get("paired", False)),
+        replayed=data.get("episodes_replayed"),
     )
+
+
+def _legacy_label(method: str, config: Any) -> str:
+    """How a results file without a ``label`` (older runs) names its method today."""
+    episodes = config.get("replay_episodes") if isinstance(config, dict) else None
+    return method_label(method, episodes)
 
 
 def _label(method: str, config: Any) -> str:
@@ -307,21 +373,23 @@ def _pm(mean: float, std: float, scale: float = 100.0, digits: int = 1) -> str:
 
 
 def markdown(summaries: Sequence[MethodSummary], plots: Sequence[str] = PLOT_NAMES) -> str:
-    """The report: Table II's columns per method, then each method's mean success matrix."""
+    """The report: Table II's columns per method, the zero-shot row, each method's mean success matrix."""
     tasks = summaries[0].runs[0].tasks
     lines = [
         "# Continual-learning benchmark",
         "",
         f"Sequence ({len(tasks)} tasks, learned in this order): {', '.join(tasks)}.",
         "",
-        "Mean ± standard error (over seeds where a method has several, else the binomial error of its",
-        "rollouts); success rates in %. AUC and FWT: higher is better; NBT (negative backward transfer,",
-        "not clipped at zero) and forgetting (NBT counting drops only, so a rise cannot hide a drop):",
-        "lower is better. A method evaluated on its current task only (the per-task ceiling) has FWT only.",
+        "Mean ± standard error over seeds (sample std / sqrt(seeds); none for a single seed), success",
+        "rates in %. AUC and FWT: higher is better. NBT (the paper's negative backward transfer, not",
+        "clipped at zero), forgetting (per task, its best score before the last stage minus its final",
+        "score) and drops (NBT counting drops only): lower is better. FWT − zero-shot is FWT above what the",
+        "base already scores on the same tasks (the stage-0 row). A method evaluated on its current task",
+        "only (the per-task reference) has FWT only.",
         "",
-        "| Method | Seeds | AUC ↑ | FWT ↑ | NBT ↓ | Forgetting ↓ | Routing acc. | Added / stage (% of base) "
-        "| Time / stage (s) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| Method | Seeds | AUC ↑ | FWT ↑ | FWT − zero-shot | NBT ↓ | Forgetting ↓ | Drops ↓ | Routing acc. "
+        "| Added / stage (% of base) | Time / stage (s) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for summary in summaries:
         added = [100 * float(np.mean(run.params_added_per_stage)) / run.params_base for run in summary.runs]
@@ -331,13 +399,18 @@ def markdown(summaries: Sequence[MethodSummary], plots: Sequence[str] = PLOT_NAM
             ", ".join(str(run.seed) for run in summary.runs),
             _pm(*summary.se("auc")),
             _pm(*summary.se("fwt")),
+            _pm(*summary.se("fwt_gain")),
             _pm(*summary.se("nbt")),
             _pm(*summary.se("forgetting")),
-            _pm(*summary.stat("routing_accuracy")),
-            _pm(float(np.mean(added)), float(np.std(added)), scale=1.0, digits=2),
-            _pm(float(np.mean(wall)), float(np.std(wall)), scale=1.0, digits=0),
+            _pm(*summary.se("drops")),
+            _pm(*summary.se("routing_accuracy")),
+            _pm(*_mean_se(added), scale=1.0, digits=2),
+            _pm(*_mean_se(wall), scale=1.0, digits=0),
         ]
         lines.append("| " + " | ".join(cells) + " |")
+    lines += _binomial_table(summaries)
+    lines += _zero_shot_table(summaries)
+    lines += _routing_split_table(summaries)
     for summary in summaries:
         mean = summary.mean_matrix()
         lines += [
@@ -358,8 +431,8 @@ def markdown(summaries: Sequence[MethodSummary], plots: Sequence[str] = PLOT_NAM
         "",
         "## Runs",
         "",
-        "| Method | Seed | Results file | Rollouts per cell | Resumed at stage | Total time (min) |",
-        "|---|---|---|---|---|---|",
+        "| Method | Seed | Results file | Rollouts per cell | Paired | Resumed at stage | Total time (min) |",
+        "|---|---|---|---|---|---|---|",
     ]
     for summary in summaries:
         for run in summary.runs:
@@ -367,7 +440,7 @@ def markdown(summaries: Sequence[MethodSummary], plots: Sequence[str] = PLOT_NAM
             resumed = ", ".join(str(k) for k in run.resumed_at) or "no (one sitting)"
             lines.append(
                 f"| {summary.method} | {run.seed} | {Path(run.source).name} | {run.rollouts or 'NA'} "
-                f"| {resumed} | {minutes:.1f} |"
+                f"| {'yes' if run.paired else 'no'} | {resumed} | {minutes:.1f} |"
             )
     for summary in summaries:
         configs = {json.dumps(run.config, sort_keys=True) for run in summary.runs}
@@ -377,6 +450,90 @@ def markdown(summaries: Sequence[MethodSummary], plots: Sequence[str] = PLOT_NAM
         ]
         lines += ["", "```json", *sorted(configs), "```"]
     return "\n".join(lines) + "\n"
+
+
+def _mean_se(values: Sequence[float]) -> tuple[float, float]:
+    if len(values) < 2:
+        return float(values[0]), math.nan
+    return float(np.mean(values)), float(np.std(values, ddof=1) / math.sqrt(len(values)))
+
+
+def _binomial_table(summaries: Sequence[MethodSummary]) -> list[str]:
+    """The rollouts' own binomial error: per cell, and carried through each metric of the seed mean."""
+    lines = [
+        "",
+        "## Binomial error of the rollouts alone, percentage points",
+        "",
+        "A cell's binomial standard error sqrt(p(1-p)/rollouts), averaged over cells, and each metric's",
+        "binomial error carried through its formula with cells taken as independent, for the mean over",
+        "the method's seeds. Under paired evaluation a cell whose episodes replayed the previous stage's",
+        "exactly is not an independent draw, so these overstate the noise of such a method's NBT.",
+        "",
+        "| Method | Cell | AUC | FWT | NBT | Drops |",
+        "|---|---|---|---|---|---|",
+    ]
+    for summary in summaries:
+        current = any(run.current_only for run in summary.runs)
+        cells = [summary.method, _number(summary.cell_binomial())]
+        for name in ("auc", "fwt", "nbt", "drops"):
+            cells.append("NA" if current and name != "fwt" else _number(summary.binomial(name)))
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def _number(value: float) -> str:
+    return "NA" if math.isnan(value) else f"{100 * value:.1f}"
+
+
+def _zero_shot_table(summaries: Sequence[MethodSummary]) -> list[str]:
+    """The stage-0 row (the base on every task), per seed, and whether every method's runs of one seed
+    saw the same stage-0 episodes (they must, under paired evaluation)."""
+    runs = [run for summary in summaries for run in summary.runs if run.zero_shot]
+    if not runs:
+        return []
+    tasks = runs[0].tasks
+    by_seed: dict[int, list[RunResult]] = {}
+    for run in runs:
+        by_seed.setdefault(run.seed, []).append(run)
+    lines = [
+        "",
+        "## Zero-shot: the base on every task before any stage (stage 0), %",
+        "",
+        "| Seed | " + " | ".join(tasks) + " | Mean | Same episodes in every run |",
+        "|---|" + "---|" * (len(tasks) + 2),
+    ]
+    for seed, seeded in sorted(by_seed.items()):
+        first = seeded[0]
+        digests = {json.dumps(run.zero_shot_digest, sort_keys=True) for run in seeded}
+        same = "yes" if len(digests) == 1 and first.zero_shot_digest else "NO"
+        values = " | ".join(f"{100 * first.zero_shot[task]:.0f}" for task in tasks)  # type: ignore[index]
+        lines.append(
+            f"| {seed} | {values} | {100 * (first.zero_shot_mean or 0):.1f} | {same} ({len(seeded)} runs) |"
+        )
+    return lines
+
+
+def _routing_split_table(summaries: Sequence[MethodSummary]) -> list[str]:
+    """NBT of methods with a router, split between the stages where a task's routing changed and the rest."""
+    routed = [s for s in summaries if all(run.nbt_by_routing is not None for run in s.runs)]
+    if not routed:
+        return []
+    lines = [
+        "",
+        "## NBT by cause: stages at which a task's routing changed, and the rest, percentage points",
+        "",
+        "A task whose every chunk routed as at the previous stage replays that stage's episodes exactly,",
+        "so its change there is zero; all of NBT then comes from routing changes.",
+        "",
+        "| Method | NBT | from routing changes | the rest |",
+        "|---|---|---|---|",
+    ]
+    for summary in routed:
+        lines.append(
+            f"| {summary.method} | {_pm(*summary.se('nbt'))} | {_pm(*summary.se('nbt_routing'))} "
+            f"| {_pm(*summary.se('nbt_rest'))} |"
+        )
+    return lines
 
 
 def _routing_table(summary: MethodSummary) -> list[str]:

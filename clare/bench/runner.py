@@ -29,7 +29,7 @@ import torch
 from tqdm.auto import tqdm
 
 from clare.baselines import METHODS, MethodSettings, make_method, method_label
-from clare.bench.metrics import compute, drops, forgetting, routing_split
+from clare.bench.metrics import all_metrics, compute
 from clare.bench.state import RunState
 from clare.data.episodes import EpisodeDataset
 from clare.data.frames import ActionChunkFrames
@@ -402,6 +402,17 @@ class _Record:
             }
         )
 
+    def replayed(self) -> list[list[bool | None]]:
+        """Per cell (n, m > n), whether task n's episodes at stage m were exactly those of stage m-1."""
+        k = len(self.stages)
+        same: list[list[bool | None]] = [[None] * k for _ in range(k)]
+        for n, task in enumerate(self.run.tasks[:k]):
+            for m in range(n + 1, k):
+                before = self.stages[m - 1]["episode_digest"].get(task)
+                after = self.stages[m]["episode_digest"].get(task)
+                same[n][m] = None if before is None or after is None else before == after
+        return same
+
     def routing_changed(self) -> list[list[bool | None]] | None:
         """Per cell (n, m > n), whether task n's routing differed from stage m-1's; None for a method
         without a router. The cell where a task is learned has no earlier routing (None)."""
@@ -452,13 +463,7 @@ class _Record:
                 "drops": None,
                 "nbt_by_routing": None,
             }
-        changed = self.routing_changed()
-        return {
-            **compute(matrix).to_dict(),
-            "forgetting": forgetting(matrix),
-            "drops": drops(matrix),
-            "nbt_by_routing": None if changed is None else routing_split(matrix, changed),
-        }
+        return all_metrics(matrix, self.routing_changed())
 
     def results(self) -> dict[str, Any]:
         k = len(self.stages)
@@ -483,6 +488,7 @@ class _Record:
                 for n, task in enumerate(self.run.tasks[:k])
             ],
             "routing_changed": self.routing_changed(),
+            "episodes_replayed": self.replayed(),
             **self._metrics(matrix),
             "routing_accuracy": correct / total if total else None,
             "routing_accuracy_per_stage": [c[0] / c[1] if c and c[1] else None for c in self.routing_counts],

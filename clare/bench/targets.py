@@ -1,15 +1,21 @@
-"""The targets of the CW10 benchmark (issue 13) for CLARE against the baselines, checked on results
-files (means over seeds, in percentage points):
+"""The targets of the continual-learning benchmarks for CLARE against the baselines, checked on
+results files (means over seeds, in percentage points).
 
-- CLARE NBT <= 1 and forgetting (drops only) <= 2;
-- CLARE FWT >= the per-task ceiling's FWT - 3 and >= SeqFFT's FWT - 5;
-- CLARE AUC >= bounded-replay ER's AUC + 10 and >= full-replay ER's AUC;
-- CLARE's parameters added per stage <= 3% of the base (the mean over its stages).
+Twins (issue 24, the same-scene twins with the goal hidden):
 
-``python -m clare.bench.targets RESULTS.json...`` prints each target with its margin as JSON. The NBT
-and forgetting targets also carry ``noise``: what a CLARE that forgot nothing would show on the same
-tasks with the same rollouts (``clare.bench.noise``), as the mean over CLARE's seeds and the standard
-deviation of that mean, so a miss can be read against the floor the evaluation sets.
+- CLARE NBT <= 1 and (standard) forgetting <= 2;
+- CLARE AUC >= AUC of ER with 1 demonstration per earlier task + 10, and >= ER as the paper runs it;
+- CLARE FWT >= the per-task reference's FWT - 3;
+- CLARE's parameters added per stage <= 3% of the base; its routing accuracy >= 90%.
+
+CW10 (issue 13): CLARE NBT <= 1 and drops <= 2; FWT >= the per-task reference's - 3 and >= SeqFFT's - 5;
+AUC >= ER with 5 demonstrations per earlier task + 10 and >= full ER; <= 3% of the base per stage.
+
+The suite follows the CLARE runs' sequence (``twins`` or not), or ``--suite``. ``python -m
+clare.bench.targets [--suite twins|cw10] RESULTS.json...`` prints each target with its margin as JSON.
+The NBT, forgetting and drops targets also carry ``noise``: what a CLARE that forgot nothing would
+show on the same tasks with the same rollouts (``clare.bench.noise``; cells its paired evaluation
+replayed exactly add none), as the mean over CLARE's seeds and the standard deviation of that mean.
 """
 
 from __future__ import annotations
@@ -68,11 +74,12 @@ def _offset(value: float | None, delta: float) -> float | None:
 
 
 def no_change_noise(summary: MethodSummary | None, metric: str) -> dict[str, float] | None:
-    """The mean over ``summary``'s runs of ``metric`` (nbt or forgetting) under the no-change null, and
-    the standard deviation of that mean over seeds, in percentage points; None without rollouts."""
+    """The mean over ``summary``'s runs of ``metric`` (nbt, forgetting or drops) under the no-change
+    null, and the standard deviation of that mean over seeds, in percentage points; None without
+    rollouts."""
     if summary is None or any(not run.rollouts or run.stages < 2 for run in summary.runs):
         return None
-    nulls = [no_change(run.matrix, int(run.rollouts)) for run in summary.runs]
+    nulls = [no_change(run.matrix, int(run.rollouts), replayed=run.replayed) for run in summary.runs]
     means = [getattr(null, f"{metric}_mean") for null in nulls]
     sds = [getattr(null, f"{metric}_sd") for null in nulls]
     return {
@@ -80,23 +87,60 @@ def no_change_noise(summary: MethodSummary | None, metric: str) -> dict[str, flo
         "no_change_sd": 100 * float(np.sqrt(np.mean(np.square(sds))) / np.sqrt(len(nulls))),
         "runs": len(nulls),
         "rollouts": int(np.mean([null.rollouts for null in nulls])),
+        "redrawn_cells": int(np.mean([null.redrawn_cells for null in nulls])),
     }
 
 
-def check_targets(summaries: list[MethodSummary]) -> list[Target]:
+def _suite(summaries: list[MethodSummary]) -> str:
+    clare = next((s for s in summaries if s.method == "clare"), None)
+    config = clare.runs[0].config if clare is not None else None
+    return "twins" if isinstance(config, dict) and config.get("sequence") == "twins" else "cw10"
+
+
+def check_targets(summaries: list[MethodSummary], suite: str | None = None) -> list[Target]:
+    """The targets of ``suite`` (twins or cw10; by default that of the CLARE runs' sequence)."""
+    suite = suite or _suite(summaries)
+    if suite not in SUITES:
+        raise ValueError(f"unknown suite {suite!r}; choose one of {', '.join(SUITES)}")
+    return SUITES[suite](summaries)
+
+
+def _twins(summaries: list[MethodSummary]) -> list[Target]:
     by_method = {summary.method: summary for summary in summaries}
     clare = lambda metric: _mean(by_method, "clare", metric)  # noqa: E731
     noise = lambda metric: no_change_noise(by_method.get("clare"), metric)  # noqa: E731
     return [
         replace(_at_most("CLARE NBT <= 1", clare("nbt"), 1.0), noise=noise("nbt")),
-        replace(
-            _at_most("CLARE forgetting (drops only) <= 2", clare("forgetting"), 2.0),
-            noise=noise("forgetting"),
-        ),
+        replace(_at_most("CLARE forgetting <= 2", clare("forgetting"), 2.0), noise=noise("forgetting")),
         _at_least(
-            "CLARE FWT >= per-task ceiling FWT - 3",
+            "CLARE AUC >= AUC of ER with 1 demonstration per earlier task + 10",
+            clare("auc"),
+            _offset(_mean(by_method, "er_bounded_1", "auc"), 10),
+        ),
+        _at_least("CLARE AUC >= AUC of ER as the paper runs it", clare("auc"), _mean(by_method, "er", "auc")),
+        _at_least(
+            "CLARE FWT >= per-task reference FWT - 3",
             clare("fwt"),
-            _offset(_mean(by_method, "per_task_ft", "fwt"), -3),
+            _offset(_mean(by_method, "per_task_ref", "fwt"), -3),
+        ),
+        _at_most(
+            "CLARE parameters added per stage <= 3% of the base", _added_percent(by_method.get("clare")), 3.0
+        ),
+        _at_least("CLARE routing accuracy >= 90%", clare("routing_accuracy"), 90.0),
+    ]
+
+
+def _cw10(summaries: list[MethodSummary]) -> list[Target]:
+    by_method = {summary.method: summary for summary in summaries}
+    clare = lambda metric: _mean(by_method, "clare", metric)  # noqa: E731
+    noise = lambda metric: no_change_noise(by_method.get("clare"), metric)  # noqa: E731
+    return [
+        replace(_at_most("CLARE NBT <= 1", clare("nbt"), 1.0), noise=noise("nbt")),
+        replace(_at_most("CLARE drops (NBT, drops only) <= 2", clare("drops"), 2.0), noise=noise("drops")),
+        _at_least(
+            "CLARE FWT >= per-task reference FWT - 3",
+            clare("fwt"),
+            _offset(_mean(by_method, "per_task_ref", "fwt"), -3),
         ),
         _at_least(
             "CLARE FWT >= SeqFFT FWT - 5", clare("fwt"), _offset(_mean(by_method, "seqfft", "fwt"), -5)
@@ -104,7 +148,7 @@ def check_targets(summaries: list[MethodSummary]) -> list[Target]:
         _at_least(
             "CLARE AUC >= bounded-replay ER AUC + 10",
             clare("auc"),
-            _offset(_mean(by_method, "er_bounded", "auc"), 10),
+            _offset(_mean(by_method, "er_bounded_5", "auc"), 10),
         ),
         _at_least("CLARE AUC >= full-replay ER AUC", clare("auc"), _mean(by_method, "er", "auc")),
         _at_most(
@@ -113,13 +157,23 @@ def check_targets(summaries: list[MethodSummary]) -> list[Target]:
     ]
 
 
-def main(paths: list[str]) -> int:
+SUITES = {"twins": _twins, "cw10": _cw10}
+
+
+def main(argv: list[str]) -> int:
+    suite = None
+    if argv[:1] == ["--suite"]:
+        if len(argv) < 2:
+            print("error: --suite needs a name (twins or cw10)", file=sys.stderr)
+            return 1
+        suite, argv = argv[1], argv[2:]
     try:
-        summaries = summarize([load_result(Path(path)) for path in paths])
-    except ReportError as error:
+        summaries = summarize([load_result(Path(path)) for path in argv])
+        targets = check_targets(summaries, suite)
+    except (ReportError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
-    print(json.dumps([asdict(target) for target in check_targets(summaries)], indent=2))
+    print(json.dumps([asdict(target) for target in targets], indent=2))
     return 0
 
 
