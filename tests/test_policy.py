@@ -10,6 +10,9 @@ import numpy as np
 import pytest
 import torch
 
+from clare.continual import ClareConfig
+from clare.continual.config import PLACEMENTS
+from clare.continual.policy import target_layers
 from clare.data import Episode, EpisodeDataset, FeatureSchema
 from clare.data.frames import ActionChunkFrames
 from clare.policy import FlowMatchingPolicy, NormalizationStats, PolicyConfig
@@ -170,7 +173,7 @@ def test_rgb_policy_trains_and_encodes_observation_once_per_chunk() -> None:
     )
     assert np.isfinite(result.losses).all()
     calls: dict[str, int] = {}
-    for name, layer in policy.expandable_layers("projections_adaln").items():
+    for name, layer in placed(policy, "projections_adaln").items():
         layer.register_forward_hook(lambda *_, n=name: calls.__setitem__(n, calls.get(n, 0) + 1))
     policy.predict_action_chunk(frames.batch([0, 1, 2]), seed=0, num_inference_steps=5)
     projections = ["proj_images.front", "proj_images.wrist", "proj_text", "proj_state", "proj_cond"]
@@ -214,9 +217,76 @@ class Doubling(torch.nn.Module):
         return 2 * self.layer(x)
 
 
+def placed(policy: FlowMatchingPolicy, kind: str = "cond") -> dict[str, torch.nn.Module]:
+    return target_layers(policy, ClareConfig(layer_kind=kind))
+
+
+def old_placement(policy: FlowMatchingPolicy, kind: str) -> list[str]:
+    """The table FlowMatchingPolicy.expandable_layers held before placements moved to ClareConfig:
+    the modules every stored layer_kind must still name, in this order."""
+    features = [f"proj_images.{cam}" for cam in policy.cameras]
+    features += ["proj_text"] if policy.text_encoder is not None else []
+    features.append("proj_state")
+    projections = [*features, "proj_cond"]
+    adaln = [f"decoder.blocks.{i}.adaln" for i in range(policy.config.num_layers)]
+    decoder = [
+        f"decoder.blocks.{i}.ffn.{fc}" for i in range(policy.config.num_layers) for fc in ("fc1", "fc2")
+    ]
+    encoder = [
+        f"encoder.layers.{i}.ffn.{fc}"
+        for i in range(policy.config.num_encoder_layers)
+        for fc in ("fc1", "fc2")
+    ]
+    kinds = {
+        "cond": ["proj_cond"],
+        "features": features,
+        "projections": projections,
+        "projections_adaln": projections + adaln,
+        "default": projections + adaln,
+        "adaln": adaln,
+        "decoder": decoder,
+    }
+    if policy.config.architecture == "dit_encdec":
+        kinds |= {"encoder": encoder, "encoder_decoder": encoder + decoder}
+    return kinds.get(kind, [])
+
+
+@pytest.mark.parametrize("architecture", ["dit_dec", "dit_encdec"])
+@pytest.mark.parametrize("cameras", [None, {"front": (16, 16), "wrist": (12, 12)}])
+@pytest.mark.parametrize("text", ["hashed", "none"])
+def test_every_placement_names_the_modules_it_always_named(architecture: str, cameras, text: str) -> None:
+    dataset = make_dataset(cameras, episodes=1, length=5)
+    policy = make_policy(dataset, architecture=architecture, text_encoder=text)
+    for kind in PLACEMENTS:
+        expected = old_placement(policy, kind)
+        if expected:
+            assert list(placed(policy, kind)) == expected, kind
+        else:
+            with pytest.raises(ValueError, match=kind):
+                placed(policy, kind)
+
+
+def test_target_modules_are_checked_against_the_model(trained) -> None:
+    policy, _, _ = trained
+    assert list(
+        target_layers(policy, ClareConfig(target_modules=("proj_state", r"decoder\.blocks\.1\..*fc2")))
+    ) == [
+        "proj_state",
+        "decoder.blocks.1.ffn.fc2",
+    ]
+    with pytest.raises(ValueError, match="proj_stat"):  # a typo fails, rather than shrink the model
+        target_layers(policy, ClareConfig(target_modules=("proj_state", "proj_stat")))
+    with pytest.raises(ValueError, match="Linear"):
+        target_layers(policy, ClareConfig(target_modules=("decoder",)))
+    with pytest.raises(ValueError, match="layer_kind"):
+        ClareConfig(layer_kind="projection")
+    with pytest.raises(ValueError, match="regular expression"):
+        ClareConfig(target_modules=("proj_(",))
+
+
 def test_expandable_layers_are_ordered_paths_that_accept_wrappers(trained) -> None:
     policy, frames, _ = trained
-    layers = policy.expandable_layers("projections_adaln")
+    layers = placed(policy, "projections_adaln")
     assert list(layers) == [
         "proj_text",
         "proj_state",
@@ -225,15 +295,6 @@ def test_expandable_layers_are_ordered_paths_that_accept_wrappers(trained) -> No
         "decoder.blocks.1.adaln",
     ]
     assert all(isinstance(layer, torch.nn.Linear) for layer in layers.values())
-    assert list(policy.expandable_layers("projections")) + list(policy.expandable_layers("adaln")) == list(
-        layers
-    )
-    assert list(policy.expandable_layers()) == ["proj_cond"]  # the default: the conditioning projection
-    assert list(policy.expandable_layers("features")) == ["proj_text", "proj_state"]
-    assert policy.expandable_layers("default") == layers  # the old name of projections_adaln
-    assert len(policy.expandable_layers("decoder")) == 4
-    with pytest.raises(ValueError, match="encoder"):
-        policy.expandable_layers("encoder")
     batch = frames.batch([0, 1])
     before = policy.predict_action_chunk(batch, seed=1)
     copy = make_policy(make_dataset())
@@ -255,11 +316,11 @@ def test_dit_encdec_trains_and_exposes_encoder_layers() -> None:
     )
     assert np.mean(result.losses[-20:]) < 0.3 * np.mean(result.losses[:20])
     assert masked_error(policy, frames) < 0.25
-    assert list(policy.expandable_layers("encoder")) == [
+    assert list(placed(policy, "encoder")) == [
         f"encoder.layers.{i}.ffn.{fc}" for i in range(2) for fc in ("fc1", "fc2")
     ]
-    both = policy.expandable_layers("encoder_decoder")
-    assert list(both)[:4] == list(policy.expandable_layers("encoder")) and len(both) == 8
+    both = placed(policy, "encoder_decoder")
+    assert list(both)[:4] == list(placed(policy, "encoder")) and len(both) == 8
 
 
 def test_presets_and_config_validation() -> None:

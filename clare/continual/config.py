@@ -1,16 +1,48 @@
-"""CLARE's hyper-parameters: what grows (adapters, discriminators), when (gamma) and how it is trained."""
+"""CLARE's hyper-parameters: where it grows (target modules), what grows (adapters, discriminators),
+when (gamma) and how it is trained."""
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import re
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
+_FEATURES = (r"proj_images\.[^.]+", "proj_text", "proj_state")
+_PROJECTIONS = (*_FEATURES, "proj_cond")
+_ADALN = (r"decoder\.blocks\.\d+\.adaln",)
+_DECODER = (r"decoder\.blocks\.\d+\.ffn\.fc[12]",)
+_ENCODER = (r"encoder\.layers\.\d+\.ffn\.fc[12]",)
+# The named placements of ``layer_kind``: the target modules (module paths of the base, each a regular
+# expression matched against the whole path, as PEFT's ``target_modules``) that get adapters, shallow
+# to deep.
+PLACEMENTS: dict[str, tuple[str, ...]] = {
+    # the conditioning projection: the paper's simulation setup and the reference implementation's
+    # released configurations
+    "cond": ("proj_cond",),
+    # each camera's, the text's and the state's projection
+    "features": _FEATURES,
+    "projections": _PROJECTIONS,
+    # and every decoder block's AdaLN modulation: the paper's hardware setup
+    "projections_adaln": (*_PROJECTIONS, *_ADALN),
+    # the old name of projections_adaln, kept so models saved under it load
+    "default": (*_PROJECTIONS, *_ADALN),
+    "adaln": _ADALN,
+    # the decoder's feed-forward Linears
+    "decoder": _DECODER,
+    # DiT-EncDec's encoder feed-forward blocks (and the decoder's)
+    "encoder": _ENCODER,
+    "encoder_decoder": (*_ENCODER, *_DECODER),
+}
+# What a base may lack: cameras, a text encoder.
+OPTIONAL_TARGETS = frozenset(_FEATURES[:2])
 ADAPTER_TYPES = ("mlp", "lora")
 Z_SCORE_FORMS = ("absolute", "signed")
 STRUCTURAL_FIELDS = (
     "layer_kind",
+    "target_modules",
     "adapter",
     "adapter_width",
     "adapter_widths",
@@ -36,7 +68,10 @@ class ClareConfig:
     (Table I, simulation column, and the reference implementation's module shapes).
     """
 
+    # Where adapters go: a named placement of PLACEMENTS, or, when ``target_modules`` is given, those
+    # module paths (regular expressions over the whole path, each of which must match a Linear).
     layer_kind: str = "cond"
+    target_modules: tuple[str, ...] = ()
     adapter: str = "mlp"
     adapter_width: int = 64
     # Per-layer widths by module-path prefix (the longest matching prefix wins), e.g. {"proj_cond": 128}.
@@ -71,11 +106,19 @@ class ClareConfig:
 
     def __post_init__(self) -> None:
         self.discriminator_hidden = tuple(int(h) for h in self.discriminator_hidden)
+        self.target_modules = tuple(str(pattern) for pattern in self.target_modules)
         self.adapter_widths = {str(k): int(v) for k, v in dict(self.adapter_widths).items()}
         self.discriminator_hiddens = {
             str(k): tuple(int(h) for h in v) for k, v in dict(self.discriminator_hiddens).items()
         }
         problems = []
+        if self.layer_kind not in PLACEMENTS:
+            problems.append(f"layer_kind must be one of {sorted(PLACEMENTS)}, got {self.layer_kind!r}")
+        for pattern in self.target_modules:
+            try:
+                re.compile(pattern)
+            except re.error as error:
+                problems.append(f"target_modules: {pattern!r} is not a regular expression ({error})")
         if self.adapter not in ADAPTER_TYPES:
             problems.append(f"adapter must be one of {ADAPTER_TYPES}, got {self.adapter!r}")
         positive = (
@@ -137,6 +180,22 @@ class ClareConfig:
         and its checkpoints must agree on them."""
         return {name: getattr(self, name) for name in STRUCTURAL_FIELDS + SCORING_FIELDS}
 
+    def targets(self, paths: Iterable[str]) -> list[str]:
+        """The module paths of ``paths`` (a base's, in its order) that get adapters: those that match
+        ``target_modules``, or ``layer_kind``'s placement. ValueError when a pattern matches nothing
+        (a typo must not shrink the model), but for a camera's or the text's projection, which a
+        named placement names whether or not the base has them."""
+        paths = list(paths)
+        patterns = self.target_modules or PLACEMENTS[self.layer_kind]
+        compiled = [re.compile(pattern) for pattern in patterns]
+        unmatched = [p for p, c in zip(patterns, compiled, strict=True) if not any(map(c.fullmatch, paths))]
+        if not self.target_modules:
+            unmatched = [pattern for pattern in unmatched if pattern not in OPTIONAL_TARGETS]
+        if unmatched:
+            named = "target_modules" if self.target_modules else f"layer_kind {self.layer_kind!r}"
+            raise ValueError(f"{named}: {unmatched} match no module of the base")
+        return [path for path in paths if any(c.fullmatch(path) for c in compiled)]
+
     def width_for(self, layer: str) -> int:
         """The adapter width of module path ``layer``: the longest matching ``adapter_widths`` prefix."""
         return _by_prefix(self.adapter_widths, layer, self.adapter_width)
@@ -151,6 +210,7 @@ class ClareConfig:
     def to_dict(self) -> dict[str, Any]:
         data = dataclasses.asdict(self)
         data["discriminator_hidden"] = list(self.discriminator_hidden)
+        data["target_modules"] = list(self.target_modules)
         data["adapter_widths"] = dict(self.adapter_widths)
         data["discriminator_hiddens"] = {k: list(v) for k, v in self.discriminator_hiddens.items()}
         return data

@@ -24,6 +24,21 @@ def _key(name: str) -> str:
     return name.replace(".", "__")
 
 
+def target_layers(base: nn.Module, config: ClareConfig) -> dict[str, nn.Linear]:
+    """The base's modules that ``config`` places adapters on, by module path, shallow to deep (the
+    base's own order); ValueError when the placement matches nothing or a module that is no Linear."""
+    modules = dict(base.named_modules())
+    chosen = {path: modules[path] for path in config.targets(path for path in modules if path)}
+    wrong = [
+        f"{path} ({type(module).__name__})"
+        for path, module in chosen.items()
+        if not isinstance(module, nn.Linear)
+    ]
+    if wrong:
+        raise ValueError(f"adapters go on Linear modules only; the placement matches {wrong}")
+    return chosen  # type: ignore[return-value]
+
+
 class ClarePolicy(nn.Module):
     """The base policy plus side branches; it learns stage by stage and routes without task labels.
 
@@ -38,9 +53,7 @@ class ClarePolicy(nn.Module):
         self.base = base
         self.config = config
         base.requires_grad_(False)
-        modules = base.expandable_layers(config.layer_kind)
-        if not modules:
-            raise ValueError(f"the base policy has no expandable layers of kind {config.layer_kind!r}")
+        modules = target_layers(base, config)
         self.layers = nn.ModuleDict({_key(name): ClareLayer(name, m, config) for name, m in modules.items()})
         stepped = set(getattr(base, "step_batched_layers", list)())
         for layer in self.expandable():

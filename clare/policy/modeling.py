@@ -219,49 +219,6 @@ class FlowMatchingPolicy(nn.Module):
         self.decoder = Decoder(config)
         self._queue: deque[torch.Tensor] = deque()
 
-    # ----------------------------------------------------------------- expandable layers
-    def expandable_layers(self, kind: str = "cond") -> dict[str, nn.Linear]:
-        """Module paths of the layers CLARE may expand, shallow to deep, by named kind (``LAYER_KINDS``).
-
-        ``cond``: the concatenated conditioning projection only (the paper's simulation setup and the
-        reference implementation's released configurations); ``features``: the per-feature projections
-        (each camera, text, state); ``projections``: both; ``projections_adaln``: the projections and
-        each decoder block's AdaLN modulation (the paper's hardware setup; ``default`` is its old name,
-        kept so models saved under it load); ``adaln``; ``decoder``: the decoder's feed-forward
-        Linears; for DiT-EncDec also ``encoder`` (its feed-forward blocks) and ``encoder_decoder``.
-        """
-        features = [f"proj_images.{cam}" for cam in self.cameras]
-        if self.text_encoder is not None:
-            features.append("proj_text")
-        features.append("proj_state")
-        projections = [*features, "proj_cond"]
-        blocks = range(self.config.num_layers)
-        adaln = self.step_batched_layers()
-        decoder = [f"decoder.blocks.{i}.ffn.{fc}" for i in blocks for fc in ("fc1", "fc2")]
-        kinds = {
-            "cond": ["proj_cond"],
-            "features": features,
-            "projections": projections,
-            "projections_adaln": projections + adaln,
-            "default": projections + adaln,
-            "adaln": adaln,
-            "decoder": decoder,
-        }
-        if self.config.architecture == "dit_encdec":
-            encoder = [
-                f"encoder.layers.{i}.ffn.{fc}"
-                for i in range(self.config.num_encoder_layers)
-                for fc in ("fc1", "fc2")
-            ]
-            kinds["encoder"] = encoder
-            kinds["encoder_decoder"] = encoder + decoder
-        if kind not in kinds:
-            raise ValueError(
-                f"unknown expandable layer kind {kind!r} for {self.config.architecture}; "
-                f"use one of {sorted(kinds)}"
-            )
-        return {name: self.get_submodule(name) for name in kinds[kind]}
-
     def step_batched_layers(self) -> list[str]:
         """Modules that ``predict_action_chunk`` calls once per chunk with the integration steps as
         axis 1 of their input (B, K, d): the AdaLN modulations, whose inputs do not depend on the
