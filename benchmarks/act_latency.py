@@ -5,7 +5,7 @@ Run: ``.venv/bin/python benchmarks/act_latency.py [--requests 200] [--presets ti
 The API runs as its own process under uvicorn on loopback (auth on, a robot key), so clients and
 server do not share a GIL; every client is a thread with its own connection, sending its next
 observation as soon as it has the answer to the last one (a robot's control loop). HTTP clients use
-what ``ClareClient`` uses for act (service.client.keepalive: one kept-alive HTTP/1.1 connection);
+what ``ClareClient`` uses for act (clare_client.keepalive: one kept-alive HTTP/1.1 connection);
 the overhead of the same POSTs through an httpx.Client is measured beside it. A second API
 process with batching off (``CLARE_ACT_MAX_BATCH=1``, how act was served before) runs the same
 clients, side by side. Inference is a CLARE base model (version 0) with random weights.
@@ -45,8 +45,8 @@ sys.path.insert(0, str(ROOT))
 
 from clare.continual import ClarePolicy  # noqa: E402
 from clare.data import FeatureSchema  # noqa: E402
-from service import msgpack_numpy  # noqa: E402
-from service.client.keepalive import KeepAlive, KeepAliveTimeout, KeepAliveUnavailable  # noqa: E402
+from clare_client import msgpack_numpy  # noqa: E402
+from clare_client.keepalive import KeepAlive, KeepAliveTimeout, KeepAliveUnavailable  # noqa: E402
 
 SCHEMAS = {"state": FeatureSchema(39, 4), "rgb": FeatureSchema(18, 4, {"corner3": (64, 64)})}
 TARGET_OVERHEAD_MS = 2.0
@@ -382,8 +382,9 @@ def main() -> int:
     counts = [int(c) for c in args.clients.split(",")]
 
     from clare.continual import load_version
+    from clare_client.protocol import Role
     from service.core.config import Settings
-    from service.core.security import Role, create_api_key
+    from service.core.security import create_api_key
     from service.observations import Observation
     from service.registry import migrate
     from service.registry.session import session_scope

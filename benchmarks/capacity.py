@@ -35,7 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from clare.data import FeatureSchema  # noqa: E402
-from service import msgpack_numpy  # noqa: E402
+from clare_client import msgpack_numpy  # noqa: E402
 
 SAWYER = FeatureSchema(state_dim=39, action_dim=4)
 
@@ -139,9 +139,10 @@ def stage_capacity(presets: list[str], episodes: int, scratch: Path) -> dict[str
     from clare.continual import ClareConfig
     from clare.data.hdf5 import write_hdf5
     from clare.sim.demos import generate_demos
+    from clare_client.protocol import Role
     from service.app import create_app
     from service.core.config import Settings
-    from service.core.security import Role, create_api_key
+    from service.core.security import create_api_key
     from service.jobs import InProcessStageQueue
     from service.registry import migrate
     from service.registry.session import session_scope

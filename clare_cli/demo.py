@@ -129,8 +129,9 @@ def embedded_env(data_dir: Path, threads: int) -> dict[str, str]:
 
 def admin_key(data_dir: Path) -> str:
     """Create the registry and an admin key for the demo, before the service starts."""
+    from clare_client.protocol import Role
     from service.core.config import Settings
-    from service.core.security import Role, create_api_key
+    from service.core.security import create_api_key
     from service.registry import migrate
     from service.registry.session import session_scope
 
@@ -286,8 +287,8 @@ def run_demo(config: DemoConfig, log: Log = typer.echo) -> DemoResult:
     import numpy as np
 
     from clare.sim.rollout import Evaluator
-    from service.client import ClareClient, ClientError
-    from service.client.sim import ActChunks
+    from clare_client import ClareClient, ClientError
+    from clare_client.sim import ActChunks
     from service.continual_metrics import continual_metrics
 
     config.data_dir.mkdir(parents=True, exist_ok=True)

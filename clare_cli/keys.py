@@ -15,7 +15,8 @@ def create(
     name: str = typer.Option("", "--name", help="Who or what the key is for."),
 ) -> None:
     """Create a key; the secret is the last line of the output."""
-    from service.core.security import Role, create_api_key
+    from clare_client.protocol import Role
+    from service.core.security import create_api_key
     from service.registry import migrate
     from service.registry.session import session_scope
 

@@ -21,6 +21,9 @@ ENV PATH=/opt/clare/bin:$PATH
 RUN pip install --upgrade pip \
  && pip install --index-url "${TORCH_INDEX_URL}" "torch==${TORCH_VERSION}"
 WORKDIR /app
+# The robot's client, which the service depends on (the words they share), is a distribution of its own.
+COPY client ./client
+RUN pip install ./client
 # Dependencies in their own layer: a change of the code alone does not reinstall them.
 COPY pyproject.toml README.md ./
 RUN mkdir -p clare clare_cli service worker \

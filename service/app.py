@@ -7,6 +7,7 @@ import logging
 from fastapi import FastAPI
 from starlette.types import Scope
 
+from clare_client.protocol import Role
 from service.api.act_path import ActPathMiddleware
 from service.api.deps import Services
 from service.api.middleware import (
@@ -33,7 +34,7 @@ from service.batching import BatchSettings, ServingObserver
 from service.core.config import Settings
 from service.core.errors import install_error_handlers
 from service.core.logging import configure_logging
-from service.core.security import KeyCache, Role
+from service.core.security import KeyCache
 from service.dashboard import install as install_dashboard
 from service.jobs import InProcessStageQueue, StageQueue
 from service.metrics import Metrics

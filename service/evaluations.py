@@ -15,11 +15,9 @@ from sqlalchemy.orm import Session
 
 from clare.data import FeatureSchema
 from clare.sim.tasks import REWORDINGS, TASKS, ObsConfig, TaskSpec
-from service.registry.lifecycle import StageStatus
+from clare_client.protocol import StageStatus
 from service.registry.models import Dataset, Policy, Stage
 from service.versions import VersionNotFound
-
-MAX_ROLLOUTS = 100
 
 
 class EvaluationError(ValueError):

@@ -21,8 +21,8 @@ from sqlalchemy.orm import Session
 from clare.continual import StageRecord
 from clare.continual.checkpoint import EXPORT_NAME, CheckpointError, read_export, write_export
 from clare.data.archive import archive_kind
+from clare_client.protocol import StageStatus
 from service.registry import lifecycle
-from service.registry.lifecycle import StageStatus
 from service.registry.models import Dataset, Policy, Stage
 from service.registry.modules import record_stage_modules
 from service.store import ArtifactStore, materialize, put_directory
@@ -181,7 +181,6 @@ def _import_dataset(
         policy_id=policy_id,
         **{field: info[field] for field in _DATASET_FIELDS},
         artifact_key=key,
-        status="ready",
         ignored_features=info.get("ignored_features") or {},
     )
     session.add(dataset)

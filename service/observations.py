@@ -17,7 +17,7 @@ from PIL import Image, PngImagePlugin, UnidentifiedImageError
 from pydantic import ValidationError
 
 from clare.data.schema import STATE, TASK, FeatureSchema
-from service import msgpack_numpy
+from clare_client import msgpack_numpy
 from service.core.errors import ApiError
 from service.schemas.act import ActRequest
 

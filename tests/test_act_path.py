@@ -14,10 +14,11 @@ from fastapi import FastAPI
 from starlette.requests import Request
 from starlette.responses import PlainTextResponse, Response
 
+from clare_client.protocol import Role
 from service.api.act_path import ActPathMiddleware
 from service.api.routes import act
 from service.core.errors import ApiError, install_error_handlers
-from service.core.security import DEV_PRINCIPAL, Principal, Role
+from service.core.security import DEV_PRINCIPAL, Principal
 
 
 class Recorder:

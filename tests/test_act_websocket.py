@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from starlette.websockets import WebSocketDisconnect
 
-from service import msgpack_numpy
+from clare_client import msgpack_numpy
 from service.schemas.act import ActResponse, ActSocketMetadata
 from tests.test_service_support import (
     STATE_SCHEMA,

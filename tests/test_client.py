@@ -1,5 +1,5 @@
 """The Python client against the real app (TestClient transport): every resource round-trips into the
-service's schemas, errors carry the server's codes, and a stage taught through the client is waited
+client's dataclasses, errors carry the server's codes, and a stage taught through the client is waited
 for, listed and acted on."""
 
 from __future__ import annotations
@@ -7,14 +7,12 @@ from __future__ import annotations
 import threading
 from pathlib import Path
 
-import httpx
 import numpy as np
 import pytest
 
 from clare.data.lerobot import write_lerobot
-from service.client import ClareClient, ClientError, StageFailedError
-from service.schemas.policies import PolicyOut
-from service.schemas.stages import StageOut
+from clare_client import ClareClient, ClientError, StageFailedError
+from clare_client.models import Policy, Stage
 from tests.test_service_support import (
     STATE_SCHEMA,
     TINY,
@@ -32,7 +30,7 @@ def _client(api: Api, role: str = "admin") -> ClareClient:
     return ClareClient.from_httpx(api.client, api.keys[role])
 
 
-def _policy(api: Api, name: str = "arm") -> PolicyOut:
+def _policy(api: Api, name: str = "arm") -> Policy:
     return _client(api).create_policy(name, STATE_SCHEMA.to_dict(), preset="tiny", overrides=TINY)
 
 
@@ -44,7 +42,7 @@ def test_policies_keys_health_and_metrics(api: Api) -> None:
     admin = _client(api)
     assert admin.health() == {"status": "ok"}
     created = _policy(api)
-    assert isinstance(created, PolicyOut) and created.current_version == 0
+    assert isinstance(created, Policy) and created.current_version == 0
     assert [p.name for p in admin.list_policies()] == ["arm"]
     assert admin.get_policy("arm").base_artifact == created.base_artifact
     assert admin.ready()["policies"] == 1
@@ -81,29 +79,6 @@ def test_errors_carry_the_servers_code_and_status(api: Api) -> None:
     assert no_file.value.code == "file_not_found" and no_file.value.status is None
 
 
-def test_network_failures_become_client_errors() -> None:
-    def refuse(request: httpx.Request) -> httpx.Response:
-        raise httpx.ConnectError("connection refused", request=request)
-
-    def slow(request: httpx.Request) -> httpx.Response:
-        raise httpx.ReadTimeout("timed out", request=request)
-
-    with pytest.raises(ClientError) as refused:
-        ClareClient("http://robot-server", "k", transport=httpx.MockTransport(refuse)).health()
-    assert refused.value.code == "connection_error" and refused.value.status is None
-    with pytest.raises(ClientError) as timed_out:
-        ClareClient("http://robot-server", "k", transport=httpx.MockTransport(slow)).health()
-    assert timed_out.value.code == "timeout"
-
-    def not_json(request: httpx.Request) -> httpx.Response:
-        assert request.headers["authorization"] == "Bearer k"
-        return httpx.Response(502, text="bad gateway")
-
-    with pytest.raises(ClientError) as gateway:
-        ClareClient("http://robot-server", "k", transport=httpx.MockTransport(not_json)).health()
-    assert (gateway.value.status, gateway.value.code) == (502, "http_error")
-
-
 def test_act_json_and_msgpack_give_the_same_chunk(api: Api) -> None:
     _policy(api)
     robot = _client(api, "robot")
@@ -130,7 +105,7 @@ def test_a_stage_taught_through_the_client(api: Api, tmp_path: Path) -> None:
     with pytest.raises(TimeoutError, match="still queued"):
         operator.wait_for_stage("arm", 1, poll=0.05, timeout=0.2)
 
-    seen: list[StageOut] = []
+    seen: list[Stage] = []
     worker = threading.Thread(
         target=run_stage_job, args=(stage.id, api.settings), kwargs={"store": api.store}
     )
@@ -140,7 +115,7 @@ def test_a_stage_taught_through_the_client(api: Api, tmp_path: Path) -> None:
     finally:
         worker.join()
     assert ready.status == "ready" and ready.record is not None
-    assert seen[-1].status == "ready" and all(isinstance(s, StageOut) for s in seen)
+    assert seen[-1].status == "ready" and all(isinstance(s, Stage) for s in seen)
     assert [s.index for s in operator.list_stages("arm")] == [1]
     adapters = operator.list_adapters("arm")
     assert adapters and {a.stage for a in adapters} == {1}
@@ -172,7 +147,7 @@ def test_evaluation_requests_are_checked_by_the_server(api: Api) -> None:
 def test_act_chunks_serve_a_simulator_batch_one_request_per_row(api: Api) -> None:
     import torch
 
-    from service.client.sim import ActChunks
+    from clare_client.sim import ActChunks
 
     _policy(api)
     batch = {

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import uvicorn
 
-from service.client import ClareClient, ClientError
+from clare_client import ClareClient, ClientError
 from tests.test_service_support import (
     STATE_SCHEMA,
     Api,
@@ -71,7 +71,7 @@ def test_falls_back_to_http_without_a_websocket(api: Api) -> None:
 def test_goes_back_to_the_websocket_once_the_server_offers_it(
     api: Api, served: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from service.client import http
+    from clare_client import http
 
     api.create_policy("arm", STATE_SCHEMA)
     robot = ClareClient(served, api.keys["robot"], act_transport="websocket")

@@ -14,7 +14,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from clare.bench.metrics import compute
-from service import msgpack_numpy
+from clare_client import msgpack_numpy
 from service.acting import ActResult, ActTiming
 from service.app import create_app
 from service.batching import Prediction
@@ -304,7 +304,7 @@ def test_signing_in_needs_a_key_that_may_read(taught: Api, browser: TestClient) 
 
 
 def test_revoking_a_key_ends_its_dashboard_sessions(taught: Api, browser: TestClient) -> None:  # noqa: F811
-    from service.core.security import Role as KeyRole
+    from clare_client.protocol import Role as KeyRole
     from service.core.security import create_api_key, revoke_api_key
 
     with session_scope(taught.settings.database_url) as session:

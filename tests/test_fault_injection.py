@@ -20,10 +20,11 @@ from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 from sqlalchemy.engine import make_url
 
+from clare_client.protocol import Role
 from service.app import create_app
 from service.celery_queue import CeleryStageQueue
 from service.core.config import Settings
-from service.core.security import Role, create_api_key
+from service.core.security import create_api_key
 from service.registry.models import Policy, PolicyLease, Stage
 from service.registry.session import session_scope
 from tests.servers import REDIS_SERVER, TcpProxy, orphaned_blobs, private_redis

@@ -24,7 +24,7 @@ import pytest
 from PIL import Image, PngImagePlugin
 from sqlalchemy import create_engine, func, inspect, select, table
 
-from service import msgpack_numpy
+from clare_client import msgpack_numpy
 from tests.test_service_support import (
     CAMERA_SCHEMA,
     STATE_SCHEMA,

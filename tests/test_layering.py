@@ -1,4 +1,5 @@
-"""The packages depend one way: clare <- service <- worker <- clare_cli (the composition root).
+"""The packages depend one way: clare <- service <- worker <- clare_cli (the composition root), and
+clare_client (the robot's client, a distribution of its own) <- service.
 
 Read from the sources (every import statement, also those inside functions), so a forbidden import
 fails here even when no test happens to run the code that holds it."""
@@ -6,6 +7,7 @@ fails here even when no test happens to run the code that holds it."""
 from __future__ import annotations
 
 import ast
+import sys
 from pathlib import Path
 
 import pytest
@@ -13,14 +15,21 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 # package -> the top-level packages of this project it may not import
 FORBIDDEN = {
-    "clare": {"service", "worker", "clare_cli"},
+    "clare": {"service", "worker", "clare_cli", "clare_client"},
     "service": {"worker", "clare_cli"},
     "worker": {"clare_cli"},
 }
+SOURCES = {"clare": ROOT / "clare", "service": ROOT / "service", "worker": ROOT / "worker"}
+# What a robot's computer installs, and what the HTTP edge's models are made of: no torch, SQLAlchemy,
+# FastAPI or Starlette (the client does not even have pydantic), nor any of the server's packages.
+ALLOWED = {
+    "client/clare_client": {"clare_client", "numpy", "httpx", "msgpack", "websockets"},
+    "service/schemas": {"service", "pydantic", "clare_client"},
+}
 
 
-def imported_packages(path: Path) -> dict[str, int]:
-    """Top-level package -> the first line importing it, for every import statement in ``path``."""
+def imported_modules(path: Path) -> dict[str, int]:
+    """Module -> the first line importing it, for every import statement in ``path``."""
     found: dict[str, int] = {}
     for node in ast.walk(ast.parse(path.read_text(), str(path))):
         if isinstance(node, ast.Import):
@@ -30,7 +39,15 @@ def imported_packages(path: Path) -> dict[str, int]:
         else:
             continue
         for name in names:
-            found.setdefault(name.split(".")[0], node.lineno)
+            found.setdefault(name, node.lineno)
+    return found
+
+
+def imported_packages(path: Path) -> dict[str, int]:
+    """Top-level package -> the first line importing it, for every import statement in ``path``."""
+    found: dict[str, int] = {}
+    for name, line in imported_modules(path).items():
+        found[name.split(".")[0]] = min(line, found.get(name.split(".")[0], line))
     return found
 
 
@@ -38,10 +55,25 @@ def imported_packages(path: Path) -> dict[str, int]:
 def test_no_package_imports_one_above_it(package: str) -> None:
     offences = [
         f"{path.relative_to(ROOT)}:{line} imports {name}"
-        for path in sorted((ROOT / package).rglob("*.py"))
+        for path in sorted(SOURCES[package].rglob("*.py"))
         for name, line in imported_packages(path).items()
         if name in FORBIDDEN[package]
     ]
+    assert offences == []
+
+
+@pytest.mark.parametrize("folder", sorted(ALLOWED))
+def test_the_client_and_the_schemas_import_only_what_they_may(folder: str) -> None:
+    """Beside the standard library, only the packages of ``ALLOWED``; in the schemas, of the service
+    only the schemas themselves."""
+    offences = []
+    for path in sorted((ROOT / folder).rglob("*.py")):
+        for name, line in imported_modules(path).items():
+            top = name.split(".")[0]
+            if top in sys.stdlib_module_names or top == "__future__":
+                continue
+            if top not in ALLOWED[folder] or (top == "service" and not name.startswith("service.schemas")):
+                offences.append(f"{path.relative_to(ROOT)}:{line} imports {name}")
     assert offences == []
 
 

@@ -9,8 +9,9 @@ import pytest
 from sqlalchemy import CheckConstraint, select
 from sqlalchemy.orm import Session
 
+from clare_client.protocol import FINAL, LIVE, PENDING, StageStatus
 from service.registry import lifecycle
-from service.registry.lifecycle import FINAL, LIVE, PENDING, StageProgress, StageStatus
+from service.registry.lifecycle import StageProgress
 from service.registry.models import Stage
 from tests.test_registry import policy_with_dataset
 

@@ -19,7 +19,7 @@ from typing import Any
 import pytest
 from openapi_spec_validator import validate
 
-from service.core.error_codes import BY_CODE, CATALOGUE
+from clare_client.protocol import BY_CODE, CATALOGUE
 from tests.test_service_api import _checkpoint_archive
 from tests.test_service_support import STATE_SCHEMA, Api, api_fixture, episodes, hdf5_file  # noqa: F401
 from tests.test_worker_support import QUICK

@@ -3,8 +3,9 @@ in ``X-Next-Cursor`` and ``Link``; a cursor the API did not hand out is a 422; t
 
 from __future__ import annotations
 
-from service.client import ClareClient
-from service.core.security import Role, create_api_key
+from clare_client import ClareClient
+from clare_client.protocol import Role
+from service.core.security import create_api_key
 from service.registry.session import session_scope
 from tests.test_service_support import (
     STATE_SCHEMA,

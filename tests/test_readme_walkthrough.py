@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import service.client
-from service.client import ClareClient
+import clare_client
+from clare_client import ClareClient
 from service.core.config import Settings
 from tests.pretraining_support import new_robot_dataset, threaded_api
 from tests.test_service_support import Api
@@ -54,7 +54,7 @@ def test_the_readme_walkthrough_runs(
         assert base_url == "http://127.0.0.1:8000"
         return ClareClient.from_httpx(service_api.client, api_key)
 
-    monkeypatch.setattr(service.client, "ClareClient", client)
+    monkeypatch.setattr(clare_client, "ClareClient", client)
     namespace = {
         "api_key": service_api.keys["admin"],
         "state": np.zeros(5, dtype=np.float32),

@@ -7,7 +7,8 @@ from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from service.core.security import Role, create_api_key, hash_key
+from clare_client.protocol import Role
+from service.core.security import create_api_key, hash_key
 from service.registry.models import (
     Adapter,
     ApiKey,

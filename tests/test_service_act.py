@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from service import msgpack_numpy
+from clare_client import msgpack_numpy
 from service.core.errors import ApiError
 from service.schemas.act import ActResponse
 from service.serving import ModelHolder

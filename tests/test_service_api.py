@@ -99,7 +99,7 @@ def test_lerobot_upload_round_trip_and_duplicates(any_db_api: Api, tmp_path: Pat
     response = api.upload("arm", archive)
     assert response.status_code == 201, response.text
     record = response.json()
-    assert record["format"] == "lerobot" and record["status"] == "ready" and not record["duplicate"]
+    assert record["format"] == "lerobot" and "status" not in record and not record["duplicate"]
     assert (record["num_episodes"], record["num_frames"], record["tasks"]) == (3, 15, ["open the drawer"])
     assert record["size_bytes"] == archive.stat().st_size
 

@@ -16,9 +16,10 @@ from fastapi.testclient import TestClient
 from typer.testing import CliRunner
 
 from clare_cli import app as cli
+from clare_client.protocol import Role
 from service.app import create_app
 from service.core.config import Settings
-from service.core.security import GRANTS, Role
+from service.core.security import GRANTS
 from tests.test_service_support import (
     STATE_SCHEMA,
     Api,

@@ -23,9 +23,10 @@ from fastapi.testclient import TestClient
 from clare.data import Episode, EpisodeDataset, FeatureSchema
 from clare.data.hdf5 import write_hdf5
 from clare.data.lerobot import write_lerobot
+from clare_client.protocol import Role
 from service.app import create_app
 from service.core.config import Settings
-from service.core.security import Role, create_api_key
+from service.core.security import create_api_key
 from service.jobs import InProcessStageQueue
 from service.registry import migrate
 from service.registry.session import session_scope

@@ -12,10 +12,11 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import select
 
+from clare_client.protocol import Role
 from service.app import create_app
 from service.celery_queue import CeleryStageQueue
 from service.core.config import Settings
-from service.core.security import Role, create_api_key
+from service.core.security import create_api_key
 from service.registry.models import Stage
 from service.registry.session import session_scope
 from tests.test_service_support import Api

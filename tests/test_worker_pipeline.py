@@ -359,7 +359,7 @@ def test_a_failed_evaluation_job_says_why(api: Api, tmp_path: Path, monkeypatch:
         )
     followed = api.request("GET", f"/v1/policies/arm/evaluations/jobs/{job_id}", role="viewer").json()
     assert followed["status"] == "failed" and "the simulator crashed" in followed["error"]
-    from service.client import ClareClient
+    from clare_client import ClareClient
 
     client = ClareClient.from_httpx(api.client, api.keys["viewer"])
     assert client.get_evaluation_job("arm", job_id).error == followed["error"]

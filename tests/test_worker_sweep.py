@@ -10,7 +10,7 @@ import pytest
 from sqlalchemy.exc import IntegrityError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.registry.lifecycle import StageStatus
+from clare_client.protocol import StageStatus
 from service.registry.models import PolicyLease, Stage
 from tests.test_lifecycle import _policy, _stage
 from worker.lease import PolicyLeases

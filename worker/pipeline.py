@@ -35,10 +35,10 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from clare.continual import ClareConfig, StageRecord, run_stage, save_stage
 from clare.data import EpisodeDataset, FeatureSchema, load_dataset
+from clare_client.protocol import FINAL, StageStatus
 from service.core.config import Settings
 from service.core.errors import registry_unreachable
 from service.registry import lifecycle
-from service.registry.lifecycle import FINAL, StageStatus
 from service.registry.models import Dataset, Policy, Stage
 from service.registry.modules import record_stage_modules
 from service.registry.session import session_factory

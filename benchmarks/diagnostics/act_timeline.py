@@ -114,10 +114,11 @@ def measure(preset: str, requests: int, root: Path) -> None:
     import httpx
     import numpy as np
 
-    from service import msgpack_numpy
-    from service.client.keepalive import KeepAlive
+    from clare_client import msgpack_numpy
+    from clare_client.keepalive import KeepAlive
+    from clare_client.protocol import Role
     from service.core.config import Settings
-    from service.core.security import Role, create_api_key
+    from service.core.security import create_api_key
     from service.registry import migrate
     from service.registry.session import session_scope
 

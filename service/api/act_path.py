@@ -22,8 +22,9 @@ from starlette.requests import Request
 from starlette.responses import Response
 from starlette.types import ASGIApp, Receive, Scope, Send
 
+from clare_client.protocol import Role
 from service.api.deps import Services, authenticate, bearer_key
-from service.core.security import Principal, Role
+from service.core.security import Principal
 
 Endpoint = Callable[[str, Request, Principal], Awaitable[Response]]
 Handler = Callable[[Request, Exception], Awaitable[Response]]

@@ -4,23 +4,29 @@ from __future__ import annotations
 
 from collections.abc import Callable, Coroutine, Iterator
 from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any
 
-from fastapi import Depends, Request
+from fastapi import Depends, Path, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
+from clare_client.protocol import Role
 from service.core.config import Settings
 from service.core.errors import ApiError
-from service.core.security import DEV_PRINCIPAL, KeyCache, Principal, Role, allows
+from service.core.security import DEV_PRINCIPAL, KeyCache, Principal, allows
 from service.jobs import StageQueue
 from service.metrics import Metrics
 from service.registry.models import AuditEntry, Policy
+from service.schemas.common import DB_INT_MAX
 from service.serving import ServingPool
 from service.store import ArtifactStore
 from service.traffic import ActTraffic
+
+# A path's id or number: anything the column could hold (a negative one is simply not found), nothing
+# beyond (a 422 validation_error, never a database error).
+PathId = Annotated[int, Path(ge=-DB_INT_MAX - 1, le=DB_INT_MAX)]
 
 
 @dataclass

@@ -9,9 +9,9 @@ from collections.abc import Callable
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from clare_client.protocol import Role
 from service.api.deps import Services, authenticate, bearer_key
 from service.core.errors import ApiError, error_body
-from service.core.security import Role
 from service.metrics import Metrics
 
 

@@ -18,7 +18,7 @@ from fastapi.openapi.utils import get_openapi
 from fastapi.routing import APIRoute
 from pydantic import BaseModel
 
-from service.core.error_codes import CATALOGUE, codes_for
+from clare_client.protocol import CATALOGUE, codes_for
 from service.schemas.common import ErrorResponse
 
 _REF = "#/components/schemas/ErrorResponse"

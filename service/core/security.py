@@ -8,25 +8,18 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from enum import StrEnum
 from typing import Any
 
 from sqlalchemy import select
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session
 
+from clare_client.protocol import Role
 from service.core.errors import registry_unreachable
 from service.registry.base import utcnow
 from service.registry.models import ApiKey
 
 KEY_PREFIX = "clare_"
-
-
-class Role(StrEnum):
-    robot = "robot"
-    operator = "operator"
-    admin = "admin"
-    viewer = "viewer"
 
 
 # What each role may do; admin implies everything, operators may also read.

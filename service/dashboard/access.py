@@ -15,8 +15,9 @@ from fastapi import Request
 from fastapi.concurrency import run_in_threadpool
 from starlette.responses import RedirectResponse, Response
 
+from clare_client.protocol import Role
 from service.api.deps import Services
-from service.core.security import DEV_PRINCIPAL, KeyCache, Principal, Role, allows
+from service.core.security import DEV_PRINCIPAL, KeyCache, Principal, allows
 from service.dashboard import sessions
 
 COOKIE = "clare_dashboard_session"

@@ -11,10 +11,10 @@ from fastapi.responses import JSONResponse
 from sqlalchemy import select
 from starlette.responses import RedirectResponse, Response
 
+from clare_client.protocol import PENDING, Role
 from service.api.deps import Services
-from service.core.security import Role, allows
+from service.core.security import allows
 from service.dashboard import access, render, sessions, view
-from service.registry.lifecycle import PENDING
 from service.registry.models import Policy
 from service.traffic import TrafficSummary
 

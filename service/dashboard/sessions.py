@@ -13,7 +13,8 @@ from datetime import timedelta
 from sqlalchemy import delete, select
 from sqlalchemy.orm import Session
 
-from service.core.security import Principal, Role
+from clare_client.protocol import Role
+from service.core.security import Principal
 from service.registry.base import utcnow
 from service.registry.models import ApiKey, DashboardSession
 

@@ -11,8 +11,9 @@ from typing import Any
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
+from clare_client.protocol import PENDING, StageStatus
 from service.continual_metrics import ContinualMetrics, continual_metrics
-from service.registry.lifecycle import PENDING, StageProgress, StageStatus
+from service.registry.lifecycle import StageProgress
 from service.registry.models import Adapter, Dataset, Discriminator, Evaluation, Policy, Stage
 
 

@@ -14,6 +14,7 @@ from sqlalchemy import and_, func, or_, select, update
 from sqlalchemy.orm import Session
 from sqlalchemy.sql.elements import ColumnElement
 
+from clare_client.protocol import JobStatus
 from service.registry.base import utcnow
 from service.registry.models import Job
 
@@ -21,13 +22,6 @@ from service.registry.models import Job
 class JobKind(StrEnum):
     EVALUATION = "evaluation"
     PRETRAINING = "pretraining"
-
-
-class JobStatus(StrEnum):
-    QUEUED = "queued"
-    RUNNING = "running"
-    DONE = "done"
-    FAILED = "failed"
 
 
 def create(session: Session, kind: JobKind, params: dict[str, Any], policy_id: int | None = None) -> Job:

@@ -18,32 +18,14 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from enum import StrEnum
 from typing import Any
 
 from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session
 
+from clare_client.protocol import LIVE, PENDING, StageStatus
 from service.registry.base import utcnow
 from service.registry.models import Stage
-
-
-class StageStatus(StrEnum):
-    """What the ``stages.status`` column holds (the table's check constraint admits exactly these)."""
-
-    QUEUED = "queued"
-    RUNNING = "running"
-    READY = "ready"
-    FAILED = "failed"
-    CANCELLED = "cancelled"
-
-
-# A worker still has to act on these.
-PENDING = (StageStatus.QUEUED, StageStatus.RUNNING)
-# These keep their stage number; failed or cancelled stages after the last of them give theirs back.
-LIVE = (*PENDING, StageStatus.READY)
-# Nothing changes a stage in these any more (but superseding a failed or cancelled one).
-FINAL = (StageStatus.READY, StageStatus.FAILED, StageStatus.CANCELLED)
 
 
 @dataclass(frozen=True)

@@ -51,7 +51,8 @@ class Policy(TimestampMixin, Base):
 
 
 class Dataset(TimestampMixin, Base):
-    """An uploaded demonstration set, stored only after it validated against the policy's schema."""
+    """An uploaded demonstration set, recorded only after it validated against the policy's schema (so
+    every recorded dataset can be learned)."""
 
     __tablename__ = "datasets"
     __table_args__ = (
@@ -70,7 +71,6 @@ class Dataset(TimestampMixin, Base):
     size_bytes: Mapped[int] = mapped_column(Integer, nullable=False)
     fps: Mapped[int] = mapped_column(Integer, nullable=False)
     artifact_key: Mapped[str] = mapped_column(String(64), nullable=False)
-    status: Mapped[str] = mapped_column(String(16), default="ready", nullable=False)
     ignored_features: Mapped[dict[str, str]] = mapped_column(
         JSON, default=dict, server_default=text("'{}'"), nullable=False
     )

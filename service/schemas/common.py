@@ -5,7 +5,6 @@ from __future__ import annotations
 from datetime import UTC, datetime
 from typing import Annotated
 
-from fastapi import Path
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
 # The registry's integer columns are 32-bit on PostgreSQL: an id or version past this cannot exist, and
@@ -16,9 +15,6 @@ SEED_MAX = 2**63 - 1
 
 DbId = Annotated[int, Field(ge=0, le=DB_INT_MAX)]
 Seed = Annotated[int, Field(ge=0, le=SEED_MAX)]
-# A path's id or number: anything the column could hold (a negative one is simply not found), nothing
-# beyond (a 422 validation_error, never a database error).
-PathId = Annotated[int, Path(ge=-DB_INT_MAX - 1, le=DB_INT_MAX)]
 
 
 def _as_utc(value: datetime) -> datetime:

@@ -23,7 +23,6 @@ class DatasetOut(BaseModel):
                     "fps": 20,
                     "size_bytes": 1048576,
                     "artifact_key": "2c26b46b68ffc68ff99b453c1d30413413422d706483bfa0f98a5e886266e7ae",
-                    "status": "ready",
                     "ignored_features": {
                         "observation.environment_state": "not one of the state keys ['observation.state']",
                         "observation.images.top": "a camera the policy does not use",
@@ -45,7 +44,6 @@ class DatasetOut(BaseModel):
     fps: int
     size_bytes: int
     artifact_key: str
-    status: str
     ignored_features: dict[str, str] = Field(
         default_factory=dict,
         description="Every feature of the file the policy does not use (not read, not stored for training), "

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.evaluations import MAX_ROLLOUTS
 from service.schemas.common import DB_INT_MAX, SEED_MAX, UtcDatetime
+
+MAX_ROLLOUTS = 100
 
 
 class EvaluationCreate(BaseModel):

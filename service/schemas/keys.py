@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.core.security import Role
+from clare_client.protocol import Role
 from service.schemas.common import UtcDatetime
 
 

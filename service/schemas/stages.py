@@ -6,7 +6,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.registry.lifecycle import StageStatus
+from clare_client.protocol import StageStatus
 from service.schemas.common import DB_INT_MAX, UtcDatetime
 from service.schemas.records import StageProgressOut, StageRecordOut
 
@@ -17,7 +17,7 @@ class StageCreate(BaseModel):
         json_schema_extra={"examples": [{"dataset_id": 3, "hyperparameters": {"adapter_steps": 2000}}]},
     )
 
-    dataset_id: int = Field(ge=0, le=DB_INT_MAX, description="A ready dataset of this policy.")
+    dataset_id: int = Field(ge=0, le=DB_INT_MAX, description="A dataset of this policy.")
     hyperparameters: dict[str, Any] = Field(default_factory=dict, description="ClareConfig overrides.")
 
 

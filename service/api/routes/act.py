@@ -22,11 +22,13 @@ from fastapi.routing import APIRoute
 from pydantic import BaseModel
 from starlette.background import BackgroundTask
 
-from service import acting, msgpack_numpy
+from clare_client import msgpack_numpy
+from clare_client.protocol import Role
+from service import acting
 from service.acting import ActResult
 from service.api.deps import Services, authenticate, bearer_key, require
 from service.core.errors import ApiError, error_body
-from service.core.security import Principal, Role
+from service.core.security import Principal
 from service.observations import JSON, MSGPACK, media_type
 from service.schemas.act import (
     ActRequest,

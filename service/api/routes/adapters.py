@@ -6,9 +6,10 @@ from fastapi import APIRouter, Depends, Response
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from clare_client.protocol import Role
 from service.api.deps import get_session, policy_by_name, require
 from service.api.pagination import Page, page
-from service.core.security import Principal, Role
+from service.core.security import Principal
 from service.registry.models import Adapter, Stage
 from service.schemas.common import error_responses
 from service.schemas.modules import AdapterOut

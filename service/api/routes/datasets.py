@@ -16,15 +16,16 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from clare.data import DatasetError, FeatureSchema, load_dataset
-from service.api.deps import Services, audit, get_session, policy_by_name, require, services
+from clare_client.protocol import Role
+from service.api.deps import PathId, Services, audit, get_session, policy_by_name, require, services
 from service.api.openapi import multipart_example
 from service.api.pagination import Page, page
 from service.api.uploads import Received, dataset_format, receive
 from service.core.errors import ApiError
-from service.core.security import Principal, Role
+from service.core.security import Principal
 from service.idempotency import IdempotencyKey, fingerprint, idempotent
 from service.registry.models import Dataset, Policy
-from service.schemas.common import PathId, error_responses
+from service.schemas.common import error_responses
 from service.schemas.datasets import DatasetOut
 
 router = APIRouter(prefix="/v1/policies/{policy}/datasets", tags=["datasets"])
@@ -125,7 +126,6 @@ def _record_upload(
         size_bytes=size,
         fps=dataset.fps,
         artifact_key=key,
-        status="ready",
         ignored_features=dataset.ignored,
     )
     try:

@@ -9,17 +9,18 @@ from fastapi.responses import JSONResponse
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from service.api.deps import Services, audit, get_session, policy_by_name, require, services
+from clare_client.protocol import JobStatus, Role
+from service.api.deps import PathId, Services, audit, get_session, policy_by_name, require, services
 from service.api.pagination import Page, page
 from service.core.errors import ApiError
-from service.core.security import Principal, Role
+from service.core.security import Principal
 from service.evaluations import EvaluationError, plan_evaluation
 from service.idempotency import IdempotencyKey, fingerprint, idempotent
 from service.jobs import EvaluationRequest
 from service.registry import jobs
-from service.registry.jobs import JobKind, JobStatus
+from service.registry.jobs import JobKind
 from service.registry.models import Evaluation, Job
-from service.schemas.common import PathId, error_responses
+from service.schemas.common import error_responses
 from service.schemas.evaluations import EvaluatedTask, EvaluationCreate, EvaluationJobOut, EvaluationJobStatus
 from service.schemas.modules import EvaluationOut
 

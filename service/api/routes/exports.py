@@ -12,11 +12,12 @@ from fastapi.responses import FileResponse
 from sqlalchemy.orm import Session
 from starlette.background import BackgroundTask
 
-from service.api.deps import Services, audit, get_session, policy_by_name, require, services
+from clare_client.protocol import Role
+from service.api.deps import PathId, Services, audit, get_session, policy_by_name, require, services
 from service.core.errors import ApiError
-from service.core.security import Principal, Role
+from service.core.security import Principal
 from service.exports import build_export, export_filename
-from service.schemas.common import PathId, error_responses
+from service.schemas.common import error_responses
 from service.versions import IncompleteVersion, VersionNotFound
 
 router = APIRouter(prefix="/v1/policies/{policy}/versions", tags=["policies"])

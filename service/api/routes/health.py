@@ -7,9 +7,9 @@ from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST
 from sqlalchemy import select, text
 
+from clare_client.protocol import Role
 from service.api.deps import Services, require, services
 from service.core.errors import error_response
-from service.core.security import Role
 from service.registry.models import Policy
 from service.schemas.common import error_responses
 

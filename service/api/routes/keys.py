@@ -6,12 +6,13 @@ from fastapi import APIRouter, Depends, Response, status
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from service.api.deps import Services, audit, get_session, require, services
+from clare_client.protocol import Role
+from service.api.deps import PathId, Services, audit, get_session, require, services
 from service.api.pagination import Page, page
 from service.core.errors import ApiError
-from service.core.security import Principal, Role, create_api_key, revoke_api_key
+from service.core.security import Principal, create_api_key, revoke_api_key
 from service.registry.models import ApiKey
-from service.schemas.common import PathId, error_responses
+from service.schemas.common import error_responses
 from service.schemas.keys import KeyCreate, KeyCreated, KeyOut
 
 router = APIRouter(prefix="/v1/keys", tags=["keys"])

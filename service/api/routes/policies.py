@@ -21,12 +21,13 @@ from clare.data import FeatureSchema
 from clare.data.archive import archive_kind, safe_extract
 from clare.policy import PolicyConfig
 from clare.policy.modeling import CONFIG_NAME
+from clare_client.protocol import Role
 from service.api.deps import Services, audit, get_session, policy_by_name, require, services
 from service.api.openapi import multipart_example
 from service.api.pagination import Page, page
 from service.api.uploads import json_form_object, receive
 from service.core.errors import ApiError
-from service.core.security import Principal, Role
+from service.core.security import Principal
 from service.exports import ExportError, export_root, import_export
 from service.idempotency import IdempotencyKey, fingerprint, idempotent
 from service.model_limits import check_served_config, check_uploaded_configs

@@ -15,16 +15,17 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from clare.data.archive import archive_kind
-from service.api.deps import Services, audit, get_session, require, services
+from clare_client.protocol import JobStatus, Role
+from service.api.deps import PathId, Services, audit, get_session, require, services
 from service.api.openapi import multipart_example
 from service.api.uploads import dataset_format, json_form_object, receive
 from service.core.errors import ApiError
-from service.core.security import Principal, Role
+from service.core.security import Principal
 from service.pretraining import PlanError, PretrainingPlan, StoredDataset, check_plan
 from service.registry import jobs
-from service.registry.jobs import JobKind, JobStatus
+from service.registry.jobs import JobKind
 from service.registry.models import Job, Policy
-from service.schemas.common import SEED_MAX, PathId, error_responses
+from service.schemas.common import SEED_MAX, error_responses
 from service.schemas.policies import NAME_PATTERN
 from service.schemas.pretraining import PretrainingDataset, PretrainingOut
 from service.schemas.records import StageProgressOut

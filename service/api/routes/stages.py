@@ -11,15 +11,15 @@ from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError, OperationalError
 from sqlalchemy.orm import Session
 
-from service.api.deps import Services, audit, get_session, policy_by_name, require, services
+from clare_client.protocol import Role, StageStatus
+from service.api.deps import PathId, Services, audit, get_session, policy_by_name, require, services
 from service.api.pagination import Page, page
 from service.core.errors import ApiError
-from service.core.security import Principal, Role
+from service.core.security import Principal
 from service.idempotency import IdempotencyKey, fingerprint, idempotent
 from service.registry import lifecycle
-from service.registry.lifecycle import StageStatus
 from service.registry.models import Dataset, Stage
-from service.schemas.common import PathId, error_responses
+from service.schemas.common import error_responses
 from service.schemas.stages import StageCreate, StageOut
 
 router = APIRouter(prefix="/v1/policies/{policy}/stages", tags=["stages"])
@@ -100,8 +100,8 @@ def _create_stage(
 ) -> Stage:
     row = policy_by_name(session, policy)
     dataset = session.get(Dataset, body.dataset_id)
-    if dataset is None or dataset.policy_id != row.id or dataset.status != "ready":
-        raise ApiError(404, "unknown_dataset", f"policy {policy!r} has no ready dataset {body.dataset_id}")
+    if dataset is None or dataset.policy_id != row.id:
+        raise ApiError(404, "unknown_dataset", f"policy {policy!r} has no dataset {body.dataset_id}")
     check_hyperparameters(row.policy_config, body.hyperparameters)
     policy_id, dataset_id = row.id, dataset.id
     for attempt in range(NUMBERING_TRIES):

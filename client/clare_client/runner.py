@@ -23,7 +23,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from service.client.http import ActResult, ClareClient
+from clare_client.http import ActResult, ClareClient
 
 Merge = Literal["newest", "oldest", "average"]
 MERGES: tuple[str, ...] = ("newest", "oldest", "average")

@@ -16,8 +16,8 @@ from typing import Any
 from websockets.exceptions import InvalidHandshake, WebSocketException
 from websockets.sync.client import ClientConnection, connect
 
-from service import msgpack_numpy
-from service.schemas.act import ActSocketMetadata
+from clare_client import msgpack_numpy
+from clare_client.models import SocketMetadata, decode
 
 
 class SocketUnavailable(Exception):
@@ -60,11 +60,11 @@ class ActSocket:
         if isinstance(first, dict) and "error" in first:
             self.close()
             raise SocketRefused(first["error"])
-        self.metadata = ActSocketMetadata.model_validate(first)
+        self.metadata = decode(SocketMetadata, first)
 
     def act(self, body: dict[str, Any]) -> dict[str, Any]:
-        """Send one observation (the act body), return the answer: an ActResponseMsgpack's fields, or
-        ``{"error": {...}}``."""
+        """Send one observation (the act body), return the answer: the act answer's fields (``actions``
+        a float32 array), or ``{"error": {...}}``."""
         with self._lock:
             try:
                 self._connection.send(msgpack_numpy.packb(body))

@@ -1,12 +1,72 @@
-"""The catalogue of error codes: every ``{"error": {"code", "message"}}`` the service answers with, its
-HTTP status and what it means. OpenAPI lists them per status on every route (service.api.openapi), and
-tests/test_openapi.py checks that each code raised anywhere in service/ and clare.data is listed here:
-a new error code is added to this table, and it is documented everywhere at once.
+"""The words the CLARE service and its clients share, with no dependencies: the statuses of stages and
+jobs, the roles of API keys, the error codes of every ``{"error": {"code", "message"}}`` answer, and
+the names of the act body's features and of the headers.
+
+The server's registry stores these statuses (its check constraints admit exactly them), its routes
+answer with these codes, and a robot's client reads both, so one module says what each value means.
+
+The catalogue lists every error code the service answers with, its HTTP status and what it means.
+OpenAPI lists them per status on every route (service.api.openapi), and tests/test_openapi.py checks
+that each code raised anywhere in service/ and clare.data is listed here: a new error code is added to
+this table, and it is documented everywhere at once.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import StrEnum
+
+
+class StageStatus(StrEnum):
+    """Where a stage is (the ``stages.status`` column): queued -> running -> ready, or failed or
+    cancelled."""
+
+    QUEUED = "queued"
+    RUNNING = "running"
+    READY = "ready"
+    FAILED = "failed"
+    CANCELLED = "cancelled"
+
+
+# A worker still has to act on these.
+PENDING = (StageStatus.QUEUED, StageStatus.RUNNING)
+# These keep their stage number; failed or cancelled stages after the last of them give theirs back.
+LIVE = (*PENDING, StageStatus.READY)
+# Nothing changes a stage in these any more (but superseding a failed or cancelled one).
+FINAL = (StageStatus.READY, StageStatus.FAILED, StageStatus.CANCELLED)
+
+
+class JobStatus(StrEnum):
+    """Where a job that is not a stage is (an evaluation, a pre-training run): the ``jobs.status``
+    column."""
+
+    QUEUED = "queued"
+    RUNNING = "running"
+    DONE = "done"
+    FAILED = "failed"
+
+
+class Role(StrEnum):
+    """What an API key may do: robot (act), operator (datasets, stages, evaluations), admin
+    (everything), viewer (read)."""
+
+    robot = "robot"
+    operator = "operator"
+    admin = "admin"
+    viewer = "viewer"
+
+
+# The act body: the policy batch's feature names.
+STATE_KEY = "observation.state"
+IMAGE_PREFIX = "observation.images."
+TASK_KEY = "task"
+# The act body's encodings.
+JSON = "application/json"
+MSGPACK = "application/msgpack"
+# A retry of a creating POST with the same key gets the first answer again.
+IDEMPOTENCY_HEADER = "Idempotency-Key"
+# A list route's next page.
+NEXT_CURSOR = "X-Next-Cursor"
 
 
 @dataclass(frozen=True)
@@ -26,7 +86,7 @@ CATALOGUE: tuple[ErrorCode, ...] = (
     ErrorCode("not_found", 404, "no such route"),
     ErrorCode("unknown_policy", 404, "no policy of that name"),
     ErrorCode("unknown_version", 404, "the policy has no such version (yet)"),
-    ErrorCode("unknown_dataset", 404, "the policy has no such (ready) dataset"),
+    ErrorCode("unknown_dataset", 404, "the policy has no such dataset"),
     ErrorCode("unknown_stage", 404, "the policy has no such stage"),
     ErrorCode("unknown_evaluation", 404, "the policy has no such evaluation job"),
     ErrorCode("unknown_pretraining", 404, "no such pre-training job"),

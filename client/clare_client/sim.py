@@ -9,8 +9,8 @@ from typing import Any
 
 import numpy as np
 
-from clare.data.schema import STATE, TASK
-from service.client.http import IMAGE_PREFIX, ClareClient, Encoding
+from clare_client.http import ClareClient, Encoding
+from clare_client.protocol import IMAGE_PREFIX, STATE_KEY, TASK_KEY
 
 
 class ActChunks:
@@ -50,7 +50,7 @@ class ActChunks:
         self.close()
 
     def __call__(self, batch: dict[str, Any], seeds: Sequence[int]) -> np.ndarray:
-        states = np.asarray(batch[STATE], dtype=np.float32)
+        states = np.asarray(batch[STATE_KEY], dtype=np.float32)
         cameras = {
             key[len(IMAGE_PREFIX) :]: np.asarray(v)
             for key, v in batch.items()
@@ -61,7 +61,7 @@ class ActChunks:
             result = self.client.act(
                 self.policy,
                 states[row],
-                batch[TASK][row],
+                batch[TASK_KEY][row],
                 images={camera: images[row] for camera, images in cameras.items()},
                 version=self.version,
                 seed=seeds[row],

@@ -1,8 +1,8 @@
 """Typed Python client of the CLARE HTTP API over httpx.
 
-Responses are parsed with the service's own pydantic schemas, so a client and a server of one
-release agree on every field; any non-2xx answer becomes a ClientError carrying the server's stable
-error code, and a network failure becomes one with the code ``connection_error`` or ``timeout``.
+Responses are read into the dataclasses of ``clare_client.models``; any non-2xx answer becomes a
+ClientError carrying the server's stable error code (``clare_client.protocol``), and a network failure
+becomes one with the code ``connection_error`` or ``timeout``.
 """
 
 from __future__ import annotations
@@ -22,31 +22,45 @@ from typing import Any, Literal, TypeVar
 
 import httpx
 import numpy as np
-from pydantic import BaseModel, TypeAdapter
 
-from service import msgpack_numpy
-from service.client.keepalive import KeepAlive, KeepAliveTimeout, KeepAliveUnavailable
-from service.client.socket import ActSocket, SocketRefused, SocketTimeout, SocketUnavailable, socket_url
-from service.registry.lifecycle import FINAL, StageStatus
-from service.schemas.act import ActResponse, ActSocketMetadata, Timing
-from service.schemas.datasets import DatasetOut
-from service.schemas.evaluations import EvaluationJobOut, EvaluationJobStatus
-from service.schemas.keys import KeyCreated, KeyOut
-from service.schemas.modules import AdapterOut, DiscriminatorOut, EvaluationOut
-from service.schemas.policies import PolicyOut
-from service.schemas.pretraining import PretrainingOut
-from service.schemas.stages import StageOut
+from clare_client import msgpack_numpy
+from clare_client.keepalive import KeepAlive, KeepAliveTimeout, KeepAliveUnavailable
+from clare_client.models import (
+    Adapter,
+    ApiKey,
+    CreatedKey,
+    Dataset,
+    Discriminator,
+    Evaluation,
+    EvaluationJob,
+    EvaluationJobState,
+    LayerRouting,
+    Policy,
+    PretrainingJob,
+    SocketMetadata,
+    Stage,
+    Timing,
+    decode,
+)
+from clare_client.protocol import (
+    FINAL,
+    IMAGE_PREFIX,
+    JSON,
+    MSGPACK,
+    NEXT_CURSOR,
+    STATE_KEY,
+    JobStatus,
+    StageStatus,
+)
+from clare_client.socket import ActSocket, SocketRefused, SocketTimeout, SocketUnavailable, socket_url
 
 Encoding = Literal["json", "msgpack"]
 ActTransport = Literal["http", "websocket"]
-MSGPACK = "application/msgpack"
-STATE_KEY = "observation.state"
-IMAGE_PREFIX = "observation.images."
 DEFAULT_TIMEOUT_S = 30.0
 UPLOAD_TIMEOUT_S = 600.0
 SOCKET_RETRY_S = 30.0  # after a websocket could not be opened, acts go by HTTP this long
 
-Model = TypeVar("Model", bound=BaseModel)
+Model = TypeVar("Model")
 
 log = logging.getLogger("clare.client")
 
@@ -65,7 +79,7 @@ class ClientError(Exception):
 class StageFailedError(ClientError):
     """``wait_for_stage`` saw the stage end as failed or cancelled; ``stage`` is its last state."""
 
-    def __init__(self, stage: StageOut) -> None:
+    def __init__(self, stage: Stage) -> None:
         super().__init__(None, f"stage_{stage.status}", f"stage {stage.index} {stage.status}: {stage.error}")
         self.stage = stage
 
@@ -77,7 +91,7 @@ class ActResult:
     policy: str
     model_version: int
     actions: np.ndarray  # (H, action_dim) float32, dataset units
-    routing: dict[str, Any]
+    routing: dict[str, LayerRouting]
     novelty: float | None
     timing: Timing
     latency_ms: float = 0.0
@@ -112,7 +126,7 @@ class ClareClient:
     tests); ``timeout`` bounds every request except uploads, which get ``upload_timeout``.
     ``act_transport="websocket"`` sends msgpack ``act`` calls over one persistent connection per
     policy (``act_metadata`` then holds its handshake), and over HTTP when it cannot be opened. Over
-    HTTP, act POSTs go on a kept-alive connection per thread without httpx (service.client.keepalive:
+    HTTP, act POSTs go on a kept-alive connection per thread without httpx (clare_client.keepalive:
     about 0.5 ms less per call), unless ``transport`` replaces the network.
     """
 
@@ -130,7 +144,7 @@ class ClareClient:
         self._auth = _auth_header(api_key)
         self._http = httpx.Client(base_url=base_url.rstrip("/"), timeout=timeout, transport=transport)
         self._owns_http = True
-        # act POSTs on a lean kept-alive connection (service.client.keepalive), unless the network is
+        # act POSTs on a lean kept-alive connection (clare_client.keepalive), unless the network is
         # replaced, in which case they go where everything else goes
         self._keepalive = None if transport is not None else KeepAlive(base_url, self._auth, timeout)
         self._init_sockets(act_transport, timeout)
@@ -190,23 +204,22 @@ class ClareClient:
         return response
 
     def _get(self, path: str, model: type[Model]) -> Model:
-        return model.model_validate(self._request("GET", path).json())
+        return decode(model, self._request("GET", path).json())
 
     def _list(self, path: str, model: type[Model]) -> list[Model]:
         """Every item of a list route, page after page (``X-Next-Cursor``)."""
-        adapter = TypeAdapter(list[model])  # type: ignore[valid-type]
         items: list[Model] = []
         params: dict[str, str] = {}
         while True:
             response = self._request("GET", path, params=params)
-            items += adapter.validate_python(response.json())
-            cursor = response.headers.get("X-Next-Cursor")
+            items += [decode(model, item) for item in response.json()]
+            cursor = response.headers.get(NEXT_CURSOR)
             if not cursor:
                 return items
             params = {"cursor": cursor}
 
     def _post(self, path: str, model: type[Model], body: Mapping[str, Any] | None = None) -> Model:
-        return model.model_validate(self._request("POST", path, json=body or {}).json())
+        return decode(model, self._request("POST", path, json=body or {}).json())
 
     def _upload(self, path: str, file: Path, form: Mapping[str, str], model: type[Model]) -> Model:
         """POST ``file`` (a directory is sent as a .tar.gz) as the multipart field ``file``."""
@@ -224,7 +237,7 @@ class ClareClient:
                     files={"file": (sent.name, handle)},
                     **timeout,
                 )
-        return model.model_validate(response.json())
+        return decode(model, response.json())
 
     # -- health ------------------------------------------------------------------------------------
 
@@ -252,7 +265,7 @@ class ClareClient:
         clare_overrides: Mapping[str, Any] | None = None,
         description: str = "",
         seed: int = 0,
-    ) -> PolicyOut:
+    ) -> Policy:
         """A policy with a freshly initialised base model (admin)."""
         body = {
             "name": name,
@@ -264,7 +277,7 @@ class ClareClient:
             "clare_overrides": dict(clare_overrides or {}),
             "seed": seed,
         }
-        return self._post("/v1/policies", PolicyOut, body)
+        return self._post("/v1/policies", Policy, body)
 
     def import_policy(
         self,
@@ -274,7 +287,7 @@ class ClareClient:
         clare_preset: str = "small",
         clare_overrides: Mapping[str, Any] | None = None,
         description: str = "",
-    ) -> PolicyOut:
+    ) -> Policy:
         """A policy from a checkpoint directory or archive, e.g. what ``clare pretrain`` wrote, or an
         export archive of any service (admin)."""
         form = {
@@ -283,13 +296,13 @@ class ClareClient:
             "clare_preset": clare_preset,
             "clare_overrides": json.dumps(dict(clare_overrides or {})),
         }
-        return self._upload("/v1/policies/import", checkpoint, form, PolicyOut)
+        return self._upload("/v1/policies/import", checkpoint, form, Policy)
 
-    def list_policies(self) -> list[PolicyOut]:
-        return self._list("/v1/policies", PolicyOut)
+    def list_policies(self) -> list[Policy]:
+        return self._list("/v1/policies", Policy)
 
-    def get_policy(self, policy: str) -> PolicyOut:
-        return self._get(f"/v1/policies/{policy}", PolicyOut)
+    def get_policy(self, policy: str) -> Policy:
+        return self._get(f"/v1/policies/{policy}", Policy)
 
     def export_version(self, policy: str, version: int, path: Path) -> Path:
         """Download version ``version`` as an export archive to ``path`` (operator); ``import_policy``
@@ -317,7 +330,7 @@ class ClareClient:
         clare_overrides: Mapping[str, Any] | None = None,
         description: str = "",
         seed: int = 0,
-    ) -> PretrainingOut:
+    ) -> PretrainingJob:
         """Queue a worker to pre-train a new base policy ``name`` from ``datasets`` (directories are sent
         as .tar.gz) for a robot no base fits (admin)."""
         form = {
@@ -343,10 +356,10 @@ class ClareClient:
                 sent = _archive(path, Path(scratch) / str(index)) if path.is_dir() else path
                 files.append(("files", (sent.name, stack.enter_context(sent.open("rb")))))
             response = self._request("POST", "/v1/pretraining", data=form, files=files, **timeout)
-        return PretrainingOut.model_validate(response.json())
+        return decode(PretrainingJob, response.json())
 
-    def get_pretraining(self, job_id: int) -> PretrainingOut:
-        return self._get(f"/v1/pretraining/{job_id}", PretrainingOut)
+    def get_pretraining(self, job_id: int) -> PretrainingJob:
+        return self._get(f"/v1/pretraining/{job_id}", PretrainingJob)
 
     def wait_for_pretraining(
         self,
@@ -354,8 +367,8 @@ class ClareClient:
         *,
         poll: float = 2.0,
         timeout: float | None = None,
-        on_progress: Callable[[PretrainingOut], None] | None = None,
-    ) -> PretrainingOut:
+        on_progress: Callable[[PretrainingJob], None] | None = None,
+    ) -> PretrainingJob:
         """Poll the job until it is done (its policy exists); ClientError ``pretraining_failed`` if it
         fails, TimeoutError after ``timeout`` seconds."""
         deadline = None if timeout is None else time.monotonic() + timeout
@@ -363,9 +376,9 @@ class ClareClient:
             job = self.get_pretraining(job_id)
             if on_progress is not None:
                 on_progress(job)
-            if job.status == "done":
+            if job.status == JobStatus.DONE:
                 return job
-            if job.status == "failed":
+            if job.status == JobStatus.FAILED:
                 raise ClientError(
                     None, "pretraining_failed", f"pre-training job {job_id} failed: {job.error}"
                 )
@@ -375,33 +388,33 @@ class ClareClient:
 
     # -- datasets ----------------------------------------------------------------------------------
 
-    def upload_dataset(self, policy: str, path: Path) -> DatasetOut:
+    def upload_dataset(self, policy: str, path: Path) -> Dataset:
         """Upload a LeRobot v3 dataset (directory or archive) or an HDF5 file (operator)."""
-        return self._upload(f"/v1/policies/{policy}/datasets", path, {}, DatasetOut)
+        return self._upload(f"/v1/policies/{policy}/datasets", path, {}, Dataset)
 
-    def list_datasets(self, policy: str) -> list[DatasetOut]:
-        return self._list(f"/v1/policies/{policy}/datasets", DatasetOut)
+    def list_datasets(self, policy: str) -> list[Dataset]:
+        return self._list(f"/v1/policies/{policy}/datasets", Dataset)
 
-    def get_dataset(self, policy: str, dataset_id: int) -> DatasetOut:
-        return self._get(f"/v1/policies/{policy}/datasets/{dataset_id}", DatasetOut)
+    def get_dataset(self, policy: str, dataset_id: int) -> Dataset:
+        return self._get(f"/v1/policies/{policy}/datasets/{dataset_id}", Dataset)
 
     # -- stages ------------------------------------------------------------------------------------
 
     def create_stage(
         self, policy: str, dataset_id: int, hyperparameters: Mapping[str, Any] | None = None
-    ) -> StageOut:
+    ) -> Stage:
         """Queue the next stage on a ready dataset (operator); it trains in the background."""
         body = {"dataset_id": dataset_id, "hyperparameters": dict(hyperparameters or {})}
-        return self._post(f"/v1/policies/{policy}/stages", StageOut, body)
+        return self._post(f"/v1/policies/{policy}/stages", Stage, body)
 
-    def list_stages(self, policy: str) -> list[StageOut]:
-        return self._list(f"/v1/policies/{policy}/stages", StageOut)
+    def list_stages(self, policy: str) -> list[Stage]:
+        return self._list(f"/v1/policies/{policy}/stages", Stage)
 
-    def get_stage(self, policy: str, n: int) -> StageOut:
-        return self._get(f"/v1/policies/{policy}/stages/{n}", StageOut)
+    def get_stage(self, policy: str, n: int) -> Stage:
+        return self._get(f"/v1/policies/{policy}/stages/{n}", Stage)
 
-    def cancel_stage(self, policy: str, n: int) -> StageOut:
-        return self._post(f"/v1/policies/{policy}/stages/{n}/cancel", StageOut)
+    def cancel_stage(self, policy: str, n: int) -> Stage:
+        return self._post(f"/v1/policies/{policy}/stages/{n}/cancel", Stage)
 
     def wait_for_stage(
         self,
@@ -410,8 +423,8 @@ class ClareClient:
         *,
         poll: float = 1.0,
         timeout: float | None = None,
-        on_progress: Callable[[StageOut], None] | None = None,
-    ) -> StageOut:
+        on_progress: Callable[[Stage], None] | None = None,
+    ) -> Stage:
         """Poll stage ``n`` until it is ready; ``on_progress`` sees every polled state.
 
         Raises StageFailedError when it fails or is cancelled, TimeoutError after ``timeout`` seconds.
@@ -435,14 +448,14 @@ class ClareClient:
 
     # -- what stages added, and evaluations ----------------------------------------------------------
 
-    def list_adapters(self, policy: str) -> list[AdapterOut]:
-        return self._list(f"/v1/policies/{policy}/adapters", AdapterOut)
+    def list_adapters(self, policy: str) -> list[Adapter]:
+        return self._list(f"/v1/policies/{policy}/adapters", Adapter)
 
-    def list_discriminators(self, policy: str) -> list[DiscriminatorOut]:
-        return self._list(f"/v1/policies/{policy}/discriminators", DiscriminatorOut)
+    def list_discriminators(self, policy: str) -> list[Discriminator]:
+        return self._list(f"/v1/policies/{policy}/discriminators", Discriminator)
 
-    def list_evaluations(self, policy: str) -> list[EvaluationOut]:
-        return self._list(f"/v1/policies/{policy}/evaluations", EvaluationOut)
+    def list_evaluations(self, policy: str) -> list[Evaluation]:
+        return self._list(f"/v1/policies/{policy}/evaluations", Evaluation)
 
     def create_evaluation(
         self,
@@ -452,14 +465,14 @@ class ClareClient:
         rollouts: int = 10,
         max_steps: int = 300,
         seed: int = 0,
-    ) -> EvaluationJobOut:
+    ) -> EvaluationJob:
         """Queue simulated rollouts of a version on every task it learned (run by the worker)."""
         body = {"version": version, "rollouts": rollouts, "max_steps": max_steps, "seed": seed}
-        return self._post(f"/v1/policies/{policy}/evaluations", EvaluationJobOut, body)
+        return self._post(f"/v1/policies/{policy}/evaluations", EvaluationJob, body)
 
-    def get_evaluation_job(self, policy: str, job_id: int) -> EvaluationJobStatus:
+    def get_evaluation_job(self, policy: str, job_id: int) -> EvaluationJobState:
         """Where an evaluation job is: queued, running, done (with its success rates) or failed."""
-        return self._get(f"/v1/policies/{policy}/evaluations/jobs/{job_id}", EvaluationJobStatus)
+        return self._get(f"/v1/policies/{policy}/evaluations/jobs/{job_id}", EvaluationJobState)
 
     # -- act ---------------------------------------------------------------------------------------
 
@@ -495,17 +508,15 @@ class ClareClient:
             payload = msgpack_numpy.unpackb(self._post_act(path, msgpack_numpy.packb(body), MSGPACK))
         elif payload is None:
             body["observation"] = {key: value.tolist() for key, value in observation.items()}
-            payload = json.loads(self._post_act(path, json.dumps(body).encode(), "application/json"))
+            payload = json.loads(self._post_act(path, json.dumps(body).encode(), JSON))
         latency_ms = (time.perf_counter() - start) * 1000
-        actions = np.array(payload.pop("actions"), dtype=np.float32)
-        reply = ActResponse.model_validate({**payload, "actions": []})
         return ActResult(
-            policy=reply.policy,
-            model_version=reply.model_version,
-            actions=actions,
-            routing=reply.routing,
-            novelty=reply.novelty,
-            timing=reply.timing,
+            policy=str(payload["policy"]),
+            model_version=int(payload["model_version"]),
+            actions=np.array(payload["actions"], dtype=np.float32),
+            routing={layer: decode(LayerRouting, choice) for layer, choice in payload["routing"].items()},
+            novelty=payload["novelty"],
+            timing=decode(Timing, payload["timing"]),
             latency_ms=latency_ms,
         )
 
@@ -524,7 +535,7 @@ class ClareClient:
             raise _error_from(reply.status, reply.reason, reply.body)
         return reply.body
 
-    def act_metadata(self, policy: str) -> ActSocketMetadata | None:
+    def act_metadata(self, policy: str) -> SocketMetadata | None:
         """The handshake of the open act connection to ``policy`` (None: none is open, acts go by HTTP)."""
         socket = self._sockets.get(policy)
         return None if socket is None else socket.metadata
@@ -578,12 +589,12 @@ class ClareClient:
 
     # -- keys --------------------------------------------------------------------------------------
 
-    def create_key(self, role: str, name: str = "") -> KeyCreated:
+    def create_key(self, role: str, name: str = "") -> CreatedKey:
         """A new API key (admin); its secret is only in this answer."""
-        return self._post("/v1/keys", KeyCreated, {"role": role, "name": name})
+        return self._post("/v1/keys", CreatedKey, {"role": role, "name": name})
 
-    def list_keys(self) -> list[KeyOut]:
-        return self._list("/v1/keys", KeyOut)
+    def list_keys(self) -> list[ApiKey]:
+        return self._list("/v1/keys", ApiKey)
 
-    def revoke_key(self, key_id: int) -> KeyOut:
-        return KeyOut.model_validate(self._request("DELETE", f"/v1/keys/{key_id}").json())
+    def revoke_key(self, key_id: int) -> ApiKey:
+        return decode(ApiKey, self._request("DELETE", f"/v1/keys/{key_id}").json())
