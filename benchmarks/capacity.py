@@ -143,7 +143,7 @@ def stage_capacity(presets: list[str], episodes: int, scratch: Path) -> dict[str
     from service.app import create_app
     from service.core.config import Settings
     from service.core.security import create_api_key
-    from service.jobs import InProcessStageQueue
+    from service.jobs.queue import InProcessQueue
     from service.registry import migrate
     from service.registry.session import session_scope
     from worker.pipeline import run_stage_job
@@ -157,7 +157,7 @@ def stage_capacity(presets: list[str], episodes: int, scratch: Path) -> dict[str
         migrate.upgrade(settings.database_url)
         with session_scope(settings.database_url) as session:
             key = create_api_key(session, Role.admin, "capacity")[1]
-        queue = InProcessStageQueue()
+        queue = InProcessQueue()
         headers = {"Authorization": f"Bearer {key}"}
         with TestClient(create_app(settings, queue=queue, migrate_db=False), headers=headers) as api:
             spec = {"name": "arm", "feature_schema": SAWYER.to_dict(), "preset": preset}

@@ -35,13 +35,11 @@ def create(
 @app.command("list")
 def list_keys() -> None:
     """Print every key's id, prefix, role, name and whether it is revoked."""
-    from sqlalchemy import select
-
-    from service.registry.models import ApiKey
+    from service.registry import keys
     from service.registry.session import session_scope
 
     with session_scope(get_settings().database_url) as session:
-        for row in session.scalars(select(ApiKey).order_by(ApiKey.id)):
+        for row in keys.listed(session):
             state = f"revoked {row.revoked_at:%Y-%m-%d}" if row.revoked_at else "active"
             typer.echo(f"{row.id}\t{row.prefix}\t{row.role}\t{row.name}\t{state}")
 
@@ -49,11 +47,11 @@ def list_keys() -> None:
 @app.command()
 def revoke(key_id: int = typer.Argument(..., help="The key's id (see `clare keys list`).")) -> None:
     """Revoke a key; running servers stop accepting it within seconds."""
-    from service.core.security import revoke_api_key
+    from service.registry import keys
     from service.registry.session import session_scope
 
     with session_scope(get_settings().database_url) as session:
-        if revoke_api_key(session, key_id) is None:
+        if keys.revoke(session, key_id) is None:
             typer.echo(f"no API key {key_id}", err=True)
             raise typer.Exit(code=1)
     typer.echo(f"revoked key {key_id}")

@@ -77,10 +77,10 @@ def api_process() -> FastAPI:
     """The app of one of several API processes (uvicorn's factory): settings from the environment
     ``clare serve`` left, the registry migrated by ``clare serve`` already."""
     from service.app import create_app
-    from service.celery_queue import CeleryStageQueue
+    from service.jobs.queue import CeleryQueue
 
     settings = get_settings()
-    return create_app(settings, queue=CeleryStageQueue(settings), migrate_db=False)
+    return create_app(settings, queue=CeleryQueue(settings), migrate_db=False)
 
 
 def serve(
@@ -123,9 +123,9 @@ def serve(
         options.update(factory=True, workers=workers)
     else:
         from service.app import create_app
-        from service.celery_queue import CeleryStageQueue
+        from service.jobs.queue import CeleryQueue
 
-        target = create_app(settings, queue=CeleryStageQueue(settings))
+        target = create_app(settings, queue=CeleryQueue(settings))
     process = start_embedded_worker(settings) if worker and settings.is_embedded else None
     if process is not None:
         signal.signal(signal.SIGTERM, _exit_cleanly)

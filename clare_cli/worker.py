@@ -15,7 +15,7 @@ import typer
 def parse_queues(queues: str) -> list[str]:
     """The comma-separated queue names, each one a queue jobs are sent to; a typo is refused, since a
     worker on a queue nobody sends to would leave the jobs it was meant for waiting forever."""
-    from service.celery_queue import JOB_QUEUES
+    from service.jobs.queue import JOB_QUEUES
 
     names = [name.strip() for name in queues.split(",") if name.strip()]
     unknown = [name for name in names if name not in JOB_QUEUES]

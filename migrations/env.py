@@ -5,7 +5,7 @@ from __future__ import annotations
 from alembic import context
 
 from service.registry import models  # noqa: F401  (registers every table on Base.metadata)
-from service.registry.base import Base
+from service.registry.models import Base
 from service.registry.session import make_engine
 
 config = context.config

@@ -36,10 +36,11 @@ from service.core.errors import install_error_handlers
 from service.core.logging import configure_logging
 from service.core.security import KeyCache
 from service.dashboard import install as install_dashboard
-from service.jobs import InProcessStageQueue, StageQueue
+from service.jobs.queue import InProcessQueue, JobQueue
 from service.metrics import Metrics
-from service.registry import lifecycle, migrate
+from service.registry import migrate
 from service.registry.session import session_factory
+from service.registry.stages import queued_count
 from service.serving import ServingPool
 from service.store import ArtifactStore, make_store
 from service.traffic import ActTraffic
@@ -70,7 +71,7 @@ def create_app(
     settings: Settings,
     *,
     store: ArtifactStore | None = None,
-    queue: StageQueue | None = None,
+    queue: JobQueue | None = None,
     migrate_db: bool = True,
 ) -> FastAPI:
     """Build the API. ``queue`` defaults to an in-process one (no worker); ``migrate_db`` brings the
@@ -84,7 +85,7 @@ def create_app(
 
     def queue_depth() -> int:
         with sessions() as session:
-            return lifecycle.queued_count(session)
+            return queued_count(session)
 
     metrics = Metrics(queue_depth=queue_depth)
     pool = ServingPool(
@@ -99,7 +100,7 @@ def create_app(
         settings=settings,
         session_factory=sessions,
         store=store,
-        queue=queue if queue is not None else InProcessStageQueue(),
+        queue=queue if queue is not None else InProcessQueue(),
         pool=pool,
         metrics=metrics,
         traffic=ActTraffic(),

@@ -10,13 +10,13 @@ from __future__ import annotations
 import difflib
 from dataclasses import dataclass
 
-from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from clare.data import FeatureSchema
 from clare.sim.tasks import REWORDINGS, TASKS, ObsConfig, TaskSpec
 from clare_client.protocol import StageStatus
-from service.registry.models import Dataset, Policy, Stage
+from service.registry import stages
+from service.registry.models import Policy
 from service.versions import VersionNotFound
 
 
@@ -113,14 +113,9 @@ def plan_evaluation(session: Session, policy: Policy, version: int | None = None
             f"(state_dim {ObsConfig('state').schema.state_dim}, or cameras of one size plus "
             f"proprioception of {ObsConfig('rgb').schema.state_dim})",
         )
-    rows = session.execute(
-        select(Stage.index, Dataset.tasks)
-        .join(Dataset, Stage.dataset_id == Dataset.id)
-        .where(Stage.policy_id == policy.id, Stage.status == StageStatus.READY, Stage.index <= version)
-        .order_by(Stage.index)
-    ).all()
     learned, unknown = [], []
-    for index, tasks in rows:
+    for stage, dataset in stages.with_datasets(session, policy.id, (StageStatus.READY,), up_to=version):
+        index, tasks = stage.index, dataset.tasks
         specs = [sim_task(task) for task in tasks]
         unknown += [task for task, spec in zip(tasks, specs, strict=True) if spec is None]
         found = tuple(dict.fromkeys(spec for spec in specs if spec is not None))

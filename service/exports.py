@@ -15,20 +15,18 @@ import tarfile
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from clare.continual import StageRecord
 from clare.continual.checkpoint import EXPORT_NAME, CheckpointError, read_export, write_export
 from clare.data.archive import archive_kind
 from clare_client.protocol import StageStatus
-from service.registry import lifecycle
-from service.registry.models import Dataset, Policy, Stage
+from service.registry import datasets, policies, stages
+from service.registry.datasets import FIELDS
+from service.registry.models import Dataset, Policy
 from service.registry.modules import record_stage_modules
 from service.store import ArtifactStore, materialize, put_directory
 from service.versions import version_artifacts
-
-_DATASET_FIELDS = ("sha256", "format", "filename", "tasks", "num_episodes", "num_frames", "size_bytes", "fps")
 
 
 class ExportError(ValueError):
@@ -43,17 +41,12 @@ def build_export(session: Session, store: ArtifactStore, policy: Policy, version
     """Write version ``version`` of ``policy`` as a .tar.gz under ``scratch``; VersionNotFound if the
     policy has no such ready version."""
     artifacts = version_artifacts(session, policy, version)
-    rows = session.execute(
-        select(Stage, Dataset)
-        .join(Dataset, Stage.dataset_id == Dataset.id)
-        .where(Stage.policy_id == policy.id, Stage.status == StageStatus.READY, Stage.index <= version)
-        .order_by(Stage.index)
-    ).all()
+    rows = stages.with_datasets(session, policy.id, (StageStatus.READY,), up_to=version)
     cache = scratch / "cache"
     base_dir = materialize(store, artifacts.base, cache)
     stage_dirs = [materialize(store, key, cache) for key in artifacts.stages]
     content = scratch / "export"
-    stages = []
+    described = []
     for stage, dataset in rows:
         file = f"datasets/{dataset.sha256}{_suffix(dataset)}"
         target = content / file
@@ -61,14 +54,14 @@ def build_export(session: Session, store: ArtifactStore, policy: Policy, version
             target.parent.mkdir(parents=True, exist_ok=True)
             with store.open(dataset.artifact_key) as source, target.open("wb") as out:
                 shutil.copyfileobj(source, out, 1 << 20)
-        stages.append(
+        described.append(
             {
                 "index": stage.index,
                 "hyperparameters": stage.hyperparameters,
                 "record": stage.record,
                 "timings": stage.timings,
                 "dataset": {
-                    **{field: getattr(dataset, field) for field in _DATASET_FIELDS},
+                    **{field: getattr(dataset, field) for field in FIELDS},
                     "ignored_features": dataset.ignored_features,
                     "file": file,
                 },
@@ -77,7 +70,7 @@ def build_export(session: Session, store: ArtifactStore, policy: Policy, version
     content.mkdir(exist_ok=True)
     metadata = {
         "policy": {"name": policy.name, "description": policy.description},
-        "stages": stages,
+        "stages": described,
     }
     write_export(base_dir, stage_dirs, content, metadata)
     archive = scratch / export_filename(policy.name, version)
@@ -115,30 +108,20 @@ def import_export(
         raise ExportError(f"the export does not load: {reason}") from error
     version = int(manifest["version"])
     metadata = manifest.get("metadata") or {}
-    stages = _check_stages(metadata.get("stages"), version)
-    base_key = put_directory(store, root / "base")
-    policy = Policy(
-        name=name,
-        description=(metadata.get("policy") or {}).get("description", "")
-        if description is None
-        else description,
-        feature_schema=model.base.config.schema.to_dict(),
-        policy_config={"policy": model.base.config.to_dict(), "clare": model.config.to_dict()},
-        base_artifact=base_key,
-        current_version=version,
-    )
-    session.add(policy)
-    session.flush()
-    datasets: dict[str, int] = {}
-    for entry in stages:
+    entries = _check_stages(metadata.get("stages"), version)
+    if description is None:
+        description = (metadata.get("policy") or {}).get("description", "")
+    policy = policies.create(session, name, description, model, put_directory(store, root / "base"), version)
+    imported: dict[str, int] = {}
+    for entry in entries:
         info = entry["dataset"]
-        if info["sha256"] not in datasets:
-            datasets[info["sha256"]] = _import_dataset(session, store, root, policy.id, info)
-        stage = lifecycle.create_imported(
+        if info["sha256"] not in imported:
+            imported[info["sha256"]] = _import_dataset(session, store, root, policy.id, info)
+        stage = stages.create_imported(
             session,
             policy_id=policy.id,
             index=entry["index"],
-            dataset_id=datasets[info["sha256"]],
+            dataset_id=imported[info["sha256"]],
             hyperparameters=entry.get("hyperparameters") or {},
             record=entry["record"],
             timings=entry.get("timings") or {},
@@ -158,7 +141,7 @@ def _check_stages(stages: Any, version: int) -> list[dict[str, Any]]:
         dataset = stage.get("dataset")
         if not isinstance(stage.get("record"), dict) or not isinstance(dataset, dict):
             raise ExportError(f"stage {stage['index']} of the export has no record or dataset")
-        missing = [field for field in (*_DATASET_FIELDS, "file") if field not in dataset]
+        missing = [field for field in (*FIELDS, "file") if field not in dataset]
         if missing:
             raise ExportError(f"stage {stage['index']}'s dataset lacks {missing}")
         try:
@@ -177,12 +160,7 @@ def _import_dataset(
     key = store.put_file(path)
     if key != info["sha256"]:
         raise ExportError(f"{info['file']} is not the dataset {info['sha256']}")
-    dataset = Dataset(
-        policy_id=policy_id,
-        **{field: info[field] for field in _DATASET_FIELDS},
-        artifact_key=key,
-        ignored_features=info.get("ignored_features") or {},
-    )
-    session.add(dataset)
-    session.flush()
-    return dataset.id
+    fields = {field: info[field] for field in FIELDS}
+    return datasets.create(
+        session, policy_id, artifact_key=key, ignored_features=info.get("ignored_features") or {}, **fields
+    ).id

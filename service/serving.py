@@ -12,7 +12,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import select
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -20,7 +19,7 @@ from clare.continual import ClarePolicy
 from clare.data.schema import FeatureSchema
 from service.batching import Batcher, BatchSettings, ServingObserver
 from service.core.errors import ApiError, registry_unreachable
-from service.registry.models import Policy
+from service.registry import policies
 from service.store import ArtifactStore
 from service.versions import VersionLoader, VersionNotFound
 
@@ -254,7 +253,7 @@ class ServingPool:
 
     def _read_info(self, name: str, now: float) -> PolicyInfo:
         with self.session_factory() as session:
-            policy = session.scalars(select(Policy).where(Policy.name == name)).first()
+            policy = policies.by_name(session, name)
             if policy is None:
                 self._info.pop(name, None)
                 raise ApiError(404, "unknown_policy", f"no policy named {name!r}")

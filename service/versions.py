@@ -14,7 +14,7 @@ from pathlib import Path
 from sqlalchemy.orm import Session, sessionmaker
 
 from clare.continual import ClarePolicy, load_version
-from service.registry import lifecycle
+from service.registry import policies, stages
 from service.registry.models import Policy
 from service.store import ArtifactStore, materialize
 
@@ -46,7 +46,7 @@ class VersionArtifacts:
 
 def version_artifacts(session: Session, policy: Policy, version: int) -> VersionArtifacts:
     """The artifacts of ``version`` of ``policy``, which must be ready."""
-    keys = lifecycle.ready_artifacts(session, policy.id, version)
+    keys = stages.ready_artifacts(session, policy.id, version)
     if version > policy.current_version or len(keys) != version:
         raise VersionNotFound.not_ready(policy.name, version, policy.current_version)
     missing = [index for index, key in enumerate(keys, start=1) if not key]
@@ -65,7 +65,7 @@ class VersionLoader:
 
     def artifacts(self, policy_id: int, version: int) -> VersionArtifacts:
         with self.sessions() as session:
-            policy = session.get(Policy, policy_id)
+            policy = policies.get(session, policy_id)
             if policy is None:
                 raise VersionNotFound("unknown_policy", f"policy {policy_id} no longer exists")
             return version_artifacts(session, policy, version)

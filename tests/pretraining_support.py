@@ -12,7 +12,7 @@ import numpy as np
 
 from clare.data import EpisodeDataset
 from service.core.config import Settings
-from service.jobs import EvaluationRequest
+from service.registry.jobs import JobKind
 from tests.lerobot_video import camera_dataset, video_dataset
 from tests.test_data_video import add_state_key
 from tests.test_service_support import Api, make_api
@@ -33,17 +33,16 @@ class ThreadQueue:
         thread.start()
         self.threads.append(thread)
 
-    def enqueue(self, stage_id: int) -> None:
+    def send_stage(self, stage_id: int) -> None:
         from worker.pipeline import run_stage_job
 
         self._run(run_stage_job, stage_id, self.settings)
 
-    def enqueue_evaluation(self, request: EvaluationRequest) -> None:
-        raise RuntimeError("no simulator here")
-
-    def enqueue_pretraining(self, job_id: int) -> None:
+    def send_job(self, kind: JobKind, job_id: int) -> None:
         from worker.pretraining import run_pretraining_job
 
+        if kind != JobKind.PRETRAINING:
+            raise RuntimeError("no simulator here")
         self._run(run_pretraining_job, job_id, self.settings)
 
     def join(self) -> None:

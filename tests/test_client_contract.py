@@ -17,7 +17,7 @@ from service.schemas import act, datasets, evaluations, keys, modules, policies,
 PAIRS: list[tuple[type, type[BaseModel]]] = [
     (models.Policy, policies.PolicyOut),
     (models.Dataset, datasets.DatasetOut),
-    (models.Progress, records.StageProgressOut),
+    (models.Progress, records.ProgressOut),
     (models.LayerRecord, records.LayerRecordOut),
     (models.StageRecord, records.StageRecordOut),
     (models.Stage, stages.StageOut),

@@ -33,7 +33,11 @@ def test_the_client_installs_alone_and_passes_its_tests_there(tmp_path: Path) ->
     base = getattr(sys, "_base_executable", sys.executable)
     _run([base, "-m", "venv", str(venv)], tmp_path, env)
     python = str(venv / "bin" / "python")
-    _run([python, "-m", "pip", "install", "--quiet", f"{ROOT / 'client'}[test]"], tmp_path, env)
+    # from a copy, so the build leaves nothing in the checkout
+    source = shutil.copytree(
+        ROOT / "client", tmp_path / "client", ignore=shutil.ignore_patterns("build", "*.egg-info")
+    )
+    _run([python, "-m", "pip", "install", "--quiet", f"{source}[test]"], tmp_path, env)
 
     installed = {
         entry["name"].lower()
@@ -42,7 +46,7 @@ def test_the_client_installs_alone_and_passes_its_tests_there(tmp_path: Path) ->
     assert {"clare-client", "numpy", "httpx", "msgpack", "websockets"} <= installed
     assert installed.isdisjoint(SERVER_DISTRIBUTIONS), sorted(installed & SERVER_DISTRIBUTIONS)
 
-    tests = shutil.copytree(ROOT / "client" / "tests", tmp_path / "tests")
-    where = _run([python, "-c", "import clare_client; print(clare_client.__file__)"], tmp_path, env)
+    tests = source / "tests"
+    where = _run([python, "-c", "import clare_client; print(clare_client.__file__)"], tests, env)
     assert Path(where.strip()).is_relative_to(venv), where  # the installed package, not the checkout's
-    _run([python, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(tests)], tmp_path, env)
+    _run([python, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--import-mode=importlib", "."], tests, env)

@@ -305,7 +305,8 @@ def test_signing_in_needs_a_key_that_may_read(taught: Api, browser: TestClient) 
 
 def test_revoking_a_key_ends_its_dashboard_sessions(taught: Api, browser: TestClient) -> None:  # noqa: F811
     from clare_client.protocol import Role as KeyRole
-    from service.core.security import create_api_key, revoke_api_key
+    from service.core.security import create_api_key
+    from service.registry import keys
 
     with session_scope(taught.settings.database_url) as session:
         row, key = create_api_key(session, KeyRole.viewer, "temporary")
@@ -314,7 +315,7 @@ def test_revoking_a_key_ends_its_dashboard_sessions(taught: Api, browser: TestCl
     browser.post("/dashboard/login", data={"key": key, "next": PAGE})
     assert browser.get(PAGE).status_code == 200
     with session_scope(taught.settings.database_url) as session:
-        revoke_api_key(session, key_id)
+        keys.revoke(session, key_id)
         session.commit()
     assert browser.get(PAGE).status_code == 401
 

@@ -15,8 +15,7 @@ import pytest
 import uvicorn
 from sqlalchemy import select
 
-from service.registry.base import utcnow
-from service.registry.models import Stage
+from service.registry.models import Stage, utcnow
 from service.registry.session import session_scope
 from tests.conftest import require
 from tests.test_dashboard_support import ACT_CALLS, SUCCESS, artifacts_dir, taught  # noqa: F401

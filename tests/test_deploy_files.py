@@ -12,8 +12,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from service.celery_queue import JOB_QUEUES
 from service.core.config import Settings
+from service.jobs.queue import JOB_QUEUES
 from tests.deploy_support import (
     COMPOSE,
     DOCKER,

@@ -22,10 +22,10 @@ from sqlalchemy.engine import make_url
 
 from clare_client.protocol import Role
 from service.app import create_app
-from service.celery_queue import CeleryStageQueue
 from service.core.config import Settings
 from service.core.security import create_api_key
-from service.registry.models import Policy, PolicyLease, Stage
+from service.jobs.queue import CeleryQueue
+from service.registry.models import Lease, Policy, Stage
 from service.registry.session import session_scope
 from tests.servers import REDIS_SERVER, TcpProxy, orphaned_blobs, private_redis
 from tests.test_service_support import Api
@@ -74,7 +74,7 @@ def _settings(settings: Settings, database_url: str, broker_url: str) -> Setting
 
 @contextmanager
 def _api(settings: Settings) -> Iterator[Api]:
-    app = create_app(settings, queue=CeleryStageQueue(settings))
+    app = create_app(settings, queue=CeleryQueue(settings))
     api = Api(TestClient(app), app, settings, None)  # type: ignore[arg-type]
     with session_scope(settings.database_url) as session:
         for role in Role:
@@ -158,7 +158,7 @@ def test_a_sigkilled_training_worker_s_stage_is_finished_by_the_other_one_once(
         _start(api, "arm", tmp_path)
         _training(settings, "arm", tmp_path)
         with session_scope(settings.database_url) as session:
-            owner = session.scalars(select(PolicyLease.owner)).one()
+            owner = session.scalars(select(Lease.owner).where(Lease.name.startswith("policy:"))).one()
         trainer = next(w for w in workers if f":{w.pid}:" in owner)
         os.killpg(trainer.pid, signal.SIGKILL)
         trainer.wait()

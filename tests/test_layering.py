@@ -83,3 +83,59 @@ def test_the_reader_sees_imports_inside_functions(tmp_path: Path) -> None:
         "import os\n\n\ndef f():\n    from worker.app import app\n    import service.core, json\n"
     )
     assert imported_packages(source) == {"os": 1, "worker": 5, "service": 6, "json": 6}
+
+
+# Outside the registry, what would be a query of its own: SQLAlchemy's statement builders, and a
+# session asked directly. Routes, the worker, the dashboard and the command call service.registry.
+QUERY_BUILDERS = {"select", "update", "delete", "insert", "func", "text", "and_", "or_", "exists"}
+SESSION_QUERIES = {"execute", "scalars", "scalar", "query", "get"}
+QUERY_FREE = ("service", "worker", "clare_cli", "benchmarks")
+
+
+def queries(path: Path) -> list[str]:
+    """Where ``path`` builds a SQL statement or asks a session itself: ``select(...)`` and its kin
+    (imported from sqlalchemy, or called by name), ``session.execute(...)``, ``session.get(...)``."""
+    found = []
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.ImportFrom) and (node.module or "").split(".")[0] == "sqlalchemy":
+            found += [f"{node.lineno}: imports {a.name}" for a in node.names if a.name in QUERY_BUILDERS]
+        elif isinstance(node, ast.Call):
+            called = node.func
+            if isinstance(called, ast.Name) and called.id in QUERY_BUILDERS:
+                found.append(f"{node.lineno}: {called.id}(")
+            elif isinstance(called, ast.Attribute):
+                owner = called.value
+                name = owner.id if isinstance(owner, ast.Name) else getattr(owner, "attr", "")
+                if called.attr in QUERY_BUILDERS and name == "sqlalchemy":
+                    found.append(f"{node.lineno}: sqlalchemy.{called.attr}(")
+                elif called.attr in SESSION_QUERIES and "session" in name.lower():
+                    found.append(f"{node.lineno}: {name}.{called.attr}(")
+    return found
+
+
+def test_only_the_registry_queries_the_database() -> None:
+    """One home per aggregate (service.registry.policies, .datasets, .stages, .modules, .jobs, ...):
+    nothing outside service/registry/ writes a query of its own."""
+    registry = ROOT / "service" / "registry"
+    offences = [
+        f"{path.relative_to(ROOT)}:{where}"
+        for package in QUERY_FREE
+        for path in sorted((ROOT / package).rglob("*.py"))
+        if not path.is_relative_to(registry)
+        for where in queries(path)
+    ]
+    assert offences == []
+
+
+def test_the_query_reader_sees_builders_and_sessions(tmp_path: Path) -> None:
+    source = tmp_path / "route.py"
+    source.write_text(
+        "from sqlalchemy import select\n\n\ndef f(session, sa):\n"
+        "    session.scalars(select(X))\n    sa.session.get(X, 1)\n    session.add(X())\n"
+    )
+    assert sorted(queries(source)) == [
+        "1: imports select",
+        "5: select(",
+        "5: session.scalars(",
+        "6: session.get(",
+    ]

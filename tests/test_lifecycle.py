@@ -10,9 +10,9 @@ from sqlalchemy import CheckConstraint, select
 from sqlalchemy.orm import Session
 
 from clare_client.protocol import FINAL, LIVE, PENDING, StageStatus
-from service.registry import lifecycle
-from service.registry.lifecycle import StageProgress
+from service.registry import stages
 from service.registry.models import Stage
+from service.registry.transitions import Progress
 from tests.test_registry import policy_with_dataset
 
 PROGRESS_KEYS = {"phase", "step", "total", "loss", "eta_s"}
@@ -24,7 +24,7 @@ def _policy(session: Session, name: str = "arm") -> tuple[int, int]:
 
 
 def _stage(session: Session, policy_id: int, dataset_id: int, index: int, status: StageStatus) -> int:
-    stage = lifecycle.create(
+    stage = stages.create(
         session, policy_id=policy_id, index=index, dataset_id=dataset_id, hyperparameters={}
     )
     session.flush()
@@ -49,45 +49,45 @@ def test_the_enum_is_what_the_table_admits() -> None:
 
 
 def test_progress_has_one_shape_and_never_stores_a_loss_json_cannot_hold() -> None:
-    assert StageProgress("loading").to_dict() == {
+    assert Progress("loading").to_dict() == {
         "phase": "loading",
         "step": 0,
         "total": 0,
         "loss": None,
         "eta_s": None,
     }
-    measured = StageProgress("adapters", 3, 10, 0.25, 12.3456).to_dict()
+    measured = Progress("adapters", 3, 10, 0.25, 12.3456).to_dict()
     assert measured == {"phase": "adapters", "step": 3, "total": 10, "loss": 0.25, "eta_s": 12.35}
     for bad in (float("nan"), float("inf"), float("-inf")):
-        assert StageProgress("adapters", 1, 2, bad).to_dict()["loss"] is None
-    assert StageProgress.from_dict(measured, "running") == StageProgress("adapters", 3, 10, 0.25, 12.35)
-    assert StageProgress.from_dict({}, "failed") == StageProgress("failed")
-    assert StageProgress.from_dict(None, "queued") == StageProgress("queued")
+        assert Progress("adapters", 1, 2, bad).to_dict()["loss"] is None
+    assert Progress.from_dict(measured, "running") == Progress("adapters", 3, 10, 0.25, 12.35)
+    assert Progress.from_dict({}, "failed") == Progress("failed")
+    assert Progress.from_dict(None, "queued") == Progress("queued")
 
 
 def test_a_stage_runs_from_queued_to_ready_and_then_nothing_moves_it(session: Session) -> None:
     policy_id, dataset_id = _policy(session)
     stage_id = _stage(session, policy_id, dataset_id, 1, StageStatus.QUEUED)
     created = _row(session, stage_id)
-    assert (created.status, created.progress) == ("queued", StageProgress("queued").to_dict())
-    assert lifecycle.next_pending(session, policy_id) == stage_id
-    assert lifecycle.queued_count(session) == 1
-    assert lifecycle.publish(session, stage_id, record={}, timings={}, artifact_key="k", loss=0.1) is False
+    assert (created.status, created.progress) == ("queued", Progress("queued").to_dict())
+    assert stages.next_pending(session, policy_id) == stage_id
+    assert stages.queued_count(session) == 1
+    assert stages.publish(session, stage_id, record={}, timings={}, artifact_key="k", loss=0.1) is False
 
-    assert lifecycle.claim(session, stage_id) is True
+    assert stages.claim(session, stage_id) is True
     session.commit()
     claimed = _row(session, stage_id)
     assert (claimed.status, claimed.attempts, claimed.progress["phase"]) == ("running", 1, "loading")
-    assert claimed.started_at is not None and lifecycle.queued_count(session) == 0
-    assert lifecycle.claim(session, stage_id) is True  # a lost worker's stage is claimed again
-    assert lifecycle.report_progress(session, stage_id, StageProgress("adapters", 2, 4, 0.5, 1.0))
-    assert lifecycle.keep_checkpoint(session, stage_id, "resume")
+    assert claimed.started_at is not None and stages.queued_count(session) == 0
+    assert stages.claim(session, stage_id) is True  # a lost worker's stage is claimed again
+    assert stages.report_progress(session, stage_id, Progress("adapters", 2, 4, 0.5, 1.0))
+    assert stages.keep_checkpoint(session, stage_id, "resume")
     session.commit()
     running = _row(session, stage_id)
     assert running.attempts == 2 and running.resume_artifact == "resume"
     assert running.progress == {"phase": "adapters", "step": 2, "total": 4, "loss": 0.5, "eta_s": 1.0}
 
-    published = lifecycle.publish(
+    published = stages.publish(
         session, stage_id, record={"layers": []}, timings={"load": 1.0}, artifact_key="k", loss=float("nan")
     )
     assert published is True
@@ -100,18 +100,18 @@ def test_a_stage_runs_from_queued_to_ready_and_then_nothing_moves_it(session: Se
         None,
     )
     assert ready.progress == {"phase": "ready", "step": 1, "total": 1, "loss": None, "eta_s": 0.0}
-    assert ready.finished_at is not None and lifecycle.status_of(session, stage_id) == StageStatus.READY
-    assert lifecycle.ready_artifacts(session, policy_id, 1) == ["k"]
+    assert ready.finished_at is not None and stages.status_of(session, stage_id) == StageStatus.READY
+    assert stages.ready_artifacts(session, policy_id, 1) == ["k"]
     for move in (
-        lambda: lifecycle.claim(session, stage_id),
-        lambda: lifecycle.cancel(session, stage_id, "too late"),
-        lambda: lifecycle.fail(session, stage_id, "too late"),
-        lambda: lifecycle.report_progress(session, stage_id, StageProgress("adapters")),
-        lambda: lifecycle.keep_checkpoint(session, stage_id, "other"),
+        lambda: stages.claim(session, stage_id),
+        lambda: stages.cancel(session, stage_id, "too late"),
+        lambda: stages.fail(session, stage_id, "too late"),
+        lambda: stages.report_progress(session, stage_id, Progress("adapters")),
+        lambda: stages.keep_checkpoint(session, stage_id, "other"),
     ):
         assert move() is False
     session.commit()
-    assert _row(session, stage_id).status == "ready" and lifecycle.next_pending(session, policy_id) is None
+    assert _row(session, stage_id).status == "ready" and stages.next_pending(session, policy_id) is None
 
 
 @pytest.mark.parametrize("first", [StageStatus.QUEUED, StageStatus.RUNNING])
@@ -119,30 +119,30 @@ def test_cancel_and_fail_end_a_pending_stage_once(session: Session, first: Stage
     policy_id, dataset_id = _policy(session)
     cancelled = _stage(session, policy_id, dataset_id, 1, first)
     failed = _stage(session, policy_id, dataset_id, 2, first)
-    assert lifecycle.cancel(session, cancelled, "cancelled by op") is True
-    assert lifecycle.fail(session, failed, "ValueError: bad") is True
+    assert stages.cancel(session, cancelled, "cancelled by op") is True
+    assert stages.fail(session, failed, "ValueError: bad") is True
     session.commit()
     for stage_id, status, error in (
         (cancelled, "cancelled", "cancelled by op"),
         (failed, "failed", "ValueError: bad"),
     ):
         row = _row(session, stage_id)
-        assert (row.status, row.error, row.progress) == (status, error, StageProgress(status).to_dict())
+        assert (row.status, row.error, row.progress) == (status, error, Progress(status).to_dict())
         assert row.finished_at is not None
-        assert lifecycle.cancel(session, stage_id, "again") is False
-        assert lifecycle.fail(session, stage_id, "again") is False
-        assert lifecycle.report_progress(session, stage_id, StageProgress("adapters")) is False
+        assert stages.cancel(session, stage_id, "again") is False
+        assert stages.fail(session, stage_id, "again") is False
+        assert stages.report_progress(session, stage_id, Progress("adapters")) is False
     session.commit()
     assert _row(session, cancelled).error == "cancelled by op"
 
 
 def test_released_numbers_go_to_the_next_stage_and_say_what_they_were(session: Session) -> None:
     policy_id, dataset_id = _policy(session)
-    assert lifecycle.release_numbers(session, policy_id) == (0, [])
+    assert stages.release_numbers(session, policy_id) == (0, [])
     _stage(session, policy_id, dataset_id, 1, StageStatus.READY)
     _stage(session, policy_id, dataset_id, 2, StageStatus.FAILED)
     _stage(session, policy_id, dataset_id, 3, StageStatus.CANCELLED)
-    live, superseded = lifecycle.release_numbers(session, policy_id)
+    live, superseded = stages.release_numbers(session, policy_id)
     session.commit()
     assert live == 1
     assert [(s.index, s.status, s.dataset_id) for s in superseded] == [
@@ -152,11 +152,11 @@ def test_released_numbers_go_to_the_next_stage_and_say_what_they_were(session: S
     assert session.scalars(select(Stage.index).where(Stage.policy_id == policy_id)).all() == [1]
     _stage(session, policy_id, dataset_id, 2, StageStatus.QUEUED)
     _stage(session, policy_id, dataset_id, 3, StageStatus.FAILED)
-    assert lifecycle.release_numbers(session, policy_id)[0] == 2  # a queued stage keeps its number
+    assert stages.release_numbers(session, policy_id)[0] == 2  # a queued stage keeps its number
     session.commit()
     pending = session.scalars(select(Stage).where(Stage.index == 2)).one()
     with pytest.raises(ValueError, match="only failed or cancelled"):
-        lifecycle.supersede(session, pending)
+        stages.supersede(session, pending)
 
 
 def test_recovery_finds_the_lowest_pending_stage_of_each_policy(session: Session) -> None:
@@ -167,4 +167,4 @@ def test_recovery_finds_the_lowest_pending_stage_of_each_policy(session: Session
     _stage(session, first, dataset_a, 3, StageStatus.QUEUED)
     _stage(session, other, dataset_b, 1, StageStatus.FAILED)
     lowest_b = _stage(session, other, dataset_b, 2, StageStatus.QUEUED)
-    assert lifecycle.lowest_pending(session) == [lowest_a, lowest_b]
+    assert stages.lowest_pending(session) == [lowest_a, lowest_b]

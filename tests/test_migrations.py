@@ -12,7 +12,7 @@ from service.registry import (
     migrate,
     models,  # noqa: F401
 )
-from service.registry.base import Base
+from service.registry.models import Base
 
 
 def _round_trip(url: str) -> None:

@@ -101,7 +101,7 @@ def test_every_error_code_raised_is_in_the_catalogue() -> None:
 def test_typed_records_msgpack_and_multipart_examples(spec: dict[str, Any]) -> None:
     schemas = spec["components"]["schemas"]
     stage = schemas["StageOut"]["properties"]
-    assert stage["progress"] == {"$ref": "#/components/schemas/StageProgressOut"}
+    assert stage["progress"] == {"$ref": "#/components/schemas/ProgressOut"}
     assert {"$ref": "#/components/schemas/StageRecordOut"} in stage["record"]["anyOf"]
     assert schemas["StageRecordOut"]["properties"]["layers"]["items"] == {
         "$ref": "#/components/schemas/LayerRecordOut"
@@ -190,7 +190,7 @@ def test_a_generated_client_drives_import_upload_stage_act_and_an_error(
         body=models.StageCreate(dataset_id=dataset.id, hyperparameters=hyperparameters),
     )
     assert isinstance(stage, models.StageOut) and stage.status == "queued"
-    assert isinstance(stage.progress, models.StageProgressOut)
+    assert isinstance(stage.progress, models.ProgressOut)
     assert run_stage_job(stage.id, api.settings, store=api.store).finished == {stage.id: "ready"}
     ready = ops["get_stage"].sync(policy="gen", n=stage.index, client=client)
     assert isinstance(ready.record, models.StageRecordOut) and ready.record.stage == 1

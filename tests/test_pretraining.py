@@ -4,6 +4,7 @@ worker from uploaded datasets with progress, then a policy at version 0 that lea
 from __future__ import annotations
 
 import tarfile
+import time
 from pathlib import Path
 
 import pytest
@@ -11,13 +12,14 @@ from sqlalchemy import select, update
 
 from clare.data import FeatureSchema
 from clare.policy.training import Trainer
-from service.registry.models import Job, Policy
+from service.registry import jobs, leases
+from service.registry.jobs import JobKind
+from service.registry.models import Job, Lease, Policy
 from service.registry.session import session_scope
 from tests.pretraining_support import ENV, new_robot_dataset
 from tests.test_service_support import TINY, Api, api_fixture  # noqa: F401  (fixture)
-from worker import pretraining
 from worker.pretraining import run_dir_of, run_pretraining_job
-from worker.recovery import orphaned_pretraining
+from worker.recovery import orphaned_jobs
 
 FORM = {"name": "arm-7", "preset": "tiny", "steps": "6", "batch_size": "8", "checkpoint_every": "3"}
 FORM_TINY = {**FORM, "overrides": __import__("json").dumps(TINY)}
@@ -46,7 +48,7 @@ def _start(api: Api, paths: list[Path], role: str = "admin", **form: str) -> obj
 
 
 def test_a_pretraining_job_makes_a_new_policy_that_learns(
-    api: Api, archives: list[Path], tmp_path: Path
+    api: Api, archives: list[Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     response = _start(api, archives, state_keys=f"observation.state,{ENV}")
     assert response.status_code == 202, response.text
@@ -57,23 +59,25 @@ def test_a_pretraining_job_makes_a_new_policy_that_learns(
     assert [d["ignored_features"] for d in job["datasets"]] == [
         {"observation.images.front": "a camera the policy does not use"}
     ] * 2
-    assert api.queue.pretraining == [job["job_id"]]
+    assert api.queue.jobs == [(JobKind.PRETRAINING, job["job_id"])]
     assert api.request("GET", "/v1/policies/arm-7", role="viewer").status_code == 404
 
     seen: list[tuple[str, int, int]] = []
-    real_report = pretraining._report
-    pretraining.PROGRESS_EVERY_S, saved = 0.0, pretraining.PROGRESS_EVERY_S
+    real_report, real_step = jobs.report_progress, Trainer.train_step
 
-    def record(sessions, job_id, phase, step, total, loss, eta):  # type: ignore[no-untyped-def]
-        seen.append((phase, step, total))
-        real_report(sessions, job_id, phase, step, total, loss, eta)
+    def record(session, job_id, progress):  # type: ignore[no-untyped-def]
+        seen.append((progress.phase, progress.step, progress.total))
+        return real_report(session, job_id, progress)
 
-    pretraining._report = record
-    try:
-        assert run_pretraining_job(job["job_id"], api.settings, store=api.store) == "arm-7"
-    finally:
-        pretraining._report, pretraining.PROGRESS_EVERY_S = real_report, saved
-    assert ("pretrain", 6, 6) in seen and seen[0][0] == "loading"
+    def slow_step(self: Trainer) -> float:
+        time.sleep(0.05)  # long enough for the monitor to write a step of it
+        return real_step(self)
+
+    monkeypatch.setattr(jobs, "report_progress", record)
+    monkeypatch.setattr(Trainer, "train_step", slow_step)
+    name = run_pretraining_job(job["job_id"], api.settings, store=api.store, progress_interval_s=0.01)
+    assert name == "arm-7"
+    assert seen[0][0] == "loading" and any(phase == "pretrain" and total == 6 for phase, _, total in seen)
     done = api.request("GET", f"/v1/pretraining/{job['job_id']}", role="viewer").json()
     assert done["status"] == "done" and done["finished_at"] and done["progress"]["phase"] == "done"
     assert not run_dir_of(api.settings, job["job_id"]).exists()
@@ -137,11 +141,11 @@ def test_a_pretraining_job_whose_worker_died_resumes_from_its_checkpoint(
     monkeypatch.setattr(Trainer, "train_step", real_step)
     # While the dead worker's lease lasts, a second delivery is refused and the sweep leaves it alone.
     assert run_pretraining_job(job_id, api.settings, store=api.store) is None
-    assert orphaned_pretraining(api.settings) == []
+    assert orphaned_jobs(api.settings) == []
     with session_scope(api.settings.database_url) as session:
-        session.execute(update(Job).where(Job.id == job_id).values(lease_expires_at=0.0))
+        session.execute(update(Lease).where(Lease.name == leases.job_lease(job_id)).values(expires_at=0.0))
         session.commit()
-    assert orphaned_pretraining(api.settings) == [job_id]
+    assert orphaned_jobs(api.settings) == [(JobKind.PRETRAINING, job_id)]
     resumed: list[int] = []
     real_resume = Trainer.resume.__func__  # type: ignore[attr-defined]
 
@@ -184,13 +188,13 @@ def test_a_worker_that_lost_its_lease_stops_and_records_nothing(
     def taken_over(self: Trainer) -> float:
         if self.step == 2:  # another worker claimed the job meanwhile
             with session_scope(api.settings.database_url) as session:
-                session.execute(update(Job).where(Job.id == job_id).values(owner="elsewhere"))
+                mine = update(Lease).where(Lease.name == leases.job_lease(job_id))
+                session.execute(mine.values(owner="elsewhere"))
                 session.commit()
         return real_step(self)
 
     monkeypatch.setattr(Trainer, "train_step", taken_over)
-    monkeypatch.setattr(pretraining, "PROGRESS_EVERY_S", 0.0)
-    assert run_pretraining_job(job_id, api.settings, store=api.store) is None
+    assert run_pretraining_job(job_id, api.settings, store=api.store, progress_interval_s=0.01) is None
     job = api.request("GET", f"/v1/pretraining/{job_id}", role="viewer").json()
     assert job["status"] == "running" and job["error"] is None
     assert api.request("GET", "/v1/policies/arm-7", role="viewer").status_code == 404

@@ -309,7 +309,7 @@ def test_a_stage_that_cannot_be_queued_is_not_recorded(api: Api, tmp_path: Path)
     def broken(stage_id: int) -> None:
         raise ConnectionError("broker down")
 
-    api.app.state.services.queue.enqueue = broken
+    api.app.state.services.queue.send_stage = broken
     response = api.request(
         "POST", "/v1/policies/arm/stages", role="operator", json={"dataset_id": dataset_id}
     )

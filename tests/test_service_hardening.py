@@ -177,13 +177,13 @@ def _stage_request(api: Api, dataset_id: int) -> Any:
 def test_a_stage_request_that_loses_the_race_for_its_number_takes_the_next(
     api: Api, tmp_path: Any, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from service.registry import lifecycle
+    from service.registry import stages
     from tests.test_worker_support import upload_task
 
     api.create_policy("arm", STATE_SCHEMA)
     dataset = upload_task(api, "arm", "push", 0, tmp_path)
     assert _stage_request(api, dataset).json()["index"] == 1
-    real = lifecycle.release_numbers
+    real = stages.release_numbers
     stale = [True]
 
     def racing(session: Any, policy_id: int) -> Any:
@@ -192,7 +192,7 @@ def test_a_stage_request_that_loses_the_race_for_its_number_takes_the_next(
             return last - 1, superseded  # read before the concurrent request's stage 1 committed
         return last, superseded
 
-    monkeypatch.setattr(lifecycle, "release_numbers", racing)
+    monkeypatch.setattr(stages, "release_numbers", racing)
     second = _stage_request(api, dataset)
     assert second.status_code == 202 and second.json()["index"] == 2
 

@@ -27,7 +27,7 @@ from clare_client.protocol import Role
 from service.app import create_app
 from service.core.config import Settings
 from service.core.security import create_api_key
-from service.jobs import InProcessStageQueue
+from service.jobs.queue import InProcessQueue
 from service.registry import migrate
 from service.registry.session import session_scope
 
@@ -50,7 +50,7 @@ class Api:
     client: TestClient
     app: FastAPI
     settings: Settings
-    queue: InProcessStageQueue
+    queue: InProcessQueue
     keys: dict[str, str] = field(default_factory=dict)
 
     def auth(self, role: str) -> dict[str, str]:
@@ -108,7 +108,7 @@ def _migrated_sqlite(url: str) -> bool:
 
 
 def make_api(settings: Settings) -> Iterator[Api]:
-    queue = InProcessStageQueue()
+    queue = InProcessQueue()
     app = create_app(settings, queue=queue, migrate_db=not _migrated_sqlite(settings.database_url))
     api = Api(TestClient(app), app, settings, queue)
     with session_scope(settings.database_url) as session:

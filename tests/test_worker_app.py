@@ -86,13 +86,13 @@ def test_an_unreachable_broker_fails_the_hand_off_fast_and_leaves_no_stage(
     from fastapi.testclient import TestClient
 
     from service.app import create_app
-    from service.celery_queue import CeleryStageQueue
+    from service.jobs.queue import CeleryQueue
     from service.registry.models import Stage
     from service.registry.session import session_scope
     from tests.test_service_support import STATE_SCHEMA, TINY, episodes, hdf5_file
 
     dead = settings.model_copy(update={"broker_url": "redis://127.0.0.1:1/0", "dev_no_auth": True})
-    with TestClient(create_app(dead, queue=CeleryStageQueue(dead))) as client:
+    with TestClient(create_app(dead, queue=CeleryQueue(dead))) as client:
         body = {"name": "arm", "feature_schema": STATE_SCHEMA.to_dict(), "preset": "tiny", "overrides": TINY}
         assert client.post("/v1/policies", json=body).status_code == 201
         with hdf5_file(episodes(STATE_SCHEMA), tmp_path).open("rb") as handle:

@@ -14,9 +14,9 @@ from sqlalchemy import select
 
 from clare_client.protocol import Role
 from service.app import create_app
-from service.celery_queue import CeleryStageQueue
 from service.core.config import Settings
 from service.core.security import create_api_key
+from service.jobs.queue import CeleryQueue
 from service.registry.models import Stage
 from service.registry.session import session_scope
 from tests.test_service_support import Api
@@ -38,7 +38,7 @@ LONG_STAGE_STEPS = 800  # a few seconds of training: long enough to act (and to 
 
 def _celery_api(settings: Settings) -> Iterator[Api]:
     """The app handing stages to Celery, as `clare serve` runs it."""
-    queue = CeleryStageQueue(settings)
+    queue = CeleryQueue(settings)
     app = create_app(settings, queue=queue)
     api = Api(TestClient(app), app, settings, queue)  # type: ignore[arg-type]
     with session_scope(settings.database_url) as session:

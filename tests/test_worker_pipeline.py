@@ -10,7 +10,9 @@ from pathlib import Path
 import pytest
 from sqlalchemy import event, func, select, update
 
-from service.registry.models import Adapter, AuditEntry, Discriminator, Evaluation, Policy, PolicyLease, Stage
+from service.registry import leases, stages
+from service.registry.jobs import JobKind
+from service.registry.models import Adapter, AuditEntry, Discriminator, Evaluation, Job, Lease, Policy, Stage
 from service.registry.session import engine_for, session_factory, session_scope
 from tests.test_service_support import (
     Api,
@@ -24,8 +26,8 @@ from tests.test_worker_support import (
     upload_task,
     wait_for,
 )
-from worker.lease import PolicyLeases
-from worker.monitor import StageMonitor
+from worker.lease import Lease as Holder
+from worker.monitor import JobMonitor
 from worker.pipeline import run_stage_job
 from worker.recovery import pending_stages
 
@@ -70,7 +72,7 @@ def test_one_job_learns_every_queued_stage_in_order_and_publishes_rows_that_matc
         assert run_stage_job(stage_id, api.settings, store=api.store).finished == {}
     assert (_count(api, Adapter), _count(api, Discriminator)) == counts
     with session_scope(api.settings.database_url) as session:
-        assert session.get(PolicyLease, 1).owner is None  # released
+        assert session.get(Lease, leases.policy_lease(1)).owner is None  # released
 
 
 def test_progress_is_written_at_a_bounded_rate_and_cancel_stops_training(api: Api, tmp_path: Path) -> None:
@@ -147,9 +149,10 @@ def _orphan(api: Api, stage_id: int, attempts: int, owner: str, expires_in: floa
         stage = session.get(Stage, stage_id)
         stage.status, stage.attempts = "running", attempts
         stage.progress = {"phase": "adapters", "step": 7, "total": 12, "loss": 1.0, "eta_s": 3.0}
-        session.merge(
-            PolicyLease(policy_id=stage.policy_id, owner=owner, expires_at=time.time() + expires_in)
+        lease = Lease(
+            name=leases.policy_lease(stage.policy_id), owner=owner, expires_at=time.time() + expires_in
         )
+        session.merge(lease)
 
 
 def test_a_stage_whose_worker_died_restarts_cleanly_once_its_lease_lapses(api: Api, tmp_path: Path) -> None:
@@ -202,8 +205,8 @@ def test_a_failing_stage_is_marked_failed_and_the_previous_version_keeps_serving
 def test_only_one_worker_holds_a_policy(api: Api) -> None:
     api.create_policy("arm")
     sessions = session_factory(api.settings.database_url)
-    a = PolicyLeases(sessions, 1, "a", ttl_s=0.5)
-    b = PolicyLeases(sessions, 1, "b", ttl_s=0.5)
+    a = Holder(sessions, leases.policy_lease(1), ttl_s=0.5, owner="a")
+    b = Holder(sessions, leases.policy_lease(1), ttl_s=0.5, owner="b")
     assert a.acquire() and not b.acquire() and a.acquire()  # re-entrant for its owner
     assert a.renew() and not b.renew()
     time.sleep(0.6)
@@ -211,7 +214,7 @@ def test_only_one_worker_holds_a_policy(api: Api) -> None:
     b.release()
     assert b.state().owner is None and a.acquire()
     with pytest.raises(ValueError, match="ttl"):
-        PolicyLeases(sessions, 1, "c", ttl_s=0)
+        Holder(sessions, leases.policy_lease(1), ttl_s=0)
 
 
 def test_monitor_reports_a_lost_lease_and_a_cancelled_stage(api: Api, tmp_path: Path) -> None:
@@ -220,20 +223,24 @@ def test_monitor_reports_a_lost_lease_and_a_cancelled_stage(api: Api, tmp_path: 
     sessions = session_factory(api.settings.database_url)
     with session_scope(api.settings.database_url) as session:
         session.execute(update(Stage).values(status="running"))
-    leases = PolicyLeases(sessions, 1, "me", ttl_s=0.3)
-    assert leases.acquire()
-    with StageMonitor(sessions, stage_id, leases, interval_s=0.05) as monitor:
+    held = Holder(sessions, leases.policy_lease(1), ttl_s=0.3, owner="me")
+    assert held.acquire()
+
+    def report(session, progress):  # type: ignore[no-untyped-def]
+        return stages.report_progress(session, stage_id, progress)
+
+    with JobMonitor(sessions, f"stage {stage_id}", report, held, interval_s=0.05) as monitor:
         monitor.progress("adapters", 1, 10, 0.5)
         wait_for(lambda: stage_row(api, "arm", 1)["progress"]["step"] == 1, 5, "the progress write")
         with session_scope(api.settings.database_url) as session:
-            session.execute(update(PolicyLease).values(owner="thief", expires_at=time.time() + 60))
+            session.execute(update(Lease).values(owner="thief", expires_at=time.time() + 60))
         wait_for(monitor.lost.is_set, 5, "the lost lease")
         with pytest.raises(Exception, match="lease passed to another worker"):
             monitor.progress("adapters", 2, 10, 0.5)
     with session_scope(api.settings.database_url) as session:
         session.execute(update(Stage).values(status="cancelled"))
-        session.execute(update(PolicyLease).values(owner="me"))
-    with StageMonitor(sessions, stage_id, leases, interval_s=0.05) as monitor:
+        session.execute(update(Lease).values(owner="me"))
+    with JobMonitor(sessions, f"stage {stage_id}", report, held, interval_s=0.05) as monitor:
         wait_for(monitor.cancelled.is_set, 5, "the cancellation")
         with pytest.raises(Exception, match="was cancelled"):
             monitor.progress("discriminators", 1, 10, float("nan"))
@@ -277,18 +284,25 @@ def test_evaluation_jobs_store_success_rates_of_every_learned_task(api: Api, tmp
     body = response.json()
     assert body["version"] == 2
     assert body["tasks"] == [{"task_index": 1, "task": "reach"}, {"task_index": 2, "task": "button-press"}]
-    (request,) = api.queue.evaluations
-    assert (request.version, request.rollouts, request.max_steps) == (2, 2, 12)
+    assert api.queue.jobs == [(JobKind.EVALUATION, body["job_id"])]
+    with session_scope(api.settings.database_url) as session:
+        params = session.get(Job, body["job_id"]).params
+    assert (params["version"], params["rollouts"], params["max_steps"]) == (2, 2, 12)
     job = f"/v1/policies/sawyer/evaluations/jobs/{body['job_id']}"
-    assert body["status"] == "queued" and request.job_id == body["job_id"]
+    assert body["status"] == "queued"
     assert api.request("GET", job, role="viewer").json()["status"] == "queued"
-    rates = run_evaluation_job(request, api.settings, store=api.store)
+    rates = run_evaluation_job(body["job_id"], api.settings, store=api.store)
+    assert rates is not None
     assert set(rates) == {1, 2} and all(0.0 <= r <= 1.0 for r in rates.values())
     followed = api.request("GET", job, role="viewer").json()
     assert followed["status"] == "done" and followed["version"] == 2 and followed["finished_at"]
     assert followed["success_rates"] == {str(n): rate for n, rate in rates.items()}
     assert api.request("GET", "/v1/policies/sawyer/evaluations/jobs/999", role="viewer").status_code == 404
-    run_evaluation_job(request, api.settings, store=api.store)  # a re-run replaces, never duplicates
+    assert run_evaluation_job(body["job_id"], api.settings, store=api.store) is None  # done: not again
+    again = api.request(
+        "POST", "/v1/policies/sawyer/evaluations", role="operator", json={"rollouts": 2, "max_steps": 12}
+    )
+    run_evaluation_job(again.json()["job_id"], api.settings, store=api.store)  # replaces, never duplicates
     listed = api.request("GET", "/v1/policies/sawyer/evaluations", role="viewer").json()
     assert [(e["task"], e["task_index"], e["stage_index"], e["rollouts"]) for e in listed] == [
         ("reach", 1, 2, 2),
@@ -323,7 +337,7 @@ def test_evaluations_reject_tasks_and_policies_the_simulator_does_not_have(api: 
     assert "fold the laundry" in message and "accepted" in message and "hammer" in message
     response = api.request("POST", "/v1/policies/sawyer/evaluations", role="robot", json={})
     assert response.status_code == 403
-    assert api.queue.evaluations == []
+    assert api.queue.jobs == []
 
 
 def test_sim_task_names_accept_names_ids_and_instructions_in_any_case() -> None:
@@ -338,14 +352,14 @@ def test_sim_task_names_accept_names_ids_and_instructions_in_any_case() -> None:
 
 
 def test_a_failed_evaluation_job_says_why(api: Api, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from service.jobs import EvaluationRequest
     from service.registry import jobs
-    from service.registry.jobs import JobKind
     from worker import evaluation
 
     api.create_policy("arm")
     with session_scope(api.settings.database_url) as session:
-        job = jobs.create(session, JobKind.EVALUATION, {"version": 1}, policy_id=1)
+        job = jobs.create(
+            session, JobKind.EVALUATION, {"version": 1, "rollouts": 1, "max_steps": 1}, policy_id=1
+        )
         session.commit()
         job_id = job.id
 
@@ -354,9 +368,7 @@ def test_a_failed_evaluation_job_says_why(api: Api, tmp_path: Path, monkeypatch:
 
     monkeypatch.setattr(evaluation, "_evaluate", broken)
     with pytest.raises(RuntimeError):
-        evaluation.run_evaluation_job(
-            EvaluationRequest(1, 1, 1, 1, job_id=job_id), api.settings, store=api.store
-        )
+        evaluation.run_evaluation_job(job_id, api.settings, store=api.store)
     followed = api.request("GET", f"/v1/policies/arm/evaluations/jobs/{job_id}", role="viewer").json()
     assert followed["status"] == "failed" and "the simulator crashed" in followed["error"]
     from clare_client import ClareClient

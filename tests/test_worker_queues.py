@@ -18,16 +18,16 @@ from typer.testing import CliRunner
 
 from clare_cli import app as cli
 from clare_cli.worker import celery_arguments, parse_queues
-from service.celery_queue import (
+from service.core.config import Settings
+from service.jobs.queue import (
     EVALUATE_TASK,
     JOB_QUEUES,
     PRETRAIN_TASK,
     RUN_STAGE_TASK,
     TASK_QUEUES,
-    CeleryStageQueue,
+    CeleryQueue,
 )
-from service.core.config import Settings
-from service.jobs import EvaluationRequest
+from service.registry.jobs import JobKind
 from tests.test_worker_support import stop_worker, wait_for, worker_env
 from worker.app import make_celery
 from worker.device import DeviceUnavailable, resolve_device
@@ -36,18 +36,20 @@ from worker.device import DeviceUnavailable, resolve_device
 def test_each_kind_of_job_is_sent_to_its_own_queue(
     settings: Settings, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    queue = CeleryStageQueue(settings)
-    sent: list[tuple[str, str]] = []
+    queue = CeleryQueue(settings)
+    sent: list[tuple[str, list[int], str]] = []
     monkeypatch.setattr(
-        queue.client, "send_task", lambda name, **options: sent.append((name, options["queue"]))
+        queue.client,
+        "send_task",
+        lambda name, **options: sent.append((name, options["args"], options["queue"])),
     )
-    queue.enqueue(7)
-    queue.enqueue_evaluation(EvaluationRequest(policy_id=1, version=1, rollouts=1, max_steps=1, seed=0))
-    queue.enqueue_pretraining(3)
+    queue.send_stage(7)
+    queue.send_job(JobKind.EVALUATION, 1)
+    queue.send_job(JobKind.PRETRAINING, 3)
     assert sent == [
-        (RUN_STAGE_TASK, "stages"),
-        (EVALUATE_TASK, "evaluations"),
-        (PRETRAIN_TASK, "pretraining"),
+        (RUN_STAGE_TASK, [7], "stages"),
+        (EVALUATE_TASK, [1], "evaluations"),
+        (PRETRAIN_TASK, [3], "pretraining"),
     ]
     assert set(TASK_QUEUES.values()) == set(JOB_QUEUES)
 
@@ -153,8 +155,8 @@ def test_a_worker_consumes_only_the_queues_it_is_given(
         start_new_session=True,
     )
     broker = redis.Redis.from_url(redis_url)
-    queue = CeleryStageQueue(routed)
-    stage_id = 10_000_000 + os.getpid()  # no such stage: nothing may ever run it
+    queue = CeleryQueue(routed)
+    stage_id = 10_000_000 + os.getpid()  # no such stage or job: nothing may ever run it
     try:
         control = make_celery(routed).control
         wait_for(
@@ -163,11 +165,9 @@ def test_a_worker_consumes_only_the_queues_it_is_given(
             "the worker to answer",
             log,
         )
-        queue.enqueue(stage_id)
-        queue.enqueue_evaluation(
-            EvaluationRequest(policy_id=stage_id, version=1, rollouts=1, max_steps=1, seed=0)
-        )
-        # Run to the end (it finds no such policy), so stopping the worker gives nothing back.
+        queue.send_stage(stage_id)
+        queue.send_job(JobKind.EVALUATION, stage_id)
+        # Run to the end (it finds no such job), so stopping the worker gives nothing back.
         done = re.compile(r"Task clare\.evaluate\[[0-9a-f-]+\] (succeeded|failed|raised)")
         wait_for(lambda: done.search(log.read_text()), 120, "the evaluation to run", log)
         assert "Task clare.run_stage[" not in log.read_text()
@@ -183,8 +183,8 @@ def test_a_worker_consumes_only_the_queues_it_is_given(
 
 def _ours(message: bytes, marker: int) -> bool:
     """Whether a Celery message, as kombu's Redis transport stores it, carries ``marker`` as its
-    positional argument or its ``policy_id``."""
+    positional argument."""
     import base64
 
-    args, kwargs, _ = json.loads(base64.b64decode(json.loads(message)["body"]))
-    return args == [marker] or kwargs.get("policy_id") == marker
+    args, _, _ = json.loads(base64.b64decode(json.loads(message)["body"]))
+    return args == [marker]

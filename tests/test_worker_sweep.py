@@ -11,9 +11,13 @@ from sqlalchemy.exc import IntegrityError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 from clare_client.protocol import StageStatus
-from service.registry.models import PolicyLease, Stage
+from service.registry import jobs, leases
+from service.registry.jobs import JobKind
+from service.registry.models import Lease as LeaseRow
+from service.registry.models import Stage
+from service.registry.transitions import Progress
 from tests.test_lifecycle import _policy, _stage
-from worker.lease import PolicyLeases
+from worker.lease import Lease
 from worker.retry import with_registry_retry
 from worker.sweep import Sweeper, stranded_stages
 
@@ -31,7 +35,7 @@ def _sweeper(session: Session, clock: _Clock, idle: list[bool], sent: list[tuple
     return Sweeper(
         sessions,
         send_stage=lambda i: sent.append(("stage", i)),
-        send_pretraining=lambda i: sent.append(("pretraining", i)),
+        send_job=lambda kind, i: sent.append((kind, i)),
         idle=lambda: idle[0],
         resend_after_s=60.0,
         clock=clock,
@@ -45,7 +49,7 @@ def test_only_stages_no_live_lease_covers_are_stranded(session: Session) -> None
     other_policy, other_dataset = _policy(session, "other")
     ready = _stage(session, other_policy, other_dataset, 1, StageStatus.READY)
     assert ready and stranded_stages(session, 100.0) == [running]  # no lease row at all
-    session.add(PolicyLease(policy_id=policy_id, owner="w1", expires_at=200.0))
+    session.add(LeaseRow(name=leases.policy_lease(policy_id), owner="w1", expires_at=200.0))
     session.commit()
     assert stranded_stages(session, 100.0) == []  # held
     assert stranded_stages(session, 300.0) == [running]  # lapsed
@@ -78,13 +82,37 @@ def test_a_live_lease_keeps_the_sweep_away(session: Session) -> None:
     _stage(session, policy_id, dataset_id, 1, StageStatus.RUNNING)
     clock, sent = _Clock(), []
     sessions = sessionmaker(bind=session.get_bind())
-    leases = PolicyLeases(sessions, policy_id, "live-worker", ttl_s=1e9)
-    assert leases.acquire()
+    lease = Lease(sessions, leases.policy_lease(policy_id), ttl_s=1e9, owner="live-worker")
+    assert lease.acquire()
     sweeper = _sweeper(session, clock, [True], sent)
     for _ in range(3):
         sweeper.sweep()
         clock.now += 100
     assert sent == []
+
+
+def test_jobs_of_every_kind_without_a_live_lease_are_resent(session: Session) -> None:
+    policy_id, _ = _policy(session)
+    evaluation = jobs.create(session, JobKind.EVALUATION, {"version": 1}, policy_id=policy_id).id
+    pretraining = jobs.create(session, JobKind.PRETRAINING, {}).id
+    done = jobs.create(session, JobKind.EVALUATION, {"version": 1}, policy_id=policy_id).id
+    session.commit()
+    assert jobs.start(session, done) and jobs.finish(session, done, {}, Progress("done"))
+    session.commit()
+    clock, sent = _Clock(), []
+    sessions = sessionmaker(bind=session.get_bind())
+    held = Lease(sessions, leases.job_lease(pretraining), ttl_s=1e9, owner="live-worker")
+    assert held.acquire() and jobs.start(session, pretraining)
+    session.commit()
+    sweeper = _sweeper(session, clock, [True], sent)
+    sweeper.sweep()
+    clock.now += 15
+    assert sweeper.sweep() == [(JobKind.EVALUATION, evaluation)]  # the pre-training job is held
+    held.release()
+    clock.now += 15
+    assert sweeper.sweep() == []  # seen for the first time
+    clock.now += 15
+    assert sweeper.sweep() == [(JobKind.PRETRAINING, pretraining)]
 
 
 class _Flaky:
@@ -146,5 +174,5 @@ def test_a_publish_retried_after_its_commit_went_through_is_not_a_cancellation(
     stage = SimpleNamespace(id=stage_id, policy_id=policy_id, index=1)
     record = SimpleNamespace(to_dict=lambda: {}, adapter_loss=0.0)
     pipeline._publish(context, stage, record, "abc", {})  # type: ignore[arg-type]
-    with pytest.raises(pipeline.StageCancelled):
+    with pytest.raises(pipeline.Cancelled):
         pipeline._publish(context, stage, record, "another-attempt", {})  # type: ignore[arg-type]

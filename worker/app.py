@@ -2,7 +2,7 @@
 
 Embedded default: kombu's SQLite-backed transport and a database result backend, so one machine
 with no servers runs everything. Production: Redis, any number of workers. Jobs travel on one queue
-per kind (``service.celery_queue.TASK_QUEUES``); a worker started without ``-Q`` consumes all of
+per kind (``service.jobs.queue.TASK_QUEUES``); a worker started without ``-Q`` consumes all of
 them, and Celery's default queue, so the embedded worker and a plain ``clare worker`` run every job.
 """
 
@@ -11,8 +11,8 @@ from __future__ import annotations
 from celery import Celery
 from kombu import Queue
 
-from service.celery_queue import JOB_QUEUES, TASK_QUEUES
 from service.core.config import Settings, get_settings
+from service.jobs.queue import JOB_QUEUES, TASK_QUEUES
 
 # Where untyped tasks (clare.ping) go; a worker without -Q consumes it beside JOB_QUEUES.
 DEFAULT_QUEUE = "celery"

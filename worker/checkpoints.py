@@ -13,7 +13,7 @@ from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.core.errors import registry_unreachable
-from service.registry import lifecycle
+from service.registry import stages
 from service.store import ArtifactNotFound, ArtifactStore
 
 log = logging.getLogger("clare.worker.checkpoints")
@@ -62,7 +62,7 @@ class StoredCheckpoint:
         key = self.store.put_bytes(buffer.getvalue())
         try:
             with self.sessions() as session:
-                recorded = lifecycle.keep_checkpoint(session, self.stage_id, key)
+                recorded = stages.keep_checkpoint(session, self.stage_id, key)
                 session.commit()
         except SQLAlchemyError as error:
             if not registry_unreachable(error):
@@ -87,7 +87,7 @@ class StoredCheckpoint:
     def discard(self) -> None:
         """Once the stage is published, failed or cancelled: drop the blob and the row's pointer."""
         with self.sessions() as session:
-            lifecycle.forget_checkpoint(session, self.stage_id)
+            stages.forget_checkpoint(session, self.stage_id)
             session.commit()
         if self.key is not None:
             self.store.delete(self.key)

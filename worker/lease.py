@@ -1,8 +1,8 @@
-"""The per-policy training lease: at most one worker trains a policy at a time, on SQLite and PostgreSQL.
+"""A worker's hold on what it runs: a policy's stage training or a job, through one lease
+(service.registry.leases), so at most one worker runs each at a time, on SQLite and PostgreSQL alike.
 
-The claim is one conditional UPDATE on the policy's lease row (free, expired or already ours), which
-both databases apply atomically. A holder renews it while it works; a holder that dies simply stops
-renewing, and the lease lapses ``ttl_s`` seconds later.
+The holder renews it while it works (``worker.monitor`` does, on its thread); a holder that dies
+simply stops renewing, and the lease lapses ``ttl_s`` seconds later for another worker to take.
 """
 
 from __future__ import annotations
@@ -11,13 +11,12 @@ import os
 import socket
 import time
 import uuid
-from dataclasses import dataclass
 
-from sqlalchemy import or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.registry.models import PolicyLease
+from service.registry import leases
+from service.registry.leases import Holder
 
 
 def worker_identity() -> str:
@@ -25,92 +24,52 @@ def worker_identity() -> str:
     return f"{socket.gethostname()[:64]}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
 
 
-@dataclass(frozen=True)
-class LeaseState:
-    owner: str | None
-    stage_id: int | None
-    expires_at: float
-
-    def live(self, now: float | None = None) -> bool:
-        return self.owner is not None and self.expires_at > (time.time() if now is None else now)
+class LeaseLost(Exception):
+    """Another worker holds the lease now, so this one must stop without publishing anything."""
 
 
-class PolicyLeases:
-    """Claim, renew and release the lease of one policy for one owner."""
+class Lease:
+    """Take, renew and give back one lease (``service.registry.leases.policy_lease`` or ``job_lease``)
+    for one owner; each call is its own transaction, but ``holds``, which reads the caller's."""
 
-    def __init__(self, sessions: sessionmaker[Session], policy_id: int, owner: str, ttl_s: float) -> None:
+    def __init__(
+        self, sessions: sessionmaker[Session], name: str, ttl_s: float, owner: str | None = None
+    ) -> None:
         if ttl_s <= 0:
             raise ValueError(f"lease ttl must be positive, got {ttl_s}")
         self.sessions = sessions
-        self.policy_id = policy_id
-        self.owner = owner
+        self.name = name
         self.ttl_s = ttl_s
+        self.owner = owner or worker_identity()
 
-    def _ensure_row(self) -> None:
+    def acquire(self) -> bool:
+        """Take the lease if it is free, lapsed or ours; True when this owner now holds it."""
         with self.sessions() as session:
-            if session.get(PolicyLease, self.policy_id) is not None:
-                return
-            session.add(PolicyLease(policy_id=self.policy_id, owner=None, expires_at=0.0))
             try:
+                taken = leases.take(session, self.name, self.owner, time.time(), self.ttl_s)
                 session.commit()
-            except IntegrityError:  # another worker created it first
+            except IntegrityError:  # another worker took it for the first time a moment ago
                 session.rollback()
+                return False
+        return taken
 
-    def acquire(self, stage_id: int | None = None) -> bool:
-        """Take the lease if it is free, expired or ours; True when this owner now holds it."""
-        self._ensure_row()
-        now = time.time()
-        with self.sessions() as session:
-            taken = session.execute(
-                update(PolicyLease)
-                .where(
-                    PolicyLease.policy_id == self.policy_id,
-                    or_(
-                        PolicyLease.owner.is_(None),
-                        PolicyLease.owner == self.owner,
-                        PolicyLease.expires_at < now,
-                    ),
-                )
-                .values(owner=self.owner, stage_id=stage_id, expires_at=now + self.ttl_s)
-            ).rowcount
-            session.commit()
-        return taken == 1
-
-    def renew(self, stage_id: int | None = None) -> bool:
+    def renew(self) -> bool:
         """Extend our lease; False when it is no longer ours (it lapsed and someone else took it)."""
         with self.sessions() as session:
-            values: dict[str, object] = {"expires_at": time.time() + self.ttl_s}
-            if stage_id is not None:
-                values["stage_id"] = stage_id
-            renewed = session.execute(
-                update(PolicyLease)
-                .where(PolicyLease.policy_id == self.policy_id, PolicyLease.owner == self.owner)
-                .values(**values)
-            ).rowcount
+            renewed = leases.renew(session, self.name, self.owner, time.time(), self.ttl_s)
             session.commit()
-        return renewed == 1
+        return renewed
 
     def holds(self, session: Session) -> bool:
         """Inside a caller's transaction: is the lease still ours and unexpired?"""
-        state = self.state(session)
-        return state.owner == self.owner and state.live()
+        held = leases.holder(session, self.name)
+        return held.owner == self.owner and held.live(time.time())
 
-    def state(self, session: Session | None = None) -> LeaseState:
-        if session is None:
-            with self.sessions() as own:
-                return self.state(own)
-        row = session.execute(
-            select(PolicyLease.owner, PolicyLease.stage_id, PolicyLease.expires_at).where(
-                PolicyLease.policy_id == self.policy_id
-            )
-        ).first()
-        return LeaseState(None, None, 0.0) if row is None else LeaseState(row[0], row[1], float(row[2]))
+    def state(self) -> Holder:
+        with self.sessions() as session:
+            return leases.holder(session, self.name)
 
     def release(self) -> None:
         with self.sessions() as session:
-            session.execute(
-                update(PolicyLease)
-                .where(PolicyLease.policy_id == self.policy_id, PolicyLease.owner == self.owner)
-                .values(owner=None, stage_id=None, expires_at=0.0)
-            )
+            leases.release(session, self.name, self.owner)
             session.commit()

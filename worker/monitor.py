@@ -1,7 +1,10 @@
-"""What runs beside a training stage: its progress in the registry, its lease renewed, cancellation noticed.
+"""What runs beside a job (a stage's training, a pre-training run, an evaluation): its progress in the
+registry, its lease renewed, cancellation noticed.
 
 All database writes happen on the monitor's own thread, at most once per ``interval_s``, so the
-training loop never waits on the database; the loop only reads two flags in its progress callback.
+work never waits on the database; it only reads two flags in its progress callback (``check``).
+What a kind of job reports to is its own (``report``: service.registry.stages.report_progress or
+service.registry.jobs.report_progress, as a function of the session and the progress).
 """
 
 from __future__ import annotations
@@ -9,49 +12,49 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.registry import lifecycle
-from service.registry.lifecycle import StageProgress
-from worker.lease import PolicyLeases
+from service.registry.transitions import Progress
+from worker.lease import Lease, LeaseLost
 
 log = logging.getLogger("clare.worker.monitor")
 
-
-class StageCancelled(Exception):
-    """The stage was cancelled (or otherwise taken out of ``running``) while it trained."""
+Report = Callable[[Session, Progress], bool]
 
 
-class LeaseLost(Exception):
-    """Another worker holds this policy's lease now, so this one must stop without publishing."""
+class Cancelled(Exception):
+    """The job left ``running`` while it ran (an operator cancelled the stage)."""
 
 
-class StageMonitor:
-    """A context manager; pass ``progress`` to ``run_stage``."""
+class JobMonitor:
+    """A context manager; pass ``progress`` to the work as its ``clare.progress.ProgressFn``."""
 
     def __init__(
         self,
         sessions: sessionmaker[Session],
-        stage_id: int,
-        leases: PolicyLeases,
+        what: str,
+        report: Report,
+        lease: Lease,
         interval_s: float = 1.0,
     ) -> None:
         self.sessions = sessions
-        self.stage_id = stage_id
-        self.leases = leases
+        self.what = what  # "stage 3", "job 7": what the logs and errors name
+        self.report = report
+        self.lease = lease
         self.interval_s = interval_s
         self.cancelled = threading.Event()
         self.lost = threading.Event()
         self._stop = threading.Event()
         self._lock = threading.Lock()
-        self._latest = StageProgress("loading")
+        self._latest = Progress("loading")
         self._phase: str | None = None
         self._phase_began = time.monotonic()
         self._phase_first_step = 0
-        self._thread = threading.Thread(target=self._run, name=f"stage-{stage_id}-monitor", daemon=True)
+        self._thread = threading.Thread(target=self._run, name=f"{what}-monitor", daemon=True)
 
-    def __enter__(self) -> StageMonitor:
+    def __enter__(self) -> JobMonitor:
         self._thread.start()
         return self
 
@@ -61,42 +64,42 @@ class StageMonitor:
 
     def check(self) -> None:
         if self.cancelled.is_set():
-            raise StageCancelled(f"stage {self.stage_id} was cancelled")
+            raise Cancelled(f"{self.what} was cancelled")
         if self.lost.is_set():
-            raise LeaseLost(f"stage {self.stage_id}: the policy's lease passed to another worker")
+            raise LeaseLost(f"{self.what}: its lease passed to another worker")
 
     def progress(self, phase: str, step: int, total: int, loss: float) -> None:
-        """run_stage's callback: note where training is, and stop it if it should stop."""
+        """Note where the work is, and stop it if it should stop."""
         now = time.monotonic()
         if phase != self._phase:  # rates are measured from the phase's first report (a resume may start late)
             self._phase, self._phase_began, self._phase_first_step = phase, now, step
         done = step - self._phase_first_step
         eta = (total - step) * (now - self._phase_began) / done if done > 0 else None
         with self._lock:
-            self._latest = StageProgress(phase, step, total, loss, eta)
+            self._latest = Progress(phase, step, total, loss, eta)
         self.check()
 
     def set_phase(self, phase: str) -> None:
-        """A phase outside run_stage (loading, saving), written at the next tick."""
+        """A phase without steps (loading, saving), written at the next tick."""
         with self._lock:
-            self._latest = StageProgress(phase)
+            self._latest = Progress(phase)
 
     def _tick(self) -> None:
         with self._lock:
             latest = self._latest
-        # Written every tick, changed or not: a write that finds the stage no longer running means
-        # it was cancelled.
+        # Written every tick, changed or not: a write that finds the job no longer running means it
+        # was cancelled.
         with self.sessions() as session:
-            written = lifecycle.report_progress(session, self.stage_id, latest)
+            written = self.report(session, latest)
             session.commit()
         if not written:
             self.cancelled.set()
-        if not self.leases.renew(self.stage_id):
+        if not self.lease.renew():
             self.lost.set()
 
     def _run(self) -> None:
         while not self._stop.wait(self.interval_s):
             try:
                 self._tick()
-            except Exception as error:  # a database hiccup must not kill training; the lease has slack
-                log.warning("stage %s: progress/lease update failed: %s", self.stage_id, error)
+            except Exception as error:  # a database hiccup must not kill the work; the lease has slack
+                log.warning("%s: progress/lease update failed: %s", self.what, error)

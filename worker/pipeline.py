@@ -29,7 +29,6 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import torch
-from sqlalchemy import select, update
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -38,16 +37,17 @@ from clare.data import EpisodeDataset, FeatureSchema, load_dataset
 from clare_client.protocol import FINAL, StageStatus
 from service.core.config import Settings
 from service.core.errors import registry_unreachable
-from service.registry import lifecycle
+from service.registry import datasets, leases, policies, stages
 from service.registry.models import Dataset, Policy, Stage
 from service.registry.modules import record_stage_modules
 from service.registry.session import session_factory
+from service.registry.transitions import Progress
 from service.store import ArtifactStore, make_store, put_directory
 from service.versions import VersionLoader
 from worker.checkpoints import StoredCheckpoint
 from worker.device import resolve_device
-from worker.lease import PolicyLeases, worker_identity
-from worker.monitor import LeaseLost, StageCancelled, StageMonitor
+from worker.lease import Lease, LeaseLost
+from worker.monitor import Cancelled, JobMonitor
 from worker.retry import with_registry_retry
 
 log = logging.getLogger("clare.worker.pipeline")
@@ -68,7 +68,7 @@ class PipelineContext:
     settings: Settings
     sessions: sessionmaker[Session]
     store: ArtifactStore
-    leases: PolicyLeases
+    lease: Lease
     progress_interval_s: float
 
     def retry(self, call: Callable[[], T], what: str) -> T:
@@ -95,19 +95,19 @@ def run_stage_job(
     """Bring stage ``stage_id``'s policy up to date: every queued stage, in order, or nothing if busy."""
     sessions = session_factory(settings.database_url)
     with sessions() as session:
-        stage = session.get(Stage, stage_id)
+        stage = stages.get(session, stage_id)
         if stage is None:
             raise LookupError(f"stage {stage_id} does not exist")
         policy_id, status = stage.policy_id, stage.status
     if status in FINAL:
         log.info("stage %s is already %s; nothing to do", stage_id, status)
         return JobOutcome(stage_id)
-    leases = PolicyLeases(sessions, policy_id, worker_identity(), settings.stage_lease_s)
-    context = PipelineContext(settings, sessions, store or make_store(settings), leases, progress_interval_s)
+    lease = Lease(sessions, leases.policy_lease(policy_id), settings.stage_lease_s)
+    context = PipelineContext(settings, sessions, store or make_store(settings), lease, progress_interval_s)
     finished: dict[int, StageStatus] = {}
     while True:
-        if not leases.acquire():
-            wait = max(leases.state().expires_at - time.time(), 0.0) + 1.0
+        if not lease.acquire():
+            wait = max(lease.state().expires_at - time.time(), 0.0) + 1.0
             log.info("policy %s is being trained by another worker; stage %s retries", policy_id, stage_id)
             return JobOutcome(stage_id, finished, retry_in_s=wait)
         try:
@@ -128,28 +128,24 @@ def run_stage_job(
 def _release(context: PipelineContext) -> None:
     """Give the lease back; if the registry stays unreachable it simply lapses (``stage_lease_s``)."""
     try:
-        context.retry(context.leases.release, "lease release")
+        context.retry(context.lease.release, "lease release")
     except Exception as error:  # noqa: BLE001 - an unreleased lease only delays the next job
-        log.warning(
-            "policy %s: lease not released (%s); it lapses by itself", context.leases.policy_id, error
-        )
+        log.warning("%s: lease not released (%s); it lapses by itself", context.lease.name, error)
 
 
 def _next_stage(sessions: sessionmaker[Session], policy_id: int) -> int | None:
     with sessions() as session:
-        return lifecycle.next_pending(session, policy_id)
+        return stages.next_pending(session, policy_id)
 
 
 def _claim(context: PipelineContext, stage_id: int) -> tuple[Stage, Policy, Dataset] | str:
     """Mark the stage running (one more attempt), or return why it cannot run."""
     with context.sessions() as session:
-        stage = session.get(Stage, stage_id)
+        stage = stages.get(session, stage_id)
         assert stage is not None
-        policy = session.get(Policy, stage.policy_id)
+        policy = policies.get(session, stage.policy_id)
         assert policy is not None
-        previous = session.scalars(
-            select(Stage).where(Stage.policy_id == policy.id, Stage.index == stage.index - 1)
-        ).first()
+        previous = stages.by_number(session, policy.id, stage.index - 1)
         if stage.index > 1 and (previous is None or previous.status != StageStatus.READY):
             state = "missing" if previous is None else previous.status
             return f"stage {stage.index - 1} is {state}; stages are learned strictly in order"
@@ -166,12 +162,12 @@ def _claim(context: PipelineContext, stage_id: int) -> tuple[Stage, Policy, Data
             log.warning(
                 "stage %s: its worker was lost; running it again, from its checkpoint if any", stage.id
             )
-        claimed = lifecycle.claim(session, stage_id)
+        claimed = stages.claim(session, stage_id)
         session.commit()
         if not claimed:
             return ""
         session.refresh(stage)
-        dataset = session.get(Dataset, stage.dataset_id)
+        dataset = datasets.get(session, policy.id, stage.dataset_id)
         assert dataset is not None
         session.expunge_all()
         return stage, policy, dataset
@@ -180,9 +176,9 @@ def _claim(context: PipelineContext, stage_id: int) -> tuple[Stage, Policy, Data
 def _fail(context: PipelineContext, stage_id: int, reason: str) -> StageStatus:
     def record() -> StageStatus:
         with context.sessions() as session:
-            failed = lifecycle.fail(session, stage_id, reason)
+            failed = stages.fail(session, stage_id, reason)
             session.commit()
-            return StageStatus.FAILED if failed else lifecycle.status_of(session, stage_id)
+            return StageStatus.FAILED if failed else stages.status_of(session, stage_id)
 
     status = context.retry(record, f"stage {stage_id} failure")
     log.error("stage %s failed: %s", stage_id, reason)
@@ -202,11 +198,11 @@ def _run_one(context: PipelineContext, stage_id: int) -> StageStatus:
         if claim:
             status = _fail(context, stage_id, claim)
             with context.sessions() as session:
-                key = session.scalars(select(Stage.resume_artifact).where(Stage.id == stage_id)).one()
+                key = stages.resume_artifact(session, stage_id)
             StoredCheckpoint(context.sessions, context.store, stage_id, key, 1.0).discard()
             return status
         with context.sessions() as session:
-            return lifecycle.status_of(session, stage_id)
+            return stages.status_of(session, stage_id)
     stage, policy, dataset = claim
     if stage.attempts > 1:
         _clean_dead_scratch(context, stage.id)
@@ -216,8 +212,15 @@ def _run_one(context: PipelineContext, stage_id: int) -> StageStatus:
     checkpoint = StoredCheckpoint(
         context.sessions, context.store, stage.id, stage.resume_artifact, context.settings.stage_checkpoint_s
     )
+
+    def report(session: Session, progress: Progress) -> bool:
+        return stages.report_progress(session, stage.id, progress)
+
+    monitor = JobMonitor(
+        context.sessions, f"stage {stage.id}", report, context.lease, context.progress_interval_s
+    )
     try:
-        with StageMonitor(context.sessions, stage.id, context.leases, context.progress_interval_s) as monitor:
+        with monitor:
             began = time.perf_counter()
             device = resolve_device(context.settings.worker_device)
             model = context.versions.load(policy.id, stage.index - 1).to(device)
@@ -244,7 +247,7 @@ def _run_one(context: PipelineContext, stage_id: int) -> StageStatus:
         context.retry(
             lambda: _publish(context, stage, record, artifact_key, timings), f"stage {stage.id} publish"
         )
-    except StageCancelled:
+    except Cancelled:
         log.info("stage %s was cancelled; nothing published", stage.id)
         checkpoint.discard()
         return StageStatus.CANCELLED
@@ -289,7 +292,7 @@ def _publish(
     """One transaction: the stage's modules, z-scores and record, and the policy's new version."""
     with context.sessions() as session:
         # The first statement writes, so SQLite takes its write lock here and the reads below are current.
-        flipped = lifecycle.publish(
+        flipped = stages.publish(
             session,
             stage.id,
             record=record.to_dict(),
@@ -299,23 +302,15 @@ def _publish(
         )
         if not flipped:
             session.rollback()
-            published = session.execute(
-                select(Stage.status, Stage.artifact_key).where(Stage.id == stage.id)
-            ).one()
-            if tuple(published) == (StageStatus.READY, artifact_key):
+            if stages.published(session, stage.id) == (StageStatus.READY, artifact_key):
                 return  # a retry of a publish whose commit went through before the connection broke
-            raise StageCancelled(f"stage {stage.id} left 'running' before it was published")
-        if context.leases.state(session).owner != context.leases.owner:
+            raise Cancelled(f"stage {stage.id} left 'running' before it was published")
+        if leases.holder(session, context.lease.name).owner != context.lease.owner:
             session.rollback()
             raise LeaseLost(
                 f"stage {stage.id}: the policy's lease passed to another worker before publishing"
             )
-        moved = session.execute(
-            update(Policy)
-            .where(Policy.id == stage.policy_id, Policy.current_version == stage.index - 1)
-            .values(current_version=stage.index)
-        ).rowcount
-        if moved == 0:
+        if not policies.advance(session, stage.policy_id, stage.index):
             session.rollback()
             raise RuntimeError(f"policy {stage.policy_id} moved past version {stage.index - 1} meanwhile")
         record_stage_modules(session, stage, record)

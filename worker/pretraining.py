@@ -1,10 +1,10 @@
 """Pre-training jobs: a new base policy (stage 0) trained from the job's uploaded datasets, as
 ``clare pretrain`` trains it, then recorded as a new policy at version 0.
 
-The worker holds the job under a lease (``worker.job_lease``): a second delivery of a job that is
-being run is refused, and a job whose worker died is taken over once the lease lapses (the start-up
-sweep re-sends it). Progress goes to the job's row at most once a second; the run checkpoints into
-the worker's scratch area every ``checkpoint_every`` steps, so a job taken over on the same machine
+The worker holds the job's lease (``worker.jobs``): a second delivery of a job that is being run is
+refused, and a job whose worker died is taken over once the lease lapses (the sweeps re-send it). Its
+monitor writes the progress to the job's row and renews the lease. The run checkpoints into the
+worker's scratch area every ``checkpoint_every`` steps, so a job taken over on the same machine
 resumes where the last attempt stopped (``clare.policy.training.Trainer.resume``) instead of starting
 over. Nothing is recorded until the base is saved and stored; a failure leaves the job failed with
 the reason and no policy.
@@ -13,13 +13,10 @@ the reason and no policy.
 from __future__ import annotations
 
 import logging
-import math
 import shutil
-import time
 from pathlib import Path
 
 import torch
-from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from clare.continual import ClareConfig
@@ -29,17 +26,18 @@ from clare.policy import FlowMatchingPolicy, NormalizationStats, PolicyConfig
 from clare.policy.training import TrainConfig, Trainer, last_checkpoint
 from service.core.config import Settings
 from service.pretraining import PretrainingPlan, read_datasets, training_dataset
-from service.registry import jobs
-from service.registry.lifecycle import StageProgress
-from service.registry.models import AuditEntry, Job, Policy
+from service.registry import audit, jobs, policies
+from service.registry.jobs import JobKind
+from service.registry.policies import PolicyExists
 from service.registry.session import session_factory
+from service.registry.transitions import Progress
 from service.store import ArtifactStore, make_store, put_directory
 from worker.device import resolve_device
-from worker.job_lease import JobLease
-from worker.monitor import LeaseLost
+from worker.jobs import claim, job_monitor
+from worker.lease import LeaseLost
+from worker.monitor import Cancelled, JobMonitor
 
 log = logging.getLogger("clare.worker.pretraining")
-PROGRESS_EVERY_S = 1.0
 
 
 def run_dir_of(settings: Settings, job_id: int) -> Path:
@@ -47,26 +45,28 @@ def run_dir_of(settings: Settings, job_id: int) -> Path:
     return settings.scratch_dir / f"pretraining-{job_id}"
 
 
-def run_pretraining_job(job_id: int, settings: Settings, *, store: ArtifactStore | None = None) -> str | None:
+def run_pretraining_job(
+    job_id: int, settings: Settings, *, store: ArtifactStore | None = None, progress_interval_s: float = 1.0
+) -> str | None:
     """Train the job's base and create its policy; the policy's name, or None if the job had finished."""
     sessions = session_factory(settings.database_url)
     store = store or make_store(settings)
-    lease = JobLease(sessions, job_id, settings.stage_lease_s)
     with sessions() as session:
-        job = session.get(Job, job_id)
+        job = jobs.get(session, job_id, JobKind.PRETRAINING)
         if job is None:
             return None
         plan = PretrainingPlan.from_dict(job.params["plan"])
-    if not lease.claim():
+    lease = claim(sessions, job_id, settings.stage_lease_s)
+    if lease is None:
         log.info("pre-training job %s is finished or held by another worker", job_id)
         return None
     run_dir = run_dir_of(settings, job_id)
     try:
-        with lease:
+        with job_monitor(sessions, job_id, lease, progress_interval_s) as monitor:
             name = _train_and_record(
-                sessions, store, lease, plan, run_dir, resolve_device(settings.worker_device)
+                sessions, store, job_id, monitor, plan, run_dir, resolve_device(settings.worker_device)
             )
-    except LeaseLost as error:
+    except (LeaseLost, Cancelled) as error:
         log.warning("pre-training job %s stopped: %s", job_id, error)
         return None
     except Exception as error:
@@ -83,12 +83,12 @@ def run_pretraining_job(job_id: int, settings: Settings, *, store: ArtifactStore
 def _train_and_record(
     sessions: sessionmaker[Session],
     store: ArtifactStore,
-    lease: JobLease,
+    job_id: int,
+    monitor: JobMonitor,
     plan: PretrainingPlan,
     run_dir: Path,
     device: torch.device,
 ) -> str:
-    job_id = lease.job_id
     inputs = run_dir / "inputs"
     inputs.mkdir(parents=True, exist_ok=True)
     paths = []
@@ -97,7 +97,6 @@ def _train_and_record(
         with store.open(stored.key) as source, path.open("wb") as out:
             shutil.copyfileobj(source, out, 1 << 20)
         paths.append(path)
-    _report(sessions, lease, "loading", 0, 0, math.nan, None)
     dataset = training_dataset(read_datasets(paths, plan, inputs), plan)
     train = TrainConfig(
         steps=plan.steps,
@@ -110,95 +109,50 @@ def _train_and_record(
     frames = ActionChunkFrames(dataset, config.chunk_size)
     if last_checkpoint(run_dir) is not None:
         trainer = Trainer.resume(run_dir, frames, train, device)
-        log.info("pre-training job %s resumes at step %s", job_id, trainer.step)
+        log.info("%s resumes at step %s", monitor.what, trainer.step)
     else:
         policy = FlowMatchingPolicy(config, NormalizationStats.from_dataset(dataset)).to(device)
         trainer = Trainer(policy, frames, train, run_dir)
-    _train(sessions, lease, trainer)
-    _report(sessions, lease, "saving", 0, 0, math.nan, None)
+    _train(monitor, trainer)
+    monitor.set_phase("saving")
     finished = trainer.finish()
     model = import_base(
         finished, run_dir / "base", lambda: ClareConfig.preset(plan.clare_preset, **plan.clare_overrides)
     )
     base_key = put_directory(store, run_dir / "base")
     with sessions() as session:
-        policy = Policy(
-            name=plan.name,
-            description=plan.description,
-            feature_schema=model.base.config.schema.to_dict(),
-            policy_config={"policy": model.base.config.to_dict(), "clare": model.config.to_dict()},
-            base_artifact=base_key,
-            current_version=0,
-        )
-        lease.renew(session)  # still ours: no other worker records this job's policy
-        session.add(policy)
+        if not monitor.lease.holds(session):  # no other worker records this job's policy
+            raise LeaseLost(f"{monitor.what}: its lease passed to another worker")
         try:
-            session.flush()
-        except IntegrityError as error:
+            policy = policies.create(session, plan.name, plan.description, model, base_key)
+        except PolicyExists as error:
             session.rollback()
-            raise RuntimeError(
-                f"a policy named {plan.name!r} was created meanwhile; nothing was recorded"
-            ) from error
+            raise RuntimeError(f"{error}: it was created meanwhile; nothing was recorded") from error
         loss = trainer.curve[-1][1] if trainer.curve else None
         jobs.finish(
             session,
             job_id,
             {"policy": plan.name, "steps": trainer.step, "final_loss": loss},
+            Progress("done", trainer.step, trainer.step, loss, 0.0),
             policy_id=policy.id,
-            progress=StageProgress("done", trainer.step, trainer.step, loss, 0.0).to_dict(),
         )
-        session.add(
-            AuditEntry(
-                actor="worker", action="policy.create", target=plan.name, details={"pretraining": job_id}
-            )
-        )
+        audit.record(session, "worker", "policy.create", plan.name, pretraining=job_id)
         session.commit()
-    log.info("pre-training job %s created policy %s", job_id, plan.name)
+    log.info("%s created policy %s", monitor.what, plan.name)
     return plan.name
 
 
-def _train(sessions: sessionmaker[Session], lease: JobLease, trainer: Trainer) -> None:
-    """Trainer.run's loop (the same steps and checkpoints), with progress written to the job's row."""
+def _train(monitor: JobMonitor, trainer: Trainer) -> None:
+    """Trainer.run's loop (the same steps and checkpoints), with its progress reported to ``monitor``."""
     total = trainer.config.steps
     trainer.policy.train()
-    started, start_step, last = time.monotonic(), trainer.step, 0.0
+    start_step = trainer.step
     losses: list[float] = []
     while trainer.step < total:
-        lease.check()
         losses.append(trainer.train_step())
         if trainer.step % trainer.config.checkpoint_every == 0:
             trainer.save_checkpoint()
-        now = time.monotonic()
-        if now - last >= PROGRESS_EVERY_S or trainer.step == total:
-            last = now
-            rate = (trainer.step - start_step) / max(now - started, 1e-9)
-            eta = (total - trainer.step) / rate if rate > 0 else None
-            _report(
-                sessions,
-                lease,
-                "pretrain",
-                trainer.step,
-                total,
-                float(sum(losses[-10:]) / len(losses[-10:])),
-                eta,
-            )
+        monitor.progress("pretrain", trainer.step, total, float(sum(losses[-10:]) / len(losses[-10:])))
     if trainer.step > start_step:
         trainer.save_checkpoint()
     trainer.policy.eval()
-
-
-def _report(
-    sessions: sessionmaker[Session],
-    lease: JobLease,
-    phase: str,
-    step: int,
-    total: int,
-    loss: float,
-    eta_s: float | None,
-) -> None:
-    """Write the job's progress, renewing its lease on the way (LeaseLost if it is no longer ours)."""
-    progress = StageProgress(phase, step=step, total=total, loss=loss, eta_s=eta_s).to_dict()
-    with sessions() as session:
-        lease.renew(session)
-        jobs.report_progress(session, lease.job_id, progress)
-        session.commit()

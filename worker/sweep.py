@@ -9,7 +9,8 @@ for as long as the worker runs, so no stage waits for some worker to restart.
 A stage seen stranded by one sweep may only be a message on its way; it is re-sent when the next
 sweep, a whole interval later, still finds it stranded while this worker is idle (an idle worker
 would have been handed a message that existed), and then at most once per ``resend_after_s``.
-Pre-training jobs queued or running under a lapsed lease are re-sent by the same rule. The jobs
+Jobs of the ``jobs`` table (pre-training, evaluations) queued or running under a lapsed lease are
+re-sent by the same rule. The jobs
 themselves take leases and sort out order, so a message too many costs one no-op.
 """
 
@@ -21,36 +22,31 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from sqlalchemy import select
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.registry import jobs, lifecycle
+from service.registry import jobs, leases, stages
 from service.registry.jobs import JobKind
-from service.registry.models import PolicyLease, Stage
 
 log = logging.getLogger("clare.worker.sweep")
 
 
 def stranded_stages(session: Session, now: float) -> list[int]:
     """The lowest pending stage of every policy whose lease is free or lapsed."""
-    stranded = []
-    for stage_id in lifecycle.lowest_pending(session):
-        policy_id = session.scalars(select(Stage.policy_id).where(Stage.id == stage_id)).one()
-        lease = session.get(PolicyLease, policy_id)
-        if lease is None or lease.owner is None or float(lease.expires_at) < now:
-            stranded.append(stage_id)
-    return stranded
+    lowest = stages.lowest_pending(session)
+    policies = {stage_id: stages.policy_of(session, stage_id) for stage_id in lowest}
+    free = leases.lapsed(session, [leases.policy_lease(p) for p in policies.values()], now)
+    return [stage_id for stage_id in lowest if leases.policy_lease(policies[stage_id]) in free]
 
 
 @dataclass
 class Sweeper:
-    """One worker's sweep. ``send_stage`` / ``send_pretraining`` put a job on the broker; ``idle`` says
+    """One worker's sweep. ``send_stage`` / ``send_job`` put a job on the broker; ``idle`` says
     whether this worker runs nothing (a busy worker could not take the work anyway)."""
 
     sessions: sessionmaker[Session]
     send_stage: Callable[[int], None]
-    send_pretraining: Callable[[int], None]
+    send_job: Callable[[JobKind, int], None]
     idle: Callable[[], bool]
     resend_after_s: float
     clock: Callable[[], float] = time.time
@@ -64,14 +60,17 @@ class Sweeper:
             return []
         now = self.clock()
         with self.sessions() as session:
-            found = [("stage", i) for i in stranded_stages(session, now)]
-            found += [("pretraining", i) for i in jobs.orphaned(session, JobKind.PRETRAINING, now)]
+            found: list[tuple[str, int]] = [("stage", i) for i in stranded_stages(session, now)]
+            found += [(kind, i) for kind in JobKind for i in jobs.orphaned(session, kind, now)]
         self._seen = {item: self._seen.get(item, now) for item in found}
         resent = []
         for item, first_seen in self._seen.items():
             if first_seen == now or now - self._sent.get(item, -float("inf")) < self.resend_after_s:
                 continue
-            (self.send_stage if item[0] == "stage" else self.send_pretraining)(item[1])
+            if item[0] == "stage":
+                self.send_stage(item[1])
+            else:
+                self.send_job(JobKind(item[0]), item[1])
             self._sent[item] = now
             resent.append(item)
         if resent:

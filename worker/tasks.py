@@ -14,13 +14,14 @@ from sqlalchemy.exc import SQLAlchemyError
 
 from service.core.config import get_settings
 from service.evaluations import EvaluationError
-from service.jobs import EvaluationRequest
+from service.jobs.queue import EVALUATE_TASK, PRETRAIN_TASK, RUN_STAGE_TASK
+from service.registry.jobs import JobKind
 from service.registry.session import session_factory
 from worker.app import app
 from worker.evaluation import run_evaluation_job
 from worker.pipeline import run_stage_job
 from worker.pretraining import run_pretraining_job
-from worker.recovery import orphaned_pretraining, pending_stages
+from worker.recovery import orphaned_jobs, pending_stages
 from worker.sweep import Sweeper, SweepThread
 
 log = logging.getLogger("clare.worker.tasks")
@@ -32,7 +33,7 @@ def ping() -> dict[str, str | int]:
     return {"host": socket.gethostname(), "pid": os.getpid()}
 
 
-@app.task(name="clare.run_stage", bind=True)
+@app.task(name=RUN_STAGE_TASK, bind=True)
 def run_stage(self: Task, stage_id: int) -> dict[str, Any]:
     """Train the stage's policy up to date; if another worker holds the policy, try again after its lease."""
     outcome = run_stage_job(stage_id, get_settings())
@@ -41,18 +42,22 @@ def run_stage(self: Task, stage_id: int) -> dict[str, Any]:
     return {"stage_id": stage_id, "finished": {str(k): v for k, v in outcome.finished.items()}}
 
 
-@app.task(name="clare.evaluate")
-def evaluate(**request: Any) -> dict[str, Any]:
-    """Rollouts of one version on its learned tasks; a request that cannot run is logged, not retried."""
+@app.task(name=EVALUATE_TASK)
+def evaluate(job_id: int) -> dict[str, Any]:
+    """Rollouts of one version on its learned tasks; a job that cannot run fails with the reason (on
+    its row), and is not retried."""
     try:
-        rates = run_evaluation_job(EvaluationRequest(**request), get_settings())
+        rates = run_evaluation_job(job_id, get_settings())
     except EvaluationError as error:
-        log.error("evaluation %s rejected: %s", request, error.message)
-        return {"error": {"code": error.code, "message": error.message}}
-    return {"success_rates": {str(k): v for k, v in rates.items()}}
+        log.error("evaluation job %s rejected: %s", job_id, error.message)
+        return {"job_id": job_id, "error": {"code": error.code, "message": error.message}}
+    return {
+        "job_id": job_id,
+        "success_rates": None if rates is None else {str(k): v for k, v in rates.items()},
+    }
 
 
-@app.task(name="clare.pretrain")
+@app.task(name=PRETRAIN_TASK)
 def pretrain(job_id: int) -> dict[str, Any]:
     """Train a pre-training job's base and create its policy; a failure is recorded on the job."""
     return {"job_id": job_id, "policy": run_pretraining_job(job_id, get_settings())}
@@ -77,10 +82,15 @@ def recover(**_: Any) -> list[int]:
         run_stage.apply_async(args=[stage_id])
     if stage_ids:
         log.info("start-up sweep re-sent stages %s", stage_ids)
-    for job_id in orphaned_pretraining(get_settings()):
-        pretrain.apply_async(args=[job_id])
-        log.info("start-up sweep re-sent pre-training job %s", job_id)
+    for kind, job_id in orphaned_jobs(get_settings()):
+        send_job(kind, job_id)
+        log.info("start-up sweep re-sent %s job %s", kind, job_id)
     return stage_ids
+
+
+def send_job(kind: JobKind, job_id: int) -> None:
+    """Put job ``job_id`` of ``kind`` on the broker again."""
+    (evaluate if kind == JobKind.EVALUATION else pretrain).apply_async(args=[job_id])
 
 
 _sweeps: list[SweepThread] = []
@@ -98,7 +108,7 @@ def start_sweep(**_: Any) -> None:
     sweeper = Sweeper(
         session_factory(settings.database_url),
         send_stage=lambda stage_id: run_stage.apply_async(args=[stage_id]),
-        send_pretraining=lambda job_id: pretrain.apply_async(args=[job_id]),
+        send_job=send_job,
         idle=_idle,
         resend_after_s=max(settings.stage_lease_s, 2 * settings.stage_sweep_s),
     )

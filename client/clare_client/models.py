@@ -179,6 +179,7 @@ class EvaluationJobState:
     policy: str
     version: int
     status: str
+    progress: Progress
     error: str | None
     success_rates: dict[str, float] | None
     created_at: datetime

@@ -1,4 +1,6 @@
-"""What routes depend on: the app's services, a database session, the caller's role, a policy row."""
+"""What routes depend on: the app's services, a database session, the caller's role, a page, a
+policy row, each also as an ``Annotated`` type a route's parameter names (``SessionDep``,
+``Operator``, ...)."""
 
 from __future__ import annotations
 
@@ -9,16 +11,18 @@ from typing import Annotated, Any
 from fastapi import Depends, Path, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
-from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from clare_client.protocol import Role
+from service.api.pagination import Page, page
 from service.core.config import Settings
 from service.core.errors import ApiError
 from service.core.security import DEV_PRINCIPAL, KeyCache, Principal, allows
-from service.jobs import StageQueue
+from service.jobs.queue import JobQueue
 from service.metrics import Metrics
-from service.registry.models import AuditEntry, Policy
+from service.registry import audit as audit_log
+from service.registry import policies
+from service.registry.models import Policy
 from service.schemas.common import DB_INT_MAX
 from service.serving import ServingPool
 from service.store import ArtifactStore
@@ -36,7 +40,7 @@ class Services:
     settings: Settings
     session_factory: sessionmaker[Session]
     store: ArtifactStore
-    queue: StageQueue
+    queue: JobQueue
     pool: ServingPool
     metrics: Metrics
     traffic: ActTraffic
@@ -97,7 +101,8 @@ async def authenticate(svc: Services, key: str | None, role: Role) -> Principal:
 
 
 def policy_by_name(session: Session, name: str) -> Policy:
-    policy = session.scalars(select(Policy).where(Policy.name == name)).first()
+    """The policy named ``name``; 404 ``unknown_policy`` when there is none."""
+    policy = policies.by_name(session, name)
     if policy is None:
         raise ApiError(404, "unknown_policy", f"no policy named {name!r}")
     return policy
@@ -105,8 +110,13 @@ def policy_by_name(session: Session, name: str) -> Policy:
 
 def audit(session: Session, principal: Principal, action: str, target: str, **details: Any) -> None:
     """Record who changed what, in the same transaction as the change."""
-    session.add(
-        AuditEntry(
-            actor_key_id=principal.key_id, actor=principal.name, action=action, target=target, details=details
-        )
-    )
+    audit_log.record(session, principal.name, action, target, principal.key_id, **details)
+
+
+SessionDep = Annotated[Session, Depends(get_session)]
+ServicesDep = Annotated[Services, Depends(services)]
+PageDep = Annotated[Page, Depends(page)]
+Robot = Annotated[Principal, Depends(require(Role.robot))]
+Viewer = Annotated[Principal, Depends(require(Role.viewer))]
+Operator = Annotated[Principal, Depends(require(Role.operator))]
+Admin = Annotated[Principal, Depends(require(Role.admin))]

@@ -8,16 +8,16 @@ from __future__ import annotations
 import base64
 import binascii
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import TypeVar
 
 from fastapi import Query, Request, Response
-from sqlalchemy import Select
 
+from clare_client.protocol import NEXT_CURSOR
 from service.core.errors import ApiError
+from service.registry.paging import Window
 
 DEFAULT_LIMIT = 100
 MAX_LIMIT = 1000
-NEXT_CURSOR = "X-Next-Cursor"
 T = TypeVar("T")
 
 
@@ -44,9 +44,10 @@ class Page:
     limit: int
     offset: int
 
-    def select(self, statement: Select[Any]) -> Select[Any]:
-        """``statement`` (already ordered) cut to this page, plus one row that says whether more follow."""
-        return statement.offset(self.offset).limit(self.limit + 1)
+    @property
+    def window(self) -> Window:
+        """What the registry reads: this page's rows, and one that says whether more follow."""
+        return Window(self.offset, self.limit)
 
     def finish(self, rows: list[T], response: Response) -> list[T]:
         """This page's rows; sets the next page's cursor on ``response`` when there is one."""

@@ -10,13 +10,12 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import select
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session
 
 from clare_client.protocol import Role
 from service.core.errors import registry_unreachable
-from service.registry.base import utcnow
+from service.registry import keys
 from service.registry.models import ApiKey
 
 KEY_PREFIX = "clare_"
@@ -53,19 +52,13 @@ def hash_key(key: str) -> str:
 
 def create_api_key(session: Session, role: Role | str, name: str = "") -> tuple[ApiKey, str]:
     """A new key row (flushed, not committed) and the plaintext key, which is never stored."""
-    role = Role(role)
     plaintext = KEY_PREFIX + secrets.token_urlsafe(32)
-    row = ApiKey(key_hash=hash_key(plaintext), prefix=plaintext[:12], role=role.value, name=name)
-    session.add(row)
-    session.flush()
-    return row, plaintext
+    return keys.create(session, hash_key(plaintext), plaintext[:12], Role(role).value, name), plaintext
 
 
-def revoke_api_key(session: Session, key_id: int) -> ApiKey | None:
-    row = session.get(ApiKey, key_id)
-    if row is not None and row.revoked_at is None:
-        row.revoked_at = utcnow()
-    return row
+def as_principal(row: ApiKey) -> Principal:
+    """Who calls with the key of ``row``."""
+    return Principal(key_id=row.id, role=Role(row.role), name=row.name or row.prefix)
 
 
 class KeyCache:
@@ -95,12 +88,8 @@ class KeyCache:
         now = time.monotonic()
         try:
             with session_factory() as session:
-                row = session.scalars(select(ApiKey).where(ApiKey.key_hash == digest)).first()
-                principal = (
-                    Principal(key_id=row.id, role=Role(row.role), name=row.name or row.prefix)
-                    if row is not None and row.revoked_at is None
-                    else None
-                )
+                row = keys.by_hash(session, digest)
+                principal = as_principal(row) if row is not None and row.revoked_at is None else None
         except SQLAlchemyError as error:
             with self._lock:
                 known = self._entries.get(digest)

@@ -8,14 +8,13 @@ from typing import Any
 from fastapi import APIRouter, FastAPI, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
-from sqlalchemy import select
 from starlette.responses import RedirectResponse, Response
 
 from clare_client.protocol import PENDING, Role
 from service.api.deps import Services
 from service.core.security import allows
 from service.dashboard import access, render, sessions, view
-from service.registry.models import Policy
+from service.registry import policies
 from service.traffic import TrafficSummary
 
 router = APIRouter(prefix="/dashboard", include_in_schema=False)
@@ -68,7 +67,7 @@ async def policy(request: Request, name: str) -> Response:
 
     def load() -> view.PolicyPage | None:
         with svc.session_factory() as session:
-            row = session.scalars(select(Policy).where(Policy.name == name)).first()
+            row = policies.by_name(session, name)
             return None if row is None else view.policy_page(session, row)
 
     data = await run_in_threadpool(load)
@@ -98,7 +97,7 @@ async def live(request: Request, name: str) -> Response:
 
     def load() -> tuple[int, list[view.StageView]] | None:
         with svc.session_factory() as session:
-            row = session.scalars(select(Policy).where(Policy.name == name)).first()
+            row = policies.by_name(session, name)
             return None if row is None else (row.current_version, view.stage_views(session, row.id))
 
     data = await run_in_threadpool(load)

@@ -10,13 +10,11 @@ import secrets
 from collections.abc import Callable
 from datetime import timedelta
 
-from sqlalchemy import delete, select
 from sqlalchemy.orm import Session
 
-from clare_client.protocol import Role
-from service.core.security import Principal
-from service.registry.base import utcnow
-from service.registry.models import ApiKey, DashboardSession
+from service.core.security import Principal, as_principal
+from service.registry import dashboard_sessions
+from service.registry.models import utcnow
 
 SESSION_S = 12 * 3600
 
@@ -31,13 +29,8 @@ def open_session(sessions: Callable[[], Session], principal: Principal) -> str:
     token = secrets.token_urlsafe(32)
     with sessions() as session:
         now = utcnow()
-        session.execute(delete(DashboardSession).where(DashboardSession.expires_at < now))
-        session.add(
-            DashboardSession(
-                token_hash=_hash(token),
-                key_id=principal.key_id,
-                expires_at=now + timedelta(seconds=SESSION_S),
-            )
+        dashboard_sessions.open_session(
+            session, _hash(token), principal.key_id, now + timedelta(seconds=SESSION_S), now
         )
         session.commit()
     return token
@@ -46,22 +39,18 @@ def open_session(sessions: Callable[[], Session], principal: Principal) -> str:
 def principal_of(sessions: Callable[[], Session], token: str) -> Principal | None:
     """Who the session ``token`` belongs to; None when it is unknown, lapsed, or its key was revoked."""
     with sessions() as session:
-        row = session.execute(
-            select(ApiKey, DashboardSession.expires_at)
-            .join(DashboardSession, DashboardSession.key_id == ApiKey.id)
-            .where(DashboardSession.token_hash == _hash(token), ApiKey.revoked_at.is_(None))
-        ).first()
-    if row is None:
+        found = dashboard_sessions.key_of(session, _hash(token))
+    if found is None:
         return None
-    key, expires_at = row
+    key, expires_at = found
     if expires_at.tzinfo is None:  # SQLite hands back naive UTC
         expires_at = expires_at.replace(tzinfo=utcnow().tzinfo)
     if expires_at <= utcnow():
         return None
-    return Principal(key_id=key.id, role=Role(key.role), name=key.name or key.prefix)
+    return as_principal(key)
 
 
 def close_session(sessions: Callable[[], Session], token: str) -> None:
     with sessions() as session:
-        session.execute(delete(DashboardSession).where(DashboardSession.token_hash == _hash(token)))
+        dashboard_sessions.close_session(session, _hash(token))
         session.commit()

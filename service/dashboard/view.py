@@ -8,13 +8,13 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Any
 
-from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from clare_client.protocol import PENDING, StageStatus
 from service.continual_metrics import ContinualMetrics, continual_metrics
-from service.registry.lifecycle import StageProgress
-from service.registry.models import Adapter, Dataset, Discriminator, Evaluation, Policy, Stage
+from service.registry import evaluations, modules, policies, stages
+from service.registry.models import Dataset, Policy, Stage
+from service.registry.transitions import Progress
 
 
 def as_utc(value: datetime | None) -> datetime | None:
@@ -171,16 +171,16 @@ class PolicyPage:
         return any(stage.status in PENDING for stage in self.stages)
 
 
-def _stage_view(stage: Stage, dataset: Dataset | None) -> StageView:
-    progress = StageProgress.from_dict(stage.progress, stage.status)
+def _stage_view(stage: Stage, dataset: Dataset) -> StageView:
+    progress = Progress.from_dict(stage.progress, stage.status)
     record = stage.record or {}
     layers = record.get("layers", [])
     return StageView(
         index=stage.index,
         status=stage.status,
-        tasks=list(record.get("tasks") or (dataset.tasks if dataset is not None else [])),
+        tasks=list(record.get("tasks") or dataset.tasks),
         dataset_id=stage.dataset_id,
-        dataset_name=(dataset.filename or f"dataset {dataset.id}") if dataset is not None else "",
+        dataset_name=dataset.filename or f"dataset {dataset.id}",
         phase=progress.phase,
         step=progress.step,
         total=progress.total,
@@ -206,38 +206,23 @@ def _stage_view(stage: Stage, dataset: Dataset | None) -> StageView:
 
 
 def stage_views(session: Session, policy_id: int) -> list[StageView]:
-    rows = session.execute(
-        select(Stage, Dataset)
-        .join(Dataset, Stage.dataset_id == Dataset.id, isouter=True)
-        .where(Stage.policy_id == policy_id)
-        .order_by(Stage.index)
-    )
-    return [_stage_view(stage, dataset) for stage, dataset in rows]
+    return [_stage_view(stage, dataset) for stage, dataset in stages.with_datasets(session, policy_id)]
 
 
 def policy_summaries(session: Session) -> list[PolicySummary]:
-    counts = {
-        (policy_id, status): count
-        for policy_id, status, count in session.execute(
-            select(Stage.policy_id, Stage.status, func.count()).group_by(Stage.policy_id, Stage.status)
-        )
-    }
+    counts = stages.status_counts(session)
     active: dict[int, StageView] = {}
-    for stage, dataset in session.execute(
-        select(Stage, Dataset)
-        .join(Dataset, Stage.dataset_id == Dataset.id, isouter=True)
-        .where(Stage.status.in_(PENDING))
-        .order_by(Stage.index.desc())
-    ):
-        active[stage.policy_id] = _stage_view(stage, dataset)  # the lowest pending index wins
+    for stage, dataset in stages.with_datasets(session, statuses=PENDING):
+        if stage.policy_id not in active:  # the lowest pending index
+            active[stage.policy_id] = _stage_view(stage, dataset)
     cells: dict[int, dict[tuple[int, int], tuple[float, int]]] = {}
-    for row in session.scalars(select(Evaluation)):
+    for row in evaluations.listed(session, None):
         cells.setdefault(row.policy_id, {})[(row.task_index, row.stage_index)] = (
             row.success_rate,
             row.rollouts,
         )
     summaries = []
-    for policy in session.scalars(select(Policy).order_by(Policy.name)):
+    for policy in sorted(policies.listed(session), key=lambda policy: policy.name):
         per_status = {status: n for (pid, status), n in counts.items() if pid == policy.id}
         summaries.append(
             PolicySummary(
@@ -259,10 +244,10 @@ def _evaluated(cells: dict[tuple[int, int], tuple[float, int]]) -> SuccessMatrix
     return SuccessMatrix(size=size, tasks={}, cells=cells)
 
 
-def _matrix(session: Session, policy_id: int, stages: list[StageView]) -> SuccessMatrix:
-    rows = session.scalars(select(Evaluation).where(Evaluation.policy_id == policy_id)).all()
+def _matrix(session: Session, policy_id: int, views: list[StageView]) -> SuccessMatrix:
+    rows = evaluations.listed(session, policy_id)
     tasks: dict[int, str] = {}
-    for stage in stages:
+    for stage in views:
         if stage.status == StageStatus.READY:
             tasks[stage.index] = ", ".join(stage.tasks)
     cells: dict[tuple[int, int], tuple[float, int]] = {}
@@ -279,8 +264,7 @@ def _gamma(policy: Policy, stage: Stage) -> float | None:
 
 
 def policy_page(session: Session, policy: Policy) -> PolicyPage:
-    stages = stage_views(session, policy.id)
-    rows = session.scalars(select(Stage).where(Stage.policy_id == policy.id).order_by(Stage.index)).all()
+    views = stage_views(session, policy.id)
     decisions = [
         StageDecisions(
             index=stage.index,
@@ -296,17 +280,12 @@ def policy_page(session: Session, policy: Policy) -> PolicyPage:
                 for layer in stage.record.get("layers", [])
             ],
         )
-        for stage in rows
+        for stage in stages.listed(session, policy.id)
         if stage.status == StageStatus.READY and stage.record is not None
     ]
     adapters = [
         AdapterView(layer=a.layer, index=a.index, stage=index, num_params=a.num_params)
-        for a, index in session.execute(
-            select(Adapter, Stage.index)
-            .join(Stage, Adapter.stage_id == Stage.id)
-            .where(Adapter.policy_id == policy.id)
-            .order_by(Adapter.layer, Adapter.index)
-        )
+        for a, index in modules.adapters(session, policy.id)
     ]
     links = [
         LinkView(
@@ -318,14 +297,9 @@ def policy_page(session: Session, policy: Policy) -> PolicyPage:
             running_std=d.running_std,
             effective_std=d.effective_std,
         )
-        for d, stage_index, adapter_index in session.execute(
-            select(Discriminator, Stage.index, Adapter.index)
-            .join(Stage, Discriminator.stage_id == Stage.id)
-            .join(Adapter, Discriminator.adapter_id == Adapter.id)
-            .where(Discriminator.policy_id == policy.id)
-            .order_by(Stage.index, Discriminator.layer)
-        )
+        for d, stage_index, adapter_index in modules.discriminators(session, policy.id)
     ]
+    links.sort(key=lambda link: (link.stage, link.layer))
     # Layer order as the model has it (shallow to deep), from the first stage's record.
     layers: list[str] = []
     for decision in decisions:
@@ -344,8 +318,8 @@ def policy_page(session: Session, policy: Policy) -> PolicyPage:
         preset=str((config.get("policy") or {}).get("preset_name", "")),
         gamma=float(g) if isinstance(g := (config.get("clare") or {}).get("gamma"), int | float) else None,
         created_at=as_utc(policy.created_at) or datetime.now(UTC),
-        stages=stages,
-        matrix=_matrix(session, policy.id, stages),
+        stages=views,
+        matrix=_matrix(session, policy.id, views),
         decisions=decisions,
         adapters=adapters,
         links=links,

@@ -6,7 +6,7 @@ constraints below make a second row for the same (policy, stage), (policy, layer
 
 from __future__ import annotations
 
-from datetime import datetime
+from datetime import UTC, datetime
 from typing import Any
 
 from sqlalchemy import (
@@ -17,17 +17,34 @@ from sqlalchemy import (
     Float,
     ForeignKey,
     Integer,
+    MetaData,
     String,
     Text,
     UniqueConstraint,
     text,
 )
-from sqlalchemy.orm import Mapped, mapped_column, relationship
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
-from service.registry.base import Base, TimestampMixin
+# Named constraints keep Alembic migrations portable between SQLite and PostgreSQL.
+NAMING_CONVENTION = {
+    "ix": "ix_%(column_0_label)s",
+    "uq": "uq_%(table_name)s_%(column_0_name)s",
+    "ck": "ck_%(table_name)s_%(constraint_name)s",
+    "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+    "pk": "pk_%(table_name)s",
+}
 
-ROLES = ("robot", "operator", "admin", "viewer")
-DATASET_FORMATS = ("lerobot", "hdf5")
+
+def utcnow() -> datetime:
+    return datetime.now(UTC)
+
+
+class Base(DeclarativeBase):
+    metadata = MetaData(naming_convention=NAMING_CONVENTION)
+
+
+class TimestampMixin:
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow, nullable=False)
 
 
 class Policy(TimestampMixin, Base):
@@ -79,12 +96,12 @@ class Dataset(TimestampMixin, Base):
 class Stage(TimestampMixin, Base):
     """One continual-learning stage n of a policy; ``record`` is clare's StageRecord once it is ready.
 
-    Its status changes only through service.registry.lifecycle."""
+    Its status changes only through service.registry.stages."""
 
     __tablename__ = "stages"
     __table_args__ = (
         UniqueConstraint("policy_id", "index", name="uq_stages_policy_index"),
-        # The values of service.registry.lifecycle.StageStatus, as migration 0002 wrote them.
+        # The values of service.registry.stages.StageStatus, as migration 0002 wrote them.
         CheckConstraint(
             "status IN ('queued', 'running', 'ready', 'failed', 'cancelled')",
             name="status",
@@ -114,17 +131,15 @@ class Stage(TimestampMixin, Base):
     dataset: Mapped[Dataset] = relationship()
 
 
-class PolicyLease(Base):
-    """Which worker may train a policy now: held until ``expires_at`` (unix seconds) unless renewed, so a
-    dead worker's claim lapses by itself. One row per policy, taken with a conditional UPDATE."""
+class Lease(Base):
+    """Which worker may run a thing now (service.registry.leases): a policy's stage training
+    (``policy:<id>``) or a job (``job:<id>``), held until ``expires_at`` (unix seconds) unless renewed,
+    so a dead worker's claim lapses by itself."""
 
-    __tablename__ = "policy_leases"
+    __tablename__ = "leases"
 
-    policy_id: Mapped[int] = mapped_column(
-        ForeignKey("policies.id", ondelete="CASCADE"), primary_key=True, autoincrement=False
-    )
+    name: Mapped[str] = mapped_column(String(64), primary_key=True)
     owner: Mapped[str | None] = mapped_column(String(128), nullable=True)
-    stage_id: Mapped[int | None] = mapped_column(ForeignKey("stages.id", ondelete="SET NULL"), nullable=True)
     expires_at: Mapped[float] = mapped_column(Float, default=0.0, server_default="0", nullable=False)
 
 
@@ -204,7 +219,8 @@ class Evaluation(TimestampMixin, Base):
 
 class Job(TimestampMixin, Base):
     """A job that is not a stage, followed by its id: an evaluation of a policy version, or a
-    pre-training run that makes a new policy. Its status changes only through service.registry.jobs."""
+    pre-training run that makes a new policy. Its status changes only through service.registry.jobs;
+    the worker running it holds its lease (service.registry.leases)."""
 
     __tablename__ = "jobs"
     __table_args__ = (
@@ -222,10 +238,6 @@ class Job(TimestampMixin, Base):
     progress: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict, nullable=False)
     result: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
     error: Mapped[str | None] = mapped_column(Text, nullable=True)
-    # The worker running it, until ``lease_expires_at`` (unix seconds) unless renewed: a dead worker's
-    # job can be taken over once its lease lapses.
-    owner: Mapped[str | None] = mapped_column(String(128), nullable=True)
-    lease_expires_at: Mapped[float] = mapped_column(Float, default=0.0, server_default="0", nullable=False)
     started_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
     finished_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
 

@@ -1,6 +1,7 @@
 """The registry rows a ready stage adds: its adapters, its discriminators (statistics, linked adapter,
 auxiliary flag) and the z-scores its data got from the discriminators before it. Written in the
-transaction that publishes the stage (the worker) or imports it (an export archive)."""
+transaction that publishes the stage (the worker) or imports it (an export archive); read by the
+API's lists and the dashboard."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ from sqlalchemy.orm import Session
 
 from clare.continual import StageRecord
 from service.registry.models import Adapter, Discriminator, Stage, StageZScore
+from service.registry.paging import EVERYTHING, Window
 
 
 def record_stage_modules(session: Session, stage: Stage, record: StageRecord) -> None:
@@ -65,3 +67,29 @@ def record_stage_modules(session: Session, stage: Stage, record: StageRecord) ->
                 )
             )
     session.flush()
+
+
+def adapters(session: Session, policy_id: int, window: Window = EVERYTHING) -> list[tuple[Adapter, int]]:
+    """The policy's adapters by layer and index, each with the number of the stage that added it."""
+    statement = (
+        select(Adapter, Stage.index)
+        .join(Stage, Adapter.stage_id == Stage.id)
+        .where(Adapter.policy_id == policy_id)
+        .order_by(Adapter.layer, Adapter.index)
+    )
+    return [(adapter, stage) for adapter, stage in session.execute(window.apply(statement))]
+
+
+def discriminators(
+    session: Session, policy_id: int, window: Window = EVERYTHING
+) -> list[tuple[Discriminator, int, int]]:
+    """The policy's discriminators by layer and stage, each with its stage's number and the index (in
+    the layer) of the adapter it routes to."""
+    statement = (
+        select(Discriminator, Stage.index, Adapter.index)
+        .join(Stage, Discriminator.stage_id == Stage.id)
+        .join(Adapter, Discriminator.adapter_id == Adapter.id)
+        .where(Discriminator.policy_id == policy_id)
+        .order_by(Discriminator.layer, Stage.index)
+    )
+    return [(row, stage, adapter) for row, stage, adapter in session.execute(window.apply(statement))]

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pydantic import BaseModel, ConfigDict, Field
 
 from service.schemas.common import DB_INT_MAX, SEED_MAX, UtcDatetime
+from service.schemas.records import ProgressOut
 
 MAX_ROLLOUTS = 100
 
@@ -50,6 +51,7 @@ class EvaluationJobStatus(BaseModel):
                     "policy": "arm-1",
                     "version": 2,
                     "status": "done",
+                    "progress": {"phase": "done", "step": 0, "total": 0, "loss": None, "eta_s": None},
                     "error": None,
                     "success_rates": {"1": 0.9, "2": 0.75},
                     "created_at": "2026-12-12T06:00:00Z",
@@ -64,6 +66,7 @@ class EvaluationJobStatus(BaseModel):
     policy: str
     version: int
     status: str = Field(description="queued | running | done | failed")
+    progress: ProgressOut
     error: str | None
     success_rates: dict[str, float] | None
     created_at: UtcDatetime

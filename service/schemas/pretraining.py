@@ -8,7 +8,7 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field
 
 from service.schemas.common import UtcDatetime
-from service.schemas.records import StageProgressOut
+from service.schemas.records import ProgressOut
 
 
 class PretrainingDataset(BaseModel):
@@ -59,7 +59,7 @@ class PretrainingOut(BaseModel):
     job_id: int
     policy: str = Field(description="The policy the job creates (it exists once the job is done).")
     status: str = Field(description="queued | running | done | failed")
-    progress: StageProgressOut
+    progress: ProgressOut
     feature_schema: dict[str, Any] = Field(description="What the datasets hold and the new policy will read.")
     settings: dict[str, Any] = Field(description="Preset, steps, batch size, observation mode, ...")
     datasets: list[PretrainingDataset]

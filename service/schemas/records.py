@@ -1,4 +1,4 @@
-"""Typed shapes of what the registry stores as JSON: a stage's progress and record, and the per-layer
+"""Typed shapes of what the registry stores as JSON: a job's progress, a stage's record, and the per-layer
 routing decision of an act response, so OpenAPI (and a client generated from it) knows their fields.
 
 Losses and statistics that are not finite (a phase without a loss, an old record) are null, never NaN.
@@ -19,8 +19,9 @@ def _finite_or_none(value: Any) -> Any:
 FiniteFloat = Annotated[float | None, BeforeValidator(_finite_or_none)]
 
 
-class StageProgressOut(BaseModel):
-    """Where a stage is (service.registry.lifecycle.StageProgress); a phase without steps has 0 of 0."""
+class ProgressOut(BaseModel):
+    """Where a stage or job is (service.registry.transitions.Progress); a phase without steps has 0
+    of 0."""
 
     model_config = ConfigDict(
         json_schema_extra={
@@ -30,7 +31,9 @@ class StageProgressOut(BaseModel):
 
     phase: str | None = Field(
         default=None,
-        description="queued, loading, adapters, discriminators, saving, ready, failed, cancelled.",
+        description="A stage's: queued, loading, adapters, discriminators, saving, ready, failed, "
+        "cancelled; a pre-training job's: queued, loading, pretrain, saving, done, failed; an "
+        "evaluation's: queued, loading, rollouts, done, failed.",
     )
     step: int = 0
     total: int = 0

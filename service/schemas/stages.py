@@ -8,7 +8,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from clare_client.protocol import StageStatus
 from service.schemas.common import DB_INT_MAX, UtcDatetime
-from service.schemas.records import StageProgressOut, StageRecordOut
+from service.schemas.records import ProgressOut, StageRecordOut
 
 
 class StageCreate(BaseModel):
@@ -48,7 +48,7 @@ class StageOut(BaseModel):
     id: int
     index: int = Field(description="Stage number n; version n = base + stages 1..n.")
     status: str = Field(description=" | ".join(StageStatus))
-    progress: StageProgressOut
+    progress: ProgressOut
     hyperparameters: dict[str, Any]
     dataset_id: int
     record: StageRecordOut | None = Field(description="clare's StageRecord once the stage is ready.")

@@ -9,21 +9,29 @@ import tempfile
 import time
 from pathlib import Path
 
-from fastapi import APIRouter, Depends, File, Response, UploadFile, status
+from fastapi import APIRouter, File, Response, UploadFile, status
 from fastapi.responses import JSONResponse
-from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from clare.data import DatasetError, FeatureSchema, load_dataset
-from clare_client.protocol import Role
-from service.api.deps import PathId, Services, audit, get_session, policy_by_name, require, services
+from service.api.deps import (
+    Operator,
+    PageDep,
+    PathId,
+    Services,
+    ServicesDep,
+    SessionDep,
+    Viewer,
+    audit,
+    policy_by_name,
+)
+from service.api.idempotency import IdempotencyKey, once
 from service.api.openapi import multipart_example
-from service.api.pagination import Page, page
 from service.api.uploads import Received, dataset_format, receive
 from service.core.errors import ApiError
 from service.core.security import Principal
-from service.idempotency import IdempotencyKey, fingerprint, idempotent
+from service.registry import datasets
 from service.registry.models import Dataset, Policy
 from service.schemas.common import error_responses
 from service.schemas.datasets import DatasetOut
@@ -55,10 +63,10 @@ def _out(dataset: Dataset, duplicate: bool) -> DatasetOut:
 def upload_dataset(
     policy: str,
     response: Response,
+    session: SessionDep,
+    svc: ServicesDep,
+    principal: Operator,
     file: UploadFile = File(description="The dataset file."),
-    session: Session = Depends(get_session),
-    svc: Services = Depends(services),
-    principal: Principal = Depends(require(Role.operator)),
     idempotency_key: IdempotencyKey = None,
 ) -> DatasetOut | JSONResponse:
     row = policy_by_name(session, policy)
@@ -67,16 +75,18 @@ def upload_dataset(
     scratch = Path(tempfile.mkdtemp(prefix="upload-", dir=svc.settings.scratch_dir))
     try:
         received = receive(file, scratch)
-        print_ = fingerprint(received.sha256, filename)
-        with idempotent(session, principal, idempotency_key, f"datasets:{policy}", print_) as guard:
-            if guard.replay is not None:
-                return guard.replay
-            out = _record_upload(
+        return once(
+            session,
+            principal,
+            idempotency_key,
+            f"datasets:{policy}",
+            (received.sha256, filename),
+            lambda: _record_upload(
                 policy, row, filename, kind, received, scratch, response, session, svc, principal
-            )
-            guard.complete(response.status_code or status.HTTP_201_CREATED, out.model_dump(mode="json"))
-            session.commit()
-            return out
+            ),
+            DatasetOut,
+            lambda: response.status_code or status.HTTP_201_CREATED,
+        )
     except DatasetError as error:
         log.info("rejected upload %r for %s: %s (%s)", filename, policy, error.message, error.code)
         raise
@@ -100,7 +110,7 @@ def _record_upload(
     """Validate the received file against the policy's schema, store it and record it (or find the
     same file recorded already: 200)."""
     path, sha256, size = received.path, received.sha256, received.size
-    existing = _existing(session, row.id, sha256)
+    existing = datasets.by_content(session, row.id, sha256)
     if existing is not None:
         response.status_code = status.HTTP_200_OK
         return _out(existing, duplicate=True)
@@ -115,27 +125,26 @@ def _record_upload(
         sorted(dataset.ignored) or "nothing",
     )
     key = svc.store.put_file(path)
-    record = Dataset(
-        policy_id=row.id,
-        sha256=sha256,
-        format=kind,
-        filename=filename[:256],
-        tasks=dataset.tasks,
-        num_episodes=len(dataset.episodes),
-        num_frames=dataset.num_frames,
-        size_bytes=size,
-        fps=dataset.fps,
-        artifact_key=key,
-        ignored_features=dataset.ignored,
-    )
     try:
-        session.add(record)
-        session.flush()
+        record = datasets.create(
+            session,
+            row.id,
+            sha256=sha256,
+            format=kind,
+            filename=filename,
+            tasks=dataset.tasks,
+            num_episodes=len(dataset.episodes),
+            num_frames=dataset.num_frames,
+            size_bytes=size,
+            fps=dataset.fps,
+            artifact_key=key,
+            ignored_features=dataset.ignored,
+        )
         audit(session, principal, "dataset.upload", f"{policy}/datasets/{record.id}", sha256=sha256)
         session.commit()
     except IntegrityError:
         session.rollback()
-        existing = _existing(session, row.id, sha256)
+        existing = datasets.by_content(session, row.id, sha256)
         if existing is None:
             raise
         response.status_code = status.HTTP_200_OK
@@ -147,15 +156,9 @@ def _record_upload(
     return _out(record, duplicate=False)
 
 
-def _existing(session: Session, policy_id: int, sha256: str) -> Dataset | None:
-    return session.scalars(
-        select(Dataset).where(Dataset.policy_id == policy_id, Dataset.sha256 == sha256)
-    ).first()
-
-
 def _forget_blob(session: Session, svc: Services, key: str) -> None:
     """Remove a just-stored blob that no recorded dataset uses (another policy may share it)."""
-    if session.scalars(select(Dataset.id).where(Dataset.artifact_key == key)).first() is None:
+    if not datasets.blob_in_use(session, key):
         svc.store.delete(key)
 
 
@@ -163,17 +166,10 @@ def _forget_blob(session: Session, svc: Services, key: str) -> None:
     "", response_model=list[DatasetOut], summary="List datasets", responses=error_responses(401, 403, 404)
 )
 def list_datasets(
-    policy: str,
-    response: Response,
-    pg: Page = Depends(page),
-    session: Session = Depends(get_session),
-    _: Principal = Depends(require(Role.viewer)),
+    policy: str, response: Response, pg: PageDep, session: SessionDep, _: Viewer
 ) -> list[DatasetOut]:
-    row = policy_by_name(session, policy)
-    datasets = session.scalars(
-        pg.select(select(Dataset).where(Dataset.policy_id == row.id).order_by(Dataset.id))
-    )
-    return pg.finish([_out(d, duplicate=False) for d in datasets], response)
+    rows = datasets.listed(session, policy_by_name(session, policy).id, pg.window)
+    return pg.finish([_out(d, duplicate=False) for d in rows], response)
 
 
 @router.get(
@@ -182,14 +178,8 @@ def list_datasets(
     summary="Read one dataset",
     responses=error_responses(401, 403, 404),
 )
-def get_dataset(
-    policy: str,
-    dataset_id: PathId,
-    session: Session = Depends(get_session),
-    _: Principal = Depends(require(Role.viewer)),
-) -> DatasetOut:
-    row = policy_by_name(session, policy)
-    dataset = session.get(Dataset, dataset_id)
-    if dataset is None or dataset.policy_id != row.id:
+def get_dataset(policy: str, dataset_id: PathId, session: SessionDep, _: Viewer) -> DatasetOut:
+    dataset = datasets.get(session, policy_by_name(session, policy).id, dataset_id)
+    if dataset is None:
         raise ApiError(404, "unknown_dataset", f"policy {policy!r} has no dataset {dataset_id}")
     return _out(dataset, duplicate=False)

@@ -2,15 +2,10 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends, Response
-from sqlalchemy import select
-from sqlalchemy.orm import Session
+from fastapi import APIRouter, Response
 
-from clare_client.protocol import Role
-from service.api.deps import get_session, policy_by_name, require
-from service.api.pagination import Page, page
-from service.core.security import Principal
-from service.registry.models import Adapter, Discriminator, Stage
+from service.api.deps import PageDep, SessionDep, Viewer, policy_by_name
+from service.registry import modules
 from service.schemas.common import error_responses
 from service.schemas.modules import DiscriminatorOut
 
@@ -24,22 +19,9 @@ router = APIRouter(prefix="/v1/policies/{policy}/discriminators", tags=["discrim
     responses=error_responses(401, 403, 404),
 )
 def list_discriminators(
-    policy: str,
-    response: Response,
-    pg: Page = Depends(page),
-    session: Session = Depends(get_session),
-    _: Principal = Depends(require(Role.viewer)),
+    policy: str, response: Response, pg: PageDep, session: SessionDep, _: Viewer
 ) -> list[DiscriminatorOut]:
-    row = policy_by_name(session, policy)
-    rows = session.execute(
-        pg.select(
-            select(Discriminator, Stage.index, Adapter.index)
-            .join(Stage, Discriminator.stage_id == Stage.id)
-            .join(Adapter, Discriminator.adapter_id == Adapter.id)
-            .where(Discriminator.policy_id == row.id)
-            .order_by(Discriminator.layer, Stage.index)
-        )
-    )
+    rows = modules.discriminators(session, policy_by_name(session, policy).id, pg.window)
     out = [
         DiscriminatorOut(
             id=d.id,

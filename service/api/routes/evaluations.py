@@ -3,26 +3,36 @@
 from __future__ import annotations
 
 import logging
+from dataclasses import asdict
 
-from fastapi import APIRouter, Depends, Response, status
+from fastapi import APIRouter, Response, status
 from fastapi.responses import JSONResponse
-from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from clare_client.protocol import JobStatus, Role
-from service.api.deps import PathId, Services, audit, get_session, policy_by_name, require, services
-from service.api.pagination import Page, page
+from clare_client.protocol import JobStatus
+from service.api.deps import (
+    Operator,
+    PageDep,
+    PathId,
+    Services,
+    ServicesDep,
+    SessionDep,
+    Viewer,
+    audit,
+    policy_by_name,
+)
+from service.api.idempotency import IdempotencyKey, once
 from service.core.errors import ApiError
 from service.core.security import Principal
 from service.evaluations import EvaluationError, plan_evaluation
-from service.idempotency import IdempotencyKey, fingerprint, idempotent
-from service.jobs import EvaluationRequest
-from service.registry import jobs
+from service.registry import evaluations, jobs
 from service.registry.jobs import JobKind
-from service.registry.models import Evaluation, Job
+from service.registry.models import Evaluation
+from service.registry.transitions import Progress
 from service.schemas.common import error_responses
 from service.schemas.evaluations import EvaluatedTask, EvaluationCreate, EvaluationJobOut, EvaluationJobStatus
 from service.schemas.modules import EvaluationOut
+from service.schemas.records import ProgressOut
 
 router = APIRouter(prefix="/v1/policies/{policy}/evaluations", tags=["evaluations"])
 log = logging.getLogger("clare.service.evaluations")
@@ -43,19 +53,21 @@ log = logging.getLogger("clare.service.evaluations")
 def create_evaluation(
     policy: str,
     body: EvaluationCreate,
-    session: Session = Depends(get_session),
-    svc: Services = Depends(services),
-    principal: Principal = Depends(require(Role.operator)),
+    session: SessionDep,
+    svc: ServicesDep,
+    principal: Operator,
     idempotency_key: IdempotencyKey = None,
 ) -> EvaluationJobOut | JSONResponse:
-    print_ = fingerprint(body.model_dump())
-    with idempotent(session, principal, idempotency_key, f"evaluations:{policy}", print_) as guard:
-        if guard.replay is not None:
-            return guard.replay
-        out = _create_evaluation(policy, body, session, svc, principal)
-        guard.complete(status.HTTP_202_ACCEPTED, out.model_dump(mode="json"))
-        session.commit()
-        return out
+    return once(
+        session,
+        principal,
+        idempotency_key,
+        f"evaluations:{policy}",
+        (body.model_dump(),),
+        lambda: _create_evaluation(policy, body, session, svc, principal),
+        EvaluationJobOut,
+        status.HTTP_202_ACCEPTED,
+    )
 
 
 def _create_evaluation(
@@ -78,9 +90,8 @@ def _create_evaluation(
         session, principal, "evaluation.create", f"{policy}/evaluations/jobs/{job.id}", version=plan.version
     )
     session.commit()
-    request = EvaluationRequest(row.id, plan.version, body.rollouts, body.max_steps, body.seed, job_id=job.id)
     try:
-        svc.queue.enqueue_evaluation(request)
+        svc.queue.send_job(JobKind.EVALUATION, job.id)
     except Exception as error:
         log.error("could not hand an evaluation of %s to the worker: %s", policy, error)
         jobs.fail(session, job.id, f"the job queue was unreachable: {error}")
@@ -103,21 +114,16 @@ def _create_evaluation(
     summary="Follow an evaluation job",
     responses=error_responses(401, 403, 404),
 )
-def get_evaluation_job(
-    policy: str,
-    job_id: PathId,
-    session: Session = Depends(get_session),
-    _: Principal = Depends(require(Role.viewer)),
-) -> EvaluationJobStatus:
-    row = policy_by_name(session, policy)
-    job = session.get(Job, job_id)
-    if job is None or job.policy_id != row.id or job.kind != JobKind.EVALUATION:
+def get_evaluation_job(policy: str, job_id: PathId, session: SessionDep, _: Viewer) -> EvaluationJobStatus:
+    job = jobs.get(session, job_id, JobKind.EVALUATION, policy_by_name(session, policy).id)
+    if job is None:
         raise ApiError(404, "unknown_evaluation", f"policy {policy!r} has no evaluation job {job_id}")
     return EvaluationJobStatus(
         job_id=job.id,
         policy=policy,
         version=int(job.params["version"]),
         status=job.status,
+        progress=ProgressOut(**asdict(Progress.from_dict(job.progress, job.status))),
         error=job.error,
         success_rates=(job.result or {}).get("success_rates"),
         created_at=job.created_at,
@@ -133,16 +139,6 @@ def get_evaluation_job(
     responses=error_responses(401, 403, 404),
 )
 def list_evaluations(
-    policy: str,
-    response: Response,
-    pg: Page = Depends(page),
-    session: Session = Depends(get_session),
-    _: Principal = Depends(require(Role.viewer)),
+    policy: str, response: Response, pg: PageDep, session: SessionDep, _: Viewer
 ) -> list[Evaluation]:
-    row = policy_by_name(session, policy)
-    statement = (
-        select(Evaluation)
-        .where(Evaluation.policy_id == row.id)
-        .order_by(Evaluation.task_index, Evaluation.stage_index)
-    )
-    return pg.finish(list(session.scalars(pg.select(statement))), response)
+    return pg.finish(evaluations.listed(session, policy_by_name(session, policy).id, pg.window), response)

@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends, Response
+from fastapi import APIRouter, Response
 from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST
-from sqlalchemy import select, text
 
-from clare_client.protocol import Role
-from service.api.deps import Services, require, services
+from service.api.deps import ServicesDep, Viewer
 from service.core.errors import error_response
-from service.registry.models import Policy
+from service.registry import policies
 from service.schemas.common import error_responses
 
 router = APIRouter(tags=["health"])
@@ -24,13 +22,13 @@ def healthz() -> dict[str, str]:
 @router.get(
     "/readyz", summary="Database and store reachable, models loadable", responses=error_responses(503)
 )
-def readyz(svc: Services = Depends(services)) -> JSONResponse:
+def readyz(svc: ServicesDep) -> JSONResponse:
     problems: list[str] = []
     base_keys: list[tuple[str, str]] = []
     try:
         with svc.session_factory() as session:
-            session.execute(text("SELECT 1"))
-            base_keys = [(p.name, p.base_artifact) for p in session.scalars(select(Policy))]
+            policies.ping(session)
+            base_keys = [(p.name, p.base_artifact) for p in policies.listed(session)]
     except Exception as error:  # noqa: BLE001 - any failure means "not ready"
         problems.append(f"database: {error}")
     try:
@@ -48,11 +46,6 @@ def readyz(svc: Services = Depends(services)) -> JSONResponse:
     return JSONResponse({"status": "ready", "policies": len(base_keys)})
 
 
-@router.get(
-    "/metrics",
-    summary="Prometheus metrics",
-    response_class=Response,
-    dependencies=[Depends(require(Role.viewer))],
-)
-def metrics(svc: Services = Depends(services)) -> Response:
+@router.get("/metrics", summary="Prometheus metrics", response_class=Response)
+def metrics(svc: ServicesDep, _: Viewer) -> Response:
     return Response(svc.metrics.render(), media_type=CONTENT_TYPE_LATEST)

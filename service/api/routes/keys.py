@@ -2,15 +2,12 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends, Response, status
-from sqlalchemy import select
-from sqlalchemy.orm import Session
+from fastapi import APIRouter, Response, status
 
-from clare_client.protocol import Role
-from service.api.deps import PathId, Services, audit, get_session, require, services
-from service.api.pagination import Page, page
+from service.api.deps import Admin, PageDep, PathId, ServicesDep, SessionDep, audit
 from service.core.errors import ApiError
-from service.core.security import Principal, create_api_key, revoke_api_key
+from service.core.security import create_api_key
+from service.registry import keys
 from service.registry.models import ApiKey
 from service.schemas.common import error_responses
 from service.schemas.keys import KeyCreate, KeyCreated, KeyOut
@@ -25,11 +22,7 @@ router = APIRouter(prefix="/v1/keys", tags=["keys"])
     summary="Create an API key",
     responses=error_responses(401, 403, 422),
 )
-def create_key(
-    body: KeyCreate,
-    session: Session = Depends(get_session),
-    principal: Principal = Depends(require(Role.admin)),
-) -> KeyCreated:
+def create_key(body: KeyCreate, session: SessionDep, principal: Admin) -> KeyCreated:
     row, plaintext = create_api_key(session, body.role, body.name)
     audit(session, principal, "key.create", f"keys/{row.id}", role=row.role, prefix=row.prefix)
     session.commit()
@@ -37,25 +30,15 @@ def create_key(
 
 
 @router.get("", response_model=list[KeyOut], summary="List API keys", responses=error_responses(401, 403))
-def list_keys(
-    response: Response,
-    pg: Page = Depends(page),
-    session: Session = Depends(get_session),
-    _: Principal = Depends(require(Role.admin)),
-) -> list[ApiKey]:
-    return pg.finish(list(session.scalars(pg.select(select(ApiKey).order_by(ApiKey.id)))), response)
+def list_keys(response: Response, pg: PageDep, session: SessionDep, _: Admin) -> list[ApiKey]:
+    return pg.finish(keys.listed(session, pg.window), response)
 
 
 @router.delete(
     "/{key_id}", response_model=KeyOut, summary="Revoke an API key", responses=error_responses(401, 403, 404)
 )
-def revoke_key(
-    key_id: PathId,
-    session: Session = Depends(get_session),
-    svc: Services = Depends(services),
-    principal: Principal = Depends(require(Role.admin)),
-) -> ApiKey:
-    row = revoke_api_key(session, key_id)
+def revoke_key(key_id: PathId, session: SessionDep, svc: ServicesDep, principal: Admin) -> ApiKey:
+    row = keys.revoke(session, key_id)
     if row is None:
         raise ApiError(404, "unknown_key", f"no API key {key_id}")
     audit(session, principal, "key.revoke", f"keys/{key_id}")

@@ -9,10 +9,8 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from fastapi import APIRouter, Depends, File, Form, Response, UploadFile, status
+from fastapi import APIRouter, File, Form, Response, UploadFile, status
 from fastapi.responses import JSONResponse
-from sqlalchemy import select
-from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from clare.continual import ClareConfig, ClarePolicy, save_base
@@ -21,17 +19,17 @@ from clare.data import FeatureSchema
 from clare.data.archive import archive_kind, safe_extract
 from clare.policy import PolicyConfig
 from clare.policy.modeling import CONFIG_NAME
-from clare_client.protocol import Role
-from service.api.deps import Services, audit, get_session, policy_by_name, require, services
+from service.api.deps import Admin, PageDep, Services, ServicesDep, SessionDep, Viewer, audit, policy_by_name
+from service.api.idempotency import IdempotencyKey, once
 from service.api.openapi import multipart_example
-from service.api.pagination import Page, page
-from service.api.uploads import json_form_object, receive
+from service.api.uploads import Received, json_form_object, receive
 from service.core.errors import ApiError
 from service.core.security import Principal
 from service.exports import ExportError, export_root, import_export
-from service.idempotency import IdempotencyKey, fingerprint, idempotent
 from service.model_limits import check_served_config, check_uploaded_configs
+from service.registry import policies
 from service.registry.models import Policy
+from service.registry.policies import PolicyExists
 from service.schemas.common import error_responses
 from service.schemas.policies import NAME_PATTERN, PolicyCreate, PolicyOut
 from service.store import put_directory
@@ -106,22 +104,13 @@ def _record(
 ) -> Policy:
     """Store the checkpoint, then record the policy and its audit entry in one transaction."""
     base_key = put_directory(svc.store, base_dir)
-    policy = Policy(
-        name=name,
-        description=description,
-        feature_schema=model.base.config.schema.to_dict(),
-        policy_config={"policy": model.base.config.to_dict(), "clare": model.config.to_dict()},
-        base_artifact=base_key,
-        current_version=0,
-    )
-    session.add(policy)
     try:
-        session.flush()
-        audit(session, principal, "policy.create", name, base_artifact=base_key)
-        session.commit()
-    except IntegrityError as error:
+        policy = policies.create(session, name, description, model, base_key)
+    except PolicyExists as error:
         session.rollback()
-        raise ApiError(409, "policy_exists", f"a policy named {name!r} already exists") from error
+        raise ApiError(409, "policy_exists", str(error)) from error
+    audit(session, principal, "policy.create", name, base_artifact=base_key)
+    session.commit()
     return policy
 
 
@@ -136,9 +125,9 @@ def _record_export(
     except ExportError as error:
         session.rollback()
         raise ApiError(422, "invalid_checkpoint", str(error)) from error
-    except IntegrityError as error:
+    except PolicyExists as error:
         session.rollback()
-        raise ApiError(409, "policy_exists", f"a policy named {name!r} already exists") from error
+        raise ApiError(409, "policy_exists", str(error)) from error
     except BaseException:
         session.rollback()
         raise
@@ -148,7 +137,7 @@ def _record_export(
 def _check_new_name(session: Session, name: str) -> None:
     if not re.fullmatch(NAME_PATTERN, name):
         raise ApiError(422, "validation_error", f"name {name!r} must match {NAME_PATTERN}")
-    if session.scalars(select(Policy.id).where(Policy.name == name)).first() is not None:
+    if policies.by_name(session, name) is not None:
         raise ApiError(409, "policy_exists", f"a policy named {name!r} already exists")
 
 
@@ -159,12 +148,7 @@ def _check_new_name(session: Session, name: str) -> None:
     summary="Create a policy with a new base model",
     responses=error_responses(401, 403, 409, 422),
 )
-def create_policy(
-    body: PolicyCreate,
-    session: Session = Depends(get_session),
-    svc: Services = Depends(services),
-    principal: Principal = Depends(require(Role.admin)),
-) -> Policy:
+def create_policy(body: PolicyCreate, session: SessionDep, svc: ServicesDep, principal: Admin) -> Policy:
     _check_new_name(session, body.name)
     model = _new_base(body)
     scratch = Path(tempfile.mkdtemp(prefix="policy-", dir=svc.settings.scratch_dir))
@@ -197,14 +181,14 @@ def create_policy(
     ),
 )
 def import_policy(
+    session: SessionDep,
+    svc: ServicesDep,
+    principal: Admin,
     name: str = Form(description="URL-safe, unique."),
     file: UploadFile = File(description="The checkpoint archive."),
     description: str = Form("", max_length=2000),
     clare_preset: str = Form("small"),
     clare_overrides: str = Form("{}", description="JSON object of ClareConfig fields."),
-    session: Session = Depends(get_session),
-    svc: Services = Depends(services),
-    principal: Principal = Depends(require(Role.admin)),
     idempotency_key: IdempotencyKey = None,
 ) -> Policy | JSONResponse:
     overrides = json_form_object("clare_overrides", clare_overrides)
@@ -214,44 +198,41 @@ def import_policy(
             415, "unsupported_format", f"{filename!r}: upload the checkpoint as .tar, .tar.gz or .zip"
         )
     scratch = Path(tempfile.mkdtemp(prefix="import-", dir=svc.settings.scratch_dir))
+
+    def record(received: Received) -> Policy:
+        _check_new_name(session, name)
+        extracted = safe_extract(received.path, scratch / "content")
+        check_uploaded_configs(extracted)
+        exported = export_root(extracted)
+        if exported is not None:
+            return _record_export(session, svc, principal, name, description or None, exported)
+        model = _import_base(_checkpoint_root(extracted), scratch / "base", clare_preset, overrides)
+        return _record(session, svc, principal, name, description, scratch / "base", model)
+
     try:
         received = receive(file, scratch)
-        print_ = fingerprint(received.sha256, name, description, clare_preset, overrides)
-        with idempotent(session, principal, idempotency_key, "import", print_) as guard:
-            if guard.replay is not None:
-                return guard.replay
-            _check_new_name(session, name)
-            extracted = safe_extract(received.path, scratch / "content")
-            check_uploaded_configs(extracted)
-            exported = export_root(extracted)
-            if exported is not None:
-                policy = _record_export(session, svc, principal, name, description or None, exported)
-            else:
-                root = _checkpoint_root(extracted)
-                model = _import_base(root, scratch / "base", clare_preset, overrides)
-                policy = _record(session, svc, principal, name, description, scratch / "base", model)
-            guard.complete(status.HTTP_201_CREATED, PolicyOut.model_validate(policy).model_dump(mode="json"))
-            session.commit()
-            return policy
+        return once(
+            session,
+            principal,
+            idempotency_key,
+            "import",
+            (received.sha256, name, description, clare_preset, overrides),
+            lambda: record(received),
+            PolicyOut,
+            status.HTTP_201_CREATED,
+        )
     finally:
         file.file.close()
         shutil.rmtree(scratch, ignore_errors=True)
 
 
 @router.get("", response_model=list[PolicyOut], summary="List policies", responses=error_responses(401, 403))
-def list_policies(
-    response: Response,
-    pg: Page = Depends(page),
-    session: Session = Depends(get_session),
-    _: Principal = Depends(require(Role.viewer)),
-) -> list[Policy]:
-    return pg.finish(list(session.scalars(pg.select(select(Policy).order_by(Policy.id)))), response)
+def list_policies(response: Response, pg: PageDep, session: SessionDep, _: Viewer) -> list[Policy]:
+    return pg.finish(policies.listed(session, pg.window), response)
 
 
 @router.get(
     "/{policy}", response_model=PolicyOut, summary="Read one policy", responses=error_responses(401, 403, 404)
 )
-def get_policy(
-    policy: str, session: Session = Depends(get_session), _: Principal = Depends(require(Role.viewer))
-) -> Policy:
+def get_policy(policy: str, session: SessionDep, _: Viewer) -> Policy:
     return policy_by_name(session, policy)

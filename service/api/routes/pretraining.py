@@ -7,41 +7,36 @@ from __future__ import annotations
 import logging
 import shutil
 import tempfile
+from dataclasses import asdict
 from pathlib import Path
 from typing import Literal
 
-from fastapi import APIRouter, Depends, File, Form, UploadFile, status
-from sqlalchemy import select
+from fastapi import APIRouter, File, Form, UploadFile, status
 from sqlalchemy.orm import Session
 
 from clare.data.archive import archive_kind
-from clare_client.protocol import JobStatus, Role
-from service.api.deps import PathId, Services, audit, get_session, require, services
+from service.api.deps import Admin, PathId, ServicesDep, SessionDep, Viewer, audit
 from service.api.openapi import multipart_example
 from service.api.uploads import dataset_format, json_form_object, receive
 from service.core.errors import ApiError
-from service.core.security import Principal
 from service.pretraining import PlanError, PretrainingPlan, StoredDataset, check_plan
-from service.registry import jobs
+from service.registry import jobs, policies
 from service.registry.jobs import JobKind
-from service.registry.models import Job, Policy
+from service.registry.models import Job
+from service.registry.transitions import Progress
 from service.schemas.common import SEED_MAX, error_responses
 from service.schemas.policies import NAME_PATTERN
 from service.schemas.pretraining import PretrainingDataset, PretrainingOut
-from service.schemas.records import StageProgressOut
+from service.schemas.records import ProgressOut
 
 router = APIRouter(prefix="/v1/pretraining", tags=["pretraining"])
 log = logging.getLogger("clare.service.pretraining")
 
 
 def _check_name(session: Session, name: str) -> None:
-    if session.scalars(select(Policy.id).where(Policy.name == name)).first() is not None:
+    if policies.by_name(session, name) is not None:
         raise ApiError(409, "policy_exists", f"a policy named {name!r} already exists")
-    pending = session.scalars(
-        select(Job).where(
-            Job.kind == JobKind.PRETRAINING, Job.status.in_([JobStatus.QUEUED, JobStatus.RUNNING])
-        )
-    )
+    pending = jobs.unfinished(session, JobKind.PRETRAINING)
     if any(job.params.get("plan", {}).get("name") == name for job in pending):
         raise ApiError(409, "pretraining_exists", f"a pre-training job for {name!r} is under way")
 
@@ -61,12 +56,11 @@ def _receive(file: UploadFile, directory: Path, suffix: str) -> Path:
 
 def _out(job: Job) -> PretrainingOut:
     plan = PretrainingPlan.from_dict(job.params["plan"])
-    progress = job.progress or {}
     return PretrainingOut(
         job_id=job.id,
         policy=plan.name,
         status=job.status,
-        progress=StageProgressOut(**{"phase": job.status, **progress}),
+        progress=ProgressOut(**asdict(Progress.from_dict(job.progress, job.status))),
         feature_schema=job.params["feature_schema"],
         settings=plan.settings,
         datasets=[PretrainingDataset(**d) for d in job.params["datasets"]],
@@ -100,6 +94,9 @@ def _out(job: Job) -> PretrainingOut:
     ),
 )
 def start_pretraining(
+    session: SessionDep,
+    svc: ServicesDep,
+    principal: Admin,
     name: str = Form(pattern=NAME_PATTERN, description="The new policy's name: URL-safe, unique."),
     files: list[UploadFile] = File(description="The datasets: LeRobot v3 archives or HDF5 files."),
     description: str = Form("", max_length=2000),
@@ -114,9 +111,6 @@ def start_pretraining(
     lr: float = Form(3e-4, gt=0, le=1.0),
     seed: int = Form(0, ge=0, le=SEED_MAX),
     checkpoint_every: int = Form(500, ge=1),
-    session: Session = Depends(get_session),
-    svc: Services = Depends(services),
-    principal: Principal = Depends(require(Role.admin)),
 ) -> PretrainingOut:
     _check_name(session, name)
     draft = PretrainingPlan(
@@ -165,7 +159,7 @@ def start_pretraining(
             file.file.close()
         shutil.rmtree(scratch, ignore_errors=True)
     try:
-        svc.queue.enqueue_pretraining(job.id)
+        svc.queue.send_job(JobKind.PRETRAINING, job.id)
     except Exception as error:
         log.error("could not hand pre-training job %s to the worker: %s", job.id, error)
         jobs.fail(session, job.id, f"the job queue was unreachable: {error}")
@@ -180,11 +174,8 @@ def start_pretraining(
     summary="Follow a pre-training job",
     responses=error_responses(401, 403, 404),
 )
-def get_pretraining(
-    job_id: PathId, session: Session = Depends(get_session), _: Principal = Depends(require(Role.viewer))
-) -> PretrainingOut:
-    job = session.get(Job, job_id)
-    if job is None or job.kind != JobKind.PRETRAINING:
+def get_pretraining(job_id: PathId, session: SessionDep, _: Viewer) -> PretrainingOut:
+    job = jobs.get(session, job_id, JobKind.PRETRAINING)
+    if job is None:
         raise ApiError(404, "unknown_pretraining", f"there is no pre-training job {job_id}")
-    session.refresh(job)
     return _out(job)

@@ -5,20 +5,28 @@ from __future__ import annotations
 import logging
 from typing import Any
 
-from fastapi import APIRouter, Depends, Response, status
+from fastapi import APIRouter, Response, status
 from fastapi.responses import JSONResponse
-from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError, OperationalError
 from sqlalchemy.orm import Session
 
-from clare_client.protocol import Role, StageStatus
-from service.api.deps import PathId, Services, audit, get_session, policy_by_name, require, services
-from service.api.pagination import Page, page
+from clare_client.protocol import StageStatus
+from service.api.deps import (
+    Operator,
+    PageDep,
+    PathId,
+    Services,
+    ServicesDep,
+    SessionDep,
+    Viewer,
+    audit,
+    policy_by_name,
+)
+from service.api.idempotency import IdempotencyKey, once
 from service.core.errors import ApiError
 from service.core.security import Principal
-from service.idempotency import IdempotencyKey, fingerprint, idempotent
-from service.registry import lifecycle
-from service.registry.models import Dataset, Stage
+from service.registry import datasets, stages
+from service.registry.models import Stage
 from service.schemas.common import error_responses
 from service.schemas.stages import StageCreate, StageOut
 
@@ -48,7 +56,7 @@ def _number_and_create(
 ) -> Stage:
     """Release the numbers of failed or cancelled stages after the last live one and add the new stage
     after it (not committed)."""
-    last, superseded = lifecycle.release_numbers(session, policy_id)
+    last, superseded = stages.release_numbers(session, policy_id)
     for old in superseded:  # the audit log keeps what the released numbers were
         audit(
             session,
@@ -59,7 +67,7 @@ def _number_and_create(
             error=old.error,
             dataset_id=old.dataset_id,
         )
-    stage = lifecycle.create(
+    stage = stages.create(
         session,
         policy_id=policy_id,
         index=last + 1,
@@ -80,27 +88,29 @@ def _number_and_create(
 def create_stage(
     policy: str,
     body: StageCreate,
-    session: Session = Depends(get_session),
-    svc: Services = Depends(services),
-    principal: Principal = Depends(require(Role.operator)),
+    session: SessionDep,
+    svc: ServicesDep,
+    principal: Operator,
     idempotency_key: IdempotencyKey = None,
 ) -> Stage | JSONResponse:
-    print_ = fingerprint(body.model_dump())
-    with idempotent(session, principal, idempotency_key, f"stages:{policy}", print_) as guard:
-        if guard.replay is not None:
-            return guard.replay
-        stage = _create_stage(policy, body, session, svc, principal)
-        guard.complete(status.HTTP_202_ACCEPTED, StageOut.model_validate(stage).model_dump(mode="json"))
-        session.commit()
-        return stage
+    return once(
+        session,
+        principal,
+        idempotency_key,
+        f"stages:{policy}",
+        (body.model_dump(),),
+        lambda: _create_stage(policy, body, session, svc, principal),
+        StageOut,
+        status.HTTP_202_ACCEPTED,
+    )
 
 
 def _create_stage(
     policy: str, body: StageCreate, session: Session, svc: Services, principal: Principal
 ) -> Stage:
     row = policy_by_name(session, policy)
-    dataset = session.get(Dataset, body.dataset_id)
-    if dataset is None or dataset.policy_id != row.id:
+    dataset = datasets.get(session, row.id, body.dataset_id)
+    if dataset is None:
         raise ApiError(404, "unknown_dataset", f"policy {policy!r} has no dataset {body.dataset_id}")
     check_hyperparameters(row.policy_config, body.hyperparameters)
     policy_id, dataset_id = row.id, dataset.id
@@ -120,10 +130,10 @@ def _create_stage(
                     409, "stage_conflict", "other stages kept taking the next number; retry"
                 ) from error
     try:
-        svc.queue.enqueue(stage.id)
+        svc.queue.send_stage(stage.id)
     except Exception as error:
         log.error("could not hand stage %s to the worker: %s", stage.id, error)
-        session.delete(stage)
+        stages.withdraw(session, stage)
         session.commit()
         raise ApiError(503, "queue_unavailable", f"the job queue is unreachable: {error}") from error
     audit(session, principal, "stage.create", f"{policy}/stages/{stage.index}", dataset_id=dataset_id)
@@ -134,30 +144,20 @@ def _create_stage(
 @router.get(
     "", response_model=list[StageOut], summary="List stages", responses=error_responses(401, 403, 404)
 )
-def list_stages(
-    policy: str,
-    response: Response,
-    pg: Page = Depends(page),
-    session: Session = Depends(get_session),
-    _: Principal = Depends(require(Role.viewer)),
-) -> list[Stage]:
-    row = policy_by_name(session, policy)
-    statement = select(Stage).where(Stage.policy_id == row.id).order_by(Stage.index)
-    return pg.finish(list(session.scalars(pg.select(statement))), response)
+def list_stages(policy: str, response: Response, pg: PageDep, session: SessionDep, _: Viewer) -> list[Stage]:
+    return pg.finish(stages.listed(session, policy_by_name(session, policy).id, pg.window), response)
 
 
-@router.get("/{n}", response_model=StageOut, summary="Read stage n", responses=error_responses(401, 403, 404))
-def get_stage(
-    policy: str,
-    n: PathId,
-    session: Session = Depends(get_session),
-    _: Principal = Depends(require(Role.viewer)),
-) -> Stage:
-    row = policy_by_name(session, policy)
-    stage = session.scalars(select(Stage).where(Stage.policy_id == row.id, Stage.index == n)).first()
+def _stage(session: Session, policy: str, n: int) -> Stage:
+    stage = stages.by_number(session, policy_by_name(session, policy).id, n)
     if stage is None:
         raise ApiError(404, "unknown_stage", f"policy {policy!r} has no stage {n}")
     return stage
+
+
+@router.get("/{n}", response_model=StageOut, summary="Read stage n", responses=error_responses(401, 403, 404))
+def get_stage(policy: str, n: PathId, session: SessionDep, _: Viewer) -> Stage:
+    return _stage(session, policy, n)
 
 
 @router.post(
@@ -168,18 +168,10 @@ def get_stage(
     "nothing, so the previous version keeps serving. Cancelling a cancelled stage is a no-op.",
     responses=error_responses(401, 403, 404, 409),
 )
-def cancel_stage(
-    policy: str,
-    n: PathId,
-    session: Session = Depends(get_session),
-    principal: Principal = Depends(require(Role.operator)),
-) -> Stage:
-    row = policy_by_name(session, policy)
-    stage = session.scalars(select(Stage).where(Stage.policy_id == row.id, Stage.index == n)).first()
-    if stage is None:
-        raise ApiError(404, "unknown_stage", f"policy {policy!r} has no stage {n}")
+def cancel_stage(policy: str, n: PathId, session: SessionDep, principal: Operator) -> Stage:
+    stage = _stage(session, policy, n)
     # Conditional, so a worker publishing at this moment and this request cannot both win.
-    if lifecycle.cancel(session, stage.id, f"cancelled by {principal.name}"):
+    if stages.cancel(session, stage.id, f"cancelled by {principal.name}"):
         audit(session, principal, "stage.cancel", f"{policy}/stages/{n}")
     session.commit()
     session.refresh(stage)

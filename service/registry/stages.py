@@ -1,4 +1,4 @@
-"""The stage lifecycle: a stage's statuses, the transitions between them, and its progress record.
+"""Stages in the registry: a stage's lifecycle and the queries about stages.
 
     queued --claim--> running --publish--> ready
       |                  |
@@ -6,17 +6,14 @@
       +--- fail ---------+---> failed
     failed or cancelled after the last live stage --supersede--> deleted (its number released)
 
-The API routes, the worker, its start-up recovery and the dashboard all go through this module. Each
-transition is one conditional UPDATE of the stage's row, so of two parties racing (a worker
-publishing, an operator cancelling) exactly one wins: the one whose UPDATE matched the row. The
-functions take the caller's session and never commit, so a transition shares a transaction with what
-belongs to it (an audit entry, the policy's new version).
+The API routes, the worker, its start-up recovery and the dashboard all go through this module; the
+statuses are clare_client.protocol's (StageStatus, PENDING, LIVE, FINAL). Each transition is a move
+of service.registry.transitions (one conditional UPDATE of the caller's session, never committed),
+so of two parties racing (a worker publishing, an operator cancelling) exactly one wins.
 """
 
 from __future__ import annotations
 
-import math
-from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -24,44 +21,9 @@ from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session
 
 from clare_client.protocol import LIVE, PENDING, StageStatus
-from service.registry.base import utcnow
-from service.registry.models import Stage
-
-
-@dataclass(frozen=True)
-class StageProgress:
-    """Where a stage is: ``step`` of ``total`` in ``phase`` (queued, loading, adapters,
-    discriminators, saving, ready, failed, cancelled), the latest loss and the seconds left in the
-    phase. A phase without steps (queued, loading, ...) has step and total 0."""
-
-    phase: str
-    step: int = 0
-    total: int = 0
-    loss: float | None = None
-    eta_s: float | None = None
-
-    def to_dict(self) -> dict[str, Any]:
-        """The row's ``progress`` (JSON): a loss that is not finite is None, the ETA in hundredths."""
-        finite = self.loss is not None and math.isfinite(self.loss)
-        return {
-            "phase": self.phase,
-            "step": self.step,
-            "total": self.total,
-            "loss": self.loss if finite else None,
-            "eta_s": None if self.eta_s is None else round(self.eta_s, 2),
-        }
-
-    @classmethod
-    def from_dict(cls, stored: Mapping[str, Any] | None, status: str) -> StageProgress:
-        """A row's ``progress`` read back; a row without one is in the phase its status names."""
-        stored = stored or {}
-        return cls(
-            phase=str(stored.get("phase") or status),
-            step=int(stored.get("step") or 0),
-            total=int(stored.get("total") or 0),
-            loss=stored.get("loss"),
-            eta_s=stored.get("eta_s"),
-        )
+from service.registry.models import Dataset, Stage, utcnow
+from service.registry.paging import EVERYTHING, Window
+from service.registry.transitions import Progress, move
 
 
 @dataclass(frozen=True)
@@ -74,14 +36,6 @@ class Superseded:
     dataset_id: int
 
 
-def _move(session: Session, stage_id: int, allowed: tuple[StageStatus, ...], **values: Any) -> bool:
-    """One conditional UPDATE: True when the stage was in one of ``allowed`` and now has ``values``."""
-    result = session.execute(
-        update(Stage).where(Stage.id == stage_id, Stage.status.in_(allowed)).values(**values)
-    )
-    return bool(result.rowcount)
-
-
 def create(
     session: Session, *, policy_id: int, index: int, dataset_id: int, hyperparameters: dict[str, Any]
 ) -> Stage:
@@ -90,7 +44,7 @@ def create(
         policy_id=policy_id,
         index=index,
         status=StageStatus.QUEUED,
-        progress=StageProgress(StageStatus.QUEUED).to_dict(),
+        progress=Progress(StageStatus.QUEUED).to_dict(),
         hyperparameters=hyperparameters,
         dataset_id=dataset_id,
         timings={},
@@ -118,9 +72,7 @@ def create_imported(
         policy_id=policy_id,
         index=index,
         status=StageStatus.READY,
-        progress=StageProgress(
-            StageStatus.READY, 1, 1, loss if isinstance(loss, float) else None, 0.0
-        ).to_dict(),
+        progress=Progress(StageStatus.READY, 1, 1, loss if isinstance(loss, float) else None, 0.0).to_dict(),
         hyperparameters=hyperparameters,
         dataset_id=dataset_id,
         record=record,
@@ -140,6 +92,13 @@ def supersede(session: Session, stage: Stage) -> Superseded:
     gone = Superseded(stage.index, stage.status, stage.error, stage.dataset_id)
     session.delete(stage)
     return gone
+
+
+def withdraw(session: Session, stage: Stage) -> None:
+    """Delete a queued stage that never reached a worker (its hand-off failed), freeing its number."""
+    if stage.status != StageStatus.QUEUED:
+        raise ValueError(f"stage {stage.index} is {stage.status}; only a queued stage is withdrawn")
+    session.delete(stage)
 
 
 def release_numbers(session: Session, policy_id: int) -> tuple[int, list[Superseded]]:
@@ -166,26 +125,27 @@ def release_numbers(session: Session, policy_id: int) -> tuple[int, list[Superse
 
 def claim(session: Session, stage_id: int) -> bool:
     """queued or running (its worker was lost) -> running, one more attempt; False if it is neither."""
-    return _move(
+    return move(
         session,
+        Stage,
         stage_id,
         PENDING,
         status=StageStatus.RUNNING,
         attempts=Stage.attempts + 1,
         started_at=utcnow(),
         error=None,
-        progress=StageProgress("loading").to_dict(),
+        progress=Progress("loading").to_dict(),
     )
 
 
-def report_progress(session: Session, stage_id: int, progress: StageProgress) -> bool:
+def report_progress(session: Session, stage_id: int, progress: Progress) -> bool:
     """A running stage's progress; False when it is no longer running (cancelled, say)."""
-    return _move(session, stage_id, (StageStatus.RUNNING,), progress=progress.to_dict())
+    return move(session, Stage, stage_id, (StageStatus.RUNNING,), progress=progress.to_dict())
 
 
 def keep_checkpoint(session: Session, stage_id: int, key: str) -> bool:
     """Point a running stage at its newest training checkpoint; False when it is no longer running."""
-    return _move(session, stage_id, (StageStatus.RUNNING,), resume_artifact=key)
+    return move(session, Stage, stage_id, (StageStatus.RUNNING,), resume_artifact=key)
 
 
 def forget_checkpoint(session: Session, stage_id: int) -> None:
@@ -203,8 +163,9 @@ def publish(
     loss: float,
 ) -> bool:
     """running -> ready with its record and artifacts; False when it left running meanwhile."""
-    return _move(
+    return move(
         session,
+        Stage,
         stage_id,
         (StageStatus.RUNNING,),
         status=StageStatus.READY,
@@ -214,7 +175,7 @@ def publish(
         resume_artifact=None,
         finished_at=utcnow(),
         error=None,
-        progress=StageProgress(StageStatus.READY, step=1, total=1, loss=loss, eta_s=0.0).to_dict(),
+        progress=Progress(StageStatus.READY, step=1, total=1, loss=loss, eta_s=0.0).to_dict(),
     )
 
 
@@ -229,14 +190,15 @@ def cancel(session: Session, stage_id: int, reason: str) -> bool:
 
 
 def _finish(session: Session, stage_id: int, status: StageStatus, reason: str) -> bool:
-    return _move(
+    return move(
         session,
+        Stage,
         stage_id,
         PENDING,
         status=status,
         error=reason,
         finished_at=utcnow(),
-        progress=StageProgress(status).to_dict(),
+        progress=Progress(status).to_dict(),
     )
 
 
@@ -285,3 +247,63 @@ def ready_artifacts(session: Session, policy_id: int, version: int) -> list[str 
 def queued_count(session: Session) -> int:
     """Stages queued and not yet running, over all policies."""
     return int(session.scalar(select(func.count()).where(Stage.status == StageStatus.QUEUED)) or 0)
+
+
+def get(session: Session, stage_id: int) -> Stage | None:
+    return session.get(Stage, stage_id)
+
+
+def policy_of(session: Session, stage_id: int) -> int:
+    return session.scalars(select(Stage.policy_id).where(Stage.id == stage_id)).one()
+
+
+def by_number(session: Session, policy_id: int, index: int) -> Stage | None:
+    """The policy's stage ``index``."""
+    return session.scalars(select(Stage).where(Stage.policy_id == policy_id, Stage.index == index)).first()
+
+
+def listed(session: Session, policy_id: int, window: Window = EVERYTHING) -> list[Stage]:
+    """The policy's stages by number."""
+    statement = select(Stage).where(Stage.policy_id == policy_id).order_by(Stage.index)
+    return list(session.scalars(window.apply(statement)))
+
+
+def with_datasets(
+    session: Session,
+    policy_id: int | None = None,
+    statuses: tuple[StageStatus, ...] | None = None,
+    up_to: int | None = None,
+) -> list[tuple[Stage, Dataset]]:
+    """Stages and the datasets they learn, by policy and number: one policy's (None: every policy's),
+    of ``statuses`` only and numbered at most ``up_to`` when they are given."""
+    statement = (
+        select(Stage, Dataset)
+        .join(Dataset, Stage.dataset_id == Dataset.id)
+        .order_by(Stage.policy_id, Stage.index)
+    )
+    if policy_id is not None:
+        statement = statement.where(Stage.policy_id == policy_id)
+    if statuses is not None:
+        statement = statement.where(Stage.status.in_(statuses))
+    if up_to is not None:
+        statement = statement.where(Stage.index <= up_to)
+    return [(stage, dataset) for stage, dataset in session.execute(statement)]
+
+
+def status_counts(session: Session) -> dict[tuple[int, str], int]:
+    """(policy id, status) -> how many of the policy's stages are in it."""
+    counted = session.execute(
+        select(Stage.policy_id, Stage.status, func.count()).group_by(Stage.policy_id, Stage.status)
+    )
+    return {(policy_id, status): count for policy_id, status, count in counted}
+
+
+def published(session: Session, stage_id: int) -> tuple[StageStatus, str | None]:
+    """The stage's status and artifacts, read afresh."""
+    status, key = session.execute(select(Stage.status, Stage.artifact_key).where(Stage.id == stage_id)).one()
+    return StageStatus(status), key
+
+
+def resume_artifact(session: Session, stage_id: int) -> str | None:
+    """The training checkpoint a new attempt of the stage resumes from."""
+    return session.scalars(select(Stage.resume_artifact).where(Stage.id == stage_id)).one()
