@@ -28,6 +28,12 @@ def run_migrations_online() -> None:
     assert url is not None
     engine = make_engine(url)
     with engine.connect() as connection:
+        if connection.dialect.name == "sqlite":
+            # A batch operation on SQLite copies the table, drops the old one and renames the copy;
+            # with foreign keys enforced, dropping a table other rows refer to fails. The pragma only
+            # takes outside a transaction, so before the migrations begin one.
+            connection.exec_driver_sql("PRAGMA foreign_keys=OFF")
+            connection.commit()
         context.configure(connection=connection, target_metadata=target_metadata, render_as_batch=True)
         with context.begin_transaction():
             context.run_migrations()

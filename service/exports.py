@@ -17,7 +17,7 @@ from typing import Any
 
 from sqlalchemy.orm import Session
 
-from clare.continual import StageRecord
+from clare.continual import ClareConfig, StageRecord
 from clare.continual.checkpoint import EXPORT_NAME, CheckpointError, read_export, write_export
 from clare.data.archive import archive_kind
 from clare_client.protocol import StageStatus
@@ -58,6 +58,7 @@ def build_export(session: Session, store: ArtifactStore, policy: Policy, version
             {
                 "index": stage.index,
                 "hyperparameters": stage.hyperparameters,
+                "config": stage.config.to_dict(),
                 "record": stage.record,
                 "timings": stage.timings,
                 "dataset": {
@@ -123,6 +124,7 @@ def import_export(
             index=entry["index"],
             dataset_id=imported[info["sha256"]],
             hyperparameters=entry.get("hyperparameters") or {},
+            config=_configuration(policy, entry),
             record=entry["record"],
             timings=entry.get("timings") or {},
             artifact_key=put_directory(store, root / "stages" / str(entry["index"])),
@@ -132,12 +134,24 @@ def import_export(
     return policy
 
 
-def _check_stages(stages: Any, version: int) -> list[dict[str, Any]]:
-    if not isinstance(stages, list) or [s.get("index") for s in stages if isinstance(s, dict)] != list(
-        range(1, version + 1)
-    ):
+def _configuration(policy: Policy, entry: dict[str, Any]) -> ClareConfig:
+    """What the stage trained with: as the export says, or (an export from before stages kept it) the
+    policy's configuration updated by the stage's hyperparameters."""
+    try:
+        if isinstance(entry.get("config"), dict):
+            return ClareConfig.from_dict(entry["config"])
+        return stages.configuration(policy, entry.get("hyperparameters") or {})
+    except (ValueError, TypeError) as error:
+        raise ExportError(f"stage {entry['index']} has an unreadable configuration: {error}") from error
+
+
+def _check_stages(described: Any, version: int) -> list[dict[str, Any]]:
+    numbers = (
+        [s.get("index") for s in described if isinstance(s, dict)] if isinstance(described, list) else None
+    )
+    if numbers != list(range(1, version + 1)):
         raise ExportError(f"{EXPORT_NAME} must describe stages 1..{version}, in order")
-    for stage in stages:
+    for stage in described:
         dataset = stage.get("dataset")
         if not isinstance(stage.get("record"), dict) or not isinstance(dataset, dict):
             raise ExportError(f"stage {stage['index']} of the export has no record or dataset")
@@ -148,7 +162,7 @@ def _check_stages(stages: Any, version: int) -> list[dict[str, Any]]:
             StageRecord.from_dict(stage["record"])
         except (TypeError, ValueError) as error:
             raise ExportError(f"stage {stage['index']} has an unreadable record: {error}") from error
-    return stages
+    return described
 
 
 def _import_dataset(

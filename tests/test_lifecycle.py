@@ -9,6 +9,7 @@ import pytest
 from sqlalchemy import CheckConstraint, select
 from sqlalchemy.orm import Session
 
+from clare.continual import ClareConfig
 from clare_client.protocol import FINAL, LIVE, PENDING, StageStatus
 from service.registry import stages
 from service.registry.models import Stage
@@ -25,7 +26,12 @@ def _policy(session: Session, name: str = "arm") -> tuple[int, int]:
 
 def _stage(session: Session, policy_id: int, dataset_id: int, index: int, status: StageStatus) -> int:
     stage = stages.create(
-        session, policy_id=policy_id, index=index, dataset_id=dataset_id, hyperparameters={}
+        session,
+        policy_id=policy_id,
+        index=index,
+        dataset_id=dataset_id,
+        hyperparameters={},
+        config=ClareConfig(),
     )
     session.flush()
     if status != StageStatus.QUEUED:

@@ -269,6 +269,9 @@ def test_stage_create_list_get(any_db_api: Api, tmp_path: Path) -> None:
     first = response.json()
     assert (first["index"], first["status"], first["dataset_id"]) == (1, "queued", dataset_id)
     assert first["progress"]["phase"] == "queued" and first["record"] is None
+    # the configuration it trains with, resolved now: the policy's, updated by the hyperparameters
+    policy_clare = api.request("GET", "/v1/policies/arm", role="viewer").json()["policy_config"]["clare"]
+    assert first["config"] == {**policy_clare, "adapter_steps": 5}
     second = api.request("POST", "/v1/policies/arm/stages", role="operator", json={"dataset_id": dataset_id})
     assert second.status_code == 202 and second.json()["index"] == 2
     assert api.queue.drain() == [first["id"], second.json()["id"]]

@@ -9,6 +9,7 @@ import pytest
 import torch
 from sqlalchemy import update
 
+from clare.continual import ClareConfig
 from service.registry import stages
 from service.registry.models import Policy, Stage
 from service.registry.session import session_factory, session_scope
@@ -34,13 +35,23 @@ def _ready_stage_without_artifacts(api: Api, policy_id: int, tmp_path: Path) -> 
     dataset = api.request("GET", "/v1/policies/arm/datasets").json()[0]
     with session_scope(api.settings.database_url) as session:
         stage = stages.create(
-            session, policy_id=policy_id, index=1, dataset_id=dataset["id"], hyperparameters={}
+            session,
+            policy_id=policy_id,
+            index=1,
+            dataset_id=dataset["id"],
+            hyperparameters={},
+            config=ClareConfig(),
         )
         session.flush()
         session.execute(update(Stage).where(Stage.id == stage.id).values(status="ready"))
         session.execute(update(Policy).where(Policy.id == policy_id).values(current_version=1))
         queued = stages.create(
-            session, policy_id=policy_id, index=2, dataset_id=dataset["id"], hyperparameters={}
+            session,
+            policy_id=policy_id,
+            index=2,
+            dataset_id=dataset["id"],
+            hyperparameters={},
+            config=ClareConfig(),
         )
         session.flush()
         return queued.id

@@ -75,6 +75,32 @@ def test_one_job_learns_every_queued_stage_in_order_and_publishes_rows_that_matc
         assert session.get(Lease, leases.policy_lease(1)).owner is None  # released
 
 
+def test_a_stage_trains_with_the_configuration_it_was_created_with(
+    api: Api, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """What the stage's row says, not the policy's configuration as it is when the stage runs."""
+    from worker import pipeline
+
+    api.create_policy("arm")
+    (stage_id,) = _teach(api, tmp_path, ["task 0"], gamma=1.25)
+    with session_scope(api.settings.database_url) as session:
+        policy = session.get(Policy, 1)
+        policy.policy_config = {
+            **policy.policy_config,
+            "clare": {**policy.policy_config["clare"], "gamma": 9.0},
+        }
+    used: list[float] = []
+    real_run = pipeline.run_stage
+
+    def spy(model, data, config, **kwargs):  # type: ignore[no-untyped-def]
+        used.append(config.gamma)
+        return real_run(model, data, config, **kwargs)
+
+    monkeypatch.setattr(pipeline, "run_stage", spy)
+    assert run_stage_job(stage_id, api.settings, store=api.store).finished == {stage_id: "ready"}
+    assert used == [1.25] and stage_row(api, "arm", 1)["config"]["gamma"] == 1.25
+
+
 def test_progress_is_written_at_a_bounded_rate_and_cancel_stops_training(api: Api, tmp_path: Path) -> None:
     api.create_policy("arm")
     (stage_id,) = _teach(api, tmp_path, ["task 0"], adapter_steps=5000)

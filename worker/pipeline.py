@@ -32,7 +32,7 @@ import torch
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
-from clare.continual import ClareConfig, StageRecord, run_stage, save_stage
+from clare.continual import StageRecord, run_stage, save_stage
 from clare.data import EpisodeDataset, FeatureSchema, load_dataset
 from clare_client.protocol import FINAL, StageStatus
 from service.core.config import Settings
@@ -228,7 +228,7 @@ def _run_one(context: PipelineContext, stage_id: int) -> StageStatus:
             data = load_stage_dataset(
                 context, dataset, FeatureSchema.from_dict(policy.feature_schema), scratch
             )
-            config = ClareConfig.from_dict({**model.config.to_dict(), **stage.hyperparameters})
+            config = stage.config
             timings["load"] = time.perf_counter() - began
             monitor.check()
             # New modules are initialised from torch's global generator: seed it per stage, so a stage

@@ -101,13 +101,15 @@ class StageRecord:
 
 @dataclass(frozen=True)
 class Stage:
-    """Stage ``index`` of a policy: version ``index`` once it is ready."""
+    """Stage ``index`` of a policy (version ``index`` once it is ready); ``config`` is the CLARE
+    configuration it trains with: the policy's, updated by ``hyperparameters``."""
 
     id: int
     index: int
     status: str
     progress: Progress
     hyperparameters: dict[str, Any]
+    config: dict[str, Any]
     dataset_id: int
     record: StageRecord | None
     error: str | None

@@ -38,6 +38,7 @@ STAGE = {
     "status": "ready",
     "progress": {"phase": "ready", "step": 1, "total": 1, "loss": 0.3, "eta_s": 0.0},
     "hyperparameters": {"adapter_steps": 5},
+    "config": {"gamma": 2.5, "adapter_steps": 5},
     "dataset_id": 3,
     "record": {"stage": 1, "tasks": ["push"], "num_frames": 40, "layers": [LAYER], "adapter_loss": 0.3},
     "error": None,
@@ -103,7 +104,7 @@ def test_answers_are_read_into_their_dataclasses() -> None:
     assert isinstance(stage.record, StageRecord) and stage.record.layers[0].z_scores == [3.5]
     assert not hasattr(stage.record.layers[0], "some_future_field")
     assert stage.created_at == datetime(2026, 12, 12, 6, 0, tzinfo=UTC) and stage.finished_at is None
-    assert stage.progress.loss == 0.3
+    assert stage.progress.loss == 0.3 and stage.config == {"gamma": 2.5, "adapter_steps": 5}
     queued = _client(lambda request: httpx.Response(200, json={**STAGE, "record": None})).get_stage("arm", 1)
     assert queued.record is None
 

@@ -89,7 +89,7 @@ class LayerDecision:
 @dataclass(frozen=True)
 class StageDecisions:
     index: int
-    gamma: float | None
+    gamma: float  # the stage's own (its configuration's)
     layers: list[LayerDecision]
 
 
@@ -258,17 +258,12 @@ def _matrix(session: Session, policy_id: int, views: list[StageView]) -> Success
     return SuccessMatrix(size=size, tasks=tasks, cells=cells)
 
 
-def _gamma(policy: Policy, stage: Stage) -> float | None:
-    value = stage.hyperparameters.get("gamma", (policy.policy_config.get("clare") or {}).get("gamma"))
-    return float(value) if isinstance(value, int | float) else None
-
-
 def policy_page(session: Session, policy: Policy) -> PolicyPage:
     views = stage_views(session, policy.id)
     decisions = [
         StageDecisions(
             index=stage.index,
-            gamma=_gamma(policy, stage),
+            gamma=stage.config.gamma,
             layers=[
                 LayerDecision(
                     layer=layer["name"],

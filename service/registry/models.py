@@ -23,7 +23,11 @@ from sqlalchemy import (
     UniqueConstraint,
     text,
 )
+from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+from sqlalchemy.types import TypeDecorator
+
+from clare.continual.config import ClareConfig
 
 # Named constraints keep Alembic migrations portable between SQLite and PostgreSQL.
 NAMING_CONVENTION = {
@@ -37,6 +41,20 @@ NAMING_CONVENTION = {
 
 def utcnow() -> datetime:
     return datetime.now(UTC)
+
+
+class StoredClareConfig(TypeDecorator[ClareConfig]):
+    """A ClareConfig, stored as its JSON (``to_dict``) and read back as one (``from_dict``, so a field
+    added since it was stored takes its default)."""
+
+    impl = JSON
+    cache_ok = True
+
+    def process_bind_param(self, value: ClareConfig | None, dialect: Dialect) -> dict[str, Any] | None:
+        return None if value is None else value.to_dict()
+
+    def process_result_value(self, value: dict[str, Any] | None, dialect: Dialect) -> ClareConfig | None:
+        return None if value is None else ClareConfig.from_dict(value)
 
 
 class Base(DeclarativeBase):
@@ -114,6 +132,11 @@ class Stage(TimestampMixin, Base):
     status: Mapped[str] = mapped_column(String(16), default="queued", nullable=False)
     progress: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict, nullable=False)
     hyperparameters: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict, nullable=False)
+    # The policy's CLARE configuration updated by ``hyperparameters``, checked when the stage was asked
+    # for: what the stage trains with.
+    config: Mapped[ClareConfig] = mapped_column(
+        StoredClareConfig, nullable=False, server_default=text("'{}'")
+    )
     dataset_id: Mapped[int] = mapped_column(ForeignKey("datasets.id"), nullable=False)
     record: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
     error: Mapped[str | None] = mapped_column(Text, nullable=True)

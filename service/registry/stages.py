@@ -20,8 +20,9 @@ from typing import Any
 from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session
 
+from clare.continual.config import ClareConfig
 from clare_client.protocol import LIVE, PENDING, StageStatus
-from service.registry.models import Dataset, Stage, utcnow
+from service.registry.models import Dataset, Policy, Stage, utcnow
 from service.registry.paging import EVERYTHING, Window
 from service.registry.transitions import Progress, move
 
@@ -36,16 +37,30 @@ class Superseded:
     dataset_id: int
 
 
+def configuration(policy: Policy, hyperparameters: dict[str, Any]) -> ClareConfig:
+    """What a stage of ``policy`` with ``hyperparameters`` trains with: the policy's CLARE
+    configuration updated by them (ValueError or TypeError when they are unknown or invalid)."""
+    return ClareConfig.from_dict({**(policy.policy_config.get("clare") or {}), **hyperparameters})
+
+
 def create(
-    session: Session, *, policy_id: int, index: int, dataset_id: int, hyperparameters: dict[str, Any]
+    session: Session,
+    *,
+    policy_id: int,
+    index: int,
+    dataset_id: int,
+    hyperparameters: dict[str, Any],
+    config: ClareConfig,
 ) -> Stage:
-    """A new queued stage ``index`` that will learn the dataset (added to the session)."""
+    """A new queued stage ``index`` that will learn the dataset with ``config`` (``configuration``;
+    added to the session)."""
     stage = Stage(
         policy_id=policy_id,
         index=index,
         status=StageStatus.QUEUED,
         progress=Progress(StageStatus.QUEUED).to_dict(),
         hyperparameters=hyperparameters,
+        config=config,
         dataset_id=dataset_id,
         timings={},
     )
@@ -60,6 +75,7 @@ def create_imported(
     index: int,
     dataset_id: int,
     hyperparameters: dict[str, Any],
+    config: ClareConfig,
     record: dict[str, Any],
     timings: dict[str, Any],
     artifact_key: str,
@@ -74,6 +90,7 @@ def create_imported(
         status=StageStatus.READY,
         progress=Progress(StageStatus.READY, 1, 1, loss if isinstance(loss, float) else None, 0.0).to_dict(),
         hyperparameters=hyperparameters,
+        config=config,
         dataset_id=dataset_id,
         record=record,
         timings=timings,

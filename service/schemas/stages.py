@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
 
 from clare_client.protocol import StageStatus
 from service.schemas.common import DB_INT_MAX, UtcDatetime
@@ -21,6 +21,11 @@ class StageCreate(BaseModel):
     hyperparameters: dict[str, Any] = Field(default_factory=dict, description="ClareConfig overrides.")
 
 
+def _as_dict(config: Any) -> Any:
+    """A stage row's configuration (a ClareConfig) as its fields."""
+    return config.to_dict() if hasattr(config, "to_dict") else config
+
+
 class StageOut(BaseModel):
     model_config = ConfigDict(
         from_attributes=True,
@@ -31,7 +36,8 @@ class StageOut(BaseModel):
                     "index": 2,
                     "status": "running",
                     "progress": {"phase": "adapters", "step": 400, "total": 2000, "loss": 0.31, "eta_s": 95},
-                    "hyperparameters": {},
+                    "hyperparameters": {"adapter_steps": 2000},
+                    "config": {"layer_kind": "projections_adaln", "gamma": 2.5, "adapter_steps": 2000},
                     "dataset_id": 3,
                     "record": None,
                     "error": None,
@@ -49,7 +55,10 @@ class StageOut(BaseModel):
     index: int = Field(description="Stage number n; version n = base + stages 1..n.")
     status: str = Field(description=" | ".join(StageStatus))
     progress: ProgressOut
-    hyperparameters: dict[str, Any]
+    hyperparameters: dict[str, Any] = Field(description="The ClareConfig overrides asked for.")
+    config: Annotated[dict[str, Any], BeforeValidator(_as_dict)] = Field(
+        description="The ClareConfig the stage trains with: the policy's, updated by the hyperparameters."
+    )
     dataset_id: int
     record: StageRecordOut | None = Field(description="clare's StageRecord once the stage is ready.")
     error: str | None

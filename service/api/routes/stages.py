@@ -10,6 +10,7 @@ from fastapi.responses import JSONResponse
 from sqlalchemy.exc import IntegrityError, OperationalError
 from sqlalchemy.orm import Session
 
+from clare.continual.config import ClareConfig
 from clare_client.protocol import StageStatus
 from service.api.deps import (
     Operator,
@@ -26,7 +27,7 @@ from service.api.idempotency import IdempotencyKey, once
 from service.core.errors import ApiError
 from service.core.security import Principal
 from service.registry import datasets, stages
-from service.registry.models import Stage
+from service.registry.models import Policy, Stage
 from service.schemas.common import error_responses
 from service.schemas.stages import StageCreate, StageOut
 
@@ -34,13 +35,11 @@ router = APIRouter(prefix="/v1/policies/{policy}/stages", tags=["stages"])
 log = logging.getLogger("clare.service.stages")
 
 
-def check_hyperparameters(policy_config: dict[str, Any], hyperparameters: dict[str, Any]) -> None:
-    """Reject unknown or invalid ClareConfig fields now, not minutes later in the worker: the stage runs
-    with the policy's CLARE configuration updated by these values."""
-    from clare.continual import ClareConfig
-
+def _configuration(policy: Policy, hyperparameters: dict[str, Any]) -> ClareConfig:
+    """The stage's configuration, checked now, not minutes later in the worker: unknown or invalid
+    ClareConfig fields are a 422."""
     try:
-        ClareConfig.from_dict({**policy_config.get("clare", {}), **hyperparameters})
+        return stages.configuration(policy, hyperparameters)
     except (ValueError, TypeError) as error:
         raise ApiError(
             422, "invalid_hyperparameters", f"hyperparameters {hyperparameters}: {error}"
@@ -52,7 +51,13 @@ NUMBERING_TRIES = 20
 
 
 def _number_and_create(
-    session: Session, principal: Principal, policy: str, policy_id: int, dataset_id: int, body: StageCreate
+    session: Session,
+    principal: Principal,
+    policy: str,
+    policy_id: int,
+    dataset_id: int,
+    body: StageCreate,
+    config: ClareConfig,
 ) -> Stage:
     """Release the numbers of failed or cancelled stages after the last live one and add the new stage
     after it (not committed)."""
@@ -73,6 +78,7 @@ def _number_and_create(
         index=last + 1,
         dataset_id=dataset_id,
         hyperparameters=body.hyperparameters,
+        config=config,
     )
     session.flush()
     return stage
@@ -112,11 +118,11 @@ def _create_stage(
     dataset = datasets.get(session, row.id, body.dataset_id)
     if dataset is None:
         raise ApiError(404, "unknown_dataset", f"policy {policy!r} has no dataset {body.dataset_id}")
-    check_hyperparameters(row.policy_config, body.hyperparameters)
+    config = _configuration(row, body.hyperparameters)
     policy_id, dataset_id = row.id, dataset.id
     for attempt in range(NUMBERING_TRIES):
         try:
-            stage = _number_and_create(session, principal, policy, policy_id, dataset_id, body)
+            stage = _number_and_create(session, principal, policy, policy_id, dataset_id, body, config)
             session.commit()  # the worker must find the row when the message arrives
             break
         except (IntegrityError, OperationalError) as error:
