@@ -75,20 +75,18 @@ def test_one_job_learns_every_queued_stage_in_order_and_publishes_rows_that_matc
         assert session.get(Lease, leases.policy_lease(1)).owner is None  # released
 
 
-def test_a_stage_trains_with_the_configuration_it_was_created_with(
+def test_a_stage_trains_with_the_configuration_its_row_holds(
     api: Api, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """What the stage's row says, not the policy's configuration as it is when the stage runs."""
+    """The row's configuration, not one merged again from the model's and the hyperparameters."""
     from worker import pipeline
 
     api.create_policy("arm")
-    (stage_id,) = _teach(api, tmp_path, ["task 0"], gamma=1.25)
+    (stage_id,) = _teach(api, tmp_path, ["task 0"])
     with session_scope(api.settings.database_url) as session:
-        policy = session.get(Policy, 1)
-        policy.policy_config = {
-            **policy.policy_config,
-            "clare": {**policy.policy_config["clare"], "gamma": 9.0},
-        }
+        stage = session.get(Stage, stage_id)
+        assert stage.config.gamma != 1.25 and "gamma" not in stage.hyperparameters
+        stage.config = stage.config.replace(gamma=1.25)
     used: list[float] = []
     real_run = pipeline.run_stage
 
