@@ -15,6 +15,8 @@ from clare.data.frames import ActionChunkFrames
 from clare.policy import FlowMatchingPolicy, NormalizationStats, PolicyConfig
 from clare.policy.training import TrainConfig, Trainer
 
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
 HORIZON = 8
 
 
@@ -301,3 +303,25 @@ def test_normalisation_statistics_come_from_the_data_and_are_applied() -> None:
     assert NormalizationStats.from_dict(stats.to_dict()).to_dict() == stats.to_dict()
     with pytest.raises(ValueError, match="action_std"):
         NormalizationStats.from_dict({k: v for k, v in stats.to_dict().items() if k != "action_std"})
+
+
+def test_a_checkpoint_that_stored_a_constant_std_as_zero_loads_it_unscaled() -> None:
+    stored = NormalizationStats.identity(3, 2).to_dict()
+    stored["state_std"] = [0.2, 0.0, 0.0004]  # written before constants were left unscaled
+    loaded = NormalizationStats.from_dict(stored)
+    assert loaded.state_std.tolist() == pytest.approx([0.2, 1.0, 1.0])
+
+
+def test_the_shipped_base_scales_no_state_dimension_up_more_than_its_own_spread() -> None:
+    """Issue 25: the shipped asset stored std 0 for the second-object slots (dims 11-17 and 29-35), and
+    the std floor of 1e-3 multiplied a later task's nail position by 1000. Loaded now, a step of 1.0
+    moves a dimension that never varied in pre-training by exactly 1.0, and any other by 1/std, at most
+    11.9 (the hand's x, whose pre-training std is 8.4 cm)."""
+    policy = FlowMatchingPolicy.from_pretrained(REPO_ROOT / "assets" / "base-tiny-state")
+    dim = policy.config.schema.state_dim
+    origin = torch.zeros(1, dim)
+    steps = policy.normalizer.state(origin + torch.eye(dim)) - policy.normalizer.state(origin)
+    moved = steps.diagonal()
+    assert float(moved.max()) <= 12.0
+    constant = [*range(11, 18), *range(29, 36)]
+    assert torch.allclose(moved[constant], torch.ones(len(constant)))

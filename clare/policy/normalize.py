@@ -55,10 +55,17 @@ class NormalizationStats:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> NormalizationStats:
+        """Statistics as ``to_dict`` stored them. A constant dimension of a checkpoint written before
+        constants were left unscaled (its std stored as 0) is unscaled here too: on the data it was
+        computed from it is its mean, so nothing the checkpoint learned changes, and a later task that
+        moves it is no longer multiplied by 1/std_floor."""
         missing = [name for name in cls._names() if name not in data]
         if missing:
             raise ValueError(f"normalisation statistics are missing {missing}")
-        return cls(**{name: np.asarray(data[name], dtype=np.float32) for name in cls._names()})
+        values = {name: np.asarray(data[name], dtype=np.float32) for name in cls._names()}
+        for name in ("state_std", "action_std"):
+            values[name] = _unscaled_if_constant(values[name])
+        return cls(**values)
 
     @staticmethod
     def _names() -> tuple[str, ...]:
