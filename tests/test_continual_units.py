@@ -562,6 +562,36 @@ def test_novelty_is_half_at_the_documented_z_and_ignores_constant_layers() -> No
     assert novelty([decision([2.5, NOVELTY_Z])], novelty_z=2.5).tolist()[0] == pytest.approx(0.5)
 
 
+def test_an_instruction_far_from_the_frames_stages_own_registers_as_novel() -> None:
+    """Familiar frames (z 0 at every varying layer, routed to stage 2) with instructions at several
+    distances from stage 2's: the text layer's discriminator of stage 2 says how far; a rewording
+    stays below the threshold, another task's instruction reaches it, and the layer's std of about 0
+    (one instruction a stage) never enters the score."""
+    from clare.continual.routing import NOVELTY_Z, LayerDecision, novelty
+
+    def layer(errors: list[list[float]], constant: bool) -> LayerDecision:
+        stack = StackedDiscriminators.adopt([Discriminator(2, (2,)), Discriminator(2, (2,))])
+        stack.error_mean.copy_(torch.tensor([0.01, 0.02]))
+        stack.error_std.copy_(torch.tensor([0.0, 0.0]) if constant else torch.tensor([1.0, 1.0]))
+        table = torch.tensor(errors)
+        return LayerDecision(
+            torch.zeros(table.shape[1], dtype=torch.long), 0, discriminator=table.argmin(0),
+            errors=table, stack=stack, near_constant=constant,
+        )  # fmt: skip
+
+    frames = layer([[5.0, 5.0, 5.0], [0.02, 0.02, 0.02]], constant=False)  # stage 2 fits, z = 0
+    # distances of the instruction from stage 2's: a rewording (0.3), exactly 1.0, another task's (1.6);
+    # stage 1's instruction lies nearer to the first (0.2), which must not decide: the frames chose 2
+    words = layer([[0.2, 1.5, 1.5], [0.32, 1.02, 1.62]], constant=True)
+    scores = novelty([frames, words], novelty_z=2.5, distance=1.0)
+    assert float(scores[0]) < 0.5 and float(scores[1]) == pytest.approx(0.5) and float(scores[2]) > 0.5
+    assert novelty([frames, words], novelty_z=2.5, distance=None).tolist() == [0.0, 0.0, 0.0]
+    # unfamiliar frames and a distant instruction add up
+    odd = layer([[5.0, 5.0, 5.0], [1.02, 1.02, 1.02]], constant=False)  # z = 1.0 at stage 2
+    assert float(novelty([odd, words], novelty_z=2.5, distance=1.0)[0]) > float(scores[0])
+    assert float(novelty([frames], novelty_z=NOVELTY_Z, distance=1.0)[0]) == 0.0  # no instruction layer
+
+
 def test_a_models_novelty_score_uses_its_configurations_calibration() -> None:
     """The act answer's novelty is squashed at the model's ``novelty_z``, not the module default."""
     scores = {}

@@ -1,11 +1,13 @@
 """How well CLARE's novelty score tells learned tasks from new ones, measured on simulator frames.
 
-Three sets of frames, all from fresh scripted episodes (seeds no stage trained on):
+Four sets of frames, all from fresh scripted episodes (seeds no stage trained on):
 
 - seen: tasks the model learned, with their own instructions;
 - unseen: tasks no stage taught (at least five);
 - reworded: the seen frames again, with other wordings of their instructions (``REWORDINGS``); these
-  are not new tasks, so they should neither be flagged as novel nor be routed differently.
+  are not new tasks, so they should neither be flagged as novel nor be routed differently;
+- new instruction: the seen frames again, each with the instruction of a never-taught task (the
+  unseen tasks' instructions in turn): familiar frames, a task nobody taught, to be flagged.
 
 The result holds the AUROC of novelty for seen against unseen frames, the share of each set flagged
 at the documented threshold (and at others), the share whose combined z-score reaches each of a grid
@@ -27,12 +29,12 @@ import torch
 
 from clare.continual import ClareConfig, ClarePolicy
 from clare.continual.checkpoint import STAGE_MANIFEST, load_stages
+from clare.continual.routing import NOVELTY_THRESHOLD  # the documented operating point: z = novelty_z
 from clare.data.frames import ActionChunkFrames
 from clare.policy import FlowMatchingPolicy
 from clare.sim.demos import generate_demos
 from clare.sim.tasks import CW10, PRETRAIN_ALL, REWORDINGS, ObsConfig, get_task
 
-NOVELTY_THRESHOLD = 0.5  # the documented operating point (docs/continual.md): z = novelty_z
 THRESHOLDS = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 Z_GRID = (1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0, 15.0, 20.0, 30.0)
 MIN_UNSEEN = 5
@@ -136,6 +138,12 @@ def measure(
         raise ValueError(f"tasks {sorted(set(unseen) & set(learned))} were taught; they cannot be unseen")
     seen = [_frames(model, t, get_task(t).instruction, obs, episodes, seed, batch) for t in learned]
     new = [_frames(model, t, get_task(t).instruction, obs, episodes, seed, batch) for t in unseen]
+    instructed = [
+        _frames(
+            model, original.task, get_task(unseen[i % len(unseen)]).instruction, obs, episodes, seed, batch
+        )
+        for i, original in enumerate(seen)
+    ]
     reworded, alike = [], []
     for original in seen:
         for text in REWORDINGS.get(original.task, ()):
@@ -161,7 +169,11 @@ def measure(
         "seen": _summary(seen, threshold),
         "unseen": _summary(new, threshold),
         "reworded": _summary(reworded, threshold) if reworded else None,
+        "new_instruction": _summary(instructed, threshold),
         "reworded_routed_alike": float(np.concatenate(alike).mean()) if alike else None,
+        "median_gap_unseen_seen": float(
+            np.median(np.concatenate([f.novelty for f in new])) - np.median(seen_scores)
+        ),
         "seen_routing_accuracy": float(np.concatenate(correct).mean()),
         "learned_tasks": list(learned),
         "unseen_tasks": list(unseen),
@@ -169,6 +181,7 @@ def measure(
             **{f"seen/{f.task}": float(np.median(f.novelty)) for f in seen},
             **{f"unseen/{f.task}": float(np.median(f.novelty)) for f in new},
             **{f"reworded/{f.task}/{f.instruction}": float(np.median(f.novelty)) for f in reworded},
+            **{f"new_instruction/{f.task}/{f.instruction}": float(np.median(f.novelty)) for f in instructed},
         },
         "episodes_per_task": episodes,
         "seed": seed,

@@ -125,6 +125,11 @@ def novelty(
     novelty_z: float | None = typer.Option(
         None, min=0.1, help="the z of novelty 0.5 instead of the model's own (to calibrate one)"
     ),
+    instruction_distance: float | None = typer.Option(
+        None,
+        min=0.0,
+        help="the instruction distance of novelty 0.5 instead of the model's own (to calibrate)",
+    ),
 ) -> None:
     """Novelty AUROC of learned against never-taught tasks, and how reworded instructions fare."""
     from clare.bench.novelty import default_unseen, load_run_model, measure
@@ -137,6 +142,8 @@ def novelty(
             model.config.std_floor_ratio = std_floor_ratio  # shared by every layer of the model
         if novelty_z is not None:
             model.config.novelty_z = novelty_z
+        if instruction_distance is not None:
+            model.config.instruction_distance = instruction_distance
         learned = run["tasks"][: run["stages_done"]]
         never = [t.strip() for t in unseen.split(",") if t.strip()] or default_unseen(learned)
         result = measure(model, learned, never, ObsConfig(mode=run["obs"]), episodes=episodes, seed=seed)
@@ -145,8 +152,18 @@ def novelty(
     result["state"] = str(state)
     result["std_floor_ratio"] = model.config.std_floor_ratio
     result["novelty_z"] = model.config.novelty_z
+    result["instruction_distance"] = model.config.instruction_distance
     write_results(result, out)
-    typer.echo(json.dumps({k: result[k] for k in ("auroc", "threshold", "reworded_routed_alike")}))
+    shares = {
+        name: result[name]["flagged"]
+        for name in ("seen", "unseen", "reworded", "new_instruction")
+        if result[name]
+    }
+    typer.echo(
+        json.dumps(
+            {**{k: result[k] for k in ("auroc", "threshold", "reworded_routed_alike")}, "flagged": shares}
+        )
+    )
 
 
 app.command("run")(run_command)

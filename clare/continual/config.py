@@ -20,7 +20,7 @@ STRUCTURAL_FIELDS = (
     "discriminator_bottleneck",
 )
 # Fields that fix how a model's statistics are read: every stage of one model must agree on them too.
-SCORING_FIELDS = ("z_score", "std_floor_ratio", "novelty_z")
+SCORING_FIELDS = ("z_score", "std_floor_ratio", "novelty_z", "instruction_distance")
 # Fields of earlier versions that no longer mean anything; stored configurations that carry them load.
 RETIRED_FIELDS = ("ema_momentum",)
 # What a stored configuration that lacks a field meant when it was written (not today's default).
@@ -58,6 +58,10 @@ class ClareConfig:
     # task's frames lie from every learned stage, in z, depends on the layers and the discriminators'
     # size, so each configuration is calibrated on CW10 frames (docs/results/novelty/).
     novelty_z: float = 20.0
+    # How far an instruction must lie from the instruction of the stage the frames chose (in the text
+    # projection's input space) to count as another instruction, not a rewording: novelty is 0.5
+    # there. None leaves the instruction out of the score (clare.continual.routing).
+    instruction_distance: float | None = None
     adapter_steps: int = 300
     adapter_lr: float = 1e-3
     adapter_batch: int = 32
@@ -115,6 +119,12 @@ class ClareConfig:
             )
         if self.z_score not in Z_SCORE_FORMS:
             problems.append(f"z_score must be one of {Z_SCORE_FORMS}, got {self.z_score!r}")
+        if self.instruction_distance is not None and not (
+            math.isfinite(self.instruction_distance) and self.instruction_distance > 0
+        ):
+            problems.append(
+                f"instruction_distance must be None or positive and finite, got {self.instruction_distance}"
+            )
         if not (math.isfinite(self.std_floor_ratio) and self.std_floor_ratio >= 0):
             problems.append(f"std_floor_ratio must be a finite number >= 0, got {self.std_floor_ratio}")
         problems += [
@@ -179,6 +189,9 @@ def _by_prefix(table: dict[str, Any], layer: str, default: Any) -> Any:
 SMALL_DEFAULT: dict[str, Any] = {
     "layer_kind": "projections_adaln",
     "novelty_z": 2.5,
+    # an instruction 1.0 away from the frames' stage's (all-MiniLM-L6-v2's unit vectors: cosine 0.5)
+    # is another task's: CW10's rewordings lie 0.13-0.77 from their own (docs/results/novelty/)
+    "instruction_distance": 1.0,
     "adapter_widths": {"proj_cond": 32, "proj_state": 32, "proj_text": 4, "decoder": 8},
     "discriminator_hiddens": {
         "proj_cond": (16, 4, 16),

@@ -193,7 +193,7 @@ class ClarePolicy(nn.Module):
         with self.routing_session() as sessions:
             chunk = self.base.predict_action_chunk(batch, **options)
         decisions = {name: s.decision for name, s in sessions.items() if s.decision is not None}
-        return chunk, RoutingReport(decisions, self.config.novelty_z)
+        return chunk, RoutingReport(decisions, self.config.novelty_z, self.config.instruction_distance)
 
     @torch.no_grad()
     def predict_action_chunk(

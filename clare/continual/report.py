@@ -7,16 +7,26 @@ from typing import Any
 
 import torch
 
-from clare.continual.routing import NO_ADAPTER, NOVELTY_Z, LayerDecision, combined_z, novelty
+from clare.continual.routing import (
+    INSTRUCTION_DISTANCE,
+    NO_ADAPTER,
+    NOVELTY_THRESHOLD,
+    NOVELTY_Z,
+    LayerDecision,
+    combined_z,
+    novelty,
+)
 
 
 @dataclass
 class RoutingReport:
-    """Decisions of every layer that ran in one routing session, shallow to deep; ``novelty_z`` is the
-    model's calibration of the novelty score (``ClareConfig.novelty_z``)."""
+    """Decisions of every layer that ran in one routing session, shallow to deep; ``novelty_z`` and
+    ``instruction_distance`` are the model's calibration of the novelty score (``ClareConfig``)."""
 
     layers: dict[str, LayerDecision]
     novelty_z: float = NOVELTY_Z
+    instruction_distance: float | None = INSTRUCTION_DISTANCE
+    threshold: float = NOVELTY_THRESHOLD
 
     @property
     def batch_size(self) -> int:
@@ -28,11 +38,11 @@ class RoutingReport:
 
     def novelty(self) -> torch.Tensor | None:
         """Per sample, in [0, 1]: high when no learned stage fits (``clare.continual.routing.novelty``)."""
-        return novelty(list(self.layers.values()), self.novelty_z)
+        return novelty(list(self.layers.values()), self.novelty_z, self.instruction_distance)
 
     def combined_z(self) -> torch.Tensor | None:
         """Per sample, the z-score the novelty score squashes (``clare.continual.routing.combined_z``)."""
-        return combined_z(list(self.layers.values()))
+        return combined_z(list(self.layers.values()), self.novelty_z, self.instruction_distance)
 
     def sample(self, index: int) -> dict[str, Any]:
         """JSON-ready decision for sample ``index``."""

@@ -6,18 +6,28 @@ is decided once per observation inside a routing session, so one chunk is integr
 consistent set of adapters.
 
 Novelty (what ``RoutingReport`` returns per sample) answers "does any learned stage know this
-input?": at each layer, the z-score of the best-fitting discriminator, ``min_j (e_j - mu_j) /
-sigma_j`` with sigma the effective standard deviation, is how many of that stage's own spreads the
-input lies above that stage's typical error; 0 or less is as familiar as the stage's own frames.
-Layers whose input never varied within any stage (``near_constant``) are left out while another
-layer is available, and the median over the remaining layers combines them (the lower of the two
-middle values for an even count), so no single layer decides. The score is
-``tanh(atanh(0.5) * z / novelty_z)`` for z > 0 and 0 otherwise: bounded in [0, 1], monotone in z,
-and 0.5 exactly where the input lies ``novelty_z`` effective standard deviations above the best
-stage's typical error, which is the threshold ``docs/continual.md`` documents. ``novelty_z`` is part of
-the model's configuration (``ClareConfig.novelty_z``, ``NOVELTY_Z`` = 20 unless set), because how many
-spreads a new task's frames lie away depends on the layers and the discriminators' size; each
-configuration's value is chosen and measured on CW10 frames (docs/results/novelty/).
+input?", from two kinds of evidence:
+
+- the frames: at each layer whose input varied within its stages, the z-score of the best-fitting
+  discriminator, ``min_j (e_j - mu_j) / sigma_j`` with sigma the effective standard deviation, is how
+  many of that stage's own spreads the input lies above that stage's typical error; the median over
+  those layers (the lower of the two middle values for an even count) combines them, so no single
+  layer decides;
+- the instruction: a layer whose input never varied within any stage (``near_constant``: the text
+  projection sees one instruction per task) cannot use a spread, its std is about 0. Its discriminator
+  of stage j reconstructs stage j's instruction and nothing else, so its error on an input is about the
+  distance to that instruction. The instruction is read against the stage the frames chose (the stage
+  most varying layers routed to): ``z = novelty_z * (e - mu) / instruction_distance`` of that stage's
+  discriminator, where ``instruction_distance`` (``ClareConfig``) is how far an instruction must lie
+  from the frames' own to be another instruction, not a rewording of it.
+
+The combined z is the larger of the two, and the score ``tanh(atanh(0.5) * z / novelty_z)`` for z > 0
+and 0 otherwise: bounded in [0, 1], monotone in z, and 0.5 exactly where the input lies ``novelty_z``
+effective standard deviations above the best stage's typical error, or ``instruction_distance`` from
+the frames' stage's instruction: the threshold ``docs/continual.md`` documents (``NOVELTY_THRESHOLD``).
+``novelty_z`` and ``instruction_distance`` are part of the model's configuration, because how far a new
+task's frames and words lie depends on the layers, the discriminators' size and the text encoder; each
+configuration's values are chosen and measured on CW10 frames (docs/results/novelty/).
 """
 
 from __future__ import annotations
@@ -33,6 +43,10 @@ from clare.continual.discriminators import StackedDiscriminators
 
 NO_ADAPTER = -1
 NOVELTY_Z = 20.0  # the z-score at which novelty is 0.5 where a configuration does not set its own
+NOVELTY_THRESHOLD = 0.5  # the score at which an input is flagged novel: z = novelty_z
+# How far (in the instruction layer's input space) an instruction lies from the frames' stage's where a
+# configuration does not set its own; None leaves the instruction out (the score of the frames alone).
+INSTRUCTION_DISTANCE: float | None = None
 
 
 @dataclass
@@ -114,9 +128,9 @@ def route_errors(
     )
 
 
-def combined_z(decisions: list[LayerDecision]) -> torch.Tensor | None:
+def frames_z(decisions: list[LayerDecision]) -> torch.Tensor | None:
     """Per sample, the median over the varying layers of the best discriminator's z-score (the module
-    docstring); None without evidence."""
+    docstring); every scored layer where none varies; None without evidence."""
     scored = [d for d in decisions if d.errors is not None]
     varying = [d for d in scored if not d.near_constant] or scored
     z = [d.familiarity() for d in varying]
@@ -125,9 +139,48 @@ def combined_z(decisions: list[LayerDecision]) -> torch.Tensor | None:
     return torch.stack(z).median(0).values if len(z) > 1 else z[0]
 
 
-def novelty(decisions: list[LayerDecision], novelty_z: float = NOVELTY_Z) -> torch.Tensor | None:
+def instruction_z(
+    decisions: list[LayerDecision], novelty_z: float, distance: float | None
+) -> torch.Tensor | None:
+    """Per sample, how far the instruction lies from the instruction of the stage the frames chose, in
+    units where ``novelty_z`` is ``distance`` (the module docstring); None without an instruction layer,
+    without a varying one, or without a distance."""
+    scored = [d for d in decisions if d.errors is not None and d.discriminator is not None]
+    constant = [d for d in scored if d.near_constant]
+    varying = [d for d in scored if not d.near_constant]
+    if distance is None or not constant or not varying:
+        return None
+    chosen = torch.stack([d.discriminator for d in varying])  # (L, B) stage indices
+    stage = chosen.mode(0).values if len(varying) > 1 else chosen[0]  # the frames' stage per sample
+    z = []
+    for layer in constant:
+        errors = layer.errors.gather(0, stage[None].to(layer.errors.device))[0]
+        typical = layer.stack.error_mean.to(errors.device)[stage]  # type: ignore[union-attr]
+        z.append((errors - typical) * (novelty_z / distance))
+    return torch.stack(z).max(0).values
+
+
+def combined_z(
+    decisions: list[LayerDecision],
+    novelty_z: float = NOVELTY_Z,
+    distance: float | None = INSTRUCTION_DISTANCE,
+) -> torch.Tensor | None:
+    """Per sample, the frames' z-score plus the instruction's where each is positive (two kinds of
+    unfamiliarity add up); the frames' alone without an instruction layer; None without evidence."""
+    frames = frames_z(decisions)
+    words = instruction_z(decisions, novelty_z, distance)
+    if frames is None or words is None:
+        return frames
+    return torch.where((frames > 0) | (words > 0), frames.clamp_min(0.0) + words.clamp_min(0.0), frames)
+
+
+def novelty(
+    decisions: list[LayerDecision],
+    novelty_z: float = NOVELTY_Z,
+    distance: float | None = INSTRUCTION_DISTANCE,
+) -> torch.Tensor | None:
     """Per sample, the bounded novelty score described in the module docstring; None without evidence."""
-    z = combined_z(decisions)
+    z = combined_z(decisions, novelty_z, distance)
     if z is None:
         return None
     return torch.tanh(z.clamp_min(0.0) * (math.atanh(0.5) / novelty_z))
