@@ -177,6 +177,9 @@ def test_a_stage_record_in_which_some_layers_expand_and_others_link(with_text: d
 
 
 def test_a_constant_text_layer_is_flagged_and_never_forced_to_expand(with_text: dict) -> None:
+    first = {layer.name: layer for layer in with_text["records"][0].layers}
+    assert first["proj_text"].near_constant and not first["proj_state"].near_constant  # stage 1 too
+    assert all(record.warnings == [] for record in with_text["records"])  # sound stages warn of nothing
     again = {layer.name: layer for layer in with_text["again"].layers}
     assert again["proj_text"].near_constant and not again["proj_state"].near_constant
     assert with_text["again"].adapters_added == 1  # nothing looked new: exactly one forced adapter

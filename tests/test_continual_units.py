@@ -562,6 +562,27 @@ def test_novelty_is_half_at_the_documented_z_and_ignores_constant_layers() -> No
     assert novelty([decision([2.5, NOVELTY_Z])], novelty_z=2.5).tolist()[0] == pytest.approx(0.5)
 
 
+def test_a_stage_far_outside_the_pre_training_data_or_with_a_spread_out_discriminator_warns() -> None:
+    from clare.continual.record import INPUT_RANGE_BOUND, LayerRecord, StageRecord, stage_warnings
+
+    def layer(name: str, mean: float, std: float) -> LayerRecord:
+        return LayerRecord(name, [], [], True, "first stage", 0, 0, [0], 10, 10, 0.1, mean, std)
+
+    layers = [layer("proj_state", 8.0, 837.0), layer("proj_cond", 1.0, 0.5)]
+    warnings = stage_warnings(layers, [0.5, INPUT_RANGE_BOUND + 1, 1000.0])
+    assert [(w.kind, w.dimension, w.layer) for w in warnings] == [
+        ("input_out_of_range", 1, None),
+        ("input_out_of_range", 2, None),
+        ("error_spread", None, "proj_state"),
+    ]
+    assert "1e+03 pre-training standard deviations" in warnings[1].message
+    assert stage_warnings(layers[1:], [0.5, INPUT_RANGE_BOUND]) == []
+    record = StageRecord(1, ["t"], 10, layers, warnings=warnings)
+    assert StageRecord.from_dict(record.to_dict()) == record
+    older = {k: v for k, v in record.to_dict().items() if k != "warnings"}  # records before warnings
+    assert StageRecord.from_dict(older).warnings == []
+
+
 def test_an_instruction_far_from_the_frames_stages_own_registers_as_novel() -> None:
     """Familiar frames (z 0 at every varying layer, routed to stage 2) with instructions at several
     distances from stage 2's: the text layer's discriminator of stage 2 says how far; a rewording

@@ -38,6 +38,22 @@ class LayerRecord:
         ]
 
 
+# A stage's state more than this many of the base's pre-training standard deviations from the
+# pre-training mean lies outside what the base was trained on: the stage is flagged.
+INPUT_RANGE_BOUND = 10.0
+
+
+@dataclass
+class StageWarning:
+    """Something about a stage an operator should look at; ``kind`` is stable, ``message`` says what."""
+
+    kind: str  # "input_out_of_range" or "error_spread"
+    message: str
+    layer: str | None = None
+    dimension: int | None = None
+    value: float | None = None
+
+
 @dataclass
 class StageRecord:
     """Stage ``stage`` (1-based): its tasks, per-layer evidence and decisions, sizes and timings."""
@@ -51,6 +67,7 @@ class StageRecord:
     z_score: str = (
         "signed"  # the form of z_scores: "absolute" |e - mean| / std or "signed"; older records are signed
     )
+    warnings: list[StageWarning] = field(default_factory=list)
 
     @property
     def adapters_added(self) -> int:
@@ -70,9 +87,40 @@ class StageRecord:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> StageRecord:
         fields = {f.name for f in dataclasses.fields(cls)}
-        missing = fields - set(data) - {"timings", "adapter_loss", "z_score"}
+        missing = fields - set(data) - {"timings", "adapter_loss", "z_score", "warnings"}
         if missing:
             raise ValueError(f"stage record is missing {sorted(missing)}")
         values = {key: data[key] for key in fields if key in data}
         values["layers"] = [LayerRecord(**layer) for layer in data["layers"]]
+        values["warnings"] = [StageWarning(**warning) for warning in data.get("warnings", [])]
         return cls(**values)
+
+
+def stage_warnings(layers: list[LayerRecord], normalized_extent: list[float]) -> list[StageWarning]:
+    """The warnings of a stage: state dimensions that reach beyond INPUT_RANGE_BOUND pre-training
+    standard deviations (``normalized_extent``: per dimension, the largest |normalised value| of the
+    stage's frames), and layers whose new discriminator's error spread exceeds its mean (it then
+    separates nothing: routing and novelty read noise there)."""
+    warnings = [
+        StageWarning(
+            "input_out_of_range",
+            f"state dimension {dim} reaches {extent:.3g} pre-training standard deviations from the "
+            f"base's mean (bound {INPUT_RANGE_BOUND:g}): the base never saw such inputs",
+            dimension=dim,
+            value=float(extent),
+        )
+        for dim, extent in enumerate(normalized_extent)
+        if extent > INPUT_RANGE_BOUND
+    ]
+    warnings += [
+        StageWarning(
+            "error_spread",
+            f"layer {layer.name}: the discriminator's error std {layer.error_std:.3g} exceeds its mean "
+            f"{layer.error_mean:.3g}, so it cannot tell this stage's inputs from others",
+            layer=layer.name,
+            value=float(layer.error_std / layer.error_mean) if layer.error_mean > 0 else None,
+        )
+        for layer in layers
+        if layer.error_std > layer.error_mean
+    ]
+    return warnings

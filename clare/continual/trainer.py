@@ -18,7 +18,7 @@ from clare.continual.config import ClareConfig
 from clare.continual.discriminators import effective_std, near_constant
 from clare.continual.expansion import LayerEvidence, plan_expansion
 from clare.continual.policy import ClarePolicy
-from clare.continual.record import LayerRecord, StageRecord
+from clare.continual.record import LayerRecord, StageRecord, stage_warnings
 from clare.data.episodes import EpisodeDataset
 from clare.data.frames import ActionChunkFrames
 from clare.finetune import LOSS_WINDOW, TrainingCheckpoint, TrainOutcome, TrainSettings, train
@@ -273,11 +273,24 @@ def run_stage(
                 error_std_effective=float(
                     effective_std(discriminator.error_mean, discriminator.error_std, config.std_floor_ratio)
                 ),
-                near_constant=ev.near_constant,
+                near_constant=bool(near_constant(discriminator.error_mean, discriminator.error_std)),
                 prior_statistics=[
                     [float(d.error_mean), float(d.error_std)]
                     for d in (layer.discriminator_of(j) for j in range(1, stage))
                 ],
             )
         )
-    return StageRecord(stage, dataset.tasks, len(frames), layers, timings, outcome.loss, config.z_score)
+    with torch.no_grad():
+        states = torch.from_numpy(np.concatenate([episode.state for episode in dataset.episodes]))
+        device = next(model.base.parameters()).device
+        extent = model.base.normalizer.state(states.to(device).float()).abs().amax(0).cpu().tolist()
+    return StageRecord(
+        stage,
+        dataset.tasks,
+        len(frames),
+        layers,
+        timings,
+        outcome.loss,
+        config.z_score,
+        stage_warnings(layers, extent),
+    )

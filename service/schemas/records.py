@@ -61,6 +61,19 @@ class LayerRecordOut(BaseModel):
     prior_statistics: list[list[float]] = Field(default_factory=list)
 
 
+class StageWarningOut(BaseModel):
+    """Something about a stage an operator should look at (clare.continual.record.StageWarning)."""
+
+    kind: str = Field(
+        description="input_out_of_range: the stage's state lies far outside the base's pre-training data; "
+        "error_spread: a layer's discriminator error spread exceeds its mean, so it separates nothing."
+    )
+    message: str
+    layer: str | None = None
+    dimension: int | None = Field(default=None, description="The state dimension, for input_out_of_range.")
+    value: FiniteFloat = None
+
+
 class StageRecordOut(BaseModel):
     """What a ready stage saw, decided and added (clare.continual.record.StageRecord.to_dict)."""
 
@@ -76,6 +89,9 @@ class StageRecordOut(BaseModel):
     adapters_added: int | None = None
     discriminators_added: int | None = None
     parameters_added: int | None = None
+    warnings: list[StageWarningOut] = Field(
+        default_factory=list, description="What an operator should look at; empty for a sound stage."
+    )
 
 
 class LayerRouting(BaseModel):
