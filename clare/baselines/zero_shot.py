@@ -1,7 +1,8 @@
 """Zero-shot: the pre-trained base, never changed; every stage learns nothing.
 
-Its success matrix is the base's own success on each task, what forward transfer is read against;
-under paired evaluation its rows are exactly constant, since the same model replays the same episodes.
+Its success matrix is the base's own success on each task, what forward transfer is read against.
+Under paired evaluation the same model replays the same episodes, so the runner evaluates it once, at
+stage 0, and every later cell is that evaluation (``evaluates = "once"``).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from clare.progress import ProgressFn
 
 class ZeroShot(PolicyMethod):
     name = "zero_shot"
+    evaluates = "once"
 
     def learn_stage(
         self, dataset: EpisodeDataset, stage_index: int, progress: ProgressFn | None = None

@@ -39,7 +39,7 @@ from clare.policy.datasets import concatenate
 from clare.policy.training import TrainConfig, Trainer, last_checkpoint
 from clare.progress import TqdmProgress
 from clare.sim.demos import generate_demos
-from clare.sim.rollout import Evaluator, TaskResult
+from clare.sim.rollout import EpisodeResult, Evaluator, TaskResult
 from clare.sim.tasks import GOAL_MODES, MAX_EPISODE_STEPS, ObsConfig, get_sequence, get_task
 
 DEFAULT_CACHE = Path(".clare") / "bench"
@@ -258,7 +258,8 @@ def run_benchmark(
             record.restore(saved, resumed_at=done + 1)
             first = done + 1
             log(f"resuming {run.method} after stage {done} of {n} from {state_dir}")
-    current_only = getattr(method, "evaluates", "all") == "current"
+    evaluates = getattr(method, "evaluates", "all")
+    current_only = evaluates == "current"
     workers = run.workers or os.cpu_count() or 1
     with Evaluator(obs, workers=workers, max_steps=run.max_steps) as evaluator:
 
@@ -296,7 +297,10 @@ def run_benchmark(
             trained = time.perf_counter()
             provider = method.chunk_provider()
             evaluated = [task] if current_only else run.tasks[:stage]
-            results = evaluate(provider, evaluated)
+            # a method that never changes the base replays stage 0's episodes exactly (paired evaluation)
+            results = (
+                record.zero_shot_results(evaluated) if evaluates == "once" else evaluate(provider, evaluated)
+            )
             done = time.perf_counter()
             counts = (provider.correct, provider.total) if hasattr(provider, "routing_accuracy") else None
             if hasattr(provider, "layer_accuracy"):
@@ -344,6 +348,7 @@ class _Record:
         self.zero_shot: dict[str, float] = {}  # stage 0: the base on every task
         self.zero_shot_episodes: dict[str, str] = {}  # and the digests of its episodes
         self.zero_shot_time = 0.0
+        self.zero_shot_detail: dict[str, dict[str, Any]] = {}  # its TaskResults, for methods that replay it
 
     def state(self) -> dict[str, Any]:
         """What ``restore`` needs to continue this record (JSON-ready)."""
@@ -351,6 +356,7 @@ class _Record:
             "zero_shot": self.zero_shot,
             "zero_shot_episodes": self.zero_shot_episodes,
             "zero_shot_time": self.zero_shot_time,
+            "zero_shot_detail": self.zero_shot_detail,
             "matrix": self.matrix,
             "stages": self.stages,
             "train_time": self.train_time,
@@ -363,6 +369,7 @@ class _Record:
         self.zero_shot = dict(state["zero_shot"])
         self.zero_shot_episodes = dict(state["zero_shot_episodes"])
         self.zero_shot_time = float(state["zero_shot_time"])
+        self.zero_shot_detail = dict(state["zero_shot_detail"])
         self.matrix = [list(row) for row in state["matrix"]]
         self.stages = list(state["stages"])
         self.train_time = list(state["train_time"])
@@ -374,6 +381,21 @@ class _Record:
         self.zero_shot = {name: result.success_rate for name, result in results.items()}
         self.zero_shot_episodes = {name: episode_digest(result) for name, result in results.items()}
         self.zero_shot_time = seconds
+        self.zero_shot_detail = {
+            name: {"success_rate": result.success_rate, "episodes": [asdict(e) for e in result.episodes]}
+            for name, result in results.items()
+        }
+
+    def zero_shot_results(self, tasks: list[str]) -> dict[str, TaskResult]:
+        """Stage 0's results of ``tasks``, for a method that evaluates once (the base unchanged)."""
+        return {
+            name: TaskResult(
+                name,
+                self.zero_shot_detail[name]["success_rate"],
+                [EpisodeResult(**e) for e in self.zero_shot_detail[name]["episodes"]],
+            )
+            for name in tasks
+        }
 
     def add(
         self,
