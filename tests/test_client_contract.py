@@ -19,6 +19,7 @@ PAIRS: list[tuple[type, type[BaseModel]]] = [
     (models.Dataset, datasets.DatasetOut),
     (models.Progress, records.ProgressOut),
     (models.LayerRecord, records.LayerRecordOut),
+    (models.StageWarning, records.StageWarningOut),
     (models.StageRecord, records.StageRecordOut),
     (models.Stage, stages.StageOut),
     (models.Adapter, modules.AdapterOut),

@@ -84,6 +84,19 @@ class LayerRecord:
 
 
 @dataclass(frozen=True)
+class StageWarning:
+    """Something about a stage an operator should look at: ``input_out_of_range`` (its state lies far
+    outside the base's pre-training data) or ``error_spread`` (a layer's discriminator separates
+    nothing)."""
+
+    kind: str
+    message: str
+    layer: str | None = None
+    dimension: int | None = None
+    value: float | None = None
+
+
+@dataclass(frozen=True)
 class StageRecord:
     """What a ready stage saw, decided and added."""
 
@@ -97,6 +110,7 @@ class StageRecord:
     adapters_added: int | None = None
     discriminators_added: int | None = None
     parameters_added: int | None = None
+    warnings: list[StageWarning] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
