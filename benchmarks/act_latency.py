@@ -315,8 +315,8 @@ def batch_scaling(
 ) -> dict[int, list[float]]:
     """The model's own cost of one batched ``predict_with_routing`` of each size (distinct observations
     and seeds), in process: what batching can win at most on this machine."""
-    from service.batching import merge
-    from service.observations import Observation
+    from service.serving.batching import merge
+    from service.serving.observations import Observation
 
     rng = np.random.default_rng(2)
     singles = []
@@ -384,10 +384,10 @@ def main() -> int:
     from clare.continual import load_version
     from clare_client.protocol import Role
     from service.core.config import Settings
-    from service.core.security import create_api_key
-    from service.observations import Observation
     from service.registry import migrate
+    from service.registry.keys import create_api_key
     from service.registry.session import session_scope
+    from service.serving.observations import Observation
     from service.store import LocalStore, materialize
 
     torch.set_num_threads(args.threads)

@@ -142,9 +142,9 @@ def stage_capacity(presets: list[str], episodes: int, scratch: Path) -> dict[str
     from clare_client.protocol import Role
     from service.app import create_app
     from service.core.config import Settings
-    from service.core.security import create_api_key
     from service.jobs.queue import InProcessQueue
     from service.registry import migrate
+    from service.registry.keys import create_api_key
     from service.registry.session import session_scope
     from worker.pipeline import run_stage_job
 

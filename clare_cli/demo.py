@@ -131,8 +131,8 @@ def admin_key(data_dir: Path) -> str:
     """Create the registry and an admin key for the demo, before the service starts."""
     from clare_client.protocol import Role
     from service.core.config import Settings
-    from service.core.security import create_api_key
     from service.registry import migrate
+    from service.registry.keys import create_api_key
     from service.registry.session import session_scope
 
     settings = Settings(
@@ -289,7 +289,7 @@ def run_demo(config: DemoConfig, log: Log = typer.echo) -> DemoResult:
     from clare.sim.rollout import Evaluator
     from clare_client import ClareClient, ClientError
     from clare_client.sim import ActChunks
-    from service.continual_metrics import continual_metrics
+    from service.dashboard.continual_metrics import continual_metrics
 
     config.data_dir.mkdir(parents=True, exist_ok=True)
     key = admin_key(config.data_dir)
@@ -350,7 +350,7 @@ def run_demo(config: DemoConfig, log: Log = typer.echo) -> DemoResult:
 
 def format_result(result: DemoResult) -> str:
     """The success matrix r[n][m] (rows: tasks in learning order, columns: after stage m) and metrics."""
-    from service.continual_metrics import continual_metrics, format_nbt
+    from service.dashboard.continual_metrics import continual_metrics, format_nbt
 
     width = max(len(task) for task in result.tasks) + 2
     header = "task".ljust(width) + "".join(f"stage {m:<4d}" for m in range(1, len(result.tasks) + 1))

@@ -16,8 +16,7 @@ def create(
 ) -> None:
     """Create a key; the secret is the last line of the output."""
     from clare_client.protocol import Role
-    from service.core.security import create_api_key
-    from service.registry import migrate
+    from service.registry import keys, migrate
     from service.registry.session import session_scope
 
     try:
@@ -27,7 +26,7 @@ def create(
     url = get_settings().database_url
     migrate.upgrade(url)
     with session_scope(url) as session:
-        row, plaintext = create_api_key(session, role_value, name)
+        row, plaintext = keys.create_api_key(session, role_value, name)
         typer.echo(f"created {row.role} key {row.id} ({row.prefix}...){' for ' + name if name else ''}")
     typer.echo(plaintext)
 

@@ -63,7 +63,7 @@ def stop_embedded_worker(process: subprocess.Popen[bytes], timeout_s: float = WO
 def multiprocess_metrics_dir(settings: Settings) -> Path:
     """prometheus_client's multiprocess directory for this run, emptied of an earlier run's files and
     exported as ``PROMETHEUS_MULTIPROC_DIR`` before any API process starts (as the library requires)."""
-    from service.metrics import MULTIPROCESS_ENV
+    from service.core.metrics import MULTIPROCESS_ENV
 
     directory = Path(os.environ.get(MULTIPROCESS_ENV) or settings.data_dir.expanduser() / "prometheus")
     directory.mkdir(parents=True, exist_ok=True)

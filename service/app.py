@@ -8,7 +8,6 @@ from fastapi import FastAPI
 from starlette.types import Scope
 
 from clare_client.protocol import Role
-from service.api.act_path import ActPathMiddleware
 from service.api.deps import Services
 from service.api.middleware import (
     BodyLimitMiddleware,
@@ -18,7 +17,6 @@ from service.api.middleware import (
 )
 from service.api.openapi import install_openapi, operation_id
 from service.api.routes import (
-    act,
     adapters,
     datasets,
     discriminators,
@@ -30,20 +28,22 @@ from service.api.routes import (
     pretraining,
     stages,
 )
-from service.batching import BatchSettings, ServingObserver
 from service.core.config import Settings
 from service.core.errors import install_error_handlers
 from service.core.logging import configure_logging
-from service.core.security import KeyCache
-from service.dashboard import install as install_dashboard
+from service.core.metrics import Metrics
+from service.dashboard.routes import install as install_dashboard
 from service.jobs.queue import InProcessQueue, JobQueue
-from service.metrics import Metrics
 from service.registry import migrate
+from service.registry.keys import KeyCache
 from service.registry.session import session_factory
 from service.registry.stages import queued_count
-from service.serving import ServingPool
+from service.serving import routes as act
+from service.serving.batching import BatchSettings, ServingObserver
+from service.serving.fast_path import ActPathMiddleware
+from service.serving.pool import ServingPool
+from service.serving.traffic import ActTraffic
 from service.store import ArtifactStore, make_store
-from service.traffic import ActTraffic
 
 log = logging.getLogger("clare.service")
 

@@ -1,4 +1,4 @@
-"""The act fast path (service.api.act_path): the act POST, and only it, is answered by the act route's
+"""The act fast path (service.serving.fast_path): the act POST, and only it, is answered by the act route's
 endpoint ahead of the router, with the route's template for the metrics and the app's own answers to
 errors; the rest of the act behaviour is tested through the whole app (test_service_act, _auth)."""
 
@@ -15,10 +15,10 @@ from starlette.requests import Request
 from starlette.responses import PlainTextResponse, Response
 
 from clare_client.protocol import Role
-from service.api.act_path import ActPathMiddleware
-from service.api.routes import act
 from service.core.errors import ApiError, install_error_handlers
 from service.core.security import DEV_PRINCIPAL, Principal
+from service.serving import routes as act
+from service.serving.fast_path import ActPathMiddleware
 
 
 class Recorder:

@@ -125,7 +125,7 @@ def test_a_key_revoked_meanwhile_closes_the_connection(api: Api) -> None:
 
 
 def test_a_bug_behind_a_frame_is_an_internal_error_frame(api: Api, monkeypatch: pytest.MonkeyPatch) -> None:
-    from service import acting
+    from service.serving import act as acting
 
     api.create_policy("arm", STATE_SCHEMA)
     with api.client.websocket_connect(PATH, headers=api.auth("robot")) as socket:

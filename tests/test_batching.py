@@ -13,10 +13,10 @@ import pytest
 import torch
 
 from clare.continual import ClarePolicy
-from service import acting
-from service.batching import Batcher, BatchSettings, Prediction, ServingObserver, merge
 from service.core.errors import ApiError
-from service.serving import ModelHolder
+from service.serving import act as acting
+from service.serving.batching import Batcher, BatchSettings, Prediction, ServingObserver, merge
+from service.serving.pool import ModelHolder
 from tests.test_continual_support import (
     held_out_batch,
     small_config,

@@ -15,17 +15,17 @@ from fastapi.testclient import TestClient
 
 from clare.bench.metrics import compute
 from clare_client import msgpack_numpy
-from service.acting import ActResult, ActTiming
 from service.app import create_app
-from service.batching import Prediction
-from service.continual_metrics import continual_metrics, format_nbt
 from service.core.config import Settings
 from service.dashboard.access import COOKIE, safe_next
 from service.dashboard.charts import colour, count, heatmap, links
+from service.dashboard.continual_metrics import continual_metrics, format_nbt
 from service.dashboard.view import LinkView, SuccessMatrix
 from service.registry.models import Stage
 from service.registry.session import session_scope
-from service.traffic import ActTraffic
+from service.serving.act import ActResult, ActTiming
+from service.serving.batching import Prediction
+from service.serving.traffic import ActTraffic
 from tests.test_dashboard_support import ACT_CALLS, SUCCESS, taught  # noqa: F401
 from tests.test_service_support import Api
 from tests.test_worker_support import submit_stage, upload_task
@@ -49,9 +49,12 @@ def _result(
 def test_act_traffic_keeps_the_newest_calls_of_each_policy_within_its_capacity() -> None:
     traffic = ActTraffic(capacity=3)
     for i in range(5):
-        traffic.record(_result("a", i, total_ms=10.0 * (i + 1), novelty=float(i), adapter=i % 2), at=i)
+        traffic.record(
+            "a", _result("a", i, total_ms=10.0 * (i + 1), novelty=float(i), adapter=i % 2).call(at=i)
+        )
     traffic.record(
-        _result("b", 7, total_ms=1.0, novelty=None, adapter=None, media_type="application/msgpack")
+        "b",
+        _result("b", 7, total_ms=1.0, novelty=None, adapter=None, media_type="application/msgpack").call(),
     )
     recent = traffic.recent("a")
     assert [c.version for c in recent] == [4, 3, 2]  # newest first, the two oldest dropped
@@ -74,7 +77,7 @@ def test_act_traffic_records_from_many_threads_without_losing_or_exceeding() -> 
 
     def hammer(offset: int) -> None:
         for i in range(100):
-            traffic.record(_result("a", offset + i, 1.0, 0.0, 0))
+            traffic.record("a", _result("a", offset + i, 1.0, 0.0, 0).call())
 
     threads = [threading.Thread(target=hammer, args=(k * 1000,)) for k in range(8)]
     for thread in threads:
@@ -305,8 +308,8 @@ def test_signing_in_needs_a_key_that_may_read(taught: Api, browser: TestClient) 
 
 def test_revoking_a_key_ends_its_dashboard_sessions(taught: Api, browser: TestClient) -> None:  # noqa: F811
     from clare_client.protocol import Role as KeyRole
-    from service.core.security import create_api_key
     from service.registry import keys
+    from service.registry.keys import create_api_key
 
     with session_scope(taught.settings.database_url) as session:
         row, key = create_api_key(session, KeyRole.viewer, "temporary")

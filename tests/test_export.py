@@ -15,7 +15,7 @@ from clare.continual.checkpoint import read_export
 from service.core.config import Settings
 from service.registry.models import Policy
 from service.registry.session import session_scope
-from service.versions import VersionLoader
+from service.registry.versions import VersionLoader
 from tests.test_service_support import Api, api_fixture, make_api  # noqa: F401  (fixture)
 from tests.test_worker_support import (
     act,

@@ -23,8 +23,8 @@ from sqlalchemy.engine import make_url
 from clare_client.protocol import Role
 from service.app import create_app
 from service.core.config import Settings
-from service.core.security import create_api_key
 from service.jobs.queue import CeleryQueue
+from service.registry.keys import create_api_key
 from service.registry.models import Lease, Policy, Stage
 from service.registry.session import session_scope
 from tests.servers import REDIS_SERVER, TcpProxy, orphaned_blobs, private_redis

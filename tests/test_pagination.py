@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from clare_client import ClareClient
 from clare_client.protocol import Role
-from service.core.security import create_api_key
+from service.registry.keys import create_api_key
 from service.registry.session import session_scope
 from tests.test_service_support import (
     STATE_SCHEMA,

@@ -8,7 +8,8 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from clare_client.protocol import Role
-from service.core.security import create_api_key, hash_key
+from service.core.security import hash_key
+from service.registry.keys import create_api_key
 from service.registry.models import (
     Adapter,
     ApiKey,

@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PROCESS = textwrap.dedent(
     """
     import os, sys
-    from service.metrics import Metrics
+    from service.core.metrics import Metrics
     metrics = Metrics(queue_depth=lambda: 7)
     acts, version = int(sys.argv[1]), int(sys.argv[2])
     for _ in range(acts):
@@ -61,7 +61,7 @@ def test_multiprocess_metrics_add_up_over_processes(tmp_path: Path) -> None:
 
 
 def test_metrics_of_a_single_process_have_no_pid(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from service.metrics import Metrics
+    from service.core.metrics import Metrics
 
     monkeypatch.delenv("PROMETHEUS_MULTIPROC_DIR", raising=False)
     metrics = Metrics(queue_depth=lambda: 0)

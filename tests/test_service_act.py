@@ -16,7 +16,7 @@ from PIL import Image
 from clare_client import msgpack_numpy
 from service.core.errors import ApiError
 from service.schemas.act import ActResponse
-from service.serving import ModelHolder
+from service.serving.pool import ModelHolder
 from tests.test_service_support import (
     CAMERA_SCHEMA,
     STATE_SCHEMA,

@@ -26,9 +26,9 @@ from clare.data.lerobot import write_lerobot
 from clare_client.protocol import Role
 from service.app import create_app
 from service.core.config import Settings
-from service.core.security import create_api_key
 from service.jobs.queue import InProcessQueue
 from service.registry import migrate
+from service.registry.keys import create_api_key
 from service.registry.session import session_scope
 
 STATE_SCHEMA = FeatureSchema(state_dim=4, action_dim=2)

@@ -13,7 +13,7 @@ from clare.continual import ClareConfig
 from service.registry import stages
 from service.registry.models import Policy, Stage
 from service.registry.session import session_factory, session_scope
-from service.versions import IncompleteVersion, VersionLoader, VersionNotFound
+from service.registry.versions import IncompleteVersion, VersionLoader, VersionNotFound
 from tests.test_service_support import (
     STATE_SCHEMA,
     Api,

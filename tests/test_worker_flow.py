@@ -15,8 +15,8 @@ from sqlalchemy import select
 from clare_client.protocol import Role
 from service.app import create_app
 from service.core.config import Settings
-from service.core.security import create_api_key
 from service.jobs.queue import CeleryQueue
+from service.registry.keys import create_api_key
 from service.registry.models import Stage
 from service.registry.session import session_scope
 from tests.test_service_support import Api

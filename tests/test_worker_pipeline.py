@@ -366,7 +366,7 @@ def test_evaluations_reject_tasks_and_policies_the_simulator_does_not_have(api: 
 
 def test_sim_task_names_accept_names_ids_and_instructions_in_any_case() -> None:
     from clare.sim.tasks import get_task
-    from service.evaluations import accepted_tasks, sim_task
+    from service.jobs.evaluations import accepted_tasks, sim_task
 
     hammer = get_task("hammer")
     for text in ("hammer", "hammer-v3", " Hammer-V3 ", hammer.instruction, hammer.instruction.upper() + "."):

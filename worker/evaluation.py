@@ -14,13 +14,13 @@ import numpy as np
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.core.config import Settings
-from service.evaluations import EvaluationError, EvaluationPlan, plan_evaluation
+from service.jobs.evaluations import EvaluationError, EvaluationPlan, plan_evaluation
 from service.registry import evaluations, jobs, policies
 from service.registry.jobs import JobKind
 from service.registry.session import session_factory
 from service.registry.transitions import Progress
+from service.registry.versions import VersionLoader
 from service.store import ArtifactStore, make_store
-from service.versions import VersionLoader
 from worker.device import resolve_device
 from worker.jobs import claim, job_monitor
 from worker.lease import LeaseLost

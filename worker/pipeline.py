@@ -42,8 +42,8 @@ from service.registry.models import Dataset, Policy, Stage
 from service.registry.modules import record_stage_modules
 from service.registry.session import session_factory
 from service.registry.transitions import Progress
+from service.registry.versions import VersionLoader
 from service.store import ArtifactStore, make_store, put_directory
-from service.versions import VersionLoader
 from worker.checkpoints import StoredCheckpoint
 from worker.device import resolve_device
 from worker.lease import Lease, LeaseLost

@@ -25,7 +25,7 @@ from clare.data.frames import ActionChunkFrames
 from clare.policy import FlowMatchingPolicy, NormalizationStats, PolicyConfig
 from clare.policy.training import TrainConfig, Trainer, last_checkpoint
 from service.core.config import Settings
-from service.pretraining import PretrainingPlan, read_datasets, training_dataset
+from service.jobs.pretraining import PretrainingPlan, read_datasets, training_dataset
 from service.registry import audit, jobs, policies
 from service.registry.jobs import JobKind
 from service.registry.policies import PolicyExists

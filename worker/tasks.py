@@ -13,7 +13,7 @@ from celery.worker import state as worker_state
 from sqlalchemy.exc import SQLAlchemyError
 
 from service.core.config import get_settings
-from service.evaluations import EvaluationError
+from service.jobs.evaluations import EvaluationError
 from service.jobs.queue import EVALUATE_TASK, PRETRAIN_TASK, RUN_STAGE_TASK
 from service.registry.jobs import JobKind
 from service.registry.session import session_factory

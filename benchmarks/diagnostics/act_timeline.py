@@ -28,9 +28,9 @@ def serve(port: int) -> None:
     import torch
     import uvicorn
 
-    import service.acting as acting
-    import service.api.routes.act as route
-    import service.batching as batching
+    import service.serving.act as acting
+    import service.serving.batching as batching
+    import service.serving.routes as route
     from service.app import create_app
     from service.core.config import get_settings
 
@@ -118,8 +118,8 @@ def measure(preset: str, requests: int, root: Path) -> None:
     from clare_client.keepalive import KeepAlive
     from clare_client.protocol import Role
     from service.core.config import Settings
-    from service.core.security import create_api_key
     from service.registry import migrate
+    from service.registry.keys import create_api_key
     from service.registry.session import session_scope
 
     schema = al.SCHEMAS["state"]

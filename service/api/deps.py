@@ -17,16 +17,17 @@ from clare_client.protocol import Role
 from service.api.pagination import Page, page
 from service.core.config import Settings
 from service.core.errors import ApiError
-from service.core.security import DEV_PRINCIPAL, KeyCache, Principal, allows
+from service.core.metrics import Metrics
+from service.core.security import DEV_PRINCIPAL, Principal, allows
 from service.jobs.queue import JobQueue
-from service.metrics import Metrics
 from service.registry import audit as audit_log
 from service.registry import policies
+from service.registry.keys import KeyCache
 from service.registry.models import Policy
 from service.schemas.common import DB_INT_MAX
-from service.serving import ServingPool
-from service.store import ArtifactStore
-from service.traffic import ActTraffic
+from service.serving.pool import ServingPool
+from service.serving.traffic import ActTraffic
+from service.store.base import ArtifactStore
 
 # A path's id or number: anything the column could hold (a negative one is simply not found), nothing
 # beyond (a 422 validation_error, never a database error).

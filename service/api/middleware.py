@@ -12,7 +12,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from clare_client.protocol import Role
 from service.api.deps import Services, authenticate, bearer_key
 from service.core.errors import ApiError, error_body
-from service.metrics import Metrics
+from service.core.metrics import Metrics
 
 
 class BodyTooLarge(Exception):

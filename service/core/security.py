@@ -1,25 +1,12 @@
-"""Bearer API keys: random secrets shown once, stored only as sha256 hashes, each with one role."""
+"""Who may do what: the grants of each role, the caller as a Principal, and the hash a bearer key is
+stored and looked up by (its keys are the registry's: service.registry.keys)."""
 
 from __future__ import annotations
 
 import hashlib
-import secrets
-import threading
-import time
-from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
-
-from sqlalchemy.exc import SQLAlchemyError
-from sqlalchemy.orm import Session
 
 from clare_client.protocol import Role
-from service.core.errors import registry_unreachable
-from service.registry import keys
-from service.registry.models import ApiKey
-
-KEY_PREFIX = "clare_"
-
 
 # What each role may do; admin implies everything, operators may also read.
 GRANTS: dict[Role, frozenset[Role]] = {
@@ -48,60 +35,3 @@ DEV_PRINCIPAL = Principal(key_id=None, role=Role.admin, name="dev-no-auth")
 
 def hash_key(key: str) -> str:
     return hashlib.sha256(key.encode()).hexdigest()
-
-
-def create_api_key(session: Session, role: Role | str, name: str = "") -> tuple[ApiKey, str]:
-    """A new key row (flushed, not committed) and the plaintext key, which is never stored."""
-    plaintext = KEY_PREFIX + secrets.token_urlsafe(32)
-    return keys.create(session, hash_key(plaintext), plaintext[:12], Role(role).value, name), plaintext
-
-
-def as_principal(row: ApiKey) -> Principal:
-    """Who calls with the key of ``row``."""
-    return Principal(key_id=row.id, role=Role(row.role), name=row.name or row.prefix)
-
-
-class KeyCache:
-    """Remembers recent key lookups for ``ttl_s`` so each act request skips a database round trip;
-    a revocation through this process clears it, one elsewhere takes effect within ``ttl_s``."""
-
-    MISS: Any = object()
-
-    def __init__(self, ttl_s: float = 5.0) -> None:
-        self.ttl_s = ttl_s
-        self._entries: dict[str, tuple[float, Principal | None]] = {}
-        self._lock = threading.Lock()
-
-    def cached(self, key: str) -> Principal | None | Any:
-        """The remembered answer for ``key``, or ``MISS`` when the database must be asked."""
-        with self._lock:
-            hit = self._entries.get(hash_key(key))
-        if hit is not None and time.monotonic() - hit[0] < self.ttl_s:
-            return hit[1]
-        return self.MISS
-
-    def lookup(self, session_factory: Callable[[], Session], key: str) -> Principal | None:
-        """The key's principal from the registry. While the registry cannot be reached, a key this
-        process has admitted before is admitted as it was (robots keep acting through an outage); any
-        other key gets the database's error, which the API answers with a retryable 503."""
-        digest = hash_key(key)
-        now = time.monotonic()
-        try:
-            with session_factory() as session:
-                row = keys.by_hash(session, digest)
-                principal = as_principal(row) if row is not None and row.revoked_at is None else None
-        except SQLAlchemyError as error:
-            with self._lock:
-                known = self._entries.get(digest)
-            if known is None or known[1] is None or not registry_unreachable(error):
-                raise
-            return known[1]
-        with self._lock:
-            if len(self._entries) > 10_000:
-                self._entries.clear()
-            self._entries[digest] = (now, principal)
-        return principal
-
-    def clear(self) -> None:
-        with self._lock:
-            self._entries.clear()

@@ -17,8 +17,9 @@ from starlette.responses import RedirectResponse, Response
 
 from clare_client.protocol import Role
 from service.api.deps import Services
-from service.core.security import DEV_PRINCIPAL, KeyCache, Principal, allows
+from service.core.security import DEV_PRINCIPAL, Principal, allows
 from service.dashboard import sessions
+from service.registry.keys import KeyCache
 
 COOKIE = "clare_dashboard_session"
 COOKIE_PATH = "/dashboard"

@@ -15,7 +15,7 @@ from service.api.deps import Services
 from service.core.security import allows
 from service.dashboard import access, render, sessions, view
 from service.registry import policies
-from service.traffic import TrafficSummary
+from service.serving.traffic import TrafficSummary
 
 router = APIRouter(prefix="/dashboard", include_in_schema=False)
 

@@ -12,8 +12,9 @@ from datetime import timedelta
 
 from sqlalchemy.orm import Session
 
-from service.core.security import Principal, as_principal
+from service.core.security import Principal
 from service.registry import dashboard_sessions
+from service.registry.keys import as_principal
 from service.registry.models import utcnow
 
 SESSION_S = 12 * 3600

@@ -11,7 +11,7 @@ from typing import Any
 from sqlalchemy.orm import Session
 
 from clare_client.protocol import PENDING, StageStatus
-from service.continual_metrics import ContinualMetrics, continual_metrics
+from service.dashboard.continual_metrics import ContinualMetrics, continual_metrics
 from service.registry import evaluations, modules, policies, stages
 from service.registry.models import Dataset, Policy, Stage
 from service.registry.transitions import Progress

@@ -24,7 +24,7 @@ from service.api.deps import (
 from service.api.idempotency import IdempotencyKey, once
 from service.core.errors import ApiError
 from service.core.security import Principal
-from service.evaluations import EvaluationError, plan_evaluation
+from service.jobs.evaluations import EvaluationError, plan_evaluation
 from service.registry import evaluations, jobs
 from service.registry.jobs import JobKind
 from service.registry.models import Evaluation

@@ -1,4 +1,4 @@
-"""Download any version of a policy as one archive (service.exports), which POST /v1/policies/import
+"""Download any version of a policy as one archive (service.registry.exports), which POST /v1/policies/import
 of this or another service reads back: the same weights, stages, records and datasets."""
 
 from __future__ import annotations
@@ -16,9 +16,9 @@ from clare_client.protocol import Role
 from service.api.deps import PathId, Services, audit, get_session, policy_by_name, require, services
 from service.core.errors import ApiError
 from service.core.security import Principal
-from service.exports import build_export, export_filename
+from service.registry.exports import build_export, export_filename
+from service.registry.versions import IncompleteVersion, VersionNotFound
 from service.schemas.common import error_responses
-from service.versions import IncompleteVersion, VersionNotFound
 
 router = APIRouter(prefix="/v1/policies/{policy}/versions", tags=["policies"])
 

@@ -6,7 +6,6 @@ from fastapi import APIRouter, Response, status
 
 from service.api.deps import Admin, PageDep, PathId, ServicesDep, SessionDep, audit
 from service.core.errors import ApiError
-from service.core.security import create_api_key
 from service.registry import keys
 from service.registry.models import ApiKey
 from service.schemas.common import error_responses
@@ -23,7 +22,7 @@ router = APIRouter(prefix="/v1/keys", tags=["keys"])
     responses=error_responses(401, 403, 422),
 )
 def create_key(body: KeyCreate, session: SessionDep, principal: Admin) -> KeyCreated:
-    row, plaintext = create_api_key(session, body.role, body.name)
+    row, plaintext = keys.create_api_key(session, body.role, body.name)
     audit(session, principal, "key.create", f"keys/{row.id}", role=row.role, prefix=row.prefix)
     session.commit()
     return KeyCreated.model_validate({**KeyOut.model_validate(row).model_dump(), "key": plaintext})

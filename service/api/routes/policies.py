@@ -21,18 +21,18 @@ from clare.policy import PolicyConfig
 from clare.policy.modeling import CONFIG_NAME
 from service.api.deps import Admin, PageDep, Services, ServicesDep, SessionDep, Viewer, audit, policy_by_name
 from service.api.idempotency import IdempotencyKey, once
+from service.api.model_limits import check_served_config, check_uploaded_configs
 from service.api.openapi import multipart_example
 from service.api.uploads import Received, json_form_object, receive
 from service.core.errors import ApiError
 from service.core.security import Principal
-from service.exports import ExportError, export_root, import_export
-from service.model_limits import check_served_config, check_uploaded_configs
 from service.registry import policies
+from service.registry.exports import ExportError, export_root, import_export
 from service.registry.models import Policy
 from service.registry.policies import PolicyExists
 from service.schemas.common import error_responses
 from service.schemas.policies import NAME_PATTERN, PolicyCreate, PolicyOut
-from service.store import put_directory
+from service.store.manifest import put_directory
 
 router = APIRouter(prefix="/v1/policies", tags=["policies"])
 

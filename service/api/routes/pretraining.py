@@ -19,7 +19,7 @@ from service.api.deps import Admin, PathId, ServicesDep, SessionDep, Viewer, aud
 from service.api.openapi import multipart_example
 from service.api.uploads import dataset_format, json_form_object, receive
 from service.core.errors import ApiError
-from service.pretraining import PlanError, PretrainingPlan, StoredDataset, check_plan
+from service.jobs.pretraining import PlanError, PretrainingPlan, StoredDataset, check_plan
 from service.registry import jobs, policies
 from service.registry.jobs import JobKind
 from service.registry.models import Job

@@ -48,7 +48,7 @@ class _Callback(Collector):
 
 class Metrics:
     """The service's metrics; the serving path reports through ``observe_queue``, ``observe_batch``
-    and ``observe_served`` (a ``service.batching.ServingObserver``)."""
+    and ``observe_served`` (a ``service.serving.batching.ServingObserver``)."""
 
     def __init__(self, queue_depth: Callable[[], int]) -> None:
         self.registry = CollectorRegistry()

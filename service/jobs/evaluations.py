@@ -17,7 +17,7 @@ from clare.sim.tasks import REWORDINGS, TASKS, ObsConfig, TaskSpec
 from clare_client.protocol import StageStatus
 from service.registry import stages
 from service.registry.models import Policy
-from service.versions import VersionNotFound
+from service.registry.versions import VersionNotFound
 
 
 class EvaluationError(ValueError):

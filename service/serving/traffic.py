@@ -9,11 +9,8 @@ from __future__ import annotations
 
 import statistics
 import threading
-import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
-
-from service.acting import ActResult
 
 
 @dataclass(frozen=True)
@@ -57,21 +54,12 @@ class ActTraffic:
         self._calls: dict[str, deque[ActCall]] = {}
         self._lock = threading.Lock()
 
-    def record(self, result: ActResult, at: float | None = None) -> None:
-        """Keep one answered act call (``at``: unix seconds, default now)."""
-        call = ActCall(
-            at=time.time() if at is None else at,
-            version=result.prediction.version,
-            encoding=result.encoding,
-            total_ms=result.timing.total_ms,
-            inference_ms=result.timing.inference_ms,
-            novelty=result.prediction.novelty,
-            adapters=result.adapters(),
-        )
+    def record(self, policy: str, call: ActCall) -> None:
+        """Keep one answered act call of ``policy`` (``service.serving.act.ActResult.call``)."""
         with self._lock:
-            calls = self._calls.get(result.policy)
+            calls = self._calls.get(policy)
             if calls is None:
-                calls = self._calls[result.policy] = deque(maxlen=self.capacity)
+                calls = self._calls[policy] = deque(maxlen=self.capacity)
             calls.append(call)
 
     def recent(self, policy: str, limit: int | None = None) -> list[ActCall]:

@@ -25,8 +25,9 @@ from service.registry import datasets, policies, stages
 from service.registry.datasets import FIELDS
 from service.registry.models import Dataset, Policy
 from service.registry.modules import record_stage_modules
-from service.store import ArtifactStore, materialize, put_directory
-from service.versions import version_artifacts
+from service.registry.versions import version_artifacts
+from service.store.base import ArtifactStore
+from service.store.manifest import materialize, put_directory
 
 
 class ExportError(ValueError):

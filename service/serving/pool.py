@@ -17,11 +17,11 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from clare.continual import ClarePolicy
 from clare.data.schema import FeatureSchema
-from service.batching import Batcher, BatchSettings, ServingObserver
 from service.core.errors import ApiError, registry_unreachable
 from service.registry import policies
-from service.store import ArtifactStore
-from service.versions import VersionLoader, VersionNotFound
+from service.registry.versions import VersionLoader, VersionNotFound
+from service.serving.batching import Batcher, BatchSettings, ServingObserver
+from service.store.base import ArtifactStore
 
 log = logging.getLogger("clare.service.serving")
 

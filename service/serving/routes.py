@@ -2,8 +2,8 @@
 HTTP POST, or as frames on a persistent websocket.
 
 Body decoding and the model lookup run in one worker-thread hop, off the event loop; the request then
-waits there for its version's next batched model call (service.batching). The POST's endpoint is
-called by service.api.act_path ahead of the router (FastAPI's routing and dependency resolution cost
+waits there for its version's next batched model call (service.serving.batching). The POST's endpoint is
+called by service.serving.fast_path ahead of the router (FastAPI's routing and dependency resolution cost
 as much as the rest of the HTTP edge); its route here is the act operation of the OpenAPI document.
 The act metrics are recorded once the answer is sent."""
 
@@ -24,12 +24,9 @@ from starlette.background import BackgroundTask
 
 from clare_client import msgpack_numpy
 from clare_client.protocol import Role
-from service import acting
-from service.acting import ActResult
 from service.api.deps import Services, authenticate, bearer_key, require
 from service.core.errors import ApiError, error_body
 from service.core.security import Principal
-from service.observations import JSON, MSGPACK, media_type
 from service.schemas.act import (
     ActRequest,
     ActRequestMsgpack,
@@ -38,6 +35,9 @@ from service.schemas.act import (
     ActSocketMetadata,
 )
 from service.schemas.common import error_responses
+from service.serving import act as acting
+from service.serving.act import ActResult
+from service.serving.observations import JSON, MSGPACK, media_type
 
 log = logging.getLogger("clare.service.act")
 
@@ -90,7 +90,7 @@ def _response(svc: Services, result: ActResult) -> Response:
 def _record(svc: Services, result: ActResult) -> None:
     svc.metrics.act_latency.labels(result.policy, result.encoding).observe(result.timing.total_ms / 1000)
     svc.metrics.inference_latency.labels(result.policy).observe(result.timing.inference_ms / 1000)
-    svc.traffic.record(result)
+    svc.traffic.record(result.policy, result.call())
 
 
 @router.post(
@@ -129,7 +129,7 @@ async def act(policy: str, request: Request, _: Principal = Depends(require(ACT_
 
 
 def post_route() -> APIRoute:
-    """The act POST's route: its path pattern for the fast path (service.api.act_path)."""
+    """The act POST's route: its path pattern for the fast path (service.serving.fast_path)."""
     return next(r for r in router.routes if isinstance(r, APIRoute) and r.endpoint is act)
 
 

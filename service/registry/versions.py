@@ -16,7 +16,8 @@ from sqlalchemy.orm import Session, sessionmaker
 from clare.continual import ClarePolicy, load_version
 from service.registry import policies, stages
 from service.registry.models import Policy
-from service.store import ArtifactStore, materialize
+from service.store.base import ArtifactStore
+from service.store.manifest import materialize
 
 
 class VersionNotFound(LookupError):

@@ -5,7 +5,7 @@ paid on each control step. FastAPI's router and dependency resolution take about
 act on the project's CPU (measured with the caches a 20-50 ms model call leaves cold), as much as
 the rest of the HTTP edge together. So this middleware, innermost of the app's own, matches the act
 route's path with the route's own pattern, checks the robot's key as the route's dependency would,
-and calls the route's endpoint (``service.api.routes.act.act``) itself; an error is answered by the
+and calls the route's endpoint (``service.serving.routes.act``) itself; an error is answered by the
 app's exception handler for it, as the router would have. The APIRoute stays registered: it is the
 act operation of the OpenAPI document and declares the role the key must hold. Everything outside
 this middleware (host check, security headers, body limits, the latency metric under the route's

@@ -11,9 +11,10 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-from service.batching import Prediction
-from service.observations import MSGPACK, decode
-from service.serving import ServingPool
+from service.serving.batching import Prediction
+from service.serving.observations import MSGPACK, decode
+from service.serving.pool import ServingPool
+from service.serving.traffic import ActCall
 
 
 @dataclass(frozen=True)
@@ -48,6 +49,18 @@ class ActResult:
             str(layer): decision.get("adapter") if isinstance(decision, dict) else None
             for layer, decision in self.prediction.routing.items()
         }
+
+    def call(self, at: float | None = None) -> ActCall:
+        """What the traffic statistics keep of this answer (``at``: unix seconds, default now)."""
+        return ActCall(
+            at=time.time() if at is None else at,
+            version=self.prediction.version,
+            encoding=self.encoding,
+            total_ms=self.timing.total_ms,
+            inference_ms=self.timing.inference_ms,
+            novelty=self.prediction.novelty,
+            adapters=self.adapters(),
+        )
 
 
 def act(pool: ServingPool, policy: str, body: bytes, media_type: str, start: float) -> ActResult:
