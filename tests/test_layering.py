@@ -139,3 +139,54 @@ def test_the_query_reader_sees_builders_and_sessions(tmp_path: Path) -> None:
         "5: session.scalars(",
         "6: session.get(",
     ]
+
+
+def service_imports() -> dict[str, set[str]]:
+    """Module of service/ -> the modules of service/ it imports (``from service.x import y`` names
+    module ``service.x.y`` when that is a module, else ``service.x``, the package's __init__)."""
+    modules = {
+        ".".join(path.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__"): path
+        for path in (ROOT / "service").rglob("*.py")
+    }
+    graph: dict[str, set[str]] = {}
+    for name, path in modules.items():
+        targets: set[str] = set()
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                wanted = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                wanted = [
+                    f"{node.module}.{a.name}" if f"{node.module}.{a.name}" in modules else node.module
+                    for a in node.names
+                ]
+            else:
+                continue
+            targets |= {w for w in wanted if w in modules and w != name}
+        graph[name] = targets
+    return graph
+
+
+def longest_chain(graph: dict[str, set[str]]) -> list[str]:
+    """The longest path of imports; AssertionError naming the loop when there is one."""
+    longest: dict[str, list[str]] = {}
+
+    def walk(module: str, path: tuple[str, ...]) -> list[str]:
+        assert module not in path, "import cycle: " + " -> ".join((*path, module))
+        if module not in longest:
+            below = [walk(target, (*path, module)) for target in sorted(graph[module])]
+            longest[module] = [module, *max(below, key=len, default=[])]
+        return longest[module]
+
+    return max((walk(module, ()) for module in sorted(graph)), key=len)
+
+
+def test_import_chains_inside_the_service_are_short_and_never_loop() -> None:
+    """At most 8 modules from the app factory down to the registry's tables (it was 12)."""
+    chain = longest_chain(service_imports())
+    assert len(chain) <= 8, " -> ".join(chain)
+
+
+def test_the_chain_reader_finds_loops_and_the_longest_path() -> None:
+    assert longest_chain({"a": {"b"}, "b": {"c"}, "c": set(), "d": {"c"}}) == ["a", "b", "c"]
+    with pytest.raises(AssertionError, match="a -> b -> a"):
+        longest_chain({"a": {"b"}, "b": {"a"}})
