@@ -52,6 +52,9 @@ def prefix_results(results: dict[str, Any], k: int) -> dict[str, Any]:
     if "forgetting" not in results:  # files older than the standard forgetting carry the paper's three
         metrics = compute(matrix).to_dict()
     cut = {**results, "tasks": results["tasks"][:k], "matrix": matrix, **cells, **metrics}
+    for name in ("zero_shot", "zero_shot_episode_digest"):
+        if results.get(name):
+            cut[name] = {task: results[name][task] for task in cut["tasks"]}
     cut.update({name: results[name][:k] for name in PER_STAGE if name in results})
     cut["complete"] = k == stages and results.get("complete", True)
     cut["prefix_of"] = {"stages": stages, "tasks": results["tasks"]}

@@ -254,7 +254,7 @@ def parse_result(data: Any, source: str = "results") -> RunResult:
     zero_shot = data.get("zero_shot") or None
     if zero_shot is not None and (
         not isinstance(zero_shot, dict)
-        or set(zero_shot) != set(tasks)
+        or not set(tasks) <= set(zero_shot)
         or not all(isinstance(v, int | float) and 0.0 <= v <= 1.0 for v in zero_shot.values())
     ):
         raise ReportError(f"{source}: 'zero_shot' must map every task of the sequence to a rate in [0, 1]")
