@@ -90,6 +90,22 @@ def encode(obs: dict, encoding: str, seed: int = 0) -> tuple[bytes, str]:
     ).encode(), "application/json"
 
 
+def registry_with_keys(data_dir: Path) -> tuple[str, str]:
+    """A migrated registry under ``data_dir`` and the secrets of an admin key and a robot key."""
+    from clare_client.protocol import Role
+    from service.core.config import Settings
+    from service.registry import migrate
+    from service.registry.keys import create_api_key
+    from service.registry.session import session_scope
+
+    settings = Settings(data_dir=data_dir)
+    settings.ensure_dirs()
+    migrate.upgrade(settings.database_url)
+    with session_scope(settings.database_url) as session:
+        admin = create_api_key(session, Role.admin, "bench-admin")[1]
+        return admin, create_api_key(session, Role.robot, "bench-robot")[1]
+
+
 def start_server(data_dir: Path, port: int, threads: int, **settings: str) -> subprocess.Popen:
     env = {k: v for k, v in os.environ.items() if not k.startswith("CLARE_")}
     env.update(CLARE_DATA_DIR=str(data_dir), CLARE_LOG_LEVEL="WARNING", PYTHONPATH=str(ROOT))
@@ -382,11 +398,7 @@ def main() -> int:
     counts = [int(c) for c in args.clients.split(",")]
 
     from clare.continual import load_version
-    from clare_client.protocol import Role
     from service.core.config import Settings
-    from service.registry import migrate
-    from service.registry.keys import create_api_key
-    from service.registry.session import session_scope
     from service.serving.observations import Observation
     from service.store import LocalStore, materialize
 
@@ -397,12 +409,8 @@ def main() -> int:
     verdicts: list[str] = []
     with tempfile.TemporaryDirectory(prefix="clare-bench-") as scratch:
         data_dir = Path(scratch) / "clare"
+        admin, robot = registry_with_keys(data_dir)
         settings = Settings(data_dir=data_dir)
-        settings.ensure_dirs()
-        migrate.upgrade(settings.database_url)
-        with session_scope(settings.database_url) as session:
-            admin = create_api_key(session, Role.admin, "bench-admin")[1]
-            robot = create_api_key(session, Role.robot, "bench-robot")[1]
         ports = {"batched": free_port(), "unbatched": free_port()}
         window = {"act_batch_window_ms": args.window_ms} if args.window_ms is not None else {}
         servers = {"batched": start_server(data_dir, ports["batched"], args.threads, **window)}

@@ -12,7 +12,7 @@ import math
 import sys
 import time
 from collections.abc import Callable, Iterable, Iterator
-from typing import Any, TextIO, TypeVar
+from typing import Any, TextIO, TypedDict, TypeVar, Unpack
 
 from tqdm.auto import tqdm
 
@@ -150,23 +150,22 @@ class LogBar:
         )
 
 
+class BarOptions(TypedDict, total=False):
+    """What a counting bar shows, as tqdm and LogBar both take it."""
+
+    total: int | None
+    desc: str
+    unit: str
+    initial: int
+    disable: bool
+
+
 def progress_bar(
-    iterable: Iterable[T] | None = None,
-    *,
-    total: int | None = None,
-    desc: str = "",
-    unit: str = "it",
-    initial: int = 0,
-    disable: bool = False,
-    stream: TextIO | None = None,
+    iterable: Iterable[T] | None = None, *, stream: TextIO | None = None, **options: Unpack[BarOptions]
 ) -> Any:
     """A tqdm bar when ``stream`` (stderr by default) is a terminal, else a ``LogBar``; either iterates
     ``iterable``, counts ``update(n)`` calls and works as a context manager."""
     stream = stream if stream is not None else sys.stderr
     if bool(getattr(stream, "isatty", lambda: False)()):
-        return tqdm(
-            iterable, total=total, desc=desc, unit=unit, initial=initial, disable=disable, file=stream
-        )
-    return LogBar(
-        iterable, total=total, desc=desc, unit=unit, initial=initial, disable=disable, stream=stream
-    )
+        return tqdm(iterable, file=stream, **options)
+    return LogBar(iterable, stream=stream, **options)

@@ -15,6 +15,7 @@ from fastapi.testclient import TestClient
 
 from clare.bench.metrics import compute
 from clare_client import msgpack_numpy
+from clare_client.models import Timing
 from service.app import create_app
 from service.core.config import Settings
 from service.dashboard.access import COOKIE, safe_next
@@ -23,7 +24,7 @@ from service.dashboard.continual_metrics import continual_metrics, format_nbt
 from service.dashboard.view import LinkView, SuccessMatrix
 from service.registry.models import Stage
 from service.registry.session import session_scope
-from service.serving.act import ActResult, ActTiming
+from service.serving.act import ActResult
 from service.serving.batching import Prediction
 from service.serving.traffic import ActTraffic
 from tests.test_dashboard_support import ACT_CALLS, SUCCESS, taught  # noqa: F401
@@ -43,7 +44,7 @@ def _result(
 ) -> ActResult:
     routing = {"proj_state": {"discriminator": 0, "adapter": adapter, "errors": [0.1]}}
     prediction = Prediction(version, np.zeros((2, 2), np.float32), routing, novelty, total_ms / 2)
-    return ActResult(policy, media_type, prediction, ActTiming(0.1, total_ms / 2, total_ms))
+    return ActResult(policy, media_type, prediction, Timing(0.1, total_ms / 2, total_ms))
 
 
 def test_act_traffic_keeps_the_newest_calls_of_each_policy_within_its_capacity() -> None:

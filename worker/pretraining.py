@@ -23,7 +23,7 @@ from clare.continual import ClareConfig
 from clare.continual.checkpoint import import_base
 from clare.data.frames import ActionChunkFrames
 from clare.policy import FlowMatchingPolicy, NormalizationStats, PolicyConfig
-from clare.policy.training import TrainConfig, Trainer, last_checkpoint
+from clare.policy.training import Trainer, last_checkpoint
 from service.core.config import Settings
 from service.jobs.pretraining import PretrainingPlan, read_datasets, training_dataset
 from service.registry import audit, jobs, policies
@@ -98,13 +98,7 @@ def _train_and_record(
             shutil.copyfileobj(source, out, 1 << 20)
         paths.append(path)
     dataset = training_dataset(read_datasets(paths, plan, inputs), plan)
-    train = TrainConfig(
-        steps=plan.steps,
-        batch_size=plan.batch_size,
-        lr=plan.lr,
-        seed=plan.seed,
-        checkpoint_every=plan.checkpoint_every,
-    )
+    train = plan.train_config()
     config = PolicyConfig.preset(plan.preset, dataset.schema, **plan.overrides)
     frames = ActionChunkFrames(dataset, config.chunk_size)
     if last_checkpoint(run_dir) is not None:

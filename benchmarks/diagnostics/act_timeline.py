@@ -116,21 +116,11 @@ def measure(preset: str, requests: int, root: Path) -> None:
 
     from clare_client import msgpack_numpy
     from clare_client.keepalive import KeepAlive
-    from clare_client.protocol import Role
-    from service.core.config import Settings
-    from service.registry import migrate
-    from service.registry.keys import create_api_key
-    from service.registry.session import session_scope
 
     schema = al.SCHEMAS["state"]
     with tempfile.TemporaryDirectory() as scratch:
         data_dir = Path(scratch) / "clare"
-        settings = Settings(data_dir=data_dir)
-        settings.ensure_dirs()
-        migrate.upgrade(settings.database_url)
-        with session_scope(settings.database_url) as session:
-            admin = create_api_key(session, Role.admin, "admin")[1]
-            robot = create_api_key(session, Role.robot, "robot")[1]
+        admin, robot = al.registry_with_keys(data_dir)
         port = al.free_port()
         env = {k: v for k, v in os.environ.items() if not k.startswith("CLARE_")}
         env.update(CLARE_DATA_DIR=str(data_dir), CLARE_LOG_LEVEL="WARNING", PYTHONPATH=str(root))

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
-from typing import Any
+from typing import Any, Unpack
 
 import torch
 from torch import nn
@@ -16,6 +16,7 @@ from clare.continual.layer import ClareLayer
 from clare.continual.report import RoutingReport
 from clare.continual.routing import Session, SessionShare
 from clare.continual.shared_routing import SharedInputGroup
+from clare.policy.modeling import Sampling
 
 Batch = Mapping[str, Any]
 
@@ -186,42 +187,22 @@ class ClarePolicy(nn.Module):
 
     @torch.no_grad()
     def predict_with_routing(
-        self,
-        batch: Batch,
-        *,
-        seed: int | None = None,
-        generator: torch.Generator | None = None,
-        num_inference_steps: int | None = None,
-        seeds: Sequence[int | None] | None = None,
+        self, batch: Batch, **sampling: Unpack[Sampling]
     ) -> tuple[torch.Tensor, RoutingReport]:
-        """An action chunk (B, H, A) and, per layer, which discriminator and adapter each sample used.
+        """An action chunk (B, H, A) and, per layer, which discriminator and adapter each sample used;
+        ``sampling`` as the base's ``predict_action_chunk`` takes it.
 
         Each sample is routed on its own observation; with ``seeds`` (one per sample) each also gets the
         noise a call on it alone would, so a batch of requests answers each as if it were alone."""
-        options: dict[str, Any] = {"seed": seed, "generator": generator}
-        if num_inference_steps is not None:
-            options["num_inference_steps"] = num_inference_steps
-        if seeds is not None:
-            options["seeds"] = seeds
         with self.routing_session() as sessions:
-            chunk = self.base.predict_action_chunk(batch, **options)
+            chunk = self.base.predict_action_chunk(batch, **sampling)
         decisions = {name: s.decision for name, s in sessions.items() if s.decision is not None}
         return chunk, RoutingReport(decisions, self.config.novelty_z, self.config.instruction_distance)
 
     @torch.no_grad()
-    def predict_action_chunk(
-        self,
-        batch: Batch,
-        *,
-        seed: int | None = None,
-        generator: torch.Generator | None = None,
-        num_inference_steps: int | None = None,
-        seeds: Sequence[int | None] | None = None,
-    ) -> torch.Tensor:
+    def predict_action_chunk(self, batch: Batch, **sampling: Unpack[Sampling]) -> torch.Tensor:
         """The chunk of ``predict_with_routing`` without its report."""
-        chunk, _ = self.predict_with_routing(
-            batch, seed=seed, generator=generator, num_inference_steps=num_inference_steps, seeds=seeds
-        )
+        chunk, _ = self.predict_with_routing(batch, **sampling)
         return chunk
 
     @torch.no_grad()

@@ -16,7 +16,7 @@ from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict
 
 import torch
 import torch.nn.functional as F
@@ -35,6 +35,15 @@ CONFIG_NAME = "config.json"
 FORMAT_VERSION = 1
 
 Batch = Mapping[str, Any]
+
+
+class Sampling(TypedDict, total=False):
+    """How ``predict_action_chunk`` draws a chunk, for a wrapper that forwards its keywords."""
+
+    seed: int | None
+    generator: torch.Generator | None
+    num_inference_steps: int | None
+    seeds: Sequence[int | None] | None
 
 
 @dataclass

@@ -36,14 +36,14 @@ class Dataset:
     """An uploaded demonstration dataset; ``duplicate`` when this exact file was uploaded before."""
 
     id: int
-    sha256: str
-    format: str
     filename: str
+    format: str  # lerobot or hdf5
     tasks: list[str]
     num_episodes: int
     num_frames: int
     fps: int
     size_bytes: int
+    sha256: str  # of the file: the same file uploaded again is this dataset
     artifact_key: str
     created_at: datetime
     ignored_features: dict[str, str] = field(default_factory=dict)
@@ -54,11 +54,11 @@ class Dataset:
 class Progress:
     """Where a stage or job is: ``step`` of ``total`` in ``phase``, the latest loss, seconds left."""
 
-    phase: str | None = None
-    step: int = 0
-    total: int = 0
-    loss: float | None = None
-    eta_s: float | None = None
+    phase: str | None
+    step: int
+    total: int
+    loss: float | None
+    eta_s: float | None
 
 
 @dataclass(frozen=True)
@@ -91,9 +91,9 @@ class StageWarning:
 
     kind: str
     message: str
-    layer: str | None = None
-    dimension: int | None = None
-    value: float | None = None
+    layer: str | None
+    dimension: int | None
+    value: float | None
 
 
 @dataclass(frozen=True)
@@ -122,9 +122,9 @@ class Stage:
     index: int
     status: str
     progress: Progress
+    dataset_id: int
     hyperparameters: dict[str, Any]
     config: dict[str, Any]
-    dataset_id: int
     record: StageRecord | None
     error: str | None
     timings: dict[str, Any]
@@ -214,15 +214,16 @@ class PretrainingDataset:
 
 @dataclass(frozen=True)
 class PretrainingJob:
-    """A pre-training job; once ``status`` is done, ``policy`` exists at version 0."""
+    """A pre-training job: a new base trained from ``datasets``; once ``status`` is done, ``policy``
+    exists at version 0."""
 
     job_id: int
     policy: str
     status: str
-    progress: Progress
     feature_schema: dict[str, Any]
     settings: dict[str, Any]
     datasets: list[PretrainingDataset]
+    progress: Progress
     error: str | None
     created_at: datetime
     started_at: datetime | None

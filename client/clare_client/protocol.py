@@ -116,19 +116,13 @@ CATALOGUE: tuple[ErrorCode, ...] = (
     ErrorCode("invalid_policy_config", 422, "a PolicyConfig or ClareConfig setting is rejected"),
     ErrorCode("invalid_checkpoint", 422, "the archive is not a loadable checkpoint or export"),
     ErrorCode("invalid_hyperparameters", 422, "a stage's ClareConfig overrides are rejected"),
-    ErrorCode(
-        "schema_mismatch",
-        422,
-        "the dataset's features differ from the policy's; the message says what to change",
-    ),
+    ErrorCode("schema_mismatch", 422, "the dataset's features differ from the policy's (the message: how)"),
     ErrorCode("corrupt_file", 422, "the dataset's files are unreadable or inconsistent"),
     ErrorCode("empty", 422, "the dataset has no episodes or an episode has no frames"),
     ErrorCode("unsafe_archive", 422, "the archive has path traversal, links or special files"),
     ErrorCode("nothing_learned", 422, "the policy has no ready stage to evaluate"),
     ErrorCode("not_simulatable", 422, "the policy's features are not a Meta-World observation"),
-    ErrorCode(
-        "unknown_sim_task", 422, "a task is not a Meta-World task; the message lists the accepted ones"
-    ),
+    ErrorCode("unknown_sim_task", 422, "a task is not a Meta-World task (the message lists those that are)"),
     ErrorCode("internal_error", 500, "a bug; the message names only the exception type"),
     ErrorCode(
         "registry_unavailable", 503, "the registry database cannot be reached right now; retry (Retry-After)"

@@ -1,6 +1,7 @@
-"""What routes depend on: the app's services, a database session, the caller's role, a page, a
-policy row, each also as an ``Annotated`` type a route's parameter names (``SessionDep``,
-``Operator``, ...)."""
+"""What routes depend on, each as an ``Annotated`` type a route's parameter names: the app's
+services (``ServicesDep``), a database session (``SessionDep``), the caller admitted by role
+(``Robot``, ``Viewer``, ``Operator``, ``Admin``), a page (``PageDep``), the path's policy
+(``PolicyDep``) and ids (``PathId``)."""
 
 from __future__ import annotations
 
@@ -101,20 +102,24 @@ async def authenticate(svc: Services, key: str | None, role: Role) -> Principal:
     return principal
 
 
-def policy_by_name(session: Session, name: str) -> Policy:
-    """The policy named ``name``; 404 ``unknown_policy`` when there is none."""
-    policy = policies.by_name(session, name)
-    if policy is None:
-        raise ApiError(404, "unknown_policy", f"no policy named {name!r}")
-    return policy
-
-
 def audit(session: Session, principal: Principal, action: str, target: str, **details: Any) -> None:
     """Record who changed what, in the same transaction as the change."""
     audit_log.record(session, principal.name, action, target, principal.key_id, **details)
 
 
 SessionDep = Annotated[Session, Depends(get_session)]
+
+
+def policy_row(policy: str, session: SessionDep) -> Policy:
+    """The policy the path's ``{policy}`` names; 404 ``unknown_policy`` when there is none."""
+    row = policies.by_name(session, policy)
+    if row is None:
+        raise ApiError(404, "unknown_policy", f"no policy named {policy!r}")
+    return row
+
+
+# A route's policy, read once the caller is admitted (name the role's dependency first).
+PolicyDep = Annotated[Policy, Depends(policy_row)]
 ServicesDep = Annotated[Services, Depends(services)]
 PageDep = Annotated[Page, Depends(page)]
 Robot = Annotated[Principal, Depends(require(Role.robot))]

@@ -59,14 +59,10 @@ class Settings(BaseSettings):
         default=3, ge=1, description="Times a stage is started before a stage whose workers keep dying fails."
     )
     stage_sweep_s: float = Field(
-        default=15.0,
-        gt=0,
-        description="How often every idle worker looks for stages whose worker or broker message is gone.",
+        default=15.0, gt=0, description="How often each idle worker looks for work that lost its worker."
     )
     registry_retry_s: float = Field(
-        default=120.0,
-        ge=0,
-        description="How long a worker retries a registry write while the database cannot be reached.",
+        default=120.0, ge=0, description="How long a worker retries a registry write through an outage."
     )
     serving_refresh_s: float = Field(
         default=1.0, ge=0, description="How often act re-reads a policy's current version from the registry."

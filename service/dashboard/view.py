@@ -155,9 +155,9 @@ class PolicyPage:
     name: str
     description: str
     version: int
-    feature_schema: dict[str, Any]
     preset: str
     gamma: float | None
+    feature_schema: dict[str, Any]
     created_at: datetime
     stages: list[StageView]
     matrix: SuccessMatrix

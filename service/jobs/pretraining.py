@@ -15,6 +15,7 @@ from clare.continual import ClareConfig
 from clare.data import EpisodeDataset, FeatureSchema, load_dataset
 from clare.policy import PolicyConfig
 from clare.policy.datasets import concatenate, select_observations
+from clare.policy.training import TrainConfig
 
 PRESETS = ("tiny", "small", "paper")
 OBS_MODES = ("state", "rgb")
@@ -71,6 +72,16 @@ class PretrainingPlan:
 
     def with_datasets(self, datasets: tuple[StoredDataset, ...]) -> PretrainingPlan:
         return replace(self, datasets=datasets)
+
+    def train_config(self) -> TrainConfig:
+        """How the job trains the base: ``clare pretrain``'s loop with these settings."""
+        return TrainConfig(
+            steps=self.steps,
+            batch_size=self.batch_size,
+            lr=self.lr,
+            seed=self.seed,
+            checkpoint_every=self.checkpoint_every,
+        )
 
     @property
     def settings(self) -> dict[str, Any]:

@@ -5,27 +5,26 @@ API's lists and the dashboard."""
 
 from __future__ import annotations
 
+from typing import Any
+
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from clare.continual import StageRecord
+from clare.continual import LayerRecord, StageRecord
 from service.registry.models import Adapter, Discriminator, Stage, StageZScore
 from service.registry.paging import EVERYTHING, Window
 
 
 def record_stage_modules(session: Session, stage: Stage, record: StageRecord) -> None:
     """Add the rows of ``record``, stage ``stage``'s; the earlier stages' rows must exist."""
+
+    def of_layer(layer: LayerRecord) -> dict[str, Any]:
+        """What every row the stage adds at ``layer`` says of where it belongs."""
+        return {"policy_id": stage.policy_id, "layer": layer.name, "stage_id": stage.id}
+
     for layer in record.layers:
         if layer.expanded:
-            session.add(
-                Adapter(
-                    policy_id=stage.policy_id,
-                    layer=layer.name,
-                    index=layer.adapter,
-                    stage_id=stage.id,
-                    num_params=layer.adapter_parameters,
-                )
-            )
+            session.add(Adapter(**of_layer(layer), index=layer.adapter, num_params=layer.adapter_parameters))
     session.flush()
     adapters = {
         (row.layer, row.index): row.id
@@ -45,9 +44,7 @@ def record_stage_modules(session: Session, stage: Stage, record: StageRecord) ->
             raise RuntimeError(f"layer {layer.name!r} links to adapter {layer.adapter}, which has no row")
         session.add(
             Discriminator(
-                policy_id=stage.policy_id,
-                layer=layer.name,
-                stage_id=stage.id,
+                **of_layer(layer),
                 running_mean=layer.error_mean,
                 running_std=layer.error_std,
                 effective_std=layer.error_std_effective,

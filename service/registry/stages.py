@@ -69,36 +69,19 @@ def create(
 
 
 def create_imported(
-    session: Session,
-    *,
-    policy_id: int,
-    index: int,
-    dataset_id: int,
-    hyperparameters: dict[str, Any],
-    config: ClareConfig,
-    record: dict[str, Any],
-    timings: dict[str, Any],
-    artifact_key: str,
+    session: Session, *, record: dict[str, Any], timings: dict[str, Any], artifact_key: str, **asked: Any
 ) -> Stage:
-    """A stage learned elsewhere and brought in by an export archive: ready from the start, with the
-    record and artifacts it was published with (added to the session)."""
-    now = utcnow()
+    """A stage learned elsewhere and brought in by an export archive (``asked``: what ``create``
+    takes): ready from the start, with the record and artifacts it was published with (added to the
+    session)."""
+    stage = create(session, **asked)
     loss = record.get("adapter_loss")
-    stage = Stage(
-        policy_id=policy_id,
-        index=index,
-        status=StageStatus.READY,
-        progress=Progress(StageStatus.READY, 1, 1, loss if isinstance(loss, float) else None, 0.0).to_dict(),
-        hyperparameters=hyperparameters,
-        config=config,
-        dataset_id=dataset_id,
-        record=record,
-        timings=timings,
-        artifact_key=artifact_key,
-        started_at=now,
-        finished_at=now,
-    )
-    session.add(stage)
+    stage.status = StageStatus.READY
+    stage.progress = Progress(
+        StageStatus.READY, 1, 1, loss if isinstance(loss, float) else None, 0.0
+    ).to_dict()
+    stage.record, stage.timings, stage.artifact_key = record, timings, artifact_key
+    stage.started_at = stage.finished_at = utcnow()
     return stage
 
 

@@ -45,3 +45,7 @@ class ErrorResponse(BaseModel):
 def error_responses(*statuses: int) -> dict[int | str, dict[str, object]]:
     """OpenAPI ``responses`` entries for the error statuses a route can return."""
     return {status: {"model": ErrorResponse} for status in statuses}
+
+
+# What a route that reads a policy's resource can answer besides its body.
+READ_ERRORS = error_responses(401, 403, 404)

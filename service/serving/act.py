@@ -9,24 +9,12 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Any
 
+from clare_client.models import SocketMetadata, Timing
 from service.serving.batching import Prediction
 from service.serving.observations import MSGPACK, decode
 from service.serving.pool import ServingPool
 from service.serving.traffic import ActCall
-
-
-@dataclass(frozen=True)
-class ActTiming:
-    """Server-side milliseconds: reading the body, the model, and the whole call; how long the request
-    waited for its batch, and how many requests that batch answered."""
-
-    decode_ms: float
-    inference_ms: float
-    total_ms: float
-    queue_ms: float = 0.0
-    batch_size: int = 1
 
 
 @dataclass(frozen=True)
@@ -36,7 +24,7 @@ class ActResult:
     policy: str
     media_type: str
     prediction: Prediction
-    timing: ActTiming
+    timing: Timing  # reading the body, the model, the whole call; waiting for the batch, its size
 
     @property
     def encoding(self) -> str:
@@ -76,27 +64,17 @@ def act(pool: ServingPool, policy: str, body: bytes, media_type: str, start: flo
         info.name,
         media_type,
         prediction,
-        ActTiming(decode_ms, prediction.inference_ms, total_ms, prediction.queue_ms, prediction.batch_size),
+        Timing(decode_ms, prediction.inference_ms, total_ms, prediction.queue_ms, prediction.batch_size),
     )
 
 
-@dataclass(frozen=True)
-class Handshake:
+def handshake(pool: ServingPool, policy: str) -> SocketMetadata:
     """What a persistent (websocket) connection announces first, as openpi-style robot clients expect:
-    the policy, the version serving now, its feature schema and the chunk it answers with."""
-
-    policy: str
-    model_version: int
-    feature_schema: dict[str, Any]
-    chunk_size: int
-    n_action_steps: int
-
-
-def handshake(pool: ServingPool, policy: str) -> Handshake:
-    """The policy's metadata, with its current version loaded (so the first act does not wait for it)."""
+    the policy, the version serving now, its feature schema and the chunk it answers with, with that
+    version loaded (so the first act does not wait for it)."""
     info = pool.info(policy)
     loaded = pool.model_for(info, None)
     config = getattr(loaded.model, "base", loaded.model).config
-    return Handshake(
+    return SocketMetadata(
         info.name, loaded.version, info.schema.to_dict(), config.chunk_size, config.n_action_steps
     )

@@ -75,7 +75,7 @@ def _payload(result: ActResult) -> dict[str, Any]:
         "actions": prediction.actions if result.media_type == MSGPACK else prediction.actions.tolist(),
         "routing": prediction.routing,
         "novelty": None if prediction.novelty is None else float(prediction.novelty),
-        "timing": dict(vars(result.timing)),  # ActTiming's fields are Timing's
+        "timing": dict(vars(result.timing)),
     }
 
 

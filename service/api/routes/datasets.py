@@ -19,12 +19,12 @@ from service.api.deps import (
     Operator,
     PageDep,
     PathId,
+    PolicyDep,
     Services,
     ServicesDep,
     SessionDep,
     Viewer,
     audit,
-    policy_by_name,
 )
 from service.api.idempotency import IdempotencyKey, once
 from service.api.openapi import multipart_example
@@ -33,7 +33,7 @@ from service.core.errors import ApiError
 from service.core.security import Principal
 from service.registry import datasets
 from service.registry.models import Dataset, Policy
-from service.schemas.common import error_responses
+from service.schemas.common import READ_ERRORS, error_responses
 from service.schemas.datasets import DatasetOut
 
 router = APIRouter(prefix="/v1/policies/{policy}/datasets", tags=["datasets"])
@@ -61,15 +61,15 @@ def _out(dataset: Dataset, duplicate: bool) -> DatasetOut:
     openapi_extra=multipart_example("a LeRobot v3 dataset as .tar.gz", file="hammer.tar.gz (binary)"),
 )
 def upload_dataset(
-    policy: str,
+    principal: Operator,
+    row: PolicyDep,
     response: Response,
     session: SessionDep,
     svc: ServicesDep,
-    principal: Operator,
     file: UploadFile = File(description="The dataset file."),
     idempotency_key: IdempotencyKey = None,
 ) -> DatasetOut | JSONResponse:
-    row = policy_by_name(session, policy)
+    policy = row.name
     filename = file.filename or "upload"
     kind = dataset_format(filename)
     scratch = Path(tempfile.mkdtemp(prefix="upload-", dir=svc.settings.scratch_dir))
@@ -81,9 +81,7 @@ def upload_dataset(
             idempotency_key,
             f"datasets:{policy}",
             (received.sha256, filename),
-            lambda: _record_upload(
-                policy, row, filename, kind, received, scratch, response, session, svc, principal
-            ),
+            lambda: _record_upload(row, filename, kind, received, scratch, response, session, svc, principal),
             DatasetOut,
             lambda: response.status_code or status.HTTP_201_CREATED,
         )
@@ -96,7 +94,6 @@ def upload_dataset(
 
 
 def _record_upload(
-    policy: str,
     row: Policy,
     filename: str,
     kind: str,
@@ -119,7 +116,7 @@ def _record_upload(
     log.info(
         "read %r for %s in %.2f s (%d frames; ignored: %s)",
         filename,
-        policy,
+        row.name,
         time.perf_counter() - started,
         dataset.num_frames,
         sorted(dataset.ignored) or "nothing",
@@ -140,7 +137,7 @@ def _record_upload(
             artifact_key=key,
             ignored_features=dataset.ignored,
         )
-        audit(session, principal, "dataset.upload", f"{policy}/datasets/{record.id}", sha256=sha256)
+        audit(session, principal, "dataset.upload", f"{row.name}/datasets/{record.id}", sha256=sha256)
         session.commit()
     except IntegrityError:
         session.rollback()
@@ -162,24 +159,18 @@ def _forget_blob(session: Session, svc: Services, key: str) -> None:
         svc.store.delete(key)
 
 
-@router.get(
-    "", response_model=list[DatasetOut], summary="List datasets", responses=error_responses(401, 403, 404)
-)
+@router.get("", response_model=list[DatasetOut], summary="List datasets", responses=READ_ERRORS)
 def list_datasets(
-    policy: str, response: Response, pg: PageDep, session: SessionDep, _: Viewer
+    _: Viewer, row: PolicyDep, response: Response, pg: PageDep, session: SessionDep
 ) -> list[DatasetOut]:
-    rows = datasets.listed(session, policy_by_name(session, policy).id, pg.window)
-    return pg.finish([_out(d, duplicate=False) for d in rows], response)
+    return pg.finish(
+        [_out(d, duplicate=False) for d in datasets.listed(session, row.id, pg.window)], response
+    )
 
 
-@router.get(
-    "/{dataset_id}",
-    response_model=DatasetOut,
-    summary="Read one dataset",
-    responses=error_responses(401, 403, 404),
-)
-def get_dataset(policy: str, dataset_id: PathId, session: SessionDep, _: Viewer) -> DatasetOut:
-    dataset = datasets.get(session, policy_by_name(session, policy).id, dataset_id)
+@router.get("/{dataset_id}", response_model=DatasetOut, summary="Read one dataset", responses=READ_ERRORS)
+def get_dataset(_: Viewer, row: PolicyDep, dataset_id: PathId, session: SessionDep) -> DatasetOut:
+    dataset = datasets.get(session, row.id, dataset_id)
     if dataset is None:
-        raise ApiError(404, "unknown_dataset", f"policy {policy!r} has no dataset {dataset_id}")
+        raise ApiError(404, "unknown_dataset", f"policy {row.name!r} has no dataset {dataset_id}")
     return _out(dataset, duplicate=False)

@@ -4,24 +4,18 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Response
 
-from service.api.deps import PageDep, SessionDep, Viewer, policy_by_name
+from service.api.deps import PageDep, PolicyDep, SessionDep, Viewer
 from service.registry import modules
-from service.schemas.common import error_responses
+from service.schemas.common import READ_ERRORS
 from service.schemas.modules import DiscriminatorOut
 
 router = APIRouter(prefix="/v1/policies/{policy}/discriminators", tags=["discriminators"])
 
 
-@router.get(
-    "",
-    response_model=list[DiscriminatorOut],
-    summary="List discriminators",
-    responses=error_responses(401, 403, 404),
-)
+@router.get("", response_model=list[DiscriminatorOut], summary="List discriminators", responses=READ_ERRORS)
 def list_discriminators(
-    policy: str, response: Response, pg: PageDep, session: SessionDep, _: Viewer
+    _: Viewer, row: PolicyDep, response: Response, pg: PageDep, session: SessionDep
 ) -> list[DiscriminatorOut]:
-    rows = modules.discriminators(session, policy_by_name(session, policy).id, pg.window)
     out = [
         DiscriminatorOut(
             id=d.id,
@@ -34,6 +28,6 @@ def list_discriminators(
             adapter_index=adapter_index,
             auxiliary=d.auxiliary,
         )
-        for d, stage, adapter_index in rows
+        for d, stage, adapter_index in modules.discriminators(session, row.id, pg.window)
     ]
     return pg.finish(out, response)

@@ -10,26 +10,17 @@ from fastapi.responses import JSONResponse
 from sqlalchemy.orm import Session
 
 from clare_client.protocol import JobStatus
-from service.api.deps import (
-    Operator,
-    PageDep,
-    PathId,
-    Services,
-    ServicesDep,
-    SessionDep,
-    Viewer,
-    audit,
-    policy_by_name,
-)
+from service.api.deps import Operator, PageDep, PathId, PolicyDep, ServicesDep, SessionDep, Viewer, audit
 from service.api.idempotency import IdempotencyKey, once
 from service.core.errors import ApiError
 from service.core.security import Principal
 from service.jobs.evaluations import EvaluationError, plan_evaluation
+from service.jobs.queue import JobQueue
 from service.registry import evaluations, jobs
 from service.registry.jobs import JobKind
-from service.registry.models import Evaluation
+from service.registry.models import Evaluation, Policy
 from service.registry.transitions import Progress
-from service.schemas.common import error_responses
+from service.schemas.common import READ_ERRORS, error_responses
 from service.schemas.evaluations import EvaluatedTask, EvaluationCreate, EvaluationJobOut, EvaluationJobStatus
 from service.schemas.modules import EvaluationOut
 from service.schemas.records import ProgressOut
@@ -51,29 +42,29 @@ log = logging.getLogger("clare.service.evaluations")
     responses=error_responses(401, 403, 404, 409, 422, 503),
 )
 def create_evaluation(
-    policy: str,
+    principal: Operator,
+    row: PolicyDep,
     body: EvaluationCreate,
     session: SessionDep,
     svc: ServicesDep,
-    principal: Operator,
     idempotency_key: IdempotencyKey = None,
 ) -> EvaluationJobOut | JSONResponse:
     return once(
         session,
         principal,
         idempotency_key,
-        f"evaluations:{policy}",
+        f"evaluations:{row.name}",
         (body.model_dump(),),
-        lambda: _create_evaluation(policy, body, session, svc, principal),
+        lambda: _create_evaluation(row, body, session, svc.queue, principal),
         EvaluationJobOut,
         status.HTTP_202_ACCEPTED,
     )
 
 
 def _create_evaluation(
-    policy: str, body: EvaluationCreate, session: Session, svc: Services, principal: Principal
+    row: Policy, body: EvaluationCreate, session: Session, queue: JobQueue, principal: Principal
 ) -> EvaluationJobOut:
-    row = policy_by_name(session, policy)
+    policy = row.name
     try:
         plan = plan_evaluation(session, row, body.version)
     except EvaluationError as error:
@@ -91,7 +82,7 @@ def _create_evaluation(
     )
     session.commit()
     try:
-        svc.queue.send_job(JobKind.EVALUATION, job.id)
+        queue.send_job(JobKind.EVALUATION, job.id)
     except Exception as error:
         log.error("could not hand an evaluation of %s to the worker: %s", policy, error)
         jobs.fail(session, job.id, f"the job queue was unreachable: {error}")
@@ -112,15 +103,15 @@ def _create_evaluation(
     "/jobs/{job_id}",
     response_model=EvaluationJobStatus,
     summary="Follow an evaluation job",
-    responses=error_responses(401, 403, 404),
+    responses=READ_ERRORS,
 )
-def get_evaluation_job(policy: str, job_id: PathId, session: SessionDep, _: Viewer) -> EvaluationJobStatus:
-    job = jobs.get(session, job_id, JobKind.EVALUATION, policy_by_name(session, policy).id)
+def get_evaluation_job(_: Viewer, row: PolicyDep, job_id: PathId, session: SessionDep) -> EvaluationJobStatus:
+    job = jobs.get(session, job_id, JobKind.EVALUATION, row.id)
     if job is None:
-        raise ApiError(404, "unknown_evaluation", f"policy {policy!r} has no evaluation job {job_id}")
+        raise ApiError(404, "unknown_evaluation", f"policy {row.name!r} has no evaluation job {job_id}")
     return EvaluationJobStatus(
         job_id=job.id,
-        policy=policy,
+        policy=row.name,
         version=int(job.params["version"]),
         status=job.status,
         progress=ProgressOut(**asdict(Progress.from_dict(job.progress, job.status))),
@@ -132,13 +123,8 @@ def get_evaluation_job(policy: str, job_id: PathId, session: SessionDep, _: View
     )
 
 
-@router.get(
-    "",
-    response_model=list[EvaluationOut],
-    summary="List evaluations",
-    responses=error_responses(401, 403, 404),
-)
+@router.get("", response_model=list[EvaluationOut], summary="List evaluations", responses=READ_ERRORS)
 def list_evaluations(
-    policy: str, response: Response, pg: PageDep, session: SessionDep, _: Viewer
+    _: Viewer, row: PolicyDep, response: Response, pg: PageDep, session: SessionDep
 ) -> list[Evaluation]:
-    return pg.finish(evaluations.listed(session, policy_by_name(session, policy).id, pg.window), response)
+    return pg.finish(evaluations.listed(session, row.id, pg.window), response)

@@ -7,15 +7,12 @@ import shutil
 import tempfile
 from pathlib import Path
 
-from fastapi import APIRouter, Depends
+from fastapi import APIRouter
 from fastapi.responses import FileResponse
-from sqlalchemy.orm import Session
 from starlette.background import BackgroundTask
 
-from clare_client.protocol import Role
-from service.api.deps import PathId, Services, audit, get_session, policy_by_name, require, services
+from service.api.deps import Operator, PathId, PolicyDep, ServicesDep, SessionDep, audit
 from service.core.errors import ApiError
-from service.core.security import Principal
 from service.registry.exports import build_export, export_filename
 from service.registry.versions import IncompleteVersion, VersionNotFound
 from service.schemas.common import error_responses
@@ -37,15 +34,10 @@ router = APIRouter(prefix="/v1/policies/{policy}/versions", tags=["policies"])
     },
 )
 def export_version(
-    policy: str,
-    version: PathId,
-    session: Session = Depends(get_session),
-    svc: Services = Depends(services),
-    principal: Principal = Depends(require(Role.operator)),
+    principal: Operator, row: PolicyDep, version: PathId, session: SessionDep, svc: ServicesDep
 ) -> FileResponse:
-    row = policy_by_name(session, policy)
     if version < 0:
-        raise ApiError(404, "unknown_version", f"policy {policy!r} has no version {version}")
+        raise ApiError(404, "unknown_version", f"policy {row.name!r} has no version {version}")
     scratch = Path(tempfile.mkdtemp(prefix="export-", dir=svc.settings.scratch_dir))
     try:
         archive = build_export(session, svc.store, row, version, scratch)
@@ -58,11 +50,11 @@ def export_version(
     except BaseException:
         shutil.rmtree(scratch, ignore_errors=True)
         raise
-    audit(session, principal, "policy.export", policy, version=version)
+    audit(session, principal, "policy.export", row.name, version=version)
     session.commit()
     return FileResponse(
         archive,
         media_type="application/gzip",
-        filename=export_filename(policy, version),
+        filename=export_filename(row.name, version),
         background=BackgroundTask(shutil.rmtree, scratch, True),
     )

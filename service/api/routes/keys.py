@@ -8,7 +8,7 @@ from service.api.deps import Admin, PageDep, PathId, ServicesDep, SessionDep, au
 from service.core.errors import ApiError
 from service.registry import keys
 from service.registry.models import ApiKey
-from service.schemas.common import error_responses
+from service.schemas.common import READ_ERRORS, error_responses
 from service.schemas.keys import KeyCreate, KeyCreated, KeyOut
 
 router = APIRouter(prefix="/v1/keys", tags=["keys"])
@@ -33,9 +33,7 @@ def list_keys(response: Response, pg: PageDep, session: SessionDep, _: Admin) ->
     return pg.finish(keys.listed(session, pg.window), response)
 
 
-@router.delete(
-    "/{key_id}", response_model=KeyOut, summary="Revoke an API key", responses=error_responses(401, 403, 404)
-)
+@router.delete("/{key_id}", response_model=KeyOut, summary="Revoke an API key", responses=READ_ERRORS)
 def revoke_key(key_id: PathId, session: SessionDep, svc: ServicesDep, principal: Admin) -> ApiKey:
     row = keys.revoke(session, key_id)
     if row is None:

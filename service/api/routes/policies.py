@@ -19,7 +19,7 @@ from clare.data import FeatureSchema
 from clare.data.archive import archive_kind, safe_extract
 from clare.policy import PolicyConfig
 from clare.policy.modeling import CONFIG_NAME
-from service.api.deps import Admin, PageDep, Services, ServicesDep, SessionDep, Viewer, audit, policy_by_name
+from service.api.deps import Admin, PageDep, PolicyDep, Services, ServicesDep, SessionDep, Viewer, audit
 from service.api.idempotency import IdempotencyKey, once
 from service.api.model_limits import check_served_config, check_uploaded_configs
 from service.api.openapi import multipart_example
@@ -30,7 +30,7 @@ from service.registry import policies
 from service.registry.exports import ExportError, export_root, import_export
 from service.registry.models import Policy
 from service.registry.policies import PolicyExists
-from service.schemas.common import error_responses
+from service.schemas.common import READ_ERRORS, error_responses
 from service.schemas.policies import NAME_PATTERN, PolicyCreate, PolicyOut
 from service.store.manifest import put_directory
 
@@ -231,8 +231,6 @@ def list_policies(response: Response, pg: PageDep, session: SessionDep, _: Viewe
     return pg.finish(policies.listed(session, pg.window), response)
 
 
-@router.get(
-    "/{policy}", response_model=PolicyOut, summary="Read one policy", responses=error_responses(401, 403, 404)
-)
-def get_policy(policy: str, session: SessionDep, _: Viewer) -> Policy:
-    return policy_by_name(session, policy)
+@router.get("/{policy}", response_model=PolicyOut, summary="Read one policy", responses=READ_ERRORS)
+def get_policy(_: Viewer, row: PolicyDep) -> Policy:
+    return row

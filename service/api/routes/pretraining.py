@@ -24,7 +24,7 @@ from service.registry import jobs, policies
 from service.registry.jobs import JobKind
 from service.registry.models import Job
 from service.registry.transitions import Progress
-from service.schemas.common import SEED_MAX, error_responses
+from service.schemas.common import READ_ERRORS, SEED_MAX, error_responses
 from service.schemas.policies import NAME_PATTERN
 from service.schemas.pretraining import PretrainingDataset, PretrainingOut
 from service.schemas.records import ProgressOut
@@ -172,7 +172,7 @@ def start_pretraining(
     "/{job_id}",
     response_model=PretrainingOut,
     summary="Follow a pre-training job",
-    responses=error_responses(401, 403, 404),
+    responses=READ_ERRORS,
 )
 def get_pretraining(job_id: PathId, session: SessionDep, _: Viewer) -> PretrainingOut:
     job = jobs.get(session, job_id, JobKind.PRETRAINING)

@@ -12,23 +12,14 @@ from sqlalchemy.orm import Session
 
 from clare.continual.config import ClareConfig
 from clare_client.protocol import StageStatus
-from service.api.deps import (
-    Operator,
-    PageDep,
-    PathId,
-    Services,
-    ServicesDep,
-    SessionDep,
-    Viewer,
-    audit,
-    policy_by_name,
-)
+from service.api.deps import Operator, PageDep, PathId, PolicyDep, ServicesDep, SessionDep, Viewer, audit
 from service.api.idempotency import IdempotencyKey, once
 from service.core.errors import ApiError
 from service.core.security import Principal
+from service.jobs.queue import JobQueue
 from service.registry import datasets, stages
 from service.registry.models import Policy, Stage
-from service.schemas.common import error_responses
+from service.schemas.common import READ_ERRORS, error_responses
 from service.schemas.stages import StageCreate, StageOut
 
 router = APIRouter(prefix="/v1/policies/{policy}/stages", tags=["stages"])
@@ -92,29 +83,29 @@ def _number_and_create(
     responses=error_responses(401, 403, 404, 409, 422, 503),
 )
 def create_stage(
-    policy: str,
+    principal: Operator,
+    row: PolicyDep,
     body: StageCreate,
     session: SessionDep,
     svc: ServicesDep,
-    principal: Operator,
     idempotency_key: IdempotencyKey = None,
 ) -> Stage | JSONResponse:
     return once(
         session,
         principal,
         idempotency_key,
-        f"stages:{policy}",
+        f"stages:{row.name}",
         (body.model_dump(),),
-        lambda: _create_stage(policy, body, session, svc, principal),
+        lambda: _create_stage(row, body, session, svc.queue, principal),
         StageOut,
         status.HTTP_202_ACCEPTED,
     )
 
 
 def _create_stage(
-    policy: str, body: StageCreate, session: Session, svc: Services, principal: Principal
+    row: Policy, body: StageCreate, session: Session, queue: JobQueue, principal: Principal
 ) -> Stage:
-    row = policy_by_name(session, policy)
+    policy = row.name
     dataset = datasets.get(session, row.id, body.dataset_id)
     if dataset is None:
         raise ApiError(404, "unknown_dataset", f"policy {policy!r} has no dataset {body.dataset_id}")
@@ -136,7 +127,7 @@ def _create_stage(
                     409, "stage_conflict", "other stages kept taking the next number; retry"
                 ) from error
     try:
-        svc.queue.send_stage(stage.id)
+        queue.send_stage(stage.id)
     except Exception as error:
         log.error("could not hand stage %s to the worker: %s", stage.id, error)
         stages.withdraw(session, stage)
@@ -147,23 +138,23 @@ def _create_stage(
     return stage
 
 
-@router.get(
-    "", response_model=list[StageOut], summary="List stages", responses=error_responses(401, 403, 404)
-)
-def list_stages(policy: str, response: Response, pg: PageDep, session: SessionDep, _: Viewer) -> list[Stage]:
-    return pg.finish(stages.listed(session, policy_by_name(session, policy).id, pg.window), response)
+@router.get("", response_model=list[StageOut], summary="List stages", responses=READ_ERRORS)
+def list_stages(
+    _: Viewer, row: PolicyDep, response: Response, pg: PageDep, session: SessionDep
+) -> list[Stage]:
+    return pg.finish(stages.listed(session, row.id, pg.window), response)
 
 
-def _stage(session: Session, policy: str, n: int) -> Stage:
-    stage = stages.by_number(session, policy_by_name(session, policy).id, n)
+def _stage(session: Session, row: Policy, n: int) -> Stage:
+    stage = stages.by_number(session, row.id, n)
     if stage is None:
-        raise ApiError(404, "unknown_stage", f"policy {policy!r} has no stage {n}")
+        raise ApiError(404, "unknown_stage", f"policy {row.name!r} has no stage {n}")
     return stage
 
 
-@router.get("/{n}", response_model=StageOut, summary="Read stage n", responses=error_responses(401, 403, 404))
-def get_stage(policy: str, n: PathId, session: SessionDep, _: Viewer) -> Stage:
-    return _stage(session, policy, n)
+@router.get("/{n}", response_model=StageOut, summary="Read stage n", responses=READ_ERRORS)
+def get_stage(_: Viewer, row: PolicyDep, n: PathId, session: SessionDep) -> Stage:
+    return _stage(session, row, n)
 
 
 @router.post(
@@ -174,8 +165,8 @@ def get_stage(policy: str, n: PathId, session: SessionDep, _: Viewer) -> Stage:
     "nothing, so the previous version keeps serving. Cancelling a cancelled stage is a no-op.",
     responses=error_responses(401, 403, 404, 409),
 )
-def cancel_stage(policy: str, n: PathId, session: SessionDep, principal: Operator) -> Stage:
-    stage = _stage(session, policy, n)
+def cancel_stage(principal: Operator, row: PolicyDep, n: PathId, session: SessionDep) -> Stage:
+    policy, stage = row.name, _stage(session, row, n)
     # Conditional, so a worker publishing at this moment and this request cannot both win.
     if stages.cancel(session, stage.id, f"cancelled by {principal.name}"):
         audit(session, principal, "stage.cancel", f"{policy}/stages/{n}")
