@@ -190,3 +190,10 @@ def test_the_chain_reader_finds_loops_and_the_longest_path() -> None:
     assert longest_chain({"a": {"b"}, "b": {"c"}, "c": set(), "d": {"c"}}) == ["a", "b", "c"]
     with pytest.raises(AssertionError, match="a -> b -> a"):
         longest_chain({"a": {"b"}, "b": {"a"}})
+
+
+@pytest.mark.parametrize("package", [*sorted(SOURCES), "clare_cli", "client/clare_client"])
+def test_every_source_folder_is_a_package(package: str) -> None:
+    """setuptools' find_packages (and so a wheel of the project) only takes folders with __init__.py."""
+    folders = {path.parent for path in (ROOT / package).rglob("*.py")}
+    assert sorted(str(f.relative_to(ROOT)) for f in folders if not (f / "__init__.py").is_file()) == []
