@@ -282,8 +282,25 @@ def parse_result(data: Any, source: str = "results") -> RunResult:
         zero_shot_digest=data.get("zero_shot_episode_digest") or None,
         nbt_by_routing=data.get("nbt_by_routing"),
         paired=bool(data.get("paired", False)),
-        replayed=data.get("episodes_replayed"),
+        replayed=data.get("episodes_replayed") or _replayed(data.get("stages"), list(tasks)),
     )
+
+
+def _replayed(stages: Any, tasks: list[str]) -> list[list[bool | None]] | None:
+    """Which cells replayed the previous stage's episodes, from the stages' episode digests (files
+    written before ``episodes_replayed`` was recorded carry the digests alone)."""
+    if not isinstance(stages, list) or len(stages) != len(tasks):
+        return None
+    digests = [stage.get("episode_digest") if isinstance(stage, dict) else None for stage in stages]
+    if any(not isinstance(d, dict) for d in digests):
+        return None
+    k = len(tasks)
+    same: list[list[bool | None]] = [[None] * k for _ in range(k)]
+    for n, task in enumerate(tasks):
+        for m in range(n + 1, k):
+            before, after = digests[m - 1].get(task), digests[m].get(task)
+            same[n][m] = None if before is None or after is None else before == after
+    return same
 
 
 def _legacy_label(method: str, config: Any) -> str:
