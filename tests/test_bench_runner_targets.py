@@ -115,3 +115,15 @@ def test_nbt_and_forgetting_carry_the_no_change_floor_of_clares_runs() -> None:
     unrolled = result("clare", 0, uncertain)
     del unrolled["config"]
     assert check_targets(summarize([parse_result(unrolled)]))[0].noise is None
+
+
+def test_cells_whose_episodes_replayed_add_no_noise_even_when_a_file_lists_only_the_digests() -> None:
+    uncertain = [[0.5, 0.5], [None, 0.5]]
+    same = [{"episode_digest": {"a": "x"}}, {"episode_digest": {"a": "x", "b": "y"}}]
+    other = [{"episode_digest": {"a": "x"}}, {"episode_digest": {"a": "z", "b": "y"}}]
+    replayed = check_targets(summarize([parse_result(result("clare", 0, uncertain, stages=same))]))[0]
+    redrawn = check_targets(summarize([parse_result(result("clare", 0, uncertain, stages=other))]))[0]
+    assert replayed.noise is not None and replayed.noise["redrawn_cells"] == 0
+    assert replayed.noise["no_change_sd"] == 0.0
+    assert redrawn.noise is not None and redrawn.noise["redrawn_cells"] == 1
+    assert redrawn.noise["no_change_sd"] > 5
