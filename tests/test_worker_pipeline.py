@@ -26,7 +26,7 @@ from tests.test_worker_support import (
     upload_task,
     wait_for,
 )
-from worker.lease import Lease as Holder
+from worker.lease import LeaseHolder
 from worker.monitor import JobMonitor
 from worker.pipeline import run_stage_job
 from worker.recovery import pending_stages
@@ -229,8 +229,8 @@ def test_a_failing_stage_is_marked_failed_and_the_previous_version_keeps_serving
 def test_only_one_worker_holds_a_policy(api: Api) -> None:
     api.create_policy("arm")
     sessions = session_factory(api.settings.database_url)
-    a = Holder(sessions, leases.policy_lease(1), ttl_s=0.5, owner="a")
-    b = Holder(sessions, leases.policy_lease(1), ttl_s=0.5, owner="b")
+    a = LeaseHolder(sessions, leases.policy_lease(1), ttl_s=0.5, owner="a")
+    b = LeaseHolder(sessions, leases.policy_lease(1), ttl_s=0.5, owner="b")
     assert a.acquire() and not b.acquire() and a.acquire()  # re-entrant for its owner
     assert a.renew() and not b.renew()
     time.sleep(0.6)
@@ -238,7 +238,7 @@ def test_only_one_worker_holds_a_policy(api: Api) -> None:
     b.release()
     assert b.state().owner is None and a.acquire()
     with pytest.raises(ValueError, match="ttl"):
-        Holder(sessions, leases.policy_lease(1), ttl_s=0)
+        LeaseHolder(sessions, leases.policy_lease(1), ttl_s=0)
 
 
 def test_monitor_reports_a_lost_lease_and_a_cancelled_stage(api: Api, tmp_path: Path) -> None:
@@ -247,7 +247,7 @@ def test_monitor_reports_a_lost_lease_and_a_cancelled_stage(api: Api, tmp_path: 
     sessions = session_factory(api.settings.database_url)
     with session_scope(api.settings.database_url) as session:
         session.execute(update(Stage).values(status="running"))
-    held = Holder(sessions, leases.policy_lease(1), ttl_s=0.3, owner="me")
+    held = LeaseHolder(sessions, leases.policy_lease(1), ttl_s=0.3, owner="me")
     assert held.acquire()
 
     def report(session, progress):  # type: ignore[no-untyped-def]

@@ -17,7 +17,7 @@ from service.registry.models import Lease as LeaseRow
 from service.registry.models import Stage
 from service.registry.transitions import Progress
 from tests.test_lifecycle import _policy, _stage
-from worker.lease import Lease
+from worker.lease import LeaseHolder
 from worker.retry import with_registry_retry
 from worker.sweep import Sweeper, stranded_stages
 
@@ -82,7 +82,7 @@ def test_a_live_lease_keeps_the_sweep_away(session: Session) -> None:
     _stage(session, policy_id, dataset_id, 1, StageStatus.RUNNING)
     clock, sent = _Clock(), []
     sessions = sessionmaker(bind=session.get_bind())
-    lease = Lease(sessions, leases.policy_lease(policy_id), ttl_s=1e9, owner="live-worker")
+    lease = LeaseHolder(sessions, leases.policy_lease(policy_id), ttl_s=1e9, owner="live-worker")
     assert lease.acquire()
     sweeper = _sweeper(session, clock, [True], sent)
     for _ in range(3):
@@ -101,7 +101,7 @@ def test_jobs_of_every_kind_without_a_live_lease_are_resent(session: Session) ->
     session.commit()
     clock, sent = _Clock(), []
     sessions = sessionmaker(bind=session.get_bind())
-    held = Lease(sessions, leases.job_lease(pretraining), ttl_s=1e9, owner="live-worker")
+    held = LeaseHolder(sessions, leases.job_lease(pretraining), ttl_s=1e9, owner="live-worker")
     assert held.acquire() and jobs.start(session, pretraining)
     session.commit()
     sweeper = _sweeper(session, clock, [True], sent)

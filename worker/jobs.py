@@ -12,14 +12,14 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from service.registry import jobs, leases
 from service.registry.transitions import Progress
-from worker.lease import Lease
+from worker.lease import LeaseHolder
 from worker.monitor import JobMonitor
 
 
-def claim(sessions: sessionmaker[Session], job_id: int, lease_s: float) -> Lease | None:
+def claim(sessions: sessionmaker[Session], job_id: int, lease_s: float) -> LeaseHolder | None:
     """The job's lease, taken, and the job running; None when another worker holds it or the job had
     finished."""
-    lease = Lease(sessions, leases.job_lease(job_id), lease_s)
+    lease = LeaseHolder(sessions, leases.job_lease(job_id), lease_s)
     if not lease.acquire():
         return None
     with sessions() as session:
@@ -31,7 +31,9 @@ def claim(sessions: sessionmaker[Session], job_id: int, lease_s: float) -> Lease
     return lease
 
 
-def job_monitor(sessions: sessionmaker[Session], job_id: int, lease: Lease, interval_s: float) -> JobMonitor:
+def job_monitor(
+    sessions: sessionmaker[Session], job_id: int, lease: LeaseHolder, interval_s: float
+) -> JobMonitor:
     """The job's monitor: its progress to its row, its lease renewed."""
 
     def report(session: Session, progress: Progress) -> bool:

@@ -28,7 +28,7 @@ class LeaseLost(Exception):
     """Another worker holds the lease now, so this one must stop without publishing anything."""
 
 
-class Lease:
+class LeaseHolder:
     """Take, renew and give back one lease (``service.registry.leases.policy_lease`` or ``job_lease``)
     for one owner; each call is its own transaction, but ``holds``, which reads the caller's."""
 

@@ -17,7 +17,7 @@ from collections.abc import Callable
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.registry.transitions import Progress
-from worker.lease import Lease, LeaseLost
+from worker.lease import LeaseHolder, LeaseLost
 
 log = logging.getLogger("clare.worker.monitor")
 
@@ -36,7 +36,7 @@ class JobMonitor:
         sessions: sessionmaker[Session],
         what: str,
         report: Report,
-        lease: Lease,
+        lease: LeaseHolder,
         interval_s: float = 1.0,
     ) -> None:
         self.sessions = sessions

@@ -46,7 +46,7 @@ from service.registry.versions import VersionLoader
 from service.store import ArtifactStore, make_store, put_directory
 from worker.checkpoints import StoredCheckpoint
 from worker.device import resolve_device
-from worker.lease import Lease, LeaseLost
+from worker.lease import LeaseHolder, LeaseLost
 from worker.monitor import Cancelled, JobMonitor
 from worker.retry import with_registry_retry
 
@@ -68,7 +68,7 @@ class PipelineContext:
     settings: Settings
     sessions: sessionmaker[Session]
     store: ArtifactStore
-    lease: Lease
+    lease: LeaseHolder
     progress_interval_s: float
 
     def retry(self, call: Callable[[], T], what: str) -> T:
@@ -102,7 +102,7 @@ def run_stage_job(
     if status in FINAL:
         log.info("stage %s is already %s; nothing to do", stage_id, status)
         return JobOutcome(stage_id)
-    lease = Lease(sessions, leases.policy_lease(policy_id), settings.stage_lease_s)
+    lease = LeaseHolder(sessions, leases.policy_lease(policy_id), settings.stage_lease_s)
     context = PipelineContext(settings, sessions, store or make_store(settings), lease, progress_interval_s)
     finished: dict[int, StageStatus] = {}
     while True:
