@@ -248,6 +248,10 @@ def _by_prefix(table: dict[str, Any], layer: str, default: Any) -> Any:
 # another seed than the one it is measured on (docs/results/novelty/).
 SMALL_DEFAULT: dict[str, Any] = {
     "layer_kind": "projections_adaln",
+    # what every benchmark of docs/results trains a stage with (CW10, twins): 2,000 adapter steps at
+    # batch 32 and 2,000 discriminator steps, so a stage taught through the service is the one measured
+    "adapter_steps": 2000,
+    "discriminator_steps": 2000,
     "novelty_z": 2.5,
     # an instruction 1.0 away from the frames' stage's (all-MiniLM-L6-v2's unit vectors: cosine 0.5)
     # is another task's: CW10's rewordings lie 0.13-0.77 from their own (docs/results/novelty/)
