@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from clare.data import FeatureSchema
 from clare_client import msgpack_numpy
 from service.core.errors import ApiError
 from service.schemas.act import ActResponse
@@ -126,7 +127,11 @@ def _bad_cases() -> list[tuple[str, dict, str]]:
         ("bool in state", body(**{"observation.state": [True, 0.1, 0.2, 0.3]}), "bad_dtype"),
         ("missing state", {"observation": {key: good_image}, "task": "t"}, "missing_feature"),
         ("missing camera", {"observation": {"observation.state": STATE}, "task": "t"}, "missing_feature"),
-        ("unknown feature", body(**{"observation.images.back": good_image}), "unknown_feature"),
+        (
+            "unknown feature, strict",
+            {**body(**{"observation.images.back": good_image}), "strict": True},
+            "unknown_feature",
+        ),
         ("invalid base64", body(**{key: "not base64!!"}), "bad_image"),
         ("not an image", body(**{key: base64.b64encode(b"hello world").decode()}), "bad_image"),
         ("wrong image size", body(**{key: _png(np.zeros((4, 8, 3), np.uint8))}), "bad_shape"),
@@ -145,6 +150,43 @@ def test_bad_json_observations_get_their_code(api: Api, case: str, body: dict, c
     response = _act(api, body)
     assert response.status_code == 422
     assert _code(response) == code, response.json()
+
+
+def test_features_the_policy_does_not_use_are_ignored_and_listed(api: Api) -> None:
+    """As an upload lists a camera the policy does not use in ignored_features, act leaves it out too
+    (issue 25), so one robot can send one observation to several policies; strict refuses it."""
+    api.create_policy("arm", STATE_SCHEMA)
+    extra = {
+        "observation.state": STATE,
+        "observation.images.wrist": [[[0, 0, 0]]],
+        "observation.velocity": [1.0],
+    }
+    response = _act(api, {"observation": extra, "task": "t", "seed": 3})
+    assert response.status_code == 200, response.text
+    answer = response.json()
+    assert answer["ignored_features"] == ["observation.images.wrist", "observation.velocity"]
+    plain = _act(api, {"observation": {"observation.state": STATE}, "task": "t", "seed": 3}).json()
+    assert plain["ignored_features"] == [] and plain["actions"] == answer["actions"]
+    strict = _act(api, {"observation": extra, "task": "t", "strict": True})
+    assert strict.status_code == 422 and _code(strict) == "unknown_feature"
+
+
+def test_the_answer_says_whether_the_observation_is_novel_against_the_threshold(api: Api) -> None:
+    api.create_policy("arm", STATE_SCHEMA)
+    answer = _act(api, {"observation": {"observation.state": STATE}, "task": "t"}).json()
+    assert answer["novelty"] is None and answer["novel"] is None  # a base model has no stages
+    assert answer["novelty_threshold"] == 0.5
+
+
+def test_a_missing_state_key_says_how_the_keys_add_up(api: Api) -> None:
+    schema = FeatureSchema(
+        state_dim=6, action_dim=2, state_keys=(("observation.state", 4), ("observation.environment_state", 2))
+    )
+    api.create_policy("split", schema)
+    response = _act(api, {"observation": {"observation.state": STATE}, "task": "t"}, policy="split")
+    assert _code(response) == "missing_feature"
+    message = response.json()["error"]["message"]
+    assert "observation.state (4) + observation.environment_state (2) = 6 values" in message
 
 
 def test_non_finite_values_are_rejected(api: Api) -> None:

@@ -92,7 +92,10 @@ class ActResult:
     model_version: int
     actions: np.ndarray  # (H, action_dim) float32, dataset units
     routing: dict[str, LayerRouting]
-    novelty: float | None
+    novelty: float | None  # in [0, 1]; None for a base model
+    novel: bool | None  # novelty >= novelty_threshold
+    novelty_threshold: float
+    ignored_features: list[str]  # features sent that the policy does not use
     timing: Timing
     latency_ms: float = 0.0
 
@@ -516,6 +519,9 @@ class ClareClient:
             actions=np.array(payload["actions"], dtype=np.float32),
             routing={layer: decode(LayerRouting, choice) for layer, choice in payload["routing"].items()},
             novelty=payload["novelty"],
+            novel=payload.get("novel"),
+            novelty_threshold=float(payload.get("novelty_threshold", 0.5)),
+            ignored_features=[str(name) for name in payload.get("ignored_features", [])],
             timing=decode(Timing, payload["timing"]),
             latency_ms=latency_ms,
         )

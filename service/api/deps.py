@@ -75,10 +75,11 @@ def require(role: Role) -> Callable[..., Coroutine[Any, Any, Principal]]:
     return check
 
 
-def bearer_key(authorization: str | None) -> str | None:
-    """The key of an ``Authorization: Bearer <key>`` header (a websocket's, where no dependency runs)."""
+def bearer_key(authorization: str | None, schemes: tuple[str, ...] = ("bearer",)) -> str | None:
+    """The key of an ``Authorization: Bearer <key>`` header (a websocket's, where no dependency runs);
+    ``schemes`` may admit others, such as openpi's ``Api-Key``."""
     scheme, _, key = (authorization or "").partition(" ")
-    return (key.strip() or None) if scheme.lower() == "bearer" else None
+    return (key.strip() or None) if scheme.lower() in schemes else None
 
 
 async def authenticate(svc: Services, key: str | None, role: Role) -> Principal:

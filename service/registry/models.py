@@ -81,6 +81,8 @@ class Policy(TimestampMixin, Base):
     base_artifact: Mapped[str] = mapped_column(String(64), default="", server_default="", nullable=False)
     # The newest ready stage (0 = only the base checkpoint); version n = base + stages 1..n.
     current_version: Mapped[int] = mapped_column(Integer, default=0, server_default="0", nullable=False)
+    # How openpi clients' keys map onto the features (service.serving.openpi); null: the default mapping.
+    openpi_mapping: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
 
     stages: Mapped[list[Stage]] = relationship(back_populates="policy", order_by="Stage.index")
 

@@ -3,6 +3,8 @@ an export archive), looked up and moved to a new version."""
 
 from __future__ import annotations
 
+from typing import Any
+
 from sqlalchemy import select, text, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
@@ -58,6 +60,11 @@ def advance(session: Session, policy_id: int, version: int) -> bool:
         .values(current_version=version)
     )
     return bool(moved.rowcount)
+
+
+def set_openpi_mapping(session: Session, policy_id: int, mapping: dict[str, Any] | None) -> None:
+    """Store how openpi clients' keys map onto the policy's features (None: the default mapping)."""
+    session.execute(update(Policy).where(Policy.id == policy_id).values(openpi_mapping=mapping))
 
 
 def ping(session: Session) -> None:

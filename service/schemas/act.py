@@ -9,11 +9,21 @@ from pydantic import BaseModel, ConfigDict, Field
 from service.schemas.common import DB_INT_MAX, SEED_MAX
 from service.schemas.records import LayerRouting
 
+NOVELTY_DESCRIPTION = (
+    "How unfamiliar the observation looked to every learned stage, in [0, 1] (monotone in the combined "
+    "z-score of the frames and the instruction); novel is true from the threshold on, 0.5, where the "
+    "observation lies the configuration's novelty_z spreads above the best stage's typical error. "
+    "null for a base model."
+)
+
 
 class ActRequest(BaseModel):
-    """The JSON form. ``observation`` uses the policy batch names: ``observation.state`` (a list of
-    floats) and ``observation.images.<cam>`` (base64 PNG/JPEG, or H x W x 3 nested lists of 0..255).
-    The same keys in a msgpack-numpy body (Content-Type application/msgpack) carry numpy arrays."""
+    """The JSON form. ``observation`` uses the policy batch names: each of the policy's state keys
+    (``observation.state``, and others such as ``observation.environment_state`` where its schema splits
+    the state; each a list of floats) and ``observation.images.<cam>`` (base64 PNG/JPEG, or H x W x 3
+    nested lists of 0..255). Features the policy does not use are ignored and listed in the answer's
+    ``ignored_features`` (``strict``: refused instead). The same keys in a msgpack-numpy body
+    (Content-Type application/msgpack) carry numpy arrays."""
 
     model_config = ConfigDict(
         extra="forbid",
@@ -37,6 +47,10 @@ class ActRequest(BaseModel):
     seed: int | None = Field(
         default=None, ge=0, le=SEED_MAX, description="Seeds the noise: same seed, same chunk."
     )
+    strict: bool = Field(
+        default=False,
+        description="Refuse features the policy does not use (422 unknown_feature) instead of ignoring them.",
+    )
 
 
 class Timing(BaseModel):
@@ -59,6 +73,9 @@ class ActResponse(BaseModel):
                     "actions": [[0.1, 0.0, -0.3, 1.0]],
                     "routing": {"proj_state": {"discriminator": 1, "adapter": 1, "errors": [0.4, 0.1]}},
                     "novelty": 0.4,
+                    "novel": False,
+                    "novelty_threshold": 0.5,
+                    "ignored_features": [],
                     "timing": {
                         "decode_ms": 0.1,
                         "inference_ms": 4.2,
@@ -78,7 +95,12 @@ class ActResponse(BaseModel):
         description="Per expandable layer: the chosen discriminator and adapter, and each discriminator's "
         "error."
     )
-    novelty: float | None = Field(description="How unfamiliar the observation looked; None for a base model.")
+    novelty: float | None = Field(ge=0.0, le=1.0, description=NOVELTY_DESCRIPTION)
+    novel: bool | None = Field(description="novelty >= novelty_threshold; null for a base model.")
+    novelty_threshold: float = Field(description="The score at which an observation counts as novel: 0.5.")
+    ignored_features: list[str] = Field(
+        description="Features of the observation the policy does not use, left out (not an error)."
+    )
     timing: Timing
 
 
@@ -101,6 +123,7 @@ class ActRequestMsgpack(BaseModel):
     task: str
     version: int | None = None
     seed: int | None = None
+    strict: bool = False
 
 
 class ActResponseMsgpack(BaseModel):
@@ -110,7 +133,10 @@ class ActResponseMsgpack(BaseModel):
     model_version: int
     actions: MsgpackArray = Field(description="float32 (H, action_dim).")
     routing: dict[str, LayerRouting]
-    novelty: float | None
+    novelty: float | None = Field(ge=0.0, le=1.0, description=NOVELTY_DESCRIPTION)
+    novel: bool | None
+    novelty_threshold: float
+    ignored_features: list[str]
     timing: Timing
 
 

@@ -89,3 +89,37 @@ class PolicyOut(BaseModel):
     base_artifact: str
     current_version: int = Field(description="Newest ready stage; 0 means only the base checkpoint.")
     created_at: UtcDatetime
+
+
+class OpenpiMappingIn(BaseModel):
+    """How an openpi robot client's observation keys map onto the policy's features: entries added to
+    (or replacing) the default mapping, and the key that holds the instruction."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {
+                    "features": {
+                        "observation/exterior_image_1_left": "observation.images.front",
+                        "observation/joint_position": "observation.state",
+                    },
+                    "prompt": "prompt",
+                }
+            ]
+        },
+    )
+
+    features: dict[str, str] = Field(
+        default_factory=dict, max_length=64, description="openpi key -> the policy's feature key."
+    )
+    prompt: str = Field(default="prompt", min_length=1, max_length=200, description="The instruction's key.")
+
+
+class OpenpiMappingOut(BaseModel):
+    """The mapping the openpi endpoint applies (the default with the stored entries on top), and what
+    is stored (null: the default alone)."""
+
+    features: dict[str, str]
+    prompt: str
+    stored: OpenpiMappingIn | None

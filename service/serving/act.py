@@ -8,12 +8,14 @@ request came in. Nothing here knows about the web framework.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
+from clare.continual.routing import NOVELTY_THRESHOLD
 from clare_client.models import SocketMetadata, Timing
 from service.serving.batching import Prediction
-from service.serving.observations import MSGPACK, decode
-from service.serving.pool import ServingPool
+from service.serving.observations import MSGPACK, Observation, decode
+from service.serving.pool import PolicyInfo, ServingPool
 from service.serving.traffic import ActCall
 
 
@@ -25,11 +27,23 @@ class ActResult:
     media_type: str
     prediction: Prediction
     timing: Timing  # reading the body, the model, the whole call; waiting for the batch, its size
+    ignored: list[str] = field(default_factory=list)  # features sent that the policy does not use
 
     @property
     def encoding(self) -> str:
-        """``msgpack`` or ``json``: the label of metrics and traffic statistics."""
+        """``msgpack``, ``json`` or ``openpi``: the label of metrics and traffic statistics."""
+        if self.media_type == OPENPI:
+            return "openpi"
         return "msgpack" if self.media_type == MSGPACK else "json"
+
+    def novelty(self) -> dict[str, Any]:
+        """The score, whether it flags the observation as novel, and the threshold it is read against."""
+        score = self.prediction.novelty
+        return {
+            "novelty": None if score is None else float(score),
+            "novel": None if score is None else bool(score >= NOVELTY_THRESHOLD),
+            "novelty_threshold": NOVELTY_THRESHOLD,
+        }
 
     def adapters(self) -> dict[str, int | None]:
         """Per expandable layer, the adapter that ran (None: none did, or a base model's empty routing)."""
@@ -51,11 +65,20 @@ class ActResult:
         )
 
 
+OPENPI = "application/x-openpi"  # the media type an ActResult of the openpi socket carries
+
+
 def act(pool: ServingPool, policy: str, body: bytes, media_type: str, start: float) -> ActResult:
     """Decode ``body`` against the policy's schema, pick the model version and predict one chunk in
     that version's next batch; ``start`` is when the request arrived (``time.perf_counter``)."""
     info = pool.info(policy)
-    observation = decode(body, media_type, info.schema)
+    return predict(pool, info, decode(body, media_type, info.schema), media_type, start)
+
+
+def predict(
+    pool: ServingPool, info: PolicyInfo, observation: Observation, media_type: str, start: float
+) -> ActResult:
+    """One chunk for a decoded ``observation`` of policy ``info``, in its version's next batch."""
     batch = observation.batch(info.schema)
     decode_ms = (time.perf_counter() - start) * 1000
     prediction = pool.model_for(info, observation.version).batcher.predict(batch, observation.seed)
@@ -65,6 +88,7 @@ def act(pool: ServingPool, policy: str, body: bytes, media_type: str, start: flo
         media_type,
         prediction,
         Timing(decode_ms, prediction.inference_ms, total_ms, prediction.queue_ms, prediction.batch_size),
+        observation.ignored,
     )
 
 

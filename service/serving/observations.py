@@ -39,6 +39,7 @@ class Observation:
     images: dict[str, np.ndarray] = field(default_factory=dict)  # camera -> (H, W, 3) uint8
     version: int | None = None
     seed: int | None = None
+    ignored: list[str] = field(default_factory=list)  # features sent that the policy does not use
 
     def batch(self, schema: FeatureSchema) -> dict[str, Any]:
         """A batch of one, as ``predict_action_chunk`` takes it."""
@@ -92,12 +93,33 @@ def decode(body: bytes, content_type: str | None, schema: FeatureSchema) -> Obse
         raise _invalid("validation_error", where) from error
     if not isinstance(arrays, dict):
         raise _invalid("validation_error", "observation must be an object of features")
+    return observation_from(arrays, meta.task, schema, meta.version, meta.seed, meta.strict)
+
+
+def observation_from(
+    arrays: dict[str, Any],
+    task: str,
+    schema: FeatureSchema,
+    version: int | None = None,
+    seed: int | None = None,
+    strict: bool = False,
+) -> Observation:
+    """An observation of the policy's features ``arrays`` (batch names to arrays, lists or image
+    bytes), checked against its schema; features it does not use are left out and listed in
+    ``ignored``, or refused with ``strict``."""
+    used = set(schema.state_key_names) | {schema.image_key(cam) for cam in schema.camera_names}
+    ignored = sorted(set(arrays) - used)
+    if ignored and strict:
+        raise _invalid(
+            "unknown_feature", f"features not in the policy's schema: {ignored}; it takes {sorted(used)}"
+        )
     return Observation(
         state=_state(arrays, schema),
-        task=meta.task,
+        task=task,
         images=_images(arrays, schema),
-        version=meta.version,
-        seed=meta.seed,
+        version=version,
+        seed=seed,
+        ignored=ignored,
     )
 
 
@@ -110,11 +132,13 @@ def _reason(error: BaseException) -> str:
 
 def _state(arrays: dict[str, Any], schema: FeatureSchema) -> np.ndarray:
     """The state vector: each of the policy's state keys, checked, concatenated in its order."""
-    expected = set(schema.state_key_names) | {schema.image_key(cam) for cam in schema.camera_names}
-    unknown = sorted(set(arrays) - expected)
-    if unknown:
+    missing = [key for key, _ in schema.state_keys if key not in arrays]
+    if missing:
+        parts = " + ".join(f"{key} ({dim})" for key, dim in schema.state_keys)
         raise _invalid(
-            "unknown_feature", f"features not in the policy's schema: {unknown}; it takes {sorted(expected)}"
+            "missing_feature",
+            f"observation is missing {missing[0]!r}: the policy's state is {parts} "
+            f"= {schema.state_dim} values",
         )
     return np.concatenate([_vector(arrays, key, dim) for key, dim in schema.state_keys]).astype(np.float32)
 

@@ -35,6 +35,7 @@ class PolicyInfo:
     schema: FeatureSchema
     current_version: int
     read_at: float
+    openpi_mapping: dict[str, Any] | None = None  # the stored mapping of openpi clients' keys, if any
 
 
 @dataclass
@@ -263,6 +264,7 @@ class ServingPool:
                 FeatureSchema.from_dict(policy.feature_schema),
                 policy.current_version,
                 now,
+                policy.openpi_mapping,
             )
         self._info[name] = info
         return info

@@ -15,7 +15,7 @@ import time
 from dataclasses import asdict
 from typing import Any
 
-from fastapi import APIRouter, Depends, Request, Response, WebSocket, WebSocketDisconnect
+from fastapi import APIRouter, Depends, Query, Request, Response, WebSocket, WebSocketDisconnect
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 from fastapi.routing import APIRoute
@@ -36,7 +36,8 @@ from service.schemas.act import (
 )
 from service.schemas.common import error_responses
 from service.serving import act as acting
-from service.serving.act import ActResult
+from service.serving import openpi, openpi_codec
+from service.serving.act import OPENPI, ActResult
 from service.serving.observations import JSON, MSGPACK, media_type
 
 log = logging.getLogger("clare.service.act")
@@ -74,7 +75,8 @@ def _payload(result: ActResult) -> dict[str, Any]:
         "model_version": prediction.version,
         "actions": prediction.actions if result.media_type == MSGPACK else prediction.actions.tolist(),
         "routing": prediction.routing,
-        "novelty": None if prediction.novelty is None else float(prediction.novelty),
+        **result.novelty(),
+        "ignored_features": list(result.ignored),
         "timing": dict(vars(result.timing)),
     }
 
@@ -195,3 +197,78 @@ async def act_websocket(policy: str, websocket: WebSocket) -> None:
             _record(svc, result)
     except WebSocketDisconnect:
         log.debug("act websocket of %s closed by the client", policy)
+
+
+OPENPI_SCHEMES = ("api-key", "bearer")  # openpi's client sends "Authorization: Api-Key <key>"
+
+
+async def _openpi_error(websocket: WebSocket, error: ApiError) -> None:
+    """An openpi client takes a string frame for an error and raises it with this text."""
+    await websocket.send_text(f"{error.code}: {error.message}")
+
+
+@router.websocket("/openpi")
+async def openpi_websocket(
+    policy: str, websocket: WebSocket, version: int | None = Query(default=None, ge=0)
+) -> None:
+    """openpi's websocket protocol, for robots that run ``openpi_client.WebsocketClientPolicy``
+    unchanged (connect with ``host="ws://HOST:PORT/v1/policies/POLICY/openpi"``, ``port=None``,
+    ``api_key=KEY``; the key needs the robot role). The first frame is the metadata (the policy, its
+    version, features, action horizon and key mapping); every frame the client sends is an
+    observation dict in openpi's msgpack-numpy, mapped onto the policy's features
+    (``service.serving.openpi``) and answered with ``actions`` and what the act POST says; a bad
+    frame is answered by a string frame, ``code: message``, and the connection stays open. A refused
+    key or an unknown policy refuses the upgrade (HTTP 403); ``?version=N`` pins a model version."""
+    svc: Services = websocket.app.state.services
+    key = bearer_key(websocket.headers.get("authorization"), OPENPI_SCHEMES)
+    try:
+        await authenticate(svc, key, ACT_ROLE)
+        info = await run_in_threadpool(svc.pool.info, policy)
+        mapping = openpi.mapping_for(info.schema, info.openpi_mapping)
+        handshake = await run_in_threadpool(acting.handshake, svc.pool, policy)
+    except ApiError as error:
+        log.info("openpi connection to %s refused: %s", policy, error.code)
+        await websocket.close(code=CLOSE_POLICY_VIOLATION, reason=error.code)
+        return
+    await websocket.accept()
+    await websocket.send_bytes(openpi_codec.pack(openpi.metadata(handshake, mapping)))
+    limit = svc.settings.max_request_bytes
+    try:
+        while True:
+            message = await websocket.receive()
+            if message["type"] == "websocket.disconnect":
+                return
+            start = time.perf_counter()
+            try:
+                frame = message.get("bytes")
+                if frame is None:
+                    raise ApiError(422, "malformed_body", "send observations as binary msgpack frames")
+                if len(frame) > limit:
+                    raise ApiError(413, "body_too_large", f"frame exceeds the limit of {limit} bytes")
+                await authenticate(svc, key, ACT_ROLE)  # a revoked key stops within the cache's TTL
+                result = await run_in_threadpool(_openpi_act, svc, policy, frame, version, start)
+            except ApiError as error:
+                await _openpi_error(websocket, error)
+                if error.status in (401, 403):
+                    await websocket.close(code=CLOSE_POLICY_VIOLATION, reason=error.code)
+                    return
+                continue
+            except Exception as error:  # a bug: the frame gets what the POST's 500 would, the link stays
+                log.exception("openpi websocket of %s", policy)
+                await _openpi_error(websocket, ApiError(500, "internal_error", type(error).__name__))
+                continue
+            await websocket.send_bytes(openpi_codec.pack(openpi.reply(result)))
+            _record(svc, result)
+    except WebSocketDisconnect:
+        log.debug("openpi websocket of %s closed by the client", policy)
+
+
+def _openpi_act(svc: Services, policy: str, frame: bytes, version: int | None, start: float) -> ActResult:
+    info = svc.pool.info(policy)
+    try:
+        raw = openpi_codec.unpack(frame)
+    except openpi_codec.OpenpiFrameError as error:
+        raise ApiError(422, "malformed_body", str(error)) from error
+    mapping = openpi.mapping_for(info.schema, info.openpi_mapping)
+    observation = openpi.observation(raw, info.schema, mapping, version)
+    return acting.predict(svc.pool, info, observation, OPENPI, start)

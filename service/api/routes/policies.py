@@ -19,7 +19,17 @@ from clare.data import FeatureSchema
 from clare.data.archive import archive_kind, safe_extract
 from clare.policy import PolicyConfig
 from clare.policy.modeling import CONFIG_NAME
-from service.api.deps import Admin, PageDep, PolicyDep, Services, ServicesDep, SessionDep, Viewer, audit
+from service.api.deps import (
+    Admin,
+    Operator,
+    PageDep,
+    PolicyDep,
+    Services,
+    ServicesDep,
+    SessionDep,
+    Viewer,
+    audit,
+)
 from service.api.idempotency import IdempotencyKey, once
 from service.api.model_limits import check_served_config, check_uploaded_configs
 from service.api.openapi import multipart_example
@@ -31,7 +41,8 @@ from service.registry.exports import ExportError, export_root, import_export
 from service.registry.models import Policy
 from service.registry.policies import PolicyExists
 from service.schemas.common import READ_ERRORS, error_responses
-from service.schemas.policies import NAME_PATTERN, PolicyCreate, PolicyOut
+from service.schemas.policies import NAME_PATTERN, OpenpiMappingIn, OpenpiMappingOut, PolicyCreate, PolicyOut
+from service.serving import openpi
 from service.store.manifest import put_directory
 
 router = APIRouter(prefix="/v1/policies", tags=["policies"])
@@ -234,3 +245,55 @@ def list_policies(response: Response, pg: PageDep, session: SessionDep, _: Viewe
 @router.get("/{policy}", response_model=PolicyOut, summary="Read one policy", responses=READ_ERRORS)
 def get_policy(_: Viewer, row: PolicyDep) -> Policy:
     return row
+
+
+def _mapping_out(row: Policy) -> OpenpiMappingOut:
+    schema = FeatureSchema.from_dict(row.feature_schema)
+    applied = openpi.mapping_for(schema, row.openpi_mapping)
+    stored = None if row.openpi_mapping is None else OpenpiMappingIn.model_validate(row.openpi_mapping)
+    return OpenpiMappingOut(features=applied.features, prompt=applied.prompt, stored=stored)
+
+
+@router.get(
+    "/{policy}/openpi/mapping",
+    response_model=OpenpiMappingOut,
+    summary="Read how openpi clients' keys map onto the policy's features",
+    responses=READ_ERRORS,
+)
+def get_openpi_mapping(_: Viewer, row: PolicyDep) -> OpenpiMappingOut:
+    return _mapping_out(row)
+
+
+@router.put(
+    "/{policy}/openpi/mapping",
+    response_model=OpenpiMappingOut,
+    summary="Set how openpi clients' keys map onto the policy's features",
+    description="The entries are added to the default mapping (observation/<key> -> observation.<key>, "
+    "cameras by name, prompt -> the instruction) or replace its entries; every target must be one of "
+    "the policy's features. API processes apply it within CLARE_SERVING_REFRESH_S.",
+    responses=error_responses(401, 403, 404, 422),
+)
+def put_openpi_mapping(
+    body: OpenpiMappingIn, principal: Operator, row: PolicyDep, session: SessionDep
+) -> OpenpiMappingOut:
+    stored = body.model_dump()
+    openpi.check_mapping(stored, FeatureSchema.from_dict(row.feature_schema))
+    policies.set_openpi_mapping(session, row.id, stored)
+    audit(session, principal, "policy.openpi_mapping", row.name, mapping=stored)
+    session.commit()
+    session.refresh(row)
+    return _mapping_out(row)
+
+
+@router.delete(
+    "/{policy}/openpi/mapping",
+    response_model=OpenpiMappingOut,
+    summary="Go back to the default openpi mapping",
+    responses=error_responses(401, 403, 404),
+)
+def delete_openpi_mapping(principal: Operator, row: PolicyDep, session: SessionDep) -> OpenpiMappingOut:
+    policies.set_openpi_mapping(session, row.id, None)
+    audit(session, principal, "policy.openpi_mapping", row.name, mapping=None)
+    session.commit()
+    session.refresh(row)
+    return _mapping_out(row)
