@@ -59,8 +59,8 @@ def test_every_error_response_is_the_real_error_body_with_its_codes(spec: dict[s
             if status[0] in "45":
                 schema = response["content"]["application/json"]["schema"]
                 assert schema == {"$ref": "#/components/schemas/ErrorResponse"}, (path, method, status)
-                for entry in CATALOGUE:
-                    if str(entry.status) == status:
+                for entry in CATALOGUE:  # a 422 lists the route's own codes (test below), others all
+                    if str(entry.status) == status and (status != "422" or entry.code == "validation_error"):
                         assert f"`{entry.code}`" in response["description"], (path, status, entry.code)
     assert {e["code"] for e in spec["info"]["x-error-codes"]} == set(BY_CODE)
     ids = [operation["operationId"] for _, _, operation in _operations(spec)]
@@ -148,6 +148,12 @@ def _generate(spec: dict[str, Any], directory: Path) -> Any:
     )  # fmt: skip
     assert result.returncode == 0, result.stdout + result.stderr
     assert "Unable to parse" not in result.stdout, result.stdout
+    # the one warning left is the documented one: act's msgpack form, which generators cannot express
+    # (the JSON form is the generated path; the msgpack, websocket and openpi clients are documented)
+    said = result.stdout + result.stderr
+    warnings = [line for line in said.splitlines() if line.startswith("WARNING parsing")]
+    assert warnings == ["WARNING parsing POST /v1/policies/{policy}/act within act."], said
+    assert "Unsupported content type application/msgpack" in said
     sys.path.insert(0, str(directory))
     try:
         return importlib.import_module("clare_api")
@@ -161,7 +167,7 @@ def test_a_generated_client_drives_import_upload_stage_act_and_an_error(
     package = _generate(spec, tmp_path / "generated")
     ops = {name: importlib.import_module(f"clare_api.api.{tag}.{name}") for tag, name in (
         ("policies", "import_policy"), ("policies", "get_policy"), ("datasets", "upload_dataset"),
-        ("stages", "create_stage"), ("stages", "get_stage"), ("act", "act"),
+        ("stages", "create_stage"), ("stages", "get_stage"), ("act", "act"), ("policies", "export_version"),
     )}  # fmt: skip
     models = importlib.import_module("clare_api.models")
     types = importlib.import_module("clare_api.types")
@@ -204,9 +210,31 @@ def test_a_generated_client_drives_import_upload_stage_act_and_an_error(
     layers = acted.routing.additional_properties
     assert layers and all(isinstance(layer, models.LayerRouting) for layer in layers.values())
 
+    exported = ops["export_version"].sync(policy="gen", version=1, client=client)
+    assert isinstance(exported, types.File), exported  # a binary body, not None
+    assert exported.payload.read(2) == b"\x1f\x8b"  # the gzip archive itself
+
     missing = ops["get_policy"].sync_detailed(policy="nope", client=client)
     assert missing.status_code == 404
     assert isinstance(missing.parsed, models.ErrorResponse) and missing.parsed.error.code == "unknown_policy"
+
+
+def _codes_422(spec: dict[str, Any], path: str, method: str) -> set[str]:
+    description = spec["paths"][path][method]["responses"]["422"]["description"]
+    return {code for code in BY_CODE if f"`{code}`" in description}
+
+
+def test_every_route_lists_its_own_422_codes(spec: dict[str, Any]) -> None:
+    act = _codes_422(spec, "/v1/policies/{policy}/act", "post")
+    assert {"bad_image", "non_finite", "missing_feature", "malformed_body", "validation_error"} <= act
+    assert "invalid_policy_config" not in act and "schema_mismatch" not in act
+    pretraining = _codes_422(spec, "/v1/pretraining", "post")
+    assert "invalid_policy_config" in pretraining and "schema_mismatch" in pretraining
+    assert not {"bad_image", "non_finite_actions", "missing_feature"} & pretraining
+    assert _codes_422(spec, "/v1/policies/{policy}", "get") == {"validation_error"}
+    assert "idempotency_key_reused" in _codes_422(spec, "/v1/policies/{policy}/stages", "post")
+    described = spec["components"]["schemas"]["ActRequest"]["description"]
+    assert "observation.environment_state" in described and "ignored_features" in described
 
 
 def test_a_body_that_cannot_be_parsed_is_the_documented_400(api: Api, spec: dict[str, Any]) -> None:

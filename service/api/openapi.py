@@ -19,7 +19,7 @@ from fastapi.routing import APIRoute
 from pydantic import BaseModel
 
 from clare_client.protocol import CATALOGUE, codes_for
-from service.schemas.common import ErrorResponse
+from service.schemas.common import CODES_EXTENSION, ErrorResponse
 
 _REF = "#/components/schemas/ErrorResponse"
 _METHODS = ("get", "put", "post", "delete", "patch")
@@ -100,6 +100,7 @@ def document_errors(document: dict[str, Any]) -> None:
 def _document_operation(operation: dict[str, Any]) -> None:
     responses = operation.setdefault("responses", {})
     statuses = {int(status) for status in responses if str(status)[0] in "45"}
+    declared = responses.get("422", {}).get(CODES_EXTENSION) or ["validation_error"]
     # 400 everywhere: a Host outside CLARE_TRUSTED_HOSTS, or a body that cannot be parsed at all.
     statuses.add(400)
     if "requestBody" in operation or operation.get("parameters"):
@@ -108,7 +109,10 @@ def _document_operation(operation: dict[str, Any]) -> None:
         statuses |= {401, 403, 503}  # 503: the key is looked up in a registry that may be down
     statuses.add(500)
     for status in sorted(statuses):
-        codes = ", ".join(f"`{entry.code}` ({entry.meaning})" for entry in codes_for(status))
+        entries = codes_for(status)
+        if status == 422:  # each route lists its own: an act is not refused as a pre-training is
+            entries = [entry for entry in entries if entry.code in declared]
+        codes = ", ".join(f"`{entry.code}` ({entry.meaning})" for entry in entries)
         responses[str(status)] = {
             "description": f"{_REASONS.get(status, 'Error')}. Codes: {codes}.",
             "content": {"application/json": {"schema": {"$ref": _REF}}},

@@ -42,9 +42,18 @@ class ErrorResponse(BaseModel):
     error: ErrorDetail
 
 
-def error_responses(*statuses: int) -> dict[int | str, dict[str, object]]:
-    """OpenAPI ``responses`` entries for the error statuses a route can return."""
-    return {status: {"model": ErrorResponse} for status in statuses}
+# The OpenAPI extension on a route's 422 response that names the codes it can answer with
+# (service.api.openapi reads it); without it a route lists the validation of its parameters alone.
+CODES_EXTENSION = "x-error-codes"
+
+
+def error_responses(*statuses: int, invalid: tuple[str, ...] = ()) -> dict[int | str, dict[str, object]]:
+    """OpenAPI ``responses`` entries for the error statuses a route can return; ``invalid`` names the
+    codes of its 422 beside ``validation_error`` (its body's and parameters' own checks)."""
+    entries: dict[int | str, dict[str, object]] = {status: {"model": ErrorResponse} for status in statuses}
+    if 422 in statuses:
+        entries[422] = {"model": ErrorResponse, CODES_EXTENSION: ["validation_error", *invalid]}
+    return entries
 
 
 # What a route that reads a policy's resource can answer besides its body.

@@ -106,7 +106,26 @@ def _record(svc: Services, result: ActResult) -> None:
     "an ActSocketMetadata, then each msgpack (or JSON text) frame is answered like this POST.",
     responses={
         200: {"content": {MSGPACK: {"schema": _ref(ActResponseMsgpack)}}},
-        **error_responses(401, 403, 404, 413, 415, 422, 503),
+        **error_responses(
+            401,
+            403,
+            404,
+            413,
+            415,
+            422,
+            503,
+            invalid=(
+                "malformed_body",
+                "missing_feature",
+                "unknown_feature",
+                "out_of_range",
+                "bad_dtype",
+                "bad_shape",
+                "bad_image",
+                "non_finite",
+                "non_finite_actions",
+            ),
+        ),
     },
     openapi_extra={
         "requestBody": {

@@ -56,7 +56,16 @@ def _out(dataset: Dataset, duplicate: bool) -> DatasetOut:
     "answered (200) with the existing dataset.",
     responses={
         200: {"model": DatasetOut, "description": "Already uploaded"},
-        **error_responses(401, 403, 404, 409, 413, 415, 422),
+        **error_responses(
+            401,
+            403,
+            404,
+            409,
+            413,
+            415,
+            422,
+            invalid=("idempotency_key_reused", "schema_mismatch", "corrupt_file", "empty", "unsafe_archive"),
+        ),
     },
     openapi_extra=multipart_example("a LeRobot v3 dataset as .tar.gz", file="hammer.tar.gz (binary)"),
 )

@@ -39,7 +39,15 @@ log = logging.getLogger("clare.service.evaluations")
     "the list below as r[n][m]. Each stage's dataset tasks must be Meta-World tasks, by name (`hammer`, "
     "`hammer-v3`) or by instruction (any case, trailing punctuation ignored); the 422 lists the accepted "
     "ones. The policy's features must be a Meta-World observation.",
-    responses=error_responses(401, 403, 404, 409, 422, 503),
+    responses=error_responses(
+        401,
+        403,
+        404,
+        409,
+        422,
+        503,
+        invalid=("idempotency_key_reused", "nothing_learned", "not_simulatable", "unknown_sim_task"),
+    ),
 )
 def create_evaluation(
     principal: Operator,

@@ -157,7 +157,9 @@ def _check_new_name(session: Session, name: str) -> None:
     status_code=status.HTTP_201_CREATED,
     response_model=PolicyOut,
     summary="Create a policy with a new base model",
-    responses=error_responses(401, 403, 409, 422),
+    responses=error_responses(
+        401, 403, 409, 422, invalid=("idempotency_key_reused", "invalid_policy_config")
+    ),
 )
 def create_policy(body: PolicyCreate, session: SessionDep, svc: ServicesDep, principal: Admin) -> Policy:
     _check_new_name(session, body.name)
@@ -181,7 +183,15 @@ def create_policy(body: PolicyCreate, session: SessionDep, svc: ServicesDep, pri
     "(`GET .../versions/{version}/export` of any service: the policy arrives at that version with its "
     "stages, their records and datasets; an empty `description` keeps the exported one). The feature "
     "schema comes from the checkpoint.",
-    responses=error_responses(401, 403, 409, 413, 415, 422),
+    responses=error_responses(
+        401,
+        403,
+        409,
+        413,
+        415,
+        422,
+        invalid=("idempotency_key_reused", "invalid_policy_config", "invalid_checkpoint", "unsafe_archive"),
+    ),
     openapi_extra=multipart_example(
         "a checkpoint written by clare pretrain, wrapped with the small CLARE preset",
         name="arm-1",
@@ -271,7 +281,7 @@ def get_openpi_mapping(_: Viewer, row: PolicyDep) -> OpenpiMappingOut:
     description="The entries are added to the default mapping (observation/<key> -> observation.<key>, "
     "cameras by name, prompt -> the instruction) or replace its entries; every target must be one of "
     "the policy's features. API processes apply it within CLARE_SERVING_REFRESH_S.",
-    responses=error_responses(401, 403, 404, 422),
+    responses=error_responses(401, 403, 404, 422, invalid=("unknown_feature",)),
 )
 def put_openpi_mapping(
     body: OpenpiMappingIn, principal: Operator, row: PolicyDep, session: SessionDep

@@ -82,7 +82,23 @@ def _out(job: Job) -> PretrainingOut:
     "`rgb` uses them), `state_keys` (comma-separated observation.* keys of the state, in order). The "
     "datasets are read and checked now; a worker trains and then creates the policy at version 0, "
     "wrapped with `clare_preset`/`clare_overrides`. Follow it at `GET /v1/pretraining/{job_id}`.",
-    responses=error_responses(401, 403, 409, 413, 415, 422, 503),
+    responses=error_responses(
+        401,
+        403,
+        409,
+        413,
+        415,
+        422,
+        503,
+        invalid=(
+            "idempotency_key_reused",
+            "invalid_policy_config",
+            "schema_mismatch",
+            "corrupt_file",
+            "empty",
+            "unsafe_archive",
+        ),
+    ),
     openapi_extra=multipart_example(
         "a state-only base for a new arm from two datasets",
         name="arm-7",

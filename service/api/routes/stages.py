@@ -80,7 +80,9 @@ def _number_and_create(
     status_code=status.HTTP_202_ACCEPTED,
     response_model=StageOut,
     summary="Learn a dataset as the next stage",
-    responses=error_responses(401, 403, 404, 409, 422, 503),
+    responses=error_responses(
+        401, 403, 404, 409, 422, 503, invalid=("idempotency_key_reused", "invalid_hyperparameters")
+    ),
 )
 def create_stage(
     principal: Operator,
