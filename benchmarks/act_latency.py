@@ -47,6 +47,7 @@ from clare.continual import ClarePolicy  # noqa: E402
 from clare.data import FeatureSchema  # noqa: E402
 from clare_client import msgpack_numpy  # noqa: E402
 from clare_client.keepalive import KeepAlive, KeepAliveTimeout, KeepAliveUnavailable  # noqa: E402
+from service.serving import openpi_codec  # noqa: E402
 
 SCHEMAS = {"state": FeatureSchema(39, 4), "rgb": FeatureSchema(18, 4, {"corner3": (64, 64)})}
 TARGET_OVERHEAD_MS = 2.0
@@ -83,6 +84,9 @@ def observation(schema: FeatureSchema, rng: np.random.Generator) -> dict:
 
 def encode(obs: dict, encoding: str, seed: int = 0) -> tuple[bytes, str]:
     body = {"task": "push the puck past the wall", "seed": seed}
+    if encoding == "openpi":  # what openpi's client sends: flat keys, the instruction as the prompt
+        frame = {"observation/" + key.split(".", 1)[1].removeprefix("images."): v for key, v in obs.items()}
+        return openpi_codec.pack({**frame, "prompt": body["task"], "seed": seed}), "openpi"
     if encoding == "msgpack":
         return msgpack_numpy.packb({**body, "observation": obs}), MSGPACK
     return json.dumps(
@@ -126,7 +130,8 @@ def start_server(data_dir: Path, port: int, threads: int, **settings: str) -> su
 
 class Robot:
     """One client with its own persistent connection: the client's kept-alive HTTP connection
-    (``http``), an httpx.Client (``httpx``), or the act websocket."""
+    (``http``), an httpx.Client (``httpx``), the act websocket, or the openpi websocket (``openpi``, as
+    openpi's client connects: an Api-Key header, openpi's msgpack-numpy)."""
 
     def __init__(self, base: str, policy: str, key: str, transport: str) -> None:
         self.transport = transport
@@ -137,11 +142,19 @@ class Robot:
         self.lean: KeepAlive | None = None
         self.socket: ClientConnection | None = None
         self._stack = contextlib.ExitStack()
+        self.openpi = transport == "openpi"
         if transport == "websocket":
             self.socket = self._stack.enter_context(
                 connect("ws" + self.url[len("http") :] + "/ws", additional_headers=auth, max_size=None)
             )
             self.metadata = msgpack_numpy.unpackb(self.socket.recv())
+        elif self.openpi:
+            url = "ws" + base[len("http") :] + f"/v1/policies/{policy}/openpi"
+            headers = {"Authorization": f"Api-Key {key}"}
+            self.socket = self._stack.enter_context(
+                connect(url, additional_headers=headers, max_size=None, compression=None)
+            )
+            self.metadata = openpi_codec.unpack(self.socket.recv())
         elif transport == "httpx":
             self.http = httpx.Client(headers=auth, timeout=120)
         else:
@@ -151,7 +164,10 @@ class Robot:
         """One round trip; raises on any error answer."""
         if self.socket is not None:
             self.socket.send(body)
-            reply = msgpack_numpy.unpackb(self.socket.recv())
+            answer = self.socket.recv()
+            if isinstance(answer, str):  # the openpi socket's error frame
+                raise RuntimeError(answer)
+            reply = openpi_codec.unpack(answer) if self.openpi else msgpack_numpy.unpackb(answer)
             if "error" in reply:
                 raise RuntimeError(reply["error"])
             return reply
@@ -270,14 +286,22 @@ def concurrent(
 
 
 def paired(
-    model: ClarePolicy, batch: dict, base: str, policy: str, key: str, body: bytes, requests: int
+    model: ClarePolicy,
+    batch: dict,
+    base: str,
+    policy: str,
+    key: str,
+    body: bytes,
+    requests: int,
+    openpi_frame: bytes,
 ) -> dict[str, list[float]]:
-    """One client: each remote call (HTTP msgpack, the same through httpx, then the websocket) comes
-    right after an in-process call on the same observation, so load from other processes, and waking
-    the server after the client computed, hit each pair alike. Returns the latencies and the server's
-    own timing."""
+    """One client: each remote call (HTTP msgpack, the same through httpx, the websocket, then the
+    openpi websocket) comes right after an in-process call on the same observation, so load from other
+    processes, and waking the server after the client computed, hit each pair alike. Returns the
+    latencies and the server's own timing."""
     http, ws = Robot(base, policy, key, "http"), Robot(base, policy, key, "websocket")
     via_httpx = Robot(base, policy, key, "httpx")
+    openpi = Robot(base, policy, key, "openpi")
     times: dict[str, list[float]] = {
         key: []
         for key in (
@@ -287,6 +311,8 @@ def paired(
             "httpx",
             "local_ws",
             "websocket",
+            "local_openpi",
+            "openpi",
             "server_total",
             "server_inf",
             "server_decode",
@@ -304,6 +330,7 @@ def paired(
             http.act(body, MSGPACK)
             via_httpx.act(body, MSGPACK)
             ws.act(body, MSGPACK)
+            openpi.act(openpi_frame, "openpi")
         for _ in tqdm(range(requests), desc=f"{policy} paired", leave=False):
             times["local"].append(local())
             start = time.perf_counter()
@@ -320,9 +347,14 @@ def paired(
             start = time.perf_counter()
             ws.act(body, MSGPACK)
             times["websocket"].append(time.perf_counter() - start)
+            times["local_openpi"].append(local())
+            start = time.perf_counter()
+            openpi.act(openpi_frame, "openpi")
+            times["openpi"].append(time.perf_counter() - start)
     http.close()
     via_httpx.close()
     ws.close()
+    openpi.close()
     return times
 
 
@@ -454,12 +486,16 @@ def main() -> int:
                     results[f"{preset}: in-process batch of {size}"] = Run(
                         latencies, sum(latencies) / size, 0, [size]
                     ).row()
-                times = paired(model, batch, bases["batched"], policy, robot, body, args.requests)
+                openpi_frame, _ = encode(obs, "openpi")
+                times = paired(
+                    model, batch, bases["batched"], policy, robot, body, args.requests, openpi_frame
+                )
                 results[f"{preset}: in-process predict_with_routing"] = Run(
                     times["local"], sum(times["local"]), 0, [1]
                 ).row()
                 http_overhead = float(np.median(np.subtract(times["http"], times["local"])) * 1e3)
                 ws_overhead = float(np.median(np.subtract(times["websocket"], times["local_ws"])) * 1e3)
+                openpi_overhead = float(np.median(np.subtract(times["openpi"], times["local_openpi"])) * 1e3)
                 httpx_overhead = float(np.median(np.subtract(times["httpx"], times["local_httpx"])) * 1e3)
                 in_server = p50_ms(np.subtract(times["server_total"], times["server_inf"]).tolist())
                 # decode_ms runs from the route's first line: the body, the thread hop and decoding
@@ -497,7 +533,7 @@ def main() -> int:
                     preset,
                     runs,
                     counts,
-                    (http_overhead, httpx_overhead, ws_overhead),
+                    (http_overhead, httpx_overhead, ws_overhead, openpi_overhead),
                     (in_server, to_model, after_model),
                     args.obs,
                 )
@@ -506,6 +542,7 @@ def main() -> int:
                     "http_msgpack_p50_ms": http_overhead,
                     "httpx_msgpack_p50_ms": httpx_overhead,
                     "websocket_p50_ms": ws_overhead,
+                    "openpi_websocket_p50_ms": openpi_overhead,
                     "in_server_p50_ms": in_server,
                     "in_server_before_model_p50_ms": to_model,
                     "in_server_after_model_p50_ms": after_model,
@@ -540,7 +577,7 @@ def summarise(
     preset: str,
     runs: dict[tuple[str, str, int], list[Run]],
     counts: list[int],
-    overheads: tuple[float, float, float],
+    overheads: tuple[float, float, float, float],
     in_server: tuple[float, float, float],
     obs: str,
 ) -> list[str]:
@@ -575,7 +612,7 @@ def summarise(
                     f"{preset}: {what}, {clients} clients vs 1: p50 {p50:.2f}x, throughput {throughput:.2f}x "
                     f"({spread})"
                 )
-    http_overhead, httpx_overhead, ws_overhead = overheads
+    http_overhead, httpx_overhead, ws_overhead, openpi_overhead = overheads
     in_server_ms, before_model, after_model = in_server
     met = http_overhead < TARGET_OVERHEAD_MS
     lines.append(
@@ -583,7 +620,7 @@ def summarise(
         "1 client): "
         f"HTTP msgpack {http_overhead:.2f} ms ({'MET' if met else 'MISSED'} < {TARGET_OVERHEAD_MS} ms for "
         f"{obs} observations on a quiet machine), the same POSTs through httpx {httpx_overhead:.2f} ms, "
-        f"websocket {ws_overhead:.2f} ms; inside the server "
+        f"websocket {ws_overhead:.2f} ms, openpi websocket {openpi_overhead:.2f} ms; inside the server "
         f"(total_ms - inference_ms) {in_server_ms:.2f} ms: {before_model:.2f} ms from the route's first "
         f"line to the model (the body, the thread hop, decoding), {after_model:.2f} ms after it"
     )
