@@ -327,8 +327,8 @@ ACT_JSON = [
     Case("json-empty-task", _json({"observation": _obs(), "task": ""}), 422, "validation_error"),
     Case("json-task-too-long", _json({"observation": _obs(), "task": "x" * 5000}), 422, "validation_error"),
     Case(
-        "json-unknown-feature",
-        _json({"observation": {**_obs(), "observation.x": [1]}, "task": "t"}),
+        "json-unknown-feature-strict",
+        _json({"observation": {**_obs(), "observation.x": [1]}, "task": "t", "strict": True}),
         422,
         "unknown_feature",
     ),
