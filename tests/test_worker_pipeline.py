@@ -338,6 +338,44 @@ def test_evaluation_jobs_store_success_rates_of_every_learned_task(api: Api, tmp
     assert response.status_code == 404 and response.json()["error"]["code"] == "unknown_version"
 
 
+def test_a_service_evaluation_plays_the_episodes_the_benchmark_plays(
+    api: Api, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Issue 24: the worker steps 16 simulators at once and the benchmark 64, and with one noise draw
+    per batch the same model and seed gave other episodes. Paired evaluation seeds every episode and
+    chunk on its own, so the two play the same episodes."""
+    from clare.data import FeatureSchema
+    from clare.sim import rollout
+    from service.registry.versions import VersionLoader
+    from worker.evaluation import run_evaluation_job
+
+    meta = FeatureSchema(state_dim=39, action_dim=4)
+    api.create_policy("sawyer", meta)
+    submit_stage(api, "sawyer", upload_task(api, "sawyer", "reach-v3", 0, tmp_path / "reach", meta))
+    run_stage_job(1, api.settings, store=api.store)
+    played: list[dict] = []
+    evaluate = rollout.Evaluator.evaluate
+
+    def recording(self, *args, **kwargs):  # type: ignore[no-untyped-def]
+        played.append(evaluate(self, *args, **kwargs))
+        return played[-1]
+
+    monkeypatch.setattr(rollout.Evaluator, "evaluate", recording)
+    body = {"rollouts": 20, "max_steps": 16, "seed": 3}
+    job = api.request("POST", "/v1/policies/sawyer/evaluations", role="operator", json=body).json()
+    assert run_evaluation_job(job["job_id"], api.settings, store=api.store) is not None
+    with session_scope(api.settings.database_url) as session:
+        policy_id = session.scalars(select(Policy.id)).one()
+    model = VersionLoader(session_factory(api.settings.database_url), api.store, tmp_path / "cache").load(
+        policy_id, 1
+    )
+    with rollout.Evaluator("state", max_envs=64, max_steps=16) as bench:
+        benchmark = evaluate(bench, rollout.PolicyChunks(model), ["reach"], 20, progress=False, seed=3)
+    episodes = [(e.seed, e.success, e.steps, e.episode_return) for e in played[-1]["reach"].episodes]
+    assert episodes == [(e.seed, e.success, e.steps, e.episode_return) for e in benchmark["reach"].episodes]
+    assert len({e[3] for e in episodes}) == 20  # twenty different episodes
+
+
 def test_evaluations_reject_tasks_and_policies_the_simulator_does_not_have(api: Api, tmp_path: Path) -> None:
     api.create_policy("arm")  # a 4-dimensional state: not a Meta-World observation
     (stage_id,) = _teach(api, tmp_path, ["task 0"])
