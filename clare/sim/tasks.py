@@ -216,15 +216,18 @@ TWIN_PAIRS: tuple[tuple[str, str], ...] = (
 )
 TWIN_TASKS: frozenset[str] = frozenset(name for pair in TWIN_PAIRS for name in pair)
 
-# The twin pairs whose goal follows from the scene, so they stay solvable with the goal hidden: the
-# candidates the per-task reference was run on before the twins sequence was fixed.
-TWINS_CANDIDATES: tuple[str, ...] = (
-    "faucet-open",
-    "faucet-close",
-    "window-open",
-    "window-close",
+# The twins sequence (issue 24): the five twin pairs whose goal follows from the scene, so they stay
+# solvable with the goal hidden (their scripted experts never read the goal), each pair's members
+# adjacent, the one that undoes the other second. All five are kept rather than picking the pairs a
+# per-task reference solves best: the per-task reference is one of the benchmark's rows, so a pair the
+# policy cannot learn shows there as a low ceiling instead of being chosen away.
+TWINS: tuple[str, ...] = (
     "drawer-open",
     "drawer-close",
+    "window-open",
+    "window-close",
+    "faucet-open",
+    "faucet-close",
     "door-lock",
     "door-unlock",
     "handle-press",
@@ -239,7 +242,7 @@ SEQUENCES: dict[str, tuple[str, ...]] = {
     "cw10": CW10,
     "pretrain": PRETRAIN,
     "pretrain-all": PRETRAIN_ALL,
-    "twins-candidates": TWINS_CANDIDATES,
+    "twins": TWINS,
     "pretrain-twins": PRETRAIN_TWINS,
 }
 

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# One run of the twins benchmark (issue 24): the twins sequence (clare.sim.tasks.TWINS, same-scene pairs
+# One run of the twins benchmark (issue 24): the twins sequence (clare.sim.tasks.TWINS, five same-scene pairs
 # whose actions conflict) with the goal hidden, on the twins base (docs/results/twins/base, pre-trained
 # on tasks outside every twin pair), STEPS optimisation steps a stage for every method, 50 rollouts per
 # task and stage, episodes capped at 300 steps, paired evaluation.

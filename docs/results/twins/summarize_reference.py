@@ -1,8 +1,9 @@
-"""Summarise the twins check (check/run.sh a and b): per candidate task, the per-task reference's
-success with the goal hidden and its loss curve, and draw the curves into loss_curves.png.
+"""Summarise the per-task reference on the twins sequence: per task, its success with the goal hidden,
+its zero-shot success and its loss curve (how much the loss still fell over the last 500 steps, which
+is how the number of steps per stage was checked), and draw the curves into loss_curves.png.
 
-.venv/bin/python docs/results/twins/check/summarize.py docs/results/twins/check/per_task_ref_a_seed0.json \
-    docs/results/twins/check/per_task_ref_b_seed0.json > docs/results/twins/check/summary.json
+.venv/bin/python docs/results/twins/summarize_reference.py docs/results/twins/per_task_ref_seed0.json \
+    > docs/results/twins/reference_summary.json
 """
 
 from __future__ import annotations
