@@ -214,7 +214,11 @@ def test_the_index_lists_every_policy_with_its_state(taught: Api) -> None:  # no
     names = re.findall(r'<tr class="policy-row" data-policy="([^"]+)">', html)
     assert names == sorted(names) and {"arm", "idle"} <= set(names)
     arm = html.split('data-policy="arm"')[1].split("</tr>")[0]
-    assert "stage 3 queued" in arm and "2 / 3" in arm and f'<td class="num">{ACT_CALLS}</td>' in arm
+    assert (
+        "stage 3 queued" in arm
+        and "2 / 3" in arm
+        and f'<td class="num" data-field="calls">{ACT_CALLS}</td>' in arm
+    )
     auc = compute([[SUCCESS[(1, 1)], SUCCESS[(1, 2)]], [None, SUCCESS[(2, 2)]]]).auc
     assert f'data-field="auc">{auc * 100:.1f}% <span class="muted small">(1..2)' in arm
     assert '<meta http-equiv="refresh" content="10">' in html  # a stage is pending: the list follows it

@@ -130,7 +130,7 @@ def _train_and_record(
             Progress("done", trainer.step, trainer.step, loss, 0.0),
             policy_id=policy.id,
         )
-        audit.record(session, "worker", "policy.create", plan.name, pretraining=job_id)
+        audit.record(session, "worker", "policy.create", plan.name, origin="pretraining", pretraining=job_id)
         session.commit()
     log.info("%s created policy %s", monitor.what, plan.name)
     return plan.name

@@ -164,8 +164,9 @@ def parameters(stages: Sequence[StageView]) -> Markup:
 
 
 def links(layers: Sequence[str], adapters: Sequence[AdapterView], links: Sequence[LinkView]) -> Markup:
-    """Per layer, each stage's discriminator D(stage) with a line to the adapter A(index) it routes to;
-    an adapter sits under the stage that added it, auxiliary links are dashed."""
+    """Per layer, each stage's discriminator D(index) with a line to the adapter A(index) it routes to
+    (both counted from 0, as the API counts them); an adapter sits under the stage that added it,
+    auxiliary links are dashed."""
     if not links:
         return Markup("")
     stages = max(link.stage for link in links)
@@ -202,8 +203,9 @@ def links(layers: Sequence[str], adapters: Sequence[AdapterView], links: Sequenc
                 f'<line x1="{dx}" y1="{d_y + 9}" x2="{ax}" y2="{a_y - 10}" stroke="#666"{dash}/>'
                 f'<circle cx="{dx}" cy="{d_y}" r="10" fill="{"#fff" if link.auxiliary else "#5ec962"}" '
                 f'stroke="#2a7a3a"/>'
-                f'<text x="{dx}" y="{d_y + 4}" text-anchor="middle" font-size="10">D{link.stage}</text>'
-                f"<title>discriminator of stage {link.stage} → adapter {link.adapter}"
+                f'<text x="{dx}" y="{d_y + 4}" text-anchor="middle" font-size="10">'
+                f"D{link.discriminator}</text>"
+                f"<title>discriminator {link.discriminator} (stage {link.stage}) → adapter {link.adapter}"
                 f"{' (auxiliary)' if link.auxiliary else ''}; error mean {link.running_mean:.4g}, "
                 f"std {link.running_std:.4g}"
                 + ("" if link.effective_std is None else f", effective std {link.effective_std:.4g}")
@@ -222,23 +224,50 @@ def links(layers: Sequence[str], adapters: Sequence[AdapterView], links: Sequenc
     return Markup("".join(parts))
 
 
-def sparkline(values: Sequence[float | None], label: str, unit: str, element_id: str) -> Markup:
-    """A small line of recent values, oldest on the left, with the newest value written beside it."""
+def sparkline(
+    values: Sequence[float | None],
+    label: str,
+    unit: str,
+    element_id: str,
+    *,
+    scale: tuple[float, float] | None = None,
+    threshold: float | None = None,
+    threshold_label: str = "threshold",
+) -> Markup:
+    """A small line of recent values, oldest on the left. ``scale`` fixes the vertical range (else the
+    values' own); ``threshold`` draws a dashed line there, labelled, and values from it on are marked."""
     points = [(i, v) for i, v in enumerate(values) if v is not None]
     if not points:
         return Markup("")
     width, height, pad = 300, 48, 4
     low, high = min(v for _, v in points), max(v for _, v in points)
-    span = (high - low) or 1.0
+    bottom, top = scale if scale is not None else (low, high)
+    span = (top - bottom) or 1.0
     scale_x = (width - 2 * pad) / max(len(values) - 1, 1)
-    coords = " ".join(
-        f"{pad + i * scale_x:.1f},{pad + (height - 2 * pad) * (1 - (v - low) / span):.1f}" for i, v in points
-    )
-    return Markup(
+
+    def y(value: float) -> float:
+        return pad + (height - 2 * pad) * (1 - (min(max(value, bottom), top) - bottom) / span)
+
+    coords = " ".join(f"{pad + i * scale_x:.1f},{y(v):.1f}" for i, v in points)
+    parts = [
         f'<svg id="{element_id}" class="spark" xmlns="http://www.w3.org/2000/svg" role="img" '
         f'viewBox="0 0 {width} {height}" width="{width}" height="{height}" '
         f'aria-label="{escape(label)} of the recent act calls, oldest first">'
         f'<rect width="{width}" height="{height}" fill="#fafafa"/>'
-        f'<polyline points="{coords}" fill="none" stroke="#3b528b" stroke-width="1.5"/>'
-        f"<title>{escape(label)}: {low:.3g} to {high:.3g} {escape(unit)}</title></svg>"
-    )
+    ]
+    if threshold is not None:
+        parts.append(
+            f'<line class="threshold" data-threshold="{threshold:g}" x1="0" y1="{y(threshold):.1f}" '
+            f'x2="{width}" y2="{y(threshold):.1f}" stroke="#a52521" stroke-dasharray="4 3"/>'
+            f'<text x="{width - 2}" y="{y(threshold) - 2:.1f}" text-anchor="end" font-size="9" '
+            f'fill="#a52521" {FONT}>{escape(threshold_label)} {threshold:g}</text>'
+        )
+    parts.append(f'<polyline points="{coords}" fill="none" stroke="#3b528b" stroke-width="1.5"/>')
+    if threshold is not None:
+        parts.extend(
+            f'<circle class="flagged" cx="{pad + i * scale_x:.1f}" cy="{y(v):.1f}" r="2.5" fill="#a52521"/>'
+            for i, v in points
+            if v >= threshold
+        )
+    parts.append(f"<title>{escape(label)}: {low:.3g} to {high:.3g} {escape(unit)}</title></svg>")
+    return Markup("".join(parts))

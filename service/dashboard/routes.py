@@ -10,6 +10,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 from starlette.responses import RedirectResponse, Response
 
+from clare.continual.routing import NOVELTY_THRESHOLD
 from clare_client.protocol import PENDING, Role
 from service.api.deps import Services
 from service.core.security import allows
@@ -38,6 +39,9 @@ def _summary_json(summary: TrafficSummary) -> dict[str, Any]:
         "latency_p50_ms": summary.latency_p50_ms,
         "latency_p95_ms": summary.latency_p95_ms,
         "novelty_mean": summary.novelty_mean,
+        "total": summary.total,
+        "novel_count": summary.novel_count,
+        "scored_count": summary.scored_count,
     }
 
 
@@ -46,15 +50,17 @@ async def index(request: Request) -> Response:
     principal = await access.check(request, _login_page(request), _login_page(request))
     svc: Services = request.app.state.services
 
-    def load() -> list[view.PolicySummary]:
+    def load() -> tuple[list[view.PolicySummary], list[view.PretrainingView]]:
         with svc.session_factory() as session:
-            return view.policy_summaries(session)
+            return view.policy_summaries(session), view.pretraining_jobs(session)
 
-    policies = await run_in_threadpool(load)
+    policies, pretraining = await run_in_threadpool(load)
     return render.page(
         "index.html",
         policies=policies,
-        calls={p.name: len(svc.traffic.recent(p.name)) for p in policies},
+        pretraining=pretraining,
+        calls={p.name: svc.traffic.total(p.name) for p in policies},
+        kept=svc.traffic.capacity,
         principal=principal,
         auth=svc.auth_enabled,
     )
@@ -83,6 +89,7 @@ async def policy(request: Request, name: str) -> Response:
         metrics_stages=scored[1] if scored else 0,
         traffic=summary,
         recent=summary.calls[:RECENT_CALLS],
+        threshold=NOVELTY_THRESHOLD,
         principal=principal,
         auth=svc.auth_enabled,
         can_operate=allows(principal.role, Role.operator),

@@ -10,11 +10,17 @@ from typing import Any
 
 from sqlalchemy.orm import Session
 
-from clare_client.protocol import PENDING, StageStatus
+from clare_client.protocol import PENDING, JobStatus, StageStatus
 from service.dashboard.continual_metrics import ContinualMetrics, continual_metrics
-from service.registry import evaluations, modules, policies, stages
-from service.registry.models import Dataset, Policy, Stage
+from service.jobs.pretraining import PretrainingPlan
+from service.registry import audit, evaluations, jobs, modules, policies, stages
+from service.registry.jobs import JobKind
+from service.registry.models import Dataset, Job, Policy, Stage
 from service.registry.transitions import Progress
+
+
+def _fraction(step: int, total: int) -> float:
+    return min(max(step / total, 0.0), 1.0) if total > 0 else 0.0
 
 
 def as_utc(value: datetime | None) -> datetime | None:
@@ -22,6 +28,14 @@ def as_utc(value: datetime | None) -> datetime | None:
     if value is None:
         return None
     return value.replace(tzinfo=UTC) if value.tzinfo is None else value.astimezone(UTC)
+
+
+@dataclass(frozen=True)
+class WarningView:
+    """One of a stage record's warnings (clare.continual.record.StageWarning)."""
+
+    kind: str
+    message: str
 
 
 @dataclass(frozen=True)
@@ -44,13 +58,14 @@ class StageView:
     discriminator_parameters: int | None
     error: str | None
     phases_s: dict[str, float] = field(default_factory=dict)  # seconds per phase of a finished stage
+    warnings: list[WarningView] = field(default_factory=list)  # the record's stage_warnings
 
     @property
     def fraction(self) -> float:
         """How far the current phase is, 0..1 (1 once ready)."""
         if self.status == StageStatus.READY:
             return 1.0
-        return min(max(self.step / self.total, 0.0), 1.0) if self.total > 0 else 0.0
+        return _fraction(self.step, self.total)
 
     def duration_s(self, now: datetime) -> float | None:
         """Training time: finished - started, or so far while running."""
@@ -113,6 +128,12 @@ class LinkView:
     running_std: float
     effective_std: float | None = None
 
+    @property
+    def discriminator(self) -> int:
+        """Its index among the layer's discriminators, counted from 0 as the API's routing and stage
+        records count them: stage n adds discriminator n - 1."""
+        return self.stage - 1
+
 
 @dataclass(frozen=True)
 class SuccessMatrix:
@@ -151,6 +172,27 @@ class PolicySummary:
 
 
 @dataclass(frozen=True)
+class PretrainingView:
+    """A pre-training job that has not finished: the base policy it will create, and how far it is."""
+
+    job_id: int
+    policy: str
+    status: str
+    phase: str
+    step: int
+    total: int
+    loss: float | None
+    eta_s: float | None
+    preset: str
+    datasets: list[str]
+    created_at: datetime
+
+    @property
+    def fraction(self) -> float:
+        return _fraction(self.step, self.total)
+
+
+@dataclass(frozen=True)
 class PolicyPage:
     name: str
     description: str
@@ -159,6 +201,7 @@ class PolicyPage:
     gamma: float | None
     feature_schema: dict[str, Any]
     created_at: datetime
+    origin: str  # where its base (version 0) came from, in words
     stages: list[StageView]
     matrix: SuccessMatrix
     decisions: list[StageDecisions]
@@ -169,6 +212,14 @@ class PolicyPage:
     @property
     def pending(self) -> bool:
         return any(stage.status in PENDING for stage in self.stages)
+
+    @property
+    def state_keys(self) -> list[tuple[str, int]]:
+        """The observation.* keys the state is read from, in order, with their sizes."""
+        keys = self.feature_schema.get("state_keys") or []
+        if keys:
+            return [(str(name), int(dim)) for name, dim in keys]
+        return [("observation.state", int(self.feature_schema.get("state_dim") or 0))]
 
 
 def _stage_view(stage: Stage, dataset: Dataset) -> StageView:
@@ -202,6 +253,10 @@ def _stage_view(stage: Stage, dataset: Dataset) -> StageView:
             for name, value in (stage.timings or {}).items()
             if name != "attempt" and isinstance(value, int | float)
         },
+        warnings=[
+            WarningView(kind=str(w.get("kind", "")), message=str(w.get("message", "")))
+            for w in record.get("warnings", [])
+        ],
     )
 
 
@@ -237,6 +292,54 @@ def policy_summaries(session: Session) -> list[PolicySummary]:
             )
         )
     return summaries
+
+
+def pretraining_jobs(session: Session) -> list[PretrainingView]:
+    """The pre-training jobs queued or running, oldest first (a finished one is a policy)."""
+    return [_pretraining_view(job) for job in jobs.unfinished(session, JobKind.PRETRAINING)]
+
+
+def _pretraining_view(job: Job) -> PretrainingView:
+    plan = PretrainingPlan.from_dict(job.params["plan"])
+    progress = Progress.from_dict(job.progress, job.status)
+    return PretrainingView(
+        job_id=job.id,
+        policy=plan.name,
+        status=job.status,
+        phase=progress.phase,
+        step=progress.step,
+        total=progress.total,
+        loss=progress.loss,
+        eta_s=progress.eta_s,
+        preset=plan.preset,
+        datasets=[str(d.get("filename", "")) for d in job.params.get("datasets", [])],
+        created_at=as_utc(job.created_at) or datetime.now(UTC),
+    )
+
+
+def policy_origin(session: Session, name: str) -> str:
+    """Where the policy's base came from, from the audit entry that recorded its creation."""
+    entry = audit.creation(session, name)
+    if entry is None:
+        return "not recorded"
+    details = entry.details or {}
+    origin = details.get("origin")
+    if entry.action == "policy.import_export" or origin == "export":
+        source = f" {details['filename']}" if details.get("filename") else ""
+        return f"imported from the export archive{source} (at version {details.get('version', '?')})"
+    if origin == "pretraining" or "pretraining" in details:
+        job = jobs.get(session, int(details["pretraining"]), JobKind.PRETRAINING)
+        if job is None or job.status != JobStatus.DONE:
+            return f"pre-trained by job {details['pretraining']}"
+        plan = PretrainingPlan.from_dict(job.params["plan"])
+        files = ", ".join(str(d.get("filename", "")) for d in job.params.get("datasets", []))
+        return f"pre-trained by job {job.id} ({plan.preset} preset, {plan.steps} steps) from {files}"
+    if origin == "checkpoint":
+        return f"imported from the checkpoint {details.get('filename', '')}".rstrip()
+    if origin == "new":
+        preset, seed = details.get("preset", ""), details.get("seed", 0)
+        return f"a freshly initialised {preset} base (seed {seed}), not pre-trained"
+    return "created or imported before origins were recorded"
 
 
 def _evaluated(cells: dict[tuple[int, int], tuple[float, int]]) -> SuccessMatrix:
@@ -313,6 +416,7 @@ def policy_page(session: Session, policy: Policy) -> PolicyPage:
         preset=str((config.get("policy") or {}).get("preset_name", "")),
         gamma=float(g) if isinstance(g := (config.get("clare") or {}).get("gamma"), int | float) else None,
         created_at=as_utc(policy.created_at) or datetime.now(UTC),
+        origin=policy_origin(session, policy.name),
         stages=views,
         matrix=_matrix(session, policy.id, views),
         decisions=decisions,

@@ -5,9 +5,12 @@ from __future__ import annotations
 
 from typing import Any
 
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service.registry.models import AuditEntry
+
+CREATING = ("policy.create", "policy.import_export")  # the actions that make a policy
 
 
 def record(
@@ -17,3 +20,15 @@ def record(
     session.add(
         AuditEntry(actor_key_id=actor_key_id, actor=actor, action=action, target=target, details=details)
     )
+
+
+def creation(session: Session, target: str) -> AuditEntry | None:
+    """The entry that recorded how the policy named ``target`` came to be (created, imported or
+    pre-trained); None when none was recorded. Policies are never deleted, so a name has one."""
+    statement = (
+        select(AuditEntry)
+        .where(AuditEntry.target == target, AuditEntry.action.in_(CREATING))
+        .order_by(AuditEntry.id)
+        .limit(1)
+    )
+    return session.scalars(statement).first()

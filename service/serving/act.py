@@ -62,6 +62,7 @@ class ActResult:
             inference_ms=self.timing.inference_ms,
             novelty=self.prediction.novelty,
             adapters=self.adapters(),
+            novel=self.novelty()["novel"],
         )
 
 

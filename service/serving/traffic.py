@@ -24,17 +24,25 @@ class ActCall:
     inference_ms: float
     novelty: float | None
     adapters: dict[str, int | None]  # per expandable layer: the adapter that ran (None: none did)
+    novel: bool | None = None  # novelty >= the threshold (None: a base model, no score)
 
 
 @dataclass(frozen=True)
 class TrafficSummary:
-    """What the dashboard shows of a policy's recent calls (newest first)."""
+    """What the dashboard shows of a policy's recent calls (newest first).
+
+    ``count`` is how many calls are kept (at most ``capacity``); ``total`` how many this process has
+    answered since it started. The statistics are over the kept calls."""
 
     calls: list[ActCall]
     count: int
     latency_p50_ms: float | None
     latency_p95_ms: float | None
     novelty_mean: float | None
+    total: int = 0
+    capacity: int = 0
+    novel_count: int = 0  # kept calls flagged novel
+    scored_count: int = 0  # kept calls that had a novelty score (a base model has none)
     # layer -> adapter index (None: no adapter) -> how many of the recent calls it answered
     adapter_use: dict[str, dict[int | None, int]] = field(default_factory=dict)
 
@@ -52,6 +60,7 @@ class ActTraffic:
             raise ValueError(f"capacity must be at least 1, got {capacity}")
         self.capacity = capacity
         self._calls: dict[str, deque[ActCall]] = {}
+        self._totals: Counter[str] = Counter()
         self._lock = threading.Lock()
 
     def record(self, policy: str, call: ActCall) -> None:
@@ -61,6 +70,12 @@ class ActTraffic:
             if calls is None:
                 calls = self._calls[policy] = deque(maxlen=self.capacity)
             calls.append(call)
+            self._totals[policy] += 1
+
+    def total(self, policy: str) -> int:
+        """How many act calls of ``policy`` this process answered since it started (kept or not)."""
+        with self._lock:
+            return self._totals[policy]
 
     def recent(self, policy: str, limit: int | None = None) -> list[ActCall]:
         """Newest first."""
@@ -70,7 +85,10 @@ class ActTraffic:
         return calls if limit is None else calls[:limit]
 
     def summary(self, policy: str) -> TrafficSummary:
-        calls = self.recent(policy)
+        with self._lock:
+            calls = list(self._calls.get(policy, ()))
+            total = self._totals[policy]
+        calls.reverse()
         latencies = sorted(c.total_ms for c in calls)
         novelties = [c.novelty for c in calls if c.novelty is not None]
         use: dict[str, Counter[int | None]] = {}
@@ -83,6 +101,10 @@ class ActTraffic:
             latency_p50_ms=_percentile(latencies, 0.5) if latencies else None,
             latency_p95_ms=_percentile(latencies, 0.95) if latencies else None,
             novelty_mean=statistics.fmean(novelties) if novelties else None,
+            total=total,
+            capacity=self.capacity,
+            novel_count=sum(1 for c in calls if c.novel),
+            scored_count=len(novelties),
             adapter_use={
                 layer: dict(sorted(counts.items(), key=lambda kv: (kv[0] is None, kv[0] or 0)))
                 for layer, counts in use.items()

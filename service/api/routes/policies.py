@@ -112,26 +112,42 @@ def _record(
     description: str,
     base_dir: Path,
     model: ClarePolicy,
+    **origin: Any,
 ) -> Policy:
-    """Store the checkpoint, then record the policy and its audit entry in one transaction."""
+    """Store the checkpoint, then record the policy and its audit entry in one transaction; ``origin``
+    (where the base came from) goes into the entry, which the dashboard shows."""
     base_key = put_directory(svc.store, base_dir)
     try:
         policy = policies.create(session, name, description, model, base_key)
     except PolicyExists as error:
         session.rollback()
         raise ApiError(409, "policy_exists", str(error)) from error
-    audit(session, principal, "policy.create", name, base_artifact=base_key)
+    audit(session, principal, "policy.create", name, base_artifact=base_key, **origin)
     session.commit()
     return policy
 
 
 def _record_export(
-    session: Session, svc: Services, principal: Principal, name: str, description: str | None, root: Path
+    session: Session,
+    svc: Services,
+    principal: Principal,
+    name: str,
+    description: str | None,
+    root: Path,
+    filename: str,
 ) -> Policy:
     """An export archive's policy, stages, datasets and modules, recorded in one transaction."""
     try:
         policy = import_export(session, svc.store, root, name, description)
-        audit(session, principal, "policy.import_export", name, version=policy.current_version)
+        audit(
+            session,
+            principal,
+            "policy.import_export",
+            name,
+            version=policy.current_version,
+            origin="export",
+            filename=filename,
+        )
         session.commit()
     except ExportError as error:
         session.rollback()
@@ -167,7 +183,18 @@ def create_policy(body: PolicyCreate, session: SessionDep, svc: ServicesDep, pri
     scratch = Path(tempfile.mkdtemp(prefix="policy-", dir=svc.settings.scratch_dir))
     try:
         save_base(model, scratch / "base")
-        return _record(session, svc, principal, body.name, body.description, scratch / "base", model)
+        return _record(
+            session,
+            svc,
+            principal,
+            body.name,
+            body.description,
+            scratch / "base",
+            model,
+            origin="new",
+            preset=body.preset,
+            seed=body.seed,
+        )
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
 
@@ -226,9 +253,19 @@ def import_policy(
         check_uploaded_configs(extracted)
         exported = export_root(extracted)
         if exported is not None:
-            return _record_export(session, svc, principal, name, description or None, exported)
+            return _record_export(session, svc, principal, name, description or None, exported, filename)
         model = _import_base(_checkpoint_root(extracted), scratch / "base", clare_preset, overrides)
-        return _record(session, svc, principal, name, description, scratch / "base", model)
+        return _record(
+            session,
+            svc,
+            principal,
+            name,
+            description,
+            scratch / "base",
+            model,
+            origin="checkpoint",
+            filename=filename,
+        )
 
     try:
         received = receive(file, scratch)
