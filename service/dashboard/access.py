@@ -1,8 +1,10 @@
 """Who may read the dashboard: a viewer (or any role that grants viewing) with a key a person can use
 from a browser.
 
-A browser cannot send ``Authorization`` headers from a link, so a key is accepted once as ``?key=``
-(then removed from the address bar by a redirect) or through the login form; either opens a
+A browser cannot send ``Authorization`` headers from a link, so a key is accepted through the login
+form (a POST, the documented way) or once as ``?key=`` (then removed from the address bar by a
+redirect, but by then written into the browser's history; the access log masks it,
+service.core.redaction); either opens a
 server-side session (service.dashboard.sessions) whose random token, never the key, is the HttpOnly
 cookie. Scripts may still send the bearer header. In dev-no-auth mode the dashboard is open."""
 
