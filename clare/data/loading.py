@@ -148,27 +148,20 @@ def check_schema(found: FeatureSchema, expected: FeatureSchema) -> None:
     """Raise DatasetError("schema_mismatch") naming the first feature where the dataset (``found``)
     differs from the policy (``expected``), and what to change. Cameras the dataset has beyond the
     policy's are not a mismatch: readers skip them and list them as ignored."""
-    found_keys, expected_keys = dict(found.state_keys), dict(expected.state_keys)
+    found_keys = dict(found.state_keys)
+    sums = f"the policy's state is {expected.describe_state()}, the dataset's {found.describe_state()}"
     for key, want in expected.state_keys:
         got = found_keys.get(key)
         if got is None:
-            raise DatasetError(
-                "schema_mismatch",
-                f"{key}: the policy builds its state from {list(expected_keys)}, the dataset's state is "
-                f"{list(found_keys)}; upload a dataset with {key!r}",
-            )
+            raise DatasetError("schema_mismatch", f"{key}: {sums}; upload a dataset with {key!r}")
         if want != got:
             raise DatasetError(
                 "schema_mismatch",
-                f"{key}: the policy expects shape ({want},), the dataset has ({got},); upload data of "
-                "that size, or create a policy for this robot (feature_schema.state_keys)",
+                f"{key}: the policy expects shape ({want},), the dataset has ({got},) ({sums}); upload "
+                "data of that size, or create a policy for this robot (feature_schema.state_keys)",
             )
     if found.state_key_names != expected.state_key_names:
-        raise DatasetError(
-            "schema_mismatch",
-            f"the policy's state is {expected.state_key_names} in that order, the dataset's "
-            f"{found.state_key_names}",
-        )
+        raise DatasetError("schema_mismatch", f"{sums}: the keys must come in the policy's order")
     if expected.action_dim != found.action_dim:
         raise DatasetError(
             "schema_mismatch",

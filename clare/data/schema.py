@@ -74,6 +74,20 @@ class FeatureSchema:
         return self.state_keys == ((STATE, self.state_dim),)
 
     @property
+    def joined(self) -> FeatureSchema:
+        """The same features with the state as ``observation.state`` alone: what the policy batch
+        holds (the concatenation of the state keys), and what a simulator's state vector is."""
+        return FeatureSchema(self.state_dim, self.action_dim, dict(self.cameras))
+
+    def describe_state(self) -> str:
+        """How the state adds up: ``observation.state (4) + observation.environment_state (35) = 39``,
+        or ``observation.state (39)`` for the default."""
+        if self.default_state:
+            return f"{STATE} ({self.state_dim})"
+        parts = " + ".join(f"{key} ({dim})" for key, dim in self.state_keys)
+        return f"{parts} = {self.state_dim}"
+
+    @property
     def camera_names(self) -> list[str]:
         return sorted(self.cameras)
 

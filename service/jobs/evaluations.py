@@ -2,7 +2,10 @@
 stage m at the latest. The API checks a request with it before queueing, the worker plans with it again.
 
 Only tasks that exist in the Meta-World registry can be simulated, and only a policy whose features
-are a Meta-World observation (the full state, or cameras plus proprioception) can act in it.
+are a Meta-World observation (the full state, or cameras plus proprioception) can act in it. A policy
+whose state is split over several keys (LeRobot's ``observation.state`` + ``observation.environment_state``)
+is one when the keys' sizes add up, in order, to the simulator's state: the policy batch holds the
+keys' concatenation, so key k reads the simulator's values from the sum of the sizes before it on.
 """
 
 from __future__ import annotations
@@ -82,7 +85,8 @@ def accepted_tasks(unknown: list[str]) -> str:
 
 
 def sim_observation(schema: FeatureSchema) -> ObsConfig | None:
-    """The Meta-World observation a policy with ``schema`` was built for, or None."""
+    """The Meta-World observation a policy with ``schema`` was built for, or None. Split state keys
+    count by their concatenation (``FeatureSchema.joined``)."""
     if not schema.cameras:
         obs = ObsConfig(mode="state")
     else:
@@ -93,7 +97,24 @@ def sim_observation(schema: FeatureSchema) -> ObsConfig | None:
             obs = ObsConfig(mode="rgb", cameras=tuple(schema.cameras), image_size=next(iter(sizes)))
         except ValueError:
             return None
-    return obs if obs.schema == schema else None
+    return obs if obs.schema == schema.joined else None
+
+
+def not_simulatable(name: str, schema: FeatureSchema) -> str:
+    """Why a policy with ``schema`` cannot act in the simulator: what it reads, what the simulator
+    gives, with how the state keys add up."""
+    state, rgb = ObsConfig("state").schema, ObsConfig("rgb").schema
+    cameras = (
+        ", ".join(f"{cam} {h}x{w}" for cam, (h, w) in sorted(schema.cameras.items()))
+        if schema.cameras
+        else "no camera"
+    )
+    return (
+        f"policy {name!r} reads a state of {schema.describe_state()}, {cameras} and "
+        f"{schema.action_dim} action values; the simulator gives either a state of {state.state_dim} "
+        f"values with no camera, or cameras of one size with {rgb.state_dim} proprioception values, "
+        f"and takes {state.action_dim} action values (split state keys count by their sum, in order)"
+    )
 
 
 def plan_evaluation(session: Session, policy: Policy, version: int | None = None) -> EvaluationPlan:
@@ -107,12 +128,7 @@ def plan_evaluation(session: Session, policy: Policy, version: int | None = None
     schema = FeatureSchema.from_dict(policy.feature_schema)
     obs = sim_observation(schema)
     if obs is None:
-        raise EvaluationError(
-            "not_simulatable",
-            f"policy {policy.name!r} observes {schema.to_dict()}, which is not a Meta-World observation "
-            f"(state_dim {ObsConfig('state').schema.state_dim}, or cameras of one size plus "
-            f"proprioception of {ObsConfig('rgb').schema.state_dim})",
-        )
+        raise EvaluationError("not_simulatable", not_simulatable(policy.name, schema))
     learned, unknown = [], []
     for stage, dataset in stages.with_datasets(session, policy.id, (StageStatus.READY,), up_to=version):
         index, tasks = stage.index, dataset.tasks
