@@ -28,6 +28,7 @@ import typer
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_BASE = REPO_ROOT / "assets" / "base-tiny-state"
+DEFAULT_BASE_SHOWN = "assets/base-tiny-state"  # how --help and the log name it: in the repository
 DEFAULT_TASKS = "faucet-close,handle-press-side,window-close"
 POLICY = "demo-arm"
 LOG_TAIL = 3000
@@ -58,6 +59,11 @@ class DemoConfig:
     startup_timeout_s: float = 180.0
     stage_timeout_s: float = 1200.0
     seed: int = 0
+    base_shown: str = ""  # how to name the base in messages: as the user gave it; default str(base)
+
+    @property
+    def shown_base(self) -> str:
+        return self.base_shown or str(self.base)
 
     def check(self) -> None:
         from clare.sim.tasks import CW10, get_task
@@ -88,7 +94,7 @@ class DemoConfig:
             problems.append(f"--max-steps must be in [1, 500], got {self.max_steps}")
         if not (self.base / "config.json").is_file() or not (self.base / "model.safetensors").is_file():
             problems.append(
-                f"--base {self.base} is not a policy checkpoint (config.json + model.safetensors)"
+                f"--base {self.shown_base} is not a policy checkpoint (config.json + model.safetensors)"
             )
         if self.data_dir.exists() and (not self.data_dir.is_dir() or any(self.data_dir.iterdir())):
             problems.append(f"--data-dir {self.data_dir} exists and is not empty; the demo needs a fresh one")
@@ -304,7 +310,7 @@ def run_demo(config: DemoConfig, log: Log = typer.echo) -> DemoResult:
             policy = client.import_policy(
                 POLICY, config.base, description=f"clare demo: {', '.join(config.tasks)}"
             )
-            log(f"policy {policy.name!r} imported from {config.base}")
+            log(f"policy {policy.name!r} imported from {config.shown_base}")
             dataset_ids = _upload_demos(client, config, log)
             with Evaluator("state", max_steps=config.max_steps) as evaluator:
                 for m, (task, dataset_id) in enumerate(zip(config.tasks, dataset_ids, strict=True), start=1):
@@ -387,7 +393,11 @@ def demo(
     tasks: str = typer.Option(
         DEFAULT_TASKS, help="CW10 tasks, comma-separated, in learning order (one stage each)."
     ),
-    base: Path = typer.Option(DEFAULT_BASE, help="Base policy checkpoint (what `clare pretrain` wrote)."),
+    base: Path | None = typer.Option(
+        None,
+        help="Base policy checkpoint (what `clare pretrain` wrote).",
+        show_default=f"{DEFAULT_BASE_SHOWN}, the shipped base",
+    ),
     episodes: int = typer.Option(20, help="Scripted demonstrations per task."),
     adapter_steps: int = typer.Option(300, help="Adapter training steps per stage."),
     discriminator_steps: int = typer.Option(100, help="Discriminator training steps per stage."),
@@ -408,7 +418,8 @@ def demo(
     config = DemoConfig(
         tasks=[t for t in (p.strip() for p in tasks.split(",")) if t],
         data_dir=directory.expanduser().resolve(),
-        base=base.expanduser().resolve(),
+        base=(base or DEFAULT_BASE).expanduser().resolve(),
+        base_shown=DEFAULT_BASE_SHOWN if base is None else str(base),
         episodes=episodes,
         adapter_steps=adapter_steps,
         discriminator_steps=discriminator_steps,

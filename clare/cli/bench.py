@@ -23,6 +23,24 @@ def _fail(message: str) -> None:
     raise typer.Exit(code=1)
 
 
+# The camera LeRobot's Meta-World environment renders, and so the one its Meta-World data
+# (lerobot/metaworld_mt50) was recorded from.
+LEROBOT_CAMERA = "corner2"
+
+
+def parse_state_keys(text: str) -> tuple[tuple[str, int], ...]:
+    """``observation.state:4,observation.environment_state:35`` -> ((key, size), ...); a key without
+    the ``observation.`` prefix gets it. Empty text: the default, ``observation.state`` alone."""
+    keys = []
+    for part in (p.strip() for p in text.split(",") if p.strip()):
+        name, colon, size = part.rpartition(":")
+        if not colon or not name.strip() or not size.strip().isdigit():
+            raise ValueError(f"--state-keys takes NAME:SIZE pairs, e.g. observation.state:4; got {part!r}")
+        name = name.strip()
+        keys.append((name if name.startswith("observation.") else f"observation.{name}", int(size)))
+    return tuple(keys)
+
+
 def _read_json(path: Path) -> Any:
     try:
         return json.loads(path.read_text())
@@ -40,11 +58,24 @@ def demos(
     out: Path = typer.Option(..., help="output directory (LeRobot v3 layout); must not exist or be empty"),
     seed: int = typer.Option(0, min=0, max=999, help="demonstration seed (evaluation seeds never overlap)"),
     action_noise: float = typer.Option(0.1, min=0.0, help="std of the noise on executed actions"),
-    cameras: str = typer.Option("corner3", help="rgb mode: comma-separated Meta-World camera names"),
+    cameras: str = typer.Option(
+        LEROBOT_CAMERA,
+        help="rgb mode: comma-separated Meta-World camera names; the default, corner2, is the camera "
+        "LeRobot's Meta-World environment and data use (clare bench run defaults to corner3)",
+    ),
     image_size: int = typer.Option(64, min=8, help="rgb mode: square image size in pixels"),
     goal: str = typer.Option("visible", help="visible, or hidden: the state's goal position zeroed"),
+    state_keys: str = typer.Option(
+        "",
+        "--state-keys",
+        help="split the state into LeRobot keys, NAME:SIZE in order, e.g. "
+        "observation.state:4,observation.environment_state:35 (sizes add up to the state's); "
+        "default: observation.state alone",
+    ),
 ) -> None:
     """Generate successful scripted demonstrations of one task and write them as a LeRobot v3 dataset."""
+    from dataclasses import replace
+
     from clare.data.lerobot import write_lerobot
     from clare.sim.demos import generate_demos
     from clare.sim.tasks import ObsConfig
@@ -58,7 +89,10 @@ def demos(
             image_size=(image_size, image_size),
             goal=goal,  # type: ignore[arg-type]
         )
+        split = parse_state_keys(state_keys)
+        schema = replace(obs_config.schema, state_keys=split) if split else obs_config.schema
         dataset = generate_demos(task, episodes, obs_config, seed=seed, action_noise=action_noise)
+        dataset = replace(dataset, schema=schema)
     except ValueError as error:
         _fail(str(error))
     path = write_lerobot(dataset, out, progress=True)

@@ -34,9 +34,18 @@ def pretrain(
     steps: int = typer.Option(
         3000, min=1, help="total optimisation steps (a resumed run counts the done ones)"
     ),
-    batch_size: int = typer.Option(64, min=1),
-    lr: float = typer.Option(3e-4, min=0.0),
-    seed: int = typer.Option(0, min=0),
+    batch_size: int = typer.Option(64, min=1, help="action chunks per optimisation step"),
+    lr: float = typer.Option(
+        3e-4,
+        min=0.0,
+        help="peak AdamW learning rate: linear warm-up over the first 100 steps, then cosine decay to 10%",
+    ),
+    seed: int = typer.Option(
+        0,
+        min=0,
+        help="seed of the frames each batch draws and of the flow-matching noise (the network's "
+        "initialisation is not seeded)",
+    ),
     checkpoint_every: int = typer.Option(500, min=1, help="steps between resumable checkpoints"),
     architecture: str = typer.Option("dit_dec", help="dit_dec, or dit_encdec for the ablation"),
     text_encoder: str = typer.Option("auto", help="auto, minilm, hashed or none"),

@@ -71,8 +71,11 @@ def write_lerobot(
 ) -> Path:
     """Write ``dataset`` as a LeRobot v3 dataset at ``root`` (a new or empty directory).
 
-    Frames go to ``data/chunk-XXX/file-YYY.parquet``, a new file once one holds ``file_size_mb``
-    (whole episodes per file, as LeRobot does). Files are written to a temporary directory beside
+    A state split over several keys (``schema.state_keys``, e.g. ``observation.state`` then
+    ``observation.environment_state``) is written as one feature per key, each its slice of the state,
+    as LeRobot stores them; reading it back takes the same ``state_keys``. Frames go to
+    ``data/chunk-XXX/file-YYY.parquet``, a new file once one holds ``file_size_mb`` (whole episodes
+    per file, as LeRobot does). Files are written to a temporary directory beside
     ``root`` and moved into place at the end, so a failure leaves nothing behind.
     """
     dataset.validate()
@@ -134,7 +137,7 @@ def _write_into(dataset: EpisodeDataset, root: Path, progress: bool, max_file_by
         frame_index = np.arange(length, dtype=np.int64)
         table = pa.table(
             {
-                STATE: _fixed_list(episode.state),
+                **{key: _fixed_list(values) for key, values in _state_parts(schema, episode.state)},
                 **{schema.image_key(cam): _png_structs(episode.images[cam]) for cam in schema.camera_names},
                 ACTION: _fixed_list(episode.action),
                 "timestamp": pa.array((frame_index / dataset.fps).astype(np.float32)),
@@ -158,7 +161,7 @@ def _write_into(dataset: EpisodeDataset, root: Path, progress: bool, max_file_by
             "meta/episodes/chunk_index": 0,
             "meta/episodes/file_index": 0,
         }
-        for name, values in ((STATE, episode.state), (ACTION, episode.action)):
+        for name, values in (*_state_parts(schema, episode.state), (ACTION, episode.action)):
             for stat, value in _vector_stats(values).items():
                 row[f"stats/{name}/{stat}"] = value
         episode_rows.append(row)
@@ -189,6 +192,15 @@ def _write_into(dataset: EpisodeDataset, root: Path, progress: bool, max_file_by
     _write_json(root / INFO_PATH, info)
 
 
+def _state_parts(schema: FeatureSchema, state: np.ndarray) -> list[tuple[str, np.ndarray]]:
+    """The state's slice of each state key, in order."""
+    parts, offset = [], 0
+    for key, dim in schema.state_keys:
+        parts.append((key, state[:, offset : offset + dim]))
+        offset += dim
+    return parts
+
+
 def _fixed_list(values: np.ndarray) -> pa.Array:
     values = np.ascontiguousarray(values, dtype=np.float32)
     return pa.FixedSizeListArray.from_arrays(pa.array(values.reshape(-1)), values.shape[1])
@@ -206,13 +218,15 @@ def _png_structs(frames: np.ndarray) -> pa.Array:
 
 
 def _info_features(schema: FeatureSchema) -> dict[str, Any]:
-    features: dict[str, Any] = {
-        STATE: {
+    features: dict[str, Any] = {}
+    start = 0
+    for key, dim in schema.state_keys:
+        features[key] = {
             "dtype": "float32",
-            "shape": [schema.state_dim],
-            "names": [f"state_{i}" for i in range(schema.state_dim)],
+            "shape": [dim],
+            "names": [f"state_{i}" for i in range(start, start + dim)],
         }
-    }
+        start += dim
     for cam in schema.camera_names:
         h, w = schema.cameras[cam]
         features[schema.image_key(cam)] = {
@@ -235,7 +249,7 @@ def _hf_features(schema: FeatureSchema) -> dict[str, Any]:
     def sequence(length: int) -> dict[str, Any]:
         return {"feature": {"dtype": "float32", "_type": "Value"}, "length": length, "_type": "Sequence"}
 
-    features: dict[str, Any] = {STATE: sequence(schema.state_dim)}
+    features: dict[str, Any] = {key: sequence(dim) for key, dim in schema.state_keys}
     features.update({schema.image_key(cam): {"_type": "Image"} for cam in schema.camera_names})
     features[ACTION] = sequence(schema.action_dim)
     features.update(
@@ -288,11 +302,13 @@ class _StatsAccumulator:
 
     def __init__(self, schema: FeatureSchema) -> None:
         self.schema = schema
-        self.vectors: dict[str, list[np.ndarray]] = {STATE: [], ACTION: []}
+        self.vectors: dict[str, list[np.ndarray]] = {key: [] for key in schema.state_key_names}
+        self.vectors[ACTION] = []
         self.images: dict[str, dict[str, Any]] = {}
 
     def add(self, episode: Episode) -> None:
-        self.vectors[STATE].append(episode.state)
+        for key, values in _state_parts(self.schema, episode.state):
+            self.vectors[key].append(values)
         self.vectors[ACTION].append(episode.action)
         for cam, frames in episode.images.items():
             pixels = frames.reshape(-1, 3).astype(np.float64) / 255.0
