@@ -24,7 +24,8 @@ from clare.continual import (
     save_stage,
 )
 from clare.continual.adapters import LoRAAdapter, MLPAdapter
-from clare.continual.discriminators import Discriminator, StackedDiscriminators
+from clare.continual.discriminators import Discriminator
+from clare.continual.stack import StackedDiscriminators
 from clare.data import EpisodeDataset, FeatureSchema
 from tests.test_continual_support import (
     held_out_batch,
@@ -318,13 +319,13 @@ def test_batched_routing_equals_a_per_sample_loop(kind: str) -> None:
 def test_routing_is_decided_once_per_observation(monkeypatch: pytest.MonkeyPatch) -> None:
     model = grown_model(3)
     calls = {"n": 0}
-    original = StackedDiscriminators.errors
+    original = StackedDiscriminators.scores
 
     def counting(self, x):
         calls["n"] += 1
         return original(self, x)
 
-    monkeypatch.setattr(StackedDiscriminators, "errors", counting)
+    monkeypatch.setattr(StackedDiscriminators, "scores", counting)
     batch = mixed_batch(8)
     model.predict_action_chunk(batch, seed=0, num_inference_steps=7)
     adaln = sum("adaln" in name for name in model.layer_names)
@@ -660,9 +661,9 @@ def test_layers_that_read_one_input_route_in_one_call_as_they_would_alone(monkey
         )
     batch = mixed_batch(8)
     calls = []
-    real_errors = StackedDiscriminators.errors
+    real_errors = StackedDiscriminators.scores
     monkeypatch.setattr(
-        StackedDiscriminators, "errors", lambda self, x: calls.append(1) or real_errors(self, x)
+        StackedDiscriminators, "scores", lambda self, x: calls.append(1) or real_errors(self, x)
     )
 
     group = model.groups[0]

@@ -4,7 +4,6 @@ how familiar the input is, with running statistics that make errors of different
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import torch
 from torch import nn
@@ -83,59 +82,3 @@ class Discriminator(nn.Module):
         self.error_mean.copy_(errors.mean())
         self.error_std.copy_(errors.std(unbiased=False) if errors.numel() > 1 else torch.zeros(()))
         self.num_updates.fill_(errors.numel())
-
-
-@dataclass
-class StackedDiscriminators:
-    """All discriminators of one layer in stacked tensors, so one batched matmul chain scores them all.
-
-    The stacks are the storage: ``adopt`` re-points every discriminator's parameters and statistics
-    to views of them, so nothing is held twice and in-place updates (training, loading, statistics)
-    show in both at once.
-    """
-
-    weights: list[torch.Tensor]  # (J, in, out) per linear
-    biases: list[torch.Tensor]  # (J, 1, out) per linear
-    error_mean: torch.Tensor  # (J,)
-    error_std: torch.Tensor  # (J,)
-    relu: list[bool]  # per linear, as every discriminator of the layer has it
-
-    @classmethod
-    @torch.no_grad()
-    def adopt(cls, discriminators: Sequence[Discriminator]) -> StackedDiscriminators:
-        depth = len(discriminators[0].linears)
-        weights = [torch.stack([d.linears[i].weight.t() for d in discriminators]) for i in range(depth)]
-        biases = [torch.stack([d.linears[i].bias for d in discriminators])[:, None] for i in range(depth)]
-        mean = torch.stack([d.error_mean for d in discriminators])
-        std = torch.stack([d.error_std for d in discriminators])
-        for j, d in enumerate(discriminators):
-            for i, linear in enumerate(d.linears):
-                linear.weight.data = weights[i][j].t()
-                linear.bias.data = biases[i][j, 0]
-            d.error_mean = mean[j]
-            d.error_std = std[j]
-        return cls(weights, biases, mean, std, list(discriminators[0].relu))
-
-    def errors(self, x: torch.Tensor) -> torch.Tensor:
-        """Errors (J, B) of every discriminator on x (B, ..., D)."""
-        flat = x.reshape(-1, x.shape[-1])
-        h = flat.expand(self.error_mean.shape[0], *flat.shape)  # (J, N, D), a view: no copy
-        for weight, bias, relu in zip(self.weights, self.biases, self.relu, strict=True):
-            h = torch.baddbmm(bias, h, weight)
-            if relu:
-                h = h.relu_()
-        error = torch.linalg.vector_norm(h.sub_(flat), dim=-1)  # (J, N)
-        return error.view(error.shape[0], x.shape[0], -1).mean(-1)
-
-    def near_constant(self) -> bool:
-        """Every discriminator of the layer saw a (nearly) constant input on its own stage."""
-        return bool(near_constant(self.error_mean, self.error_std).all())
-
-    def scale(self, ratio: float) -> torch.Tensor:
-        """The effective standard deviation (J,) of every discriminator (see ``effective_std``)."""
-        return effective_std(self.error_mean, self.error_std, ratio)
-
-    def z_scores(self, errors: torch.Tensor, ratio: float, absolute: bool) -> torch.Tensor:
-        """Per-sample ``(e - mu) / sigma_eff`` (J, B), or its absolute value; Eq. 6 is its mean."""
-        z = (errors - self.error_mean[:, None]) / self.scale(ratio)[:, None]
-        return z.abs() if absolute else z

@@ -12,8 +12,9 @@ from torch import nn
 
 from clare.continual.adapters import make_adapter
 from clare.continual.config import ClareConfig
-from clare.continual.discriminators import Discriminator, StackedDiscriminators
+from clare.continual.discriminators import Discriminator
 from clare.continual.routing import NO_ADAPTER, LayerDecision, RoutingState, route
+from clare.continual.stack import StackedDiscriminators
 
 # An adapter runs on at least this many rows of its group (the first repeated): below it the CPU's
 # matrix kernels round differently, and a sample's answer would depend on how many others share its
@@ -53,6 +54,16 @@ class ClareLayer(nn.Module):
         self._links_tensor: torch.Tensor | None = None
         self._near_constant: bool | None = None
         module.register_forward_hook(self._add_adapter_output)
+        # loading with assign=True replaces parameters: stack them again (an in-place load needs not,
+        # the stack's version counter sees it, but stacking again costs one copy)
+        self.register_load_state_dict_post_hook(lambda layer, _: layer.invalidate())
+
+    def __getstate__(self) -> dict:
+        """A copy (``copy.deepcopy``, pickling) stacks its own discriminators again: a parameter's
+        copy is its own tensor, no longer a view of the copied stack."""
+        state = dict(self.__dict__)
+        state.update(_stack=None, _links_tensor=None, _near_constant=None)
+        return state
 
     # stages --------------------------------------------------------------------------------------
     @property

@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-from clare.continual.discriminators import StackedDiscriminators
+from clare.continual.stack import StackedDiscriminators
 
 NO_ADAPTER = -1
 NOVELTY_Z = 20.0  # the z-score at which novelty is 0.5 where a configuration does not set its own
@@ -96,9 +96,12 @@ def route(
 ) -> LayerDecision:
     """Alg. 2 for one layer: errors of every discriminator (J, B), the argmin, its linked adapter.
 
-    With ``oracle_stages`` (1-based, (B,)) each sample takes its own stage's link instead (diagnosis).
+    The errors come from one batched call whose argmin is certified to be the per-discriminator one
+    (``StackedDiscriminators.routing_errors``). With ``oracle_stages`` (1-based, (B,)) each sample
+    takes its own stage's link instead (diagnosis).
     """
-    return route_errors(stack.errors(x), stack, links, std_floor_ratio, near_constant, oracle_stages)
+    errors = stack.routing_errors(x)
+    return route_errors(errors, stack, links, std_floor_ratio, near_constant, oracle_stages)
 
 
 def route_errors(

@@ -7,7 +7,8 @@ the CPU: docs/results/routing_overhead.md). A ``SharedInputGroup`` stacks the di
 its layers into one ``StackedDiscriminators`` and scores them together the first time one of its
 layers routes in a session; the others take their decisions from that call when their input is
 exactly the same tensor value (``torch.equal``), and route alone otherwise. Each layer's decision
-is what ``route`` alone would give it: same errors, same argmin, same link (Alg. 2 per layer).
+is what ``route`` alone would give it: the same argmin (each certified to be the per-discriminator
+one, ``StackedDiscriminators.certify``), the same link (Alg. 2 per layer).
 
 The group's stack is the storage of its layers' discriminators: it adopts them all
 (``StackedDiscriminators.adopt``), and each layer's own stack is a slice of it, so an in-place change
@@ -23,8 +24,9 @@ from typing import TYPE_CHECKING
 
 import torch
 
-from clare.continual.discriminators import Discriminator, StackedDiscriminators
+from clare.continual.discriminators import Discriminator
 from clare.continual.routing import LayerDecision, SessionShare, route_errors
+from clare.continual.stack import StackedDiscriminators
 
 if TYPE_CHECKING:
     from clare.continual.layer import ClareLayer
@@ -41,16 +43,6 @@ def _same_shapes(discriminators: Sequence[Discriminator]) -> bool:
     )
 
 
-def _slice(stack: StackedDiscriminators, start: int, stop: int) -> StackedDiscriminators:
-    return StackedDiscriminators(
-        [w[start:stop] for w in stack.weights],
-        [b[start:stop] for b in stack.biases],
-        stack.error_mean[start:stop],
-        stack.error_std[start:stop],
-        list(stack.relu),
-    )
-
-
 class SharedInputGroup:
     """Layers (shallow to deep) whose routing inputs are the same in every call."""
 
@@ -61,10 +53,11 @@ class SharedInputGroup:
         self._slices: dict[str, StackedDiscriminators] = {}
 
     def __getstate__(self) -> dict:
-        """A copy (``copy.deepcopy`` of the policy) gets its own lock; the stacks copy as views of the
-        copied storage, as the layers' own do."""
+        """A copy (``copy.deepcopy`` of the policy) gets its own lock and stacks again: a copied
+        parameter is its own tensor, no longer a view of the copied stack."""
         state = dict(self.__dict__)
         del state["_lock"]
+        state.update(_fused=None, _slices={})
         return state
 
     def __setstate__(self, state: dict) -> None:
@@ -88,7 +81,7 @@ class SharedInputGroup:
                     self._fused = StackedDiscriminators.adopt(discriminators)
                     start = 0
                     for member, count in zip(self.layers, counts, strict=True):
-                        self._slices[member.name] = _slice(self._fused, start, start + count)
+                        self._slices[member.name] = self._fused.slice(start, start + count)
                         start += count
             stack = self._slices.get(layer.name)
         return stack if stack is not None else StackedDiscriminators.adopt(list(layer.discriminators))
@@ -109,14 +102,14 @@ class SharedInputGroup:
             stack is not self._slices.get(m.name) for m, stack in zip(self.layers, stacks, strict=True)
         ):
             return None
-        with torch.no_grad():
-            errors = fused.errors(x)
+        errors, bounds = fused.scores(x)
         share.input = x
         start = 0
         for member, stack in zip(self.layers, stacks, strict=True):
-            count = stack.error_mean.shape[0]
+            count = len(stack)
+            part = slice(start, start + count)
             share.decisions[member.name] = route_errors(
-                errors[start : start + count],
+                stack.certify(errors[part], bounds[part], x),
                 stack,
                 member.links_tensor(x.device),
                 member.config.std_floor_ratio,

@@ -1,0 +1,313 @@
+"""All of one layer's discriminators in one storage, scored together (paper Eq. 4 and 8, Alg. 2).
+
+Scored one by one, J autoencoders cost J chains of small matrix products, and at hundreds of stages
+that chain, not the base policy, would dominate an act. Here the discriminators' weights live in one
+flat tensor. It is their storage: ``adopt`` makes every discriminator's parameters and statistics
+views of it, so training, loading and statistics write into it directly. It is laid out so that one
+matrix product per observation reads the wide, memory-bound part of every autoencoder, its first and
+its last linear. With W_j, b_j the last linear's weight and bias and h_j its input:
+
+    e_j(x)^2 = ||x - b_j - W_j h_j||^2
+             = ||x||^2 - 2 x.b_j + ||b_j||^2 - 2 (W_j^T x).h_j + 2 (W_j^T b_j).h_j + h_j^T W_j^T W_j h_j
+
+``x @ panel`` gives the first linear's pre-activations, W_j^T x and x.b_j for every j at once. The
+narrow middle layers and a few constants per discriminator (W_j^T b_j, W_j^T W_j, ||b_j||^2) finish
+it without building a reconstruction. The constants are cached against the storage's version
+counter, which every view shares, so an in-place write anywhere (an optimizer step, a
+``load_state_dict``, a statistic) makes the next call recompute them.
+
+The expansion cancels, and it rounds differently from ``Discriminator.error``. ``scores`` therefore
+also returns, per discriminator and sample, a bound on the difference between the two results, both
+computed in the same precision. The bound comes from standard forward error analysis (gamma_n =
+n u / (1 - n u), every |W||h| bounded by norms) and is then doubled. ``certify`` uses it as a
+certificate. If a discriminator's batched error minus its bound exceeds the smallest batched error
+plus its bound, that discriminator cannot be the per-discriminator argmin. Where a single candidate
+remains, the decision is certain. Where several remain (nearly tied errors), the discriminators
+compute their own errors, so the argmin is exactly the one routing each discriminator alone gives.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+from clare.continual.discriminators import Discriminator, effective_std, near_constant
+
+SAFETY = 2.0  # the bound is doubled: second-order terms of the analysis are left out
+
+
+def unit_roundoff(dtype: torch.dtype, device: torch.device) -> float:
+    """The unit roundoff of ``dtype``'s arithmetic, coarser where float32 matrix products may run
+    in TF32 or bfloat16 (``torch.set_float32_matmul_precision``, ``allow_tf32`` on CUDA)."""
+    u = torch.finfo(dtype).eps / 2
+    if dtype == torch.float32:
+        precision = torch.get_float32_matmul_precision()
+        if device.type == "cuda" and torch.backends.cuda.matmul.allow_tf32:
+            precision = "high" if precision == "highest" else precision
+        u = max(u, {"highest": u, "high": 2.0**-11, "medium": 2.0**-8}[precision])
+    return u
+
+
+def gamma(n: int, u: float) -> float:
+    """The classical bound n u / (1 - n u) on the relative rounding of an n-term dot product."""
+    return n * u / (1 - n * u) if n * u < 1 else math.inf
+
+
+@dataclass
+class _Constants:
+    """What ``scores`` needs besides the weights, derived from them at storage version ``version``."""
+
+    version: int
+    twice_wb: torch.Tensor  # (J, hk): 2 W^T b of the last linear
+    gram: torch.Tensor  # (J, hk, hk): W^T W
+    bias_sq: torch.Tensor  # (J,): ||b||^2
+    bias_norm: torch.Tensor  # (J,)
+    last_norm: torch.Tensor  # (J,): ||W||_F
+    delta_x: torch.Tensor  # (J,): ||W||_2 times the hidden error's bound, per unit of ||x||
+    delta_1: torch.Tensor  # (J,): and its constant part
+
+
+@dataclass
+class StackedDiscriminators:
+    """All discriminators of one layer (or of layers that read one input) in one storage.
+
+    ``panel`` (D, J, S) holds per discriminator the first linear's weight (transposed, h1 columns),
+    the last linear's weight (hk columns) and its bias (one column); ``first_bias`` (J, h1) and
+    ``middle`` the rest. Every tensor here is a view of one flat storage.
+    """
+
+    panel: torch.Tensor
+    first_bias: torch.Tensor
+    middle: list[tuple[torch.Tensor, torch.Tensor]]  # (J, in, out) weight and (J, out) bias each
+    error_mean: torch.Tensor  # (J,)
+    error_std: torch.Tensor  # (J,)
+    relu: list[bool]  # per linear, as every discriminator of the stack has it
+    members: list[Discriminator]
+    _cache: _Constants | None = field(default=None, repr=False)
+
+    @classmethod
+    @torch.no_grad()
+    def adopt(cls, discriminators: Sequence[Discriminator]) -> StackedDiscriminators:
+        """Copy the discriminators' weights into one new storage and make their parameters and
+        statistics views of it (new Parameter objects, which share the storage's version counter)."""
+        first = discriminators[0]
+        linears = list(first.linears)
+        if len(linears) < 2:
+            raise ValueError("stacked scoring needs autoencoders with at least one hidden layer")
+        if first.relu[-1]:
+            raise ValueError("stacked scoring needs a linear output layer")
+        count, width = len(discriminators), linears[0].in_features
+        h1, hk = linears[0].out_features, linears[-1].in_features
+        columns = h1 + hk + 1
+        sizes = [width * count * columns, count * h1]
+        sizes += [count * (lin.in_features + 1) * lin.out_features for lin in linears[1:-1]]
+        sizes += [count, count]
+        weight = first.linears[0].weight
+        with torch.inference_mode(False):  # a stack first built while serving must stay trainable
+            storage = torch.empty(sum(sizes), dtype=weight.dtype, device=weight.device)
+        parts = list(storage.split(sizes))
+        panel = parts[0].view(width, count, columns)
+        first_bias = parts[1].view(count, h1)
+        middle = []
+        for part, lin in zip(parts[2:-2], linears[1:-1], strict=True):
+            w, b = part.split([count * lin.in_features * lin.out_features, count * lin.out_features])
+            middle.append((w.view(count, lin.in_features, lin.out_features), b.view(count, lin.out_features)))
+        mean, std = parts[-2], parts[-1]
+        for j, d in enumerate(discriminators):
+            ls = d.linears
+            panel[:, j, :h1].copy_(ls[0].weight.t())
+            panel[:, j, h1 : h1 + hk].copy_(ls[-1].weight)
+            panel[:, j, -1].copy_(ls[-1].bias)
+            first_bias[j].copy_(ls[0].bias)
+            for (w, b), lin in zip(middle, ls[1:-1], strict=True):
+                w[j].copy_(lin.weight.t())
+                b[j].copy_(lin.bias)
+            mean[j].copy_(d.error_mean)
+            std[j].copy_(d.error_std)
+        for j, d in enumerate(discriminators):
+            ls = d.linears
+            views = [(panel[:, j, :h1].t(), first_bias[j])]
+            views += [(w[j].t(), b[j]) for w, b in middle]
+            views.append((panel[:, j, h1 : h1 + hk], panel[:, j, -1]))
+            for lin, (w, b) in zip(ls, views, strict=True):
+                lin.weight = nn.Parameter(w, requires_grad=lin.weight.requires_grad)
+                lin.bias = nn.Parameter(b, requires_grad=lin.bias.requires_grad)
+            d.error_mean = mean[j]
+            d.error_std = std[j]
+        return cls(panel, first_bias, middle, mean, std, list(first.relu), list(discriminators))
+
+    def slice(self, start: int, stop: int) -> StackedDiscriminators:
+        """Discriminators start..stop-1, as views of the same storage."""
+        return StackedDiscriminators(
+            self.panel[:, start:stop],
+            self.first_bias[start:stop],
+            [(w[start:stop], b[start:stop]) for w, b in self.middle],
+            self.error_mean[start:stop],
+            self.error_std[start:stop],
+            list(self.relu),
+            self.members[start:stop],
+        )
+
+    def __len__(self) -> int:
+        return self.panel.shape[1]
+
+    # the per-linear view: (J, in, out) weights and (J, 1, out) biases -------------------------------
+    @property
+    def _widths(self) -> tuple[int, int]:
+        hk = self.panel.shape[2] - 1 - self.first_bias.shape[1]
+        return self.first_bias.shape[1], hk
+
+    @property
+    def weights(self) -> list[torch.Tensor]:
+        h1, hk = self._widths
+        first = self.panel[:, :, :h1].permute(1, 0, 2)
+        last = self.panel[:, :, h1 : h1 + hk].permute(1, 2, 0)
+        return [first, *(w for w, _ in self.middle), last]
+
+    @property
+    def biases(self) -> list[torch.Tensor]:
+        last = self.panel[:, :, -1].t()
+        return [b[:, None] for b in (self.first_bias, *(b for _, b in self.middle), last)]
+
+    def errors(self, x: torch.Tensor) -> torch.Tensor:
+        """Errors (J, B) of every discriminator on x (B, ..., D), layer by layer (no expansion)."""
+        flat = x.reshape(-1, x.shape[-1])
+        h = flat.expand(len(self), *flat.shape)  # (J, N, D), a view: no copy
+        for weight, bias, relu in zip(self.weights, self.biases, self.relu, strict=True):
+            h = torch.baddbmm(bias, h, weight.contiguous())  # a strided batch is far slower
+            if relu:
+                h = h.relu_()
+        error = torch.linalg.vector_norm(h.sub_(flat), dim=-1)  # (J, N)
+        return error.view(error.shape[0], x.shape[0], -1).mean(-1)
+
+    # scoring by the expansion ---------------------------------------------------------------------
+    @torch.no_grad()
+    def _constants(self) -> _Constants:
+        version = self.panel._version
+        if self._cache is not None and self._cache.version == version:
+            return self._cache
+        h1, hk = self._widths
+        width = self.panel.shape[0]
+        dtype = self.panel.dtype
+        u = unit_roundoff(dtype, self.panel.device)
+        with torch.inference_mode(False):
+            last = self.panel[:, :, h1 : h1 + hk].permute(1, 0, 2).double()  # (J, D, hk)
+            bias = self.panel[:, :, -1].t().double()  # (J, D)
+            first = self.panel[:, :, :h1].permute(1, 0, 2).double()  # (J, D, h1)
+            # ||h|| <= size_x ||x|| + size_1 for the exact activations and ||delta|| <= dx ||x|| + d1
+            # for the rounding of either computation: forward error analysis with norms, where
+            # ||W h|| <= ||W||_2 ||h|| and || |W| |h| || <= || |W| ||_2 ||h||
+            size_x = torch.linalg.matrix_norm(first, ord=2)
+            size_1 = torch.linalg.vector_norm(self.first_bias.double(), dim=1)
+            g = gamma(width + 1, u)
+            dx, d1 = g * torch.linalg.matrix_norm(first.abs(), ord=2), g * size_1
+            for w, b in self.middle:
+                w = w.double()
+                spectral = torch.linalg.matrix_norm(w, ord=2)
+                magnitude = torch.linalg.matrix_norm(w.abs(), ord=2)
+                nb = torch.linalg.vector_norm(b.double(), dim=1)
+                g = gamma(w.shape[1] + 1, u)
+                dx, d1 = (
+                    spectral * dx + g * magnitude * (size_x + dx),
+                    spectral * d1 + g * (magnitude * (size_1 + d1) + nb),
+                )
+                size_x, size_1 = spectral * size_x, spectral * size_1 + nb
+            last_spectral = torch.linalg.matrix_norm(last, ord=2)
+            bias_sq = bias.square().sum(1)
+            self._cache = _Constants(
+                version=version,
+                twice_wb=(2 * torch.einsum("jdk,jd->jk", last, bias)).to(dtype),
+                gram=torch.bmm(last.transpose(1, 2), last).to(dtype),
+                bias_sq=bias_sq.to(dtype),
+                bias_norm=bias_sq.sqrt().to(dtype),
+                last_norm=torch.linalg.vector_norm(last, dim=(1, 2)).to(dtype),
+                delta_x=(last_spectral * dx).to(dtype),
+                delta_1=(last_spectral * d1).to(dtype),
+            )
+        return self._cache
+
+    @torch.no_grad()
+    def scores(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Errors (J, B) of every discriminator on x (B, ..., D) by the expansion, and bounds (J, B) on
+        how far each lies from what the discriminator computes alone (the module docstring)."""
+        k = self._constants()
+        width, count, columns = self.panel.shape
+        h1, hk = self._widths
+        flat = x.reshape(-1, width)
+        rows = flat.shape[0]
+        out = (flat @ self.panel.flatten(1)).view(rows, count, columns)
+        h = (out[..., :h1] + self.first_bias).transpose(0, 1)  # (J, N, h1)
+        if self.relu[0]:
+            h = h.relu_()
+        for (w, b), relu in zip(self.middle, self.relu[1:-1], strict=True):
+            h = torch.baddbmm(b[:, None], h, w)
+            if relu:
+                h = h.relu_()
+        projected = out[..., h1 : h1 + hk].transpose(0, 1)  # (J, N, hk): W^T x
+        # G h + 2 W^T b - 2 W^T x, then e^2 = ||x||^2 - 2 x.b + ||b||^2 + h . (that)
+        v = torch.baddbmm(torch.add(k.twice_wb[:, None], projected, alpha=-2.0), h, k.gram)
+        xx = flat.square().sum(-1)  # (N,)
+        square = torch.add(k.bias_sq[:, None], out[..., -1].t(), alpha=-2.0)
+        square.add_(torch.linalg.vecdot(h, v)).add_(xx)
+        error = square.clamp_min_(0.0).sqrt_()
+        u = unit_roundoff(self.panel.dtype, self.panel.device)
+        x_norm = xx.sqrt()
+        fh = torch.linalg.vector_norm(h, dim=-1).mul_(k.last_norm[:, None])  # ||W||_F ||h||
+        # the expansion's rounding, in e^2, then in e
+        a = (fh + k.bias_norm[:, None]).add_(x_norm).square_().mul_(2 * gamma(width + 2 * hk + 10, u))
+        root = torch.minimum(a.sqrt(), a / error.clamp_min(torch.finfo(error.dtype).tiny))
+        fdelta = torch.addcmul(k.delta_1[:, None], k.delta_x[:, None], x_norm)  # ||W||_2 ||delta||
+        bound = root.add_(fdelta, alpha=2.0)
+        # the discriminator's own last linear, residual and norm
+        bound.add_(fh.add_(fdelta, alpha=2.0).add_(k.bias_norm[:, None]), alpha=gamma(hk + 1, u))
+        bound.add_(error + bound, alpha=gamma(width + 2, u) + u).mul_(SAFETY)
+        if x.dim() > 2:  # token axes: the error is the mean over tokens
+            tokens = rows // x.shape[0]
+            error = error.view(count, x.shape[0], tokens).mean(-1)
+            bound = bound.view(count, x.shape[0], tokens).mean(-1)
+            bound.add_(error, alpha=SAFETY * gamma(tokens, u))
+        return error, bound
+
+    @torch.no_grad()
+    def certify(self, errors: torch.Tensor, bounds: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """``errors`` (J, B) whose argmin over J is exactly the per-discriminator one: where ``bounds``
+        leave more than one candidate for a sample, the candidates compute their errors alone."""
+        if errors.shape[0] == 1:
+            return errors
+        ceiling = (errors + bounds).min(0).values
+        candidates = (errors - bounds) <= ceiling
+        count = candidates.sum(0)
+        uncertain = count != 1
+        if not bool(uncertain.any()):
+            return errors
+        if bool((count == 0).any()):  # not finite: every discriminator computes alone
+            recompute = list(range(errors.shape[0]))
+        else:
+            recompute = candidates[:, uncertain].any(1).nonzero().squeeze(1).tolist()
+        errors = errors.clone()
+        for j in recompute:
+            errors[j] = self.members[j].error(x)
+        return errors
+
+    def routing_errors(self, x: torch.Tensor) -> torch.Tensor:
+        """Errors (J, B) on x whose argmin is the per-discriminator argmin (``scores``, ``certify``)."""
+        errors, bounds = self.scores(x)
+        return self.certify(errors, bounds, x)
+
+    # statistics -----------------------------------------------------------------------------------
+    def near_constant(self) -> bool:
+        """Every discriminator of the layer saw a (nearly) constant input on its own stage."""
+        return bool(near_constant(self.error_mean, self.error_std).all())
+
+    def scale(self, ratio: float) -> torch.Tensor:
+        """The effective standard deviation (J,) of every discriminator (see ``effective_std``)."""
+        return effective_std(self.error_mean, self.error_std, ratio)
+
+    def z_scores(self, errors: torch.Tensor, ratio: float, absolute: bool) -> torch.Tensor:
+        """Per-sample ``(e - mu) / sigma_eff`` (J, B), or its absolute value; Eq. 6 is its mean."""
+        z = (errors - self.error_mean[:, None]) / self.scale(ratio)[:, None]
+        return z.abs() if absolute else z
