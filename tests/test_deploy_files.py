@@ -214,3 +214,16 @@ def test_the_deploy_guide_names_exactly_the_metrics_the_api_exports(settings: Se
     named = set(re.findall(r"\bclare_[a-z_]+", guide))
     named = {name.removesuffix("_bucket").removesuffix("_count").removesuffix("_sum") for name in named}
     assert exported and named == exported
+
+
+def test_the_broker_stack_is_pinned_to_the_versions_the_fault_tests_ran() -> None:
+    """celery, kombu and redis-py are pinned exactly, and to what is installed (what the broker fault
+    tests in tests/test_fault_injection.py run against): a release changes reconnect behaviour."""
+    import tomllib
+    from importlib.metadata import version
+
+    dependencies = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["dependencies"]
+    pins = dict(
+        spec.split("==", 1) for spec in dependencies if spec.split("==")[0] in ("celery", "kombu", "redis")
+    )
+    assert pins == {name: version(name) for name in ("celery", "kombu", "redis")}

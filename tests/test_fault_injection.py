@@ -2,12 +2,14 @@
 them restarted by the test. A SIGKILLed training worker's stage is finished by the other worker; a
 stage whose broker message Redis lost on a restart still runs; a one-minute PostgreSQL outage mid-stage
 never makes act answer 500, and the stage finishes by itself. Each ends with no lost, duplicated or
-orphaned stage, adapter or blob."""
+orphaned stage, adapter or blob. An 8 s Redis outage while one worker trains and the other has just
+found that policy busy kills neither worker, and trains each stage once."""
 
 from __future__ import annotations
 
 import os
 import signal
+import socket
 import subprocess
 import time
 from collections.abc import Iterator
@@ -16,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from celery import Celery
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 from sqlalchemy.engine import make_url
@@ -45,6 +48,8 @@ TIMEOUT_S = 300
 LONG_STEPS = 800  # long enough to be killed, or cut off, mid-stage
 BUSY_STEPS = 4 * LONG_STEPS  # keeps both workers busy however fast the machine trains
 OUTAGE_S = 60
+BROKER_OUTAGE_S = 8
+BUSY_LOG = "is being trained by another worker"
 WORKER_SETTINGS = {"CLARE_STAGE_SWEEP_S": "1", "CLARE_REGISTRY_RETRY_S": "240", "CLARE_LOG_LEVEL": "INFO"}
 STATE = [0.1, -0.2, 0.3, 0.0]
 
@@ -87,7 +92,7 @@ def _api(settings: Settings) -> Iterator[Api]:
 def _workers(settings: Settings, directory: Path, count: int = 2) -> Iterator[list[subprocess.Popen[bytes]]]:
     env = worker_env(settings, **WORKER_SETTINGS)
     logs = [directory / f"worker-{i}.log" for i in range(count)]
-    workers = [start_worker(env, log) for log in logs]
+    workers = [start_worker(env, log, name=f"worker-{i}@%h") for i, log in enumerate(logs)]
     try:
         # Ready (start-up sweep done) before the test submits anything: from then on only the periodic
         # sweep can find what a fault strands.
@@ -232,3 +237,45 @@ def test_a_one_minute_postgres_outage_mid_stage_never_makes_act_500_and_the_stag
             _check_no_duplicates_or_orphans(api, ["arm"])
     finally:
         proxy.close()
+
+
+def test_an_8_s_redis_outage_kills_neither_the_training_nor_the_waiting_worker(
+    settings: Settings, postgres_url: str, broker: Any, tmp_path: Path
+) -> None:
+    """Stage 2 of a policy is queued while stage 1 trains on one worker; the other worker takes stage
+    2's message, finds the policy busy, and must hold nothing (a delayed retry) that the outage turns
+    into "Unrecoverable error" and an exit."""
+    settings = _settings(settings, postgres_url, broker.url)
+    with _api(settings) as api, _workers(settings, tmp_path) as workers:
+        _start(api, "arm", tmp_path)
+        _training(settings, "arm", tmp_path)
+        second = upload_task(api, "arm", "task arm two", 7, tmp_path / "arm-2")
+        submit_stage(api, "arm", second, adapter_steps=12)
+        wait_for(lambda: BUSY_LOG in _logs(tmp_path).read_text(), TIMEOUT_S, "the busy policy to be seen")
+        assert _stage(settings, "arm", 1).status == "running"  # the premise: the outage hits a stage
+        broker.stop()
+        time.sleep(BROKER_OUTAGE_S)
+        broker.start()
+        for n in (1, 2):
+            row = _wait_status(settings, "arm", n, "ready", tmp_path)
+            assert row.attempts == 1, n
+        # Alive, and consuming the broker again: each answers a ping addressed to it.
+        client = Celery(broker=broker.url)
+        for i in range(2):
+            name = f"worker-{i}@{socket.gethostname()}"
+            replies = wait_for(
+                lambda name=name: client.control.ping(destination=[name], timeout=2.0),
+                60,
+                f"{name} to answer a ping",
+                _logs(tmp_path),
+            )
+            assert any(name in reply for reply in replies)
+        assert [w.poll() for w in workers] == [None, None], _logs(tmp_path).read_text()
+        text = "".join(p.read_text(errors="replace") for p in sorted(tmp_path.glob("worker-*.log")))
+        assert "Unrecoverable error" not in text
+        for stage_id in (_stage(settings, "arm", 1).id, _stage(settings, "arm", 2).id):
+            assert text.count(f"stage {stage_id} ready:") == 1
+        with session_scope(settings.database_url) as session:
+            assert session.scalar(select(func.count()).select_from(Stage)) == 2
+        assert check_registry_matches_checkpoints(settings, api.store, "arm") == 2
+        assert orphaned_blobs(settings, api.store) == set()

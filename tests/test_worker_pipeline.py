@@ -54,7 +54,7 @@ def test_one_job_learns_every_queued_stage_in_order_and_publishes_rows_that_matc
     # The message of the last stage arrives first: the job still learns 1, 2, 3 in that order.
     outcome = run_stage_job(ids[2], api.settings, store=api.store)
     assert outcome.finished == {ids[0]: "ready", ids[1]: "ready", ids[2]: "ready"}
-    assert list(outcome.finished) == ids and outcome.retry_in_s is None
+    assert list(outcome.finished) == ids and not outcome.busy
     rows = [stage_row(api, "arm", n) for n in (1, 2, 3)]
     assert [r["status"] for r in rows] == ["ready"] * 3
     for earlier, later in zip(rows, rows[1:], strict=False):
@@ -167,6 +167,31 @@ def test_progress_is_written_at_a_bounded_rate_and_cancel_stops_training(api: Ap
         ]
 
 
+def test_a_job_that_finds_its_policy_busy_ends_at_once_and_the_holder_trains_its_stage(
+    api: Api, tmp_path: Path
+) -> None:
+    """No job waits for a lease (a delayed broker retry, which a broker outage can turn fatal): the
+    holder trains every stage queued behind its own."""
+    api.create_policy("arm")
+    (first,) = _teach(api, tmp_path, ["task 0"], adapter_steps=400)
+    outcome = {}
+    holder = threading.Thread(
+        target=lambda: outcome.update(result=run_stage_job(first, api.settings, store=api.store))
+    )
+    holder.start()
+    try:
+        wait_for(lambda: stage_row(api, "arm", 1)["status"] == "running", 60, "stage 1 to run")
+        (second,) = _teach(api, tmp_path / "b", ["task 1"])
+        began = time.monotonic()
+        busy = run_stage_job(second, api.settings, store=api.store)
+        assert busy.busy and busy.finished == {} and time.monotonic() - began < 5
+        assert stage_row(api, "arm", 2)["status"] == "queued"
+    finally:
+        holder.join(timeout=300)
+    assert outcome["result"].finished == {first: "ready", second: "ready"}
+    assert check_registry_matches_checkpoints(api.settings, api.store, "arm") == 2
+
+
 def _orphan(api: Api, stage_id: int, attempts: int, owner: str, expires_in: float) -> None:
     """What a worker that died mid-stage leaves: the stage running, its lease on the policy."""
     with session_scope(api.settings.database_url) as session:
@@ -185,10 +210,11 @@ def test_a_stage_whose_worker_died_restarts_cleanly_once_its_lease_lapses(api: A
     assert run_stage_job(first, api.settings, store=api.store).finished == {first: "ready", second: "ready"}
     (third,) = _teach(api, tmp_path / "c", ["task 2"])
 
-    # The dead worker's lease is still live: the job waits for it instead of training beside it.
+    # The dead worker's lease is still live: the job leaves the stage to it (or to the sweep, once the
+    # lease lapses) instead of training beside it.
     _orphan(api, third, attempts=1, owner="dead-host:1:x", expires_in=30)
     busy = run_stage_job(third, api.settings, store=api.store)
-    assert busy.finished == {} and 25 < busy.retry_in_s <= 32
+    assert busy.finished == {} and busy.busy
     assert stage_row(api, "arm", 3)["status"] == "running"
 
     _orphan(api, third, attempts=1, owner="dead-host:1:x", expires_in=-1)

@@ -132,10 +132,12 @@ def check_registry_matches_checkpoints(settings: Settings, store: Any, policy_na
     return version
 
 
-def start_worker(env: dict[str, str], log: Path) -> subprocess.Popen[bytes]:
-    """A real worker process (solo pool), in its own process group so a test can SIGKILL all of it."""
+def start_worker(env: dict[str, str], log: Path, name: str | None = None) -> subprocess.Popen[bytes]:
+    """A real worker process (solo pool), in its own process group so a test can SIGKILL all of it;
+    ``name`` is its Celery node name (``--hostname``)."""
+    command = [sys.executable, "-m", "celery", "-A", "worker.app", "worker", "--pool=solo", "--loglevel=INFO"]
     return subprocess.Popen(
-        [sys.executable, "-m", "celery", "-A", "worker.app", "worker", "--pool=solo", "--loglevel=INFO"],
+        command + ([f"--hostname={name}"] if name else []),
         env=env,
         stdout=log.open("ab"),
         stderr=subprocess.STDOUT,

@@ -41,7 +41,7 @@ def make_celery(settings: Settings) -> Celery:
         worker_hijack_root_logger=False,
         task_default_queue=DEFAULT_QUEUE,
         task_queues=[Queue(name) for name in (DEFAULT_QUEUE, *JOB_QUEUES)],
-        # The worker's own sends (the start-up sweep, retries) take the queues the API's do.
+        # The worker's own sends (the start-up and periodic sweeps) take the queues the API's do.
         task_routes={task: {"queue": queue} for task, queue in TASK_QUEUES.items()},
     )
     if settings.broker_url.startswith(("redis://", "rediss://")):

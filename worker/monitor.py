@@ -14,8 +14,11 @@ import threading
 import time
 from collections.abc import Callable
 
+from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
+from service.core.errors import registry_unreachable
+from service.core.outage import registry_outage
 from service.registry.transitions import Progress
 from worker.lease import LeaseHolder, LeaseLost
 
@@ -101,5 +104,12 @@ class JobMonitor:
         while not self._stop.wait(self.interval_s):
             try:
                 self._tick()
-            except Exception as error:  # a database hiccup must not kill the work; the lease has slack
+            except SQLAlchemyError as error:  # a database hiccup must not kill the work; the lease has slack
+                if not registry_unreachable(error):
+                    log.warning("%s: progress/lease update failed: %s", self.what, error)
+                else:  # once per outage, not once a tick
+                    registry_outage.failed(f"{self.what}: progress and lease renewal", error)
+            except Exception as error:  # noqa: BLE001 - nor must anything else
                 log.warning("%s: progress/lease update failed: %s", self.what, error)
+            else:
+                registry_outage.ok()

@@ -2,9 +2,14 @@
 
 A job names one stage, but the registry decides what runs: under the policy's lease the job trains
 every queued stage of that policy, lowest index first, so duplicated, reordered or redelivered
-messages are harmless. Each stage loads version n-1 from the artifact store, runs Algorithm 1,
-writes its artifacts, and then one transaction records adapters, discriminators, z-scores and the
-stage record and moves the policy to version n. Anything short of that leaves version n-1 serving.
+messages are harmless. A job that finds the lease held simply ends (``busy``): the holder trains every
+stage queued behind it, looking once more after it lets the lease go, and a holder that dies leaves a
+lapsed lease that the periodic sweep (``worker.sweep``) finds. No job waits on the broker for a lease
+(a delayed Celery retry), so a broker outage has nothing in flight to lose.
+
+Each stage loads version n-1 from the artifact store, runs Algorithm 1, writes its artifacts, and
+then one transaction records adapters, discriminators, z-scores and the stage record and moves the
+policy to version n. Anything short of that leaves version n-1 serving.
 
 A stage found ``running`` under a lapsed lease lost its worker; it runs again from version n-1 (the
 model is reloaded), with adapter training resumed from the newest training checkpoint the dead
@@ -56,11 +61,12 @@ T = TypeVar("T")
 
 @dataclass(frozen=True)
 class JobOutcome:
-    """What one job did: the stages it finished (id -> final status), or how long until it may retry."""
+    """What one job did: the stages it finished (id -> final status); ``busy`` when another worker held
+    the policy, which then trains them."""
 
     stage_id: int
     finished: dict[int, StageStatus] = field(default_factory=dict)
-    retry_in_s: float | None = None
+    busy: bool = False
 
 
 @dataclass
@@ -92,7 +98,8 @@ def run_stage_job(
     store: ArtifactStore | None = None,
     progress_interval_s: float = 1.0,
 ) -> JobOutcome:
-    """Bring stage ``stage_id``'s policy up to date: every queued stage, in order, or nothing if busy."""
+    """Bring stage ``stage_id``'s policy up to date: every queued stage, in order, or nothing if another
+    worker holds the policy (it trains them)."""
     sessions = session_factory(settings.database_url)
     with sessions() as session:
         stage = stages.get(session, stage_id)
@@ -107,9 +114,10 @@ def run_stage_job(
     finished: dict[int, StageStatus] = {}
     while True:
         if not lease.acquire():
-            wait = max(lease.state().expires_at - time.time(), 0.0) + 1.0
-            log.info("policy %s is being trained by another worker; stage %s retries", policy_id, stage_id)
-            return JobOutcome(stage_id, finished, retry_in_s=wait)
+            log.info(
+                "policy %s is being trained by another worker; it trains stage %s too", policy_id, stage_id
+            )
+            return JobOutcome(stage_id, finished, busy=True)
         try:
             while (
                 next_id := context.retry(lambda: _next_stage(sessions, policy_id), "next stage")

@@ -3,12 +3,12 @@ reached, for up to ``CLARE_REGISTRY_RETRY_S``, instead of killing the job that m
 
 Only "cannot reach the registry" errors are retried (``service.core.errors.registry_unreachable``); a
 statement the database refuses is raised at once. Every call wrapped here is one transaction that
-either committed or rolled back, so running it again is safe.
+either committed or rolled back, so running it again is safe. An outage is logged once, with a summary
+when the registry answers again (``service.core.outage``), not once per retry.
 """
 
 from __future__ import annotations
 
-import logging
 import time
 from collections.abc import Callable
 from typing import TypeVar
@@ -16,8 +16,7 @@ from typing import TypeVar
 from sqlalchemy.exc import SQLAlchemyError
 
 from service.core.errors import registry_unreachable
-
-log = logging.getLogger("clare.worker.retry")
+from service.core.outage import registry_outage
 
 T = TypeVar("T")
 FIRST_DELAY_S = 0.5
@@ -38,12 +37,13 @@ def with_registry_retry(
     delay = FIRST_DELAY_S
     while True:
         try:
-            return call()
+            result = call()
         except SQLAlchemyError as error:
             if not registry_unreachable(error) or clock() + delay > deadline:
                 raise
-            log.warning(
-                "%s: registry unreachable (%s); retrying in %.1f s", what, type(error).__name__, delay
-            )
+            registry_outage.failed(f"{what} (retried for up to {budget_s:.0f} s)", error)
+        else:
+            registry_outage.ok()
+            return result
         sleep(delay)
         delay = min(delay * 2, MAX_DELAY_S)

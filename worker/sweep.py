@@ -22,13 +22,18 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from kombu.exceptions import OperationalError as KombuOperationalError
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
+from service.core.errors import registry_unreachable
+from service.core.outage import broker_outage, registry_outage
 from service.registry import jobs, leases, stages
 from service.registry.jobs import JobKind
 
 log = logging.getLogger("clare.worker.sweep")
+# What a send raises while the broker cannot be reached (kombu's wrapper, or the socket's own error).
+BROKER_ERRORS = (KombuOperationalError, ConnectionError, TimeoutError)
 
 
 def stranded_stages(session: Session, now: float) -> list[int]:
@@ -101,6 +106,13 @@ class SweepThread:
             try:
                 self.sweeper.sweep()
             except SQLAlchemyError as error:
-                log.warning("sweep skipped: %s", type(error).__name__)
+                if registry_unreachable(error):
+                    registry_outage.failed("the periodic sweep", error)
+                else:
+                    log.warning("sweep skipped: %s", type(error).__name__)
+            except BROKER_ERRORS as error:  # a re-send met a broker outage: the next sweep sends again
+                broker_outage.failed("the periodic sweep's re-send", error)
             except Exception:  # noqa: BLE001 - the sweep must outlive any one failure
                 log.exception("sweep failed")
+            else:
+                registry_outage.ok()

@@ -7,7 +7,6 @@ import os
 import socket
 from typing import Any
 
-from celery import Task
 from celery.signals import worker_init, worker_process_init, worker_ready, worker_shutdown
 from celery.worker import state as worker_state
 from sqlalchemy.exc import SQLAlchemyError
@@ -33,13 +32,17 @@ def ping() -> dict[str, str | int]:
     return {"host": socket.gethostname(), "pid": os.getpid()}
 
 
-@app.task(name=RUN_STAGE_TASK, bind=True)
-def run_stage(self: Task, stage_id: int) -> dict[str, Any]:
-    """Train the stage's policy up to date; if another worker holds the policy, try again after its lease."""
+@app.task(name=RUN_STAGE_TASK)
+def run_stage(stage_id: int) -> dict[str, Any]:
+    """Train the stage's policy up to date. A policy another worker holds is that worker's to train (it
+    trains every stage queued behind its own), so this job ends at once instead of waiting on the broker
+    with a delayed retry, which a broker outage turns into a dead worker."""
     outcome = run_stage_job(stage_id, get_settings())
-    if outcome.retry_in_s is not None:
-        raise self.retry(countdown=outcome.retry_in_s, max_retries=None)
-    return {"stage_id": stage_id, "finished": {str(k): v for k, v in outcome.finished.items()}}
+    return {
+        "stage_id": stage_id,
+        "finished": {str(k): v for k, v in outcome.finished.items()},
+        "busy": outcome.busy,
+    }
 
 
 @app.task(name=EVALUATE_TASK)

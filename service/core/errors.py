@@ -15,6 +15,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
 from clare.data import DatasetError
+from service.core.outage import registry_outage
 
 log = logging.getLogger("clare.service")
 
@@ -131,10 +132,9 @@ def install_error_handlers(app: FastAPI) -> None:
     async def _registry_down(request: Request, error: Exception) -> JSONResponse:
         if not registry_unreachable(error):
             return await _unexpected(request, error)
-        # The registry (or the connection to it) failed: retryable, and no bug of the request's.
-        log.warning(
-            "registry unavailable on %s %s: %s", request.method, request.url.path, type(error).__name__
-        )
+        # The registry (or the connection to it) failed: retryable, and no bug of the request's. Logged
+        # once per outage (service.core.outage), not once per request.
+        registry_outage.failed(f"{request.method} {request.url.path}", error)
         return error_response(
             503,
             "registry_unavailable",

@@ -18,6 +18,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from clare.continual import ClarePolicy
 from clare.data.schema import FeatureSchema
 from service.core.errors import ApiError, registry_unreachable
+from service.core.outage import registry_outage
 from service.registry import policies
 from service.registry.versions import VersionLoader, VersionNotFound
 from service.serving.batching import Batcher, BatchSettings, ServingObserver
@@ -242,15 +243,17 @@ class ServingPool:
         if cached is not None and not fresh and now - cached.read_at < self.refresh_s:
             return cached
         try:
-            return self._read_info(name, now)
+            info = self._read_info(name, now)
         except SQLAlchemyError as error:
             if cached is None or not registry_unreachable(error):
                 raise
             # The registry is down: the versions this process has loaded keep serving, as last read.
-            log.warning(
-                "registry unreachable; serving %s as last read (version %s)", name, cached.current_version
+            registry_outage.failed(
+                f"act of {name} (served as last read, version {cached.current_version})", error
             )
             return cached
+        registry_outage.ok()
+        return info
 
     def _read_info(self, name: str, now: float) -> PolicyInfo:
         with self.session_factory() as session:
