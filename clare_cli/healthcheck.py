@@ -41,14 +41,16 @@ def role_of(arguments: list[str]) -> str | None:
 
 
 def check_api(arguments: list[str], timeout_s: float) -> str:
-    """The API's readiness (database, store, models): raises unless ``/readyz`` says ready."""
+    """The API's readiness (database, store, models, a live worker on every job queue): raises unless
+    ``/readyz`` answers 200, and says whether it is ready or degraded."""
     import httpx
 
     port = int(option(arguments, "--port") or DEFAULT_PORT)
     response = httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=timeout_s)
     if response.status_code != 200:
         raise RuntimeError(f"/readyz answered {response.status_code}: {response.text[:500]}")
-    return f"api on port {port} ready"
+    # "degraded": a worker is dead or disconnected, its queues covered by others (healthy, but said).
+    return f"api on port {port} {response.json().get('status', 'ready')}"
 
 
 def node_name(arguments: list[str]) -> str:

@@ -23,6 +23,8 @@ ENV = "observation.environment_state"
 class ThreadQueue:
     """Runs each stage and pre-training job in a thread as soon as it is queued."""
 
+    workers_expected = False  # it runs the jobs itself
+
     def __init__(self) -> None:
         self.settings: Settings | None = None
         self.store: object = None

@@ -407,7 +407,7 @@ def test_a_new_ready_version_is_swapped_in_and_a_broken_one_is_not(settings, tmp
         assert still.status_code == 200 and still.json()["model_version"] == 1
         assert still.json()["actions"] == after["actions"]
         assert "loading version 2 failed" in caplog.text
-        assert "version 2" in _code_message(api.client.get("/readyz"))
+        assert "version 2" in _code_message(api.request("GET", "/readyz", role="viewer"))
 
 
 def _code_message(response) -> str:  # type: ignore[no-untyped-def]

@@ -449,7 +449,7 @@ def test_health_readiness_and_metrics(api: Api) -> None:
     assert "clare_stage_queue_depth 0.0" in metrics
 
     api.store.delete(policy["base_artifact"])
-    message = _error(api.client.get("/readyz"), 503, "not_ready")
+    message = _error(api.request("GET", "/readyz", role="viewer"), 503, "not_ready")  # a reader's reasons
     assert "arm" in message and "base checkpoint" in message
 
 

@@ -107,8 +107,9 @@ def _migrated_sqlite(url: str) -> bool:
     return True
 
 
-def make_api(settings: Settings) -> Iterator[Api]:
-    queue = InProcessQueue()
+def make_api(settings: Settings, queue: Any = None) -> Iterator[Api]:
+    """The app with one key per role; jobs go to ``queue`` (in memory by default)."""
+    queue = InProcessQueue() if queue is None else queue
     app = create_app(settings, queue=queue, migrate_db=not _migrated_sqlite(settings.database_url))
     api = Api(TestClient(app), app, settings, queue)
     with session_scope(settings.database_url) as session:

@@ -18,6 +18,7 @@ from service.registry.jobs import JobKind
 from service.registry.session import session_factory
 from worker.app import app
 from worker.evaluation import run_evaluation_job
+from worker.heartbeat import Heartbeat, broker_reachable
 from worker.pipeline import run_stage_job
 from worker.pretraining import run_pretraining_job
 from worker.recovery import orphaned_jobs, pending_stages
@@ -122,3 +123,27 @@ def start_sweep(**_: Any) -> None:
 def stop_sweep(**_: Any) -> None:
     while _sweeps:
         _sweeps.pop().stop()
+
+
+_heartbeats: list[Heartbeat] = []
+
+
+@worker_ready.connect
+def start_heartbeat(sender: Any = None, **_: Any) -> None:
+    """The registry hears from this worker every few seconds (/readyz reads it); ``sender`` is the
+    worker's consumer, whose node name, queues and broker connection the heartbeat reports."""
+    settings = get_settings()
+    heartbeat = Heartbeat(
+        session_factory(settings.database_url),
+        sender.hostname,
+        list(sender.app.amqp.queues.consume_from),
+        settings.worker_heartbeat_s,
+        connected=lambda: broker_reachable(sender),
+    )
+    _heartbeats.append(heartbeat.start())
+
+
+@worker_shutdown.connect
+def stop_heartbeat(**_: Any) -> None:
+    while _heartbeats:
+        _heartbeats.pop().stop()

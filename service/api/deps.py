@@ -1,7 +1,7 @@
 """What routes depend on, each as an ``Annotated`` type a route's parameter names: the app's
 services (``ServicesDep``), a database session (``SessionDep``), the caller admitted by role
-(``Robot``, ``Viewer``, ``Operator``, ``Admin``), a page (``PageDep``), the path's policy
-(``PolicyDep``) and ids (``PathId``)."""
+(``Robot``, ``Viewer``, ``Operator``, ``Admin``; ``MayRead`` where a key is optional), a page
+(``PageDep``), the path's policy (``PolicyDep``) and ids (``PathId``)."""
 
 from __future__ import annotations
 
@@ -75,6 +75,22 @@ def require(role: Role) -> Callable[..., Coroutine[Any, Any, Principal]]:
     return check
 
 
+async def may_read(
+    request: Request, credentials: HTTPAuthorizationCredentials | None = Depends(_bearer)
+) -> bool:
+    """Whether the caller's key may read (viewer, operator, admin), for a route open to anyone that
+    tells readers more; a missing, unknown or unverifiable key (the registry down) is False, never a 401."""
+    key = credentials.credentials if credentials and credentials.scheme.lower() == "bearer" else None
+    svc: Services = request.app.state.services
+    if svc.auth_enabled and not key:
+        return False
+    try:
+        await authenticate(svc, key, Role.viewer)
+    except Exception:  # noqa: BLE001 - any refusal or failure means "no"
+        return False
+    return True
+
+
 def bearer_key(authorization: str | None, schemes: tuple[str, ...] = ("bearer",)) -> str | None:
     """The key of an ``Authorization: Bearer <key>`` header (a websocket's, where no dependency runs);
     ``schemes`` may admit others, such as openpi's ``Api-Key``."""
@@ -127,3 +143,4 @@ Robot = Annotated[Principal, Depends(require(Role.robot))]
 Viewer = Annotated[Principal, Depends(require(Role.viewer))]
 Operator = Annotated[Principal, Depends(require(Role.operator))]
 Admin = Annotated[Principal, Depends(require(Role.admin))]
+MayRead = Annotated[bool, Depends(may_read)]

@@ -61,6 +61,11 @@ class Settings(BaseSettings):
     stage_sweep_s: float = Field(
         default=15.0, gt=0, description="How often each idle worker looks for work that lost its worker."
     )
+    worker_heartbeat_s: float = Field(
+        default=5.0,
+        gt=0,
+        description="How often each worker records its heartbeat; three missed ones make it dead in /readyz.",
+    )
     registry_retry_s: float = Field(
         default=120.0, ge=0, description="How long a worker retries a registry write through an outage."
     )

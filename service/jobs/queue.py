@@ -40,6 +40,9 @@ RETRY_POLICY = {"max_retries": 2, "interval_start": 0.2, "interval_step": 0.5, "
 
 
 class JobQueue(Protocol):
+    # Whether workers consume what this queue sends (so /readyz checks their heartbeats).
+    workers_expected: bool
+
     def send_stage(self, stage_id: int) -> None:
         """Ask a worker to train the queued stage ``stage_id``; raise if the hand-off failed."""
         ...
@@ -51,6 +54,8 @@ class JobQueue(Protocol):
 
 class InProcessQueue:
     """Collects what was sent, in memory."""
+
+    workers_expected = False
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
@@ -75,6 +80,8 @@ class InProcessQueue:
 class CeleryQueue:
     """Sends ``clare.run_stage(stage_id)``, ``clare.evaluate(job_id)`` and ``clare.pretrain(job_id)``
     to the workers, each on its queue (``TASK_QUEUES``)."""
+
+    workers_expected = True
 
     def __init__(self, settings: Settings) -> None:
         settings.ensure_dirs()

@@ -168,6 +168,20 @@ class Lease(Base):
     expires_at: Mapped[float] = mapped_column(Float, default=0.0, server_default="0", nullable=False)
 
 
+class WorkerHeartbeat(Base):
+    """A running worker's last word (service.registry.workers): written every few seconds while it runs,
+    with whether it reaches its broker, so /readyz can tell a dead or disconnected worker."""
+
+    __tablename__ = "worker_heartbeats"
+
+    name: Mapped[str] = mapped_column(String(200), primary_key=True)  # the Celery node name
+    pid: Mapped[int] = mapped_column(Integer, nullable=False)
+    queues: Mapped[list[str]] = mapped_column(JSON, default=list, nullable=False)
+    connected: Mapped[bool] = mapped_column(Boolean, nullable=False)
+    started_at: Mapped[float] = mapped_column(Float, nullable=False)
+    seen_at: Mapped[float] = mapped_column(Float, nullable=False)
+
+
 class Adapter(TimestampMixin, Base):
     """An adapter added to one expandable layer at one stage (Eq. 3)."""
 
