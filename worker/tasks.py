@@ -7,7 +7,6 @@ import os
 import socket
 from typing import Any
 
-from celery import Task
 from celery.signals import worker_init, worker_process_init, worker_ready, worker_shutdown
 from celery.worker import state as worker_state
 from sqlalchemy.exc import SQLAlchemyError
@@ -19,6 +18,7 @@ from service.registry.jobs import JobKind
 from service.registry.session import session_factory
 from worker.app import app
 from worker.evaluation import run_evaluation_job
+from worker.heartbeat import Heartbeat, broker_reachable
 from worker.pipeline import run_stage_job
 from worker.pretraining import run_pretraining_job
 from worker.recovery import orphaned_jobs, pending_stages
@@ -33,13 +33,17 @@ def ping() -> dict[str, str | int]:
     return {"host": socket.gethostname(), "pid": os.getpid()}
 
 
-@app.task(name=RUN_STAGE_TASK, bind=True)
-def run_stage(self: Task, stage_id: int) -> dict[str, Any]:
-    """Train the stage's policy up to date; if another worker holds the policy, try again after its lease."""
+@app.task(name=RUN_STAGE_TASK)
+def run_stage(stage_id: int) -> dict[str, Any]:
+    """Train the stage's policy up to date. A policy another worker holds is that worker's to train (it
+    trains every stage queued behind its own), so this job ends at once instead of waiting on the broker
+    with a delayed retry, which a broker outage turns into a dead worker."""
     outcome = run_stage_job(stage_id, get_settings())
-    if outcome.retry_in_s is not None:
-        raise self.retry(countdown=outcome.retry_in_s, max_retries=None)
-    return {"stage_id": stage_id, "finished": {str(k): v for k, v in outcome.finished.items()}}
+    return {
+        "stage_id": stage_id,
+        "finished": {str(k): v for k, v in outcome.finished.items()},
+        "busy": outcome.busy,
+    }
 
 
 @app.task(name=EVALUATE_TASK)
@@ -119,3 +123,27 @@ def start_sweep(**_: Any) -> None:
 def stop_sweep(**_: Any) -> None:
     while _sweeps:
         _sweeps.pop().stop()
+
+
+_heartbeats: list[Heartbeat] = []
+
+
+@worker_ready.connect
+def start_heartbeat(sender: Any = None, **_: Any) -> None:
+    """The registry hears from this worker every few seconds (/readyz reads it); ``sender`` is the
+    worker's consumer, whose node name, queues and broker connection the heartbeat reports."""
+    settings = get_settings()
+    heartbeat = Heartbeat(
+        session_factory(settings.database_url),
+        sender.hostname,
+        list(sender.app.amqp.queues.consume_from),
+        settings.worker_heartbeat_s,
+        connected=lambda: broker_reachable(sender),
+    )
+    _heartbeats.append(heartbeat.start())
+
+
+@worker_shutdown.connect
+def stop_heartbeat(**_: Any) -> None:
+    while _heartbeats:
+        _heartbeats.pop().stop()
