@@ -1,8 +1,10 @@
 """Safe extraction of uploaded dataset archives (.tar, .tar.gz/.tgz, .zip).
 
 Uploads come from outside, so every member is checked before a byte of it is written: no absolute
-paths, no ``..``, no links or device files, bounded member count and size. Sizes are counted while
-streaming, not trusted from headers, so a decompression bomb is stopped as soon as it crosses a
+paths, no ``..``, no links or device files, bounded member count and size. The index is checked
+first: a zip's central directory, and for a tar (which has none) its headers, listed up to the member
+cap and stopped there, with the sizes they declare summed against the limits. Sizes are also counted
+while streaming, not trusted from headers, so a decompression bomb is stopped as soon as it crosses a
 limit. Extraction goes to a temporary directory beside ``dest`` that is renamed into place only
 when everything succeeded; on any failure nothing is left behind.
 """
@@ -34,7 +36,7 @@ class ArchiveLimits:
     more than ``ratio_grace_bytes`` have been unpacked, so small, very compressible files pass.
     """
 
-    max_members: int = 100_000
+    max_members: int = 10_000
     max_total_bytes: int = 8 << 30
     max_ratio: float = 200.0
     ratio_grace_bytes: int = 16 << 20
@@ -78,6 +80,7 @@ def safe_extract(archive_path: Path, dest: Path, limits: ArchiveLimits | None = 
         if kind == "zip":
             _extract_zip(archive_path, staging, budget)
         else:
+            _list_tar(archive_path, _Budget(limits, archive_path.stat().st_size))
             _extract_tar(archive_path, staging, budget)
     return dest
 
@@ -203,6 +206,36 @@ def _extract_zip(archive_path: Path, root: Path, budget: _Budget) -> None:
 def _tar_members(archive: tarfile.TarFile) -> Iterator[tarfile.TarInfo]:
     while (member := archive.next()) is not None:
         yield member
+
+
+def _list_tar(archive_path: Path, budget: _Budget) -> None:
+    """The tar's headers, before anything is extracted: at most the member cap of them (the listing
+    stops at the cap) and declared sizes that fit the size and ratio limits. Skipping a member's
+    data decompresses it, but a member whose header already says it does not fit stops the listing."""
+    declared = 0
+    try:
+        with tarfile.open(archive_path, mode="r|*") as archive:
+            for member in _tar_members(archive):
+                budget.admit(member.name)
+                declared += max(member.size, 0)
+                if declared > budget.limits.max_total_bytes:
+                    raise DatasetError(
+                        "too_large",
+                        f"archive declares more than {budget.limits.max_total_bytes} unpacked bytes "
+                        f"(reached at member {member.name!r})",
+                    )
+                if declared > budget.limits.ratio_grace_bytes:
+                    ratio = declared / budget.archive_size
+                    if ratio > budget.limits.max_ratio:
+                        raise DatasetError(
+                            "too_large",
+                            f"archive declares {declared} unpacked bytes, {ratio:.0f}x its size (limit "
+                            f"{budget.limits.max_ratio:g}x; decompression bomb?), at member {member.name!r}",
+                        )
+    except (tarfile.TarError, zlib.error, EOFError, OSError) as error:
+        raise DatasetError(
+            "corrupt_file", f"{archive_path.name} is not a readable tar archive: {error}"
+        ) from None
 
 
 def _extract_tar(archive_path: Path, root: Path, budget: _Budget) -> None:

@@ -34,6 +34,7 @@ from clare.staging import make_readable
 DEFAULT_FPS = 20
 MAX_FPS = 10_000
 DEFAULT_MAX_BYTES = 8 << 30
+MAX_EPISODE_FRAMES = 100_000
 STATE_KEYS_ATTR = "clare_state_keys"
 _CAMERA_SUFFIXES = ("_rgb", "_image")
 _DEMO = re.compile(r"demo_(\d+)")
@@ -158,6 +159,11 @@ def _read(
         demo = _child(data, demo_name, name, h5py.Group)
         for dataset in _datasets(demo, demo_name):
             total += dataset.size * dataset.dtype.itemsize
+            if dataset.ndim and dataset.shape[0] > MAX_EPISODE_FRAMES:
+                raise DatasetError(
+                    "too_large",
+                    f"{demo_name} declares {dataset.shape[0]} frames (limit {MAX_EPISODE_FRAMES})",
+                )
         if total > max_bytes:
             raise DatasetError(
                 "too_large",

@@ -61,6 +61,10 @@ MAX_DIMENSION = 1 << 16
 MAX_FPS = 10_000
 MAX_EPISODES = 1_000_000
 MAX_EPISODES_META_BYTES = 1 << 30
+MAX_EPISODE_FRAMES = 100_000
+MAX_TASKS = 100_000
+MAX_TASK_TEXT_BYTES = 64 << 20
+_INDEX_BYTES = 8  # each of episode_index, frame_index, task_index (and timestamp) as decoded
 
 
 # ----------------------------------------------------------------------------------------------- writing
@@ -377,7 +381,8 @@ def read_lerobot(
     root = Path(root)
     layout = _read_info(root, list(state_keys) if state_keys else [STATE], cameras)
     tasks = _read_tasks(root)
-    episodes_meta = _read_episodes_meta(root, sorted(layout.videos))
+    episodes_meta = _read_episodes_meta(root, sorted(layout.videos), max_bytes)
+    _check_episode_lengths(episodes_meta)
     table = _read_data(root, layout, max_bytes)
     columns = _frame_columns(table, layout)
     order = np.lexsort((columns["frame_index"], columns["episode_index"]))
@@ -397,10 +402,6 @@ def read_lerobot(
         raise DatasetError(
             "corrupt_file",
             f"info.json says total_episodes={layout.total_episodes}, meta/episodes lists {len(listed)}",
-        )
-    if layout.total_frames is not None and layout.total_frames != table.num_rows:
-        raise DatasetError(
-            "corrupt_file", f"info.json says total_frames={layout.total_frames}, data/ holds {table.num_rows}"
         )
 
     episodes = []
@@ -606,30 +607,83 @@ def _optional_int(info: dict[str, Any], key: str) -> int | None:
     return value
 
 
-def _read_parquet(path: Path, what: str, columns: list[str] | None = None) -> pa.Table:
+def _read_parquet(
+    path: Path, what: str, columns: list[str] | None = None, dictionaries: list[str] | None = None
+) -> pa.Table:
+    """The table at ``path``; the columns in ``dictionaries`` stay dictionary-encoded as stored, so a
+    value repeated on every row (a dictionary bomb) is held once until :func:`_decoded_binary_bytes`
+    has measured what expanding it would cost."""
     if not path.is_file():
         raise DatasetError("corrupt_file", f"{what} is missing")
     try:
-        return pq.read_table(path, columns=columns)
+        return pq.read_table(path, columns=columns, read_dictionary=dictionaries or None)
     except (pa.ArrowException, OSError) as error:
         raise DatasetError("corrupt_file", f"{what} cannot be read: {error}") from None
 
 
+def _metadata(path: Path, what: str) -> pq.FileMetaData:
+    """A parquet file's footer: its row counts and sizes, read before any of its data."""
+    try:
+        return pq.read_metadata(path)
+    except (pa.ArrowException, OSError) as error:
+        raise DatasetError("corrupt_file", f"{what} cannot be read: {error}") from None
+
+
+def _unpacked_bytes(metadata: pq.FileMetaData) -> int:
+    """The file's pages after decompression, as its footer declares them (before dictionary decoding)."""
+    return sum(
+        metadata.row_group(g).column(c).total_uncompressed_size
+        for g in range(metadata.num_row_groups)
+        for c in range(metadata.row_group(g).num_columns)
+    )
+
+
+def _decoded_binary_bytes(column: pa.ChunkedArray | pa.Array) -> int:
+    """Bytes a binary or string column takes once every row holds its own value: for a dictionary
+    column, the lengths of the values its indices name, counted without expanding them."""
+    chunks = column.chunks if isinstance(column, pa.ChunkedArray) else [column]
+    total = 0
+    for chunk in chunks:
+        if pa.types.is_dictionary(chunk.type):
+            lengths = pc.binary_length(chunk.dictionary).fill_null(0)
+            total += int(pc.sum(lengths.take(chunk.indices.fill_null(0))).as_py() or 0)
+        else:
+            total += int(pc.sum(pc.binary_length(chunk).fill_null(0)).as_py() or 0)
+    return total
+
+
 def _read_tasks(root: Path) -> dict[int, str]:
-    table = _read_parquet(root / TASKS_PATH, TASKS_PATH)
-    text_column = next((c for c in ("task", "__index_level_0__") if c in table.column_names), None)
-    if text_column is None or "task_index" not in table.column_names:
+    path = root / TASKS_PATH
+    if path.is_file() and _metadata(path, TASKS_PATH).num_rows > MAX_TASKS:
+        raise DatasetError("too_large", f"{TASKS_PATH} declares more than {MAX_TASKS} tasks")
+    names = pq.read_schema(path).names if path.is_file() else []
+    text_column = next((c for c in ("task", "__index_level_0__") if c in names), None)
+    if text_column is None or "task_index" not in names:
+        _read_parquet(path, TASKS_PATH)  # missing or unreadable: say so
         raise DatasetError("corrupt_file", f"{TASKS_PATH} needs a 'task' index and a 'task_index' column")
+    table = _read_parquet(path, TASKS_PATH, ["task_index", text_column], [text_column])
+    text = table.column(text_column)
+    if pa.types.is_dictionary(text.type) and not (
+        pa.types.is_string(text.type.value_type) or pa.types.is_large_string(text.type.value_type)
+    ):
+        raise DatasetError("corrupt_file", f"{TASKS_PATH} holds non-text tasks")
+    if (pa.types.is_string(text.type) or pa.types.is_dictionary(text.type)) and (
+        _decoded_binary_bytes(text) > MAX_TASK_TEXT_BYTES
+    ):
+        raise DatasetError(
+            "too_large", f"{TASKS_PATH} holds more than {MAX_TASK_TEXT_BYTES} bytes of task text"
+        )
     indices = table.column("task_index").to_pylist()
-    texts = table.column(text_column).to_pylist()
+    texts = text.to_pylist()
     if not all(isinstance(i, int) for i in indices) or not all(isinstance(t, str) for t in texts):
         raise DatasetError("corrupt_file", f"{TASKS_PATH} holds non-integer indices or non-text tasks")
     return dict(zip(indices, texts, strict=True))
 
 
-def _read_episodes_meta(root: Path, video_cameras: list[str]) -> dict[str, list[Any]]:
+def _read_episodes_meta(root: Path, video_cameras: list[str], max_bytes: int) -> dict[str, list[Any]]:
     """Episode indices and lengths from meta/episodes, checked against their frame spans if given,
-    and for each video camera where its frames are (``videos/<key>/...`` columns)."""
+    and for each video camera where its frames are (``videos/<key>/...`` columns). Only those columns
+    are read, once the files' footers say that they fit ``max_bytes``."""
     paths = sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
     if not paths:
         raise DatasetError("corrupt_file", "meta/episodes/ has no parquet files")
@@ -645,23 +699,17 @@ def _read_episodes_meta(root: Path, video_cameras: list[str]) -> dict[str, list[
     for path in paths:
         what = str(path.relative_to(root))
         # What the file declares is checked before it is read: its episode count and unpacked size.
-        try:
-            metadata = pq.read_metadata(path)
-        except (pa.ArrowException, OSError) as error:
-            raise DatasetError("corrupt_file", f"{what} cannot be read: {error}") from None
+        metadata = _metadata(path, what)
         declared += metadata.num_rows
-        unpacked = sum(
-            metadata.row_group(g).column(c).total_uncompressed_size
-            for g in range(metadata.num_row_groups)
-            for c in range(metadata.row_group(g).num_columns)
-        )
-        if declared > MAX_EPISODES or unpacked > MAX_EPISODES_META_BYTES:
+        limit = min(MAX_EPISODES_META_BYTES, max_bytes)
+        wanted = [*video_columns, "episode_index", "length", *span]
+        present = [name for name in metadata.schema.to_arrow_schema().names if name in wanted]
+        if declared > MAX_EPISODES or _unpacked_bytes(metadata) > limit or declared * 8 * len(wanted) > limit:
             raise DatasetError(
                 "too_large",
-                f"meta/episodes declares more than {MAX_EPISODES} episodes "
-                f"or {MAX_EPISODES_META_BYTES} bytes",
+                f"meta/episodes declares more than {MAX_EPISODES} episodes or {limit} bytes",
             )
-        table = _read_parquet(path, what)
+        table = _read_parquet(path, what, present)
         for column in video_columns:
             if column not in table.column_names:
                 raise DatasetError("corrupt_file", f"{what} has no {column!r} column for its video")
@@ -695,6 +743,23 @@ def _read_episodes_meta(root: Path, video_cameras: list[str]) -> dict[str, list[
     return listed
 
 
+def _check_episode_lengths(episodes_meta: dict[str, list[Any]]) -> None:
+    """The per-episode frame limit, from meta/episodes' lengths: before any frame is read."""
+    for episode, length in zip(episodes_meta["episode_index"], episodes_meta["length"], strict=True):
+        if length > MAX_EPISODE_FRAMES:
+            raise DatasetError(
+                "too_large", f"episode {episode} has {length} frames (limit {MAX_EPISODE_FRAMES})"
+            )
+
+
+def _decoded_frame_bytes(layout: _Layout) -> int:
+    """What one frame costs once read: its vectors as stored, its images decoded, its indices."""
+    schema = layout.schema
+    dims = dict((*schema.state_keys, (ACTION, schema.action_dim)))
+    vectors = sum(dims[name] * _FLOAT_TYPES[layout.dtypes[name]].byte_width for name in layout.vector_keys)
+    return vectors + sum(h * w * 3 for h, w in schema.cameras.values()) + 4 * _INDEX_BYTES
+
+
 def _read_data(root: Path, layout: _Layout, max_bytes: int) -> pa.Table:
     paths = sorted((root / "data").glob("chunk-*/file-*.parquet"))
     if not paths:
@@ -704,38 +769,48 @@ def _read_data(root: Path, layout: _Layout, max_bytes: int) -> pa.Table:
     names = [*layout.vector_keys, *images, "episode_index", "frame_index", "task_index"]
     if layout.videos:
         names.append("timestamp")
-    tables = []
-    total = 0
+    # Every file's footer first: what the frames declare decides before a byte of data is decoded.
+    footers = []
+    unpacked = rows = 0
     for path in paths:
         what = str(path.relative_to(root))
         if not path.resolve().is_relative_to(resolved_root):
             raise DatasetError("unsafe_archive", f"{what} links outside the dataset directory")
-        try:
-            metadata = pq.read_metadata(path)
-        except (pa.ArrowException, OSError) as error:
-            raise DatasetError("corrupt_file", f"{what} cannot be read: {error}") from None
-        for group in range(metadata.num_row_groups):
-            row_group = metadata.row_group(group)
-            total += sum(row_group.column(c).total_uncompressed_size for c in range(row_group.num_columns))
-        if total > max_bytes:
+        metadata = _metadata(path, what)
+        unpacked += _unpacked_bytes(metadata)
+        if unpacked > max_bytes:
             raise DatasetError("too_large", f"data/ unpacks to more than {max_bytes} bytes")
+        rows += metadata.num_rows
         present = set(metadata.schema.to_arrow_schema().names)
         missing = [name for name in names if name not in present]
         if missing:
             raise DatasetError("schema_mismatch", f"{what} has no column {missing[0]!r}")
-        tables.append(_read_parquet(path, what, columns=names))
+        footers.append((path, what))
+    frame_bytes = _decoded_frame_bytes(layout)
+    if rows * frame_bytes > max_bytes:
+        raise DatasetError(
+            "too_large",
+            f"data/ declares {rows} frames of {frame_bytes} bytes each, more than the {max_bytes}-byte limit",
+        )
+    if layout.total_frames is not None and layout.total_frames != rows:
+        raise DatasetError(
+            "corrupt_file", f"info.json says total_frames={layout.total_frames}, data/ holds {rows}"
+        )
+    encoded = [f"{key}.bytes" for key in images]
+    tables = [_read_parquet(path, what, columns=names, dictionaries=encoded) for path, what in footers]
     try:
         table = pa.concat_tables(tables)
     except pa.ArrowInvalid as error:
         raise DatasetError("schema_mismatch", f"data files disagree on their columns: {error}") from None
-    schema = layout.schema
-    frame_bytes = 4 * (schema.state_dim + schema.action_dim) + sum(
-        h * w * 3 for h, w in schema.cameras.values()
-    )
-    if table.num_rows * frame_bytes > max_bytes:
+    image_bytes = 0
+    for key in images:
+        column = table.column(key)
+        if pa.types.is_struct(column.type) and column.type.get_field_index("bytes") >= 0:
+            image_bytes += sum(_decoded_binary_bytes(chunk.field("bytes")) for chunk in column.chunks)
+    if image_bytes > max_bytes:
         raise DatasetError(
             "too_large",
-            f"{table.num_rows} frames of {frame_bytes} bytes each exceed the {max_bytes}-byte limit",
+            f"data/ holds more than {max_bytes} bytes of encoded images (as every frame reads them)",
         )
     return table
 

@@ -1,5 +1,11 @@
 """Receiving uploaded files: into the caller's scratch directory, under a name that cannot escape it,
-hashed on the way in."""
+hashed on the way in; and reading an uploaded dataset within bounds the upload limit sets.
+
+A dataset may decode to at most the upload limit (``max_upload_bytes``), checked from what its
+files declare before anything is decoded, and is read in a child process that may allocate at most
+twice that limit beyond its interpreter: whatever a file holds, an upload grows the memory of the
+machine by at most about twice the upload limit, and never that of the API process.
+"""
 
 from __future__ import annotations
 
@@ -12,11 +18,16 @@ from typing import Any
 
 from fastapi import UploadFile
 
-from clare.data.archive import archive_kind
+from clare.data.archive import ArchiveLimits, archive_kind
+from clare.data.isolated import DatasetSummary, summarize_isolated
+from clare.data.schema import FeatureSchema
+from service.core.config import Settings
 from service.core.errors import ApiError
 
 CHUNK = 1 << 20
 HDF5_SUFFIXES = (".hdf5", ".h5")
+MAX_ARCHIVE_MEMBERS = 10_000
+READER_HEADROOM_BYTES = 256 << 20  # what reading allocates beside the data: codecs, buffers, imports
 
 
 def dataset_format(filename: str) -> str:
@@ -69,3 +80,22 @@ def json_form_object(field: str, text: str) -> dict[str, Any]:
     if not isinstance(value, dict):
         raise ApiError(422, "validation_error", f"{field} must be a JSON object")
     return value
+
+
+def read_limits(settings: Settings) -> ArchiveLimits:
+    """What an uploaded dataset may unpack and decode to: the upload limit, in members a bounded
+    number."""
+    return ArchiveLimits(max_members=MAX_ARCHIVE_MEMBERS, max_total_bytes=settings.max_upload_bytes)
+
+
+def read_dataset(path: Path, schema: FeatureSchema, settings: Settings, scratch: Path) -> DatasetSummary:
+    """Validate the uploaded dataset at ``path`` completely against ``schema``, in a child process
+    bounded as the module says; DatasetError naming what is wrong or too large."""
+    return summarize_isolated(
+        path,
+        schema,
+        limits=read_limits(settings),
+        memory_bytes=2 * settings.max_upload_bytes + READER_HEADROOM_BYTES,
+        timeout_s=settings.upload_read_timeout_s,
+        workdir=scratch,
+    )

@@ -38,6 +38,9 @@ class Settings(BaseSettings):
         gt=0,
         description="Body limit of dataset, checkpoint and pre-training uploads; larger only by choice.",
     )
+    upload_read_timeout_s: float = Field(
+        default=900.0, gt=0, description="How long reading and validating one uploaded dataset may take."
+    )
     dev_no_auth: bool = Field(default=False, description="Serve without API keys (development only).")
     trusted_hosts: str = Field(
         default="*",

@@ -14,7 +14,7 @@ from fastapi.responses import JSONResponse
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from clare.data import DatasetError, FeatureSchema, load_dataset
+from clare.data import DatasetError, FeatureSchema
 from service.api.deps import (
     Operator,
     PageDep,
@@ -28,7 +28,7 @@ from service.api.deps import (
 )
 from service.api.idempotency import IdempotencyKey, once
 from service.api.openapi import multipart_example
-from service.api.uploads import Received, dataset_format, receive
+from service.api.uploads import Received, dataset_format, read_dataset, receive
 from service.core.errors import ApiError
 from service.core.security import Principal
 from service.registry import datasets
@@ -121,7 +121,7 @@ def _record_upload(
         response.status_code = status.HTTP_200_OK
         return _out(existing, duplicate=True)
     started = time.perf_counter()
-    dataset = load_dataset(path, schema=FeatureSchema.from_dict(row.feature_schema), workdir=scratch)
+    dataset = read_dataset(path, FeatureSchema.from_dict(row.feature_schema), svc.settings, scratch)
     log.info(
         "read %r for %s in %.2f s (%d frames; ignored: %s)",
         filename,
@@ -139,7 +139,7 @@ def _record_upload(
             format=kind,
             filename=filename,
             tasks=dataset.tasks,
-            num_episodes=len(dataset.episodes),
+            num_episodes=dataset.num_episodes,
             num_frames=dataset.num_frames,
             size_bytes=size,
             fps=dataset.fps,
