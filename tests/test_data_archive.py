@@ -170,3 +170,31 @@ def test_not_an_archive(tmp_path: Path) -> None:
     junk = tmp_path / "junk.bin"
     junk.write_bytes(b"hello, not an archive")
     _fails(junk, tmp_path, "corrupt_file", "junk.bin")
+
+
+def test_a_tar_past_the_member_cap_is_refused_from_its_headers(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A tar has no index: its headers are listed up to the default cap (10,000) and the listing
+    stops there, before anything is extracted (99,990 empty members took 21-34 s to extract)."""
+    import clare.data.archive as archive_module
+
+    members = [(f"dataset/{i}", b"") for i in range(10_005)]
+    archive = make_tar(tmp_path / "many.tar.gz", members)
+
+    def no_extraction(*_args: object) -> None:
+        raise AssertionError("extraction started")
+
+    monkeypatch.setattr(archive_module, "_extract_tar", no_extraction)
+    _fails(archive, tmp_path, "too_large", "more than 10000 members")
+
+
+def test_a_tar_declaring_more_than_the_limit_is_refused_before_extraction(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import clare.data.archive as archive_module
+
+    members = [("dataset/zeros.bin", bytes(5000)), ("dataset/meta/info.json", b"{}")]
+    archive = make_tar(tmp_path / "big.tar", members, mode="w")
+    monkeypatch.setattr(archive_module, "_extract_tar", lambda *_: pytest.fail("extraction started"))
+    _fails(archive, tmp_path, "too_large", "4000", limits=ArchiveLimits(max_total_bytes=4000))

@@ -216,3 +216,20 @@ def test_inconsistent_image_size_across_demos(tmp_path: Path) -> None:
         del file["data/demo_1/obs/agentview_rgb"]
         file["data/demo_1/obs"].create_dataset("agentview_rgb", data=np.zeros((4, 6, 8, 3), np.uint8))
     _raises(path, "schema_mismatch", "demo_1", "camera agentview", "(6, 8, 3)", "(8, 8, 3)")
+
+
+def test_the_frame_limit_is_checked_from_declared_shapes_before_reading(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import clare.data.hdf5 as hdf5_module
+
+    path = tmp_path / "long.hdf5"
+    with h5py.File(path, "w") as file:
+        demo = file.create_group("data/demo_0")
+        demo.attrs["language_instruction"] = "push"
+        demo.create_dataset("actions", shape=(100_001, 2), dtype="f4", chunks=(4096, 2))
+        demo.create_dataset("obs/state", shape=(100_001, 4), dtype="f4", chunks=(4096, 4))
+    monkeypatch.setattr(hdf5_module, "_read_demo", lambda *_: pytest.fail("a demo was read"))
+    with pytest.raises(DatasetError) as caught:
+        read_hdf5(path)
+    assert caught.value.code == "too_large" and "100001 frames (limit 100000)" in caught.value.message

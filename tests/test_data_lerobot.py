@@ -240,3 +240,38 @@ def test_episodes_spread_over_several_data_files(tmp_path: Path) -> None:
     for ours, theirs in zip(original.episodes, loaded.episodes, strict=True):
         np.testing.assert_array_equal(ours.state, theirs.state)
         np.testing.assert_array_equal(ours.images["front"], theirs.images["front"])
+
+
+def test_the_frame_limit_and_size_are_checked_from_metadata_before_data_is_read(
+    written: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """meta/episodes' lengths and the data files' footers decide before any frame is decoded."""
+    import clare.data.lerobot as lerobot_module
+
+    read = lerobot_module._read_parquet
+
+    def no_data(path: Path, what: str, *args: Any, **kwargs: Any) -> pa.Table:
+        assert not what.startswith("data/"), f"{what} was read"
+        return read(path, what, *args, **kwargs)
+
+    monkeypatch.setattr(lerobot_module, "_read_parquet", no_data)
+    with pytest.raises(DatasetError) as caught:
+        read_lerobot(written, max_bytes=1000)
+    assert caught.value.code == "too_large" and "declares" in caught.value.message
+    meta = next((written / "meta" / "episodes").rglob("*.parquet"))
+    table = pq.read_table(meta)
+    lengths = table.column("length").to_pylist()
+    lengths[0] = 100_001
+    ends = np.cumsum(lengths)
+    for name, values in (
+        ("length", lengths),
+        ("dataset_from_index", ends - lengths),
+        ("dataset_to_index", ends),
+    ):
+        table = table.set_column(
+            table.schema.get_field_index(name), name, pa.array(np.asarray(values, np.int64))
+        )
+    pq.write_table(table, meta)
+    with pytest.raises(DatasetError) as caught:
+        read_lerobot(written)
+    assert caught.value.code == "too_large" and "100001 frames (limit 100000)" in caught.value.message
