@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 from starlette.types import Scope
@@ -42,6 +44,7 @@ from service.serving import routes as act
 from service.serving.batching import BatchSettings, ServingObserver
 from service.serving.fast_path import ActPathMiddleware
 from service.serving.pool import ServingPool
+from service.serving.refresher import Refresher
 from service.serving.traffic import ActTraffic
 from service.store import ArtifactStore, make_store
 
@@ -65,6 +68,17 @@ def upload_role(scope: Scope) -> Role | None:
     if path.startswith("/v1/policies/") and path.endswith("/datasets"):
         return Role.operator
     return None
+
+
+@asynccontextmanager
+async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
+    """The serving refresher runs while the app serves: it warms the models once the server listens."""
+    refresher = app.state.services.refresher
+    refresher.start()
+    try:
+        yield
+    finally:
+        refresher.stop()
 
 
 def create_app(
@@ -95,6 +109,7 @@ def create_app(
         settings.serving_refresh_s,
         batching=BatchSettings(settings.act_batch_window_ms / 1000, settings.act_max_batch),
         observer=ServingObserver(metrics.observe_queue, metrics.observe_batch, metrics.observe_served),
+        preload=settings.serving_preload,
     )
     services = Services(
         settings=settings,
@@ -106,6 +121,7 @@ def create_app(
         traffic=ActTraffic(),
         keys=KeyCache(),
         auth_enabled=not settings.dev_no_auth,
+        refresher=Refresher(pool, settings.serving_refresh_s),
     )
     if settings.dev_no_auth:
         log.warning(DEV_MODE_BANNER)
@@ -119,6 +135,7 @@ def create_app(
         "admin (policies, keys, everything), viewer (read). Errors are "
         '`{"error": {"code": ..., "message": ...}}`; `info.x-error-codes` lists every code.',
         generate_unique_id_function=operation_id,
+        lifespan=_lifespan,
     )
     app.state.services = services
     install_error_handlers(app)

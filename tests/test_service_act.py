@@ -324,6 +324,24 @@ def test_a_pinned_newest_version_is_answered_by_exactly_that_version() -> None:
     assert holder.current.version == 2  # the failed load kept the old version serving
 
 
+def test_the_current_version_only_moves_forward() -> None:
+    loads: list[int] = []
+
+    def loader(policy_id: int, version: int) -> object:
+        loads.append(version)
+        return f"model-v{version}"
+
+    holder = ModelHolder(policy_id=7, loader=loader)
+    assert holder.advance(2) and holder.current.version == 2 and loads == [2]
+    assert holder.advance(1) and holder.advance(2) and loads == [2]  # served already: no load
+    # a request that read version 1 before version 2 was swapped in is answered by version 2 ...
+    assert holder.ensure_current(1).version == 2
+    # ... and one pinned to version 1 gets it beside the current one, which stays version 2
+    assert holder.require(1).version == 1 and holder.current.version == 2
+    holder.wait(5)
+    assert holder.current.version == 2 and loads == [2, 1]
+
+
 def test_holder_without_any_model_reports_unavailable() -> None:
     def loader(policy_id: int, version: int) -> object:
         raise RuntimeError("disk full")
@@ -371,6 +389,7 @@ def test_a_new_ready_version_is_swapped_in_and_a_broken_one_is_not(settings, tmp
     from clare.continual import ClareConfig, load_version, run_stage, save_stage
     from service.store import materialize, put_directory
     from tests.test_service_support import episodes, hdf5_file, make_api
+    from tests.test_worker_support import wait_for
 
     for api in make_api(settings.model_copy(update={"serving_refresh_s": 0.0})):
         policy = api.create_policy("arm", STATE_SCHEMA, clare_overrides={"adapter_width": 8})
@@ -388,9 +407,9 @@ def test_a_new_ready_version_is_swapped_in_and_a_broken_one_is_not(settings, tmp
         key = put_directory(api.store, save_stage(model, 1, tmp_path / "stage1"))
         _publish_stage(api, policy, tmp_path, 1, key)
 
+        # the refresher loads version 1 and swaps it in, without an act asking for it
         holder = api.app.state.services.pool.holder(policy["id"])
-        assert _act(api, body).json()["model_version"] == 0  # version 1 loads in the background
-        holder.wait(30)
+        wait_for(lambda h=holder: h.current.version == 1, 30, "the refresher to swap version 1 in")
         after = _act(api, body).json()
         assert after["model_version"] == 1
         assert any(layer["adapter"] == 0 for layer in after["routing"].values()), after["routing"]
@@ -401,8 +420,7 @@ def test_a_new_ready_version_is_swapped_in_and_a_broken_one_is_not(settings, tmp
         broken = api.store.put_bytes(b'{"format": "clare.directory/1", "files": {}}')
         _publish_stage(api, policy, tmp_path, 2, broken)
         with caplog.at_level(logging.ERROR, logger="clare.service.serving"):
-            _act(api, body)
-            holder.wait(30)
+            wait_for(lambda h=holder: h.last_error is not None, 30, "the refresher to try version 2")
             still = _act(api, body)
         assert still.status_code == 200 and still.json()["model_version"] == 1
         assert still.json()["actions"] == after["actions"]

@@ -65,7 +65,16 @@ class Settings(BaseSettings):
         default=120.0, ge=0, description="How long a worker retries a registry write through an outage."
     )
     serving_refresh_s: float = Field(
-        default=1.0, ge=0, description="How often act re-reads a policy's current version from the registry."
+        default=1.0,
+        ge=0,
+        description="How often each API process reads the policies' current versions from the registry "
+        "and loads a newly published one before swapping it in (act re-reads them as often).",
+    )
+    serving_preload: int = Field(
+        default=16,
+        ge=0,
+        description="Most policies an API process loads and keeps current before any act asks for them "
+        "(it warms them at start); others load on their first act and are kept current from then on.",
     )
     act_batch_window_ms: float = Field(
         default=5.0,

@@ -52,6 +52,13 @@ def listed(session: Session, window: Window = EVERYTHING) -> list[Policy]:
     return list(session.scalars(window.apply(select(Policy).order_by(Policy.id))))
 
 
+def current_versions(session: Session) -> list[tuple[int, str, int]]:
+    """(id, name, current version) of every policy, by id: the one narrow query an API process's
+    refresher makes every refresh interval."""
+    query = select(Policy.id, Policy.name, Policy.current_version).order_by(Policy.id)
+    return [(int(pid), str(name), int(version)) for pid, name, version in session.execute(query)]
+
+
 def advance(session: Session, policy_id: int, version: int) -> bool:
     """version - 1 -> ``version`` (a stage was published); False when the policy is elsewhere."""
     moved = session.execute(

@@ -1,5 +1,8 @@
 """Models in memory, one holder per policy. A new version is loaded completely before a pointer swap
-makes it current; a failed load is logged and the old version keeps serving."""
+makes it current; a failed load is logged and the old version keeps serving. The current version only
+moves forward: a request that read an older version number than the one swapped in meanwhile is
+answered by the newer one (versions are only ever added), so once a process serves version n no
+unpinned act gets an older one."""
 
 from __future__ import annotations
 
@@ -100,8 +103,8 @@ class ModelHolder:
     def ensure_current(self, version: int) -> LoadedModel:
         """The model to answer with while ``version`` is the newest ready one."""
         current = self.current
-        if current is not None and current.version == version:
-            return current
+        if current is not None and current.version >= version:
+            return current  # newer than the caller's read of the registry: swapped in since
         if current is None:
             failed_at = self._failed_at.get(version)
             if failed_at is not None and time.monotonic() - failed_at < self.retry_s:
@@ -119,9 +122,12 @@ class ModelHolder:
     def require(self, version: int) -> LoadedModel:
         """Exactly ``version`` as the current model: a robot that pins the newest version is never
         answered by the previous one, so it waits for the load instead (and gets a 503 if it fails)."""
+        current = self.current
+        if current is not None and current.version > version:
+            return self.pinned(version)  # a newer version was swapped in since the caller's read
         with self._lock:
             current = self.current
-            if current is None or current.version != version:
+            if current is None or current.version < version:
                 self._load(version, background=False)
             current = self.current
             if current is None or current.version != version:
@@ -129,6 +135,24 @@ class ModelHolder:
                     503, "model_unavailable", self.last_error or f"version {version} is not loaded"
                 )
             return current
+
+    def advance(self, version: int) -> bool:
+        """Load ``version`` in the calling thread and swap it in, unless this version or a newer one
+        serves already or it failed to load less than ``retry_s`` ago; True when it serves now (the
+        background refresher's call, so the act that follows a publication finds it loaded)."""
+        if self._serves(version):
+            return True
+        failed_at = self._failed_at.get(version)
+        if failed_at is not None and time.monotonic() - failed_at < self.retry_s:
+            return False
+        with self._lock:
+            if not self._serves(version):
+                self._load(version, background=True)
+        return self._serves(version)
+
+    def _serves(self, version: int) -> bool:
+        current = self.current
+        return current is not None and current.version >= version
 
     def wait(self, timeout: float | None = None) -> None:
         """Block until a background load under way has finished (tests, orderly shutdown)."""
@@ -155,7 +179,8 @@ class ModelHolder:
     def _background(self, version: int) -> None:
         try:
             with self._lock:
-                self._load(version, background=True)
+                if not self._serves(version):  # the refresher may have loaded it meanwhile
+                    self._load(version, background=True)
         finally:
             with self._state:
                 self._loading = None
@@ -226,10 +251,12 @@ class ServingPool:
         refresh_s: float = 1.0,
         batching: BatchSettings | None = None,
         observer: ServingObserver | None = None,
+        preload: int = 16,
     ) -> None:
         self.session_factory = session_factory
         self.versions = VersionLoader(session_factory, store, cache_dir)
         self.refresh_s = refresh_s
+        self.preload = preload
         self.batching = batching or BatchSettings()
         self.observer = observer
         self._lock = threading.Lock()
@@ -295,6 +322,35 @@ class ServingPool:
         if version > info.current_version:
             raise _not_found(VersionNotFound.not_ready(info.name, version, info.current_version))
         return holder.pinned(version)
+
+    def published(self) -> list[tuple[int, str, int]]:
+        """(id, name, current version) of the policies to keep loaded: every one this process holds
+        models of, and further ones by id while fewer than ``preload`` are held (one registry read)."""
+        with self.session_factory() as session:
+            rows = policies.current_versions(session)
+        with self._lock:
+            held = set(self._holders)
+            for gone in held - {pid for pid, _, _ in rows}:
+                del self._holders[gone]  # deleted: its models go, and so does its error
+        room = self.preload - len(held)
+        chosen = []
+        for row in rows:
+            if row[0] in held:
+                chosen.append(row)
+            elif room > 0:
+                chosen.append(row)
+                room -= 1
+        return chosen
+
+    def refresh(self, rows: list[tuple[int, str, int]] | None = None) -> list[str]:
+        """One pass of the background refresher: load each published version this process does not
+        serve yet, in this thread, and swap it in; returns the names of those that still do not serve
+        (their load failed and is retried after the holder's ``retry_s``)."""
+        behind = []
+        for policy_id, name, version in self.published() if rows is None else rows:
+            if not self.holder(policy_id, name).advance(version):
+                behind.append(name)
+        return behind
 
     def errors(self) -> dict[int, str]:
         return {pid: holder.last_error for pid, holder in self._holders.items() if holder.last_error}

@@ -20,7 +20,9 @@ def healthz() -> dict[str, str]:
 
 
 @router.get(
-    "/readyz", summary="Database and store reachable, models loadable", responses=error_responses(503)
+    "/readyz",
+    summary="Database and store reachable, models loaded (503 while warming)",
+    responses=error_responses(503),
 )
 def readyz(svc: ServicesDep) -> JSONResponse:
     problems: list[str] = []
@@ -41,6 +43,9 @@ def readyz(svc: ServicesDep) -> JSONResponse:
     except Exception as error:  # noqa: BLE001
         problems.append(f"artifact store: {error}")
     problems += [f"policy {pid}: {message}" for pid, message in svc.pool.errors().items()]
+    warming = svc.refresher.warming
+    if warming:
+        problems.append(f"warming: loading the models of {', '.join(map(repr, warming))}")
     if problems:
         return error_response(503, "not_ready", "; ".join(problems))
     return JSONResponse({"status": "ready", "policies": len(base_keys)})
