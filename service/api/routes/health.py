@@ -34,7 +34,7 @@ def healthz() -> dict[str, str]:
 
 @router.get(
     "/readyz",
-    summary="Database and store reachable, models loadable, workers consuming every queue",
+    summary="Database and store reachable, models loaded (503 while warming), workers consuming every queue",
     description="Anyone gets the status; a key that may read (viewer, operator, admin) also gets the "
     "problems, the number of policies and the workers' heartbeats.",
     responses=error_responses(503),
@@ -62,12 +62,20 @@ def readyz(svc: ServicesDep, reader: MayRead) -> JSONResponse:
     except Exception as error:  # noqa: BLE001
         blocking.append(f"artifact store: {error}")
     blocking += [f"policy {pid}: {message}" for pid, message in svc.pool.errors().items()]
+    warming = svc.refresher.warming
+    if warming:
+        blocking.append(f"warming: loading the models of {', '.join(map(repr, warming))}")
     degrading: list[str] = []
     if readiness is not None:
         blocking += readiness.blocking
         degrading = readiness.degrading
     if blocking:
-        message = "; ".join(blocking + degrading) if reader else "not ready (a viewer key gets the reasons)"
+        if reader:
+            message = "; ".join(blocking + degrading)
+        elif warming and len(blocking) == 1:
+            message = "warming: loading the models"
+        else:
+            message = "not ready (a viewer key gets the reasons)"
         return error_response(503, "not_ready", message)
     body: dict[str, Any] = {"status": "degraded" if degrading else "ready"}
     if reader:
