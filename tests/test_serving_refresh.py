@@ -134,10 +134,8 @@ def test_an_api_process_is_ready_once_it_has_warmed_its_models(
         assert client.get("/healthz").status_code == 200  # alive at once ...
         response = client.get("/readyz")  # ... but not ready while the models load
         assert response.status_code == 503, response.text
-        assert (
-            "warming" in response.json()["error"]["message"]
-            and "'arm'" in response.json()["error"]["message"]
-        )
+        message = response.json()["error"]["message"]
+        assert "warming" in message and "'arm'" not in message  # policy names are for readers' keys
         release.set()
         wait_for(lambda: client.get("/readyz").status_code == 200, 30, "the API to be ready")
         holder = app.state.services.pool.holder(policy["id"])
