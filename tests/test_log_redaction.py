@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 import logging
+import socket
 import threading
 import time
 from collections.abc import Iterator
@@ -19,9 +20,14 @@ from service.core.config import Settings
 from service.core.redaction import REDACTED, SecretFilter, redact
 from service.registry.keys import KEY_PREFIX, create_api_key
 from service.registry.session import session_scope
-from tests.test_dashboard_browser import _free_port
 
 SECRET = "s3cr3t-Value-that-must-not-leak"
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
 
 
 @pytest.mark.parametrize(
