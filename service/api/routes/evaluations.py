@@ -38,7 +38,10 @@ log = logging.getLogger("clare.service.evaluations")
     "answers with the job's id (follow it at `GET .../evaluations/jobs/{job_id}`); the results appear in "
     "the list below as r[n][m]. Each stage's dataset tasks must be Meta-World tasks, by name (`hammer`, "
     "`hammer-v3`) or by instruction (any case, trailing punctuation ignored); the 422 lists the accepted "
-    "ones. The policy's features must be a Meta-World observation.",
+    "ones. The policy's features must be a Meta-World observation: a state of 39 values, or cameras of one "
+    "size with the proprioception; a state split over keys (`observation.state` 4 + "
+    "`observation.environment_state` 35) counts by their sum, the simulator's values read by the keys in "
+    "the policy's order.",
     responses=error_responses(
         401,
         403,
