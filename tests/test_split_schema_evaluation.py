@@ -112,3 +112,35 @@ def test_a_split_schema_policy_evaluates_in_simulation_with_its_keys_in_order(
     service = [(e.seed, e.success, e.steps, e.episode_return) for e in played[0]["reach"].episodes]
     assert service == [(e.seed, e.success, e.steps, e.episode_return) for e in direct["reach"].episodes]
     assert rates[1] == pytest.approx(direct["reach"].success_rate)
+
+
+def test_an_act_body_that_does_not_fit_the_split_state_says_how_the_keys_add_up() -> None:
+    import json
+
+    from service.core.errors import ApiError
+    from service.serving.observations import JSON, decode
+
+    def refusal(observation: dict) -> ApiError:
+        body = json.dumps({"observation": observation, "task": "reach"}).encode()
+        with pytest.raises(ApiError) as caught:
+            decode(body, JSON, SPLIT)
+        return caught.value
+
+    sums = f"the policy's state is observation.state (4) + {ENV} (35) = 39 values"
+    missing = refusal({"observation.state": [0.0] * 39})  # the simulator's state, unsplit
+    assert missing.code == "missing_feature" and missing.message == (
+        f"observation is missing {ENV!r}: {sums}"
+    )
+    short = refusal({"observation.state": [0.0] * 4, ENV: [0.0] * 30})
+    assert short.code == "bad_shape"
+    assert short.message == f"{ENV} has shape (30,), expected (35,): {sums}"
+    assert (
+        decode(
+            json.dumps(
+                {"observation": {"observation.state": [0.0] * 4, ENV: [1.0] * 35}, "task": "t"}
+            ).encode(),
+            JSON,
+            SPLIT,
+        ).state.tolist()
+        == [0.0] * 4 + [1.0] * 35
+    )

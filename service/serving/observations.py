@@ -132,15 +132,17 @@ def _reason(error: BaseException) -> str:
 
 def _state(arrays: dict[str, Any], schema: FeatureSchema) -> np.ndarray:
     """The state vector: each of the policy's state keys, checked, concatenated in its order."""
+    state = f"the policy's state is {schema.describe_state()} values"
     missing = [key for key, _ in schema.state_keys if key not in arrays]
     if missing:
-        parts = " + ".join(f"{key} ({dim})" for key, dim in schema.state_keys)
-        raise _invalid(
-            "missing_feature",
-            f"observation is missing {missing[0]!r}: the policy's state is {parts} "
-            f"= {schema.state_dim} values",
-        )
-    return np.concatenate([_vector(arrays, key, dim) for key, dim in schema.state_keys]).astype(np.float32)
+        raise _invalid("missing_feature", f"observation is missing {missing[0]!r}: {state}")
+    try:
+        parts = [_vector(arrays, key, dim) for key, dim in schema.state_keys]
+    except ApiError as error:
+        if error.code != "bad_shape" or schema.default_state:
+            raise
+        raise _invalid("bad_shape", f"{error.message}: {state}") from None
+    return np.concatenate(parts).astype(np.float32)
 
 
 def _vector(arrays: dict[str, Any], key: str, dim: int) -> np.ndarray:
