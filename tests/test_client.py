@@ -167,3 +167,31 @@ def test_act_chunks_serve_a_simulator_batch_one_request_per_row(api: Api) -> Non
     assert provider.versions == {0} and len(provider.latencies_ms) == 9
     with pytest.raises(ValueError, match="concurrency"):
         ActChunks(_client(api), "arm", concurrency=0)
+
+
+def test_act_chunks_split_the_simulators_state_over_a_policys_state_keys(api: Api) -> None:
+    import torch
+
+    from clare_client.sim import ActChunks
+
+    env = "observation.environment_state"
+    keys = [("observation.state", 4), (env, 35)]
+    schema = {"state_dim": 39, "action_dim": 4, "cameras": {}, "state_keys": [list(k) for k in keys]}
+    _client(api).create_policy("split", schema, preset="tiny", overrides=TINY)
+    states = torch.linspace(-1, 1, 2 * 39).reshape(2, 39)
+    batch = {"observation.state": states, "task": ["reach", "reach"]}
+    robot = _client(api, "robot")
+    with ActChunks(robot, "split", state_keys=keys) as provider:
+        chunks = provider(batch, [3, 4])
+    for row, seed in enumerate((3, 4)):
+        state = states[row].numpy()
+        expected = robot.act("split", state[:4], "reach", features={env: state[4:]}, seed=seed).actions
+        np.testing.assert_array_equal(chunks[row], expected)
+    with ActChunks(robot, "split") as unsplit, pytest.raises(ClientError) as refused:
+        unsplit(batch, [3, 4])
+    assert refused.value.code == "missing_feature" and "= 39 values" in str(refused.value)
+    short = ActChunks(robot, "split", state_keys=[("observation.state", 4), (env, 30)])
+    with short, pytest.raises(ValueError, match="= 34, the simulator gives 39"):
+        short(batch, [3, 4])
+    with pytest.raises(ValueError, match="must include 'observation.state'"):
+        ActChunks(robot, "split", state_keys=[(env, 39)])
