@@ -12,18 +12,27 @@ from __future__ import annotations
 import logging
 import threading
 import time
-
-from service.serving.pool import ServingPool
+from typing import Protocol
 
 log = logging.getLogger("clare.service.serving")
 
 MIN_INTERVAL_S = 0.1  # a refresh interval of 0 (act re-reads the registry every call) polls this often
 
 
+class Refreshable(Protocol):
+    """What the refresher keeps fresh: the serving pool (service.serving.pool.ServingPool). Named as a
+    protocol so that what depends on the refresher (the app's services) does not import the pool's
+    registry reads through it."""
+
+    def published(self) -> list[tuple[int, str, int]]: ...
+
+    def refresh(self, rows: list[tuple[int, str, int]] | None = None) -> list[str]: ...
+
+
 class Refresher:
     """Keeps ``pool``'s models at the registry's current versions, one pass every ``interval_s``."""
 
-    def __init__(self, pool: ServingPool, interval_s: float) -> None:
+    def __init__(self, pool: Refreshable, interval_s: float) -> None:
         self.pool = pool
         self.interval_s = max(interval_s, MIN_INTERVAL_S)
         self._stop = threading.Event()
