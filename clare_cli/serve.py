@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 
 from service.core.config import Settings, get_settings
+from service.starting import StartingApp
 
 if TYPE_CHECKING:
     from fastapi import FastAPI
@@ -73,14 +74,19 @@ def multiprocess_metrics_dir(settings: Settings) -> Path:
     return directory
 
 
-def api_process() -> FastAPI:
-    """The app of one of several API processes (uvicorn's factory): settings from the environment
-    ``clare serve`` left, the registry migrated by ``clare serve`` already."""
+def _build(settings: Settings, migrate_db: bool) -> FastAPI:
     from service.app import create_app
     from service.jobs.queue import CeleryQueue
 
+    return create_app(settings, queue=CeleryQueue(settings), migrate_db=migrate_db)
+
+
+def api_process() -> StartingApp:
+    """The app of one of several API processes (uvicorn's factory): settings from the environment
+    ``clare serve`` left, the registry migrated by ``clare serve`` already. It listens at once and
+    builds the API behind /healthz (service.starting)."""
     settings = get_settings()
-    return create_app(settings, queue=CeleryQueue(settings), migrate_db=False)
+    return StartingApp(lambda: _build(settings, migrate_db=False))
 
 
 def serve(
@@ -122,10 +128,7 @@ def serve(
         target: object = "clare_cli.serve:api_process"
         options.update(factory=True, workers=workers)
     else:
-        from service.app import create_app
-        from service.jobs.queue import CeleryQueue
-
-        target = create_app(settings, queue=CeleryQueue(settings))
+        target = StartingApp(lambda: _build(settings, migrate_db=True))
     process = start_embedded_worker(settings) if worker and settings.is_embedded else None
     if process is not None:
         signal.signal(signal.SIGTERM, _exit_cleanly)

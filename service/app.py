@@ -73,7 +73,7 @@ def upload_role(scope: Scope) -> Role | None:
 @asynccontextmanager
 async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     """The serving refresher runs while the app serves: it warms the models once the server listens."""
-    refresher = app.state.services.refresher
+    refresher = app.state.refresher
     refresher.start()
     try:
         yield
@@ -121,7 +121,6 @@ def create_app(
         traffic=ActTraffic(),
         keys=KeyCache(),
         auth_enabled=not settings.dev_no_auth,
-        refresher=Refresher(pool, settings.serving_refresh_s),
     )
     if settings.dev_no_auth:
         log.warning(DEV_MODE_BANNER)
@@ -138,6 +137,7 @@ def create_app(
         lifespan=_lifespan,
     )
     app.state.services = services
+    app.state.refresher = Refresher(pool, settings.serving_refresh_s)  # run by the lifespan
     install_error_handlers(app)
 
     def body_limit(scope: Scope) -> int:

@@ -17,7 +17,8 @@ import pytest
 
 from service.core.config import Settings
 from tests.test_service_support import STATE_SCHEMA, Api
-from tests.test_worker_serve import _free_port, _healthy
+from tests.test_serving_refresh import _ready
+from tests.test_worker_serve import _free_port
 from tests.test_worker_support import wait_for, worker_env
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -115,7 +116,7 @@ def _two_api_processes(api: Api, settings: Settings, tmp_path: Path) -> None:
     )
     base = f"http://127.0.0.1:{port}"
     try:
-        wait_for(lambda: _healthy(port), 120, "the API processes to answer", log)
+        wait_for(lambda: _ready(port), 120, "the API processes to be ready", log)
         first = [_act_on_a_new_connection(base, robot) for _ in range(12)]
         assert {a["model_version"] for a in first} == {0}
         assert all(a["actions"] == first[0]["actions"] for a in first)  # every process answers alike
@@ -176,6 +177,6 @@ def test_serve_workers_migrates_once_and_hands_uvicorn_the_factory(
     assert options["ws_max_size"] == settings.max_request_bytes
     assert list(metrics.iterdir()) == []  # samples of an earlier run would be added to this one's
     get_settings.cache_clear()  # what a fresh API process reads from the environment left for it
-    app = serve_module.api_process()
+    app = serve_module.api_process().build()  # what the process serves once it has built it
     assert app.state.services.auth_enabled is False  # --dev-no-auth reached the processes
     assert migrated == [settings.database_url]  # by clare serve, once; not by each API process

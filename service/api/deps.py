@@ -27,7 +27,6 @@ from service.registry.keys import KeyCache
 from service.registry.models import Policy
 from service.schemas.common import DB_INT_MAX
 from service.serving.pool import ServingPool
-from service.serving.refresher import Refresher
 from service.serving.traffic import ActTraffic
 from service.store.base import ArtifactStore
 
@@ -49,7 +48,6 @@ class Services:
     traffic: ActTraffic
     keys: KeyCache
     auth_enabled: bool
-    refresher: Refresher  # started and stopped by the app's lifespan
 
 
 def services(request: Request) -> Services:

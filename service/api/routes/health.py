@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Response
+from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST
 
@@ -24,7 +24,7 @@ def healthz() -> dict[str, str]:
     summary="Database and store reachable, models loaded (503 while warming)",
     responses=error_responses(503),
 )
-def readyz(svc: ServicesDep) -> JSONResponse:
+def readyz(svc: ServicesDep, request: Request) -> JSONResponse:
     problems: list[str] = []
     base_keys: list[tuple[str, str]] = []
     try:
@@ -43,7 +43,7 @@ def readyz(svc: ServicesDep) -> JSONResponse:
     except Exception as error:  # noqa: BLE001
         problems.append(f"artifact store: {error}")
     problems += [f"policy {pid}: {message}" for pid, message in svc.pool.errors().items()]
-    warming = svc.refresher.warming
+    warming = request.app.state.refresher.warming
     if warming:
         problems.append(f"warming: loading the models of {', '.join(map(repr, warming))}")
     if problems:
