@@ -173,7 +173,7 @@ class EmbeddedService:
             if self.process.poll() is not None:
                 raise DemoError(f"the service exited with code {self.process.returncode}:\n{self.log_tail()}")
             try:
-                if httpx.get(f"{self.url}/healthz", timeout=2).status_code == 200:
+                if httpx.get(f"{self.url}/readyz", timeout=2).status_code == 200:  # built, models warm
                     return
             except httpx.HTTPError:
                 pass

@@ -62,6 +62,7 @@ def taught(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Api]:
             outcome = run_stage_job(stages[0], api.settings, store=api.store)
             assert outcome.finished == {stages[0]: "ready", stages[1]: "ready"}
             add_evaluations(api, "arm", SUCCESS)
+            api.wait_served("arm", 2)
             for seed in range(ACT_CALLS):
                 act(api, "arm", seed=seed)
             submit_stage(api, "arm", upload_task(api, "arm", "task 2", 2, root / "data-2"))

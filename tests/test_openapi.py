@@ -202,6 +202,7 @@ def test_a_generated_client_drives_import_upload_stage_act_and_an_error(
     assert isinstance(ready.record, models.StageRecordOut) and ready.record.stage == 1
     assert all(isinstance(layer, models.LayerRecordOut) for layer in ready.record.layers)
 
+    api.wait_served("gen", 1)
     observation = models.ActRequestObservation.from_dict({"observation.state": [0.1, -0.2, 0.05, 0.0]})
     acted = ops["act"].sync(
         policy="gen", client=client, body=models.ActRequest(observation=observation, task="push the block")

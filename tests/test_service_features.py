@@ -56,6 +56,7 @@ def test_a_policy_declares_its_state_keys_learns_from_them_and_acts_on_them(api:
     # The worker decodes the video again and learns a stage from both state keys and the camera.
     stage = submit_stage(api, "two", response.json()["id"])
     assert run_stage_job(stage["id"], api.settings, store=api.store).finished == {stage["id"]: "ready"}
+    api.wait_served("two", 1)
 
     observation = {
         "observation.state": [0.1, 0.2, 0.3, 0.4],

@@ -9,6 +9,7 @@ import io
 import shutil
 import tarfile
 import tempfile
+import time
 import zipfile
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -75,6 +76,16 @@ class Api:
         response = self.request("POST", "/v1/policies", json=body)
         assert response.status_code == 201, response.text
         return response.json()
+
+    def wait_served(self, policy: str, version: int, timeout_s: float = 60.0) -> None:
+        """Until this app serves ``version`` of ``policy``: its refresher loads a published version and
+        swaps it in within the refresh interval, without an act; an act before that gets the old one."""
+        pool = self.app.state.services.pool
+        holder = pool.holder(pool.info(policy, fresh=True).id)
+        deadline = time.monotonic() + timeout_s
+        while holder.current is None or holder.current.version < version:
+            assert time.monotonic() < deadline, f"{policy!r} version {version} not served after {timeout_s} s"
+            time.sleep(0.05)
 
     def upload(self, policy: str, path: Path, role: str = "operator", name: str | None = None) -> Any:
         with path.open("rb") as handle:
