@@ -38,10 +38,11 @@ def served_fixture(api: Api) -> Iterator[str]:
 def test_act_over_the_websocket_when_asked(api: Api, served: str) -> None:
     api.create_policy("arm", STATE_SCHEMA)
     with ClareClient(served, api.keys["robot"], act_transport="websocket") as robot:
-        assert robot.act_metadata("arm") is None
+        metadata = robot.act_metadata("arm")  # before any act: it opens the connection
+        assert metadata.model_version == 0 and metadata.chunk_size == 16 and metadata.policy == "arm"
+        assert robot._sockets["arm"].metadata is metadata
         chunk = robot.act("arm", STATE, "push", seed=2)
-        metadata = robot.act_metadata("arm")
-        assert metadata is not None and metadata.model_version == 0 and metadata.chunk_size == 16
+        assert robot.act_metadata("arm") is metadata  # the same connection
         over_http = ClareClient(served, api.keys["robot"]).act("arm", STATE, "push", seed=2)
         np.testing.assert_array_equal(chunk.actions, over_http.actions)
         assert chunk.routing == over_http.routing and chunk.model_version == 0
@@ -63,7 +64,10 @@ def test_falls_back_to_http_without_a_websocket(api: Api) -> None:
     api.create_policy("arm", STATE_SCHEMA)
     robot = ClareClient.from_httpx(api.client, api.keys["robot"], act_transport="websocket")
     chunk = robot.act("arm", STATE, "push", seed=2)  # the TestClient's host has no socket to open
-    assert robot.act_metadata("arm") is None and chunk.actions.shape == (16, 2)
+    assert chunk.actions.shape == (16, 2) and robot._sockets == {}
+    metadata = robot.act_metadata("arm")  # over HTTP instead
+    assert (metadata.policy, metadata.model_version, metadata.chunk_size) == ("arm", 0, 16)
+    assert metadata.feature_schema == STATE_SCHEMA.to_dict()
     reference = ClareClient.from_httpx(api.client, api.keys["robot"]).act("arm", STATE, "push", seed=2)
     np.testing.assert_array_equal(chunk.actions, reference.actions)
 
@@ -78,13 +82,13 @@ def test_goes_back_to_the_websocket_once_the_server_offers_it(
     opened = http.ActSocket
     monkeypatch.setattr(http, "ActSocket", lambda *a: (_ for _ in ()).throw(http.SocketUnavailable("down")))
     assert robot.act("arm", STATE, "push", seed=2).actions.shape == (16, 2)  # by HTTP meanwhile
-    assert robot.act_metadata("arm") is None
+    assert robot._sockets == {}
     monkeypatch.setattr(http, "ActSocket", opened)
     robot.act("arm", STATE, "push", seed=2)
-    assert robot.act_metadata("arm") is None  # not retried on every call
+    assert robot._sockets == {}  # not retried on every call
     robot._socket_retry_at = 0.0  # the retry time has come
     robot.act("arm", STATE, "push", seed=2)
-    assert robot.act_metadata("arm") is not None
+    assert "arm" in robot._sockets
     robot.close()
     with pytest.raises(ValueError, match="act_transport"):
         ClareClient.from_httpx(api.client, act_transport="carrier-pigeon")  # type: ignore[arg-type]

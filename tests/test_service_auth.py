@@ -55,6 +55,7 @@ ROUTES = [
         "/v1/policies/arm/versions/0/export",
         Role.operator,
     ),
+    ("GET", "/v1/policies/{policy}/act/metadata", "/v1/policies/arm/act/metadata", Role.robot),
     ("GET", "/v1/policies/{policy}/openpi/mapping", "/v1/policies/arm/openpi/mapping", Role.viewer),
     ("PUT", "/v1/policies/{policy}/openpi/mapping", "/v1/policies/arm/openpi/mapping", Role.operator),
     ("DELETE", "/v1/policies/{policy}/openpi/mapping", "/v1/policies/arm/openpi/mapping", Role.operator),
@@ -180,7 +181,10 @@ def test_clare_serve_runs_uvicorn_and_warns_in_dev_mode(tmp_path: Path) -> None:
                 assert process.poll() is None, process.communicate()[0]
                 assert time.monotonic() < deadline, "clare serve did not come up"
                 time.sleep(0.2)
-        assert response.json() == {"status": "ok"}
+        assert response.json() == {"status": "ok"}  # alive at once; ready once the API is built
+        while httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=5).status_code != 200:
+            assert process.poll() is None and time.monotonic() < deadline, "clare serve was never ready"
+            time.sleep(0.2)
         assert httpx.get(f"http://127.0.0.1:{port}/v1/policies", timeout=5).status_code == 200
     finally:
         process.terminate()

@@ -128,7 +128,7 @@ class ClareClient:
     ``transport`` replaces the network (an ``httpx.MockTransport``, or the app's ASGI transport in
     tests); ``timeout`` bounds every request except uploads, which get ``upload_timeout``.
     ``act_transport="websocket"`` sends msgpack ``act`` calls over one persistent connection per
-    policy (``act_metadata`` then holds its handshake), and over HTTP when it cannot be opened. Over
+    policy (``act_metadata`` is its handshake), and over HTTP when it cannot be opened. Over
     HTTP, act POSTs go on a kept-alive connection per thread without httpx (clare_client.keepalive:
     about 0.5 ms less per call), unless ``transport`` replaces the network.
     """
@@ -541,10 +541,14 @@ class ClareClient:
             raise _error_from(reply.status, reply.reason, reply.body)
         return reply.body
 
-    def act_metadata(self, policy: str) -> SocketMetadata | None:
-        """The handshake of the open act connection to ``policy`` (None: none is open, acts go by HTTP)."""
-        socket = self._sockets.get(policy)
-        return None if socket is None else socket.metadata
+    def act_metadata(self, policy: str) -> SocketMetadata:
+        """What act on ``policy`` answers with now (the version serving, its features and chunk): the
+        handshake of the act connection, opened for it when the client acts over the websocket, and
+        otherwise (or while none can be opened) the server's answer over HTTP."""
+        socket = self._socket(policy) if self.act_transport == "websocket" else None
+        if socket is not None:
+            return socket.metadata
+        return self._get(f"/v1/policies/{policy}/act/metadata", SocketMetadata)
 
     def _socket(self, policy: str) -> ActSocket | None:
         """The open connection to ``policy``, opened on first use; None (HTTP) for SOCKET_RETRY_S after

@@ -13,7 +13,7 @@ import json
 import logging
 import time
 from dataclasses import asdict
-from typing import Any
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Query, Request, Response, WebSocket, WebSocketDisconnect
 from fastapi.concurrency import run_in_threadpool
@@ -24,7 +24,7 @@ from starlette.background import BackgroundTask
 
 from clare_client import msgpack_numpy
 from clare_client.protocol import Role
-from service.api.deps import Services, authenticate, bearer_key, require
+from service.api.deps import Services, ServicesDep, authenticate, bearer_key, require
 from service.core.errors import ApiError, error_body
 from service.core.security import Principal
 from service.schemas.act import (
@@ -160,6 +160,19 @@ async def _send_error(websocket: WebSocket, error: ApiError, binary: bool) -> No
         await websocket.send_bytes(msgpack_numpy.packb(body))
     else:
         await websocket.send_text(json.dumps(body))
+
+
+@router.get(
+    "/act/metadata",
+    response_model=ActSocketMetadata,
+    summary="What act answers with now: the version serving, the features, the chunk",
+    description="The act websocket's first frame, over HTTP (robot role), with that version loaded.",
+    responses=error_responses(401, 403, 404, 503),
+)
+def act_metadata(
+    policy: str, svc: ServicesDep, _: Annotated[Principal, Depends(require(ACT_ROLE))]
+) -> ActSocketMetadata:
+    return ActSocketMetadata(**asdict(acting.handshake(svc.pool, policy)))
 
 
 @router.websocket("/act/ws")
