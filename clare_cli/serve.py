@@ -78,6 +78,10 @@ def _build(settings: Settings, migrate_db: bool) -> FastAPI:
     from service.app import create_app
     from service.jobs.queue import CeleryQueue
 
+    if settings.serving_threads:
+        import torch
+
+        torch.set_num_threads(settings.serving_threads)
     return create_app(settings, queue=CeleryQueue(settings), migrate_db=migrate_db)
 
 
@@ -106,6 +110,15 @@ def serve(
             "(metrics in prometheus_client's multiprocess mode).",
         ),
     ] = 1,
+    threads: Annotated[
+        int | None,
+        typer.Option(
+            min=1,
+            help="torch CPU threads of each API process for its model calls (default: "
+            "CLARE_SERVING_THREADS, else torch's own choice, OMP_NUM_THREADS or every core). With "
+            "--workers N, N x threads should not exceed the cores.",
+        ),
+    ] = None,
 ) -> None:
     """Run the API; with the embedded defaults also the worker that trains stages and runs evaluations."""
     import uvicorn
@@ -114,6 +127,9 @@ def serve(
     if dev_no_auth:
         settings = settings.model_copy(update={"dev_no_auth": True})
         os.environ["CLARE_DEV_NO_AUTH"] = "true"  # for the API processes of --workers
+    if threads is not None:
+        settings = settings.model_copy(update={"serving_threads": threads})
+        os.environ["CLARE_SERVING_THREADS"] = str(threads)  # for the API processes of --workers
     options = {
         "host": host,
         "port": port,

@@ -180,3 +180,36 @@ def test_serve_workers_migrates_once_and_hands_uvicorn_the_factory(
     app = serve_module.api_process().build()  # what the process serves once it has built it
     assert app.state.services.auth_enabled is False  # --dev-no-auth reached the processes
     assert migrated == [settings.database_url]  # by clare serve, once; not by each API process
+
+
+def test_serve_threads_sets_the_torch_threads_of_every_api_process(
+    settings: Settings, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import torch
+    import uvicorn
+    from typer.testing import CliRunner
+
+    from clare_cli import app as cli
+    from clare_cli import serve as serve_module
+    from service.core.config import get_settings
+
+    shown = CliRunner().invoke(cli, ["serve", "--help"], terminal_width=200)
+    assert shown.exit_code == 0 and "--threads" in shown.output and "torch CPU threads" in shown.output
+    assert CliRunner().invoke(cli, ["serve", "--threads", "0"]).exit_code == 2  # refused, not served
+
+    monkeypatch.setenv("CLARE_SERVING_THREADS", "0")  # restored after the test, as serve changes it
+    monkeypatch.setenv("PROMETHEUS_MULTIPROC_DIR", str(tmp_path / "metrics"))
+    targets: list[object] = []
+    monkeypatch.setattr(uvicorn, "run", lambda target, **options: targets.append(target))
+    before = torch.get_num_threads()
+    try:
+        serve_module.serve(host="127.0.0.1", port=0, dev_no_auth=False, worker=False, workers=1, threads=2)
+        targets[-1].build()  # type: ignore[attr-defined]  (what the one API process builds)
+        assert torch.get_num_threads() == 2
+        serve_module.serve(host="127.0.0.1", port=0, dev_no_auth=False, worker=False, workers=2, threads=3)
+        get_settings.cache_clear()  # each process of --workers reads the environment serve left
+        serve_module.api_process().build()
+        assert torch.get_num_threads() == 3
+    finally:
+        torch.set_num_threads(before)
+        get_settings.cache_clear()

@@ -76,6 +76,11 @@ class Settings(BaseSettings):
         description="Most policies an API process loads and keeps current before any act asks for them "
         "(it warms them at start); others load on their first act and are kept current from then on.",
     )
+    serving_threads: int = Field(
+        default=0,
+        ge=0,
+        description="torch CPU threads of each API process (`clare serve --threads`); 0: torch's own choice.",
+    )
     act_batch_window_ms: float = Field(
         default=5.0,
         ge=0,
