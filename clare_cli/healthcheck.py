@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import socket
 from pathlib import Path
+from typing import Any
 
 import typer
 
@@ -63,15 +64,61 @@ def node_name(arguments: list[str]) -> str:
     )
 
 
-def check_worker(arguments: list[str], timeout_s: float) -> str:
-    """A remote-control ping to this worker's node: it answers only while it consumes the broker."""
+def check_worker(arguments: list[str], timeout_s: float, pid: int) -> str:
+    """A remote-control ping to this worker's node: it answers while it consumes the broker. A worker
+    that cannot answer is healthy while it holds a live lease (a solo-pool worker, the embedded one,
+    is busy training, and renews its lease while it does); on the embedded SQLite broker, which
+    carries no remote control, an idle worker proves itself by running the ``clare.ping`` task."""
     from worker.app import app
 
     name = node_name(arguments)
-    replies = app.control.ping(destination=[name], timeout=timeout_s)
-    if not any(name in reply for reply in replies):
-        raise RuntimeError(f"worker {name} did not answer a ping within {timeout_s:.0f} s")
-    return f"worker {name} answers"
+    embedded = app.conf.broker_url.startswith("sqla+")
+    if not embedded:
+        replies = app.control.ping(destination=[name], timeout=timeout_s)
+        if any(name in reply for reply in replies):
+            return f"worker {name} answers"
+    held = _leases_of(pid)
+    if held:
+        return f"worker {name} busy: holds {', '.join(held)}"
+    if embedded and _runs_ping(app, pid, timeout_s):
+        return f"worker {name} answers"
+    raise RuntimeError(f"worker {name} did not answer a ping within {timeout_s:.0f} s and holds no lease")
+
+
+def _leases_of(pid: int) -> list[str]:
+    """The live leases (a policy's training, a job) held by process ``pid`` of this host."""
+    import time
+
+    from service.core.config import get_settings
+    from service.registry import leases
+    from service.registry.session import session_scope
+    from worker.lease import process_prefix
+
+    with session_scope(get_settings().database_url) as session:
+        return leases.held_by(session, process_prefix(pid), time.time())
+
+
+def _runs_ping(app: Any, pid: int, timeout_s: float) -> bool:
+    """True when process ``pid`` took and answered a ``clare.ping`` task within ``timeout_s``."""
+    from celery.exceptions import TimeoutError as CeleryTimeout
+
+    result = app.send_task("clare.ping")
+    try:
+        answer = result.get(timeout=timeout_s)
+    except CeleryTimeout:
+        result.revoke()
+        return False
+    answered = answer.get("pid") if isinstance(answer, dict) else None
+    return isinstance(answered, int) and pid in (answered, _parent(answered))
+
+
+def _parent(pid: int) -> int | None:
+    """The parent of process ``pid`` (a prefork worker's jobs run in its children), None if gone."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    return int(stat.rsplit(")", 1)[1].split()[1])
 
 
 def healthcheck(
@@ -85,7 +132,7 @@ def healthcheck(
         if role == "serve":
             message = check_api(arguments, timeout)
         elif role == "worker":
-            message = check_worker(arguments, timeout)
+            message = check_worker(arguments, timeout, pid)
         else:
             message = f"nothing to probe in {' '.join(arguments)!r}"
     except Exception as error:  # noqa: BLE001 - any failure is "unhealthy", with its reason

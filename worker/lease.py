@@ -19,9 +19,14 @@ from service.registry import leases
 from service.registry.leases import Holder
 
 
+def process_prefix(pid: int) -> str:
+    """What the identities of process ``pid`` of this host start with (``clare healthcheck`` reads it)."""
+    return f"{socket.gethostname()[:64]}:{pid}:"
+
+
 def worker_identity() -> str:
     """Unique per job run, readable in the registry: host, process and a random suffix."""
-    return f"{socket.gethostname()[:64]}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+    return f"{process_prefix(os.getpid())}{uuid.uuid4().hex[:8]}"
 
 
 class LeaseLost(Exception):

@@ -77,3 +77,11 @@ def lapsed(session: Session, names: list[str], now: float) -> set[str]:
         select(Lease.name).where(Lease.name.in_(names), Lease.owner.is_not(None), Lease.expires_at >= now)
     )
     return set(names) - set(live)
+
+
+def held_by(session: Session, owner_prefix: str, now: float) -> list[str]:
+    """The live leases whose owner starts with ``owner_prefix`` (one worker process's: ``host:pid:``)."""
+    query = select(Lease.name).where(
+        Lease.owner.startswith(owner_prefix, autoescape=True), Lease.expires_at >= now
+    )
+    return sorted(session.scalars(query))
