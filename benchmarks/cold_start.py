@@ -4,8 +4,9 @@ how long ``clare serve`` takes from its start to answering /healthz and to /read
 Each figure is a fresh process, repeated; the median is reported beside the fastest, with the
 machine's load average before and after (the figures scale with it on a shared machine). Targets
 (issue 25): /healthz within 5 s of ``clare serve``; the first import under 3 s. The imports measured:
-``clare_cli`` (what the ``clare`` command imports before it runs a command) and ``service.app`` (the
-whole API, torch included, which ``clare serve`` now imports behind /healthz: service.starting).
+``clare_cli`` (what the ``clare`` command imports before it runs a command), ``clare_client`` (a
+robot's SDK) and ``service.app`` (the whole API, torch included, which ``clare serve`` imports behind
+/healthz since service.starting; before, /healthz came only once it was built, as /readyz does now).
 The serve runs on the embedded defaults in an empty temporary data directory, without a worker.
 
     OMP_NUM_THREADS=1 python benchmarks/cold_start.py [--repeats 3] [--json out.json]
@@ -29,7 +30,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 HEALTHZ_TARGET_S = 5.0
 IMPORT_TARGET_S = 3.0
-IMPORTS = ("clare_cli", "service.app")
+IMPORTS = ("clare_cli", "clare_client", "service.app")
 
 
 def _env(data_dir: Path | None = None) -> dict[str, str]:
