@@ -142,3 +142,19 @@ def test_an_api_process_is_ready_once_it_has_warmed_its_models(
         wait_for(lambda: client.get("/readyz").status_code == 200, 30, "the API to be ready")
         holder = app.state.services.pool.holder(policy["id"])
         assert holder.current is not None and holder.current.version == 0  # loaded before any act
+
+
+@pytest.mark.parametrize("preload", [0, 1])
+def test_policies_beyond_the_preload_bound_load_on_their_first_act(settings: Settings, preload: int) -> None:
+    for api in make_api(settings.model_copy(update={"serving_refresh_s": 0.0, "serving_preload": preload})):
+        first, second = api.create_policy("arm"), api.create_policy("leg")
+        pool = api.app.state.services.pool
+        if preload:
+            wait_for(lambda p=pool, i=first["id"]: p.holder(i).current is not None, 30, "arm to be preloaded")
+        time.sleep(0.5)  # several refresher passes
+        loaded = {pid for pid, holder in pool._holders.items() if holder.current is not None}
+        assert loaded == ({first["id"]} if preload else set())  # by id, up to the bound
+        body = {"observation": {"observation.state": [0.1, -0.2, 0.3, 0.0]}, "task": "t", "seed": 1}
+        assert api.request("POST", "/v1/policies/leg/act", role="robot", json=body).status_code == 200
+        assert pool.holder(second["id"]).current is not None  # held from now on, so kept current
+        assert second["id"] in {pid for pid, _, _ in pool.published()}

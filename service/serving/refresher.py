@@ -29,6 +29,7 @@ class Refresher:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._warming: list[str] = []
+        self._failing = False
 
     @property
     def warming(self) -> list[str]:
@@ -69,4 +70,10 @@ class Refresher:
         try:
             self.pool.refresh(rows)
         except Exception as error:  # noqa: BLE001 - the next pass tries again
-            log.warning("serving refresher: %s; retrying in %.1f s", error, self.interval_s)
+            if not self._failing:  # once per outage, not once a second
+                log.warning("serving refresher: %s; retrying every %.1f s", error, self.interval_s)
+            self._failing = True
+            return
+        if self._failing:
+            log.info("serving refresher: the registry answers again")
+        self._failing = False
