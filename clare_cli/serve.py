@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 
 from service.core.config import Settings, get_settings
+from service.starting import StartingApp
 
 if TYPE_CHECKING:
     from fastapi import FastAPI
@@ -73,14 +74,23 @@ def multiprocess_metrics_dir(settings: Settings) -> Path:
     return directory
 
 
-def api_process() -> FastAPI:
-    """The app of one of several API processes (uvicorn's factory): settings from the environment
-    ``clare serve`` left, the registry migrated by ``clare serve`` already."""
+def _build(settings: Settings, migrate_db: bool) -> FastAPI:
     from service.app import create_app
     from service.jobs.queue import CeleryQueue
 
+    if settings.serving_threads:
+        import torch
+
+        torch.set_num_threads(settings.serving_threads)
+    return create_app(settings, queue=CeleryQueue(settings), migrate_db=migrate_db)
+
+
+def api_process() -> StartingApp:
+    """The app of one of several API processes (uvicorn's factory): settings from the environment
+    ``clare serve`` left, the registry migrated by ``clare serve`` already. It listens at once and
+    builds the API behind /healthz (service.starting)."""
     settings = get_settings()
-    return create_app(settings, queue=CeleryQueue(settings), migrate_db=False)
+    return StartingApp(lambda: _build(settings, migrate_db=False))
 
 
 def serve(
@@ -100,6 +110,15 @@ def serve(
             "(metrics in prometheus_client's multiprocess mode).",
         ),
     ] = 1,
+    threads: Annotated[
+        int | None,
+        typer.Option(
+            min=1,
+            help="torch CPU threads of each API process for its model calls (default: "
+            "CLARE_SERVING_THREADS, else torch's own choice, OMP_NUM_THREADS or every core). With "
+            "--workers N, N x threads should not exceed the cores.",
+        ),
+    ] = None,
 ) -> None:
     """Run the API; with the embedded defaults also the worker that trains stages and runs evaluations."""
     import uvicorn
@@ -108,6 +127,9 @@ def serve(
     if dev_no_auth:
         settings = settings.model_copy(update={"dev_no_auth": True})
         os.environ["CLARE_DEV_NO_AUTH"] = "true"  # for the API processes of --workers
+    if threads is not None:
+        settings = settings.model_copy(update={"serving_threads": threads})
+        os.environ["CLARE_SERVING_THREADS"] = str(threads)  # for the API processes of --workers
     options = {
         "host": host,
         "port": port,
@@ -122,10 +144,7 @@ def serve(
         target: object = "clare_cli.serve:api_process"
         options.update(factory=True, workers=workers)
     else:
-        from service.app import create_app
-        from service.jobs.queue import CeleryQueue
-
-        target = create_app(settings, queue=CeleryQueue(settings))
+        target = StartingApp(lambda: _build(settings, migrate_db=True))
     process = start_embedded_worker(settings) if worker and settings.is_embedded else None
     if process is not None:
         signal.signal(signal.SIGTERM, _exit_cleanly)

@@ -13,7 +13,7 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from fastapi import APIRouter, Response
+from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST
 
@@ -39,7 +39,7 @@ def healthz() -> dict[str, str]:
     "problems, the number of policies and the workers' heartbeats.",
     responses=error_responses(503),
 )
-def readyz(svc: ServicesDep, reader: MayRead) -> JSONResponse:
+def readyz(svc: ServicesDep, reader: MayRead, request: Request) -> JSONResponse:
     blocking: list[str] = []
     base_keys: list[tuple[str, str]] = []
     readiness: workers.Readiness | None = None
@@ -62,7 +62,7 @@ def readyz(svc: ServicesDep, reader: MayRead) -> JSONResponse:
     except Exception as error:  # noqa: BLE001
         blocking.append(f"artifact store: {error}")
     blocking += [f"policy {pid}: {message}" for pid, message in svc.pool.errors().items()]
-    warming = svc.refresher.warming
+    warming = request.app.state.refresher.warming
     if warming:
         blocking.append(f"warming: loading the models of {', '.join(map(repr, warming))}")
     degrading: list[str] = []
