@@ -83,6 +83,19 @@ def api_process() -> FastAPI:
     return create_app(settings, queue=CeleryQueue(settings), migrate_db=False)
 
 
+def server_limits(settings: Settings) -> dict[str, object]:
+    """uvicorn's options for the HTTP limits: h11 with its header-size cap and the keep-alive
+    timeout, and the protocol that adds header and body deadlines and the connection bound."""
+    from service.core.http_protocol import connection_bound
+
+    return {
+        "http": "service.core.http_protocol:LimitedH11Protocol",
+        "h11_max_incomplete_event_size": settings.http_max_header_bytes,
+        "timeout_keep_alive": settings.http_keep_alive_s,
+        "backlog": min(2048, connection_bound(settings.http_max_connections)),
+    }
+
+
 def serve(
     host: str = typer.Option("127.0.0.1", help="Interface to listen on."),
     port: int = typer.Option(8000, help="TCP port."),
@@ -100,10 +113,38 @@ def serve(
             "(metrics in prometheus_client's multiprocess mode).",
         ),
     ] = 1,
+    max_connections: Annotated[
+        int | None,
+        typer.Option(min=1, help="Most open connections per API process [CLARE_HTTP_MAX_CONNECTIONS]."),
+    ] = None,
+    header_timeout: Annotated[
+        float | None,
+        typer.Option(help="Seconds to send complete request headers [CLARE_HTTP_HEADER_TIMEOUT_S]."),
+    ] = None,
+    body_timeout: Annotated[
+        float | None,
+        typer.Option(
+            help="Seconds a request body may take beyond its minimum rate [CLARE_HTTP_BODY_TIMEOUT_S]."
+        ),
+    ] = None,
+    keep_alive: Annotated[
+        float | None,
+        typer.Option(help="Seconds an idle keep-alive connection stays open [CLARE_HTTP_KEEP_ALIVE_S]."),
+    ] = None,
 ) -> None:
     """Run the API; with the embedded defaults also the worker that trains stages and runs evaluations."""
     import uvicorn
 
+    overrides = {
+        "CLARE_HTTP_MAX_CONNECTIONS": max_connections,
+        "CLARE_HTTP_HEADER_TIMEOUT_S": header_timeout,
+        "CLARE_HTTP_BODY_TIMEOUT_S": body_timeout,
+        "CLARE_HTTP_KEEP_ALIVE_S": keep_alive,
+    }
+    for name, value in overrides.items():
+        if value is not None:
+            os.environ[name] = str(value)  # read by every API process, as its settings
+    get_settings.cache_clear()
     settings = get_settings()
     if dev_no_auth:
         settings = settings.model_copy(update={"dev_no_auth": True})
@@ -113,6 +154,7 @@ def serve(
         "port": port,
         "log_level": settings.log_level.lower(),
         "ws_max_size": settings.max_request_bytes,
+        **server_limits(settings),
     }
     if workers > 1:
         from service.registry import migrate

@@ -38,6 +38,33 @@ class Settings(BaseSettings):
         gt=0,
         description="Body limit of dataset, checkpoint and pre-training uploads; larger only by choice.",
     )
+    http_max_header_bytes: int = Field(
+        default=64 << 10, ge=1024, description="Most bytes of a request line and headers (beyond: 400)."
+    )
+    http_header_timeout_s: float = Field(
+        default=20.0,
+        gt=0,
+        description="Time a connection has to send complete request headers, from opening or from "
+        "the previous response (beyond: 408 and closed).",
+    )
+    http_body_timeout_s: float = Field(
+        default=30.0,
+        gt=0,
+        description="Time a request body may take, plus one second per `http_body_min_rate` bytes "
+        "received (beyond: the connection is closed).",
+    )
+    http_body_min_rate: int = Field(
+        default=8192, ge=0, description="Bytes per second that extend a request body's time by one second."
+    )
+    http_keep_alive_s: float = Field(
+        default=5.0, gt=0, description="How long an idle keep-alive connection stays open."
+    )
+    http_max_connections: int = Field(
+        default=1000,
+        ge=1,
+        description="Most open connections per API process (lowered to stay 64 below the open-file "
+        "limit); beyond it a new connection gets 503 and is closed.",
+    )
     upload_read_timeout_s: float = Field(
         default=900.0, gt=0, description="How long reading and validating one uploaded dataset may take."
     )
