@@ -8,10 +8,11 @@ from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from sqlalchemy.exc import DBAPIError, InterfaceError, OperationalError
 from sqlalchemy.exc import TimeoutError as PoolTimeout
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
 from starlette.routing import Match
 
 from clare.data import DatasetError
@@ -50,6 +51,8 @@ _ROUTES = ("/v1/", "/dashboard", "/healthz", "/readyz", "/metrics", "/docs", "/o
 _METHODS = ("DELETE", "GET", "PATCH", "POST", "PUT")
 # How many seconds a client should wait before retrying a 503 of an unreachable registry.
 RETRY_AFTER_S = 5
+# The status a request whose client went away is counted under (nginx's "client closed request").
+CLIENT_CLOSED = 499
 
 
 def scrub_paths(message: str) -> str:
@@ -104,7 +107,17 @@ def allowed_methods(request: Request) -> list[str]:
     return [*methods, "HEAD"] if "GET" in methods else methods
 
 
+def _client_gone(request: Request) -> Response:
+    """The client disconnected before its request was read: nobody to answer, and no server error."""
+    log.info("client went away during %s %s", request.method, request.url.path)
+    return Response(status_code=CLIENT_CLOSED)
+
+
 def install_error_handlers(app: FastAPI) -> None:
+    @app.exception_handler(ClientDisconnect)
+    async def _disconnected(request: Request, _error: ClientDisconnect) -> Response:
+        return _client_gone(request)
+
     @app.exception_handler(ApiError)
     async def _api_error(_request: Request, error: ApiError) -> JSONResponse:
         headers = {"WWW-Authenticate": "Bearer"} if error.status == 401 else None
@@ -119,7 +132,9 @@ def install_error_handlers(app: FastAPI) -> None:
         return error_response(422, "validation_error", _describe(list(error.errors())))
 
     @app.exception_handler(StarletteHTTPException)
-    async def _http_error(request: Request, error: StarletteHTTPException) -> JSONResponse:
+    async def _http_error(request: Request, error: StarletteHTTPException) -> Response:
+        if isinstance(error.__cause__, ClientDisconnect):  # FastAPI's "error parsing the body"
+            return _client_gone(request)
         code = _HTTP_CODES.get(error.status_code, "http_error")
         headers = dict(error.headers or {})  # WWW-Authenticate on a 401, the router's Allow on a 405
         if error.status_code == 405:
