@@ -11,6 +11,7 @@ from clare_client.protocol import Role
 from service.api.deps import Services
 from service.api.middleware import (
     BodyLimitMiddleware,
+    HeadAsGetMiddleware,
     HostAndHeadersMiddleware,
     LatencyMiddleware,
     UploadGateMiddleware,
@@ -126,6 +127,7 @@ def create_app(
     def body_limit(scope: Scope) -> int:
         return settings.max_upload_bytes if upload_role(scope) is not None else settings.max_request_bytes
 
+    app.add_middleware(HeadAsGetMiddleware)
     app.add_middleware(ActPathMiddleware, route=act.post_route(), endpoint=act.act, role=act.ACT_ROLE)
     app.add_middleware(BodyLimitMiddleware, limit_for=body_limit)
     app.add_middleware(UploadGateMiddleware, role_for=upload_role)

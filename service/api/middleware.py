@@ -1,5 +1,5 @@
 """ASGI middleware: trusted hosts and security headers, uploads authorised before their body is read,
-request body limits (declared and streamed) and per-route latency."""
+request body limits (declared and streamed), HEAD answered as GET, and per-route latency."""
 
 from __future__ import annotations
 
@@ -158,6 +158,30 @@ def _content_length(scope: Scope) -> int | None:
             except ValueError:
                 return None
     return None
+
+
+class HeadAsGetMiddleware:
+    """HEAD answered wherever GET is, as GET without the body: FastAPI's routes take only the methods
+    they declare, so HEAD got 405 although the 405's own Allow header (HTTP too) lists it."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope["method"] != "HEAD":
+            await self.app(scope, receive, send)
+            return
+
+        async def headers_only(message: Message) -> None:
+            if message["type"] == "http.response.body":
+                message = {**message, "body": b""}
+            await send(message)
+
+        scope["method"] = "GET"  # in place, so the router's match reaches the latency middleware
+        try:
+            await self.app(scope, receive, headers_only)
+        finally:
+            scope["method"] = "HEAD"
 
 
 class LatencyMiddleware:
