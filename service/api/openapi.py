@@ -73,10 +73,32 @@ def install_openapi(app: FastAPI, models: Sequence[type[BaseModel]] = ()) -> Non
                 schemas.update(generated.pop("$defs", {}))
                 schemas[model.__name__] = generated
             document_errors(document)
+            integer_bounds(document)
             app.openapi_schema = document
         return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]
+
+
+_BOUNDS = ("minimum", "maximum", "exclusiveMinimum", "exclusiveMaximum")
+
+
+def integer_bounds(node: Any) -> None:
+    """Bounds of integer schemas written as integers: FastAPI's document models hold them as floats
+    (``maximum: 2147483647.0``), which reads as a number schema's bound rather than an integer's."""
+    if isinstance(node, list):
+        for item in node:
+            integer_bounds(item)
+        return
+    if not isinstance(node, dict):
+        return
+    if node.get("type") == "integer":
+        for key in _BOUNDS:
+            value = node.get(key)
+            if isinstance(value, float) and value.is_integer():
+                node[key] = int(value)
+    for value in node.values():
+        integer_bounds(value)
 
 
 def document_errors(document: dict[str, Any]) -> None:
