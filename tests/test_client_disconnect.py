@@ -47,9 +47,9 @@ def _cut_short(app: Any, path: str, headers: list[tuple[bytes, bytes]], first: b
         "raw_path": path.encode(),
         "root_path": "",
         "query_string": b"",
-        "headers": [(b"host", b"testserver"), (b"content-length", b"1000000"), *headers],
+        "headers": [(b"host", b"localhost"), (b"content-length", b"1000000"), *headers],
         "client": ("127.0.0.1", 1),
-        "server": ("testserver", 80),
+        "server": ("localhost", 80),
     }
     asyncio.run(app(scope, receive, send))
     return next((m["status"] for m in sent if m["type"] == "http.response.start"), None)

@@ -272,7 +272,7 @@ def test_act_calls_appear_in_the_traffic_of_their_policy(taught: Api) -> None:  
 @pytest.fixture
 def browser(taught: Api) -> Iterator[TestClient]:  # noqa: F811
     """A client with its own cookie jar, like a fresh browser."""
-    yield TestClient(taught.app)
+    yield TestClient(taught.app, base_url="http://localhost")
 
 
 def test_signing_in_needs_a_key_that_may_read(taught: Api, browser: TestClient) -> None:  # noqa: F811
@@ -353,7 +353,7 @@ def test_redirects_after_sign_in_stay_on_the_dashboard(target: str, expected: st
 
 def test_in_development_mode_the_dashboard_is_open(settings: Settings) -> None:
     app = create_app(settings.model_copy(update={"dev_no_auth": True}))
-    with TestClient(app) as client:
+    with TestClient(app, base_url="http://localhost") as client:
         response = client.get("/dashboard")
         assert response.status_code == 200 and "development mode: no authentication" in response.text
         assert "No policies yet" in response.text

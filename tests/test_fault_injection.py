@@ -75,7 +75,7 @@ def _settings(settings: Settings, database_url: str, broker_url: str) -> Setting
 @contextmanager
 def _api(settings: Settings) -> Iterator[Api]:
     app = create_app(settings, queue=CeleryQueue(settings))
-    api = Api(TestClient(app), app, settings, None)  # type: ignore[arg-type]
+    api = Api(TestClient(app, base_url="http://localhost"), app, settings, None)  # type: ignore[arg-type]
     with session_scope(settings.database_url) as session:
         for role in Role:
             api.keys[role.value] = create_api_key(session, role, f"test-{role.value}")[1]

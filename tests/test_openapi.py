@@ -171,7 +171,7 @@ def test_a_generated_client_drives_import_upload_stage_act_and_an_error(
     )}  # fmt: skip
     models = importlib.import_module("clare_api.models")
     types = importlib.import_module("clare_api.types")
-    client = package.AuthenticatedClient(base_url="http://testserver", token=api.keys["admin"])
+    client = package.AuthenticatedClient(base_url="http://localhost", token=api.keys["admin"])
     client.set_httpx_client(api.client)
     api.client.headers["Authorization"] = f"Bearer {api.keys['admin']}"
 

@@ -629,7 +629,7 @@ def test_a_failure_after_storing_removes_the_blob_and_the_row(api: Api, tmp_path
     monkeypatch.setattr(datasets_route, "audit", failing_audit)
     path = hdf5_file(episodes(STATE_SCHEMA), tmp_path)
     with path.open("rb") as handle:
-        response = TestClient(api.app, raise_server_exceptions=False).post(
+        response = TestClient(api.app, base_url="http://localhost", raise_server_exceptions=False).post(
             "/v1/policies/arm/datasets", headers=api.auth("operator"), files={"file": (path.name, handle)}
         )
     _error(response, 500, "internal_error")

@@ -111,11 +111,11 @@ def test_health_endpoints_need_no_key(api: Api) -> None:
 
 def test_development_mode_is_explicit_and_loud(settings: Settings, caplog: pytest.LogCaptureFixture) -> None:
     with caplog.at_level(logging.WARNING, logger="clare.service"):
-        with TestClient(create_app(settings)) as client:
+        with TestClient(create_app(settings), base_url="http://localhost") as client:
             assert client.get("/v1/policies").status_code == 401
         assert "DEVELOPMENT MODE" not in caplog.text
         dev = settings.model_copy(update={"dev_no_auth": True})
-        with TestClient(create_app(dev)) as client:
+        with TestClient(create_app(dev), base_url="http://localhost") as client:
             assert client.get("/v1/policies").status_code == 200
     assert "DEVELOPMENT MODE" in caplog.text and "authentication is OFF" in caplog.text
 
@@ -126,7 +126,7 @@ def test_cli_keys_create_prints_the_key_last_and_it_works(settings: Settings) ->
     assert result.exit_code == 0, result.output
     key = result.output.strip().splitlines()[-1]
     assert key.startswith("clare_") and len(key) > 30
-    with TestClient(create_app(settings)) as client:
+    with TestClient(create_app(settings), base_url="http://localhost") as client:
         headers = {"Authorization": f"Bearer {key}"}
         assert client.get("/v1/policies", headers=headers).status_code == 200
         assert client.post("/v1/keys", headers=headers, json={"role": "admin"}).status_code == 403

@@ -50,12 +50,12 @@ def _asgi_post(app: Any, path: str, headers: list[tuple[bytes, bytes]]) -> tuple
         "root_path": "",
         "query_string": b"",
         "headers": [
-            (b"host", b"testserver"),
+            (b"host", b"localhost"),
             (b"content-type", b"multipart/form-data; boundary=x"),
             *headers,
         ],
         "client": ("127.0.0.1", 1),
-        "server": ("testserver", 80),
+        "server": ("localhost", 80),
     }
     asyncio.run(app(scope, receive, send))
     return status, pulls
@@ -103,9 +103,21 @@ def test_untrusted_hosts_are_refused_and_every_answer_has_the_security_headers(s
             assert response.headers["Cache-Control"] == "no-store"
 
 
-def test_any_host_is_answered_by_default(api: Api) -> None:
-    response = api.client.get("/healthz", headers={"Host": "whatever.example"})
-    assert response.status_code == 200 and response.headers["Cache-Control"] == "no-store"
+def test_only_local_host_names_are_answered_by_default(settings: Settings) -> None:
+    """A redirect or link built from the Host header can name no host a client made up."""
+    default = Settings(data_dir=settings.data_dir)
+    for api in make_api(default):
+        for host in ("localhost", "localhost:8000", "127.0.0.1:8000", "[::1]:8000"):
+            response = api.client.get("/healthz", headers={"Host": host})
+            assert response.status_code == 200 and response.headers["Cache-Control"] == "no-store", host
+        response = api.client.get("/healthz", headers={"Host": "whatever.example"})
+        assert response.status_code == 400 and response.json()["error"]["code"] == "untrusted_host"
+
+
+def test_development_answers_any_host_unless_told_otherwise(settings: Settings) -> None:
+    assert Settings(data_dir=settings.data_dir, dev_no_auth=True).trusted_host_list == ["*"]
+    told = Settings(data_dir=settings.data_dir, dev_no_auth=True, trusted_hosts="api.example.com")
+    assert told.trusted_host_list == ["api.example.com"]
 
 
 @pytest.mark.parametrize(
@@ -166,7 +178,8 @@ def test_a_registry_outage_is_a_retryable_503_and_act_keeps_serving(outage_api: 
 
 
 def test_create_app_accepts_the_default_settings(settings: Settings) -> None:
-    assert create_app(settings, migrate_db=True).state.services.settings.trusted_host_list == ["*"]
+    app = create_app(settings, migrate_db=True)
+    assert app.state.services.settings.trusted_host_list == ["localhost", "127.0.0.1", "[::1]"]
 
 
 def _stage_request(api: Api, dataset_id: int) -> Any:

@@ -110,7 +110,7 @@ def _migrated_sqlite(url: str) -> bool:
 def make_api(settings: Settings) -> Iterator[Api]:
     queue = InProcessQueue()
     app = create_app(settings, queue=queue, migrate_db=not _migrated_sqlite(settings.database_url))
-    api = Api(TestClient(app), app, settings, queue)
+    api = Api(TestClient(app, base_url="http://localhost"), app, settings, queue)
     with session_scope(settings.database_url) as session:
         for role in Role:
             api.keys[role.value] = create_api_key(session, role, f"test-{role.value}")[1]

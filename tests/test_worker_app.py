@@ -92,7 +92,7 @@ def test_an_unreachable_broker_fails_the_hand_off_fast_and_leaves_no_stage(
     from tests.test_service_support import STATE_SCHEMA, TINY, episodes, hdf5_file
 
     dead = settings.model_copy(update={"broker_url": "redis://127.0.0.1:1/0", "dev_no_auth": True})
-    with TestClient(create_app(dead, queue=CeleryQueue(dead))) as client:
+    with TestClient(create_app(dead, queue=CeleryQueue(dead)), base_url="http://localhost") as client:
         body = {"name": "arm", "feature_schema": STATE_SCHEMA.to_dict(), "preset": "tiny", "overrides": TINY}
         assert client.post("/v1/policies", json=body).status_code == 201
         with hdf5_file(episodes(STATE_SCHEMA), tmp_path).open("rb") as handle:

@@ -40,7 +40,7 @@ def _celery_api(settings: Settings) -> Iterator[Api]:
     """The app handing stages to Celery, as `clare serve` runs it."""
     queue = CeleryQueue(settings)
     app = create_app(settings, queue=queue)
-    api = Api(TestClient(app), app, settings, queue)  # type: ignore[arg-type]
+    api = Api(TestClient(app, base_url="http://localhost"), app, settings, queue)  # type: ignore[arg-type]
     with session_scope(settings.database_url) as session:
         for role in Role:
             api.keys[role.value] = create_api_key(session, role, f"test-{role.value}")[1]

@@ -10,6 +10,8 @@ from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 LogLevel = Literal["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"]
+# The Host names of the machine itself: what the API answers unless told its public names.
+LOCAL_HOSTS = "localhost,127.0.0.1,[::1]"
 
 
 class Settings(BaseSettings):
@@ -70,9 +72,10 @@ class Settings(BaseSettings):
     )
     dev_no_auth: bool = Field(default=False, description="Serve without API keys (development only).")
     trusted_hosts: str = Field(
-        default="*",
+        default=LOCAL_HOSTS,
         description="Comma-separated Host header values the API answers (`*.example.com` matches "
-        "subdomains); `*`, the default, answers any. Others get 400 untrusted_host.",
+        "subdomains, `*` any); the default, local names only, suits a proxy on the same machine or "
+        "none; with `dev_no_auth` and nothing set, `*`. Others get 400 untrusted_host.",
     )
     stage_lease_s: float = Field(
         default=30.0, gt=0, description="How long a worker's claim on a policy lasts unless it renews it."
@@ -122,7 +125,9 @@ class Settings(BaseSettings):
 
     @property
     def trusted_host_list(self) -> list[str]:
-        """``trusted_hosts`` as a list of patterns, lower case."""
+        """``trusted_hosts`` as a list of patterns, lower case; ``*`` in development unless set."""
+        if self.dev_no_auth and "trusted_hosts" not in self.model_fields_set:
+            return ["*"]  # development answers any name it is reached by
         return [host.strip().lower() for host in self.trusted_hosts.split(",") if host.strip()]
 
     @property
