@@ -198,3 +198,26 @@ def test_a_worker_that_lost_its_lease_stops_and_records_nothing(
     job = api.request("GET", f"/v1/pretraining/{job_id}", role="viewer").json()
     assert job["status"] == "running" and job["error"] is None
     assert api.request("GET", "/v1/policies/arm-7", role="viewer").status_code == 404
+
+
+def test_a_pretraining_dataset_is_bounded_by_the_upload_limit_before_it_is_read(
+    settings, tmp_path: Path
+) -> None:  # type: ignore[no-untyped-def]
+    """A few KiB of HDF5 declaring 7 MB of never-written frames, under a 1 MiB upload limit: refused
+    from the declared shapes (the check used to read up to 16 MiB or 200x the file's size)."""
+    import h5py
+
+    from tests.test_service_support import make_api
+
+    path = tmp_path / "fill.hdf5"
+    with h5py.File(path, "w") as file:
+        for index in range(6):
+            demo = file.create_group(f"data/demo_{index}")
+            demo.attrs["language_instruction"] = "push"
+            demo.create_dataset("actions", shape=(50_000, 2), dtype="f4", chunks=(50_000, 2))
+            demo.create_dataset("obs/state", shape=(50_000, 4), dtype="f4", chunks=(50_000, 4))
+    assert path.stat().st_size < 64 << 10
+    for api in make_api(settings.model_copy(update={"max_upload_bytes": 1 << 20})):
+        response = _start(api, [path])
+        assert response.status_code == 413, response.text
+        assert response.json()["error"]["code"] == "too_large"

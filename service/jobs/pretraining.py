@@ -13,6 +13,7 @@ from typing import Any
 
 from clare.continual import ClareConfig
 from clare.data import EpisodeDataset, FeatureSchema, load_dataset
+from clare.data.archive import ArchiveLimits
 from clare.policy import PolicyConfig
 from clare.policy.datasets import concatenate, select_observations
 from clare.policy.training import TrainConfig
@@ -91,11 +92,16 @@ class PretrainingPlan:
         return {key: getattr(self, key) for key in keys}
 
 
-def read_datasets(paths: list[Path], plan: PretrainingPlan, workdir: Path) -> list[EpisodeDataset]:
-    """Each file read as the plan says: its state keys, and no camera decoded for ``obs`` state."""
+def read_datasets(
+    paths: list[Path], plan: PretrainingPlan, workdir: Path, limits: ArchiveLimits | None = None
+) -> list[EpisodeDataset]:
+    """Each file read as the plan says: its state keys, and no camera decoded for ``obs`` state;
+    ``limits`` bound what each may unpack and decode to (checked from what it declares)."""
     cameras = () if plan.obs == "state" else None
     keys = list(plan.state_keys) or None
-    return [load_dataset(path, state_keys=keys, cameras=cameras, workdir=workdir) for path in paths]
+    return [
+        load_dataset(path, state_keys=keys, cameras=cameras, workdir=workdir, limits=limits) for path in paths
+    ]
 
 
 def training_dataset(datasets: list[EpisodeDataset], plan: PretrainingPlan) -> EpisodeDataset:
@@ -103,14 +109,20 @@ def training_dataset(datasets: list[EpisodeDataset], plan: PretrainingPlan) -> E
     return select_observations(concatenate(datasets), plan.obs)
 
 
-def check_plan(plan: PretrainingPlan, paths: list[Path], names: list[str], workdir: Path) -> CheckedDatasets:
-    """Read the files at ``paths`` as the job will and check that the configurations accept them;
-    DatasetError for the data, PlanError for a setting."""
+def check_plan(
+    plan: PretrainingPlan,
+    paths: list[Path],
+    names: list[str],
+    workdir: Path,
+    limits: ArchiveLimits | None = None,
+) -> CheckedDatasets:
+    """Read the files at ``paths`` as the job will (within ``limits``) and check that the
+    configurations accept them; DatasetError for the data, PlanError for a setting."""
     try:
         ClareConfig.preset(plan.clare_preset, **plan.clare_overrides)
     except (ValueError, TypeError) as error:
         raise PlanError(str(error)) from error
-    datasets = read_datasets(paths, plan, workdir)
+    datasets = read_datasets(paths, plan, workdir, limits)
     schema = training_dataset(datasets, plan).schema
     try:
         PolicyConfig.preset(plan.preset, schema, **plan.overrides)

@@ -17,7 +17,7 @@ from sqlalchemy.orm import Session
 from clare.data.archive import archive_kind
 from service.api.deps import Admin, PathId, ServicesDep, SessionDep, Viewer, audit
 from service.api.openapi import multipart_example
-from service.api.uploads import dataset_format, json_form_object, receive
+from service.api.uploads import dataset_format, json_form_object, read_limits, receive
 from service.core.errors import ApiError
 from service.jobs.pretraining import PlanError, PretrainingPlan, StoredDataset, check_plan
 from service.registry import jobs, policies
@@ -154,7 +154,7 @@ def start_pretraining(
             for i, (file, suffix) in enumerate(zip(files, suffixes, strict=True))
         ]
         try:
-            checked = check_plan(draft, paths, names, scratch)
+            checked = check_plan(draft, paths, names, scratch, read_limits(svc.settings))
         except PlanError as error:
             raise ApiError(422, "invalid_policy_config", str(error)) from error
         stored = tuple(
