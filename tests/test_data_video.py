@@ -173,3 +173,23 @@ def test_schema_state_keys_must_add_up() -> None:
         FeatureSchema(5, 2, state_keys=(("observation.state", 3),))
     with pytest.raises(ValueError, match="observation"):
         FeatureSchema(3, 2, state_keys=(("action", 3),))
+
+
+def test_only_the_frames_the_data_names_are_kept_while_decoding(tmp_path: Path) -> None:
+    """A video of 300 frames read for 4 of them holds about 4 decoded frames, not 300."""
+    import tracemalloc
+
+    from clare.data.video import decode_at
+
+    original = camera_dataset((300,), {"front": (64, 64)})
+    root = video_dataset(original, tmp_path / "video", codec="h264")
+    video = next((root / "videos").rglob("*.mp4"))
+    wanted = np.array([0.0, 0.5, 1.0, 1.5])
+    tracemalloc.start()
+    try:
+        frames = decode_at(video, wanted, (64, 64), 0.25 / 10, "front.mp4")
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert frames.shape == (4, 64, 64, 3)
+    assert peak < 40 * 64 * 64 * 3, peak  # all 300 frames: 3.7 MB

@@ -5,8 +5,10 @@ H.264 and HEVC are common too); an episode's frame ``i`` is the video frame show
 ``from_timestamp + timestamp[i]`` seconds. A file is decoded once, front to back, and every wanted
 timestamp takes the decoded frame nearest to it, which must lie within ``tolerance_s``: a video with
 fewer frames, or frames at other times, than the data promises is an error that names the file, never
-a silently shifted episode. Decoding happens when a dataset is read; the arrays it gives are what
-training samples from, so no epoch decodes again.
+a silently shifted episode. Only frames within the tolerance of a wanted time are kept, at most
+twice as many as are wanted (plus a few), so a video holding more frames than the data names costs no
+memory beyond what the data declares. Decoding happens when a dataset is read; the arrays it gives are
+what training samples from, so no epoch decodes again.
 """
 
 from __future__ import annotations
@@ -29,6 +31,8 @@ def decode_at(
 
     times, frames = [], []
     height, width = size
+    wanted_sorted = np.sort(np.asarray(timestamps, dtype=np.float64))
+    most = 2 * len(wanted_sorted) + 16
     try:
         with av.open(str(path)) as container:
             if not container.streams.video:
@@ -43,13 +47,20 @@ def decode_at(
                         f"{what} holds {frame.height}x{frame.width} frames, info.json declares "
                         f"{height}x{width}",
                     )
+                if not _near(wanted_sorted, float(frame.time), tolerance_s):
+                    continue
+                if len(frames) >= most:
+                    raise DatasetError(
+                        "corrupt_file",
+                        f"{what} holds more than {most} frames at the {len(wanted_sorted)} times named",
+                    )
                 times.append(float(frame.time))
                 frames.append(frame.to_ndarray(format="rgb24"))
     except av.FFmpegError as error:  # its str() names the file by its full path: say only what failed
         reason = getattr(error, "strerror", None) or type(error).__name__
         raise DatasetError("corrupt_file", f"{what} cannot be decoded: {reason}") from None
     if not frames:
-        raise DatasetError("corrupt_file", f"{what} holds no video frames")
+        raise DatasetError("corrupt_file", f"{what} holds no video frames at the times the data names")
     shown = np.asarray(times)
     order = np.argsort(shown, kind="stable")
     shown = shown[order]
@@ -72,3 +83,12 @@ def decode_at(
     for i, index in enumerate(order[nearest]):
         out[i] = frames[int(index)]
     return out
+
+
+def _near(wanted_sorted: np.ndarray, time_s: float, tolerance_s: float) -> bool:
+    """True when some wanted time lies within ``tolerance_s`` of ``time_s``."""
+    if not len(wanted_sorted):
+        return False
+    index = int(np.searchsorted(wanted_sorted, time_s))
+    neighbours = wanted_sorted[max(index - 1, 0) : index + 1]
+    return bool(np.any(np.abs(neighbours - time_s) <= tolerance_s))
