@@ -141,10 +141,10 @@ def serve(
         "CLARE_HTTP_BODY_TIMEOUT_S": body_timeout,
         "CLARE_HTTP_KEEP_ALIVE_S": keep_alive,
     }
-    for name, value in overrides.items():
-        if value is not None:
-            os.environ[name] = str(value)  # read by every API process, as its settings
-    get_settings.cache_clear()
+    given = {name: str(value) for name, value in overrides.items() if value is not None}
+    if given:
+        os.environ.update(given)  # read by every API process, as its settings
+        get_settings.cache_clear()
     settings = get_settings()
     if dev_no_auth:
         settings = settings.model_copy(update={"dev_no_auth": True})

@@ -19,7 +19,7 @@ from fastapi.routing import APIRoute
 from pydantic import BaseModel
 
 from clare_client.protocol import CATALOGUE, codes_for
-from service.schemas.common import CODES_EXTENSION, ErrorResponse
+from service.schemas.common import CODES_EXTENSION, EXACT_BOUNDS, ErrorResponse
 
 _REF = "#/components/schemas/ErrorResponse"
 _METHODS = ("get", "put", "post", "delete", "patch")
@@ -81,11 +81,13 @@ def install_openapi(app: FastAPI, models: Sequence[type[BaseModel]] = ()) -> Non
 
 
 _BOUNDS = ("minimum", "maximum", "exclusiveMinimum", "exclusiveMaximum")
+_EXACT = {float(bound): bound for bound in EXACT_BOUNDS}
 
 
 def integer_bounds(node: Any) -> None:
-    """Bounds of integer schemas written as integers: FastAPI's document models hold them as floats
-    (``maximum: 2147483647.0``), which reads as a number schema's bound rather than an integer's."""
+    """Bounds of integer schemas written as the integers the validation uses: FastAPI's document
+    models hold them as floats (``maximum: 2147483647.0``), and one past 2**53 loses its last digits
+    (2**63 - 1 became 9.223372036854776e+18, so a seed past it was schema-valid yet refused)."""
     if isinstance(node, list):
         for item in node:
             integer_bounds(item)
@@ -95,7 +97,9 @@ def integer_bounds(node: Any) -> None:
     if node.get("type") == "integer":
         for key in _BOUNDS:
             value = node.get(key)
-            if isinstance(value, float) and value.is_integer():
+            if isinstance(value, float) and value in _EXACT:
+                node[key] = _EXACT[value]
+            elif isinstance(value, float) and value.is_integer() and abs(value) <= 2**53:
                 node[key] = int(value)
     for value in node.values():
         integer_bounds(value)

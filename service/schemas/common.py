@@ -10,10 +10,12 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 # The registry's integer columns are 32-bit on PostgreSQL: an id or version past this cannot exist, and
 # asking the database about it is an error there (and on SQLite past 64 bits), so the edge refuses it.
 DB_INT_MAX = 2**31 - 1
-# One bound for every seed: the largest integer a JSON number read as a double holds exactly, so the
-# OpenAPI document (whose bounds FastAPI writes as doubles) and the validation agree on it, and every
-# client (JavaScript's included) can send every valid seed; torch's generators take all of them.
-SEED_MAX = 2**53 - 1
+# torch's generators take seeds below 2**64; one bound for every seed keeps them all representable
+# (the benchmark's noise seeds use all 63 bits). The OpenAPI document writes it as this integer.
+SEED_MAX = 2**63 - 1
+# Integer bounds past 2**53, which a double cannot hold: the document's generator writes every bound
+# as a double, and service.api.openapi puts these back exactly.
+EXACT_BOUNDS = (SEED_MAX,)
 
 DbId = Annotated[int, Field(ge=0, le=DB_INT_MAX)]
 Seed = Annotated[int, Field(ge=0, le=SEED_MAX)]
