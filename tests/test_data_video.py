@@ -175,21 +175,29 @@ def test_schema_state_keys_must_add_up() -> None:
         FeatureSchema(3, 2, state_keys=(("action", 3),))
 
 
-def test_only_the_frames_the_data_names_are_kept_while_decoding(tmp_path: Path) -> None:
-    """A video of 300 frames read for 4 of them holds about 4 decoded frames, not 300."""
-    import tracemalloc
+def _status_bytes(field: str) -> int:
+    with open("/proc/self/status", encoding="ascii") as status:
+        return next(int(line.split()[1]) * 1024 for line in status if line.startswith(f"{field}:"))
 
+
+def test_only_the_frames_the_data_names_are_kept_while_decoding(tmp_path: Path) -> None:
+    """A video of 120 frames of 240x320 (28 MB decoded) read for 4 of them grows the peak resident
+    memory by far less than all 120 frames take (before: by all of them)."""
+    from clare.data import Episode, EpisodeDataset
     from clare.data.video import decode_at
 
-    original = camera_dataset((300,), {"front": (64, 64)})
-    root = video_dataset(original, tmp_path / "video", codec="h264")
+    count, schema = 120, camera_dataset((2,), {"front": (240, 320)}).schema
+    ramp = np.linspace(0, 255, 320, dtype=np.uint8)[None, None, :, None]
+    frames = np.broadcast_to(ramp, (count, 240, 320, 3)).copy()
+    zeros = np.zeros((count, schema.state_dim), np.float32)
+    episode = Episode("push", zeros, np.zeros((count, schema.action_dim), np.float32), {"front": frames})
+    root = video_dataset(EpisodeDataset(schema, [episode], 10), tmp_path / "video", codec="h264")
     video = next((root / "videos").rglob("*.mp4"))
-    wanted = np.array([0.0, 0.5, 1.0, 1.5])
-    tracemalloc.start()
-    try:
-        frames = decode_at(video, wanted, (64, 64), 0.25 / 10, "front.mp4")
-        _, peak = tracemalloc.get_traced_memory()
-    finally:
-        tracemalloc.stop()
-    assert frames.shape == (4, 64, 64, 3)
-    assert peak < 40 * 64 * 64 * 3, peak  # all 300 frames: 3.7 MB
+    del frames, episode
+    with open("/proc/self/clear_refs", "w") as refs:
+        refs.write("5")  # reset the peak to what is resident now
+    before = _status_bytes("VmRSS")
+    decoded = decode_at(video, np.array([0.0, 0.5, 1.0, 1.5]), (240, 320), 0.025, "front.mp4")
+    grown = _status_bytes("VmHWM") - before
+    assert decoded.shape == (4, 240, 320, 3)
+    assert grown < 14 << 20, grown  # all 120 frames: 28 MB
