@@ -122,7 +122,7 @@ def make_api(settings: Settings, queue: Any = None) -> Iterator[Api]:
     """The app with one key per role; jobs go to ``queue`` (in memory by default)."""
     queue = InProcessQueue() if queue is None else queue
     app = create_app(settings, queue=queue, migrate_db=not _migrated_sqlite(settings.database_url))
-    api = Api(TestClient(app), app, settings, queue)
+    api = Api(TestClient(app, base_url="http://localhost"), app, settings, queue)
     with session_scope(settings.database_url) as session:
         for role in Role:
             api.keys[role.value] = create_api_key(session, role, f"test-{role.value}")[1]

@@ -10,6 +10,8 @@ from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 LogLevel = Literal["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"]
+# The Host names of the machine itself: what the API answers unless told its public names.
+LOCAL_HOSTS = "localhost,127.0.0.1,[::1]"
 
 
 class Settings(BaseSettings):
@@ -38,14 +40,42 @@ class Settings(BaseSettings):
         gt=0,
         description="Body limit of dataset, checkpoint and pre-training uploads; larger only by choice.",
     )
+    http_max_header_bytes: int = Field(
+        default=64 << 10, ge=1024, description="Most bytes of a request line and headers (beyond: 400)."
+    )
+    http_header_timeout_s: float = Field(
+        default=20.0,
+        gt=0,
+        description="Time a connection has to send complete request headers, from opening or from "
+        "the previous response (beyond: 408 and closed).",
+    )
+    http_body_timeout_s: float = Field(
+        default=30.0,
+        gt=0,
+        description="Time a request body may take, plus one second per `http_body_min_rate` bytes "
+        "received (beyond: the connection is closed).",
+    )
+    http_body_min_rate: int = Field(
+        default=8192, ge=0, description="Bytes per second that extend a request body's time by one second."
+    )
+    http_keep_alive_s: float = Field(
+        default=5.0, gt=0, description="How long an idle keep-alive connection stays open."
+    )
+    http_max_connections: int = Field(
+        default=1000,
+        ge=1,
+        description="Most open connections per API process (lowered to stay 64 below the open-file "
+        "limit); beyond it a new connection gets 503 and is closed.",
+    )
     upload_read_timeout_s: float = Field(
         default=900.0, gt=0, description="How long reading and validating one uploaded dataset may take."
     )
     dev_no_auth: bool = Field(default=False, description="Serve without API keys (development only).")
     trusted_hosts: str = Field(
-        default="*",
+        default=LOCAL_HOSTS,
         description="Comma-separated Host header values the API answers (`*.example.com` matches "
-        "subdomains); `*`, the default, answers any. Others get 400 untrusted_host.",
+        "subdomains, `*` any); the default, local names only, suits a proxy on the same machine or "
+        "none; with `dev_no_auth` and nothing set, `*`. Others get 400 untrusted_host.",
     )
     stage_lease_s: float = Field(
         default=30.0, gt=0, description="How long a worker's claim on a policy lasts unless it renews it."
@@ -114,7 +144,9 @@ class Settings(BaseSettings):
 
     @property
     def trusted_host_list(self) -> list[str]:
-        """``trusted_hosts`` as a list of patterns, lower case."""
+        """``trusted_hosts`` as a list of patterns, lower case; ``*`` in development unless set."""
+        if self.dev_no_auth and "trusted_hosts" not in self.model_fields_set:
+            return ["*"]  # development answers any name it is reached by
         return [host.strip().lower() for host in self.trusted_hosts.split(",") if host.strip()]
 
     @property
