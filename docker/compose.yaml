@@ -1,9 +1,11 @@
 # The production layout on one Docker host: PostgreSQL (registry), Redis (Celery broker and results),
-# MinIO (S3-compatible artifact store), a one-shot migration, two API processes and two workers.
+# MinIO (S3-compatible artifact store), a one-shot migration, two API processes behind a reverse proxy
+# (nginx, the only published port) and two workers.
 # Every setting comes from docker/.env (copy .env.example and change the secrets):
 #   cp docker/.env.example docker/.env && docker compose -f docker/compose.yaml up -d --build
-# tests/test_deploy_topology.py runs the clare services' commands below as processes, and
-# tests/test_deploy_files.py checks this file. docs/deploy.md explains the layout and how to scale it.
+# tests/test_deploy_topology.py runs the clare services' commands below as processes, with Debian's
+# nginx and docker/nginx.conf in front of the two APIs, and tests/test_deploy_files.py checks this
+# file. docs/deploy.md explains the layout and how to scale it.
 name: clare
 
 x-clare: &clare
@@ -118,8 +120,6 @@ services:
     <<: *clare
     command: ["clare", "serve", "--host", "0.0.0.0", "--port", "8000"]
     depends_on: *after-setup
-    ports:
-      - "${CLARE_API_1_PORT:-8001}:8000"
     volumes:
       - api-1-data:/var/lib/clare
 
@@ -127,10 +127,31 @@ services:
     <<: *clare
     command: ["clare", "serve", "--host", "0.0.0.0", "--port", "8000"]
     depends_on: *after-setup
-    ports:
-      - "${CLARE_API_2_PORT:-8002}:8000"
     volumes:
       - api-2-data:/var/lib/clare
+
+  # The reverse proxy (docker/nginx.conf; why nginx: docs/deploy.md): the one published port. It
+  # balances api-1 and api-2, bounds headers, bodies, client time and connections, upgrades the act
+  # and openpi websockets and logs without secrets. The APIs are reached only through it. TLS: add
+  # compose.tls.yaml.
+  proxy:
+    image: ${CLARE_PROXY_IMAGE:-clare-proxy:latest}
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile.proxy
+    ports:
+      - "${CLARE_PROXY_PORT:-8000}:8080"
+    depends_on:
+      api-1:
+        condition: service_started
+      api-2:
+        condition: service_started
+    healthcheck:
+      test: ["CMD", "curl", "-fsS", "-o", "/dev/null", "http://127.0.0.1:8080/healthz"]
+      interval: 15s
+      timeout: 5s
+      retries: 3
+    restart: unless-stopped
 
   # The training worker: stages and pre-training, on the GPU when the machine has one
   # (build with a CUDA TORCH_INDEX_URL and add compose.gpu.yaml to give it the GPU).

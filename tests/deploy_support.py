@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import os
 import re
+import shutil
+import subprocess
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +23,13 @@ DOCKER = REPO / "docker"
 COMPOSE = DOCKER / "compose.yaml"
 ENV_EXAMPLE = DOCKER / ".env.example"
 DOCKERFILE = DOCKER / "Dockerfile"
+NGINX_CONF = DOCKER / "nginx.conf"
+NGINX_TLS = DOCKER / "nginx-tls.conf"
+# Debian's nginx package (.ci/run installs it), which the proxy image installs too.
+NGINX = shutil.which("nginx") or ("/usr/sbin/nginx" if Path("/usr/sbin/nginx").exists() else None)
+PROXY = "proxy"
+# The ports nginx.conf and nginx-tls.conf listen on in the proxy container, and the APIs' port.
+PROXY_PORT, PROXY_TLS_PORT, API_PORT = 8080, 8443, 8000
 
 # The compose services the test does not run as they are, and what stands in for each: the servers of
 # the test machine (CI's PostgreSQL and Redis, moto's S3 server) and the bucket moto gets from boto3.
@@ -39,7 +48,17 @@ ADDRESSES = {
 }
 # What a process needs from this machine that the image's ENV gives a container: nothing else of the
 # test's own environment (no stray CLARE_* variable) reaches the services.
-HOST_ENVIRONMENT = ("PATH", "HOME", "LANG", "LC_ALL", "TMPDIR", "MUJOCO_GL", "PYOPENGL_PLATFORM")
+# PYTHONPATH: a checkout run without installing it (a git worktree beside the installed one).
+HOST_ENVIRONMENT = (
+    "PATH",
+    "HOME",
+    "LANG",
+    "LC_ALL",
+    "TMPDIR",
+    "MUJOCO_GL",
+    "PYOPENGL_PLATFORM",
+    "PYTHONPATH",
+)
 _VARIABLE = re.compile(r"\$\$|\$\{(?P<name>[A-Za-z_][A-Za-z0-9_]*)(?::-(?P<default>[^}]*))?\}")
 
 
@@ -89,7 +108,54 @@ def load_compose(env: dict[str, str] | None = None) -> dict[str, Any]:
 
 def clare_services(compose: dict[str, Any]) -> dict[str, dict[str, Any]]:
     """The services that run the clare image (the ones built from docker/Dockerfile)."""
-    return {name: service for name, service in compose["services"].items() if "build" in service}
+    return {
+        name: service
+        for name, service in compose["services"].items()
+        if service.get("build", {}).get("dockerfile") == "docker/Dockerfile"
+    }
+
+
+def upstream_servers(conf: str) -> list[str]:
+    """The ``server HOST:PORT`` lines of nginx.conf's upstream block."""
+    return re.findall(r"^\s*server\s+(\S+:\d+)\b", conf, re.MULTILINE)
+
+
+def _replace_once(text: str, old: str, new: str) -> str:
+    assert text.count(old) == 1, f"expected {old!r} exactly once in the proxy configuration"
+    return text.replace(old, new)
+
+
+def localize_proxy(
+    directory: Path, api_ports: dict[str, int], port: int, tls_port: int | None = None
+) -> list[str]:
+    """The nginx command that runs docker/nginx.conf here, as the proxy container would: the upstream
+    servers moved from ``api-N:8000`` to the APIs' loopback ports, the listening port to ``port``, and
+    with ``tls_port`` docker/nginx-tls.conf and a self-signed certificate for 127.0.0.1 where
+    compose.tls.yaml mounts them (``clare-tls/`` and ``certs/``, beside nginx.conf)."""
+    assert NGINX is not None
+    conf = NGINX_CONF.read_text()
+    for name, api_port in api_ports.items():
+        conf = _replace_once(conf, f"server {name}:{API_PORT} ", f"server 127.0.0.1:{api_port} ")
+    conf = _replace_once(conf, f"listen {PROXY_PORT};", f"listen 127.0.0.1:{port};")
+    (directory / "clare-tls").mkdir(parents=True)
+    (directory / "temp").mkdir()  # the image makes /var/lib/nginx/temp, its prefix's
+    (directory / "nginx.conf").write_text(conf)
+    if tls_port is not None:
+        snippet = _replace_once(
+            NGINX_TLS.read_text(), f"listen {PROXY_TLS_PORT} ssl;", f"listen 127.0.0.1:{tls_port} ssl;"
+        )
+        (directory / "clare-tls" / "tls.conf").write_text(snippet)
+        (directory / "certs").mkdir()
+        certs = directory / "certs"
+        request = ["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "1"]
+        request += ["-subj", "/CN=localhost", "-addext", "subjectAltName=IP:127.0.0.1,DNS:localhost"]
+        request += ["-keyout", str(certs / "tls.key"), "-out", str(certs / "tls.crt")]
+        subprocess.run(request, check=True, capture_output=True)
+    # The image's compiled-in paths point at /var/lib/nginx and /run; here everything is the test's own.
+    # A root master would hand its workers to "nobody", who cannot enter pytest's private directories.
+    user = " user root;" if os.geteuid() == 0 else ""
+    settings = f"daemon off; pid {directory / 'nginx.pid'}; error_log stderr notice;{user}"
+    return [NGINX, "-p", f"{directory}/", "-c", str(directory / "nginx.conf"), "-g", settings]
 
 
 @dataclass

@@ -15,16 +15,23 @@ import yaml
 from service.core.config import Settings
 from service.jobs.queue import JOB_QUEUES
 from tests.deploy_support import (
+    API_PORT,
     COMPOSE,
     DOCKER,
     DOCKERFILE,
     ENV_EXAMPLE,
+    NGINX_CONF,
+    NGINX_TLS,
+    PROXY,
+    PROXY_PORT,
+    PROXY_TLS_PORT,
     REPO,
     STAND_INS,
     clare_services,
     interpolate,
     load_compose,
     read_dotenv,
+    upstream_servers,
     variables,
 )
 
@@ -42,10 +49,12 @@ def test_the_layout_has_its_services_and_every_one_is_run_or_stood_in_for(compos
     assert set(services) == {"postgres", "redis", "minio", "minio-init", "migrate", "api-1", "api-2"} | {
         "worker-1",
         "worker-2",
+        PROXY,
     }
     assert set(clare) == {"migrate", "api-1", "api-2", "worker-1", "worker-2"}
-    # What the topology test does not run as it is, it replaces with a named stand-in.
-    assert set(services) - set(clare) == set(STAND_INS)
+    # What the topology test does not run as it is (the clare services, and nginx for the proxy), it
+    # replaces with a named stand-in.
+    assert set(services) - set(clare) - {PROXY} == set(STAND_INS)
     commands = {name: service["command"] for name, service in clare.items()}
     assert commands["migrate"] == ["clare", "db", "upgrade"]
     for api in ("api-1", "api-2"):
@@ -227,3 +236,33 @@ def test_the_broker_stack_is_pinned_to_the_versions_the_fault_tests_ran() -> Non
         spec.split("==", 1) for spec in dependencies if spec.split("==")[0] in ("celery", "kombu", "redis")
     )
     assert pins == {name: version(name) for name in ("celery", "kombu", "redis")}
+
+
+def test_only_the_proxy_publishes_the_api_and_it_fronts_every_api_process(compose: dict) -> None:
+    """The APIs are reached through nginx alone: it is built from Debian's package with
+    docker/nginx.conf, its upstream is exactly the API services at their port, and the ports it
+    listens on are the ones compose publishes and compose.tls.yaml adds."""
+    services = compose["services"]
+    apis = [name for name, s in clare_services(compose).items() if s["command"][1] == "serve"]
+    assert apis and not any("ports" in services[name] for name in apis)
+    proxy = services[PROXY]
+    assert proxy["build"]["dockerfile"] == "docker/Dockerfile.proxy"
+    assert [p.split(":")[-1] for p in proxy["ports"]] == [str(PROXY_PORT)]
+    assert proxy["depends_on"] == {name: {"condition": "service_started"} for name in apis}
+    conf = NGINX_CONF.read_text()
+    assert upstream_servers(conf) == [f"{name}:{API_PORT}" for name in apis]
+    assert all(f"--port {API_PORT}" in " ".join(services[name]["command"]) for name in apis)
+    assert f"listen {PROXY_PORT};" in conf and "include clare-tls/*.conf;" in conf
+    assert f"listen {PROXY_TLS_PORT} ssl;" in NGINX_TLS.read_text()
+    tls = yaml.safe_load((DOCKER / "compose.tls.yaml").read_text())["services"]
+    assert set(tls) == {PROXY} and tls[PROXY]["ports"][0].endswith(f":{PROXY_TLS_PORT}")
+    assert "./nginx-tls.conf:/etc/nginx/clare-tls/tls.conf:ro" in tls[PROXY]["volumes"]
+    # The image: Debian's nginx package, this configuration, the prefix that holds temp/.
+    proxy_file = (DOCKER / "Dockerfile.proxy").read_text()
+    assert "apt-get install" in proxy_file and " nginx " in proxy_file
+    assert "COPY docker/nginx.conf /etc/nginx/nginx.conf" in proxy_file
+    assert "mkdir -p /var/lib/nginx/temp" in proxy_file and '"-p", "/var/lib/nginx/"' in proxy_file
+    # Access logs: no query string ($request, $args, $request_uri) and no header but the user agent.
+    (log_format,) = re.findall(r"log_format clare (.*?);", conf, re.DOTALL)
+    assert not re.search(r"\$(request|args|request_uri|query_string|http_authorization)\b", log_format)
+    assert "$uri" in log_format
