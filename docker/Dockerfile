@@ -4,12 +4,17 @@
 #   docker build -f docker/Dockerfile -t clare .                              # CPU torch
 #   docker build -f docker/Dockerfile -t clare:cuda \
 #     --build-arg TORCH_INDEX_URL=https://download.pytorch.org/whl/cu128 .    # CUDA torch, for GPU workers
+# Without a container engine or registry: docker/build_image.sh (buildah, a debootstrapped base).
 ARG PYTHON_IMAGE=python:3.11-slim-bookworm
 
 # ---------------------------------------------------------------------------------------------- build
 FROM ${PYTHON_IMAGE} AS build
 ARG TORCH_VERSION=2.13.0
 ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
+# Or a directory of wheels holding torch, mounted into the build (docker/build_image.sh mounts this
+# machine's: buildah bud -v /opt/wheels:/wheels:ro --build-arg TORCH_WHEELS=/wheels); when set, torch
+# comes from there instead of TORCH_INDEX_URL.
+ARG TORCH_WHEELS=
 ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
 RUN apt-get update \
  && apt-get install -y --no-install-recommends build-essential \
@@ -19,7 +24,11 @@ ENV PATH=/opt/clare/bin:$PATH
 # torch first, from the index the build argument names (the CPU build unless told otherwise), so the
 # project's torch range is already satisfied and pip never swaps it for PyPI's default CUDA build.
 RUN pip install --upgrade pip \
- && pip install --index-url "${TORCH_INDEX_URL}" "torch==${TORCH_VERSION}"
+ && if [ -n "${TORCH_WHEELS}" ]; then \
+      pip install --find-links "${TORCH_WHEELS}" "torch==${TORCH_VERSION}"; \
+    else \
+      pip install --index-url "${TORCH_INDEX_URL}" "torch==${TORCH_VERSION}"; \
+    fi
 WORKDIR /app
 # The robot's client, which the service depends on (the words they share), is a distribution of its own.
 COPY client ./client

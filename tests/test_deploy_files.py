@@ -164,6 +164,9 @@ def test_the_image_is_multi_stage_non_root_with_a_health_check_and_no_build_tool
     # CPU torch unless the build argument names another index (a CUDA build for GPU workers).
     assert re.search(r"ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu", text)
     assert any('--index-url "${TORCH_INDEX_URL}"' in line for line in build)
+    # Or from a directory of wheels mounted into the build (docker/build_image.sh: this machine's).
+    assert re.search(r"^ARG TORCH_WHEELS=$", text, re.MULTILINE)
+    assert any('--find-links "${TORCH_WHEELS}" "torch==${TORCH_VERSION}"' in line for line in build)
     # Every path the build copies is in the build context (.dockerignore keeps it out otherwise).
     ignored = [line.strip() for line in (REPO / ".dockerignore").read_text().splitlines()]
     for line in build:
