@@ -57,6 +57,15 @@ def gamma(n: int, u: float) -> float:
     return n * u / (1 - n * u) if n * u < 1 else math.inf
 
 
+def _small_products(weight: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+    """``weight[j] @ h[j, n]`` for every j and n: (J, out, in) with (J, N, in) gives (J, N, out). For a
+    few rows by elementwise products, since a batched matmul of thousands of tiny matrices costs
+    about half a microsecond per matrix."""
+    if h.shape[1] <= 4:
+        return (weight[:, None] * h[:, :, None, :]).sum(-1)
+    return torch.bmm(h, weight.transpose(1, 2))
+
+
 @dataclass
 class _Constants:
     """What ``scores`` needs besides the weights, derived from them at storage version ``version``."""
@@ -82,7 +91,7 @@ class StackedDiscriminators:
 
     panel: torch.Tensor
     first_bias: torch.Tensor
-    middle: list[tuple[torch.Tensor, torch.Tensor]]  # (J, in, out) weight and (J, out) bias each
+    middle: list[tuple[torch.Tensor, torch.Tensor]]  # (J, out, in) weight and (J, out) bias each
     error_mean: torch.Tensor  # (J,)
     error_std: torch.Tensor  # (J,)
     relu: list[bool]  # per linear, as every discriminator of the stack has it
@@ -115,7 +124,7 @@ class StackedDiscriminators:
         middle = []
         for part, lin in zip(parts[2:-2], linears[1:-1], strict=True):
             w, b = part.split([count * lin.in_features * lin.out_features, count * lin.out_features])
-            middle.append((w.view(count, lin.in_features, lin.out_features), b.view(count, lin.out_features)))
+            middle.append((w.view(count, lin.out_features, lin.in_features), b.view(count, lin.out_features)))
         mean, std = parts[-2], parts[-1]
         for j, d in enumerate(discriminators):
             ls = d.linears
@@ -124,14 +133,14 @@ class StackedDiscriminators:
             panel[:, j, -1].copy_(ls[-1].bias)
             first_bias[j].copy_(ls[0].bias)
             for (w, b), lin in zip(middle, ls[1:-1], strict=True):
-                w[j].copy_(lin.weight.t())
+                w[j].copy_(lin.weight)
                 b[j].copy_(lin.bias)
             mean[j].copy_(d.error_mean)
             std[j].copy_(d.error_std)
         for j, d in enumerate(discriminators):
             ls = d.linears
             views = [(panel[:, j, :h1].t(), first_bias[j])]
-            views += [(w[j].t(), b[j]) for w, b in middle]
+            views += [(w[j], b[j]) for w, b in middle]
             views.append((panel[:, j, h1 : h1 + hk], panel[:, j, -1]))
             for lin, (w, b) in zip(ls, views, strict=True):
                 lin.weight = nn.Parameter(w, requires_grad=lin.weight.requires_grad)
@@ -166,7 +175,7 @@ class StackedDiscriminators:
         h1, hk = self._widths
         first = self.panel[:, :, :h1].permute(1, 0, 2)
         last = self.panel[:, :, h1 : h1 + hk].permute(1, 2, 0)
-        return [first, *(w for w, _ in self.middle), last]
+        return [first, *(w.transpose(1, 2) for w, _ in self.middle), last]
 
     @property
     def biases(self) -> list[torch.Tensor]:
@@ -210,7 +219,7 @@ class StackedDiscriminators:
                 spectral = torch.linalg.matrix_norm(w, ord=2)
                 magnitude = torch.linalg.matrix_norm(w.abs(), ord=2)
                 nb = torch.linalg.vector_norm(b.double(), dim=1)
-                g = gamma(w.shape[1] + 1, u)
+                g = gamma(w.shape[2] + 1, u)
                 dx, d1 = (
                     spectral * dx + g * magnitude * (size_x + dx),
                     spectral * d1 + g * (magnitude * (size_1 + d1) + nb),
@@ -244,12 +253,12 @@ class StackedDiscriminators:
         if self.relu[0]:
             h = h.relu_()
         for (w, b), relu in zip(self.middle, self.relu[1:-1], strict=True):
-            h = torch.baddbmm(b[:, None], h, w)
+            h = _small_products(w, h).add_(b[:, None])
             if relu:
                 h = h.relu_()
         projected = out[..., h1 : h1 + hk].transpose(0, 1)  # (J, N, hk): W^T x
         # G h + 2 W^T b - 2 W^T x, then e^2 = ||x||^2 - 2 x.b + ||b||^2 + h . (that)
-        v = torch.baddbmm(torch.add(k.twice_wb[:, None], projected, alpha=-2.0), h, k.gram)
+        v = _small_products(k.gram, h).add_(torch.add(k.twice_wb[:, None], projected, alpha=-2.0))
         xx = flat.square().sum(-1)  # (N,)
         square = torch.add(k.bias_sq[:, None], out[..., -1].t(), alpha=-2.0)
         square.add_(torch.linalg.vecdot(h, v)).add_(xx)
