@@ -1,10 +1,13 @@
 """Latency of CLARE's routing as stages accumulate, relative to the base policy (``make bench``).
 
-For 1, 10 and 40 synthesised stages (adapters and discriminators of the paper's sizes, random
-weights, no training) it times ``predict_action_chunk`` at batch 1 and 64 and divides by the base
-policy's latency measured in the same run. Beside it runs the reference implementation's scheme:
-samples one by one, re-routed at every integration step. Target: <= 1.05x by the ratio of medians at
-40 stages, batch 1, with the default CLARE configuration (``--clare small``).
+For 1, 10 and 40 synthesised stages (``--stages 40 200 500`` for a long life; adapters and
+discriminators of the preset's sizes, random weights, no training) it times
+``predict_action_chunk`` at batch 1 and 64 and divides by the base policy's latency measured in the
+same run. Beside it runs the reference implementation's scheme:
+samples one by one, re-routed at every integration step. Targets, by the ratio of medians at batch 1
+with the default CLARE configuration (``--clare small``): <= 1.05x at 40 and 200 stages, <= 1.10x at
+500 (``TARGETS``). Each row also says how often routing's certificate fell back to computing
+discriminators alone (near ties, ``clare.continual.stack``), counted on one untimed call.
 
 Where the time goes at batch 1 on a CPU: memory traffic, not arithmetic. The one routing call per
 observation reads every discriminator of every layer, so it grows with the stages and with the
@@ -15,18 +18,22 @@ discriminators' cost independent of the number of steps too.
 
     OMP_NUM_THREADS=1 python benchmarks/routing_overhead.py [--preset small] [--camera 96 0] [--json out.json]
 
-For a tighter figure on the headline row alone: ``--camera 0 --clare small --stages 40 --batches 1
---repeats 300``.
+For a tighter figure on the headline row alone: ``--camera 0 --clare small --stages 40
+--batches 1 --repeats 300``; for a long life ``--camera 0 --clare small --stages 40 200 500
+--batches 1 64``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
+import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,12 +42,13 @@ import torch
 from tqdm.auto import tqdm
 
 from clare.continual import ClareConfig, ClarePolicy, LayerDecisionPlan
+from clare.continual.stack import StackedDiscriminators
 from clare.data import FeatureSchema
 from clare.policy import FlowMatchingPolicy, PolicyConfig
 
 STAGES = (1, 10, 40)
 BATCHES = (1, 64)
-TARGET = 1.05  # CLARE / base, ratio of the medians, 40 stages, batch 1
+TARGETS = {40: 1.05, 200: 1.05, 500: 1.10}  # CLARE / base, ratio of the medians, batch 1, by stages
 
 
 def make_base(preset: str, camera: int) -> FlowMatchingPolicy:
@@ -121,6 +129,37 @@ def paired_times(runs: list[Callable[[], object]], repeats: int, warmup: int = 3
     ]
 
 
+@contextmanager
+def counting_fallbacks() -> Iterator[dict[str, int]]:
+    """Count routing's certified calls, those that fell back, and the discriminators that then
+    computed their errors alone."""
+    counts = {"calls": 0, "fallbacks": 0, "recomputed": 0}
+    certify = StackedDiscriminators.certify
+
+    def counted(self, errors, bounds, x):  # type: ignore[no-untyped-def]
+        result = certify(self, errors, bounds, x)
+        counts["calls"] += 1
+        if result is not errors:
+            counts["fallbacks"] += 1
+            counts["recomputed"] += int((result != errors).any(1).sum())
+        return result
+
+    StackedDiscriminators.certify = counted  # type: ignore[method-assign]
+    try:
+        yield counts
+    finally:
+        StackedDiscriminators.certify = certify  # type: ignore[method-assign]
+
+
+def commit() -> str:
+    try:
+        return subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
 def reference_scheme(model: ClarePolicy, batch: dict, seed: int) -> torch.Tensor:
     """One sample at a time, with no routing session and one ``velocity`` call per integration step:
     every AdaLN layer re-routes at every step, as the reference implementation does."""
@@ -166,6 +205,9 @@ def measure(
         grown = stages
         links = model.stage_links(stages)
         for size, batch in batches.items():
+            with counting_fallbacks() as fallbacks:
+                model.predict_action_chunk(batch, seed=0)
+            load_before = os.getloadavg()[0]
             plain_t, clare_t, forced_t = paired_times(
                 [
                     lambda b=batch: plain.predict_action_chunk(b, seed=0),
@@ -195,6 +237,11 @@ def measure(
                     "forced_ratio": forced_t.cpu / plain_t.cpu,
                     "reference_ms": 1e3 * reference_t.cpu,
                     "reference_ratio": reference_t.cpu / plain_t.cpu,
+                    "certified_calls": fallbacks["calls"],
+                    "fallback_calls": fallbacks["fallbacks"],
+                    "recomputed_discriminators": fallbacks["recomputed"],
+                    "load_before": load_before,
+                    "load_after": os.getloadavg()[0],
                 }
             )
     return rows
@@ -215,6 +262,8 @@ HEADER = (
     "no-disc ratio",
     "ref ms",
     "ref ratio",
+    "fallbacks",
+    "load",
 )
 
 
@@ -234,6 +283,8 @@ def table_row(r: dict) -> tuple:
         f"{r['forced_ratio']:.3f}",
         f"{r['reference_ms']:.2f}",
         f"{r['reference_ratio']:.2f}",
+        f"{r['fallback_calls']}/{r['certified_calls']}",
+        f"{r['load_before']:.1f}-{r['load_after']:.1f}",
     )
 
 
@@ -270,18 +321,19 @@ def main(argv: list[str] | None = None) -> int:
     print(" ".join(f"{h:>12}" for h in HEADER))
     for r in rows:
         print(" ".join(f"{v:>12}" for v in table_row(r)))
+    print("fallbacks: certified routing calls that computed near-tied discriminators alone / all")
     for r in rows:
-        if r["stages"] == 40 and r["batch"] == 1:
-            verdict = "meets" if r["clare_ratio_median"] <= TARGET else "misses"
+        target = TARGETS.get(r["stages"])
+        if target is not None and r["batch"] == 1:
+            verdict = "meets" if r["clare_ratio_median"] <= target else "misses"
             print(
-                f"camera={r['camera']}px clare={r['clare']}, 40 stages, batch 1: "
+                f"camera={r['camera']}px clare={r['clare']}, {r['stages']} stages, batch 1: "
                 f"{r['clare_ratio_median']:.3f}x the base by medians, {r['clare_ratio']:.3f}x on the "
-                f"fastest repeat ({verdict} {TARGET:.2f}x by medians)"
+                f"fastest repeat ({verdict} {target:.2f}x by medians)"
             )
     if args.json is not None:
-        args.json.write_text(
-            json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "rows": rows}, indent=2)
-        )
+        settings = {k: str(v) for k, v in vars(args).items()}
+        args.json.write_text(json.dumps({"args": settings, "commit": commit(), "rows": rows}, indent=2))
     return 0
 
 
