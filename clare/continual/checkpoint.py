@@ -133,15 +133,19 @@ def _load_stage(model: ClarePolicy, directory: Path) -> None:
     model.grow(stage, plans)
     try:
         tensors = load_file(str(weights))
-        prefixes = _stage_prefixes(model, stage)
-        expected = {k for k in model.state_dict() if k.startswith(prefixes)}
+        # only the stage's own modules: the whole model's state dict grows with every stage, and
+        # reading it per stage would make loading version n cost n^2
+        modules = model.stage_modules(stage)
+        expected = {f"{path}.{k}" for path, module in modules.items() for k in module.state_dict()}
         missing, unexpected = expected - set(tensors), set(tensors) - expected
         if missing or unexpected:
             raise CheckpointError(
                 f"{weights} does not match its manifest: missing {sorted(missing)[:5]}, "
                 f"unexpected {sorted(unexpected)[:5]}"
             )
-        model.load_state_dict(tensors, strict=False)
+        for path, module in modules.items():
+            start = len(path) + 1
+            module.load_state_dict({k[start:]: v for k, v in tensors.items() if k.startswith(f"{path}.")})
     except BaseException:
         model.shrink(stage)
         raise
