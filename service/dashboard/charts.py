@@ -45,8 +45,10 @@ def _clip(text: str, width: int) -> str:
 
 
 def heatmap(matrix: SuccessMatrix) -> Markup:
-    """r[n][m] as a grid: rows are tasks in learning order, columns the stage after which they ran."""
-    size = matrix.size
+    """r[n][m] as a grid: rows are tasks in learning order, columns the stage after which they ran
+    (rows and columns ``matrix.first``..``matrix.size``: one page of a long life)."""
+    first = matrix.first
+    size = matrix.size - first + 1
     cell_w, cell_h, left, top = 64, 38, 230, 46
     width, height = max(left + cell_w * size + 10, left + 250), top + cell_h * size + 36
     parts = [
@@ -56,18 +58,18 @@ def heatmap(matrix: SuccessMatrix) -> Markup:
         f'<text x="{left + cell_w * size / 2}" y="14" text-anchor="middle" font-size="12" fill="#555">'
         "evaluated after stage</text>",
     ]
-    for m in range(1, size + 1):
-        x = left + cell_w * (m - 1) + cell_w / 2
+    for m in range(first, matrix.size + 1):
+        x = left + cell_w * (m - first) + cell_w / 2
         parts.append(f'<text x="{x}" y="{top - 10}" text-anchor="middle" font-size="13">{m}</text>')
-    for n in range(1, size + 1):
-        y = top + cell_h * (n - 1)
+    for n in range(first, matrix.size + 1):
+        y = top + cell_h * (n - first)
         label = f"{n}. {matrix.tasks.get(n, '')}"
         parts.append(
             f'<text x="{left - 8}" y="{y + cell_h / 2 + 4}" text-anchor="end" font-size="13">'
             f"{escape(_clip(label, 30))}<title>{escape(label)}</title></text>"
         )
-        for m in range(1, size + 1):
-            x = left + cell_w * (m - 1)
+        for m in range(first, matrix.size + 1):
+            x = left + cell_w * (m - first)
             cell = matrix.cells.get((n, m))
             if cell is None:
                 why = "not learned yet" if m < n else "not evaluated"
@@ -168,7 +170,9 @@ def links(layers: Sequence[str], adapters: Sequence[AdapterView], links: Sequenc
     an adapter sits under the stage that added it, auxiliary links are dashed."""
     if not links:
         return Markup("")
-    stages = max(link.stage for link in links)
+    first = min(link.stage for link in links)  # one page of a long life starts later
+    last = max(link.stage for link in links)
+    stages = last - first + 1
     col, lane, left = 70, 92, 250
     width, height = left + col * stages + 20, 30 + lane * len(layers)
     added = {(a.layer, a.index): a for a in adapters}
@@ -177,10 +181,10 @@ def links(layers: Sequence[str], adapters: Sequence[AdapterView], links: Sequenc
         f'viewBox="0 0 {width} {height}" width="{width}" height="{height}" {FONT} '
         'aria-label="discriminators (top, one per stage) and the adapters they route to (bottom)">',
     ]
-    for m in range(1, stages + 1):
+    for m in range(first, last + 1):
         parts.append(
-            f'<text x="{left + col * (m - 0.5)}" y="16" text-anchor="middle" font-size="12" fill="#555">'
-            f"stage {m}</text>"
+            f'<text x="{left + col * (m - first + 0.5)}" y="16" text-anchor="middle" font-size="12" '
+            f'fill="#555">stage {m}</text>'
         )
     for i, layer in enumerate(layers):
         base = 30 + lane * i
@@ -193,8 +197,8 @@ def links(layers: Sequence[str], adapters: Sequence[AdapterView], links: Sequenc
         )
         for link in (k for k in links if k.layer == layer):
             adapter = added.get((layer, link.adapter))
-            dx = left + col * (link.stage - 0.5)
-            ax = left + col * ((adapter.stage if adapter else link.stage) - 0.5)
+            dx = left + col * (link.stage - first + 0.5)
+            ax = left + col * ((adapter.stage if adapter else link.stage) - first + 0.5)
             dash = ' stroke-dasharray="4 3"' if link.auxiliary else ""
             parts.append(
                 f'<g class="link" data-layer="{escape(layer)}" data-stage="{link.stage}" '
@@ -210,7 +214,7 @@ def links(layers: Sequence[str], adapters: Sequence[AdapterView], links: Sequenc
                 + "</title></g>"
             )
         for adapter in (a for a in adapters if a.layer == layer):
-            ax = left + col * (adapter.stage - 0.5)
+            ax = left + col * (adapter.stage - first + 0.5)
             parts.append(
                 f'<g class="adapter" data-layer="{escape(layer)}" data-index="{adapter.index}">'
                 f'<rect x="{ax - 16}" y="{a_y - 10}" width="32" height="20" rx="4" fill="#3b528b"/>'

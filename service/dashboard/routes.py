@@ -14,7 +14,7 @@ from clare_client.protocol import PENDING, Role
 from service.api.deps import Services
 from service.core.security import allows
 from service.dashboard import access, render, sessions, view
-from service.registry import policies
+from service.registry import policies, stages
 from service.serving.traffic import TrafficSummary
 
 router = APIRouter(prefix="/dashboard", include_in_schema=False)
@@ -41,6 +41,14 @@ def _summary_json(summary: TrafficSummary) -> dict[str, Any]:
     }
 
 
+def _page(request: Request) -> int | None:
+    """The ``page`` asked for: 0 when none is (the newest), None when it is not a whole number >= 1."""
+    text = request.query_params.get("page")
+    if text is None:
+        return 0
+    return int(text) if text.isdigit() and 0 < int(text) < 2**31 else None
+
+
 @router.get("")
 async def index(request: Request) -> Response:
     principal = await access.check(request, _login_page(request), _login_page(request))
@@ -65,10 +73,14 @@ async def policy(request: Request, name: str) -> Response:
     principal = await access.check(request, _login_page(request), _login_page(request))
     svc: Services = request.app.state.services
 
+    page = _page(request)
+    if page is None:
+        return render.message(422, "page must be a whole number from 1")
+
     def load() -> view.PolicyPage | None:
         with svc.session_factory() as session:
             row = policies.by_name(session, name)
-            return None if row is None else view.policy_page(session, row)
+            return None if row is None else view.policy_page(session, row, page or None)
 
     data = await run_in_threadpool(load)
     if data is None:
@@ -86,6 +98,7 @@ async def policy(request: Request, name: str) -> Response:
         principal=principal,
         auth=svc.auth_enabled,
         can_operate=allows(principal.role, Role.operator),
+        z_columns=view.Z_COLUMNS,
     )
 
 
@@ -95,24 +108,36 @@ async def live(request: Request, name: str) -> Response:
     await access.check(request, _json_refusal)
     svc: Services = request.app.state.services
 
-    def load() -> tuple[int, list[view.StageView]] | None:
+    page = _page(request)
+    if page is None:
+        return JSONResponse(
+            {"error": {"code": "validation_error", "message": "page must be a whole number from 1"}},
+            status_code=422,
+        )
+
+    def load() -> tuple[int, list[view.StageView], bool] | None:
         with svc.session_factory() as session:
             row = policies.by_name(session, name)
-            return None if row is None else (row.current_version, view.stage_views(session, row.id))
+            if row is None:
+                return None
+            counted = stages.counts(session, row.id)
+            _, window = view.stage_window(sum(counted.values()), page or None)
+            pending = any(counted.get(status, 0) for status in PENDING)
+            return row.current_version, view.stage_views(session, row.id, window), pending
 
     data = await run_in_threadpool(load)
     if data is None:
         return JSONResponse(
             {"error": {"code": "unknown_policy", "message": f"no policy named {name!r}"}}, status_code=404
         )
-    version, stages = data
+    version, shown, pending = data
     now = datetime.now(UTC)
     return JSONResponse(
         {
             "policy": name,
             "version": version,
-            "pending": any(s.status in PENDING for s in stages),
-            "stages": [s.live(now) for s in stages],
+            "pending": pending,
+            "stages": [s.live(now) for s in shown],
             "traffic": _summary_json(svc.traffic.summary(name)),
         },
         headers={"Cache-Control": "no-store"},

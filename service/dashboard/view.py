@@ -4,6 +4,7 @@ Every number on a page comes from here, so the tests can check the page against 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Any
@@ -14,7 +15,11 @@ from clare_client.protocol import PENDING, StageStatus
 from service.dashboard.continual_metrics import ContinualMetrics, continual_metrics
 from service.registry import evaluations, modules, policies, stages
 from service.registry.models import Dataset, Policy, Stage
+from service.registry.paging import EVERYTHING, Window
 from service.registry.transitions import Progress
+
+STAGE_PAGE = 50  # stages per page of a policy's dashboard page
+Z_COLUMNS = 12  # z-score columns of a stage's table; a later stage's lists each layer's lowest
 
 
 def as_utc(value: datetime | None) -> datetime | None:
@@ -85,12 +90,23 @@ class LayerDecision:
     adapter: int
     reason: str
 
+    def lowest(self) -> list[tuple[int, float]]:
+        """(stage j, z vs Dj) of the Z_COLUMNS lowest z-scores, lowest first: what a long stage's
+        table shows instead of one column per earlier discriminator."""
+        ranked = sorted(enumerate(self.z_scores, start=1), key=lambda pair: pair[1])
+        return ranked[:Z_COLUMNS]
+
 
 @dataclass(frozen=True)
 class StageDecisions:
     index: int
     gamma: float  # the stage's own (its configuration's)
     layers: list[LayerDecision]
+
+    @property
+    def compact(self) -> bool:
+        """More earlier discriminators than columns: the table lists each layer's lowest z-scores."""
+        return self.index - 1 > Z_COLUMNS
 
 
 @dataclass(frozen=True)
@@ -121,6 +137,13 @@ class SuccessMatrix:
     size: int
     tasks: dict[int, str]
     cells: dict[tuple[int, int], tuple[float, int]]  # (n, m) -> (success rate, rollouts)
+    first: int = 1  # a window of a larger matrix starts here (rows and columns first..size)
+
+    def window(self, first: int, last: int) -> SuccessMatrix:
+        """Rows and columns first..last only, for drawing one page of a long life."""
+        cells = {(n, m): v for (n, m), v in self.cells.items() if first <= n <= last and first <= m <= last}
+        tasks = {n: t for n, t in self.tasks.items() if first <= n <= last}
+        return SuccessMatrix(size=min(self.size, last), tasks=tasks, cells=cells, first=first)
 
     def complete_prefix(self) -> int:
         """The largest k whose k x k lower-triangular-by-stage part is fully evaluated."""
@@ -159,16 +182,21 @@ class PolicyPage:
     gamma: float | None
     feature_schema: dict[str, Any]
     created_at: datetime
-    stages: list[StageView]
-    matrix: SuccessMatrix
+    stages: list[StageView]  # this page's
+    matrix: SuccessMatrix  # the whole matrix (its metrics); ``heatmap`` is this page's window of it
     decisions: list[StageDecisions]
-    adapters: list[AdapterView]
-    links: list[LinkView]
+    adapters: list[AdapterView]  # those this page's stages added
+    links: list[LinkView]  # the discriminators this page's stages added
     layers: list[str] = field(default_factory=list)  # expandable layers, shallow to deep
-
-    @property
-    def pending(self) -> bool:
-        return any(stage.status in PENDING for stage in self.stages)
+    page: int = 1
+    pages: int = 1
+    total_stages: int = 0
+    ready_stages: int = 0
+    total_adapters: int = 0
+    pending: bool = False  # some stage of the policy (on any page) is queued or running
+    heatmap: SuccessMatrix | None = None
+    # (layer, adapter index) -> the discriminators (stage, auxiliary) that route to it, on any page
+    routed_by: dict[tuple[str, int], list[tuple[int, bool]]] = field(default_factory=dict)
 
 
 def _stage_view(stage: Stage, dataset: Dataset) -> StageView:
@@ -205,8 +233,20 @@ def _stage_view(stage: Stage, dataset: Dataset) -> StageView:
     )
 
 
-def stage_views(session: Session, policy_id: int) -> list[StageView]:
-    return [_stage_view(stage, dataset) for stage, dataset in stages.with_datasets(session, policy_id)]
+def stage_views(session: Session, policy_id: int, window: Window = EVERYTHING) -> list[StageView]:
+    rows = stages.with_datasets(session, policy_id, window=window)
+    return [_stage_view(stage, dataset) for stage, dataset in rows]
+
+
+def page_count(total: int) -> int:
+    return max(1, math.ceil(total / STAGE_PAGE))
+
+
+def stage_window(total: int, page: int | None) -> tuple[int, Window]:
+    """The page (1-based; None or past the end: the newest stages) and the window of its stages."""
+    pages = page_count(total)
+    page = pages if page is None or page > pages else page
+    return page, Window((page - 1) * STAGE_PAGE, STAGE_PAGE - 1)  # Window reads limit + 1 rows
 
 
 def policy_summaries(session: Session) -> list[PolicySummary]:
@@ -258,8 +298,16 @@ def _matrix(session: Session, policy_id: int, views: list[StageView]) -> Success
     return SuccessMatrix(size=size, tasks=tasks, cells=cells)
 
 
-def policy_page(session: Session, policy: Policy) -> PolicyPage:
-    views = stage_views(session, policy.id)
+def policy_page(session: Session, policy: Policy, page: int | None = None) -> PolicyPage:
+    """One page of the policy: at most STAGE_PAGE stages (by default the newest), what they decided
+    and added; the counts, the metrics and the matrix of the whole policy. The queries it makes do
+    not depend on how many stages the policy has."""
+    counted = stages.counts(session, policy.id)
+    total = sum(counted.values())
+    page, window = stage_window(total, page)
+    rows = stages.with_datasets(session, policy.id, window=window)
+    views = [_stage_view(stage, dataset) for stage, dataset in rows]
+    span = (views[0].index, views[-1].index) if views else (0, 0)
     decisions = [
         StageDecisions(
             index=stage.index,
@@ -275,12 +323,12 @@ def policy_page(session: Session, policy: Policy) -> PolicyPage:
                 for layer in stage.record.get("layers", [])
             ],
         )
-        for stage in stages.listed(session, policy.id)
+        for stage, _ in rows
         if stage.status == StageStatus.READY and stage.record is not None
     ]
     adapters = [
         AdapterView(layer=a.layer, index=a.index, stage=index, num_params=a.num_params)
-        for a, index in modules.adapters(session, policy.id)
+        for a, index in modules.adapters(session, policy.id, stages=span)
     ]
     links = [
         LinkView(
@@ -292,9 +340,12 @@ def policy_page(session: Session, policy: Policy) -> PolicyPage:
             running_std=d.running_std,
             effective_std=d.effective_std,
         )
-        for d, stage_index, adapter_index in modules.discriminators(session, policy.id)
+        for d, stage_index, adapter_index in modules.discriminators(session, policy.id, stages=span)
     ]
     links.sort(key=lambda link: (link.stage, link.layer))
+    routed_by: dict[tuple[str, int], list[tuple[int, bool]]] = {}
+    for d, stage_index, adapter_index in modules.discriminators(session, policy.id, adapters_of=span):
+        routed_by.setdefault((d.layer, adapter_index), []).append((stage_index, d.auxiliary))
     # Layer order as the model has it (shallow to deep), from the first stage's record.
     layers: list[str] = []
     for decision in decisions:
@@ -304,6 +355,7 @@ def policy_page(session: Session, policy: Policy) -> PolicyPage:
             layers.append(link.layer)
     depth = {name: i for i, name in enumerate(layers)}
     adapters.sort(key=lambda a: (depth.get(a.layer, len(depth)), a.index))
+    matrix = _matrix(session, policy.id, views)
     config = policy.policy_config or {}
     return PolicyPage(
         name=policy.name,
@@ -314,9 +366,17 @@ def policy_page(session: Session, policy: Policy) -> PolicyPage:
         gamma=float(g) if isinstance(g := (config.get("clare") or {}).get("gamma"), int | float) else None,
         created_at=as_utc(policy.created_at) or datetime.now(UTC),
         stages=views,
-        matrix=_matrix(session, policy.id, views),
+        matrix=matrix,
         decisions=decisions,
         adapters=adapters,
         links=links,
         layers=layers,
+        page=page,
+        pages=page_count(total),
+        total_stages=total,
+        ready_stages=counted.get(StageStatus.READY, 0),
+        total_adapters=modules.adapter_count(session, policy.id),
+        pending=any(counted.get(status, 0) for status in PENDING),
+        heatmap=matrix.window(*span) if views else matrix,
+        routed_by=routed_by,
     )

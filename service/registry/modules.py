@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from clare.continual import LayerRecord, StageRecord
@@ -66,22 +66,36 @@ def record_stage_modules(session: Session, stage: Stage, record: StageRecord) ->
     session.flush()
 
 
-def adapters(session: Session, policy_id: int, window: Window = EVERYTHING) -> list[tuple[Adapter, int]]:
-    """The policy's adapters by layer and index, each with the number of the stage that added it."""
+def adapters(
+    session: Session, policy_id: int, window: Window = EVERYTHING, stages: tuple[int, int] | None = None
+) -> list[tuple[Adapter, int]]:
+    """The policy's adapters by layer and index, each with the number of the stage that added it;
+    with ``stages`` (first, last) only those the stages numbered so added."""
     statement = (
         select(Adapter, Stage.index)
         .join(Stage, Adapter.stage_id == Stage.id)
         .where(Adapter.policy_id == policy_id)
         .order_by(Adapter.layer, Adapter.index)
     )
+    if stages is not None:
+        statement = statement.where(Stage.index.between(*stages))
     return [(adapter, stage) for adapter, stage in session.execute(window.apply(statement))]
 
 
+def adapter_count(session: Session, policy_id: int) -> int:
+    return int(session.scalar(select(func.count()).where(Adapter.policy_id == policy_id)) or 0)
+
+
 def discriminators(
-    session: Session, policy_id: int, window: Window = EVERYTHING
+    session: Session,
+    policy_id: int,
+    window: Window = EVERYTHING,
+    stages: tuple[int, int] | None = None,
+    adapters_of: tuple[int, int] | None = None,
 ) -> list[tuple[Discriminator, int, int]]:
     """The policy's discriminators by layer and stage, each with its stage's number and the index (in
-    the layer) of the adapter it routes to."""
+    the layer) of the adapter it routes to; with ``stages`` (first, last) only those the stages so
+    numbered added, with ``adapters_of`` (first, last) only those routing to adapters they added."""
     statement = (
         select(Discriminator, Stage.index, Adapter.index)
         .join(Stage, Discriminator.stage_id == Stage.id)
@@ -89,4 +103,9 @@ def discriminators(
         .where(Discriminator.policy_id == policy_id)
         .order_by(Discriminator.layer, Stage.index)
     )
+    if stages is not None:
+        statement = statement.where(Stage.index.between(*stages))
+    if adapters_of is not None:
+        added_by = select(Stage.id).where(Stage.policy_id == policy_id, Stage.index.between(*adapters_of))
+        statement = statement.where(Adapter.stage_id.in_(added_by))
     return [(row, stage, adapter) for row, stage, adapter in session.execute(window.apply(statement))]

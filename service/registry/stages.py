@@ -273,9 +273,10 @@ def with_datasets(
     policy_id: int | None = None,
     statuses: tuple[StageStatus, ...] | None = None,
     up_to: int | None = None,
+    window: Window = EVERYTHING,
 ) -> list[tuple[Stage, Dataset]]:
     """Stages and the datasets they learn, by policy and number: one policy's (None: every policy's),
-    of ``statuses`` only and numbered at most ``up_to`` when they are given."""
+    of ``statuses`` only and numbered at most ``up_to`` when they are given, within ``window``."""
     statement = (
         select(Stage, Dataset)
         .join(Dataset, Stage.dataset_id == Dataset.id)
@@ -287,7 +288,15 @@ def with_datasets(
         statement = statement.where(Stage.status.in_(statuses))
     if up_to is not None:
         statement = statement.where(Stage.index <= up_to)
-    return [(stage, dataset) for stage, dataset in session.execute(statement)]
+    return [(stage, dataset) for stage, dataset in session.execute(window.apply(statement))]
+
+
+def counts(session: Session, policy_id: int) -> dict[str, int]:
+    """Status -> how many of the policy's stages are in it."""
+    counted = session.execute(
+        select(Stage.status, func.count()).where(Stage.policy_id == policy_id).group_by(Stage.status)
+    )
+    return {status: count for status, count in counted}
 
 
 def status_counts(session: Session) -> dict[tuple[int, str], int]:
