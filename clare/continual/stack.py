@@ -58,11 +58,7 @@ def gamma(n: int, u: float) -> float:
 
 
 def _small_products(weight: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
-    """``weight[j] @ h[j, n]`` for every j and n: (J, out, in) with (J, N, in) gives (J, N, out). For a
-    few rows by elementwise products, since a batched matmul of thousands of tiny matrices costs
-    about half a microsecond per matrix."""
-    if h.shape[1] <= 4:
-        return (weight[:, None] * h[:, :, None, :]).sum(-1)
+    """``weight[j] @ h[j, n]`` for every j and n: (J, out, in) with (J, N, in) gives (J, N, out)."""
     return torch.bmm(h, weight.transpose(1, 2))
 
 
