@@ -71,21 +71,16 @@ def save_base(model: ClarePolicy, directory: str | Path) -> Path:
     return _write_directory(Path(directory), write)
 
 
-def _stage_prefixes(model: ClarePolicy, stage: int) -> tuple[str, ...]:
-    """State-dict key prefixes of the modules stage ``stage`` added."""
-    return tuple(f"{path}." for path in model.stage_modules(stage))
-
-
 def save_stage(model: ClarePolicy, stage: int, directory: str | Path) -> Path:
     """Only stage ``stage``'s new tensors and its manifest."""
     if not 1 <= stage <= model.num_stages:
         raise CheckpointError(f"stage {stage} does not exist (the model has {model.num_stages} stages)")
-    prefixes = _stage_prefixes(model, stage)
-    # copies: a routed model's discriminator tensors are views into its layers' stacks
+    # copies: a routed model's discriminator tensors are views into its layers' stacks; the stage's
+    # own modules only (the whole model's state dict grows with every stage)
     tensors = {
-        k: v.detach().to("cpu", copy=True).contiguous()
-        for k, v in model.state_dict().items()
-        if k.startswith(prefixes)
+        f"{path}.{k}": v.detach().to("cpu", copy=True).contiguous()
+        for path, module in model.stage_modules(stage).items()
+        for k, v in module.state_dict().items()
     }
     layers = {}
     for layer in model.expandable():
