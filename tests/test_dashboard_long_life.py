@@ -130,7 +130,26 @@ def test_the_queries_do_not_grow_with_the_stages(registries: dict[int, Settings]
         for page in (None, 1):
             with counted_page(settings, page) as (_, statements):
                 counts[(count, page)] = len(statements)
+                # records grow with the stages (z-scores against every earlier discriminator): the page
+                # reads their summaries
+                assert not [s for s in statements if "stages.record" in s]
     assert len(set(counts.values())) == 1, counts
+
+
+def test_a_summary_keeps_the_decisions_and_the_lowest_z_scores() -> None:
+    model = ClarePolicy(tiny_base(), small_config())
+    generator = torch.Generator().manual_seed(0)
+    for _ in range(20):
+        synthesize_stage(model, {model.layer_names[0]: True}, generator)
+    record = record_of(model, 20).to_dict()
+    record["layers"][0]["z_scores"] = [float(z) for z in torch.randn(19, generator=generator)]
+    summary = stages.summarize(record)
+    layer, z = summary["layers"][0], record["layers"][0]["z_scores"]
+    assert layer["earlier"] == 19 and len(layer["lowest"]) == stages.SUMMARY_Z
+    assert [pair[1] for pair in layer["lowest"]] == sorted(z)[: stages.SUMMARY_Z]
+    assert all(z[j - 1] == value for j, value in layer["lowest"])
+    assert summary["adapter_parameters"] == sum(lay["adapter_parameters"] for lay in record["layers"])
+    assert [lay["expanded"] for lay in summary["layers"]] == [lay["expanded"] for lay in record["layers"]]
 
 
 def test_the_dashboard_draws_one_page_and_links_the_others(registries: dict[int, Settings]) -> None:

@@ -19,7 +19,7 @@ from service.registry.paging import EVERYTHING, Window
 from service.registry.transitions import Progress
 
 STAGE_PAGE = 50  # stages per page of a policy's dashboard page
-Z_COLUMNS = 12  # z-score columns of a stage's table; a later stage's lists each layer's lowest
+Z_COLUMNS = stages.SUMMARY_Z  # z-score columns of a stage's table; a later stage's lists the lowest
 
 
 def as_utc(value: datetime | None) -> datetime | None:
@@ -85,16 +85,13 @@ class LayerDecision:
     """One layer's part of a stage: the z-scores against earlier discriminators and what was added."""
 
     layer: str
-    z_scores: list[float]  # against the discriminators of stages 1..n-1
+    z_scores: list[float]  # against the discriminators of stages 1..n-1 (up to Z_COLUMNS of them)
     expanded: bool
     adapter: int
     reason: str
-
-    def lowest(self) -> list[tuple[int, float]]:
-        """(stage j, z vs Dj) of the Z_COLUMNS lowest z-scores, lowest first: what a long stage's
-        table shows instead of one column per earlier discriminator."""
-        ranked = sorted(enumerate(self.z_scores, start=1), key=lambda pair: pair[1])
-        return ranked[:Z_COLUMNS]
+    # (stage j, z vs Dj) of the Z_COLUMNS lowest z-scores, lowest first: what a long stage's table
+    # shows instead of one column per earlier discriminator
+    lowest: list[tuple[int, float]] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -201,12 +198,12 @@ class PolicyPage:
 
 def _stage_view(stage: Stage, dataset: Dataset) -> StageView:
     progress = Progress.from_dict(stage.progress, stage.status)
-    record = stage.record or {}
-    layers = record.get("layers", [])
+    summary = stage.summary or {}
+    sized = stage.summary is not None
     return StageView(
         index=stage.index,
         status=stage.status,
-        tasks=list(record.get("tasks") or dataset.tasks),
+        tasks=list(summary.get("tasks") or dataset.tasks),
         dataset_id=stage.dataset_id,
         dataset_name=dataset.filename or f"dataset {dataset.id}",
         phase=progress.phase,
@@ -217,13 +214,9 @@ def _stage_view(stage: Stage, dataset: Dataset) -> StageView:
         created_at=as_utc(stage.created_at) or datetime.now(UTC),
         started_at=as_utc(stage.started_at),
         finished_at=as_utc(stage.finished_at),
-        adapters_added=record.get("adapters_added") if stage.record is not None else None,
-        adapter_parameters=sum(int(layer.get("adapter_parameters", 0)) for layer in layers)
-        if stage.record is not None
-        else None,
-        discriminator_parameters=sum(int(layer.get("discriminator_parameters", 0)) for layer in layers)
-        if stage.record is not None
-        else None,
+        adapters_added=summary.get("adapters_added") if sized else None,
+        adapter_parameters=summary.get("adapter_parameters") if sized else None,
+        discriminator_parameters=summary.get("discriminator_parameters") if sized else None,
         error=stage.error,
         phases_s={
             name: float(value)
@@ -234,7 +227,7 @@ def _stage_view(stage: Stage, dataset: Dataset) -> StageView:
 
 
 def stage_views(session: Session, policy_id: int, window: Window = EVERYTHING) -> list[StageView]:
-    rows = stages.with_datasets(session, policy_id, window=window)
+    rows = stages.with_datasets(session, policy_id, window=window, summaries=True)
     return [_stage_view(stage, dataset) for stage, dataset in rows]
 
 
@@ -298,6 +291,19 @@ def _matrix(session: Session, policy_id: int, views: list[StageView]) -> Success
     return SuccessMatrix(size=size, tasks=tasks, cells=cells)
 
 
+def _layer_decision(layer: dict[str, Any]) -> LayerDecision:
+    lowest = [(int(j), float(z)) for j, z in layer.get("lowest", [])]
+    every = int(layer.get("earlier", len(lowest))) <= len(lowest)  # all of them fit the table
+    return LayerDecision(
+        layer=layer["name"],
+        z_scores=[z for _, z in sorted(lowest)] if every else [],
+        expanded=bool(layer["expanded"]),
+        adapter=int(layer["adapter"]),
+        reason=str(layer.get("reason", "")),
+        lowest=lowest,
+    )
+
+
 def policy_page(session: Session, policy: Policy, page: int | None = None) -> PolicyPage:
     """One page of the policy: at most STAGE_PAGE stages (by default the newest), what they decided
     and added; the counts, the metrics and the matrix of the whole policy. The queries it makes do
@@ -305,26 +311,17 @@ def policy_page(session: Session, policy: Policy, page: int | None = None) -> Po
     counted = stages.counts(session, policy.id)
     total = sum(counted.values())
     page, window = stage_window(total, page)
-    rows = stages.with_datasets(session, policy.id, window=window)
+    rows = stages.with_datasets(session, policy.id, window=window, summaries=True)
     views = [_stage_view(stage, dataset) for stage, dataset in rows]
     span = (views[0].index, views[-1].index) if views else (0, 0)
     decisions = [
         StageDecisions(
             index=stage.index,
             gamma=stage.config.gamma,
-            layers=[
-                LayerDecision(
-                    layer=layer["name"],
-                    z_scores=[float(z) for z in layer.get("z_scores", [])],
-                    expanded=bool(layer["expanded"]),
-                    adapter=int(layer["adapter"]),
-                    reason=str(layer.get("reason", "")),
-                )
-                for layer in stage.record.get("layers", [])
-            ],
+            layers=[_layer_decision(layer) for layer in stage.summary.get("layers", [])],
         )
         for stage, _ in rows
-        if stage.status == StageStatus.READY and stage.record is not None
+        if stage.status == StageStatus.READY and stage.summary is not None
     ]
     adapters = [
         AdapterView(layer=a.layer, index=a.index, stage=index, num_params=a.num_params)

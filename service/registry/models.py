@@ -141,6 +141,9 @@ class Stage(TimestampMixin, Base):
     )
     dataset_id: Mapped[int] = mapped_column(ForeignKey("datasets.id"), nullable=False)
     record: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+    # What the dashboard shows of ``record`` (service.registry.stages.summarize), without its arrays
+    # over every earlier discriminator, which make a late stage's record hundreds of kilobytes.
+    summary: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
     error: Mapped[str | None] = mapped_column(Text, nullable=True)
     timings: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict, nullable=False)
     # Manifest of this stage's new tensors in the artifact store, written before status flips to ready.

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from sqlalchemy import func, select, update
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, defer
 
 from clare.continual.config import ClareConfig
 from clare_client.protocol import LIVE, PENDING, StageStatus
@@ -35,6 +35,35 @@ class Superseded:
     status: str
     error: str | None
     dataset_id: int
+
+
+SUMMARY_Z = 12  # z-scores per layer a stage's summary keeps: the lowest
+
+
+def summarize(record: dict[str, Any]) -> dict[str, Any]:
+    """What the dashboard shows of a stage record: tasks and sizes, and per layer its decision and
+    the SUMMARY_Z lowest z-scores as (stage j, z against D_j), lowest first."""
+    layers = record.get("layers", [])
+    return {
+        "tasks": list(record.get("tasks") or []),
+        "adapters_added": record.get("adapters_added"),
+        "adapter_parameters": sum(int(layer.get("adapter_parameters", 0)) for layer in layers),
+        "discriminator_parameters": sum(int(layer.get("discriminator_parameters", 0)) for layer in layers),
+        "layers": [
+            {
+                "name": layer["name"],
+                "expanded": bool(layer["expanded"]),
+                "adapter": int(layer["adapter"]),
+                "reason": str(layer.get("reason", "")),
+                "earlier": len(layer.get("z_scores", [])),
+                "lowest": sorted(
+                    ([j, float(z)] for j, z in enumerate(layer.get("z_scores", []), start=1)),
+                    key=lambda pair: pair[1],
+                )[:SUMMARY_Z],
+            }
+            for layer in layers
+        ],
+    }
 
 
 def configuration(policy: Policy, hyperparameters: dict[str, Any]) -> ClareConfig:
@@ -81,6 +110,7 @@ def create_imported(
         StageStatus.READY, 1, 1, loss if isinstance(loss, float) else None, 0.0
     ).to_dict()
     stage.record, stage.timings, stage.artifact_key = record, timings, artifact_key
+    stage.summary = summarize(record)
     stage.started_at = stage.finished_at = utcnow()
     return stage
 
@@ -170,6 +200,7 @@ def publish(
         (StageStatus.RUNNING,),
         status=StageStatus.READY,
         record=record,
+        summary=summarize(record),
         timings=timings,
         artifact_key=artifact_key,
         resume_artifact=None,
@@ -274,14 +305,18 @@ def with_datasets(
     statuses: tuple[StageStatus, ...] | None = None,
     up_to: int | None = None,
     window: Window = EVERYTHING,
+    summaries: bool = False,
 ) -> list[tuple[Stage, Dataset]]:
     """Stages and the datasets they learn, by policy and number: one policy's (None: every policy's),
-    of ``statuses`` only and numbered at most ``up_to`` when they are given, within ``window``."""
+    of ``statuses`` only and numbered at most ``up_to`` when they are given, within ``window``; with
+    ``summaries`` the records stay unread (their summaries are what the caller reads)."""
     statement = (
         select(Stage, Dataset)
         .join(Dataset, Stage.dataset_id == Dataset.id)
         .order_by(Stage.policy_id, Stage.index)
     )
+    if summaries:
+        statement = statement.options(defer(Stage.record))
     if policy_id is not None:
         statement = statement.where(Stage.policy_id == policy_id)
     if statuses is not None:
