@@ -7,6 +7,7 @@ from typing import Any
 
 from fastapi import APIRouter, Response, status
 from fastapi.responses import JSONResponse
+from pydantic import TypeAdapter
 from sqlalchemy.exc import IntegrityError, OperationalError
 from sqlalchemy.orm import Session
 
@@ -23,6 +24,7 @@ from service.schemas.common import READ_ERRORS, error_responses
 from service.schemas.stages import StageCreate, StageOut
 
 router = APIRouter(prefix="/v1/policies/{policy}/stages", tags=["stages"])
+_STAGE_LIST = TypeAdapter(list[StageOut])
 log = logging.getLogger("clare.service.stages")
 
 
@@ -141,10 +143,13 @@ def _create_stage(
 
 
 @router.get("", response_model=list[StageOut], summary="List stages", responses=READ_ERRORS)
-def list_stages(
-    _: Viewer, row: PolicyDep, response: Response, pg: PageDep, session: SessionDep
-) -> list[Stage]:
-    return pg.finish(stages.listed(session, row.id, pg.window), response)
+def list_stages(_: Viewer, row: PolicyDep, response: Response, pg: PageDep, session: SessionDep) -> Response:
+    rows = pg.finish(stages.listed(session, row.id, pg.window), response)
+    # Validated and written to JSON in one pass of pydantic's core: FastAPI's own path first builds
+    # Python objects of every record's arrays, which dominates a page of late stages' records.
+    body = _STAGE_LIST.dump_json(_STAGE_LIST.validate_python(rows, from_attributes=True))
+    headers = {k: v for k, v in response.headers.items() if k.lower() != "content-length"}
+    return Response(body, media_type="application/json", headers=headers)
 
 
 def _stage(session: Session, row: Policy, n: int) -> Stage:
