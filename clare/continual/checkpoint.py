@@ -71,21 +71,16 @@ def save_base(model: ClarePolicy, directory: str | Path) -> Path:
     return _write_directory(Path(directory), write)
 
 
-def _stage_prefixes(model: ClarePolicy, stage: int) -> tuple[str, ...]:
-    """State-dict key prefixes of the modules stage ``stage`` added."""
-    return tuple(f"{path}." for path in model.stage_modules(stage))
-
-
 def save_stage(model: ClarePolicy, stage: int, directory: str | Path) -> Path:
     """Only stage ``stage``'s new tensors and its manifest."""
     if not 1 <= stage <= model.num_stages:
         raise CheckpointError(f"stage {stage} does not exist (the model has {model.num_stages} stages)")
-    prefixes = _stage_prefixes(model, stage)
-    # copies: a routed model's discriminator tensors are views into its layers' stacks
+    # copies: a routed model's discriminator tensors are views into its layers' stacks; the stage's
+    # own modules only (the whole model's state dict grows with every stage)
     tensors = {
-        k: v.detach().to("cpu", copy=True).contiguous()
-        for k, v in model.state_dict().items()
-        if k.startswith(prefixes)
+        f"{path}.{k}": v.detach().to("cpu", copy=True).contiguous()
+        for path, module in model.stage_modules(stage).items()
+        for k, v in module.state_dict().items()
     }
     layers = {}
     for layer in model.expandable():
@@ -133,15 +128,19 @@ def _load_stage(model: ClarePolicy, directory: Path) -> None:
     model.grow(stage, plans)
     try:
         tensors = load_file(str(weights))
-        prefixes = _stage_prefixes(model, stage)
-        expected = {k for k in model.state_dict() if k.startswith(prefixes)}
+        # only the stage's own modules: the whole model's state dict grows with every stage, and
+        # reading it per stage would make loading version n cost n^2
+        modules = model.stage_modules(stage)
+        expected = {f"{path}.{k}" for path, module in modules.items() for k in module.state_dict()}
         missing, unexpected = expected - set(tensors), set(tensors) - expected
         if missing or unexpected:
             raise CheckpointError(
                 f"{weights} does not match its manifest: missing {sorted(missing)[:5]}, "
                 f"unexpected {sorted(unexpected)[:5]}"
             )
-        model.load_state_dict(tensors, strict=False)
+        for path, module in modules.items():
+            start = len(path) + 1
+            module.load_state_dict({k[start:]: v for k, v in tensors.items() if k.startswith(f"{path}.")})
     except BaseException:
         model.shrink(stage)
         raise

@@ -4,6 +4,7 @@ Every number on a page comes from here, so the tests can check the page against 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Any
@@ -16,7 +17,11 @@ from service.jobs.pretraining import PretrainingPlan
 from service.registry import audit, evaluations, jobs, modules, policies, stages
 from service.registry.jobs import JobKind
 from service.registry.models import Dataset, Job, Policy, Stage
+from service.registry.paging import EVERYTHING, Window
 from service.registry.transitions import Progress
+
+STAGE_PAGE = 50  # stages per page of a policy's dashboard page
+Z_COLUMNS = stages.SUMMARY_Z  # z-score columns of a stage's table; a later stage's lists the lowest
 
 
 def _fraction(step: int, total: int) -> float:
@@ -95,10 +100,13 @@ class LayerDecision:
     """One layer's part of a stage: the z-scores against earlier discriminators and what was added."""
 
     layer: str
-    z_scores: list[float]  # against the discriminators of stages 1..n-1
+    z_scores: list[float]  # against the discriminators of stages 1..n-1 (up to Z_COLUMNS of them)
     expanded: bool
     adapter: int
     reason: str
+    # (stage j, z vs Dj) of the Z_COLUMNS lowest z-scores, lowest first: what a long stage's table
+    # shows instead of one column per earlier discriminator
+    lowest: list[tuple[int, float]] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -106,6 +114,11 @@ class StageDecisions:
     index: int
     gamma: float  # the stage's own (its configuration's)
     layers: list[LayerDecision]
+
+    @property
+    def compact(self) -> bool:
+        """More earlier discriminators than columns: the table lists each layer's lowest z-scores."""
+        return self.index - 1 > Z_COLUMNS
 
 
 @dataclass(frozen=True)
@@ -142,6 +155,13 @@ class SuccessMatrix:
     size: int
     tasks: dict[int, str]
     cells: dict[tuple[int, int], tuple[float, int]]  # (n, m) -> (success rate, rollouts)
+    first: int = 1  # a window of a larger matrix starts here (rows and columns first..size)
+
+    def window(self, first: int, last: int) -> SuccessMatrix:
+        """Rows and columns first..last only, for drawing one page of a long life."""
+        cells = {(n, m): v for (n, m), v in self.cells.items() if first <= n <= last and first <= m <= last}
+        tasks = {n: t for n, t in self.tasks.items() if first <= n <= last}
+        return SuccessMatrix(size=min(self.size, last), tasks=tasks, cells=cells, first=first)
 
     def complete_prefix(self) -> int:
         """The largest k whose k x k lower-triangular-by-stage part is fully evaluated."""
@@ -202,16 +222,21 @@ class PolicyPage:
     feature_schema: dict[str, Any]
     created_at: datetime
     origin: str  # where its base (version 0) came from, in words
-    stages: list[StageView]
-    matrix: SuccessMatrix
+    stages: list[StageView]  # this page's
+    matrix: SuccessMatrix  # the whole matrix (its metrics); ``heatmap`` is this page's window of it
     decisions: list[StageDecisions]
-    adapters: list[AdapterView]
-    links: list[LinkView]
+    adapters: list[AdapterView]  # those this page's stages added
+    links: list[LinkView]  # the discriminators this page's stages added
     layers: list[str] = field(default_factory=list)  # expandable layers, shallow to deep
-
-    @property
-    def pending(self) -> bool:
-        return any(stage.status in PENDING for stage in self.stages)
+    page: int = 1
+    pages: int = 1
+    total_stages: int = 0
+    ready_stages: int = 0
+    total_adapters: int = 0
+    pending: bool = False  # some stage of the policy (on any page) is queued or running
+    heatmap: SuccessMatrix | None = None
+    # (layer, adapter index) -> the discriminators (stage, auxiliary) that route to it, on any page
+    routed_by: dict[tuple[str, int], list[tuple[int, bool]]] = field(default_factory=dict)
 
     @property
     def state_keys(self) -> list[tuple[str, int]]:
@@ -224,12 +249,12 @@ class PolicyPage:
 
 def _stage_view(stage: Stage, dataset: Dataset) -> StageView:
     progress = Progress.from_dict(stage.progress, stage.status)
-    record = stage.record or {}
-    layers = record.get("layers", [])
+    summary = stage.summary or {}
+    sized = stage.summary is not None
     return StageView(
         index=stage.index,
         status=stage.status,
-        tasks=list(record.get("tasks") or dataset.tasks),
+        tasks=list(summary.get("tasks") or dataset.tasks),
         dataset_id=stage.dataset_id,
         dataset_name=dataset.filename or f"dataset {dataset.id}",
         phase=progress.phase,
@@ -240,13 +265,9 @@ def _stage_view(stage: Stage, dataset: Dataset) -> StageView:
         created_at=as_utc(stage.created_at) or datetime.now(UTC),
         started_at=as_utc(stage.started_at),
         finished_at=as_utc(stage.finished_at),
-        adapters_added=record.get("adapters_added") if stage.record is not None else None,
-        adapter_parameters=sum(int(layer.get("adapter_parameters", 0)) for layer in layers)
-        if stage.record is not None
-        else None,
-        discriminator_parameters=sum(int(layer.get("discriminator_parameters", 0)) for layer in layers)
-        if stage.record is not None
-        else None,
+        adapters_added=summary.get("adapters_added") if sized else None,
+        adapter_parameters=summary.get("adapter_parameters") if sized else None,
+        discriminator_parameters=summary.get("discriminator_parameters") if sized else None,
         error=stage.error,
         phases_s={
             name: float(value)
@@ -260,8 +281,20 @@ def _stage_view(stage: Stage, dataset: Dataset) -> StageView:
     )
 
 
-def stage_views(session: Session, policy_id: int) -> list[StageView]:
-    return [_stage_view(stage, dataset) for stage, dataset in stages.with_datasets(session, policy_id)]
+def stage_views(session: Session, policy_id: int, window: Window = EVERYTHING) -> list[StageView]:
+    rows = stages.with_datasets(session, policy_id, window=window, summaries=True)
+    return [_stage_view(stage, dataset) for stage, dataset in rows]
+
+
+def page_count(total: int) -> int:
+    return max(1, math.ceil(total / STAGE_PAGE))
+
+
+def stage_window(total: int, page: int | None) -> tuple[int, Window]:
+    """The page (1-based; None or past the end: the newest stages) and the window of its stages."""
+    pages = page_count(total)
+    page = pages if page is None or page > pages else page
+    return page, Window((page - 1) * STAGE_PAGE, STAGE_PAGE - 1)  # Window reads limit + 1 rows
 
 
 def policy_summaries(session: Session) -> list[PolicySummary]:
@@ -361,29 +394,41 @@ def _matrix(session: Session, policy_id: int, views: list[StageView]) -> Success
     return SuccessMatrix(size=size, tasks=tasks, cells=cells)
 
 
-def policy_page(session: Session, policy: Policy) -> PolicyPage:
-    views = stage_views(session, policy.id)
+def _layer_decision(layer: dict[str, Any]) -> LayerDecision:
+    lowest = [(int(j), float(z)) for j, z in layer.get("lowest", [])]
+    every = int(layer.get("earlier", len(lowest))) <= len(lowest)  # all of them fit the table
+    return LayerDecision(
+        layer=layer["name"],
+        z_scores=[z for _, z in sorted(lowest)] if every else [],
+        expanded=bool(layer["expanded"]),
+        adapter=int(layer["adapter"]),
+        reason=str(layer.get("reason", "")),
+        lowest=lowest,
+    )
+
+
+def policy_page(session: Session, policy: Policy, page: int | None = None) -> PolicyPage:
+    """One page of the policy: at most STAGE_PAGE stages (by default the newest), what they decided
+    and added; the counts, the metrics and the matrix of the whole policy. The queries it makes do
+    not depend on how many stages the policy has."""
+    counted = stages.counts(session, policy.id)
+    total = sum(counted.values())
+    page, window = stage_window(total, page)
+    rows = stages.with_datasets(session, policy.id, window=window, summaries=True)
+    views = [_stage_view(stage, dataset) for stage, dataset in rows]
+    span = (views[0].index, views[-1].index) if views else (0, 0)
     decisions = [
         StageDecisions(
             index=stage.index,
             gamma=stage.config.gamma,
-            layers=[
-                LayerDecision(
-                    layer=layer["name"],
-                    z_scores=[float(z) for z in layer.get("z_scores", [])],
-                    expanded=bool(layer["expanded"]),
-                    adapter=int(layer["adapter"]),
-                    reason=str(layer.get("reason", "")),
-                )
-                for layer in stage.record.get("layers", [])
-            ],
+            layers=[_layer_decision(layer) for layer in stage.summary.get("layers", [])],
         )
-        for stage in stages.listed(session, policy.id)
-        if stage.status == StageStatus.READY and stage.record is not None
+        for stage, _ in rows
+        if stage.status == StageStatus.READY and stage.summary is not None
     ]
     adapters = [
         AdapterView(layer=a.layer, index=a.index, stage=index, num_params=a.num_params)
-        for a, index in modules.adapters(session, policy.id)
+        for a, index in modules.adapters(session, policy.id, stages=span)
     ]
     links = [
         LinkView(
@@ -395,9 +440,12 @@ def policy_page(session: Session, policy: Policy) -> PolicyPage:
             running_std=d.running_std,
             effective_std=d.effective_std,
         )
-        for d, stage_index, adapter_index in modules.discriminators(session, policy.id)
+        for d, stage_index, adapter_index in modules.discriminators(session, policy.id, stages=span)
     ]
     links.sort(key=lambda link: (link.stage, link.layer))
+    routed_by: dict[tuple[str, int], list[tuple[int, bool]]] = {}
+    for d, stage_index, adapter_index in modules.discriminators(session, policy.id, adapters_of=span):
+        routed_by.setdefault((d.layer, adapter_index), []).append((stage_index, d.auxiliary))
     # Layer order as the model has it (shallow to deep), from the first stage's record.
     layers: list[str] = []
     for decision in decisions:
@@ -407,6 +455,7 @@ def policy_page(session: Session, policy: Policy) -> PolicyPage:
             layers.append(link.layer)
     depth = {name: i for i, name in enumerate(layers)}
     adapters.sort(key=lambda a: (depth.get(a.layer, len(depth)), a.index))
+    matrix = _matrix(session, policy.id, views)
     config = policy.policy_config or {}
     return PolicyPage(
         name=policy.name,
@@ -418,9 +467,17 @@ def policy_page(session: Session, policy: Policy) -> PolicyPage:
         created_at=as_utc(policy.created_at) or datetime.now(UTC),
         origin=policy_origin(session, policy.name),
         stages=views,
-        matrix=_matrix(session, policy.id, views),
+        matrix=matrix,
         decisions=decisions,
         adapters=adapters,
         links=links,
         layers=layers,
+        page=page,
+        pages=page_count(total),
+        total_stages=total,
+        ready_stages=counted.get(StageStatus.READY, 0),
+        total_adapters=modules.adapter_count(session, policy.id),
+        pending=any(counted.get(status, 0) for status in PENDING),
+        heatmap=matrix.window(*span) if views else matrix,
+        routed_by=routed_by,
     )
