@@ -15,6 +15,7 @@ from clare.continual.routing import NOVELTY_THRESHOLD
 from clare_client.models import Timing
 from service.registry.models import Policy, Stage
 from service.registry.session import session_scope
+from service.registry.stages import summarize
 from service.serving.act import ActResult
 from service.serving.batching import Prediction
 from service.serving.traffic import ActTraffic
@@ -111,6 +112,7 @@ def test_stage_warnings_show_on_their_stage_row(taught: Api) -> None:  # noqa: F
         stage = session.query(Stage).filter_by(policy_id=policy.id, index=2).one()
         before = copy.deepcopy(stage.record)
         stage.record = {**before, "warnings": [warning]}
+        stage.summary = summarize(stage.record)  # what the registry writes beside a record
     try:
         api_record = taught.request("GET", "/v1/policies/arm/stages/2", role="viewer").json()["record"]
         assert api_record["warnings"][0]["kind"] == "input_out_of_range"
@@ -124,13 +126,14 @@ def test_stage_warnings_show_on_their_stage_row(taught: Api) -> None:  # noqa: F
     finally:
         with session_scope(taught.settings.database_url) as session:
             policy = session.query(Policy).filter_by(name="arm").one()
-            session.query(Stage).filter_by(policy_id=policy.id, index=2).one().record = before
+            stage = session.query(Stage).filter_by(policy_id=policy.id, index=2).one()
+            stage.record, stage.summary = before, summarize(before)
 
 
 def test_the_sign_in_page_says_the_cookie_holds_a_session_not_the_key(taught: Api) -> None:  # noqa: F811
     from fastapi.testclient import TestClient
 
-    html = TestClient(taught.app).get(PAGE).text
+    html = TestClient(taught.app, base_url="http://localhost").get(PAGE).text
     assert "kept in a cookie" not in html
     assert "The key itself is not stored in this browser" in html
     assert "random token" in html and "revoked" in html and "12 hours" in html

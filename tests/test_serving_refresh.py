@@ -129,7 +129,7 @@ def test_an_api_process_is_ready_once_it_has_warmed_its_models(
 
     monkeypatch.setattr(VersionLoader, "load", slow_load)
     app = create_app(settings, migrate_db=False)  # a fresh API process over the same registry
-    with TestClient(app) as client:
+    with TestClient(app, base_url="http://localhost") as client:
         assert loading.wait(30)  # warming started once the app started, with no act
         assert client.get("/healthz").status_code == 200  # alive at once ...
         response = client.get("/readyz")  # ... but not ready while the models load

@@ -1,4 +1,4 @@
-"""Stages keep a summary of their record (``summary``): tasks, sizes and per layer the decision and
+"""Stages keep a summary of their record (``summary``): tasks, sizes, warnings and per layer the decision and
 the 12 lowest z-scores, which the dashboard reads instead of records whose arrays over every earlier
 discriminator grow with the stage count. Existing records are summarised here, with this
 revision's own copy of service.registry.stages.summarize.
@@ -31,6 +31,7 @@ def _summarize(record: dict[str, Any]) -> dict[str, Any]:
     return {
         "tasks": list(record.get("tasks") or []),
         "adapters_added": record.get("adapters_added"),
+        "warnings": [dict(warning) for warning in record.get("warnings") or []],
         "adapter_parameters": sum(int(layer.get("adapter_parameters", 0)) for layer in layers),
         "discriminator_parameters": sum(int(layer.get("discriminator_parameters", 0)) for layer in layers),
         "layers": [

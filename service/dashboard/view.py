@@ -276,7 +276,7 @@ def _stage_view(stage: Stage, dataset: Dataset) -> StageView:
         },
         warnings=[
             WarningView(kind=str(w.get("kind", "")), message=str(w.get("message", "")))
-            for w in record.get("warnings", [])
+            for w in summary.get("warnings") or []
         ],
     )
 

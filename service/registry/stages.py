@@ -41,12 +41,13 @@ SUMMARY_Z = 12  # z-scores per layer a stage's summary keeps: the lowest
 
 
 def summarize(record: dict[str, Any]) -> dict[str, Any]:
-    """What the dashboard shows of a stage record: tasks and sizes, and per layer its decision and
-    the SUMMARY_Z lowest z-scores as (stage j, z against D_j), lowest first."""
+    """What the dashboard shows of a stage record: tasks, sizes and warnings, and per layer its
+    decision and the SUMMARY_Z lowest z-scores as (stage j, z against D_j), lowest first."""
     layers = record.get("layers", [])
     return {
         "tasks": list(record.get("tasks") or []),
         "adapters_added": record.get("adapters_added"),
+        "warnings": [dict(warning) for warning in record.get("warnings") or []],
         "adapter_parameters": sum(int(layer.get("adapter_parameters", 0)) for layer in layers),
         "discriminator_parameters": sum(int(layer.get("discriminator_parameters", 0)) for layer in layers),
         "layers": [
