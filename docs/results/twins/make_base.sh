@@ -6,9 +6,17 @@
 # .clare/base-twins. Rerunning the same command resumes an interrupted pre-training from its last
 # checkpoint. Its result is committed in base/ (model.safetensors, config.json, SHA256SUMS) beside
 # loss_curve.json, so the benchmark need not pay for it again.
+# An unfinished pre-training continues on another machine from base.state/ (the newest checkpoint,
+# committed by save_base.sh before a sitting ends): it is restored into OUT when OUT has none.
 set -euo pipefail
 OUT=${1:-.clare/base-twins}
 DEMOS=${DEMOS:-$OUT-demos}
+SAVED=docs/results/twins/base.state
+if [ ! -f "$OUT/checkpoints/last/training_state.pt" ] && [ -f "$SAVED/training_state.pt" ]; then
+  mkdir -p "$OUT/checkpoints"
+  cp -r "$SAVED" "$OUT/checkpoints/last"
+  echo "resuming the pre-training from $SAVED (step $(.venv/bin/python -c "import json,sys; print(json.load(open(sys.argv[1]))['step'])" "$SAVED/progress.json"))"
+fi
 TASKS=$(.venv/bin/python -c "from clare.sim.tasks import PRETRAIN_TWINS; print(' '.join(PRETRAIN_TWINS))")
 for task in $TASKS; do
   [ -f "$DEMOS/$task/meta/info.json" ] || \
