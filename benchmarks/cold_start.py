@@ -1,5 +1,6 @@
 """Cold start of the API (``make bench``): how long a fresh process takes to import the project, and
-how long ``clare serve`` takes from its start to answering /healthz and to /readyz ready.
+how long ``clare serve`` takes from its start to answering /healthz, to the API answering behind it,
+and to /readyz ready.
 
 Each figure is a fresh process, repeated; the median is reported beside the fastest, with the
 machine's load average before and after (the figures scale with it on a shared machine). Targets
@@ -7,7 +8,8 @@ machine's load average before and after (the figures scale with it on a shared m
 ``clare_cli`` (what the ``clare`` command imports before it runs a command), ``clare_client`` (a
 robot's SDK) and ``service.app`` (the whole API, torch included, which ``clare serve`` imports behind
 /healthz since service.starting; before, /healthz came only once it was built, as /readyz does now).
-The serve runs on the embedded defaults in an empty temporary data directory, without a worker.
+``clare serve`` runs as a new user starts it: the embedded defaults, in an empty temporary data
+directory, with its embedded worker (/readyz waits for a worker consuming every queue).
 
     OMP_NUM_THREADS=1 python benchmarks/cold_start.py [--repeats 3] [--json out.json]
 """
@@ -62,34 +64,36 @@ def _status(port: int, path: str) -> int | None:
         return None
 
 
-def time_serve(timeout_s: float = 180.0) -> tuple[float, float]:
-    """Seconds from starting ``clare serve`` to /healthz 200, and to /readyz 200."""
+def time_serve(timeout_s: float = 180.0) -> tuple[float, float, float]:
+    """Seconds from starting ``clare serve`` to /healthz 200, to the API answering (401 without a key,
+    where the starting shell answers 503), and to /readyz 200."""
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         port = int(sock.getsockname()[1])
     with tempfile.TemporaryDirectory(prefix="clare-cold-") as directory:
-        command = [sys.executable, "-c", "from clare_cli import app; app()", "serve", "--no-worker"]
-        command += ["--port", str(port)]
+        command = [sys.executable, "-c", "from clare_cli import app; app()", "serve", "--port", str(port)]
         started = time.perf_counter()
         process = subprocess.Popen(
             command, env=_env(Path(directory)), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
         )
-        healthz = readyz = None
+        healthz = built = readyz = None
         try:
             while readyz is None and time.perf_counter() - started < timeout_s:
                 if process.poll() is not None:
                     raise RuntimeError(f"clare serve exited with {process.returncode}")
                 if healthz is None and _status(port, "/healthz") == 200:
                     healthz = time.perf_counter() - started
-                if healthz is not None and _status(port, "/readyz") == 200:
+                if healthz is not None and built is None and _status(port, "/v1/policies") == 401:
+                    built = time.perf_counter() - started
+                if built is not None and _status(port, "/readyz") == 200:
                     readyz = time.perf_counter() - started
                 time.sleep(0.05)
         finally:
-            process.terminate()
-            process.wait(timeout=60)
-        if healthz is None or readyz is None:
+            process.terminate()  # clare serve stops its worker too
+            process.wait(timeout=90)
+        if healthz is None or built is None or readyz is None:
             raise RuntimeError(f"clare serve was not ready within {timeout_s:.0f} s")
-        return healthz, readyz
+        return healthz, built, readyz
 
 
 def summary(values: list[float]) -> dict[str, float]:
@@ -104,17 +108,19 @@ def main() -> int:
     load_before = os.getloadavg()
     imports: dict[str, list[float]] = {module: [] for module in IMPORTS}
     healthz: list[float] = []
+    built: list[float] = []
     readyz: list[float] = []
     for repeat in range(args.repeats):
         for module in IMPORTS:
             imports[module].append(time_import(module))
-        up, ready = time_serve()
+        up, answering, ready = time_serve()
         healthz.append(up)
+        built.append(answering)
         readyz.append(ready)
         print(
             f"run {repeat + 1}: "
             + ", ".join(f"import {m} {imports[m][-1]:.2f} s" for m in IMPORTS)
-            + f", serve: /healthz {up:.2f} s, /readyz {ready:.2f} s",
+            + f", serve: /healthz {up:.2f} s, the API {answering:.2f} s, /readyz {ready:.2f} s",
             flush=True,
         )
     load_after = os.getloadavg()
@@ -124,6 +130,7 @@ def main() -> int:
         "load_average_after": load_after,
         "imports": {module: summary(values) for module, values in imports.items()},
         "serve_healthz": summary(healthz),
+        "serve_api_built": summary(built),
         "serve_readyz": summary(readyz),
         "targets": {"healthz_s": HEALTHZ_TARGET_S, "import_s": IMPORT_TARGET_S},
     }

@@ -17,7 +17,7 @@ import pytest
 
 from service.core.config import Settings
 from tests.test_service_support import STATE_SCHEMA, Api
-from tests.test_serving_refresh import _ready
+from tests.test_serving_refresh import warmed
 from tests.test_worker_serve import _free_port
 from tests.test_worker_support import wait_for, worker_env
 
@@ -116,7 +116,7 @@ def _two_api_processes(api: Api, settings: Settings, tmp_path: Path) -> None:
     )
     base = f"http://127.0.0.1:{port}"
     try:
-        wait_for(lambda: _ready(port), 120, "the API processes to be ready", log)
+        wait_for(lambda: warmed(base, viewer, 2), 120, "both API processes to warm", log)
         first = [_act_on_a_new_connection(base, robot) for _ in range(12)]
         assert {a["model_version"] for a in first} == {0}
         assert all(a["actions"] == first[0]["actions"] for a in first)  # every process answers alike

@@ -182,8 +182,8 @@ def test_clare_serve_runs_uvicorn_and_warns_in_dev_mode(tmp_path: Path) -> None:
                 assert time.monotonic() < deadline, "clare serve did not come up"
                 time.sleep(0.2)
         assert response.json() == {"status": "ok"}  # alive at once; ready once the API is built
-        while httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=5).status_code != 200:
-            assert process.poll() is None and time.monotonic() < deadline, "clare serve was never ready"
+        while httpx.get(f"http://127.0.0.1:{port}/v1/policies", timeout=5).status_code == 503:  # starting
+            assert process.poll() is None and time.monotonic() < deadline, "clare serve was never built"
             time.sleep(0.2)
         assert httpx.get(f"http://127.0.0.1:{port}/v1/policies", timeout=5).status_code == 200
     finally:

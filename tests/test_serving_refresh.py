@@ -32,11 +32,15 @@ OBSERVATION = {"observation": {"observation.state": [0.1, -0.2, 0.3, 0.0]}, "tas
 AFTER_READY_S = 5.0
 
 
-def _ready(port: int) -> bool:
+def warmed(base: str, key: str, processes: int) -> bool:
+    """True once every API process has warmed policy 'arm' (each reports the version it serves)."""
     try:
-        return httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=2).status_code == 200
+        with httpx.Client(base_url=base, headers={"Authorization": f"Bearer {key}"}, timeout=10) as client:
+            response = client.get("/metrics")
     except httpx.HTTPError:
         return False
+    served = re.findall(r'clare_model_version_served\{(?:pid="\d+",)?policy="arm"\}', response.text)
+    return response.status_code == 200 and len(served) == processes
 
 
 def _act(base: str, key: str) -> int:
@@ -77,7 +81,7 @@ def test_a_stage_taught_without_traffic_is_served_5_s_after_it_is_ready(
         worker = start_worker(worker_env(settings), tmp_path / "worker.log")
         base = f"http://127.0.0.1:{port}"
         try:
-            wait_for(lambda p=port: _ready(p), 120, "the API processes to be ready", log)
+            wait_for(lambda b=base, v=viewer: warmed(b, v, processes), 120, "the API processes to warm", log)
             assert {_act(base, robot) for _ in range(6 * processes)} == {0}
             body = {"dataset_id": dataset, "hyperparameters": QUICK}
             response = httpx.post(
@@ -129,7 +133,7 @@ def test_an_api_process_is_ready_once_it_has_warmed_its_models(
 
     monkeypatch.setattr(VersionLoader, "load", slow_load)
     app = create_app(settings, migrate_db=False)  # a fresh API process over the same registry
-    with TestClient(app) as client:
+    with TestClient(app, base_url="http://localhost") as client:
         assert loading.wait(30)  # warming started once the app started, with no act
         assert client.get("/healthz").status_code == 200  # alive at once ...
         response = client.get("/readyz")  # ... but not ready while the models load

@@ -17,7 +17,7 @@ import pytest
 
 from service.core.config import Settings
 from service.starting import StartingApp
-from tests.test_worker_serve import _free_port
+from tests.test_worker_serve import _built, _free_port
 from tests.test_worker_support import wait_for, worker_env
 
 # `clare serve`, with the import of service.app held back until the file argv[1] exists: whatever
@@ -81,9 +81,9 @@ def test_serve_answers_healthz_before_the_api_is_imported(settings: Settings, tm
         policies = _get(port, "/v1/policies")
         assert policies is not None and policies.status_code == 503 and policies.headers["retry-after"]
         gate.touch()
-        wait_for(lambda: (r := _get(port, "/readyz")) is not None and r.status_code == 200, 120, "ready", log)
-        policies = _get(port, "/v1/policies")
-        assert policies is not None and policies.status_code == 401  # the real app: a key is needed
+        wait_for(lambda: _built(port), 120, "the API to be built", log)  # a key is asked for: the real app
+        readyz = _get(port, "/readyz")  # the real readiness (no worker runs here), no longer "starting"
+        assert readyz is not None and "starting" not in readyz.text
     finally:
         os.killpg(serve.pid, signal.SIGTERM)
         try:
@@ -117,7 +117,7 @@ def test_the_real_app_serves_with_its_lifespan_once_built(settings: Settings) ->
         shell = StartingApp(build)
         receive, send, task = await _lifespan(shell)
         transport = httpx.ASGITransport(app=shell)
-        async with httpx.AsyncClient(transport=transport, base_url="http://test") as client:
+        async with httpx.AsyncClient(transport=transport, base_url="http://localhost") as client:
             assert (await client.get("/healthz")).status_code == 200
             assert (await client.get("/readyz")).status_code == 503
             release.set()

@@ -38,6 +38,14 @@ def _healthy(port: int) -> bool:
         return False
 
 
+def _built(port: int) -> bool:
+    """True once the API behind `clare serve`'s starting shell answers (a key is asked for, not 503)."""
+    try:
+        return httpx.get(f"http://127.0.0.1:{port}/v1/policies", timeout=2).status_code == 401
+    except httpx.HTTPError:
+        return False
+
+
 @pytest.mark.celery
 @pytest.mark.slow
 def test_serve_starts_an_embedded_worker_and_stops_it_on_exit(settings: Settings, tmp_path: Path) -> None:
