@@ -93,6 +93,7 @@ def test_export_import_round_trip_gives_identical_chunks_and_history(
     assert response.status_code == 201, response.text
     imported = response.json()
     assert imported["current_version"] == 2 and imported["description"] == "two tasks"
+    taught.wait_served("arm", 2)  # its refresher swaps version 2 in (it may hold an older one)
     for seed in (0, 3):
         assert act(other, "arm", seed=seed)["actions"] == act(taught, "arm", seed=seed)["actions"]
     for path in ("stages", "adapters", "discriminators"):

@@ -354,11 +354,15 @@ def test_holder_without_any_model_reports_unavailable() -> None:
         assert "disk full" in error.value.message
 
 
-def test_a_broken_base_checkpoint_is_a_503_not_a_crash(api: Api) -> None:
-    policy = api.create_policy("arm", STATE_SCHEMA, overrides=TINY)
-    api.store.delete(policy["base_artifact"])
-    response = _act(api, {"observation": {"observation.state": STATE}, "task": "t"})
-    assert response.status_code == 503 and response.json()["error"]["code"] == "model_unavailable"
+def test_a_broken_base_checkpoint_is_a_503_not_a_crash(settings) -> None:  # type: ignore[no-untyped-def]
+    from tests.test_service_support import make_api
+
+    # no preloading: the refresher might otherwise load the base before the test deletes it
+    for api in make_api(settings.model_copy(update={"serving_preload": 0})):
+        policy = api.create_policy("arm", STATE_SCHEMA, overrides=TINY)
+        api.store.delete(policy["base_artifact"])
+        response = _act(api, {"observation": {"observation.state": STATE}, "task": "t"})
+        assert response.status_code == 503 and response.json()["error"]["code"] == "model_unavailable"
 
 
 # ---------------------------------------------------------------- versions published by the worker

@@ -95,11 +95,13 @@ def test_ready_stages_without_artifacts_are_one_error_for_serving_and_the_worker
     assert run_stage_job(queued, api.settings, store=api.store).finished == {queued: "failed"}
     stage = api.request("GET", "/v1/policies/arm/stages/2").json()
     assert stage["error"] == f"IncompleteVersion: {problem}"
+    # pinned to version 1, which cannot be loaded (unpinned, version 0 may answer: the refresher
+    # loaded it before stage 1 was marked ready, and a broken version never replaces a loaded one)
     response = api.request(
         "POST",
         "/v1/policies/arm/act",
         role="robot",
-        json={"observation": {"observation.state": [0.0] * 4}, "task": "t"},
+        json={"observation": {"observation.state": [0.0] * 4}, "task": "t", "version": 1},
     )
     assert response.status_code == 503 and response.json()["error"]["code"] == "model_unavailable"
     assert problem in response.json()["error"]["message"]
