@@ -1,14 +1,44 @@
-"""CLARE (paper Sec. IV-B..D): adapters, discriminators, dynamic expansion and autonomous routing."""
+"""CLARE (paper Sec. IV-B..D): adapters, discriminators, dynamic expansion and autonomous routing.
 
-from clare.continual.checkpoint import CheckpointError, load_version, save_base, save_stage
-from clare.continual.config import ClareConfig
-from clare.continual.expansion import LayerDecisionPlan, LayerEvidence, plan_expansion
-from clare.continual.layer import ClareLayer
-from clare.continual.policy import ClarePolicy
-from clare.continual.record import LayerRecord, StageRecord
-from clare.continual.report import RoutingReport
-from clare.continual.routing import NO_ADAPTER, NOVELTY_Z, LayerDecision
-from clare.continual.trainer import collect_features, run_stage
+The names below load on first use (PEP 562): a module that needs only the configuration
+(``clare.continual.config``, as the service's registry tables do) does not import torch with it."""
+
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from clare.continual.checkpoint import CheckpointError, load_version, save_base, save_stage
+    from clare.continual.config import ClareConfig
+    from clare.continual.expansion import LayerDecisionPlan, LayerEvidence, plan_expansion
+    from clare.continual.layer import ClareLayer
+    from clare.continual.policy import ClarePolicy
+    from clare.continual.record import LayerRecord, StageRecord
+    from clare.continual.report import RoutingReport
+    from clare.continual.routing import NO_ADAPTER, NOVELTY_Z, LayerDecision
+    from clare.continual.trainer import collect_features, run_stage
+
+_EXPORTS = {
+    "CheckpointError": "checkpoint",
+    "ClareConfig": "config",
+    "ClareLayer": "layer",
+    "ClarePolicy": "policy",
+    "LayerDecision": "routing",
+    "LayerDecisionPlan": "expansion",
+    "LayerEvidence": "expansion",
+    "LayerRecord": "record",
+    "NOVELTY_Z": "routing",
+    "NO_ADAPTER": "routing",
+    "RoutingReport": "report",
+    "StageRecord": "record",
+    "collect_features": "trainer",
+    "load_version": "checkpoint",
+    "plan_expansion": "expansion",
+    "run_stage": "trainer",
+    "save_base": "checkpoint",
+    "save_stage": "checkpoint",
+}
 
 __all__ = [
     "NOVELTY_Z",
@@ -30,3 +60,12 @@ __all__ = [
     "save_base",
     "save_stage",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
+    globals()[name] = value
+    return value

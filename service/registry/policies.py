@@ -3,15 +3,17 @@ an export archive), looked up and moved to a new version."""
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from sqlalchemy import select, text, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from clare.continual import ClarePolicy
 from service.registry.models import Policy
 from service.registry.paging import EVERYTHING, Window
+
+if TYPE_CHECKING:
+    from clare.continual import ClarePolicy
 
 
 class PolicyExists(Exception):

@@ -10,14 +10,17 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from sqlalchemy.orm import Session, sessionmaker
 
-from clare.continual import ClarePolicy, load_version
 from service.registry import policies, stages
 from service.registry.models import Policy
 from service.store.base import ArtifactStore
 from service.store.manifest import materialize
+
+if TYPE_CHECKING:
+    from clare.continual import ClarePolicy
 
 
 class VersionNotFound(LookupError):
@@ -76,4 +79,6 @@ class VersionLoader:
         artifacts = self.artifacts(policy_id, version)
         base_dir = materialize(self.store, artifacts.base, self.cache_dir)
         stage_dirs = [materialize(self.store, key, self.cache_dir) for key in artifacts.stages]
+        from clare.continual import load_version  # torch, imported once a model is loaded
+
         return load_version(base_dir, stage_dirs)

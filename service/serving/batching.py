@@ -27,7 +27,6 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
-import torch
 
 from clare.data.schema import TASK
 from service.core.errors import ApiError
@@ -88,6 +87,8 @@ class Pending:
 
 def merge(batches: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """Batches of one (the policy batch format) stacked into one batch, in order."""
+    import torch  # here, not at import: the API answers /healthz before torch is loaded
+
     merged: dict[str, Any] = {}
     for key in batches[0]:
         values = [b[key] for b in batches]
@@ -103,6 +104,8 @@ def predict_batch(
 ) -> list[Prediction]:
     """One call on the merged batches; sample i is routed on its own and draws its noise from
     ``seeds[i]``, so its chunk is what a call on ``batches[i]`` alone with that seed gives."""
+    import torch
+
     batch = batches[0] if len(batches) == 1 else merge(batches)
     with torch.inference_mode():
         start = time.perf_counter()

@@ -12,7 +12,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import torch
 from PIL import Image, PngImagePlugin, UnidentifiedImageError
 from pydantic import ValidationError
 
@@ -43,6 +42,8 @@ class Observation:
 
     def batch(self, schema: FeatureSchema) -> dict[str, Any]:
         """A batch of one, as ``predict_action_chunk`` takes it."""
+        import torch  # here, not at import: the API answers /healthz before torch is loaded
+
         batch: dict[str, Any] = {STATE: torch.from_numpy(self.state[None]), TASK: [self.task]}
         for cam, image in self.images.items():
             # msgpack arrays are read-only views of the body; torch wants memory it may own.

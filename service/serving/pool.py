@@ -13,12 +13,11 @@ from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
-from clare.continual import ClarePolicy
 from clare.data.schema import FeatureSchema
 from service.core.errors import ApiError, registry_unreachable
 from service.core.outage import registry_outage
@@ -26,6 +25,9 @@ from service.registry import policies
 from service.registry.versions import VersionLoader, VersionNotFound
 from service.serving.batching import Batcher, BatchSettings, ServingObserver
 from service.store.base import ArtifactStore
+
+if TYPE_CHECKING:
+    from clare.continual import ClarePolicy
 
 log = logging.getLogger("clare.service.serving")
 
