@@ -11,7 +11,7 @@ robot's SDK) and ``service.app`` (the whole API, torch included, which ``clare s
 ``clare serve`` runs as a new user starts it: the embedded defaults, in an empty temporary data
 directory, with its embedded worker (/readyz waits for a worker consuming every queue).
 
-    OMP_NUM_THREADS=1 python benchmarks/cold_start.py [--repeats 3] [--json out.json]
+    OMP_NUM_THREADS=1 python benchmarks/cold_start.py [--repeats 3] [--workers 1] [--json out.json]
 """
 
 from __future__ import annotations
@@ -64,7 +64,7 @@ def _status(port: int, path: str) -> int | None:
         return None
 
 
-def time_serve(timeout_s: float = 180.0) -> tuple[float, float, float]:
+def time_serve(workers: int = 1, timeout_s: float = 180.0) -> tuple[float, float, float]:
     """Seconds from starting ``clare serve`` to /healthz 200, to the API answering (401 without a key,
     where the starting shell answers 503), and to /readyz 200."""
     with socket.socket() as sock:
@@ -72,6 +72,7 @@ def time_serve(timeout_s: float = 180.0) -> tuple[float, float, float]:
         port = int(sock.getsockname()[1])
     with tempfile.TemporaryDirectory(prefix="clare-cold-") as directory:
         command = [sys.executable, "-c", "from clare_cli import app; app()", "serve", "--port", str(port)]
+        command += ["--workers", str(workers)]
         started = time.perf_counter()
         process = subprocess.Popen(
             command, env=_env(Path(directory)), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
@@ -103,6 +104,7 @@ def summary(values: list[float]) -> dict[str, float]:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--workers", type=int, default=1, help="API processes of clare serve.")
     parser.add_argument("--json", type=Path, default=None, help="Also write the figures here.")
     args = parser.parse_args()
     load_before = os.getloadavg()
@@ -113,7 +115,7 @@ def main() -> int:
     for repeat in range(args.repeats):
         for module in IMPORTS:
             imports[module].append(time_import(module))
-        up, answering, ready = time_serve()
+        up, answering, ready = time_serve(args.workers)
         healthz.append(up)
         built.append(answering)
         readyz.append(ready)
@@ -126,6 +128,7 @@ def main() -> int:
     load_after = os.getloadavg()
     result = {
         "cpus": os.cpu_count(),
+        "workers": args.workers,
         "load_average_before": load_before,
         "load_average_after": load_after,
         "imports": {module: summary(values) for module, values in imports.items()},
