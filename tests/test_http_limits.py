@@ -184,3 +184,24 @@ def test_idle_connections_cannot_exhaust_the_open_file_limit(settings: Settings,
         for sock in sockets:
             sock.close()
         _stop(server)
+
+
+@pytest.mark.slow
+def test_an_act_socket_outlives_the_header_and_body_timeouts(server: Server) -> None:
+    """The deadlines end at the upgrade: a websocket idle past both still answers."""
+    import json
+
+    from websockets.sync.client import connect
+
+    from tests.test_service_support import STATE_SCHEMA, TINY
+
+    body = {"name": "arm", "feature_schema": STATE_SCHEMA.to_dict(), "preset": "tiny", "overrides": TINY}
+    created = httpx.post(f"http://127.0.0.1:{server.port}/v1/policies", json=body, timeout=120)
+    assert created.status_code == 201, created.text
+    with connect(f"ws://127.0.0.1:{server.port}/v1/policies/arm/act/ws", open_timeout=30) as socket:
+        socket.recv(timeout=60)  # the metadata frame
+        time.sleep(max(HEADER_TIMEOUT_S, BODY_TIMEOUT_S) + SLACK_S)
+        request = {"observation": {"observation.state": [0.1, -0.2, 0.3, 0.0]}, "task": "push", "seed": 1}
+        socket.send(json.dumps(request))
+        answer = json.loads(socket.recv(timeout=60))
+    assert len(answer["actions"]) > 0, answer
