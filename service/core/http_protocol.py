@@ -145,6 +145,7 @@ class LimitedH11Protocol(H11Protocol):
             self._header_deadline = None
             self._body_cycle = self.cycle
             self._body_deadline = time.monotonic() + self.limits.body_timeout_s
+            self._cancel()  # from the header deadline's timer to the body's ticks
             self._arm()
 
     def on_response_complete(self) -> None:
@@ -158,8 +159,14 @@ class LimitedH11Protocol(H11Protocol):
         self._arm()
 
     def _arm(self) -> None:
-        if self._timer is None:
-            self._timer = self.loop.call_later(_TICK_S, self._tick)
+        """Check again at the header deadline, or every tick while a body is read (its deadline
+        moves with what arrives and while reading is paused)."""
+        if self._timer is not None:
+            return
+        delay = _TICK_S
+        if self._body_deadline is None and self._header_deadline is not None:
+            delay = max(self._header_deadline - time.monotonic(), 0.0) + 0.01
+        self._timer = self.loop.call_later(delay, self._tick)
 
     def _cancel(self) -> None:
         if self._timer is not None:
