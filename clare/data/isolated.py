@@ -26,6 +26,7 @@ from clare.data.errors import DatasetError
 from clare.data.schema import FeatureSchema
 
 log = logging.getLogger("clare.data.isolated")
+_NEAR_CAP = 32 << 20
 
 # Single-threaded native libraries: one small arena and stack set, so the cap measures the data.
 _CHILD_ENV = {
@@ -105,13 +106,21 @@ def _status_bytes(field: str) -> int:
     return 0
 
 
-def _cap_memory(extra_bytes: int) -> None:
-    """Cap this process's address space at what it maps now plus ``extra_bytes``."""
+def _cap_memory(extra_bytes: int) -> int:
+    """Cap this process's address space at what it maps now plus ``extra_bytes``; the cap."""
     cap = _status_bytes("VmSize") + extra_bytes
     _, hard = resource.getrlimit(resource.RLIMIT_AS)
     if hard != resource.RLIM_INFINITY:
         cap = min(cap, hard)
     resource.setrlimit(resource.RLIMIT_AS, (cap, hard))
+    return cap
+
+
+def _hit(cap: int, extra_bytes: int) -> bool:
+    """True when the address space came near the cap (within ``_NEAR_CAP`` or a quarter of what
+    reading was allowed): a reader's failure then (h5py's "filter returned failure", an unreadable
+    page) was an allocation the cap refused."""
+    return _status_bytes("VmPeak") >= cap - min(_NEAR_CAP, extra_bytes // 4)
 
 
 def _serve(request: dict[str, Any]) -> dict[str, Any]:
@@ -121,7 +130,7 @@ def _serve(request: dict[str, Any]) -> dict[str, Any]:
 
     pa.set_cpu_count(1)
     pa.set_io_thread_count(1)
-    _cap_memory(int(request["memory_bytes"]))
+    cap = _cap_memory(int(request["memory_bytes"]))
     limits = ArchiveLimits(**request["limits"])
     schema = FeatureSchema.from_dict(request["schema"])
     try:
@@ -129,19 +138,25 @@ def _serve(request: dict[str, Any]) -> dict[str, Any]:
             Path(request["path"]), schema=schema, limits=limits, workdir=Path(request["workdir"])
         )
     except DatasetError as error:
-        return {"error": {"code": error.code, "message": error.message}}
+        if not _hit(cap, int(request["memory_bytes"])):
+            return {"error": {"code": error.code, "message": error.message}}
     except MemoryError:
-        budget = int(request["memory_bytes"])
-        message = f"{Path(request['path']).name} needs more than {budget} bytes of memory to read"
-        return {"error": {"code": "too_large", "message": message}}
-    summary = DatasetSummary(
+        pass
+    else:
+        return {"summary": asdict(_summary(dataset))}
+    budget = int(request["memory_bytes"])
+    message = f"{Path(request['path']).name} needs more than {budget} bytes of memory to read"
+    return {"error": {"code": "too_large", "message": message}}
+
+
+def _summary(dataset: Any) -> DatasetSummary:
+    return DatasetSummary(
         tasks=dataset.tasks,
         num_episodes=len(dataset.episodes),
         num_frames=dataset.num_frames,
         fps=dataset.fps,
         ignored=dict(dataset.ignored),
     )
-    return {"summary": asdict(summary)}
 
 
 def main() -> None:
