@@ -5,7 +5,8 @@ Each bomb is built here and uploaded by a fresh API in a subprocess (a small upl
 bound is tight and the test quick), which reports its own peak RSS growth over the upload (VmHWM,
 reset beforehand) and the peak RSS of the dataset reader it started (that process's own VmHWM). A
 valid dataset near the limit is accepted within the same bound. Without the bounds, the parquet bombs
-decode to gigabytes and the HDF5 file reads its declared fill values.
+decode to gigabytes and the HDF5 file reads its declared fill values. Uploads at the same time
+wait for one of two readers per API process.
 """
 
 from __future__ import annotations
@@ -257,3 +258,37 @@ def test_an_upload_grows_memory_by_at_most_twice_the_upload_limit(name: str, tmp
     assert (measured["status"], measured["code"]) == (status, code), measured
     assert int(measured["reader"] or 0) > 0, "the upload was not read in a reader process"  # type: ignore[arg-type]
     assert int(measured["grown"]) + int(measured["reader"]) <= BOUND, measured  # type: ignore[arg-type]
+
+
+def test_at_most_two_readers_run_at_once_per_api_process(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Each reader may take twice the upload limit: five uploads at once take four times it, not ten."""
+    import threading
+    import time
+
+    from service.api import uploads
+    from service.core.config import Settings
+
+    running, most, lock = [0], [0], threading.Lock()
+
+    def reader(*_args: object, **_kwargs: object) -> None:
+        with lock:
+            running[0] += 1
+            most[0] = max(most[0], running[0])
+        time.sleep(0.3)
+        with lock:
+            running[0] -= 1
+
+    monkeypatch.setattr(uploads, "summarize_isolated", reader)
+    settings = Settings(data_dir=tmp_path)
+    schema = STATE_SCHEMA
+    threads = [
+        threading.Thread(target=uploads.read_dataset, args=(tmp_path / "x.hdf5", schema, settings, tmp_path))
+        for _ in range(5)
+    ]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert most[0] == uploads.MAX_READERS == 2

@@ -4,7 +4,8 @@ hashed on the way in; and reading an uploaded dataset within bounds the upload l
 A dataset may decode to at most the upload limit (``max_upload_bytes``), checked from what its
 files declare before anything is decoded, and is read in a child process that may allocate at most
 twice that limit beyond its interpreter: whatever a file holds, an upload grows the memory of the
-machine by at most about twice the upload limit, and never that of the API process.
+machine by at most about twice the upload limit, and never that of the API process. At most
+``MAX_READERS`` such processes run at once per API process; further uploads wait their turn.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import json
 import re
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -28,6 +30,8 @@ CHUNK = 1 << 20
 HDF5_SUFFIXES = (".hdf5", ".h5")
 MAX_ARCHIVE_MEMBERS = 10_000
 READER_HEADROOM_BYTES = 256 << 20  # what reading allocates beside the data: codecs, buffers, imports
+MAX_READERS = 2
+_readers = threading.BoundedSemaphore(MAX_READERS)
 
 
 def dataset_format(filename: str) -> str:
@@ -91,11 +95,12 @@ def read_limits(settings: Settings) -> ArchiveLimits:
 def read_dataset(path: Path, schema: FeatureSchema, settings: Settings, scratch: Path) -> DatasetSummary:
     """Validate the uploaded dataset at ``path`` completely against ``schema``, in a child process
     bounded as the module says; DatasetError naming what is wrong or too large."""
-    return summarize_isolated(
-        path,
-        schema,
-        limits=read_limits(settings),
-        memory_bytes=2 * settings.max_upload_bytes + READER_HEADROOM_BYTES,
-        timeout_s=settings.upload_read_timeout_s,
-        workdir=scratch,
-    )
+    with _readers:
+        return summarize_isolated(
+            path,
+            schema,
+            limits=read_limits(settings),
+            memory_bytes=2 * settings.max_upload_bytes + READER_HEADROOM_BYTES,
+            timeout_s=settings.upload_read_timeout_s,
+            workdir=scratch,
+        )
