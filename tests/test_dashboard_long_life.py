@@ -115,7 +115,10 @@ def test_the_page_holds_one_page_of_stages_and_what_they_added(registries: dict[
         assert {a.stage for a in page.adapters} <= set(range(101, 131)) and page.adapters
         assert {link.stage for link in page.links} == set(range(101, 131))
         assert page.total_adapters > len(page.adapters)
-        assert page.heatmap.first == 101 and all(n >= 101 for n, _ in page.heatmap.cells)
+        newest = 131 - view.HEATMAP
+        assert page.heatmap.first == newest and page.heatmap.cells.keys() == {
+            (n, n) for n in range(newest, 131)
+        }
         assert page.matrix.cells.keys() == {(n, n) for n in range(1, 131)}  # the metrics see them all
     with counted_page(settings, 1) as (page, _):
         assert [s.index for s in page.stages] == list(range(1, view.STAGE_PAGE + 1))

@@ -20,6 +20,7 @@ from service.registry.transitions import Progress
 
 STAGE_PAGE = 50  # stages per page of a policy's dashboard page
 Z_COLUMNS = stages.SUMMARY_Z  # z-score columns of a stage's table; a later stage's lists the lowest
+HEATMAP = 20  # tasks and stages of the success matrix drawn: the page's newest
 
 
 def as_utc(value: datetime | None) -> datetime | None:
@@ -180,7 +181,7 @@ class PolicyPage:
     feature_schema: dict[str, Any]
     created_at: datetime
     stages: list[StageView]  # this page's
-    matrix: SuccessMatrix  # the whole matrix (its metrics); ``heatmap`` is this page's window of it
+    matrix: SuccessMatrix  # the whole matrix (its metrics); ``heatmap`` the page's newest HEATMAP of it
     decisions: list[StageDecisions]
     adapters: list[AdapterView]  # those this page's stages added
     links: list[LinkView]  # the discriminators this page's stages added
@@ -249,7 +250,7 @@ def policy_summaries(session: Session) -> list[PolicySummary]:
         if stage.policy_id not in active:  # the lowest pending index
             active[stage.policy_id] = _stage_view(stage, dataset)
     cells: dict[int, dict[tuple[int, int], tuple[float, int]]] = {}
-    for row in evaluations.listed(session, None):
+    for row in evaluations.cells(session, None):
         cells.setdefault(row.policy_id, {})[(row.task_index, row.stage_index)] = (
             row.success_rate,
             row.rollouts,
@@ -278,7 +279,7 @@ def _evaluated(cells: dict[tuple[int, int], tuple[float, int]]) -> SuccessMatrix
 
 
 def _matrix(session: Session, policy_id: int, views: list[StageView]) -> SuccessMatrix:
-    rows = evaluations.listed(session, policy_id)
+    rows = evaluations.cells(session, policy_id)
     tasks: dict[int, str] = {}
     for stage in views:
         if stage.status == StageStatus.READY:
@@ -374,6 +375,6 @@ def policy_page(session: Session, policy: Policy, page: int | None = None) -> Po
         ready_stages=counted.get(StageStatus.READY, 0),
         total_adapters=modules.adapter_count(session, policy.id),
         pending=any(counted.get(status, 0) for status in PENDING),
-        heatmap=matrix.window(*span) if views else matrix,
+        heatmap=matrix.window(max(span[0], span[1] - HEATMAP + 1), span[1]) if views else matrix,
         routed_by=routed_by,
     )

@@ -3,7 +3,7 @@ stage m, as the worker's evaluation jobs record them (a re-run of the same cell 
 
 from __future__ import annotations
 
-from sqlalchemy import delete, select
+from sqlalchemy import Row, delete, select
 from sqlalchemy.orm import Session
 
 from service.registry.models import Evaluation
@@ -41,3 +41,19 @@ def listed(session: Session, policy_id: int | None, window: Window = EVERYTHING)
     if policy_id is not None:
         statement = statement.where(Evaluation.policy_id == policy_id)
     return list(session.scalars(window.apply(statement)))
+
+
+def cells(session: Session, policy_id: int | None) -> list[Row[tuple[int, int, int, str, float, int]]]:
+    """(policy_id, task_index, stage_index, task, success_rate, rollouts) of ``listed``'s cells, as
+    plain rows: a long life's matrix has thousands of cells, and ORM objects of them cost ~0.1 ms each."""
+    statement = select(
+        Evaluation.policy_id,
+        Evaluation.task_index,
+        Evaluation.stage_index,
+        Evaluation.task,
+        Evaluation.success_rate,
+        Evaluation.rollouts,
+    ).order_by(Evaluation.policy_id, Evaluation.task_index, Evaluation.stage_index)
+    if policy_id is not None:
+        statement = statement.where(Evaluation.policy_id == policy_id)
+    return list(session.execute(statement))
