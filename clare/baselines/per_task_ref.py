@@ -10,15 +10,18 @@ from __future__ import annotations
 
 from typing import Any
 
-from clare.baselines.base import PolicyMethod, stage_info
+from clare.baselines.seqfft import SeqFFT
 from clare.data.episodes import EpisodeDataset
-from clare.finetune import TrainSettings, train
+from clare.finetune import TrainSettings
 from clare.policy.modeling import FlowMatchingPolicy
 from clare.progress import ProgressFn
 
 
-class PerTaskReference(PolicyMethod):
+class PerTaskReference(SeqFFT):
+    """SeqFFT's stage, started each time from the base."""
+
     name = "per_task_ref"
+    label = "finetune from base"
     evaluates = "current"  # the runner evaluates only the stage's own task
 
     def __init__(self, policy: FlowMatchingPolicy, settings: TrainSettings) -> None:
@@ -29,12 +32,4 @@ class PerTaskReference(PolicyMethod):
         self, dataset: EpisodeDataset, stage_index: int, progress: ProgressFn | None = None
     ) -> dict[str, Any]:
         self.policy.load_state_dict(self.base_state)
-        outcome = train(
-            self.policy,
-            self.sampler(dataset),
-            self.params,
-            self.stage_settings(stage_index),
-            progress,
-            "finetune from base",
-        )
-        return stage_info(outcome, params_added=0, params_trained=sum(p.numel() for p in self.params))
+        return super().learn_stage(dataset, stage_index, progress)

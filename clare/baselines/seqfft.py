@@ -14,6 +14,7 @@ class SeqFFT(PolicyMethod):
     """The lower bound on memory: nothing protects earlier tasks from the new stage's gradients."""
 
     name = "seqfft"
+    label = "finetune"  # the progress lines' phase
 
     def learn_stage(
         self, dataset: EpisodeDataset, stage_index: int, progress: ProgressFn | None = None
@@ -24,6 +25,6 @@ class SeqFFT(PolicyMethod):
             self.params,
             self.stage_settings(stage_index),
             progress,
-            "finetune",
+            self.label,
         )
         return stage_info(outcome, params_added=0, params_trained=sum(p.numel() for p in self.params))
