@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import logging
 import time
+from collections.abc import AsyncIterator
 from dataclasses import asdict
 from typing import Annotated, Any
 
@@ -21,6 +22,7 @@ from fastapi.responses import JSONResponse
 from fastapi.routing import APIRoute
 from pydantic import BaseModel
 from starlette.background import BackgroundTask
+from starlette.types import Message
 
 from clare_client import msgpack_numpy
 from clare_client.protocol import Role
@@ -162,6 +164,32 @@ async def _send_error(websocket: WebSocket, error: ApiError, binary: bool) -> No
         await websocket.send_text(json.dumps(body))
 
 
+async def _frames(websocket: WebSocket) -> AsyncIterator[Message]:
+    """The client's frames, until it disconnects."""
+    while True:
+        message = await websocket.receive()
+        if message["type"] == "websocket.disconnect":
+            return
+        yield message
+
+
+async def _admit_frame(svc: Services, key: str | None, frame: bytes) -> None:
+    """A 413 for a frame beyond the request limit; the 401 or 403 of a key revoked meanwhile (it stops
+    within the key cache's TTL)."""
+    limit = svc.settings.max_request_bytes
+    if len(frame) > limit:
+        raise ApiError(413, "body_too_large", f"frame exceeds the limit of {limit} bytes")
+    await authenticate(svc, key, ACT_ROLE)
+
+
+async def _close_if_refused(websocket: WebSocket, error: ApiError) -> bool:
+    """Close the connection where ``error`` refuses the key (401, 403): True then, and it ends."""
+    if error.status not in (401, 403):
+        return False
+    await websocket.close(code=CLOSE_POLICY_VIOLATION, reason=error.code)
+    return True
+
+
 @router.get(
     "/act/metadata",
     response_model=ActSocketMetadata,
@@ -195,25 +223,18 @@ async def act_websocket(policy: str, websocket: WebSocket) -> None:
         await websocket.close(code=code, reason=error.code)
         return
     await websocket.send_bytes(msgpack_numpy.packb(ActSocketMetadata(**asdict(metadata)).model_dump()))
-    limit = svc.settings.max_request_bytes
     try:
-        while True:
-            message = await websocket.receive()
-            if message["type"] == "websocket.disconnect":
-                return
+        async for message in _frames(websocket):
             start = time.perf_counter()
             binary = message.get("bytes") is not None
             body = message["bytes"] if binary else (message.get("text") or "").encode()
             try:
-                if len(body) > limit:
-                    raise ApiError(413, "body_too_large", f"frame exceeds the limit of {limit} bytes")
-                await authenticate(svc, key, ACT_ROLE)  # a revoked key stops within the cache's TTL
+                await _admit_frame(svc, key, body)
                 kind = MSGPACK if binary else JSON
                 result = await run_in_threadpool(acting.act, svc.pool, policy, body, kind, start)
             except ApiError as error:
                 await _send_error(websocket, error, binary)
-                if error.status in (401, 403):
-                    await websocket.close(code=CLOSE_POLICY_VIOLATION, reason=error.code)
+                if await _close_if_refused(websocket, error):
                     return
                 continue
             except Exception as error:  # a bug: the frame gets what the POST's 500 would, the link stays
@@ -264,25 +285,18 @@ async def openpi_websocket(
         return
     await websocket.accept()
     await websocket.send_bytes(openpi_codec.pack(openpi.metadata(handshake, mapping)))
-    limit = svc.settings.max_request_bytes
     try:
-        while True:
-            message = await websocket.receive()
-            if message["type"] == "websocket.disconnect":
-                return
+        async for message in _frames(websocket):
             start = time.perf_counter()
             try:
                 frame = message.get("bytes")
                 if frame is None:
                     raise ApiError(422, "malformed_body", "send observations as binary msgpack frames")
-                if len(frame) > limit:
-                    raise ApiError(413, "body_too_large", f"frame exceeds the limit of {limit} bytes")
-                await authenticate(svc, key, ACT_ROLE)  # a revoked key stops within the cache's TTL
+                await _admit_frame(svc, key, frame)
                 result = await run_in_threadpool(_openpi_act, svc, policy, frame, version, start)
             except ApiError as error:
                 await _openpi_error(websocket, error)
-                if error.status in (401, 403):
-                    await websocket.close(code=CLOSE_POLICY_VIOLATION, reason=error.code)
+                if await _close_if_refused(websocket, error):
                     return
                 continue
             except Exception as error:  # a bug: the frame gets what the POST's 500 would, the link stays
