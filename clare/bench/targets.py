@@ -105,27 +105,40 @@ def check_targets(summaries: list[MethodSummary], suite: str | None = None) -> l
     return SUITES[suite](summaries)
 
 
+def _drop_at_most(by_method: dict[str, MethodSummary], name: str, metric: str, bound: float) -> Target:
+    """CLARE's ``metric`` (nbt, forgetting or drops) at most ``bound``, with its no-change noise."""
+    target = _at_most(name, _mean(by_method, "clare", metric), bound)
+    return replace(target, noise=no_change_noise(by_method.get("clare"), metric))
+
+
+def _fwt_reference(by_method: dict[str, MethodSummary]) -> Target:
+    return _at_least(
+        "CLARE FWT >= per-task reference FWT - 3",
+        _mean(by_method, "clare", "fwt"),
+        _offset(_mean(by_method, "per_task_ref", "fwt"), -3),
+    )
+
+
+def _parameters(by_method: dict[str, MethodSummary]) -> Target:
+    return _at_most(
+        "CLARE parameters added per stage <= 3% of the base", _added_percent(by_method.get("clare")), 3.0
+    )
+
+
 def _twins(summaries: list[MethodSummary]) -> list[Target]:
     by_method = {summary.method: summary for summary in summaries}
     clare = lambda metric: _mean(by_method, "clare", metric)  # noqa: E731
-    noise = lambda metric: no_change_noise(by_method.get("clare"), metric)  # noqa: E731
     return [
-        replace(_at_most("CLARE NBT <= 1", clare("nbt"), 1.0), noise=noise("nbt")),
-        replace(_at_most("CLARE forgetting <= 2", clare("forgetting"), 2.0), noise=noise("forgetting")),
+        _drop_at_most(by_method, "CLARE NBT <= 1", "nbt", 1.0),
+        _drop_at_most(by_method, "CLARE forgetting <= 2", "forgetting", 2.0),
         _at_least(
             "CLARE AUC >= AUC of ER with 1 demonstration per earlier task + 10",
             clare("auc"),
             _offset(_mean(by_method, "er_bounded_1", "auc"), 10),
         ),
         _at_least("CLARE AUC >= AUC of ER as the paper runs it", clare("auc"), _mean(by_method, "er", "auc")),
-        _at_least(
-            "CLARE FWT >= per-task reference FWT - 3",
-            clare("fwt"),
-            _offset(_mean(by_method, "per_task_ref", "fwt"), -3),
-        ),
-        _at_most(
-            "CLARE parameters added per stage <= 3% of the base", _added_percent(by_method.get("clare")), 3.0
-        ),
+        _fwt_reference(by_method),
+        _parameters(by_method),
         _at_least("CLARE routing accuracy >= 90%", clare("routing_accuracy"), 90.0),
     ]
 
@@ -133,15 +146,10 @@ def _twins(summaries: list[MethodSummary]) -> list[Target]:
 def _cw10(summaries: list[MethodSummary]) -> list[Target]:
     by_method = {summary.method: summary for summary in summaries}
     clare = lambda metric: _mean(by_method, "clare", metric)  # noqa: E731
-    noise = lambda metric: no_change_noise(by_method.get("clare"), metric)  # noqa: E731
     return [
-        replace(_at_most("CLARE NBT <= 1", clare("nbt"), 1.0), noise=noise("nbt")),
-        replace(_at_most("CLARE drops (NBT, drops only) <= 2", clare("drops"), 2.0), noise=noise("drops")),
-        _at_least(
-            "CLARE FWT >= per-task reference FWT - 3",
-            clare("fwt"),
-            _offset(_mean(by_method, "per_task_ref", "fwt"), -3),
-        ),
+        _drop_at_most(by_method, "CLARE NBT <= 1", "nbt", 1.0),
+        _drop_at_most(by_method, "CLARE drops (NBT, drops only) <= 2", "drops", 2.0),
+        _fwt_reference(by_method),
         _at_least(
             "CLARE FWT >= SeqFFT FWT - 5", clare("fwt"), _offset(_mean(by_method, "seqfft", "fwt"), -5)
         ),
@@ -151,9 +159,7 @@ def _cw10(summaries: list[MethodSummary]) -> list[Target]:
             _offset(_mean(by_method, "er_bounded_5", "auc"), 10),
         ),
         _at_least("CLARE AUC >= full-replay ER AUC", clare("auc"), _mean(by_method, "er", "auc")),
-        _at_most(
-            "CLARE parameters added per stage <= 3% of the base", _added_percent(by_method.get("clare")), 3.0
-        ),
+        _parameters(by_method),
     ]
 
 
