@@ -111,12 +111,12 @@ def _drop_at_most(by_method: dict[str, MethodSummary], name: str, metric: str, b
     return replace(target, noise=no_change_noise(by_method.get("clare"), metric))
 
 
-def _fwt_reference(by_method: dict[str, MethodSummary]) -> Target:
-    return _at_least(
-        "CLARE FWT >= per-task reference FWT - 3",
-        _mean(by_method, "clare", "fwt"),
-        _offset(_mean(by_method, "per_task_ref", "fwt"), -3),
-    )
+def _clare_versus(
+    by_method: dict[str, MethodSummary], name: str, metric: str, method: str, delta: float
+) -> Target:
+    """CLARE's ``metric`` at least ``method``'s plus ``delta`` (points)."""
+    bound = _mean(by_method, method, metric)
+    return _at_least(name, _mean(by_method, "clare", metric), _offset(bound, delta) if delta else bound)
 
 
 def _parameters(by_method: dict[str, MethodSummary]) -> Target:
@@ -127,38 +127,32 @@ def _parameters(by_method: dict[str, MethodSummary]) -> Target:
 
 def _twins(summaries: list[MethodSummary]) -> list[Target]:
     by_method = {summary.method: summary for summary in summaries}
-    clare = lambda metric: _mean(by_method, "clare", metric)  # noqa: E731
     return [
         _drop_at_most(by_method, "CLARE NBT <= 1", "nbt", 1.0),
         _drop_at_most(by_method, "CLARE forgetting <= 2", "forgetting", 2.0),
-        _at_least(
+        _clare_versus(
+            by_method,
             "CLARE AUC >= AUC of ER with 1 demonstration per earlier task + 10",
-            clare("auc"),
-            _offset(_mean(by_method, "er_bounded_1", "auc"), 10),
+            "auc",
+            "er_bounded_1",
+            10,
         ),
-        _at_least("CLARE AUC >= AUC of ER as the paper runs it", clare("auc"), _mean(by_method, "er", "auc")),
-        _fwt_reference(by_method),
+        _clare_versus(by_method, "CLARE AUC >= AUC of ER as the paper runs it", "auc", "er", 0),
+        _clare_versus(by_method, "CLARE FWT >= per-task reference FWT - 3", "fwt", "per_task_ref", -3),
         _parameters(by_method),
-        _at_least("CLARE routing accuracy >= 90%", clare("routing_accuracy"), 90.0),
+        _at_least("CLARE routing accuracy >= 90%", _mean(by_method, "clare", "routing_accuracy"), 90.0),
     ]
 
 
 def _cw10(summaries: list[MethodSummary]) -> list[Target]:
     by_method = {summary.method: summary for summary in summaries}
-    clare = lambda metric: _mean(by_method, "clare", metric)  # noqa: E731
     return [
         _drop_at_most(by_method, "CLARE NBT <= 1", "nbt", 1.0),
         _drop_at_most(by_method, "CLARE drops (NBT, drops only) <= 2", "drops", 2.0),
-        _fwt_reference(by_method),
-        _at_least(
-            "CLARE FWT >= SeqFFT FWT - 5", clare("fwt"), _offset(_mean(by_method, "seqfft", "fwt"), -5)
-        ),
-        _at_least(
-            "CLARE AUC >= bounded-replay ER AUC + 10",
-            clare("auc"),
-            _offset(_mean(by_method, "er_bounded_5", "auc"), 10),
-        ),
-        _at_least("CLARE AUC >= full-replay ER AUC", clare("auc"), _mean(by_method, "er", "auc")),
+        _clare_versus(by_method, "CLARE FWT >= per-task reference FWT - 3", "fwt", "per_task_ref", -3),
+        _clare_versus(by_method, "CLARE FWT >= SeqFFT FWT - 5", "fwt", "seqfft", -5),
+        _clare_versus(by_method, "CLARE AUC >= bounded-replay ER AUC + 10", "auc", "er_bounded_5", 10),
+        _clare_versus(by_method, "CLARE AUC >= full-replay ER AUC", "auc", "er", 0),
         _parameters(by_method),
     ]
 
