@@ -195,6 +195,8 @@ def test_an_act_socket_outlives_the_header_and_body_timeouts(server: Server) -> 
 
     from tests.test_service_support import STATE_SCHEMA, TINY
 
+    policies = f"http://127.0.0.1:{server.port}/v1/policies"
+    wait_for(lambda: httpx.get(policies, timeout=5).status_code == 200, 120, "the API behind the shell")
     body = {"name": "arm", "feature_schema": STATE_SCHEMA.to_dict(), "preset": "tiny", "overrides": TINY}
     created = httpx.post(f"http://127.0.0.1:{server.port}/v1/policies", json=body, timeout=120)
     assert created.status_code == 201, created.text
