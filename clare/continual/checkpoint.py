@@ -140,7 +140,14 @@ def _load_stage(model: ClarePolicy, directory: Path) -> None:
             )
         for path, module in modules.items():
             start = len(path) + 1
-            module.load_state_dict({k[start:]: v for k, v in tensors.items() if k.startswith(f"{path}.")})
+            own = module.state_dict()
+            state = {
+                k[start:]: v.to(own[k[start:]].device, own[k[start:]].dtype)
+                for k, v in tensors.items()
+                if k.startswith(f"{path}.")
+            }
+            # the file's tensors become the parameters (a copy would hold the stage twice until freed)
+            module.load_state_dict(state, assign=True)
     except BaseException:
         model.shrink(stage)
         raise
