@@ -8,15 +8,17 @@ pytest plugin does not run under pytest 9."""
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 
 import pytest
 import schemathesis
 from hypothesis import HealthCheck, given, settings
 
+from service.core.config import Settings
 from tests.test_service_support import (
     STATE_SCHEMA,
     Api,
-    api_fixture,  # noqa: F401  (fixture)
+    make_api,
 )
 
 MAX_EXAMPLES = 50  # enough to find a 64-bit id reaching the database (the old code fails at 60)
@@ -24,6 +26,13 @@ MAX_EXAMPLES = 50  # enough to find a 64-bit id reaching the database (the old c
 
 def _refuse_constant(constant: str) -> None:
     raise AssertionError(f"the response holds {constant}")
+
+
+@pytest.fixture(name="api")
+def api_fixture(settings: Settings) -> Iterator[Api]:
+    """The app as the other tests have it, also answering schemathesis's test client, which names the
+    host "testserver" (the default trusted hosts are the local names alone)."""
+    yield from make_api(settings.model_copy(update={"trusted_hosts": "localhost,testserver"}))
 
 
 @pytest.mark.slow
