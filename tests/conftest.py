@@ -18,6 +18,17 @@ POSTGRES_URL = os.environ.get("CLARE_TEST_POSTGRES_URL", "postgresql+psycopg://p
 REDIS_URL = os.environ.get("CLARE_TEST_REDIS_URL", "redis://127.0.0.1:6379/15")
 
 
+@pytest.fixture
+def one_torch_thread() -> Iterator[None]:
+    """One torch thread for the test (as the benchmarks and workers run), the caller's count after."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 def require(available: bool, reason: str) -> None:
     """Skip when a needed resource is missing; fail instead under CI, where everything must run."""
     if available:

@@ -21,12 +21,7 @@ SCHEMA = FeatureSchema(state_dim=STATE_DIM, action_dim=2)
 HORIZON = 4
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def plane_task(

@@ -9,13 +9,7 @@ import torch
 from clare.continual import ClarePolicy
 from tests.test_continual_units import grown_model, mixed_batch
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def count_adapter_calls(model: ClarePolicy, name: str) -> dict[str, int]:

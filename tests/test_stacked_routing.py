@@ -19,13 +19,7 @@ from tests.test_continual_support import (
     tiny_base,
 )
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def alone(discriminators, x: torch.Tensor) -> torch.Tensor:
