@@ -13,6 +13,7 @@ from tests.test_service_support import (
     STATE_SCHEMA,
     Api,
     api_fixture,  # noqa: F401  (fixture)
+    post_scope,
 )
 
 BOUNDARY = b"cut"
@@ -37,20 +38,7 @@ def _cut_short(app: Any, path: str, headers: list[tuple[bytes, bytes]], first: b
     async def send(message: dict[str, Any]) -> None:
         sent.append(message)
 
-    scope = {
-        "type": "http",
-        "asgi": {"version": "3.0"},
-        "http_version": "1.1",
-        "method": "POST",
-        "scheme": "http",
-        "path": path,
-        "raw_path": path.encode(),
-        "root_path": "",
-        "query_string": b"",
-        "headers": [(b"host", b"localhost"), (b"content-length", b"1000000"), *headers],
-        "client": ("127.0.0.1", 1),
-        "server": ("localhost", 80),
-    }
+    scope = post_scope(path, [(b"content-length", b"1000000"), *headers])
     asyncio.run(app(scope, receive, send))
     return next((m["status"] for m in sent if m["type"] == "http.response.start"), None)
 

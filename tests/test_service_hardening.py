@@ -19,6 +19,7 @@ from tests.test_service_support import (
     Api,
     api_fixture,  # noqa: F401  (fixture)
     make_api,
+    post_scope,
 )
 
 STATE = [0.1, -0.2, 0.3, 0.0]
@@ -39,24 +40,7 @@ def _asgi_post(app: Any, path: str, headers: list[tuple[bytes, bytes]]) -> tuple
         if message["type"] == "http.response.start":
             status = message["status"]
 
-    scope = {
-        "type": "http",
-        "asgi": {"version": "3.0"},
-        "http_version": "1.1",
-        "method": "POST",
-        "scheme": "http",
-        "path": path,
-        "raw_path": path.encode(),
-        "root_path": "",
-        "query_string": b"",
-        "headers": [
-            (b"host", b"localhost"),
-            (b"content-type", b"multipart/form-data; boundary=x"),
-            *headers,
-        ],
-        "client": ("127.0.0.1", 1),
-        "server": ("localhost", 80),
-    }
+    scope = post_scope(path, [(b"content-type", b"multipart/form-data; boundary=x"), *headers])
     asyncio.run(app(scope, receive, send))
     return status, pulls
 
