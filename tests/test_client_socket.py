@@ -3,12 +3,10 @@ are the POST's), reopened after the server closed it, and HTTP when no websocket
 
 from __future__ import annotations
 
-import threading
 from collections.abc import Iterator
 
 import numpy as np
 import pytest
-import uvicorn
 
 from clare_client import ClareClient, ClientError
 from tests.test_service_support import (
@@ -16,8 +14,7 @@ from tests.test_service_support import (
     Api,
     api_fixture,  # noqa: F401  (fixture)
 )
-from tests.test_worker_serve import _free_port, _healthy
-from tests.test_worker_support import wait_for
+from tests.test_worker_serve import on_loopback
 
 STATE = [0.1, -0.2, 0.3, 0.0]
 
@@ -25,14 +22,8 @@ STATE = [0.1, -0.2, 0.3, 0.0]
 @pytest.fixture(name="served")
 def served_fixture(api: Api) -> Iterator[str]:
     """The test app on a real loopback port (websockets need a socket), as its base URL."""
-    port = _free_port()
-    server = uvicorn.Server(uvicorn.Config(api.app, host="127.0.0.1", port=port, log_level="warning"))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    wait_for(lambda: _healthy(port), 30, "the test server")
-    yield f"http://127.0.0.1:{port}"
-    server.should_exit = True
-    thread.join(30)
+    with on_loopback(api.app) as port:
+        yield f"http://127.0.0.1:{port}"
 
 
 def test_act_over_the_websocket_when_asked(api: Api, served: str) -> None:

@@ -11,13 +11,11 @@ import os
 import subprocess
 import sys
 import textwrap
-import threading
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
-import uvicorn
 
 from tests.test_service_support import (
     CAMERA_SCHEMA,
@@ -25,8 +23,7 @@ from tests.test_service_support import (
     Api,
     api_fixture,  # noqa: F401  (fixture)
 )
-from tests.test_worker_serve import _free_port, _healthy
-from tests.test_worker_support import wait_for
+from tests.test_worker_serve import on_loopback
 
 # The robot's side, run with the venv's python: everything a robot integrator writes.
 ROBOT = textwrap.dedent(
@@ -86,14 +83,8 @@ def openpi_python_fixture(tmp_path_factory: pytest.TempPathFactory) -> tuple[str
 
 @pytest.fixture(name="served")
 def served_fixture(api: Api) -> Iterator[str]:
-    port = _free_port()
-    server = uvicorn.Server(uvicorn.Config(api.app, host="127.0.0.1", port=port, log_level="warning"))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    wait_for(lambda: _healthy(port), 30, "the test server")
-    yield f"ws://127.0.0.1:{port}"
-    server.should_exit = True
-    thread.join(30)
+    with on_loopback(api.app) as port:
+        yield f"ws://127.0.0.1:{port}"
 
 
 @pytest.mark.slow

@@ -7,7 +7,11 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
@@ -36,6 +40,24 @@ def _healthy(port: int) -> bool:
         return httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=2).status_code == 200
     except httpx.HTTPError:
         return False
+
+
+@contextmanager
+def on_loopback(app: Any) -> Iterator[int]:
+    """``app`` served by uvicorn in a thread on a free loopback port (websockets need a real socket),
+    as that port, until the block ends."""
+    import uvicorn
+
+    port = _free_port()
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    wait_for(lambda: _healthy(port), 30, "the test server")
+    try:
+        yield port
+    finally:
+        server.should_exit = True
+        thread.join(30)
 
 
 def _built(port: int) -> bool:
