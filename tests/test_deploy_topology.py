@@ -315,11 +315,6 @@ def test_the_compose_layout_runs_as_processes(servers: dict[str, str], tmp_path:
             )
         trained = {worker: _received(topology, worker, "clare.run_stage") for worker in workers}
         assert sum(trained.values()) >= len(stages), trained
-        # Through the proxy, over HTTP and both websockets, version 1 answers.
-        for policy in stages:
-            wait_for(lambda p=policy: _act_version(via, p) == 1, 30, f"{policy} v1 through the proxy")
-            assert _act_socket(proxy_port, key, policy) == 1
-            assert _openpi_socket(proxy_port, key, policy) == SAWYER.action_dim
         # Both API processes load version 1 from the store and swap it in; /metrics says so too.
         for api in (first, second):
             for policy in stages:
@@ -328,6 +323,12 @@ def test_the_compose_layout_runs_as_processes(servers: dict[str, str], tmp_path:
                 )
             served = api.get("/metrics").text
             assert all(f'clare_model_version_served{{policy="{p}"}} 1.0' in served for p in stages), served
+        # Then through the proxy, whichever API it picks, over HTTP and both websockets, version 1
+        # answers (before both have swapped it in, a socket balanced to the other may get version 0).
+        for policy in stages:
+            wait_for(lambda p=policy: _act_version(via, p) == 1, 30, f"{policy} v1 through the proxy")
+            assert _act_socket(proxy_port, key, policy) == 1
+            assert _openpi_socket(proxy_port, key, policy) == SAWYER.action_dim
 
         # The evaluation goes to the evaluations queue: only its worker runs it.
         response = first.post("/v1/policies/arm-a/evaluations", json={"rollouts": 2, "max_steps": 12})
