@@ -138,7 +138,7 @@ def test_the_policy_page_shows_what_the_registry_holds(taught: Api) -> None:  # 
     for name, value in (("auc", expected.auc), ("fwt", expected.fwt), ("nbt", expected.nbt)):
         assert re.search(rf'id="kpi-{name}"><div class="v">{value * 100:.1f}%<', html), name
 
-    stages = api.request("GET", "/v1/policies/arm/stages", role="viewer").json()
+    stages = api.request("GET", "/v1/policies/arm/stages?include=record", role="viewer").json()
     rows = re.findall(r'<tr class="stage-row" data-stage="(\d+)" data-status="(\w+)">', html)
     assert (
         rows

@@ -87,7 +87,7 @@ def test_the_traffic_card_names_the_bounded_score_its_threshold_and_the_real_cou
 
 def test_discriminators_are_numbered_from_0_as_the_api_numbers_them(taught: Api) -> None:  # noqa: F811
     html = taught.request("GET", PAGE, role="viewer").text
-    stages = taught.request("GET", "/v1/policies/arm/stages", role="viewer").json()
+    stages = taught.request("GET", "/v1/policies/arm/stages?include=record", role="viewer").json()
     numbers = {layer["discriminator"] for s in stages[:2] for layer in s["record"]["layers"]}
     assert numbers == {0, 1}
     drawn = re.findall(r'<g class="link" data-layer="[^"]+" data-stage="(\d+)"[^>]*>.*?>D(\d+)</text>', html)

@@ -101,11 +101,11 @@ def test_export_import_round_trip_gives_identical_chunks_and_history(
         theirs = taught.request("GET", f"/v1/policies/arm/{path}", role="viewer").json()
         ours = other.request("GET", f"/v1/policies/arm/{path}", role="viewer").json()
         assert len(ours) == len(theirs) > 0, path
-    stages = other.request("GET", "/v1/policies/arm/stages", role="viewer").json()
+    stages = other.request("GET", "/v1/policies/arm/stages?include=record", role="viewer").json()
     assert [s["status"] for s in stages] == ["ready", "ready"]
-    assert [s["record"] for s in stages] == [
-        s["record"] for s in taught.request("GET", "/v1/policies/arm/stages", role="viewer").json()
-    ]
+    theirs = taught.request("GET", "/v1/policies/arm/stages?include=record", role="viewer").json()
+    assert [(s["record"], s["summary"]) for s in stages] == [(s["record"], s["summary"]) for s in theirs]
+    assert all(s["record"] and s["summary"] for s in stages)
     assert check_registry_matches_checkpoints(other.settings, other.store, "arm") == 2
 
     # The imported policy keeps learning: stage 3 on the other service.

@@ -1,7 +1,7 @@
 """The OpenAPI document tells the truth: the real error body and codes on every route, msgpack media
-types with schemas, typed stage records, progress and routing, multipart examples; and a client
-generated from /openapi.json alone (openapi-python-client) drives import, upload, stage, act and an
-error against the running app."""
+types with schemas, typed stage records and summaries, progress and routing, multipart examples; and a
+client generated from /openapi.json alone (openapi-python-client) drives import, upload, stage (and its
+list), act and an error against the running app."""
 
 from __future__ import annotations
 
@@ -106,6 +106,18 @@ def test_typed_records_msgpack_and_multipart_examples(spec: dict[str, Any]) -> N
     assert schemas["StageRecordOut"]["properties"]["layers"]["items"] == {
         "$ref": "#/components/schemas/LayerRecordOut"
     }
+    listed = spec["paths"]["/v1/policies/{policy}/stages"]["get"]
+    rows = listed["responses"]["200"]["content"]["application/json"]["schema"]
+    assert rows["items"] == {"$ref": "#/components/schemas/StageSummaryOut"}
+    summary_row = schemas["StageSummaryOut"]
+    assert {"$ref": "#/components/schemas/RecordSummaryOut"} in summary_row["properties"]["summary"]["anyOf"]
+    assert "summary" in summary_row["required"] and "record" not in summary_row["required"]
+    assert summary_row["description"] and summary_row["examples"][0]["summary"]["layers"]
+    assert schemas["RecordSummaryOut"]["properties"]["layers"]["items"] == {
+        "$ref": "#/components/schemas/LayerSummaryOut"
+    }
+    (include,) = [p for p in listed["parameters"] if p["name"] == "include"]
+    assert include["description"] and {"const": "record", "type": "string"} in include["schema"]["anyOf"]
     routing = schemas["ActResponse"]["properties"]["routing"]
     assert routing["additionalProperties"] == {"$ref": "#/components/schemas/LayerRouting"}
 
@@ -167,7 +179,8 @@ def test_a_generated_client_drives_import_upload_stage_act_and_an_error(
     package = _generate(spec, tmp_path / "generated")
     ops = {name: importlib.import_module(f"clare_api.api.{tag}.{name}") for tag, name in (
         ("policies", "import_policy"), ("policies", "get_policy"), ("datasets", "upload_dataset"),
-        ("stages", "create_stage"), ("stages", "get_stage"), ("act", "act"), ("policies", "export_version"),
+        ("stages", "create_stage"), ("stages", "get_stage"), ("stages", "list_stages"), ("act", "act"),
+        ("policies", "export_version"),
     )}  # fmt: skip
     models = importlib.import_module("clare_api.models")
     types = importlib.import_module("clare_api.types")
@@ -201,6 +214,12 @@ def test_a_generated_client_drives_import_upload_stage_act_and_an_error(
     ready = ops["get_stage"].sync(policy="gen", n=stage.index, client=client)
     assert isinstance(ready.record, models.StageRecordOut) and ready.record.stage == 1
     assert all(isinstance(layer, models.LayerRecordOut) for layer in ready.record.layers)
+    (summary_row,) = ops["list_stages"].sync(policy="gen", client=client)
+    assert isinstance(summary_row, models.StageSummaryOut) and isinstance(summary_row.record, types.Unset)
+    assert isinstance(summary_row.summary, models.RecordSummaryOut)
+    assert summary_row.summary.tasks == ["push the block"]
+    (full_row,) = ops["list_stages"].sync(policy="gen", client=client, include="record")
+    assert full_row.record.to_dict() == ready.record.to_dict()
 
     api.wait_served("gen", 1)
     observation = models.ActRequestObservation.from_dict({"observation.state": [0.1, -0.2, 0.05, 0.0]})

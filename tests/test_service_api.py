@@ -12,9 +12,11 @@ import h5py
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from sqlalchemy import select
+from sqlalchemy import Engine, event, inspect, select
+from sqlalchemy.exc import InvalidRequestError
 
 from clare.data import FeatureSchema, load_dataset
+from service.registry import stages as stage_registry
 from service.registry.models import (
     Adapter,
     AuditEntry,
@@ -303,6 +305,111 @@ def test_stage_create_list_get(any_db_api: Api, tmp_path: Path) -> None:
         422,
         "validation_error",
     )
+
+
+def _layer(z_scores: list[float]) -> dict[str, object]:
+    return {
+        "name": "proj_cond",
+        "z_scores": z_scores,
+        "mean_errors": [0.2] * len(z_scores),
+        "expanded": True,
+        "reason": "all z-scores > gamma=2.5",
+        "adapter": 1,
+        "discriminator": len(z_scores),
+        "links": list(range(len(z_scores) + 1)),
+        "adapter_parameters": 100,
+        "discriminator_parameters": 50,
+        "discriminator_loss": 0.01,
+        "error_mean": 0.1,
+        "error_std": 0.02,
+        "prior_statistics": [[0.1, 0.02]] * len(z_scores),
+    }
+
+
+WARNING = {"kind": "error_spread", "message": "proj_cond separates nothing", "layer": "proj_cond"}
+
+
+def _stages_one_ready(api: Api, tmp_path: Path) -> dict[str, object]:
+    """Policy arm with stage 1 ready (its record written as a worker publishes it) and stage 2 queued;
+    stage 1's record."""
+    api.create_policy("arm", STATE_SCHEMA)
+    dataset_id = _dataset(api, tmp_path)
+    for _ in range(2):
+        response = api.request(
+            "POST", "/v1/policies/arm/stages", role="operator", json={"dataset_id": dataset_id}
+        )
+        assert response.status_code == 202, response.text
+    record = {
+        "stage": 1,
+        "tasks": ["push"],
+        "num_frames": 40,
+        "layers": [_layer([34.0 - j for j in range(30)])],  # the lowest z-scores are the last ones
+        "adapters_added": 1,
+        "warnings": [WARNING],
+    }
+    with session_scope(api.settings.database_url) as session:
+        stage = session.scalars(select(Stage).where(Stage.index == 1)).one()
+        assert stage_registry.claim(session, stage.id)
+        assert stage_registry.publish(
+            session, stage.id, record=record, timings={}, artifact_key="k", loss=0.3
+        )
+    return record
+
+
+def test_the_stage_list_answers_summaries_and_records_only_when_asked(api: Api, tmp_path: Path) -> None:
+    record = _stages_one_ready(api, tmp_path)
+    detail = api.request("GET", "/v1/policies/arm/stages/1", role="viewer").json()
+    assert detail["record"]["layers"][0]["z_scores"] == record["layers"][0]["z_scores"]  # type: ignore[index]
+
+    listed = api.request("GET", "/v1/policies/arm/stages", role="viewer").json()
+    assert [(s["index"], s["status"]) for s in listed] == [(1, "ready"), (2, "queued")]
+    assert all("record" not in s for s in listed)
+    ready, queued = listed
+    assert {k: v for k, v in ready.items() if k != "summary"} == {
+        k: v for k, v in detail.items() if k != "record"
+    }
+    summary = ready["summary"]
+    assert summary["tasks"] == ["push"] and summary["adapters_added"] == 1
+    assert summary["adapter_parameters"] == 100 and summary["discriminator_parameters"] == 50
+    assert summary["warnings"] == [{**WARNING, "dimension": None, "value": None}]
+    (layer,) = summary["layers"]
+    assert layer["earlier"] == 30 and layer["lowest"] == [[31 - i, 4.0 + i] for i in range(1, 13)]
+    assert queued["summary"] is None
+
+    with_records = api.request("GET", "/v1/policies/arm/stages?include=record", role="viewer").json()
+    assert [s["record"] for s in with_records] == [detail["record"], None]
+    assert [s["summary"] for s in with_records] == [summary, None]
+
+    for bad in ("records", "RECORD", "summary", ""):
+        response = api.request("GET", f"/v1/policies/arm/stages?include={bad}", role="viewer")
+        assert "include" in _error(response, 422, "validation_error"), bad
+
+
+def test_the_stage_list_does_not_read_the_record_column(api: Api, tmp_path: Path) -> None:
+    _stages_one_ready(api, tmp_path)
+    selected: list[str] = []
+
+    def keep(_conn, _cursor, statement: str, *_rest: object) -> None:  # type: ignore[no-untyped-def]
+        if statement.lstrip().upper().startswith("SELECT") and "FROM stages" in statement:
+            selected.append(statement)
+
+    event.listen(Engine, "before_cursor_execute", keep)
+    try:
+        assert api.request("GET", "/v1/policies/arm/stages", role="viewer").status_code == 200
+        summaries = list(selected)
+        selected.clear()
+        assert api.request("GET", "/v1/policies/arm/stages?include=record", role="viewer").status_code == 200
+    finally:
+        event.remove(Engine, "before_cursor_execute", keep)
+    assert summaries and not any("stages.record" in statement for statement in summaries), summaries
+    assert any("stages.record" in statement for statement in selected), selected
+
+    with session_scope(api.settings.database_url) as session:
+        policy_id = session.scalars(select(Policy.id).where(Policy.name == "arm")).one()
+        lean = stage_registry.listed(session, policy_id, records=False)
+        assert lean and all("record" in inspect(stage).unloaded for stage in lean)
+        with pytest.raises(InvalidRequestError):  # touching it raises instead of loading it row by row
+            _ = lean[0].record
 
 
 def test_a_stage_that_cannot_be_queued_is_not_recorded(api: Api, tmp_path: Path) -> None:

@@ -294,9 +294,15 @@ def by_number(session: Session, policy_id: int, index: int) -> Stage | None:
     return session.scalars(select(Stage).where(Stage.policy_id == policy_id, Stage.index == index)).first()
 
 
-def listed(session: Session, policy_id: int, window: Window = EVERYTHING) -> list[Stage]:
-    """The policy's stages by number."""
+def listed(
+    session: Session, policy_id: int, window: Window = EVERYTHING, *, records: bool = True
+) -> list[Stage]:
+    """The policy's stages by number; without ``records`` their records stay in the database (reading
+    and parsing them is most of a list's cost late in a policy's life), and touching one raises rather
+    than loading it row by row."""
     statement = select(Stage).where(Stage.policy_id == policy_id).order_by(Stage.index)
+    if not records:
+        statement = statement.options(defer(Stage.record, raiseload=True))
     return list(session.scalars(window.apply(statement)))
 
 

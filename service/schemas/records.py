@@ -1,5 +1,6 @@
-"""Typed shapes of what the registry stores as JSON: a job's progress, a stage's record, and the per-layer
-routing decision of an act response, so OpenAPI (and a client generated from it) knows their fields.
+"""Typed shapes of what the registry stores as JSON: a job's progress, a stage's record and its summary,
+and the per-layer routing decision of an act response, so OpenAPI (and a client generated from it)
+knows their fields.
 
 Losses and statistics that are not finite (a phase without a loss, an old record) are null, never NaN.
 """
@@ -75,6 +76,39 @@ class StageWarningOut(BaseModel):
     layer: str | None = None
     dimension: int | None = Field(default=None, description="The state dimension, for input_out_of_range.")
     value: FiniteFloat = None
+
+
+class LayerSummaryOut(BaseModel):
+    """One expandable layer's part of a stage summary: its decision and its lowest z-scores, without the
+    record's arrays over every earlier discriminator."""
+
+    name: str
+    expanded: bool = Field(description="Whether the stage added an adapter here.")
+    adapter: int = Field(description="The adapter the new discriminator links to (new if expanded).")
+    reason: str
+    earlier: int = Field(
+        description="How many discriminators existed before the stage: the record's z_scores."
+    )
+    lowest: list[tuple[int, float]] = Field(
+        description="The lowest z-scores, lowest first, as [j, z]: z against the discriminator stage j "
+        "added. A dozen at most, so a summary does not grow with the stage count."
+    )
+
+
+class RecordSummaryOut(BaseModel):
+    """What a stage list shows of a ready stage's record (service.registry.stages.summarize): tasks,
+    sizes, warnings and per layer the decision; a few kilobytes however many stages came before."""
+
+    tasks: list[str]
+    adapters_added: int | None = None
+    warnings: list[StageWarningOut] = Field(
+        default_factory=list, description="What an operator should look at; empty for a sound stage."
+    )
+    adapter_parameters: int = Field(description="The record's adapter_parameters, summed over its layers.")
+    discriminator_parameters: int = Field(
+        description="The record's discriminator_parameters, summed over its layers."
+    )
+    layers: list[LayerSummaryOut]
 
 
 class StageRecordOut(BaseModel):

@@ -8,7 +8,7 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
 
 from clare_client.protocol import StageStatus
 from service.schemas.common import DB_INT_MAX, UtcDatetime
-from service.schemas.records import ProgressOut, StageRecordOut
+from service.schemas.records import ProgressOut, RecordSummaryOut, StageRecordOut
 
 
 class StageCreate(BaseModel):
@@ -26,30 +26,27 @@ def _as_dict(config: Any) -> Any:
     return config.to_dict() if hasattr(config, "to_dict") else config
 
 
-class StageOut(BaseModel):
-    model_config = ConfigDict(
-        from_attributes=True,
-        json_schema_extra={
-            "examples": [
-                {
-                    "id": 7,
-                    "index": 2,
-                    "status": "running",
-                    "progress": {"phase": "adapters", "step": 400, "total": 2000, "loss": 0.31, "eta_s": 95},
-                    "hyperparameters": {"adapter_steps": 2000},
-                    "config": {"layer_kind": "projections_adaln", "gamma": 2.5, "adapter_steps": 2000},
-                    "dataset_id": 3,
-                    "record": None,
-                    "error": None,
-                    "timings": {},
-                    "artifact_key": None,
-                    "created_at": "2026-12-12T06:00:00Z",
-                    "started_at": "2026-12-12T06:00:02Z",
-                    "finished_at": None,
-                }
-            ]
-        },
-    )
+_EXAMPLE: dict[str, Any] = {
+    "id": 7,
+    "index": 2,
+    "status": "running",
+    "progress": {"phase": "adapters", "step": 400, "total": 2000, "loss": 0.31, "eta_s": 95},
+    "hyperparameters": {"adapter_steps": 2000},
+    "config": {"layer_kind": "projections_adaln", "gamma": 2.5, "adapter_steps": 2000},
+    "dataset_id": 3,
+    "error": None,
+    "timings": {},
+    "artifact_key": None,
+    "created_at": "2026-12-12T06:00:00Z",
+    "started_at": "2026-12-12T06:00:02Z",
+    "finished_at": None,
+}
+
+
+class StageFields(BaseModel):
+    """What a stage answers with in every form: all of it but its record and summary."""
+
+    model_config = ConfigDict(from_attributes=True)
 
     id: int
     index: int = Field(description="Stage number n; version n = base + stages 1..n.")
@@ -60,10 +57,70 @@ class StageOut(BaseModel):
         description="The ClareConfig the stage trains with: the policy's, updated by the hyperparameters."
     )
     dataset_id: int
-    record: StageRecordOut | None = Field(description="clare's StageRecord once the stage is ready.")
     error: str | None
     timings: dict[str, Any]
     artifact_key: str | None
     created_at: UtcDatetime
     started_at: UtcDatetime | None
     finished_at: UtcDatetime | None
+
+
+class StageOut(StageFields):
+    """One stage with its full record (GET .../stages/{n}, and what creating or cancelling one answers)."""
+
+    model_config = ConfigDict(json_schema_extra={"examples": [{**_EXAMPLE, "record": None}]})
+
+    record: StageRecordOut | None = Field(description="clare's StageRecord once the stage is ready.")
+
+
+class StageListed(StageFields):
+    """A stage of a list page as the registry reads it without its record: what StageSummaryOut
+    answers unless the record is asked for. Validating this, not StageSummaryOut, is what keeps the
+    deferred record column unread."""
+
+    summary: RecordSummaryOut | None = Field(
+        description="What the record says in brief, warnings included, once the stage is ready; its size "
+        "does not grow with the stage count."
+    )
+
+
+class StageSummaryOut(StageListed):
+    """A stage as GET .../stages lists it: everything but the record, which grows with the stage count
+    (hundreds of kilobytes for a late stage), and the record's summary instead."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    **_EXAMPLE,
+                    "status": "ready",
+                    "progress": {"phase": "ready", "step": 1, "total": 1, "loss": 0.12, "eta_s": 0.0},
+                    "artifact_key": "3f9a0c2e51d84b7a",
+                    "finished_at": "2026-12-12T06:20:41Z",
+                    "summary": {
+                        "tasks": ["push the block"],
+                        "adapters_added": 1,
+                        "warnings": [],
+                        "adapter_parameters": 16384,
+                        "discriminator_parameters": 8320,
+                        "layers": [
+                            {
+                                "name": "proj_cond",
+                                "expanded": True,
+                                "adapter": 1,
+                                "reason": "all z-scores > gamma=2.5",
+                                "earlier": 1,
+                                "lowest": [[1, 4.1]],
+                            }
+                        ],
+                    },
+                }
+            ]
+        }
+    )
+
+    record: StageRecordOut | None = Field(
+        default=None,
+        description="Only with ?include=record (and then null until the stage is ready): clare's "
+        "StageRecord, as GET .../stages/{n} answers it. Absent otherwise.",
+    )

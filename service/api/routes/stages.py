@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import logging
-from typing import Any
+from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Response, status
+from fastapi import APIRouter, Query, Response, status
 from fastapi.responses import JSONResponse
 from pydantic import TypeAdapter
 from sqlalchemy.exc import IntegrityError, OperationalError
@@ -21,10 +21,11 @@ from service.jobs.queue import JobQueue
 from service.registry import datasets, stages
 from service.registry.models import Policy, Stage
 from service.schemas.common import READ_ERRORS, error_responses
-from service.schemas.stages import StageCreate, StageOut
+from service.schemas.stages import StageCreate, StageListed, StageOut, StageSummaryOut
 
 router = APIRouter(prefix="/v1/policies/{policy}/stages", tags=["stages"])
-_STAGE_LIST = TypeAdapter(list[StageOut])
+_LISTED = TypeAdapter(list[StageListed])
+_LISTED_WITH_RECORDS = TypeAdapter(list[StageSummaryOut])
 log = logging.getLogger("clare.service.stages")
 
 
@@ -142,12 +143,39 @@ def _create_stage(
     return stage
 
 
-@router.get("", response_model=list[StageOut], summary="List stages", responses=READ_ERRORS)
-def list_stages(_: Viewer, row: PolicyDep, response: Response, pg: PageDep, session: SessionDep) -> Response:
-    rows = pg.finish(stages.listed(session, row.id, pg.window), response)
+LIST_DESCRIPTION = (
+    "Each stage with its record's summary (tasks, sizes, warnings, per layer the decision and the lowest "
+    "z-scores) instead of its record, whose arrays over every earlier discriminator make a late stage's "
+    "record hundreds of kilobytes. `?include=record` adds the full records; "
+    "`GET .../stages/{n}` reads one."
+)
+
+
+@router.get(
+    "",
+    response_model=list[StageSummaryOut],
+    summary="List stages",
+    description=LIST_DESCRIPTION,
+    responses=READ_ERRORS,
+)
+def list_stages(
+    _: Viewer,
+    row: PolicyDep,
+    response: Response,
+    pg: PageDep,
+    session: SessionDep,
+    include: Annotated[
+        Literal["record"] | None,
+        Query(description="record: each stage's full record as well (many times the size of a page)."),
+    ] = None,
+) -> Response:
+    records = include == "record"
+    rows = pg.finish(stages.listed(session, row.id, pg.window, records=records), response)
     # Validated and written to JSON in one pass of pydantic's core: FastAPI's own path first builds
-    # Python objects of every record's arrays, which dominates a page of late stages' records.
-    body = _STAGE_LIST.dump_json(_STAGE_LIST.validate_python(rows, from_attributes=True))
+    # Python objects of every record's arrays, which dominates a page of late stages' records. Without
+    # the records, StageListed never touches the deferred column.
+    adapter = _LISTED_WITH_RECORDS if records else _LISTED
+    body = adapter.dump_json(adapter.validate_python(rows, from_attributes=True))
     headers = {k: v for k, v in response.headers.items() if k.lower() != "content-length"}
     return Response(body, media_type="application/json", headers=headers)
 
