@@ -39,6 +39,7 @@ from clare_client.models import (
     PretrainingJob,
     SocketMetadata,
     Stage,
+    StageSummary,
     Timing,
     decode,
 )
@@ -209,17 +210,18 @@ class ClareClient:
     def _get(self, path: str, model: type[Model]) -> Model:
         return decode(model, self._request("GET", path).json())
 
-    def _list(self, path: str, model: type[Model]) -> list[Model]:
-        """Every item of a list route, page after page (``X-Next-Cursor``)."""
+    def _list(self, path: str, model: type[Model], query: Mapping[str, str] | None = None) -> list[Model]:
+        """Every item of a list route, page after page (``X-Next-Cursor``), each page asked with
+        ``query``."""
         items: list[Model] = []
-        params: dict[str, str] = {}
+        params: dict[str, str] = dict(query or {})
         while True:
             response = self._request("GET", path, params=params)
             items += [decode(model, item) for item in response.json()]
             cursor = response.headers.get(NEXT_CURSOR)
             if not cursor:
                 return items
-            params = {"cursor": cursor}
+            params = {**(query or {}), "cursor": cursor}
 
     def _post(self, path: str, model: type[Model], body: Mapping[str, Any] | None = None) -> Model:
         return decode(model, self._request("POST", path, json=body or {}).json())
@@ -410,8 +412,12 @@ class ClareClient:
         body = {"dataset_id": dataset_id, "hyperparameters": dict(hyperparameters or {})}
         return self._post(f"/v1/policies/{policy}/stages", Stage, body)
 
-    def list_stages(self, policy: str) -> list[Stage]:
-        return self._list(f"/v1/policies/{policy}/stages", Stage)
+    def list_stages(self, policy: str, *, records: bool = False) -> list[StageSummary]:
+        """Every stage with its record's summary; with ``records`` their full records too, which grow
+        with the stage count (a late policy's list is then many times larger and slower; ``get_stage``
+        reads one stage's)."""
+        query = {"include": "record"} if records else None
+        return self._list(f"/v1/policies/{policy}/stages", StageSummary, query)
 
     def get_stage(self, policy: str, n: int) -> Stage:
         return self._get(f"/v1/policies/{policy}/stages/{n}", Stage)

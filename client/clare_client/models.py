@@ -135,6 +135,55 @@ class Stage:
 
 
 @dataclass(frozen=True)
+class LayerSummary:
+    """One expandable layer's part of a stage summary: its decision and its lowest z-scores as
+    ``(j, z)``, z against the discriminator stage j added, lowest first; ``earlier`` discriminators
+    existed before the stage."""
+
+    name: str
+    expanded: bool
+    adapter: int
+    reason: str
+    earlier: int
+    lowest: list[tuple[int, float]]
+
+
+@dataclass(frozen=True)
+class RecordSummary:
+    """What a stage list shows of a ready stage's record; its size does not grow with the stage count."""
+
+    tasks: list[str]
+    adapters_added: int | None
+    warnings: list[StageWarning]
+    adapter_parameters: int
+    discriminator_parameters: int
+    layers: list[LayerSummary]
+
+
+@dataclass(frozen=True)
+class StageSummary:
+    """A stage as ``list_stages`` reads it: everything ``Stage`` holds but the record, and the record's
+    ``summary`` (None until the stage is ready). ``record`` is read only when asked for
+    (``list_stages(policy, records=True)``); ``get_stage`` always reads it."""
+
+    id: int
+    index: int
+    status: str
+    progress: Progress
+    dataset_id: int
+    hyperparameters: dict[str, Any]
+    config: dict[str, Any]
+    summary: RecordSummary | None
+    error: str | None
+    timings: dict[str, Any]
+    artifact_key: str | None
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+    record: StageRecord | None = None
+
+
+@dataclass(frozen=True)
 class Adapter:
     id: int
     layer: str
@@ -296,6 +345,8 @@ def _value(kind: Any, value: Any) -> Any:
         return _value(kind, value)
     if origin is list:
         return [_value(args[0], item) for item in value]
+    if origin is tuple:
+        return tuple(_value(arg, item) for arg, item in zip(args, value, strict=True))
     if origin is dict:
         return {key: _value(args[1], item) for key, item in value.items()}
     if dataclasses.is_dataclass(kind):

@@ -1,6 +1,7 @@
 """The client's HTTP wrappers against canned answers: every answer is read into its dataclass (nested
-records, times, maps), fields a newer server adds are ignored, lists follow the next-page cursor,
-waiting ends on the stage's final status, and failures become ClientErrors with a code."""
+records, times, maps), fields a newer server adds are ignored, lists follow the next-page cursor
+(the stage list with or without its records), waiting ends on the stage's final status, and failures
+become ClientErrors with a code."""
 
 from __future__ import annotations
 
@@ -13,7 +14,15 @@ import numpy as np
 import pytest
 
 from clare_client import ClareClient, ClientError, StageFailedError, msgpack_numpy
-from clare_client.models import LayerRouting, Progress, Stage, StageRecord, Timing
+from clare_client.models import (
+    LayerRouting,
+    Progress,
+    RecordSummary,
+    Stage,
+    StageRecord,
+    StageSummary,
+    Timing,
+)
 from clare_client.protocol import MSGPACK, NEXT_CURSOR
 
 LAYER = {
@@ -121,6 +130,51 @@ def test_lists_follow_the_next_page_cursor() -> None:
 
     assert [p.name for p in _client(pages).list_policies()] == ["arm", "arm-2"]
     assert asked == [None, "page2"]
+
+
+SUMMARY = {
+    "tasks": ["push"],
+    "adapters_added": 1,
+    "warnings": [
+        {"kind": "error_spread", "message": "spread", "layer": "proj_cond", "dimension": None, "value": None}
+    ],
+    "adapter_parameters": 100,
+    "discriminator_parameters": 50,
+    "layers": [
+        {
+            "name": "proj_cond",
+            "expanded": True,
+            "adapter": 1,
+            "reason": "r",
+            "earlier": 2,
+            "lowest": [[2, 0.5]],
+        }
+    ],
+}
+
+
+def test_stage_lists_read_summaries_and_records_only_when_asked() -> None:
+    asked: list[dict[str, str]] = []
+    listed = {key: value for key, value in STAGE.items() if key != "record"}
+
+    def pages(request: httpx.Request) -> httpx.Response:
+        asked.append(dict(request.url.params))
+        wanted = request.url.params.get("include") == "record"
+        row = {**listed, "summary": SUMMARY, **({"record": STAGE["record"]} if wanted else {})}
+        if "cursor" not in request.url.params:
+            return httpx.Response(200, json=[row], headers={NEXT_CURSOR: "page2"})
+        return httpx.Response(200, json=[{**row, "id": 8, "index": 2, "summary": None}])
+
+    first, second = _client(pages).list_stages("arm")
+    assert isinstance(first, StageSummary) and first.record is None and second.summary is None
+    assert isinstance(first.summary, RecordSummary) and first.summary.layers[0].lowest == [(2, 0.5)]
+    assert first.summary.warnings[0].kind == "error_spread" and first.summary.warnings[0].value is None
+    assert asked == [{}, {"cursor": "page2"}]
+
+    asked.clear()
+    with_records = _client(pages).list_stages("arm", records=True)
+    assert all(isinstance(stage.record, StageRecord) for stage in with_records)
+    assert asked == [{"include": "record"}, {"include": "record", "cursor": "page2"}]
 
 
 def _act_answer(request: httpx.Request) -> httpx.Response:
