@@ -4,4 +4,4 @@ This package never imports ``service`` or ``worker``: it is usable on its own, i
 training script, without a database or a web server.
 """
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
