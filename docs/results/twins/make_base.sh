@@ -4,8 +4,8 @@
 # 21 tasks), 20 scripted demonstrations each, with the recipe of the CW10 base (base_small_state): 20,000
 # steps at batch 64, lr 3e-4. Run from the repository root after `make venv`; OUT defaults to
 # .clare/base-twins. Rerunning the same command resumes an interrupted pre-training from its last
-# checkpoint. Its result is committed in base/ (model.safetensors, config.json, SHA256SUMS) beside
-# loss_curve.json, so the benchmark need not pay for it again.
+# checkpoint. Its last step (publish_base.sh) commits the result in base/ (model.safetensors,
+# config.json, SHA256SUMS) beside base_loss_curve.json, so the benchmark need not pay for it again.
 # An unfinished pre-training continues on another machine from base.state/ (the newest checkpoint,
 # committed by save_base.sh before a sitting ends): it is restored into OUT when OUT has none.
 set -euo pipefail
@@ -26,3 +26,4 @@ done
 OMP_NUM_THREADS=1 .venv/bin/clare pretrain $(for task in $TASKS; do echo --data "$DEMOS/$task"; done) \
   --out "$OUT" --config small --obs state --steps 20000 --batch-size 64 --lr 3e-4 --seed 0 \
   --checkpoint-every 1000 --threads 1
+bash docs/results/twins/publish_base.sh "$OUT"
