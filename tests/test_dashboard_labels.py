@@ -11,7 +11,7 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from clare.continual.routing import NOVELTY_THRESHOLD
+from clare.continual.novelty import NOVELTY_THRESHOLD
 from clare_client.models import Timing
 from service.registry.models import Policy, Stage
 from service.registry.session import session_scope

@@ -29,7 +29,7 @@ import torch
 
 from clare.continual import ClareConfig, ClarePolicy
 from clare.continual.checkpoint import STAGE_MANIFEST, load_stages
-from clare.continual.routing import NOVELTY_THRESHOLD  # the documented operating point: z = novelty_z
+from clare.continual.novelty import NOVELTY_THRESHOLD  # the documented operating point: z = novelty_z
 from clare.data.frames import ActionChunkFrames
 from clare.policy import FlowMatchingPolicy
 from clare.sim.demos import generate_demos

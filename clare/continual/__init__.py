@@ -9,18 +9,20 @@ import importlib
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from clare.continual.checkpoint import CheckpointError, load_version, save_base, save_stage
+    from clare.continual.checkpoint import load_version, save_base, save_stage
     from clare.continual.config import ClareConfig
+    from clare.continual.errors import CheckpointError
     from clare.continual.expansion import LayerDecisionPlan, LayerEvidence, plan_expansion
     from clare.continual.layer import ClareLayer
+    from clare.continual.novelty import NOVELTY_Z
     from clare.continual.policy import ClarePolicy
     from clare.continual.record import LayerRecord, StageRecord
     from clare.continual.report import RoutingReport
-    from clare.continual.routing import NO_ADAPTER, NOVELTY_Z, LayerDecision
+    from clare.continual.routing import NO_ADAPTER, LayerDecision
     from clare.continual.trainer import collect_features, run_stage
 
 _EXPORTS = {
-    "CheckpointError": "checkpoint",
+    "CheckpointError": "errors",
     "ClareConfig": "config",
     "ClareLayer": "layer",
     "ClarePolicy": "policy",
@@ -28,7 +30,7 @@ _EXPORTS = {
     "LayerDecisionPlan": "expansion",
     "LayerEvidence": "expansion",
     "LayerRecord": "record",
-    "NOVELTY_Z": "routing",
+    "NOVELTY_Z": "novelty",
     "NO_ADAPTER": "routing",
     "RoutingReport": "report",
     "StageRecord": "record",

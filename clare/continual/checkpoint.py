@@ -19,7 +19,9 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from clare.continual.config import ClareConfig
+from clare.continual.errors import CheckpointError
 from clare.continual.expansion import LayerDecisionPlan
+from clare.continual.export import EXPORT_NAME, check_export
 from clare.continual.policy import ClarePolicy
 from clare.staging import staged_directory
 
@@ -30,10 +32,6 @@ FORMAT_VERSION = 1
 CLARE_NAME = "clare.json"
 STAGE_WEIGHTS = "stage.safetensors"
 STAGE_MANIFEST = "manifest.json"
-
-
-class CheckpointError(ValueError):
-    """A checkpoint directory that is missing, incomplete or does not fit the model."""
 
 
 def _write_directory(target: Path, write: Callable[[Path], None]) -> Path:
@@ -214,31 +212,8 @@ def import_base(
 
 # ------------------------------------------------------------------------------- export archives
 #
-# A whole version in one directory (packed by the caller as one archive): ``base/``, ``stages/1..n/``,
-# anything else the caller put there (the service adds the stages' datasets), and ``export.json`` with
-# the version, the caller's metadata and the sha256 of every file, so a reader detects a damaged
-# archive before it loads a tensor.
-
-EXPORT_NAME = "export.json"
-EXPORT_FORMAT = "clare-export/1"
-
-
-def write_export(
-    base_dir: str | Path, stage_dirs: Sequence[str | Path], directory: str | Path, metadata: dict[str, Any]
-) -> Path:
-    """Copy version n (``base_dir`` plus ``stage_dirs``) into ``directory`` (which may already hold
-    other files of the export) and write its ``export.json`` listing every file with its sha256."""
-    directory = Path(directory)
-    shutil.copytree(base_dir, directory / "base")
-    for index, stage_dir in enumerate(stage_dirs, start=1):
-        shutil.copytree(stage_dir, directory / "stages" / str(index))
-    files = {}
-    for path in sorted(directory.rglob("*")):
-        if path.is_file() and path.name != EXPORT_NAME:
-            files[path.relative_to(directory).as_posix()] = _file_sha256(path)
-    manifest = {"format": EXPORT_FORMAT, "version": len(stage_dirs), "metadata": metadata, "files": files}
-    (directory / EXPORT_NAME).write_text(json.dumps(manifest, indent=2, sort_keys=True))
-    return directory
+# The directory format (``export.json`` and the files it lists with their sha256) is
+# clare.continual.export's, torch-free; reading one back means loading its version, here.
 
 
 def read_export(source: str | Path) -> tuple[ClarePolicy, dict[str, Any]]:
@@ -261,34 +236,7 @@ def read_export(source: str | Path) -> tuple[ClarePolicy, dict[str, Any]]:
 
 
 def _read_export_directory(directory: Path) -> tuple[ClarePolicy, dict[str, Any]]:
-    path = directory / EXPORT_NAME
-    if not path.is_file():
-        raise CheckpointError(f"not a CLARE export: {EXPORT_NAME} is missing")
-    try:
-        manifest = json.loads(path.read_text())
-    except (ValueError, UnicodeDecodeError) as error:
-        raise CheckpointError(f"{EXPORT_NAME} is not valid JSON: {error}") from None
-    if not isinstance(manifest, dict) or manifest.get("format") != EXPORT_FORMAT:
-        raise CheckpointError(f"{EXPORT_NAME} is not a {EXPORT_FORMAT} manifest")
-    version = manifest.get("version")
-    files = manifest.get("files")
-    if not isinstance(version, int) or version < 0 or not isinstance(files, dict):
-        raise CheckpointError(f"{EXPORT_NAME} has no valid 'version' and 'files'")
-    for name, digest in files.items():
-        path = directory / name
-        if ".." in Path(name).parts or not path.is_file():
-            raise CheckpointError(f"the export lacks {name}")
-        if _file_sha256(path) != digest:
-            raise CheckpointError(f"{name} differs from what the export recorded")
+    manifest = check_export(directory)
+    version = manifest["version"]
     model = load_version(directory / "base", [directory / "stages" / str(i) for i in range(1, version + 1)])
     return model, manifest
-
-
-def _file_sha256(path: Path) -> str:
-    import hashlib
-
-    digest = hashlib.sha256()
-    with path.open("rb") as file:
-        while block := file.read(1 << 20):
-            digest.update(block)
-    return digest.hexdigest()

@@ -10,6 +10,8 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
+from clare.continual.novelty import INSTRUCTION_DISTANCE, NOVELTY_Z
+
 _FEATURES = (r"proj_images\.[^.]+", "proj_text", "proj_state")
 _PROJECTIONS = (*_FEATURES, "proj_cond")
 _ADALN = (r"decoder\.blocks\.\d+\.adaln",)
@@ -92,11 +94,11 @@ class ClareConfig:
     # The combined z-score at which an act's novelty is 0.5, the documented threshold. How far a new
     # task's frames lie from every learned stage, in z, depends on the layers and the discriminators'
     # size, so each configuration is calibrated on CW10 frames (docs/results/novelty/).
-    novelty_z: float = 20.0
+    novelty_z: float = NOVELTY_Z
     # How far an instruction must lie from the instruction of the stage the frames chose (in the text
     # projection's input space) to count as another instruction, not a rewording: novelty is 0.5
     # there. None leaves the instruction out of the score (clare.continual.routing).
-    instruction_distance: float | None = None
+    instruction_distance: float | None = INSTRUCTION_DISTANCE
     adapter_steps: int = 300
     adapter_lr: float = 1e-3
     adapter_batch: int = 32

@@ -7,15 +7,8 @@ from typing import Any
 
 import torch
 
-from clare.continual.routing import (
-    INSTRUCTION_DISTANCE,
-    NO_ADAPTER,
-    NOVELTY_THRESHOLD,
-    NOVELTY_Z,
-    LayerDecision,
-    combined_z,
-    novelty,
-)
+from clare.continual.novelty import INSTRUCTION_DISTANCE, NOVELTY_THRESHOLD, NOVELTY_Z
+from clare.continual.routing import NO_ADAPTER, LayerDecision, combined_z, novelty
 
 
 @dataclass

@@ -24,7 +24,7 @@ input?", from two kinds of evidence:
 The combined z is the larger of the two, and the score ``tanh(atanh(0.5) * z / novelty_z)`` for z > 0
 and 0 otherwise: bounded in [0, 1], monotone in z, and 0.5 exactly where the input lies ``novelty_z``
 effective standard deviations above the best stage's typical error, or ``instruction_distance`` from
-the frames' stage's instruction: the threshold ``docs/continual.md`` documents (``NOVELTY_THRESHOLD``).
+the frames' stage's instruction: the threshold ``docs/continual.md`` documents (``clare.continual.novelty``).
 ``novelty_z`` and ``instruction_distance`` are part of the model's configuration, because how far a new
 task's frames and words lie depends on the layers, the discriminators' size and the text encoder; each
 configuration's values are chosen and measured on CW10 frames (docs/results/novelty/).
@@ -39,14 +39,10 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
+from clare.continual.novelty import INSTRUCTION_DISTANCE, NOVELTY_Z
 from clare.continual.stack import StackedDiscriminators
 
 NO_ADAPTER = -1
-NOVELTY_Z = 20.0  # the z-score at which novelty is 0.5 where a configuration does not set its own
-NOVELTY_THRESHOLD = 0.5  # the score at which an input is flagged novel: z = novelty_z
-# How far (in the instruction layer's input space) an instruction lies from the frames' stage's where a
-# configuration does not set its own; None leaves the instruction out (the score of the frames alone).
-INSTRUCTION_DISTANCE: float | None = None
 
 
 @dataclass

@@ -10,7 +10,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 from starlette.responses import RedirectResponse, Response
 
-from clare.continual.routing import NOVELTY_THRESHOLD
+from clare.continual.novelty import NOVELTY_THRESHOLD
 from clare_client.protocol import PENDING, Role
 from service.api.deps import Services
 from service.core.security import allows

@@ -17,8 +17,10 @@ from typing import Any
 
 from sqlalchemy.orm import Session
 
-from clare.continual import ClareConfig, StageRecord
-from clare.continual.checkpoint import EXPORT_NAME, CheckpointError, read_export, write_export
+from clare.continual.config import ClareConfig
+from clare.continual.errors import CheckpointError
+from clare.continual.export import EXPORT_NAME, write_export
+from clare.continual.record import StageRecord
 from clare.data.archive import archive_kind
 from clare_client.protocol import StageStatus
 from service.registry import datasets, policies, stages
@@ -103,6 +105,8 @@ def import_export(
     """Record the export at ``root`` as a new policy ``name`` at the export's version, with its stages,
     datasets and modules (added to the session, flushed, not committed). The model is loaded completely
     and every file checked against its recorded hash before anything is stored."""
+    from clare.continual.checkpoint import read_export  # loads the model (torch): only an import asks
+
     try:
         model, manifest = read_export(root)
     except (CheckpointError, ValueError, KeyError, OSError, RuntimeError) as error:

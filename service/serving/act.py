@@ -11,7 +11,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-from clare.continual.routing import NOVELTY_THRESHOLD
+from clare.continual.novelty import NOVELTY_THRESHOLD
 from clare_client.models import SocketMetadata, Timing
 from service.serving.batching import Prediction
 from service.serving.observations import MSGPACK, Observation, decode
