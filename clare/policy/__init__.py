@@ -1,7 +1,34 @@
-"""The base VLA: frozen encoders, linear projections, a DiT decoder with AdaLN, flow matching."""
+"""The base VLA: frozen encoders, linear projections, a DiT decoder with AdaLN, flow matching.
 
-from clare.policy.configuration import PRESETS, PolicyConfig
-from clare.policy.modeling import FlowMatchingPolicy, ObservationEncoding
-from clare.policy.normalize import NormalizationStats
+The names below load on first use (PEP 562), as ``clare.continual``'s do: a module that needs only
+the configuration (``clare.policy.configuration``, as the service's request checks do) does not import
+torch with it."""
+
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from clare.policy.configuration import PRESETS, PolicyConfig
+    from clare.policy.modeling import FlowMatchingPolicy, ObservationEncoding
+    from clare.policy.normalize import NormalizationStats
+
+_EXPORTS = {
+    "FlowMatchingPolicy": "modeling",
+    "NormalizationStats": "normalize",
+    "ObservationEncoding": "modeling",
+    "PRESETS": "configuration",
+    "PolicyConfig": "configuration",
+}
 
 __all__ = ["PRESETS", "FlowMatchingPolicy", "NormalizationStats", "ObservationEncoding", "PolicyConfig"]
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
+    globals()[name] = value
+    return value

@@ -11,6 +11,8 @@ from clare.data.schema import FeatureSchema
 ARCHITECTURES = ("dit_dec", "dit_encdec")
 VISION_ENCODERS = ("cnn", "pretrained")
 TEXT_ENCODERS = ("auto", "minilm", "hashed", "none")
+# The file of a saved policy (``FlowMatchingPolicy.save_pretrained``) holding this configuration.
+CONFIG_NAME = "config.json"
 
 
 @dataclass

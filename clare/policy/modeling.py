@@ -24,14 +24,13 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from clare.data.schema import ACTION, STATE, TASK
-from clare.policy.configuration import PolicyConfig
+from clare.policy.configuration import CONFIG_NAME, PolicyConfig
 from clare.policy.normalize import NormalizationStats, Normalizer
 from clare.policy.text import build_text_encoder, resolve_text_encoder
 from clare.policy.vision import build_vision_encoder
 from clare.staging import make_readable
 
 WEIGHTS_NAME = "model.safetensors"
-CONFIG_NAME = "config.json"
 FORMAT_VERSION = 1
 
 Batch = Mapping[str, Any]

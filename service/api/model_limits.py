@@ -13,7 +13,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from clare.policy.modeling import CONFIG_NAME
+from clare.policy.configuration import CONFIG_NAME
 from service.core.errors import ApiError
 
 # Generous bounds: the paper preset is dim 512, 6 layers, 16 heads, 4 CNN stages of <= 256 channels.

@@ -15,7 +15,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 from starlette.routing import Match
 
-from clare.data import DatasetError
+from clare.data.errors import DatasetError
 from service.core.outage import registry_outage
 
 log = logging.getLogger("clare.service")

@@ -9,14 +9,17 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from clare.continual import ClareConfig
-from clare.data import EpisodeDataset, FeatureSchema, load_dataset
+from clare.continual.config import ClareConfig
 from clare.data.archive import ArchiveLimits
-from clare.policy import PolicyConfig
+from clare.data.episodes import EpisodeDataset
+from clare.data.schema import FeatureSchema
+from clare.policy.configuration import PolicyConfig
 from clare.policy.datasets import concatenate, select_observations
-from clare.policy.training import TrainConfig
+
+if TYPE_CHECKING:
+    from clare.policy.training import TrainConfig
 
 PRESETS = ("tiny", "small", "paper")
 OBS_MODES = ("state", "rgb")
@@ -76,6 +79,8 @@ class PretrainingPlan:
 
     def train_config(self) -> TrainConfig:
         """How the job trains the base: ``clare pretrain``'s loop with these settings."""
+        from clare.policy.training import TrainConfig  # torch: only the worker that trains asks
+
         return TrainConfig(
             steps=self.steps,
             batch_size=self.batch_size,
@@ -97,6 +102,8 @@ def read_datasets(
 ) -> list[EpisodeDataset]:
     """Each file read as the plan says: its state keys, and no camera decoded for ``obs`` state;
     ``limits`` bound what each may unpack and decode to (checked from what it declares)."""
+    from clare.data.loading import load_dataset  # the readers' format libraries, once a file is read
+
     cameras = () if plan.obs == "state" else None
     keys = list(plan.state_keys) or None
     return [

@@ -7,18 +7,16 @@ import re
 import shutil
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from fastapi import APIRouter, File, Form, Response, UploadFile, status
 from fastapi.responses import JSONResponse
 from sqlalchemy.orm import Session
 
-from clare.continual import ClareConfig, ClarePolicy, save_base
-from clare.continual.checkpoint import import_base, new_base
-from clare.data import FeatureSchema
+from clare.continual.config import ClareConfig
 from clare.data.archive import archive_kind, safe_extract
-from clare.policy import PolicyConfig
-from clare.policy.modeling import CONFIG_NAME
+from clare.data.schema import FeatureSchema
+from clare.policy.configuration import CONFIG_NAME, PolicyConfig
 from service.api.deps import (
     Admin,
     Operator,
@@ -44,6 +42,9 @@ from service.schemas.common import READ_ERRORS, error_responses
 from service.schemas.policies import NAME_PATTERN, OpenpiMappingIn, OpenpiMappingOut, PolicyCreate, PolicyOut
 from service.serving import openpi
 from service.store.manifest import put_directory
+
+if TYPE_CHECKING:
+    from clare.continual.policy import ClarePolicy
 
 router = APIRouter(prefix="/v1/policies", tags=["policies"])
 
@@ -74,6 +75,8 @@ def _new_base(body: PolicyCreate) -> ClarePolicy:
     except _CONFIG_ERRORS as error:  # the model's own checks name the bad setting
         raise ApiError(422, "invalid_policy_config", str(error)[:500]) from error
     check_served_config(config.to_dict())
+    from clare.continual.checkpoint import new_base  # the model's code (torch), once a base is built
+
     try:
         return new_base(config, clare_config, seed=body.seed)
     except _CONFIG_ERRORS as error:
@@ -83,6 +86,8 @@ def _new_base(body: PolicyCreate) -> ClarePolicy:
 def _import_base(
     root: Path, directory: Path, clare_preset: str, clare_overrides: dict[str, Any]
 ) -> ClarePolicy:
+    from clare.continual.checkpoint import import_base  # the model's code (torch), once a base is loaded
+
     try:
         return import_base(root, directory, lambda: _clare_config(clare_preset, clare_overrides))
     except ApiError:
@@ -178,6 +183,8 @@ def _check_new_name(session: Session, name: str) -> None:
     ),
 )
 def create_policy(body: PolicyCreate, session: SessionDep, svc: ServicesDep, principal: Admin) -> Policy:
+    from clare.continual.checkpoint import save_base  # the model's code (torch), once a base is built
+
     _check_new_name(session, body.name)
     model = _new_base(body)
     scratch = Path(tempfile.mkdtemp(prefix="policy-", dir=svc.settings.scratch_dir))
