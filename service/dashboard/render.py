@@ -3,15 +3,18 @@ Content-Security-Policy admits only the page's own inline style and script and n
 
 from __future__ import annotations
 
+import functools
 import secrets
 from datetime import datetime
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from jinja2 import Environment, FileSystemLoader, StrictUndefined, select_autoescape
 from starlette.responses import HTMLResponse
 
 from service.dashboard import charts
+
+if TYPE_CHECKING:
+    from jinja2 import Environment
 
 TEMPLATES = Path(__file__).parent / "templates"
 
@@ -46,22 +49,28 @@ def number(value: float | None, digits: int = 3) -> str:
     return "–" if value is None else f"{value:.{digits}g}"
 
 
-_env = Environment(
-    loader=FileSystemLoader(TEMPLATES),
-    autoescape=select_autoescape(["html"]),
-    undefined=StrictUndefined,
-    trim_blocks=True,
-    lstrip_blocks=True,
-)
-_env.filters.update(
-    duration=duration, when=when, clock=clock, percent=percent, number=number, count=charts.count
-)
-_env.globals.update(charts=charts)
+@functools.cache
+def _environment() -> Environment:
+    """Built on the first page, not at import: the API's cold start does not wait for Jinja2."""
+    from jinja2 import Environment, FileSystemLoader, StrictUndefined, select_autoescape
+
+    env = Environment(
+        loader=FileSystemLoader(TEMPLATES),
+        autoescape=select_autoescape(["html"]),
+        undefined=StrictUndefined,
+        trim_blocks=True,
+        lstrip_blocks=True,
+    )
+    env.filters.update(
+        duration=duration, when=when, clock=clock, percent=percent, number=number, count=charts.count
+    )
+    env.globals.update(charts=charts)
+    return env
 
 
 def page(template: str, status: int = 200, **context: Any) -> HTMLResponse:
     nonce = secrets.token_urlsafe(16)
-    html = _env.get_template(template).render(nonce=nonce, **context)
+    html = _environment().get_template(template).render(nonce=nonce, **context)
     return HTMLResponse(
         html,
         status_code=status,
