@@ -535,7 +535,8 @@ def test_a_routed_model_saves_and_loads_every_version(tmp_path: Path) -> None:
 
 
 def test_novelty_is_half_at_the_documented_z_and_ignores_constant_layers() -> None:
-    from clare.continual.routing import NOVELTY_Z, LayerDecision, novelty
+    from clare.continual.novelty import NOVELTY_Z
+    from clare.continual.routing import LayerDecision, novelty
 
     def decision(z: list[float], constant: bool = False) -> LayerDecision:
         stack = StackedDiscriminators.adopt([Discriminator(2, (2,))])
@@ -583,7 +584,8 @@ def test_an_instruction_far_from_the_frames_stages_own_registers_as_novel() -> N
     distances from stage 2's: the text layer's discriminator of stage 2 says how far; a rewording
     stays below the threshold, another task's instruction reaches it, and the layer's std of about 0
     (one instruction a stage) never enters the score."""
-    from clare.continual.routing import NOVELTY_Z, LayerDecision, novelty
+    from clare.continual.novelty import NOVELTY_Z
+    from clare.continual.routing import LayerDecision, novelty
 
     def layer(errors: list[list[float]], constant: bool) -> LayerDecision:
         stack = StackedDiscriminators.adopt([Discriminator(2, (2,)), Discriminator(2, (2,))])

@@ -62,8 +62,8 @@ def pretrain(
     from clare.data import DatasetError
     from clare.data.frames import ActionChunkFrames
     from clare.policy import FlowMatchingPolicy, NormalizationStats, PolicyConfig
+    from clare.policy.configuration import CONFIG_NAME
     from clare.policy.datasets import concatenate, select_observations
-    from clare.policy.modeling import CONFIG_NAME
     from clare.policy.training import TrainConfig, Trainer, last_checkpoint
 
     if obs not in ("state", "rgb"):
@@ -126,7 +126,7 @@ def _load_all(paths: list[Path], state_keys: list[str], obs: str) -> list[Episod
 def _chunk_size(checkpoint: Path) -> int:
     import json
 
-    from clare.policy.modeling import CONFIG_NAME
+    from clare.policy.configuration import CONFIG_NAME
 
     return int(json.loads((checkpoint / CONFIG_NAME).read_text())["config"]["chunk_size"])
 
