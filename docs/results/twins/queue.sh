@@ -6,7 +6,7 @@
 # Each entry is BENCH/SEED:METHOD, run as docs/results/BENCH/run.sh SEED METHOD: a finished run is
 # skipped and an interrupted one continues after its last finished stage, so rerunning this script
 # picks up where it stopped (never run it twice at once). Usage, from the repository root after
-# `make venv` and the twins base (make_base.sh, committed in base/):
+# `make venv` and the twins base (make_base.sh, committed in base/; sitting.sh runs both in order):
 #   bash docs/results/twins/queue.sh
 set -uo pipefail
 lane() {

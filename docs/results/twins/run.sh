@@ -16,6 +16,9 @@ NAME=$METHOD
 if [ "$METHOD" = er_1 ]; then METHOD=er_bounded; NAME=er_bounded_1; EXTRA+=(--replay-episodes 1); fi
 OUT=docs/results/twins/${NAME}_seed${SEED}.json
 if [ -f "$OUT" ]; then echo "$OUT exists: this run is complete"; exit 0; fi
+# One process per run: a second start of the same run (another lane, a second queue) leaves it alone.
+exec 9> "${OUT%.json}.lock"
+flock -n 9 || { echo "$OUT: this run is going on in another process"; exit 0; }
 [ "$METHOD" = clare ] && EXTRA+=(--keep-state)
 OMP_NUM_THREADS=1 .venv/bin/clare bench run --method "$METHOD" --sequence twins --obs state --goal hidden \
   --config small --steps "$STEPS" --rollouts 50 --seed "$SEED" --episodes 20 --base docs/results/twins/base \
