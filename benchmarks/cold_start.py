@@ -6,8 +6,8 @@ Each figure is a fresh process, repeated; the median is reported beside the fast
 machine's load average before and after (the figures scale with it on a shared machine). Targets
 (issue 25): /healthz within 5 s of ``clare serve``; the first import under 3 s. The imports measured:
 ``clare_cli`` (what the ``clare`` command imports before it runs a command), ``clare_client`` (a
-robot's SDK) and ``service.app`` (the whole API, torch included, which ``clare serve`` imports behind
-/healthz since service.starting; before, /healthz came only once it was built, as /readyz does now).
+robot's SDK) and ``service.app`` (the whole API, which ``clare serve`` imports behind /healthz since
+service.starting, and which loads torch only when it first loads a model: tests/test_import_weight.py).
 ``clare serve`` runs as a new user starts it: the embedded defaults, in an empty temporary data
 directory, with its embedded worker (/readyz waits for a worker consuming every queue).
 
@@ -141,10 +141,10 @@ def main() -> int:
     if args.json is not None:
         args.json.write_text(json.dumps(result, indent=2) + "\n")
     met = result["serve_healthz"]["median_s"] <= HEALTHZ_TARGET_S
-    met = met and result["imports"]["clare_cli"]["median_s"] <= IMPORT_TARGET_S
+    met = met and all(result["imports"][name]["median_s"] <= IMPORT_TARGET_S for name in IMPORTS)
     print(
-        f"/healthz within {HEALTHZ_TARGET_S:.0f} s and the CLI's import under {IMPORT_TARGET_S:.0f} s: "
-        f"{'met' if met else 'missed'}"
+        f"/healthz within {HEALTHZ_TARGET_S:.0f} s and every import ({', '.join(IMPORTS)}) under "
+        f"{IMPORT_TARGET_S:.0f} s: {'met' if met else 'missed'}"
     )
     return 0
 
