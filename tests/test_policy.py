@@ -15,6 +15,7 @@ from clare.continual.config import PLACEMENTS
 from clare.continual.policy import target_layers
 from clare.data import Episode, EpisodeDataset, FeatureSchema
 from clare.data.frames import ActionChunkFrames
+from clare.data.schema import STATE, TASK
 from clare.policy import FlowMatchingPolicy, NormalizationStats, PolicyConfig
 from clare.policy.training import TrainConfig, Trainer
 
@@ -377,12 +378,49 @@ def test_the_shipped_base_scales_no_state_dimension_up_more_than_its_own_spread(
     """Issue 25: the shipped asset stored std 0 for the second-object slots (dims 11-17 and 29-35), and
     the std floor of 1e-3 multiplied a later task's nail position by 1000. Loaded now, a step of 1.0
     moves a dimension that never varied in pre-training by exactly 1.0, and any other by 1/std, at most
-    11.9 (the hand's x, whose pre-training std is 8.4 cm)."""
+    10: the asset was re-saved with ``floor_state_std`` (the hand's x had a pre-training std of 8.4 cm,
+    11.9 per unit)."""
     policy = FlowMatchingPolicy.from_pretrained(REPO_ROOT / "assets" / "base-tiny-state")
     dim = policy.config.schema.state_dim
     origin = torch.zeros(1, dim)
     steps = policy.normalizer.state(origin + torch.eye(dim)) - policy.normalizer.state(origin)
     moved = steps.diagonal()
-    assert float(moved.max()) <= 12.0
+    assert float(moved.max()) <= 10.0 * (1 + 1e-5)  # float32 rounding of (x - mean) / std
     constant = [*range(11, 18), *range(29, 36)]
     assert torch.allclose(moved[constant], torch.ones(len(constant)))
+
+
+def test_new_statistics_floor_a_narrow_state_dimension_and_leave_actions_alone() -> None:
+    dataset = make_dataset()
+    rng = np.random.default_rng(0)
+    for episode in dataset.episodes:
+        episode.state[:, 1] = 0.3 + 0.01 * rng.standard_normal(len(episode.state))  # a 1 cm spread
+        episode.action[:, 0] = 0.01 * rng.standard_normal(len(episode.action))
+    stats = NormalizationStats.from_dataset(dataset)
+    assert stats.state_std[1] == pytest.approx(0.1)
+    assert stats.action_std[0] < 0.02  # the flow's target keeps its own spread
+
+
+def test_flooring_a_base_state_std_keeps_its_actions() -> None:
+    """``floor_state_std`` moves the narrow dimensions' scale into ``proj_state``'s columns: the same
+    actions for the same raw states, and no normalised step above 10 per unit."""
+    dataset = make_dataset()
+    policy = make_policy(dataset).eval()
+    generator = torch.Generator().manual_seed(0)
+    with torch.no_grad():  # away from the initialisation, whose zeroed output ignores the state
+        for parameter in policy.parameters():
+            parameter.add_(0.05 * torch.randn(parameter.shape, generator=generator))
+    narrow = np.array(policy.normalizer.stats.state_std)
+    narrow[:2] = [0.02, 0.05]
+    policy.normalizer.stats.state_std = narrow
+    policy.normalizer.state_std.copy_(torch.as_tensor(narrow))
+    dim = dataset.schema.state_dim
+    batch = {STATE: np.random.default_rng(1).standard_normal((4, dim)).astype(np.float32), TASK: ["t"] * 4}
+    with torch.inference_mode():
+        before = policy.predict_action_chunk(batch, seed=3)
+        assert policy.floor_state_std() == 2
+        after = policy.predict_action_chunk(batch, seed=3)
+    assert torch.allclose(before, after, atol=1e-5)
+    steps = policy.normalizer.state(torch.eye(dim)) - policy.normalizer.state(torch.zeros(1, dim))
+    assert float(steps.diagonal().max()) <= 10.0 * (1 + 1e-5)
+    assert policy.manifest()["normalization"]["state_std"][:2] == pytest.approx([0.1, 0.1])

@@ -25,7 +25,7 @@ from torch import nn
 
 from clare.data.schema import ACTION, STATE, TASK
 from clare.policy.configuration import CONFIG_NAME, PolicyConfig
-from clare.policy.normalize import NormalizationStats, Normalizer
+from clare.policy.normalize import NormalizationStats, Normalizer, floored_state_std
 from clare.policy.text import build_text_encoder, resolve_text_encoder
 from clare.policy.vision import build_vision_encoder
 from clare.staging import make_readable
@@ -378,6 +378,24 @@ class FlowMatchingPolicy(nn.Module):
         if self.config.vision_encoder == "pretrained":
             state = {k: v for k, v in state.items() if not k.startswith("vision_encoder.")}
         return {k: v.detach().cpu().contiguous() for k, v in state.items()}
+
+    @torch.no_grad()
+    def floor_state_std(self) -> int:
+        """Floor the stored state std at ``STATE_STD_FLOOR`` without changing what the policy computes,
+        and return how many dimensions changed.
+
+        ``proj_state`` is the only reader of the normalised state, so scaling its weight's column d by
+        new_std_d / std_d keeps ``proj_state(normalizer.state(x))`` the same function of the raw state:
+        what a checkpoint pre-trained before the floor learned is kept, and its normalised inputs move
+        by at most 1 / STATE_STD_FLOOR per unit. Only for a base policy: a CLARE stage's adapters and
+        discriminators on ``proj_state`` read the normalised state in its old scale."""
+        stats = self.normalizer.stats
+        floored = floored_state_std(stats.state_std)
+        ratio = torch.as_tensor(floored / stats.state_std, dtype=self.proj_state.weight.dtype)
+        self.proj_state.weight.mul_(ratio.to(self.proj_state.weight.device))
+        stats.state_std = floored
+        self.normalizer.state_std.copy_(torch.as_tensor(floored).clamp_min(self.config.std_floor))
+        return int((ratio != 1).sum())
 
     def manifest(self) -> dict[str, Any]:
         return {

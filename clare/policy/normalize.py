@@ -15,6 +15,11 @@ from clare.data.episodes import EpisodeDataset
 # dimensions that never move (Meta-World's second-object slots), and dividing them by a tiny std would
 # blow up every later task that does move them by orders of magnitude.
 CONSTANT_STD = 1e-3
+# A varying state dimension is scaled by at most 1 / STATE_STD_FLOOR: a unit step of any raw state value
+# moves its normalised value by at most 10, so one narrow dimension of the pre-training data (a
+# position that moved a few centimetres) cannot dominate a later task's input (issue 25). Actions keep
+# their own spread: they are the flow's target, not an input.
+STATE_STD_FLOOR = 0.1
 
 
 @dataclass
@@ -36,7 +41,7 @@ class NormalizationStats:
         action = np.concatenate([e.action for e in episodes]).astype(np.float64)
         return cls(
             state_mean=state.mean(0).astype(np.float32),
-            state_std=_unscaled_if_constant(state.std(0)),
+            state_std=floored_state_std(_unscaled_if_constant(state.std(0))),
             action_mean=action.mean(0).astype(np.float32),
             action_std=_unscaled_if_constant(action.std(0)),
         )
@@ -74,6 +79,11 @@ class NormalizationStats:
 
 def _unscaled_if_constant(std: np.ndarray) -> np.ndarray:
     return np.where(std < CONSTANT_STD, 1.0, std).astype(np.float32)
+
+
+def floored_state_std(std: np.ndarray) -> np.ndarray:
+    """A state std with its varying dimensions floored at STATE_STD_FLOOR (constant ones are 1.0)."""
+    return np.maximum(std, STATE_STD_FLOOR).astype(np.float32)
 
 
 class Normalizer(nn.Module):
