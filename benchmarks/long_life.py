@@ -235,14 +235,19 @@ def measure(preset: str, clare: str, count: int, acts: int, repeats: int, scratc
     try:
         url = f"http://127.0.0.1:{port}"
         robot = act_latency.Robot(url, name, robot_key, "http")
-        body, kind = act_latency.encode(act_latency.observation(base.config.schema, rng), "msgpack")
+        # a new state every call, one instruction (a robot over an episode): routing is remembered only
+        # for an exactly equal input, so the layers that read the state are routed on every call
+        bodies = [
+            act_latency.encode(act_latency.observation(base.config.schema, rng), "msgpack")
+            for _ in range(routing_overhead.OBSERVATIONS)
+        ]
         began = time.perf_counter()
-        robot.act(body, kind)
+        robot.act(*bodies[0])
         row["first_act_s"] = time.perf_counter() - began
         latencies = []
-        for _ in range(acts):
+        for call in range(acts):
             began = time.perf_counter()
-            robot.act(body, kind)
+            robot.act(*bodies[(call + 1) % len(bodies)])
             latencies.append(time.perf_counter() - began)
         robot.close()
         row["act_p50_ms"] = 1e3 * float(np.percentile(latencies, 50))

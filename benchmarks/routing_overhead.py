@@ -58,6 +58,24 @@ def make_base(preset: str, camera: int) -> FlowMatchingPolicy:
     return FlowMatchingPolicy(config).eval()
 
 
+OBSERVATIONS = 16  # distinct states per batch size, taken in turn: a robot's state changes every call
+
+
+class Observations:
+    """Batches of one size taken in turn, as a robot sends them: the state changes every call and the
+    instruction stays (row i asks for ``task {i % 7}`` in every batch). A layer's routing is remembered
+    only for an exactly equal input (``clare.continual.routing.RememberedDecision``), so the text layer
+    is routed once, as over an episode, and the layers that read the state on every call."""
+
+    def __init__(self, base: FlowMatchingPolicy, size: int) -> None:
+        self.batches = [make_batch(base, size, seed=size * 1000 + k) for k in range(OBSERVATIONS)]
+        self.turn = 0
+
+    def next(self) -> dict:
+        self.turn = (self.turn + 1) % len(self.batches)
+        return self.batches[self.turn]
+
+
 def make_batch(base: FlowMatchingPolicy, size: int, seed: int) -> dict:
     rng = np.random.default_rng(seed)
     schema = base.config.schema
@@ -197,27 +215,27 @@ def measure(
     plain = make_base(preset, camera)  # an unwrapped copy with the same weights: the baseline
     plain.load_state_dict(base.state_dict())
     model = ClarePolicy(base, ClareConfig.preset(clare))
-    batches = {size: make_batch(base, size, seed=size) for size in batch_sizes}
+    batches = {size: Observations(base, size) for size in batch_sizes}
     rows = []
     grown = 0
     for stages in tqdm(stage_counts, desc=f"camera={camera} clare={clare}"):
         synthesize_stages(model, stages - grown, seed=stages)
         grown = stages
         links = model.stage_links(stages)
-        for size, batch in batches.items():
+        for size, observations in batches.items():
             with counting_fallbacks() as fallbacks:
-                model.predict_action_chunk(batch, seed=0)
+                model.predict_action_chunk(observations.next(), seed=0)
             load_before = os.getloadavg()[0]
             plain_t, clare_t, forced_t = paired_times(
                 [
-                    lambda b=batch: plain.predict_action_chunk(b, seed=0),
-                    lambda b=batch: model.predict_action_chunk(b, seed=0),
-                    lambda b=batch, f=links: forced_chunk(model, f, b),
+                    lambda o=observations: plain.predict_action_chunk(o.next(), seed=0),
+                    lambda o=observations: model.predict_action_chunk(o.next(), seed=0),
+                    lambda o=observations, f=links: forced_chunk(model, f, o.next()),
                 ],
                 repeats if size == 1 else max(3, repeats // 8),
             )
             (reference_t,) = paired_times(
-                [lambda b=batch: reference_scheme(model, b, 0)], 1 if size > 1 else 5, warmup=1
+                [lambda o=observations: reference_scheme(model, o.next(), 0)], 1 if size > 1 else 5, warmup=1
             )
             rows.append(
                 {
