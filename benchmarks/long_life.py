@@ -235,8 +235,7 @@ def measure(preset: str, clare: str, count: int, acts: int, repeats: int, scratc
     try:
         url = f"http://127.0.0.1:{port}"
         robot = act_latency.Robot(url, name, robot_key, "http")
-        # a new state every call, one instruction (a robot over an episode): routing is remembered only
-        # for an exactly equal input, so the layers that read the state are routed on every call
+        # a new state every call, one instruction, as a robot over an episode (routing_overhead.Observations)
         bodies = [
             act_latency.encode(act_latency.observation(base.config.schema, rng), "msgpack")
             for _ in range(routing_overhead.OBSERVATIONS)

@@ -63,9 +63,10 @@ OBSERVATIONS = 16  # distinct states per batch size, taken in turn: a robot's st
 
 class Observations:
     """Batches of one size taken in turn, as a robot sends them: the state changes every call and the
-    instruction stays (row i asks for ``task {i % 7}`` in every batch). A layer's routing is remembered
-    only for an exactly equal input (``clare.continual.routing.RememberedDecision``), so the text layer
-    is routed once, as over an episode, and the layers that read the state on every call."""
+    instruction stays (row i asks for ``task {i % 7}`` in every batch). Routing's cost depends on the
+    input: where two discriminators' errors lie within rounding of each other, the certificate has
+    them compute their errors alone (``clare.continual.stack``), so one repeated input would time
+    either that fallback on every call or on none."""
 
     def __init__(self, base: FlowMatchingPolicy, size: int) -> None:
         self.batches = [make_batch(base, size, seed=size * 1000 + k) for k in range(OBSERVATIONS)]

@@ -330,14 +330,7 @@ def test_routing_is_decided_once_per_observation(monkeypatch: pytest.MonkeyPatch
         noisy = torch.zeros(8, model.base.config.chunk_size, model.base.config.schema.action_dim)
         for k in range(7):
             model.base.velocity(noisy, torch.full((8,), k / 7), obs)
-    # the projections saw exactly these inputs in the chunk above and remember their decisions; the
-    # AdaLN layers' inputs change with every step
-    assert calls["n"] == 7 * adaln
-    calls["n"] = 0
-    moved = {**batch, "observation.state": batch["observation.state"] + 0.01}
-    with torch.no_grad():  # the robots moved: every projection reads the state here, and routes again
-        model.base.encode_observation(moved)
-    assert calls["n"] == len(model.layer_names) - adaln
+    assert calls["n"] == len(model.layer_names) - adaln + 7 * adaln
 
 
 def test_report_sample_is_json_ready_with_consistent_choices() -> None:

@@ -176,32 +176,3 @@ def test_a_deep_copy_and_a_load_that_replaces_parameters_route_with_their_own_we
     }
     layer.load_state_dict(state, assign=True)
     assert_routes_as_each_alone(model, batch)
-
-
-def test_a_layer_decides_again_unless_its_input_and_discriminators_are_exactly_the_same() -> None:
-    """A remembered decision (``RememberedDecision``) comes back only for an equal input under
-    unchanged discriminators; a new input, an in-place write and a new stage are routed afresh."""
-    model = ClarePolicy(tiny_base(), small_config())
-    generator = torch.Generator().manual_seed(3)
-    for _ in range(3):
-        synthesize_stage(model, {name: True for name in model.layer_names}, generator)
-    layer = model.expandable()[0]
-    x = torch.randn(5, layer.in_features, generator=generator)
-    first = layer.decide(x)
-    assert layer.decide(x.clone()) is first  # equal values, another tensor
-    other = layer.decide(x + 1e-3)
-    assert other is not first
-    assert torch.equal(other.discriminator, alone(layer.discriminators, x + 1e-3).argmin(0))
-    assert layer.decide(x) is not first  # one decision is remembered: the last
-    first = layer.decide(x)
-    assert layer.decide(x) is first
-    # an in-place write: sample 0's winner now reconstructs badly, so its argmin moves
-    winner = int(first.discriminator[0])
-    with torch.no_grad():
-        layer.discriminators[winner].linears[-1].bias.add_(50.0)
-    again = layer.decide(x)
-    assert torch.equal(again.discriminator, alone(layer.discriminators, x).argmin(0))
-    assert int(again.discriminator[0]) != winner and not torch.equal(again.errors, first.errors)
-    synthesize_stage(model, {name: True for name in model.layer_names}, generator)
-    grown = layer.decide(x)
-    assert grown.errors.shape[0] == len(layer.discriminators) == 4

@@ -13,7 +13,7 @@ from torch import nn
 from clare.continual.adapters import make_adapter
 from clare.continual.config import ClareConfig
 from clare.continual.discriminators import Discriminator
-from clare.continual.routing import NO_ADAPTER, LayerDecision, RememberedDecision, RoutingState, route
+from clare.continual.routing import NO_ADAPTER, LayerDecision, RoutingState, route
 from clare.continual.stack import StackedDiscriminators
 
 # An adapter runs on at least this many rows of its group (the first repeated): below it the CPU's
@@ -53,7 +53,6 @@ class ClareLayer(nn.Module):
         self._stack: StackedDiscriminators | None = None
         self._links_tensor: torch.Tensor | None = None
         self._near_constant: bool | None = None
-        self._remembered: RememberedDecision | None = None
         module.register_forward_hook(self._add_adapter_output)
         # loading with assign=True replaces parameters: stack them again (an in-place load needs not,
         # the stack's version counter sees it, but stacking again costs one copy)
@@ -61,9 +60,9 @@ class ClareLayer(nn.Module):
 
     def __getstate__(self) -> dict:
         """A copy (``copy.deepcopy``, pickling) stacks its own discriminators again: a parameter's
-        copy is its own tensor, no longer a view of the copied stack. It remembers no decision."""
+        copy is its own tensor, no longer a view of the copied stack."""
         state = dict(self.__dict__)
-        state.update(_stack=None, _links_tensor=None, _near_constant=None, _remembered=None)
+        state.update(_stack=None, _links_tensor=None, _near_constant=None)
         return state
 
     # stages --------------------------------------------------------------------------------------
@@ -143,7 +142,6 @@ class ClareLayer(nn.Module):
         self._stack = None
         self._links_tensor = None
         self._near_constant = None
-        self._remembered = None
 
     def _apply(self, fn, recurse=True):  # type: ignore[no-untyped-def]
         self.invalidate()
@@ -183,17 +181,14 @@ class ClareLayer(nn.Module):
             return LayerDecision(
                 torch.full((batch,), NO_ADAPTER, dtype=torch.long, device=x.device), NO_ADAPTER
             )
-        stack, links = self.stacked(), self.links_tensor(x.device)
-        scoring = (self.config.std_floor_ratio, self.near_constant())
-        if state.oracle_stages is not None:
-            return route(stack, links, x, *scoring, state.oracle_stages)
-        remembered = self._remembered
-        if remembered is not None and remembered.matches(stack, links, scoring, x):
-            return remembered.decision
-        version = stack.panel._version  # before routing: a write meanwhile makes the next call route again
-        decision = route(stack, links, x, *scoring)
-        self._remembered = RememberedDecision(stack, version, links, scoring, x.clone(), decision)
-        return decision
+        return route(
+            self.stacked(),
+            self.links_tensor(x.device),
+            x,
+            self.config.std_floor_ratio,
+            self.near_constant(),
+            state.oracle_stages,
+        )
 
     def routing_input(self, x: torch.Tensor) -> torch.Tensor:
         """What the discriminators see: x, or for a stepped layer's (B, K, D) the first step's (B, D),

@@ -82,40 +82,6 @@ class LayerDecision:
         return cls(adapter, None, groups, **evidence)  # type: ignore[arg-type]
 
 
-@dataclass(frozen=True)
-class RememberedDecision:
-    """A layer's last autonomous decision and what it was made on.
-
-    Alg. 2's decision is a function of the layer's routing input and its discriminators alone, so an
-    observation whose input is exactly the same (``torch.equal``) under the same discriminators (the
-    same stack at the same storage version, which every in-place write bumps, and the same links and
-    scoring settings) gets this decision again instead of being scored again. A robot's instruction
-    is the same on every call of an episode, so the text layer, whose input is the instruction's
-    embedding, is routed once per episode; layers that read the state change every call and miss.
-    """
-
-    stack: StackedDiscriminators
-    version: int
-    links: torch.Tensor
-    scoring: tuple[float, bool]
-    x: torch.Tensor
-    decision: LayerDecision
-
-    def matches(
-        self, stack: StackedDiscriminators, links: torch.Tensor, scoring: tuple[float, bool], x: torch.Tensor
-    ) -> bool:
-        return (
-            self.stack is stack
-            and self.version == stack.panel._version
-            and self.links is links
-            and self.scoring == scoring
-            and self.x.shape == x.shape
-            and self.x.dtype == x.dtype
-            and self.x.device == x.device
-            and bool(torch.equal(self.x, x))
-        )
-
-
 def route(
     stack: StackedDiscriminators,
     links: torch.Tensor,
