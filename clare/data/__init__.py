@@ -6,8 +6,9 @@ format libraries (h5py, pyarrow, PIL) with them."""
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from clare.lazy import lazy_exports
 
 if TYPE_CHECKING:
     from clare.data.episodes import Episode, EpisodeDataset
@@ -27,10 +28,4 @@ _EXPORTS = {
 __all__ = ["DatasetError", "Episode", "EpisodeDataset", "FeatureSchema", "FeatureSpec", "load_dataset"]
 
 
-def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
-    globals()[name] = value
-    return value
+__getattr__ = lazy_exports(__name__, _EXPORTS)

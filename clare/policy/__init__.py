@@ -6,8 +6,9 @@ torch with it."""
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from clare.lazy import lazy_exports
 
 if TYPE_CHECKING:
     from clare.policy.configuration import PRESETS, PolicyConfig
@@ -25,10 +26,4 @@ _EXPORTS = {
 __all__ = ["PRESETS", "FlowMatchingPolicy", "NormalizationStats", "ObservationEncoding", "PolicyConfig"]
 
 
-def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
-    globals()[name] = value
-    return value
+__getattr__ = lazy_exports(__name__, _EXPORTS)
