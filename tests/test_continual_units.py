@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from clare.continual import (
+    CheckpointError,
     ClareConfig,
     ClarePolicy,
     LayerEvidence,
@@ -167,22 +168,27 @@ def test_stacks_are_the_storage_of_the_discriminators() -> None:
     x = torch.randn(4, 6)
     with torch.no_grad():
         discriminators[1].linears[0].weight.add_(1.0)
-    discriminators[2].set_statistics(torch.tensor([7.0, 9.0]))
+    discriminators[2].set_statistics(torch.tensor([7.0, 9.0]), torch.zeros(2, 6))
     torch.testing.assert_close(stack.errors(x)[1], discriminators[1].error(x))
     assert float(stack.error_mean[2]) == 8.0 and float(stack.error_std[2]) == 1.0
 
 
 def test_error_statistics_are_exactly_those_of_all_the_errors() -> None:
     d = Discriminator(3, (4,))
+    assert not d.has_input_mean  # nothing learned yet, or a stage saved before inputs were recorded
     errors = torch.tensor([1.0, 3.0, 5.0, 5.0, 6.0])
-    d.set_statistics(errors)
+    inputs = torch.arange(15.0).view(5, 3)
+    d.set_statistics(errors, inputs)
     assert float(d.error_mean) == pytest.approx(4.0) and float(d.error_std) == pytest.approx(
         float(errors.std(unbiased=False))
     )
     assert int(d.num_updates) == 5
+    assert d.has_input_mean and d.input_mean.tolist() == [6.0, 7.0, 8.0]
     # order and batching cannot matter: the same errors in any order give the same statistics
-    d.set_statistics(errors.flip(0))
-    assert float(d.error_mean) == pytest.approx(4.0)
+    d.set_statistics(errors.flip(0), inputs.flip(0))
+    assert float(d.error_mean) == pytest.approx(4.0) and d.input_mean.tolist() == [6.0, 7.0, 8.0]
+    with pytest.raises(ValueError, match="width 4"):
+        d.set_statistics(errors, torch.zeros(5, 4))
 
 
 def test_the_effective_std_is_floored_at_a_share_of_the_mean() -> None:
@@ -202,6 +208,37 @@ def test_modules_are_frozen_from_creation_and_after_loading(tmp_path: Path) -> N
     assert not any(p.requires_grad for p in loaded.parameters())
     run_stage(loaded, task_dataset(3), small_config(adapter_steps=3, discriminator_steps=3))
     assert not any(p.requires_grad for p in loaded.parameters())
+
+
+def test_a_trained_stage_records_its_instruction_and_an_older_stage_without_it_still_loads(
+    tmp_path: Path,
+) -> None:
+    """Training records each new discriminator's input mean: at the text projection, exactly the
+    stage's encoded instruction. A stage saved before that (no input mean in its file) loads with the
+    mean unrecorded, every other tensor as saved; a stage missing any other tensor is still refused."""
+    from safetensors.torch import load_file, save_file
+
+    from clare.continual.checkpoint import STAGE_WEIGHTS
+
+    model = ClarePolicy(tiny_base(text_encoder="hashed"), small_config())
+    run_stage(model, task_dataset(1), small_config(adapter_steps=2, discriminator_steps=2))
+    text = model.layer("proj_text").discriminator_of(1)
+    assert all(layer.discriminator_of(1).has_input_mean for layer in model.expandable())
+    instruction = model.base.text_encoder.encode(["task 1"])[0]
+    torch.testing.assert_close(text.input_mean, instruction)
+    save_base(ClarePolicy(tiny_base(text_encoder="hashed"), small_config()), tmp_path / "base")
+    stage = save_stage(model, 1, tmp_path / "stage-1")
+    tensors = load_file(str(stage / STAGE_WEIGHTS))
+    older = {k: v for k, v in tensors.items() if not k.endswith((".input_mean", ".input_count"))}
+    assert len(older) < len(tensors)
+    save_file(older, str(stage / STAGE_WEIGHTS))
+    loaded = load_version(tmp_path / "base", [stage])
+    assert not any(layer.discriminator_of(1).has_input_mean for layer in loaded.expandable())
+    state = loaded.state_dict()
+    assert all(torch.equal(state[k], v) for k, v in older.items())
+    save_file({k: v for k, v in older.items() if not k.endswith(".error_mean")}, str(stage / STAGE_WEIGHTS))
+    with pytest.raises(CheckpointError, match="does not match its manifest"):
+        load_version(tmp_path / "base", [stage])
 
 
 # expansion rule ----------------------------------------------------------------------------------
@@ -608,6 +645,39 @@ def test_an_instruction_far_from_the_frames_stages_own_registers_as_novel() -> N
     odd = layer([[5.0, 5.0, 5.0], [1.02, 1.02, 1.02]], constant=False)  # z = 1.0 at stage 2
     assert float(novelty([odd, words], novelty_z=2.5, distance=1.0)[0]) > float(scores[0])
     assert float(novelty([frames], novelty_z=NOVELTY_Z, distance=1.0)[0]) == 0.0  # no instruction layer
+
+
+def test_the_instruction_is_read_as_its_exact_distance_to_the_stages_recorded_instruction() -> None:
+    """Where the frames' stage recorded its input mean (its instruction), the instruction's evidence is
+    the distance to it, not the reconstruction error: an autoencoder that learned one point partly
+    reconstructs its neighbours, so its error understates how far a rewording or another task lies.
+    A stage saved before means were recorded falls back to the error, per sample."""
+    from clare.continual.routing import LayerDecision, instruction_z, route
+
+    d1, d2 = Discriminator(3, (2,)), Discriminator(3, (2,))
+    d1.set_statistics(torch.tensor([0.01, 0.01]), torch.tensor([[1.0, 0.0, 0.0]]).expand(2, 3))
+    d2.set_statistics(torch.tensor([0.02, 0.02]), torch.tensor([[0.0, 1.0, 0.0]]).expand(2, 3))
+    stack = StackedDiscriminators.adopt([d1, d2])
+    x = torch.tensor([[0.0, 1.0, 0.0], [0.0, 0.6, 0.8], [0.0, -1.0, 0.0]])  # 0, ~0.89 and 2.0 from stage 2
+    words = route(stack, torch.tensor([0, 1]), x, 0.5, near_constant=True)
+    assert words.inputs is x  # kept for the distance: a near-constant layer's input is one instruction
+    frames = LayerDecision(
+        torch.zeros(3, dtype=torch.long), 0, discriminator=torch.ones(3, dtype=torch.long),
+        errors=torch.tensor([[5.0] * 3, [0.0] * 3]), stack=stack, near_constant=False,
+    )  # fmt: skip
+    distance = (x - torch.tensor([0.0, 1.0, 0.0])).norm(dim=1)
+    z = instruction_z([frames, words], novelty_z=2.5, distance=0.5)
+    torch.testing.assert_close(z, distance * (2.5 / 0.5))
+    approximate = words.errors[1] - stack.error_mean[1]
+    assert not torch.allclose(approximate, distance)  # the premise: the error is not the distance
+    # stage 2 saved by an older release: no recorded mean, so its error above its typical one stands in
+    d2.input_count.zero_()
+    stack = StackedDiscriminators.adopt([d1, d2])
+    words = route(stack, torch.tensor([0, 1]), x, 0.5, near_constant=True)
+    frames.stack = stack
+    torch.testing.assert_close(
+        instruction_z([frames, words], novelty_z=2.5, distance=0.5), (words.errors[1] - 0.02) * 5.0
+    )
 
 
 def test_a_models_novelty_score_uses_its_configurations_calibration() -> None:

@@ -32,6 +32,13 @@ FORMAT_VERSION = 1
 CLARE_NAME = "clare.json"
 STAGE_WEIGHTS = "stage.safetensors"
 STAGE_MANIFEST = "manifest.json"
+# Tensors a stage saved before they were recorded may lack: a discriminator's input mean (stages of
+# older releases load with it unrecorded, and novelty falls back to the reconstruction error).
+OPTIONAL_TENSORS = ("input_mean", "input_count")
+
+
+def _optional(key: str) -> bool:
+    return key.rsplit(".", 1)[-1] in OPTIONAL_TENSORS
 
 
 def _write_directory(target: Path, write: Callable[[Path], None]) -> Path:
@@ -131,6 +138,7 @@ def _load_stage(model: ClarePolicy, directory: Path) -> None:
         modules = model.stage_modules(stage)
         expected = {f"{path}.{k}" for path, module in modules.items() for k in module.state_dict()}
         missing, unexpected = expected - set(tensors), set(tensors) - expected
+        missing = {k for k in missing if not _optional(k)}
         if missing or unexpected:
             raise CheckpointError(
                 f"{weights} does not match its manifest: missing {sorted(missing)[:5]}, "
@@ -144,6 +152,9 @@ def _load_stage(model: ClarePolicy, directory: Path) -> None:
                 for k, v in tensors.items()
                 if k.startswith(f"{path}.")
             }
+            for key, own_value in own.items():
+                if _optional(key):
+                    state.setdefault(key, own_value)
             # the file's tensors become the parameters (a copy would hold the stage twice until freed)
             module.load_state_dict(state, assign=True)
     except BaseException:

@@ -255,9 +255,11 @@ SMALL_DEFAULT: dict[str, Any] = {
     "adapter_steps": 2000,
     "discriminator_steps": 2000,
     "novelty_z": 2.5,
-    # an instruction 1.0 away from the frames' stage's (all-MiniLM-L6-v2's unit vectors: cosine 0.5)
-    # is another task's: CW10's rewordings lie 0.13-0.77 from their own (docs/results/novelty/)
-    "instruction_distance": 1.0,
+    # an instruction 0.87 away from the frames' stage's (all-MiniLM-L6-v2's unit vectors: cosine 0.62)
+    # is another task's: the largest distance that flags 90% of other tasks' instructions, chosen on
+    # the seven CW10 tasks the novelty check does not teach, whose rewordings lie 0.13-0.64 from their
+    # own (docs/results/novelty/calibrate_instruction_distance.py)
+    "instruction_distance": 0.87,
     "adapter_widths": {"proj_cond": 32, "proj_state": 32, "proj_text": 4, "decoder": 8},
     "discriminator_hiddens": {
         "proj_cond": (16, 4, 16),

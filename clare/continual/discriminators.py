@@ -45,7 +45,12 @@ def activated(hidden: Sequence[int], bottleneck: str) -> list[bool]:
 
 class Discriminator(nn.Module):
     """A D-h1-...-hk-D autoencoder (ReLU between layers, see ``activated``) with the mean and standard
-    deviation of its error on its stage.
+    deviation of its error on its stage, and the mean of the inputs it learned (``input_mean``).
+
+    ``input_mean`` is where a layer whose input never varies within a stage (the text projection: one
+    instruction per task) sits for this stage: how far an input lies from it is the exact distance to
+    the stage's instruction, which the reconstruction error only approximates. ``input_count`` is how
+    many inputs it averages: 0 for a discriminator whose stage was saved before it was recorded.
 
     It is created frozen; only its own stage's training unfreezes it, and only while it trains.
     """
@@ -59,7 +64,13 @@ class Discriminator(nn.Module):
         self.register_buffer("error_std", torch.ones(()))
         # how many errors the statistics describe (named for the running average it once counted)
         self.register_buffer("num_updates", torch.zeros((), dtype=torch.long))
+        self.register_buffer("input_mean", torch.zeros(in_features))
+        self.register_buffer("input_count", torch.zeros((), dtype=torch.long))
         self.requires_grad_(False)
+
+    @property
+    def has_input_mean(self) -> bool:
+        return bool(self.input_count > 0)
 
     def reconstruct(self, x: torch.Tensor) -> torch.Tensor:
         for linear, relu in zip(self.linears, self.relu, strict=True):
@@ -73,12 +84,19 @@ class Discriminator(nn.Module):
         return per_sample_error(x, self.reconstruct(x))
 
     @torch.no_grad()
-    def set_statistics(self, errors: torch.Tensor) -> None:
+    def set_statistics(self, errors: torch.Tensor, inputs: torch.Tensor) -> None:
         """Mean and (population) standard deviation of exactly ``errors``: the errors of the final
-        weights on every feature of the stage, so no batch boundary biases them."""
+        weights on every feature of the stage, so no batch boundary biases them; and the mean of
+        those features ``inputs`` (N, ..., D)."""
         errors = errors.detach().double().flatten()
         if errors.numel() == 0:
             raise ValueError("statistics need at least one error")
+        if inputs.shape[-1] != self.input_mean.shape[0]:
+            width = self.input_mean.shape[0]
+            raise ValueError(f"inputs of width {inputs.shape[-1]}, the discriminator reads {width}")
+        flat = inputs.detach().reshape(-1, inputs.shape[-1])
+        self.input_mean.copy_(flat.double().mean(0))
+        self.input_count.fill_(flat.shape[0])
         self.error_mean.copy_(errors.mean())
         self.error_std.copy_(errors.std(unbiased=False) if errors.numel() > 1 else torch.zeros(()))
         self.num_updates.fill_(errors.numel())

@@ -14,14 +14,16 @@ input?", from two kinds of evidence:
   those layers (the lower of the two middle values for an even count) combines them, so no single
   layer decides;
 - the instruction: a layer whose input never varied within any stage (``near_constant``: the text
-  projection sees one instruction per task) cannot use a spread, its std is about 0. Its discriminator
-  of stage j reconstructs stage j's instruction and nothing else, so its error on an input is about the
-  distance to that instruction. The instruction is read against the stage the frames chose (the stage
-  most varying layers routed to): ``z = novelty_z * (e - mu) / instruction_distance`` of that stage's
-  discriminator, where ``instruction_distance`` (``ClareConfig``) is how far an instruction must lie
-  from the frames' own to be another instruction, not a rewording of it.
+  projection sees one instruction per task) cannot use a spread, its std is about 0. What stage j's
+  discriminator recorded of it is the stage's instruction itself (its ``input_mean``), so the evidence
+  is the distance ``d`` of the input to that instruction, read against the stage the frames chose (the
+  stage most varying layers routed to): ``z = novelty_z * d / instruction_distance``, where
+  ``instruction_distance`` (``ClareConfig``) is how far an instruction must lie from the frames' own to
+  be another instruction, not a rewording of it. A stage saved before input means were recorded uses
+  its discriminator's error above its typical error instead, ``e - mu``, which approximates ``d``
+  from below: an autoencoder that learned one point still partly reconstructs its neighbours.
 
-The combined z is the larger of the two, and the score ``tanh(atanh(0.5) * z / novelty_z)`` for z > 0
+The combined z adds the two where either is positive, and the score ``tanh(atanh(0.5) * z / novelty_z)`` for z > 0
 and 0 otherwise: bounded in [0, 1], monotone in z, and 0.5 exactly where the input lies ``novelty_z``
 effective standard deviations above the best stage's typical error, or ``instruction_distance`` from
 the frames' stage's instruction: the threshold ``docs/continual.md`` documents (``clare.continual.novelty``).
@@ -62,6 +64,7 @@ class LayerDecision:
     stack: StackedDiscriminators | None = None  # whose statistics turn errors into z-scores
     std_floor_ratio: float = 0.0
     near_constant: bool = False  # the layer's input never varied within a stage
+    inputs: torch.Tensor | None = None  # a near-constant layer's input, for the instruction's distance
 
     def z_scores(self, absolute: bool = False) -> torch.Tensor | None:
         """(J, B) z-scores, computed when asked for: most calls (a robot's act) never read them."""
@@ -97,7 +100,10 @@ def route(
     takes its own stage's link instead (diagnosis).
     """
     errors = stack.routing_errors(x)
-    return route_errors(errors, stack, links, std_floor_ratio, near_constant, oracle_stages)
+    decision = route_errors(errors, stack, links, std_floor_ratio, near_constant, oracle_stages)
+    if near_constant:
+        decision.inputs = x
+    return decision
 
 
 def route_errors(
@@ -143,7 +149,8 @@ def instruction_z(
 ) -> torch.Tensor | None:
     """Per sample, how far the instruction lies from the instruction of the stage the frames chose, in
     units where ``novelty_z`` is ``distance`` (the module docstring); None without an instruction layer,
-    without a varying one, or without a distance."""
+    without a varying one, or without a distance. Where the chosen stage recorded no input mean, or the
+    layer's input was not kept, the error above the stage's typical error stands in for the distance."""
     scored = [d for d in decisions if d.errors is not None and d.discriminator is not None]
     constant = [d for d in scored if d.near_constant]
     varying = [d for d in scored if not d.near_constant]
@@ -155,8 +162,23 @@ def instruction_z(
     for layer in constant:
         errors = layer.errors.gather(0, stage[None].to(layer.errors.device))[0]
         typical = layer.stack.error_mean.to(errors.device)[stage]  # type: ignore[union-attr]
-        z.append((errors - typical) * (novelty_z / distance))
+        away = errors - typical
+        if layer.inputs is not None:
+            exact = _anchor_distance(layer, stage)
+            away = torch.where(torch.isnan(exact), away, exact)
+        z.append(away * (novelty_z / distance))
     return torch.stack(z).max(0).values
+
+
+def _anchor_distance(layer: LayerDecision, stage: torch.Tensor) -> torch.Tensor:
+    """Per sample, the distance of the layer's input to the input mean of its stage ``stage`` (B,),
+    averaged over any token axes as the error is; NaN where that stage recorded no mean."""
+    x = layer.inputs
+    assert x is not None and layer.stack is not None
+    anchors = layer.stack.input_means().to(x.device, x.dtype)[stage.to(x.device)]  # (B, D)
+    anchors = anchors.view(x.shape[0], *([1] * (x.dim() - 2)), x.shape[-1])
+    distance = torch.linalg.vector_norm(x - anchors, dim=-1)
+    return distance.flatten(1).mean(-1) if distance.dim() > 1 else distance
 
 
 def combined_z(

@@ -93,6 +93,7 @@ class StackedDiscriminators:
     relu: list[bool]  # per linear, as every discriminator of the stack has it
     members: list[Discriminator]
     _cache: _Constants | None = field(default=None, repr=False)
+    _input_means: torch.Tensor | None = field(default=None, repr=False)
 
     @classmethod
     @torch.no_grad()
@@ -304,6 +305,15 @@ class StackedDiscriminators:
         return self.certify(errors, bounds, x)
 
     # statistics -----------------------------------------------------------------------------------
+    def input_means(self) -> torch.Tensor:
+        """(J, D): each discriminator's ``input_mean``, NaN rows where its stage recorded none; gathered
+        once, since a member's mean is set when its stage trains, before the stack is built."""
+        if self._input_means is None:
+            means = torch.stack([d.input_mean for d in self.members])
+            recorded = torch.stack([d.input_count for d in self.members]) > 0
+            self._input_means = means.masked_fill(~recorded[:, None], float("nan"))
+        return self._input_means
+
     def near_constant(self) -> bool:
         """Every discriminator of the layer saw a (nearly) constant input on its own stage."""
         return bool(near_constant(self.error_mean, self.error_std).all())

@@ -179,7 +179,7 @@ def _train_discriminators(
                     for i in range(0, num, config.feature_batch)
                 ]
             )
-            discriminator.set_statistics(errors)
+            discriminator.set_statistics(errors, x)
     for layer in model.expandable():
         layer.invalidate()
     return {name: float(np.mean(values[-LOSS_WINDOW:])) for name, values in history.items()}
