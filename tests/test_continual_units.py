@@ -381,14 +381,17 @@ def test_report_sample_is_json_ready_with_consistent_choices() -> None:
         assert entry["discriminator"] == int(np.argmin(entry["errors"]))
         assert entry["adapter"] == layer.links[entry["discriminator"]]
     # synthetic statistics: std in [0.5, 1.5] and mean in [0, 3], so the 0.5 x mean floor is in play
-    familiar = [
-        min(
+    familiar = {
+        n: min(
             (e - float(d.error_mean)) / max(float(d.error_std), 0.5 * float(d.error_mean))
             for e, d in zip(v["errors"], model.layer(n).discriminators, strict=True)
         )
         for n, v in sample["layers"].items()
-    ]
-    middle = float(np.sort(familiar)[(len(familiar) - 1) // 2])
+    }
+    # the frames' evidence is the layers that read the observation alone: here the state's projection
+    observed = [z for n, z in familiar.items() if model.layer(n).observation_only]
+    assert len(observed) == 1 and max(familiar.values()) != observed[0]  # premise: the others differ
+    middle = float(np.sort(observed)[(len(observed) - 1) // 2])
     expected = math.tanh(math.atanh(0.5) * max(0.0, middle) / 20.0)  # 0.5 at z = 20
     assert sample["novelty"] == pytest.approx(expected, rel=1e-4)
     assert all(0.0 <= float(v) <= 1.0 for v in report.novelty())
@@ -622,7 +625,7 @@ def test_an_instruction_far_from_the_frames_stages_own_registers_as_novel() -> N
     stays below the threshold, another task's instruction reaches it, and the layer's std of about 0
     (one instruction a stage) never enters the score."""
     from clare.continual.novelty import NOVELTY_Z
-    from clare.continual.routing import LayerDecision, novelty
+    from clare.continual.routing import LayerDecision, combined_z, novelty
 
     def layer(errors: list[list[float]], constant: bool) -> LayerDecision:
         stack = StackedDiscriminators.adopt([Discriminator(2, (2,)), Discriminator(2, (2,))])
@@ -641,10 +644,18 @@ def test_an_instruction_far_from_the_frames_stages_own_registers_as_novel() -> N
     scores = novelty([frames, words], novelty_z=2.5, distance=1.0)
     assert float(scores[0]) < 0.5 and float(scores[1]) == pytest.approx(0.5) and float(scores[2]) > 0.5
     assert novelty([frames, words], novelty_z=2.5, distance=None).tolist() == [0.0, 0.0, 0.0]
-    # unfamiliar frames and a distant instruction add up
-    odd = layer([[5.0, 5.0, 5.0], [1.02, 1.02, 1.02]], constant=False)  # z = 1.0 at stage 2
-    assert float(novelty([odd, words], novelty_z=2.5, distance=1.0)[0]) > float(scores[0])
+    # the larger of the two kinds of evidence decides: unfamiliar frames (z 3 at stage 2) with a rewording
+    odd = layer([[5.0, 5.0, 5.0], [3.02, 3.02, 3.02]], constant=False)
+    combined = combined_z([odd, words], novelty_z=2.5, distance=1.0)
+    torch.testing.assert_close(combined, torch.tensor([3.0, 3.0, 4.0]))
     assert float(novelty([frames], novelty_z=NOVELTY_Z, distance=1.0)[0]) == 0.0  # no instruction layer
+    # a layer downstream of the instruction (the conditioning) moves with a rewording: where a layer
+    # reads the observation alone, the frames' evidence is that layer's, so the words count once
+    state = layer([[5.0, 5.0, 5.0], [0.02, 0.02, 0.02]], constant=False)
+    state.observation_only = True
+    torch.testing.assert_close(
+        combined_z([state, odd, words], novelty_z=2.5, distance=1.0), torch.tensor([0.75, 2.5, 4.0])
+    )
 
 
 def test_the_instruction_is_read_as_its_exact_distance_to_the_stages_recorded_instruction() -> None:

@@ -13,6 +13,9 @@ from typing import Any
 from clare.continual.novelty import INSTRUCTION_DISTANCE, NOVELTY_Z
 
 _FEATURES = (r"proj_images\.[^.]+", "proj_text", "proj_state")
+# The layers whose input is the observation alone (a camera's or the state's projection): what novelty
+# reads as the frames' evidence, apart from the instruction (clare.continual.routing).
+_OBSERVATION = (r"proj_images\.[^.]+", "proj_state")
 _PROJECTIONS = (*_FEATURES, "proj_cond")
 _ADALN = (r"decoder\.blocks\.\d+\.adaln",)
 _DECODER = (r"decoder\.blocks\.\d+\.ffn\.fc[12]",)
@@ -284,3 +287,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "max_feature_frames": 50_000,
     },
 }
+
+
+def reads_observation_only(layer: str) -> bool:
+    """Whether the base module at path ``layer`` reads the observation alone, not the instruction."""
+    return any(re.fullmatch(pattern, layer) for pattern in _OBSERVATION)

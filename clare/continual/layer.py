@@ -11,7 +11,7 @@ import torch
 from torch import nn
 
 from clare.continual.adapters import make_adapter
-from clare.continual.config import ClareConfig
+from clare.continual.config import ClareConfig, reads_observation_only
 from clare.continual.discriminators import Discriminator
 from clare.continual.routing import NO_ADAPTER, LayerDecision, RoutingState, route
 from clare.continual.stack import StackedDiscriminators
@@ -39,6 +39,7 @@ class ClareLayer(nn.Module):
             raise TypeError(f"expandable layer {name!r} must be an nn.Linear, got {type(module).__name__}")
         self.name = name
         self.config = config
+        self.observation_only = reads_observation_only(name)  # the frames' evidence of novelty
         self.in_features = module.in_features
         self.out_features = module.out_features
         self.__dict__["frozen"] = module  # owned and saved by the base policy, not by this layer
@@ -181,7 +182,7 @@ class ClareLayer(nn.Module):
             return LayerDecision(
                 torch.full((batch,), NO_ADAPTER, dtype=torch.long, device=x.device), NO_ADAPTER
             )
-        return route(
+        decision = route(
             self.stacked(),
             self.links_tensor(x.device),
             x,
@@ -189,6 +190,8 @@ class ClareLayer(nn.Module):
             self.near_constant(),
             state.oracle_stages,
         )
+        decision.observation_only = self.observation_only
+        return decision
 
     def routing_input(self, x: torch.Tensor) -> torch.Tensor:
         """What the discriminators see: x, or for a stepped layer's (B, K, D) the first step's (B, D),

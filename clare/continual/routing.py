@@ -6,13 +6,17 @@ is decided once per observation inside a routing session, so one chunk is integr
 consistent set of adapters.
 
 Novelty (what ``RoutingReport`` returns per sample) answers "does any learned stage know this
-input?", from two kinds of evidence:
+input?", from two kinds of evidence, each read from the layers that see it alone:
 
-- the frames: at each layer whose input varied within its stages, the z-score of the best-fitting
+- the frames: at each layer whose input is the observation alone (a camera's or the state's
+  projection, ``observation_only``) and varied within its stages, the z-score of the best-fitting
   discriminator, ``min_j (e_j - mu_j) / sigma_j`` with sigma the effective standard deviation, is how
   many of that stage's own spreads the input lies above that stage's typical error; the median over
   those layers (the lower of the two middle values for an even count) combines them, so no single
-  layer decides;
+  layer decides. Layers downstream of the instruction (the conditioning projection, the AdaLN
+  modulations) mix it into their input, so a rewording moves their errors as well: counting them as
+  well as the instruction would count the words twice. A configuration without such a layer reads
+  every varying layer instead;
 - the instruction: a layer whose input never varied within any stage (``near_constant``: the text
   projection sees one instruction per task) cannot use a spread, its std is about 0. What stage j's
   discriminator recorded of it is the stage's instruction itself (its ``input_mean``), so the evidence
@@ -23,12 +27,13 @@ input?", from two kinds of evidence:
   its discriminator's error above its typical error instead, ``e - mu``, which approximates ``d``
   from below: an autoencoder that learned one point still partly reconstructs its neighbours.
 
-The combined z adds the two where either is positive, and the score ``tanh(atanh(0.5) * z / novelty_z)`` for z > 0
-and 0 otherwise: bounded in [0, 1], monotone in z, and 0.5 exactly where the input lies ``novelty_z``
-effective standard deviations above the best stage's typical error, or ``instruction_distance`` from
-the frames' stage's instruction: the threshold ``docs/continual.md`` documents (``clare.continual.novelty``).
-``novelty_z`` and ``instruction_distance`` are part of the model's configuration, because how far a new
-task's frames and words lie depends on the layers, the discriminators' size and the text encoder; each
+The combined z is the larger of the two (either kind alone makes an input novel), and the score
+``tanh(atanh(0.5) * z / novelty_z)`` for z > 0 and 0 otherwise: bounded in [0, 1], monotone in z, and
+0.5 exactly where the input lies ``novelty_z`` effective standard deviations above the best stage's
+typical error, or ``instruction_distance`` from the frames' stage's instruction: the threshold
+``docs/continual.md`` documents (``clare.continual.novelty``). ``novelty_z`` and
+``instruction_distance`` are part of the model's configuration, because how far a new task's frames
+and words lie depends on the layers, the discriminators' size and the text encoder; each
 configuration's values are chosen and measured on CW10 frames (docs/results/novelty/).
 """
 
@@ -64,6 +69,7 @@ class LayerDecision:
     stack: StackedDiscriminators | None = None  # whose statistics turn errors into z-scores
     std_floor_ratio: float = 0.0
     near_constant: bool = False  # the layer's input never varied within a stage
+    observation_only: bool = False  # the layer reads the observation alone, not the instruction
     inputs: torch.Tensor | None = None  # a near-constant layer's input, for the instruction's distance
 
     def z_scores(self, absolute: bool = False) -> torch.Tensor | None:
@@ -134,11 +140,13 @@ def route_errors(
 
 
 def frames_z(decisions: list[LayerDecision]) -> torch.Tensor | None:
-    """Per sample, the median over the varying layers of the best discriminator's z-score (the module
-    docstring); every scored layer where none varies; None without evidence."""
+    """Per sample, the median of the best discriminator's z-score over the varying layers that read the
+    observation alone (the module docstring), over every varying layer where none does, over every
+    scored layer where none varies; None without evidence."""
     scored = [d for d in decisions if d.errors is not None]
     varying = [d for d in scored if not d.near_constant] or scored
-    z = [d.familiarity() for d in varying]
+    observed = [d for d in varying if d.observation_only] or varying
+    z = [d.familiarity() for d in observed]
     if not z:
         return None
     return torch.stack(z).median(0).values if len(z) > 1 else z[0]
@@ -186,13 +194,13 @@ def combined_z(
     novelty_z: float = NOVELTY_Z,
     distance: float | None = INSTRUCTION_DISTANCE,
 ) -> torch.Tensor | None:
-    """Per sample, the frames' z-score plus the instruction's where each is positive (two kinds of
-    unfamiliarity add up); the frames' alone without an instruction layer; None without evidence."""
+    """Per sample, the larger of the frames' z-score and the instruction's (either alone makes an input
+    novel); the frames' alone without an instruction layer; None without evidence."""
     frames = frames_z(decisions)
     words = instruction_z(decisions, novelty_z, distance)
     if frames is None or words is None:
         return frames
-    return torch.where((frames > 0) | (words > 0), frames.clamp_min(0.0) + words.clamp_min(0.0), frames)
+    return torch.maximum(frames, words)
 
 
 def novelty(
