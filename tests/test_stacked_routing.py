@@ -10,7 +10,7 @@ import torch
 
 from clare.continual import ClarePolicy, run_stage
 from clare.continual.discriminators import Discriminator
-from clare.continual.stack import StackedDiscriminators
+from clare.continual.stack import StackedDiscriminators, _small_products, _spread, gamma, unit_roundoff
 from tests.test_continual_support import (
     held_out_batch,
     small_config,
@@ -95,6 +95,45 @@ def test_near_ties_fall_back_to_each_discriminator_alone() -> None:
     errors, _ = stack.scores(x)
     assert not torch.equal(errors.argmin(0), expected), "no row where rounding alone decides: no test"
     assert torch.equal(stack.routing_errors(x).argmin(0), expected)
+
+
+@pytest.mark.parametrize("shape", [(16, 4), (4, 16), (16, 16), (8, 2), (2, 8), (8, 8)])
+@pytest.mark.parametrize("rows", [1, 3, 16, 40])
+def test_small_products_of_every_path_agree_within_their_rounding(shape: tuple[int, int], rows: int) -> None:
+    """Whichever way ``_small_products`` takes (a multiply-add per column, a broadcast product, ``bmm``),
+    each result lies within gamma(in + 1, u) |W| |h| + |b| of the exact product, the bound that
+    ``scores`` assumes; and the batch-1 paths give what ``bmm`` gives within twice that."""
+    generator = torch.Generator().manual_seed(rows * 100 + shape[0])
+    outer, inner = shape
+    count = 300
+    weight = torch.randn(count, outer, inner, generator=generator)
+    bias = torch.randn(count, outer, generator=generator)
+    h = torch.randn(rows, count, inner, generator=generator)
+    got = _small_products(weight, _spread(weight), h, bias)
+    exact = torch.einsum("joi,nji->njo", weight.double(), h.double()) + bias.double()
+    magnitude = torch.einsum("joi,nji->njo", weight.abs().double(), h.abs().double()) + bias.abs().double()
+    rounding = gamma(inner + 1, unit_roundoff(torch.float32, weight.device)) * magnitude
+    assert got.shape == (rows, count, outer)
+    assert bool(((got.double() - exact).abs() <= rounding).all())
+    by_bmm = torch.bmm(h.transpose(0, 1), weight.transpose(1, 2)).transpose(0, 1) + bias
+    assert bool(((got - by_bmm).double().abs() <= 2 * rounding).all())
+
+
+def test_one_row_at_a_time_scores_within_the_bound_and_routes_as_each_alone() -> None:
+    """At batch 1 (the robot's call) ``scores`` takes its fast small products: the bound still holds
+    against each discriminator alone, for each row as for the batch (which takes ``bmm``)."""
+    discriminators, centres = trained_discriminators(6, seed=1)
+    stack = StackedDiscriminators.adopt(discriminators)
+    x = torch.cat([between(centres, 40, seed=3), centres])
+    batch_errors, batch_bounds = stack.scores(x)
+    for i in range(x.shape[0]):
+        row = x[i : i + 1]
+        expected = alone(discriminators, row)
+        errors, bounds = stack.scores(row)
+        assert errors.shape == bounds.shape == (6, 1)
+        assert bool(((errors - expected).abs() <= bounds).all())
+        assert bool(((errors[:, 0] - batch_errors[:, i]).abs() <= bounds[:, 0] + batch_bounds[:, i]).all())
+        assert torch.equal(stack.routing_errors(row).argmin(0), expected.argmin(0))
 
 
 def test_in_place_changes_and_loads_are_seen_by_the_next_call() -> None:

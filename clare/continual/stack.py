@@ -57,23 +57,59 @@ def gamma(n: int, u: float) -> float:
     return n * u / (1 - n * u) if n * u < 1 else math.inf
 
 
-def _small_products(weight: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
-    """``weight[j] @ h[j, n]`` for every j and n: (J, out, in) with (J, N, in) gives (J, N, out)."""
-    return torch.bmm(h, weight.transpose(1, 2))
+def _small_products(
+    weight: torch.Tensor, spread: tuple[torch.Tensor, ...], h: torch.Tensor, bias: torch.Tensor | None = None
+) -> torch.Tensor:
+    """``weight[j] @ h[n, j] (+ bias[j])`` for every n and j: (J, out, in) with (N, J, in) gives (N, J, out).
+
+    ``spread`` is ``weight`` laid out as (in, J, out), contiguous, and its ``in`` slices (``_spread``).
+    At a few rows ``bmm``'s fixed cost per matrix dominates (about 0.1-0.3 us each, so 50-450 us at
+    500-2,000 discriminators on this project's CPU). There a narrow input (at most 4 columns) runs as
+    one multiply-add per column over all discriminators, and a single row through a wide square product
+    (W^T W) as one broadcast product summed over ``in``; everything else stays with ``bmm``, faster
+    there. Each is a dot product of ``in`` terms (and the bias) in some order, which the bounds of
+    ``StackedDiscriminators.scores`` cover whatever the order (gamma(in + 1, u)).
+    """
+    rows, outer, inner = h.shape[0], weight.shape[1], weight.shape[2]
+    if rows <= 16 and inner <= 4:
+        first = h[..., :1]
+        out = torch.mul(first, spread[1]) if bias is None else torch.addcmul(bias, first, spread[1])
+        for i in range(1, inner):
+            out.addcmul_(h[..., i : i + 1], spread[i + 1])
+        return out
+    if rows == 1 and inner * outer >= 256:  # summed over the outermost axis: whole rows at a time
+        out = (h.permute(2, 0, 1).contiguous()[..., None] * spread[0][:, None]).sum(0)
+    else:
+        out = torch.bmm(h.transpose(0, 1), weight.transpose(1, 2)).transpose(0, 1)
+    return out if bias is None else out.add_(bias)
+
+
+def _spread(weight: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """A (J, out, in) weight as ``_small_products`` reads it: (in, J, out) contiguous, then its slices."""
+    spread = weight.permute(2, 0, 1).contiguous()
+    return (spread, *spread.unbind(0))
 
 
 @dataclass
 class _Constants:
-    """What ``scores`` needs besides the weights, derived from them at storage version ``version``."""
+    """What ``scores`` needs besides the weights, derived from them at storage version ``version`` and
+    unit roundoff ``u``, each shaped as ``scores`` broadcasts it (so a call builds no views of them)."""
 
     version: int
+    u: float
     twice_wb: torch.Tensor  # (J, hk): 2 W^T b of the last linear
-    gram: torch.Tensor  # (J, hk, hk): W^T W
+    gram: torch.Tensor  # (J, hk, hk): W^T W, symmetric
+    # laid out for ``_small_products``: the (J, out, in) weight as (in, J, out), then its ``in`` slices
+    gram_spread: tuple[torch.Tensor, ...]
+    middle_spread: list[tuple[torch.Tensor, ...]]  # per middle linear
     bias_sq: torch.Tensor  # (J,): ||b||^2
-    bias_norm: torch.Tensor  # (J,)
-    last_norm: torch.Tensor  # (J,): ||W||_F
-    delta_x: torch.Tensor  # (J,): ||W||_2 times the hidden error's bound, per unit of ||x||
-    delta_1: torch.Tensor  # (J,): and its constant part
+    # the bound as near + slope_x ||x|| + slope_h ||h|| per discriminator, in two rows: row 0 the
+    # part linear in them, row 1 the square root r of the expansion's rounding a = r^2 (``scores``)
+    near: torch.Tensor  # (2, 1, J)
+    slope_x: torch.Tensor  # (2, 1, J)
+    slope_h: torch.Tensor  # (2, 1, J)
+    scale_root: float  # what the expansion's rounding in e, min(r, r^2 / e), adds to the bound
+    scale_error: float  # and what the error itself adds
 
 
 @dataclass
@@ -193,12 +229,12 @@ class StackedDiscriminators:
     @torch.no_grad()
     def _constants(self) -> _Constants:
         version = self.panel._version
-        if self._cache is not None and self._cache.version == version:
+        dtype = self.panel.dtype
+        u = unit_roundoff(dtype, self.panel.device)
+        if self._cache is not None and self._cache.version == version and self._cache.u == u:
             return self._cache
         h1, hk = self._widths
         width = self.panel.shape[0]
-        dtype = self.panel.dtype
-        u = unit_roundoff(dtype, self.panel.device)
         with torch.inference_mode(False):
             last = self.panel[:, :, h1 : h1 + hk].permute(1, 0, 2).double()  # (J, D, hk)
             bias = self.panel[:, :, -1].t().double()  # (J, D)
@@ -223,59 +259,79 @@ class StackedDiscriminators:
                 size_x, size_1 = spectral * size_x, spectral * size_1 + nb
             last_spectral = torch.linalg.matrix_norm(last, ord=2)
             bias_sq = bias.square().sum(1)
+            bias_norm = bias_sq.sqrt()
+            last_norm = torch.linalg.vector_norm(last, dim=(1, 2))  # ||W||_F
+            # ||W||_2 ||delta|| <= delta_x ||x|| + delta_1
+            delta_x, delta_1 = last_spectral * dx, last_spectral * d1
+            # the bound of ``scores``: SAFETY ((1 + g_e) (root + 2 fdelta + g_l (fh + 2 fdelta + ||b||))
+            # + g_e e), with fh = ||W||_F ||h||, fdelta = delta_x ||x|| + delta_1, root the expansion's
+            # rounding in e, g_l the last linear's and g_e the residual's and norm's, multiplied out
+            g_last, g_error = gamma(hk + 1, u), gamma(width + 2, u) + u
+            outer = SAFETY * (1 + g_error)
+            per_fdelta = 2 * outer * (1 + g_last)
+            # the expansion's rounding in e^2 is r^2, r = root_scale (fh + ||b|| + ||x||)
+            root_scale = math.sqrt(2 * gamma(width + 2 * hk + 10, u))
+            near = [per_fdelta * delta_1 + outer * g_last * bias_norm, root_scale * bias_norm]
+            slope_x = [per_fdelta * delta_x, torch.full_like(delta_x, root_scale)]
+            slope_h = [outer * g_last * last_norm, root_scale * last_norm]
+            gram = torch.bmm(last.transpose(1, 2), last)
             self._cache = _Constants(
                 version=version,
+                u=u,
                 twice_wb=(2 * torch.einsum("jdk,jd->jk", last, bias)).to(dtype),
-                gram=torch.bmm(last.transpose(1, 2), last).to(dtype),
+                gram=gram.to(dtype),
+                gram_spread=_spread(gram.to(dtype)),
+                middle_spread=[_spread(w) for w, _ in self.middle],
                 bias_sq=bias_sq.to(dtype),
-                bias_norm=bias_sq.sqrt().to(dtype),
-                last_norm=torch.linalg.vector_norm(last, dim=(1, 2)).to(dtype),
-                delta_x=(last_spectral * dx).to(dtype),
-                delta_1=(last_spectral * d1).to(dtype),
+                near=torch.stack(near)[:, None].to(dtype),
+                slope_x=torch.stack(slope_x)[:, None].to(dtype),
+                slope_h=torch.stack(slope_h)[:, None].to(dtype),
+                scale_root=outer,
+                scale_error=SAFETY * g_error,
             )
         return self._cache
 
     @torch.no_grad()
     def scores(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Errors (J, B) of every discriminator on x (B, ..., D) by the expansion, and bounds (J, B) on
-        how far each lies from what the discriminator computes alone (the module docstring)."""
+        how far each lies from what the discriminator computes alone (the module docstring).
+
+        Every step keeps the rows' axis first, (N, J, ...), as the panel product gives it, so at batch 1
+        no step copies or transposes; the bound is a few fused multiply-adds with the constants of
+        ``_constants``, which fold its per-discriminator factors together."""
         k = self._constants()
         width, count, columns = self.panel.shape
         h1, hk = self._widths
         flat = x.reshape(-1, width)
         rows = flat.shape[0]
         out = (flat @ self.panel.flatten(1)).view(rows, count, columns)
-        h = (out[..., :h1] + self.first_bias).transpose(0, 1)  # (J, N, h1)
+        h = out[..., :h1] + self.first_bias  # (N, J, h1)
         if self.relu[0]:
             h = h.relu_()
-        for (w, b), relu in zip(self.middle, self.relu[1:-1], strict=True):
-            h = _small_products(w, h).add_(b[:, None])
+        for (w, b), spread, relu in zip(self.middle, k.middle_spread, self.relu[1:-1], strict=True):
+            h = _small_products(w, spread, h, b)
             if relu:
                 h = h.relu_()
-        projected = out[..., h1 : h1 + hk].transpose(0, 1)  # (J, N, hk): W^T x
         # G h + 2 W^T b - 2 W^T x, then e^2 = ||x||^2 - 2 x.b + ||b||^2 + h . (that)
-        v = _small_products(k.gram, h).add_(torch.add(k.twice_wb[:, None], projected, alpha=-2.0))
-        xx = flat.square().sum(-1)  # (N,)
-        square = torch.add(k.bias_sq[:, None], out[..., -1].t(), alpha=-2.0)
-        square.add_(torch.linalg.vecdot(h, v)).add_(xx)
+        v = _small_products(k.gram, k.gram_spread, h)
+        v.add_(torch.add(k.twice_wb, out[..., h1 : h1 + hk], alpha=-2.0))
+        xx = torch.linalg.vecdot(flat, flat)  # (N,)
+        square = torch.add(k.bias_sq, out[..., -1], alpha=-2.0)  # (N, J)
+        square.add_(torch.linalg.vecdot(h, v)).add_(xx[:, None])
         error = square.clamp_min_(0.0).sqrt_()
-        u = unit_roundoff(self.panel.dtype, self.panel.device)
-        x_norm = xx.sqrt()
-        fh = torch.linalg.vector_norm(h, dim=-1).mul_(k.last_norm[:, None])  # ||W||_F ||h||
-        # the expansion's rounding, in e^2, then in e
-        a = (fh + k.bias_norm[:, None]).add_(x_norm).square_().mul_(2 * gamma(width + 2 * hk + 10, u))
-        root = torch.minimum(a.sqrt(), a / error.clamp_min(torch.finfo(error.dtype).tiny))
-        fdelta = torch.addcmul(k.delta_1[:, None], k.delta_x[:, None], x_norm)  # ||W||_2 ||delta||
-        bound = root.add_(fdelta, alpha=2.0)
-        # the discriminator's own last linear, residual and norm
-        bound.add_(fh.add_(fdelta, alpha=2.0).add_(k.bias_norm[:, None]), alpha=gamma(hk + 1, u))
-        bound.add_(error + bound, alpha=gamma(width + 2, u) + u).mul_(SAFETY)
+        # row 0: the bound's part linear in ||x|| and ||h||; row 1: r, the expansion's rounding in e^2
+        # is a = r^2, in e min(sqrt(a), a / e) = r^2 / max(r, e)
+        parts = torch.addcmul(k.near, k.slope_x, xx.sqrt()[:, None])
+        parts.addcmul_(k.slope_h, torch.linalg.vector_norm(h, dim=-1))
+        bound, r = parts[0], parts[1]
+        root = r.square().div_(torch.maximum(r, error).clamp_min_(torch.finfo(error.dtype).tiny))
+        bound.add_(root, alpha=k.scale_root).add_(error, alpha=k.scale_error)
         if x.dim() > 2:  # token axes: the error is the mean over tokens
             tokens = rows // x.shape[0]
-            error = error.view(count, x.shape[0], tokens).mean(-1)
-            bound = bound.view(count, x.shape[0], tokens).mean(-1)
-            bound.add_(error, alpha=SAFETY * gamma(tokens, u))
-        return error, bound
+            error = error.reshape(x.shape[0], tokens, count).mean(1)
+            bound = bound.reshape(x.shape[0], tokens, count).mean(1)
+            bound.add_(error, alpha=SAFETY * gamma(tokens, k.u))
+        return error.t(), bound.t()
 
     @torch.no_grad()
     def certify(self, errors: torch.Tensor, bounds: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
