@@ -72,16 +72,17 @@ def _small_products(
     """
     rows, outer, inner = h.shape[0], weight.shape[1], weight.shape[2]
     if rows <= 16 and inner <= 4:
-        first = h[..., :1]
-        out = torch.mul(first, spread[1]) if bias is None else torch.addcmul(bias, first, spread[1])
+        columns = h[..., None].unbind(-2)  # (N, J, 1) each
+        out = torch.mul(columns[0], spread[1]) if bias is None else torch.addcmul(bias, columns[0], spread[1])
         for i in range(1, inner):
-            out.addcmul_(h[..., i : i + 1], spread[i + 1])
+            out.addcmul_(columns[i], spread[i + 1])
         return out
     if rows == 1 and inner * outer >= 256:  # summed over the outermost axis: whole rows at a time
         out = (h.permute(2, 0, 1).contiguous()[..., None] * spread[0][:, None]).sum(0)
-    else:
-        out = torch.bmm(h.transpose(0, 1), weight.transpose(1, 2)).transpose(0, 1)
-    return out if bias is None else out.add_(bias)
+        return out if bias is None else out.add_(bias)
+    if bias is None:
+        return torch.bmm(h.transpose(0, 1), weight.transpose(1, 2)).transpose(0, 1)
+    return torch.baddbmm(bias[:, None], h.transpose(0, 1), weight.transpose(1, 2)).transpose(0, 1)
 
 
 def _spread(weight: torch.Tensor) -> tuple[torch.Tensor, ...]:
@@ -339,7 +340,7 @@ class StackedDiscriminators:
         leave more than one candidate for a sample, the candidates compute their errors alone."""
         if errors.shape[0] == 1:
             return errors
-        ceiling = (errors + bounds).min(0).values
+        ceiling = (errors + bounds).amin(0)
         candidates = (errors - bounds) <= ceiling
         count = candidates.sum(0)
         uncertain = count != 1
