@@ -297,9 +297,10 @@ class StackedDiscriminators:
         """Errors (J, B) of every discriminator on x (B, ..., D) by the expansion, and bounds (J, B) on
         how far each lies from what the discriminator computes alone (the module docstring).
 
-        Every step keeps the rows' axis first, (N, J, ...), as the panel product gives it, so at batch 1
-        no step copies or transposes; the bound is a few fused multiply-adds with the constants of
-        ``_constants``, which fold its per-discriminator factors together."""
+        Every step keeps the rows' axis first, (N, J, ...), as the panel product gives it, so no step
+        transposes its output; the bound is a few fused multiply-adds with the constants of
+        ``_constants``, which fold its per-discriminator factors together. At batch 1 the call's cost
+        is the panel product (memory-bound) and a fixed cost per torch call, about 40 of them."""
         k = self._constants()
         width, count, columns = self.panel.shape
         h1, hk = self._widths
