@@ -41,6 +41,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+import clare.continual.stack as stack_module
 from clare.continual import ClareConfig, ClarePolicy, LayerDecisionPlan
 from clare.continual.stack import StackedDiscriminators
 from clare.data import FeatureSchema
@@ -153,21 +154,26 @@ def counting_fallbacks() -> Iterator[dict[str, int]]:
     """Count routing's certified calls, those that fell back, and the discriminators that then
     computed their errors alone."""
     counts = {"calls": 0, "fallbacks": 0, "recomputed": 0}
-    certify = StackedDiscriminators.certify
+    certified, certify = StackedDiscriminators.certified, stack_module._certify
 
-    def counted(self, errors, bounds, x):  # type: ignore[no-untyped-def]
-        result = certify(self, errors, bounds, x)
-        counts["calls"] += 1
+    def counted_calls(self, x, segments):  # type: ignore[no-untyped-def]
+        counts["calls"] += len(segments)  # one certified decision per layer
+        return certified(self, x, segments)
+
+    def counted(errors, bounds, x, members):  # type: ignore[no-untyped-def]
+        result = certify(errors, bounds, x, members)
         if result is not errors:
             counts["fallbacks"] += 1
             counts["recomputed"] += int((result != errors).any(1).sum())
         return result
 
-    StackedDiscriminators.certify = counted  # type: ignore[method-assign]
+    StackedDiscriminators.certified = counted_calls  # type: ignore[method-assign]
+    stack_module._certify = counted
     try:
         yield counts
     finally:
-        StackedDiscriminators.certify = certify  # type: ignore[method-assign]
+        StackedDiscriminators.certified = certified  # type: ignore[method-assign]
+        stack_module._certify = certify
 
 
 def commit() -> str:

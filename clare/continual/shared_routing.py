@@ -102,18 +102,14 @@ class SharedInputGroup:
             stack is not self._slices.get(m.name) for m, stack in zip(self.layers, stacks, strict=True)
         ):
             return None
-        errors, bounds = fused.scores(x)
+        parts = fused.certified(x, [len(stack) for stack in stacks])
         share.input = x
-        start = 0
-        for member, stack in zip(self.layers, stacks, strict=True):
-            count = len(stack)
-            part = slice(start, start + count)
+        for member, stack, errors in zip(self.layers, stacks, parts, strict=True):
             share.decisions[member.name] = route_errors(
-                stack.certify(errors[part], bounds[part], x),
+                errors,
                 stack,
                 member.links_tensor(x.device),
                 member.config.std_floor_ratio,
                 member.near_constant(),
             )
-            start += count
         return share.decisions.pop(layer.name)

@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
+from clare.continual import native
 from clare.continual.discriminators import Discriminator, effective_std, near_constant
 
 SAFETY = 2.0  # the bound is doubled: second-order terms of the analysis are left out
@@ -111,6 +112,7 @@ class _Constants:
     slope_h: torch.Tensor  # (2, 1, J)
     scale_root: float  # what the expansion's rounding in e, min(r, r^2 / e), adds to the bound
     scale_error: float  # and what the error itself adds
+    kernel: native.Prepared | None = None  # one row's scoring in one native call (clare.continual.native)
 
 
 @dataclass
@@ -182,6 +184,13 @@ class StackedDiscriminators:
             d.error_mean = mean[j]
             d.error_std = std[j]
         return cls(panel, first_bias, middle, mean, std, list(first.relu), list(discriminators))
+
+    def __getstate__(self) -> dict:
+        """A copy or a pickle leaves the derived constants behind: they hold the native kernel's
+        addresses of this stack's tensors, which a copy must not read (it recomputes its own)."""
+        state = dict(self.__dict__)
+        state["_cache"] = None
+        return state
 
     def slice(self, start: int, stop: int) -> StackedDiscriminators:
         """Discriminators start..stop-1, as views of the same storage."""
@@ -277,11 +286,11 @@ class StackedDiscriminators:
             slope_x = [per_fdelta * delta_x, torch.full_like(delta_x, root_scale)]
             slope_h = [outer * g_last * last_norm, root_scale * last_norm]
             gram = torch.bmm(last.transpose(1, 2), last)
-            self._cache = _Constants(
+            k = _Constants(
                 version=version,
                 u=u,
-                twice_wb=(2 * torch.einsum("jdk,jd->jk", last, bias)).to(dtype),
-                gram=gram.to(dtype),
+                twice_wb=(2 * torch.einsum("jdk,jd->jk", last, bias)).to(dtype).contiguous(),
+                gram=gram.to(dtype).contiguous(),
                 gram_spread=_spread(gram.to(dtype)),
                 middle_spread=[_spread(w) for w, _ in self.middle],
                 bias_sq=bias_sq.to(dtype),
@@ -291,7 +300,31 @@ class StackedDiscriminators:
                 scale_root=outer,
                 scale_error=SAFETY * g_error,
             )
+            k.kernel = self._kernel(k)
+            self._cache = k
         return self._cache
+
+    def _kernel(self, k: _Constants) -> native.Prepared | None:
+        """The native kernel prepared for this stack, where it is built and the tensors are float32 on
+        the CPU (what it reads); None otherwise, and torch scores."""
+        if self.panel.dtype != torch.float32 or self.panel.device.type != "cpu":
+            return None
+        library = native.kernel()
+        if library is None:
+            return None
+        middle = [(w.contiguous(), b.contiguous()) for w, b in self.middle]
+        return native.prepare(
+            library, self.panel.contiguous(), self.first_bias.contiguous(), middle, self.relu, k.gram,
+            k.twice_wb, k.bias_sq.contiguous(), k.near.contiguous(), k.slope_x.contiguous(),
+            k.slope_h.contiguous(), k.scale_root, k.scale_error,
+        )  # fmt: skip
+
+    def _one_row(self, x: torch.Tensor) -> torch.Tensor | None:
+        """x as the kernel's single row (1, D), where x is one row (no token axes) and the kernel is
+        there; None where torch scores it."""
+        if x.dim() != 2 or x.shape[0] != 1 or x.dtype != torch.float32 or x.device.type != "cpu":
+            return None
+        return x.contiguous() if self._constants().kernel is not None else None
 
     @torch.no_grad()
     def scores(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -303,6 +336,10 @@ class StackedDiscriminators:
         ``_constants``, which fold its per-discriminator factors together. At batch 1 the call's cost
         is the panel product (memory-bound) and a fixed cost per torch call, about 40 of them."""
         k = self._constants()
+        row = self._one_row(x)
+        if row is not None and k.kernel is not None:
+            error, bound, _ = k.kernel(row, native.segment_ends([len(self)]))
+            return error, bound
         width, count, columns = self.panel.shape
         h1, hk = self._widths
         flat = x.reshape(-1, width)
@@ -340,27 +377,33 @@ class StackedDiscriminators:
     def certify(self, errors: torch.Tensor, bounds: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """``errors`` (J, B) whose argmin over J is exactly the per-discriminator one: where ``bounds``
         leave more than one candidate for a sample, the candidates compute their errors alone."""
-        if errors.shape[0] == 1:
-            return errors
-        ceiling = (errors + bounds).amin(0)
-        candidates = (errors - bounds) <= ceiling
-        count = candidates.sum(0)
-        uncertain = count != 1
-        if not bool(uncertain.any()):
-            return errors
-        if bool((count == 0).any()):  # not finite: every discriminator computes alone
-            recompute = list(range(errors.shape[0]))
+        return _certify(errors, bounds, x, self.members)
+
+    @torch.no_grad()
+    def certified(self, x: torch.Tensor, counts: Sequence[int]) -> list[torch.Tensor]:
+        """Per consecutive segment of ``counts`` discriminators (one layer's each, where the stack scores
+        several layers' together), errors (n, B) on x whose argmin is the per-discriminator argmin
+        (``scores``, ``certify``). At one row the native kernel also counts each segment's candidates,
+        and a segment with one is certain without a further call."""
+        row = self._one_row(x)
+        kernel = self._constants().kernel
+        candidates: list[int] | None = None
+        if row is not None and kernel is not None:
+            errors, bounds, candidates = kernel(row, native.segment_ends(list(counts)))
         else:
-            recompute = candidates[:, uncertain].any(1).nonzero().squeeze(1).tolist()
-        errors = errors.clone()
-        for j in recompute:
-            errors[j] = self.members[j].error(x)
-        return errors
+            errors, bounds = self.scores(x)
+        parts, start = [], 0
+        for segment, n in enumerate(counts):
+            part = errors[start : start + n]
+            if candidates is None or candidates[segment] != 1:
+                part = _certify(part, bounds[start : start + n], x, self.members[start : start + n])
+            parts.append(part)
+            start += n
+        return parts
 
     def routing_errors(self, x: torch.Tensor) -> torch.Tensor:
         """Errors (J, B) on x whose argmin is the per-discriminator argmin (``scores``, ``certify``)."""
-        errors, bounds = self.scores(x)
-        return self.certify(errors, bounds, x)
+        return self.certified(x, [len(self)])[0]
 
     # statistics -----------------------------------------------------------------------------------
     def input_means(self) -> torch.Tensor:
@@ -384,3 +427,25 @@ class StackedDiscriminators:
         """Per-sample ``(e - mu) / sigma_eff`` (J, B), or its absolute value; Eq. 6 is its mean."""
         z = (errors - self.error_mean[:, None]) / self.scale(ratio)[:, None]
         return z.abs() if absolute else z
+
+
+def _certify(
+    errors: torch.Tensor, bounds: torch.Tensor, x: torch.Tensor, members: Sequence[Discriminator]
+) -> torch.Tensor:
+    """``StackedDiscriminators.certify`` for the discriminators ``members``, whose errors are ``errors``."""
+    if errors.shape[0] == 1:
+        return errors
+    ceiling = (errors + bounds).amin(0)
+    candidates = (errors - bounds) <= ceiling
+    count = candidates.sum(0)
+    uncertain = count != 1
+    if not bool(uncertain.any()):
+        return errors
+    if bool((count == 0).any()):  # not finite: every discriminator computes alone
+        recompute = list(range(errors.shape[0]))
+    else:
+        recompute = candidates[:, uncertain].any(1).nonzero().squeeze(1).tolist()
+    errors = errors.clone()
+    for j in recompute:
+        errors[j] = members[j].error(x)
+    return errors

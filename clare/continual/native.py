@@ -1,0 +1,224 @@
+"""The batch-1 scoring kernel (``native/fused_scores.c``): compiled on first use, loaded with ctypes.
+
+At batch 1 ``StackedDiscriminators.scores`` is about forty torch calls on (J, ...) tensors per stack,
+and at hundreds of stages their fixed costs, not their arithmetic, are what routing adds to an act
+beyond reading the panel (docs/results/routing_overhead.md). The kernel does the same computation for
+one row in one call. It is compiled with the machine's C compiler (``$CC``, else ``cc``) for this
+CPU, once per source, compiler and CPU, into ``$CLARE_NATIVE_DIR`` (default
+``~/.cache/clare/native``), and written there atomically, so processes starting together share one
+build. Where no compiler is found or the build fails, ``kernel()`` returns None with one warning in the
+log and scoring stays with torch, whose results agree within the bound ``scores`` returns;
+``CLARE_NATIVE=0`` turns the kernel off.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import logging
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+log = logging.getLogger(__name__)
+
+SOURCE = Path(__file__).with_name("native") / "fused_scores.c"
+# no -ffast-math: the kernel must round as IEEE arithmetic does and keep NaN (the bound and the
+# certificate rely on both); -fno-math-errno only lets sqrtf be one instruction
+FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-fPIC", "-shared")
+_I64, _PTR, _F32 = ctypes.c_int64, ctypes.c_void_p, ctypes.c_float
+_ARGTYPES = [_I64] * 5 + [_PTR] * 3 + [_I64] + [_PTR] * 5 + [_PTR] * 6 + [_F32] * 2 + [_I64, _PTR]
+_ARGTYPES += [_PTR, _I64, _PTR, _PTR, _PTR]
+_lock = threading.Lock()
+_loaded: dict[str, ctypes.CDLL | None] = {}
+
+
+def enabled() -> bool:
+    """Whether the kernel may be used: not with ``CLARE_NATIVE=0``."""
+    return os.environ.get("CLARE_NATIVE", "1") != "0"
+
+
+def cache_dir() -> Path:
+    if os.environ.get("CLARE_NATIVE_DIR"):
+        return Path(os.environ["CLARE_NATIVE_DIR"])
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "clare" / "native"
+
+
+def _cpu() -> str:
+    """What the build depends on besides source and compiler: ``-march=native`` targets this CPU."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                return line
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _compiler() -> tuple[str, str] | None:
+    """The C compiler's path and version line, or None where there is none."""
+    path = shutil.which(os.environ.get("CC", "cc"))
+    if path is None:
+        return None
+    try:
+        version = subprocess.run([path, "--version"], capture_output=True, text=True, timeout=30).stdout
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return path, version.splitlines()[0] if version else ""
+
+
+def _build(compiler: str, target: Path) -> None:
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.NamedTemporaryFile(dir=target.parent, suffix=".so", delete=False) as tmp:
+        partial = Path(tmp.name)
+    try:
+        subprocess.run(
+            [compiler, *FLAGS, str(SOURCE), "-o", str(partial), "-lm"],
+            check=True,
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        os.replace(partial, target)
+    finally:
+        partial.unlink(missing_ok=True)
+
+
+def _library() -> ctypes.CDLL | None:
+    found = _compiler()
+    if found is None:
+        return None
+    compiler, version = found
+    key = hashlib.sha256(
+        "\n".join([SOURCE.read_text(), " ".join(FLAGS), version, _cpu()]).encode()
+    ).hexdigest()[:20]
+    target = cache_dir() / f"fused_scores-{key}.so"
+    if not target.exists():
+        _build(compiler, target)
+    library = ctypes.CDLL(str(target))
+    library.clare_fused_scores.argtypes = _ARGTYPES
+    library.clare_fused_scores.restype = ctypes.c_int
+    return library
+
+
+def kernel() -> ctypes.CDLL | None:
+    """The loaded kernel, built first where needed; None where disabled or where it cannot be built."""
+    if not enabled():
+        return None
+    key = str(cache_dir())
+    with _lock:
+        if key not in _loaded:
+            try:
+                _loaded[key] = _library()
+            except (OSError, subprocess.SubprocessError) as exc:
+                detail = getattr(exc, "stderr", "") or exc
+                log.warning("routing scores with torch: the native kernel did not build (%s)", detail)
+                _loaded[key] = None
+            else:
+                if _loaded[key] is None:
+                    log.warning("routing scores with torch: no C compiler for the native kernel")
+    return _loaded[key]
+
+
+@dataclass
+class Prepared:
+    """A stack's arguments to the kernel but the row's, fixed while its constants are (``_Constants``):
+    the tensors are held so the addresses stay theirs."""
+
+    library: ctypes.CDLL
+    head: tuple  # width, count, columns, h1, hk
+    fixed: tuple  # panel .. scale_error
+    work_width: int
+    keep: tuple  # the tensors whose addresses ``fixed`` holds
+
+    def __call__(
+        self, x: torch.Tensor, segment_ends: ctypes.Array
+    ) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
+        """Errors (J, 1), bounds (J, 1) of the row x (1, D), and each segment's candidate count."""
+        _, count, columns, _, _ = self.head
+        work = torch.empty(count * columns + 2 * self.work_width)
+        out = torch.empty(2, count, 1)
+        candidates = (ctypes.c_int64 * len(segment_ends))()
+        self.library.clare_fused_scores(
+            *self.head,
+            x.data_ptr(),
+            *self.fixed,
+            len(segment_ends),
+            segment_ends,
+            work.data_ptr(),
+            self.work_width,
+            out[0].data_ptr(),
+            out[1].data_ptr(),
+            candidates,
+        )
+        return out[0], out[1], list(candidates)
+
+
+def prepare(
+    library: ctypes.CDLL,
+    panel: torch.Tensor,
+    first_bias: torch.Tensor,
+    middle: list[tuple[torch.Tensor, torch.Tensor]],
+    relu: list[bool],
+    gram: torch.Tensor,
+    twice_wb: torch.Tensor,
+    bias_sq: torch.Tensor,
+    near: torch.Tensor,
+    slope_x: torch.Tensor,
+    slope_h: torch.Tensor,
+    scale_root: float,
+    scale_error: float,
+) -> Prepared:
+    """The kernel's fixed arguments for one stack (shapes as ``StackedDiscriminators`` and its
+    ``_Constants`` hold them; every tensor float32, contiguous, on the CPU)."""
+    width, count, columns = panel.shape
+    h1, hk = first_bias.shape[1], gram.shape[1]
+    tensors = [panel, first_bias, gram, twice_wb, bias_sq, near, slope_x, slope_h]
+    tensors += [t for pair in middle for t in pair]
+    for t in tensors:
+        if t.dtype != torch.float32 or t.device.type != "cpu" or not t.is_contiguous():
+            raise ValueError("the native kernel reads float32 contiguous CPU tensors")
+    middle_in = (_I64 * max(1, len(middle)))(*[w.shape[2] for w, _ in middle])
+    middle_out = (_I64 * max(1, len(middle)))(*[w.shape[1] for w, _ in middle])
+    transposed = [w.transpose(1, 2).contiguous() for w, _ in middle]  # (J, in, out): the kernel's layout
+    middle_w = (_PTR * max(1, len(middle)))(*[w.data_ptr() for w in transposed])
+    middle_b = (_PTR * max(1, len(middle)))(*[b.data_ptr() for _, b in middle])
+    flags = (ctypes.c_int32 * len(relu))(*[int(r) for r in relu])
+    fixed = (
+        panel.data_ptr(),
+        first_bias.data_ptr(),
+        len(middle),
+        middle_in,
+        middle_out,
+        middle_w,
+        middle_b,
+        flags,
+        gram.data_ptr(),
+        twice_wb.data_ptr(),
+        bias_sq.data_ptr(),
+        near.data_ptr(),
+        slope_x.data_ptr(),
+        slope_h.data_ptr(),
+        scale_root,
+        scale_error,
+    )
+    widths = [h1, hk, *(w.shape[1] for w, _ in middle)]
+    keep = (*tensors, *transposed, middle_in, middle_out, middle_w, middle_b, flags)
+    return Prepared(library, (width, count, columns, h1, hk), fixed, max(widths), keep)
+
+
+def segment_ends(counts: list[int]) -> ctypes.Array:
+    """Cumulative ends of segments of ``counts`` discriminators each, as the kernel reads them."""
+    ends, total = [], 0
+    for n in counts:
+        total += n
+        ends.append(total)
+    return (_I64 * len(ends))(*ends)
