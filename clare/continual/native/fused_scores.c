@@ -38,6 +38,61 @@ static void panel_product(const float *x, const float *panel, int64_t width, int
     }
 }
 
+/* h = relu?(o + b) over the first linear's h1 pre-activations */
+static inline void first_layer(const float *restrict o, const float *restrict b, int64_t n, int32_t relu,
+                               float *restrict h) {
+    if (relu)
+        for (int64_t i = 0; i < n; i++) h[i] = relu_keep_nan(o[i] + b[i]);
+    else
+        for (int64_t i = 0; i < n; i++) h[i] = o[i] + b[i];
+}
+
+/* g = relu?(b + W h), W transposed, (in, out): the inner loop runs along a row */
+static inline void small_product(const float *restrict w, const float *restrict b, const float *restrict h,
+                                 int64_t in, int64_t out, int32_t relu, float *restrict g) {
+    for (int64_t r = 0; r < out; r++) g[r] = b[r];
+    for (int64_t i = 0; i < in; i++) {
+        const float hi = h[i];
+        for (int64_t r = 0; r < out; r++) g[r] += w[i * out + r] * hi;
+    }
+    if (relu)
+        for (int64_t r = 0; r < out; r++) g[r] = relu_keep_nan(g[r]);
+}
+
+/* h.(G h + 2 W^T b - 2 W^T x) with wtx = W^T x, and ||h||^2 in *hh; G is symmetric, so its rows are
+   its columns and the inner loop runs along a row */
+static inline float expansion(const float *restrict gram, const float *restrict twice_wb,
+                              const float *restrict wtx, const float *restrict h, int64_t k,
+                              float *restrict v, float *hh) {
+    for (int64_t r = 0; r < k; r++) v[r] = twice_wb[r] - 2.0f * wtx[r];
+    for (int64_t i = 0; i < k; i++) {
+        const float hi = h[i];
+        for (int64_t r = 0; r < k; r++) v[r] += gram[i * k + r] * hi;
+    }
+    float hv = 0.0f, sq = 0.0f;
+    for (int64_t r = 0; r < k; r++) {
+        hv += h[r] * v[r];
+        sq += h[r] * h[r];
+    }
+    *hh = sq;
+    return hv;
+}
+
+/* the error from its square, and its bound (StackedDiscriminators.scores) into *bound */
+static inline float error_and_bound(float square, float hh, float x_norm, float near0, float slope_x0,
+                                    float slope_h0, float near1, float slope_x1, float slope_h1,
+                                    float scale_root, float scale_error, float *bound) {
+    square = square < 0.0f ? 0.0f : square;
+    const float e = sqrtf(square);
+    const float h_norm = sqrtf(hh);
+    const float linear = near0 + slope_x0 * x_norm + slope_h0 * h_norm;
+    const float r = near1 + slope_x1 * x_norm + slope_h1 * h_norm;
+    float larger = r > e ? r : e;
+    larger = larger < 1.17549435e-38f ? 1.17549435e-38f : larger; /* FLT_MIN, torch's finfo.tiny */
+    *bound = linear + scale_root * (r * r / larger) + scale_error * e;
+    return e;
+}
+
 int clare_fused_scores(
     int64_t width, int64_t count, int64_t columns, int64_t h1, int64_t hk,
     const float *x, const float *panel, const float *first_bias,
@@ -47,62 +102,28 @@ int clare_fused_scores(
     const float *near, const float *slope_x, const float *slope_h, float scale_root, float scale_error,
     int64_t n_segments, const int64_t *segment_ends,
     float *work, int64_t work_width, float *error, float *bound, int64_t *candidates) {
-    float *out = work;                           /* count * columns */
-    float *h = work + count * columns;           /* work_width */
-    float *g = h + work_width;                   /* work_width */
+    float *out = work; /* count * columns, then two buffers of work_width */
+    float *buffers[2] = {work + count * columns, work + count * columns + work_width};
     panel_product(x, panel, width, count * columns, out);
     float xx = 0.0f;
     for (int64_t d = 0; d < width; d++) xx += x[d] * x[d];
     const float x_norm = sqrtf(xx);
-    const float tiny = 1.17549435e-38f;
     for (int64_t j = 0; j < count; j++) {
         const float *o = out + j * columns;
-        const float *b1 = first_bias + j * h1;
-        for (int64_t i = 0; i < h1; i++) {
-            const float v = o[i] + b1[i];
-            h[i] = relu[0] ? relu_keep_nan(v) : v;
-        }
+        first_layer(o, first_bias + j * h1, h1, relu[0], buffers[0]);
+        int which = 0; /* the buffer holding the current activations */
         for (int64_t m = 0; m < n_middle; m++) {
-            /* weights transposed, (in, out) per discriminator: the inner loop runs along a row */
             const int64_t in = middle_in[m], outw = middle_out[m];
-            const float *w = middle_w_t[m] + j * outw * in;
-            const float *b = middle_b[m] + j * outw;
-            for (int64_t r = 0; r < outw; r++) g[r] = b[r];
-            for (int64_t i = 0; i < in; i++) {
-                const float hi = h[i];
-                for (int64_t r = 0; r < outw; r++) g[r] += w[i * outw + r] * hi;
-            }
-            if (relu[m + 1])
-                for (int64_t r = 0; r < outw; r++) g[r] = relu_keep_nan(g[r]);
-            float *t = h;
-            h = g;
-            g = t;
+            small_product(middle_w_t[m] + j * outw * in, middle_b[m] + j * outw, buffers[which], in, outw,
+                          relu[m + 1], buffers[1 - which]);
+            which = 1 - which;
         }
-        /* e^2 = ||x||^2 - 2 x.b + ||b||^2 + h.(G h + 2 W^T b - 2 W^T x) */
-        const float *gj = gram + j * hk * hk;
-        const float *wb = twice_wb + j * hk;
-        /* G is symmetric: its rows are its columns, so the inner loop runs along a row */
-        float *v = g;
-        for (int64_t r = 0; r < hk; r++) v[r] = wb[r] - 2.0f * o[h1 + r];
-        for (int64_t i = 0; i < hk; i++) {
-            const float hi = h[i];
-            for (int64_t r = 0; r < hk; r++) v[r] += gj[i * hk + r] * hi;
-        }
-        float hv = 0.0f, hh = 0.0f;
-        for (int64_t r = 0; r < hk; r++) {
-            hv += h[r] * v[r];
-            hh += h[r] * h[r];
-        }
-        float square = bias_sq[j] - 2.0f * o[columns - 1] + hv + xx;
-        square = square < 0.0f ? 0.0f : square;
-        const float e = sqrtf(square);
-        const float h_norm = sqrtf(hh);
-        const float linear = near[j] + slope_x[j] * x_norm + slope_h[j] * h_norm;
-        const float r = near[count + j] + slope_x[count + j] * x_norm + slope_h[count + j] * h_norm;
-        float larger = r > e ? r : e;
-        larger = larger < tiny ? tiny : larger;
-        error[j] = e;
-        bound[j] = linear + scale_root * (r * r / larger) + scale_error * e;
+        float hh;
+        const float hv = expansion(gram + j * hk * hk, twice_wb + j * hk, o + h1, buffers[which], hk,
+                                   buffers[1 - which], &hh);
+        const float square = bias_sq[j] - 2.0f * o[columns - 1] + hv + xx;
+        error[j] = error_and_bound(square, hh, x_norm, near[j], slope_x[j], slope_h[j], near[count + j],
+                                   slope_x[count + j], slope_h[count + j], scale_root, scale_error, bound + j);
     }
     int64_t start = 0;
     for (int64_t s = 0; s < n_segments; s++) {
