@@ -47,6 +47,12 @@ COPY assets ./assets
 # Editable: `clare db upgrade` finds migrations/ beside the packages, as in a checkout.
 RUN pip install --no-deps -e . \
  && python -m compileall -q clare clare_cli service worker migrations
+# Routing's native scoring kernel, built here because the runtime has no compiler: for x86-64-v3, so it
+# loads on any x86 CPU with AVX2 and FMA; elsewhere routing scores with torch (clare/continual/native.py).
+RUN if [ "$(uname -m)" = x86_64 ]; then \
+      CLARE_NATIVE_DIR=/opt/clare/native CLARE_NATIVE_MARCH=x86-64-v3 \
+      python -c "from clare.continual import native; assert native.kernel() is not None"; \
+    fi
 
 # -------------------------------------------------------------------------------------------- runtime
 FROM ${PYTHON_IMAGE} AS runtime
@@ -60,6 +66,8 @@ COPY --from=build /app /app
 ENV PATH=/opt/clare/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     MUJOCO_GL=egl \
+    CLARE_NATIVE_DIR=/opt/clare/native \
+    CLARE_NATIVE_MARCH=x86-64-v3 \
     CLARE_DATA_DIR=/var/lib/clare
 WORKDIR /var/lib/clare
 USER clare

@@ -158,6 +158,11 @@ def test_the_image_is_multi_stage_non_root_with_a_health_check_and_no_build_tool
     build, runtime = (lines for _, lines in stages)
     assert any("build-essential" in line for line in build)
     assert not any(re.search(r"build-essential|gcc|g\+\+|\bmake\b", line) for line in runtime)
+    # routing's native kernel is built in the build stage, where the runtime looks for it
+    built = [line for line in build if "native.kernel()" in line]
+    assert built and "CLARE_NATIVE_DIR=/opt/clare/native CLARE_NATIVE_MARCH=x86-64-v3" in built[0]
+    env = " ".join(line for line in runtime if line.startswith("ENV "))
+    assert "CLARE_NATIVE_DIR=/opt/clare/native" in env and "CLARE_NATIVE_MARCH=x86-64-v3" in env
     users = [line.split()[1] for line in runtime if line.startswith("USER ")]
     assert users and users[-1] not in ("root", "0")
     assert any(line.startswith("HEALTHCHECK") and '"clare", "healthcheck"' in line for line in runtime)

@@ -179,7 +179,7 @@ def test_a_failing_build_is_logged_and_leaves_nothing_half_written(
     monkeypatch.setenv("CC", str(fake))
     with caplog.at_level(logging.WARNING, logger="clare.continual.native"):
         assert native.kernel() is None
-    assert "did not build" in caplog.text and "cc: error" in caplog.text
+    assert "no native kernel" in caplog.text and "cc: error" in caplog.text
     assert list((tmp_path / "cache").iterdir()) == []
 
 
@@ -191,6 +191,7 @@ def test_the_build_is_cached_per_directory_and_off_with_clare_native_0(
     assert library is not None
     built = list(tmp_path.iterdir())
     assert len(built) == 1 and built[0].suffix == ".so"
+    assert built[0].stat().st_mode & 0o777 == 0o755, "another user (the image's) must be able to load it"
     native._loaded.clear()
     stamp = built[0].stat().st_mtime_ns
     assert native.kernel() is not None
@@ -220,3 +221,43 @@ def test_candidate_counts_match_the_certificate_at_its_edge() -> None:
         assert candidates == [int(((errors - bounds) <= ceiling).sum())]
         at_edge += int(((errors > ceiling) & (errors - bounds <= ceiling)).any())
     assert at_edge > 0, "no error at the certificate's edge: no test"
+
+
+def test_a_portable_build_loads_without_a_compiler_on_a_cpu_that_runs_it(
+    tmp_path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The image's case: built for x86-64-v3 where a compiler is, loaded where none is."""
+    if not native._runs_here("x86-64-v3"):
+        pytest.skip("this CPU does not run x86-64-v3 code")
+    monkeypatch.setenv("CLARE_NATIVE_DIR", str(tmp_path))
+    monkeypatch.setenv("CLARE_NATIVE_MARCH", "x86-64-v3")
+    assert native.kernel() is not None
+    assert [p.name.split("-")[1:4] for p in tmp_path.iterdir()] == [["x86", "64", "v3"]]
+    native._loaded.clear()
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
+    library = native.kernel()
+    assert library is not None
+    discriminators, centres = trained_discriminators(3, seed=10)
+    stack = StackedDiscriminators.adopt(discriminators)
+    assert_kernel_agrees(stack, centres + 0.1)
+
+
+@pytest.mark.parametrize(
+    "target,cpu,message",
+    [("x86-64-v3", "flags\t\t: fpu sse sse2", "lacks instructions"), ("pentium-pro", "", "expected native")],
+)
+def test_a_target_this_cpu_cannot_run_is_refused(
+    tmp_path,
+    monkeypatch: pytest.MonkeyPatch,
+    caplog: pytest.LogCaptureFixture,
+    target: str,
+    cpu: str,
+    message: str,
+) -> None:
+    monkeypatch.setenv("CLARE_NATIVE_DIR", str(tmp_path))
+    monkeypatch.setenv("CLARE_NATIVE_MARCH", target)
+    monkeypatch.setattr(native, "_cpu", lambda: cpu)
+    with caplog.at_level(logging.WARNING, logger="clare.continual.native"):
+        assert native.kernel() is None
+    assert message in caplog.text
+    assert list(tmp_path.iterdir()) == []

@@ -3,12 +3,14 @@
 At batch 1 ``StackedDiscriminators.scores`` is about forty torch calls on (J, ...) tensors per stack,
 and at hundreds of stages their fixed costs, not their arithmetic, are what routing adds to an act
 beyond reading the panel (docs/results/routing_overhead.md). The kernel does the same computation for
-one row in one call. It is compiled with the machine's C compiler (``$CC``, else ``cc``) for this
-CPU, once per source, compiler and CPU, into ``$CLARE_NATIVE_DIR`` (default
-``~/.cache/clare/native``), and written there atomically, so processes starting together share one
-build. Where no compiler is found or the build fails, ``kernel()`` returns None with one warning in the
-log and scoring stays with torch, whose results agree within the bound ``scores`` returns;
-``CLARE_NATIVE=0`` turns the kernel off.
+one row in one call. It is compiled with the machine's C compiler (``$CC``, else ``cc``) into
+``$CLARE_NATIVE_DIR`` (default ``~/.cache/clare/native``), once per source and target, and written
+there atomically, so processes starting together share one build. The target is this CPU
+(``-march=native``) unless ``CLARE_NATIVE_MARCH`` names a portable one (``x86-64-v2``, ``x86-64-v3``):
+an image built without a compiler at run time ships such a build (docker/Dockerfile), which loads only
+on a CPU that has the target's instructions. Where no build fits and none can be made, ``kernel()``
+returns None with one warning in the log and scoring stays with torch, whose results agree within the
+bound ``scores`` returns; ``CLARE_NATIVE=0`` turns the kernel off.
 """
 
 from __future__ import annotations
@@ -32,7 +34,13 @@ log = logging.getLogger(__name__)
 SOURCE = Path(__file__).with_name("native") / "fused_scores.c"
 # no -ffast-math: the kernel must round as IEEE arithmetic does and keep NaN (the bound and the
 # certificate rely on both); -fno-math-errno only lets sqrtf be one instruction
-FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-fPIC", "-shared")
+FLAGS = ("-O3", "-fno-math-errno", "-fPIC", "-shared")
+# the portable targets, with the /proc/cpuinfo flags a CPU needs to run their code
+PORTABLE = {
+    "x86-64-v2": {"cx16", "lahf_lm", "popcnt", "sse4_1", "sse4_2", "ssse3"},
+    "x86-64-v3": {"cx16", "lahf_lm", "popcnt", "sse4_1", "sse4_2", "ssse3", "avx", "avx2", "bmi1", "bmi2",
+                  "f16c", "fma", "abm", "movbe", "xsave"},
+}  # fmt: skip
 _I64, _PTR, _F32 = ctypes.c_int64, ctypes.c_void_p, ctypes.c_float
 _ARGTYPES = [_I64] * 5 + [_PTR] * 3 + [_I64] + [_PTR] * 5 + [_PTR] * 6 + [_F32] * 2 + [_I64, _PTR]
 _ARGTYPES += [_PTR, _I64, _PTR, _PTR, _PTR]
@@ -52,8 +60,13 @@ def cache_dir() -> Path:
     return Path(base) / "clare" / "native"
 
 
+def march() -> str:
+    """The build's target: ``CLARE_NATIVE_MARCH``, else this CPU."""
+    return os.environ.get("CLARE_NATIVE_MARCH", "native")
+
+
 def _cpu() -> str:
-    """What the build depends on besides source and compiler: ``-march=native`` targets this CPU."""
+    """What a ``-march=native`` build depends on besides the source: this CPU's feature flags."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith(("flags", "Features")):
@@ -63,47 +76,53 @@ def _cpu() -> str:
     return platform.processor() or platform.machine()
 
 
-def _compiler() -> tuple[str, str] | None:
-    """The C compiler's path and version line, or None where there is none."""
-    path = shutil.which(os.environ.get("CC", "cc"))
-    if path is None:
-        return None
-    try:
-        version = subprocess.run([path, "--version"], capture_output=True, text=True, timeout=30).stdout
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return path, version.splitlines()[0] if version else ""
+def _runs_here(target: str) -> bool:
+    """Whether this CPU runs code built for ``target``: always for native, by the flags otherwise."""
+    if target == "native":
+        return True
+    needed = PORTABLE.get(target)
+    return needed is not None and needed <= set(_cpu().partition(":")[2].split())
 
 
-def _build(compiler: str, target: Path) -> None:
-    target.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.NamedTemporaryFile(dir=target.parent, suffix=".so", delete=False) as tmp:
+def _build(compiler: str, target: str, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.NamedTemporaryFile(dir=path.parent, suffix=".so", delete=False) as tmp:
         partial = Path(tmp.name)
     try:
         subprocess.run(
-            [compiler, *FLAGS, str(SOURCE), "-o", str(partial), "-lm"],
+            [compiler, *FLAGS, f"-march={target}", str(SOURCE), "-o", str(partial), "-lm"],
             check=True,
             capture_output=True,
             text=True,
             timeout=300,
         )
-        os.replace(partial, target)
+        partial.chmod(0o755)  # readable by every user: an image builds it as root, runs it as another
+        os.replace(partial, path)
     finally:
         partial.unlink(missing_ok=True)
 
 
+def build_path() -> Path:
+    """Where the build for this source and target lies (or will)."""
+    target = march()
+    depends = [SOURCE.read_text(), " ".join(FLAGS), target, _cpu() if target == "native" else ""]
+    key = hashlib.sha256("\n".join(depends).encode()).hexdigest()[:20]
+    return cache_dir() / f"fused_scores-{target}-{key}.so"
+
+
 def _library() -> ctypes.CDLL | None:
-    found = _compiler()
-    if found is None:
-        return None
-    compiler, version = found
-    key = hashlib.sha256(
-        "\n".join([SOURCE.read_text(), " ".join(FLAGS), version, _cpu()]).encode()
-    ).hexdigest()[:20]
-    target = cache_dir() / f"fused_scores-{key}.so"
-    if not target.exists():
-        _build(compiler, target)
-    library = ctypes.CDLL(str(target))
+    target = march()
+    if target != "native" and target not in PORTABLE:
+        raise ValueError(f"CLARE_NATIVE_MARCH={target!r}: expected native or one of {sorted(PORTABLE)}")
+    if not _runs_here(target):
+        raise ValueError(f"this CPU lacks instructions of {target}, which the kernel was asked to target")
+    path = build_path()
+    if not path.exists():
+        compiler = shutil.which(os.environ.get("CC", "cc"))
+        if compiler is None:
+            return None
+        _build(compiler, target, path)
+    library = ctypes.CDLL(str(path))
     library.clare_fused_scores.argtypes = _ARGTYPES
     library.clare_fused_scores.restype = ctypes.c_int
     return library
@@ -113,14 +132,14 @@ def kernel() -> ctypes.CDLL | None:
     """The loaded kernel, built first where needed; None where disabled or where it cannot be built."""
     if not enabled():
         return None
-    key = str(cache_dir())
+    key = f"{cache_dir()}|{march()}"
     with _lock:
         if key not in _loaded:
             try:
                 _loaded[key] = _library()
-            except (OSError, subprocess.SubprocessError) as exc:
+            except (OSError, ValueError, subprocess.SubprocessError) as exc:
                 detail = getattr(exc, "stderr", "") or exc
-                log.warning("routing scores with torch: the native kernel did not build (%s)", detail)
+                log.warning("routing scores with torch: no native kernel (%s)", detail)
                 _loaded[key] = None
             else:
                 if _loaded[key] is None:
