@@ -397,6 +397,10 @@ def test_report_sample_is_json_ready_with_consistent_choices() -> None:
     assert all(0.0 <= float(v) <= 1.0 for v in report.novelty())
     with pytest.raises(IndexError):
         report.sample(8)
+    # every decision, a shared group's too, describes its layer as novelty reads it
+    for name, decision in report.layers.items():
+        assert decision.observation_only == model.layer(name).observation_only
+        assert (decision.inputs is not None) == decision.near_constant
 
 
 def test_oracle_routing_uses_each_samples_stage_links() -> None:

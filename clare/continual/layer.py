@@ -182,16 +182,15 @@ class ClareLayer(nn.Module):
             return LayerDecision(
                 torch.full((batch,), NO_ADAPTER, dtype=torch.long, device=x.device), NO_ADAPTER
             )
-        decision = route(
+        return route(
             self.stacked(),
             self.links_tensor(x.device),
             x,
             self.config.std_floor_ratio,
             self.near_constant(),
             state.oracle_stages,
+            self.observation_only,
         )
-        decision.observation_only = self.observation_only
-        return decision
 
     def routing_input(self, x: torch.Tensor) -> torch.Tensor:
         """What the discriminators see: x, or for a stepped layer's (B, K, D) the first step's (B, D),

@@ -98,18 +98,19 @@ def route(
     std_floor_ratio: float,
     near_constant: bool = False,
     oracle_stages: torch.Tensor | None = None,
+    observation_only: bool = False,
 ) -> LayerDecision:
     """Alg. 2 for one layer: errors of every discriminator (J, B), the argmin, its linked adapter.
 
     The errors come from one batched call whose argmin is certified to be the per-discriminator one
     (``StackedDiscriminators.routing_errors``). With ``oracle_stages`` (1-based, (B,)) each sample
-    takes its own stage's link instead (diagnosis).
+    takes its own stage's link instead (diagnosis). ``near_constant`` and ``observation_only``
+    describe the layer for novelty (``LayerDecision``).
     """
     errors = stack.routing_errors(x)
-    decision = route_errors(errors, stack, links, std_floor_ratio, near_constant, oracle_stages)
-    if near_constant:
-        decision.inputs = x
-    return decision
+    return route_errors(
+        errors, stack, links, std_floor_ratio, near_constant, oracle_stages, observation_only, x
+    )
 
 
 def route_errors(
@@ -119,8 +120,11 @@ def route_errors(
     std_floor_ratio: float,
     near_constant: bool = False,
     oracle_stages: torch.Tensor | None = None,
+    observation_only: bool = False,
+    x: torch.Tensor | None = None,
 ) -> LayerDecision:
-    """``route`` from the errors (J, B) of ``stack``'s discriminators, however they were computed."""
+    """``route`` from the errors (J, B) of ``stack``'s discriminators on x, however they were computed;
+    a near-constant layer keeps x for the instruction's distance."""
     chosen = errors.argmin(0)
     if oracle_stages is not None:
         stages = oracle_stages.to(errors.device)
@@ -136,6 +140,8 @@ def route_errors(
         stack=stack,
         std_floor_ratio=std_floor_ratio,
         near_constant=near_constant,
+        observation_only=observation_only,
+        inputs=x if near_constant else None,
     )
 
 
@@ -166,24 +172,29 @@ def instruction_z(
         return None
     chosen = torch.stack([d.discriminator for d in varying])  # (L, B) stage indices
     stage = chosen.mode(0).values if len(varying) > 1 else chosen[0]  # the frames' stage per sample
-    z = []
-    for layer in constant:
-        errors = layer.errors.gather(0, stage[None].to(layer.errors.device))[0]
-        typical = layer.stack.error_mean.to(errors.device)[stage]  # type: ignore[union-attr]
-        away = errors - typical
-        if layer.inputs is not None:
-            exact = _anchor_distance(layer, stage)
-            away = torch.where(torch.isnan(exact), away, exact)
-        z.append(away * (novelty_z / distance))
+    z = [_instruction_away(layer, stage) * (novelty_z / distance) for layer in constant]
     return torch.stack(z).max(0).values
 
 
-def _anchor_distance(layer: LayerDecision, stage: torch.Tensor) -> torch.Tensor:
-    """Per sample, the distance of the layer's input to the input mean of its stage ``stage`` (B,),
-    averaged over any token axes as the error is; NaN where that stage recorded no mean."""
-    x = layer.inputs
-    assert x is not None and layer.stack is not None
-    anchors = layer.stack.input_means().to(x.device, x.dtype)[stage.to(x.device)]  # (B, D)
+def _instruction_away(layer: LayerDecision, stage: torch.Tensor) -> torch.Tensor:
+    """Per sample, how far a near-constant layer's input lies from the instruction of its stage ``stage``
+    (B,): the exact distance to that stage's input mean, and where the stage recorded none (or the
+    input was not kept) its discriminator's error above its typical error."""
+    errors, stack = layer.errors, layer.stack
+    if errors is None or stack is None:
+        raise ValueError("an instruction's distance needs the layer's errors and discriminators")
+    exact = None if layer.inputs is None else _anchor_distance(layer.inputs, stack, stage)
+    if exact is not None and not bool(torch.isnan(exact).any()):
+        return exact
+    index = stage.to(errors.device)
+    fallback = errors.gather(0, index[None])[0] - stack.error_mean.to(errors.device)[index]
+    return fallback if exact is None else torch.where(torch.isnan(exact), fallback, exact)
+
+
+def _anchor_distance(x: torch.Tensor, stack: StackedDiscriminators, stage: torch.Tensor) -> torch.Tensor:
+    """Per sample, the distance of x (B, ..., D) to the input mean of its stage ``stage`` (B,), averaged
+    over any token axes as the error is; NaN where that stage recorded no mean."""
+    anchors = stack.input_means().to(x.device, x.dtype)[stage.to(x.device)]  # (B, D)
     anchors = anchors.view(x.shape[0], *([1] * (x.dim() - 2)), x.shape[-1])
     distance = torch.linalg.vector_norm(x - anchors, dim=-1)
     return distance.flatten(1).mean(-1) if distance.dim() > 1 else distance

@@ -111,5 +111,7 @@ class SharedInputGroup:
                 member.links_tensor(x.device),
                 member.config.std_floor_ratio,
                 member.near_constant(),
+                observation_only=member.observation_only,
+                x=x,
             )
         return share.decisions.pop(layer.name)
