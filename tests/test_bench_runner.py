@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import json
 from dataclasses import replace
@@ -188,9 +189,17 @@ class Interrupted(Exception):
 @pytest.mark.sim
 @pytest.mark.parametrize("method", ["clare", "er_bounded", "ewc"])
 def test_an_interrupted_run_resumes_to_the_numbers_of_an_uninterrupted_one(
-    runs: dict, tmp_path: Path, method: str
+    runs: dict, tmp_path: Path, method: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    from clare.baselines import registry
     from clare.bench.runner import RunConfig, run_benchmark
+
+    # EWC's Fisher takes 32 batches a stage; 2 resume the same, in a fraction of the test's time
+    monkeypatch.setattr(
+        registry,
+        "ElasticWeightConsolidation",
+        functools.partial(registry.ElasticWeightConsolidation, fisher_batches=2),
+    )
 
     tasks = [*TASKS, "window-close"]
     run = RunConfig(
