@@ -8,6 +8,7 @@ import copy
 import logging
 import os
 import shutil
+import threading
 
 import pytest
 import torch
@@ -261,3 +262,69 @@ def test_a_target_this_cpu_cannot_run_is_refused(
         assert native.kernel() is None
     assert message in caplog.text
     assert list(tmp_path.iterdir()) == []
+
+
+def prefix_sharing_rows(width: int, seed: int) -> list[torch.Tensor]:
+    """Rows as a robot's episodes send them: an instruction part that repeats, a state part that does
+    not; then a new instruction, a repeated row, and prefixes of every length."""
+    generator = torch.Generator().manual_seed(seed)
+    instruction = torch.randn(width // 2, generator=generator)
+    rows = [torch.cat([instruction, torch.randn(width - width // 2, generator=generator)]) for _ in range(3)]
+    rows.append(rows[-1].clone())  # the same row again
+    other = torch.randn(width // 2, generator=generator)
+    rows += [torch.cat([other, torch.randn(width - width // 2, generator=generator)]) for _ in range(2)]
+    for cut in (
+        width - 1,
+        0,
+        width // 3,
+        7,
+        9,
+        width,
+    ):  # shares the first ``cut`` entries with the row before
+        row = rows[-1].clone()
+        cut = min(cut, width)
+        row[cut:] = torch.randn(width - cut, generator=generator)
+        rows.append(row)
+    return [r[None] for r in rows]
+
+
+@pytest.mark.parametrize("width", [512, 13, 8, 40])
+def test_the_cache_of_a_shared_prefix_gives_the_uncached_results_bit_for_bit(width: int) -> None:
+    torch.manual_seed(width)
+    stack = StackedDiscriminators.adopt([Discriminator(width, (16, 4, 16)) for _ in range(7)])
+    kernel = stack._constants().kernel
+    assert kernel is not None
+    ends = native.segment_ends([7])
+    reused = 0
+    for x in prefix_sharing_rows(width, seed=width):
+        before = int(kernel.cache[2][0])
+        cached = kernel(x, ends)
+        reused += int(before > 0 and int(kernel.cache[2][0]) >= before)
+        plain = kernel(x, ends, cached=False)
+        assert torch.equal(cached[0], plain[0]) and torch.equal(cached[1], plain[1]) and cached[2] == plain[2]
+        assert bool(((cached[0] - alone(stack.members, x)).abs() <= cached[1]).all())
+    assert reused > 0, "no row reused a cached prefix: no test"
+
+
+def test_threads_sharing_a_stack_get_the_uncached_results() -> None:
+    torch.manual_seed(5)
+    stack = StackedDiscriminators.adopt([Discriminator(64, (16, 4, 16)) for _ in range(40)])
+    kernel = stack._constants().kernel
+    assert kernel is not None
+    ends = native.segment_ends([40])
+    rows = [x for seed in range(4) for x in prefix_sharing_rows(64, seed)]
+    expected = [kernel(x, ends, cached=False)[0] for x in rows]
+    failures: list[int] = []
+
+    def work(offset: int) -> None:
+        for turn in range(200):
+            i = (offset + turn) % len(rows)
+            if not torch.equal(kernel(rows[i], ends)[0], expected[i]):
+                failures.append(i)
+
+    threads = [threading.Thread(target=work, args=(k * 5,)) for k in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert failures == []

@@ -24,7 +24,7 @@ import shutil
 import subprocess
 import tempfile
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -43,7 +43,7 @@ PORTABLE = {
 }  # fmt: skip
 _I64, _PTR, _F32 = ctypes.c_int64, ctypes.c_void_p, ctypes.c_float
 _ARGTYPES = [_I64] * 5 + [_PTR] * 3 + [_I64] + [_PTR] * 5 + [_PTR] * 6 + [_F32] * 2 + [_I64, _PTR]
-_ARGTYPES += [_PTR, _I64, _PTR, _PTR, _PTR]
+_ARGTYPES += [_PTR, _I64, _PTR, _PTR, _PTR] + [_PTR] * 3
 _lock = threading.Lock()
 _loaded: dict[str, ctypes.CDLL | None] = {}
 
@@ -150,34 +150,46 @@ def kernel() -> ctypes.CDLL | None:
 @dataclass
 class Prepared:
     """A stack's arguments to the kernel but the row's, fixed while its constants are (``_Constants``):
-    the tensors are held so the addresses stay theirs."""
+    the tensors are held so the addresses stay theirs. It also holds the kernel's cache of the previous
+    row and the product of the prefix it shared with the one before (``panel_product`` in the C file),
+    which one call at a time uses: a call that finds another thread using it runs without."""
 
     library: ctypes.CDLL
     head: tuple  # width, count, columns, h1, hk
     fixed: tuple  # panel .. scale_error
     work_width: int
     keep: tuple  # the tensors whose addresses ``fixed`` holds
+    cache: tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # previous row, prefix product, state
+    lock: threading.Lock = field(default_factory=threading.Lock)
 
     def __call__(
-        self, x: torch.Tensor, segment_ends: ctypes.Array
+        self, x: torch.Tensor, segment_ends: ctypes.Array, cached: bool = True
     ) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
-        """Errors (J, 1), bounds (J, 1) of the row x (1, D), and each segment's candidate count."""
+        """Errors (J, 1), bounds (J, 1) of the row x (1, D), and each segment's candidate count; the
+        same whether or not the cache is used (``cached``), bit for bit."""
         _, count, columns, _, _ = self.head
         work = torch.empty(count * columns + 2 * self.work_width)
         out = torch.empty(2, count, 1)
         candidates = (ctypes.c_int64 * len(segment_ends))()
-        self.library.clare_fused_scores(
-            *self.head,
-            x.data_ptr(),
-            *self.fixed,
-            len(segment_ends),
-            segment_ends,
-            work.data_ptr(),
-            self.work_width,
-            out[0].data_ptr(),
-            out[1].data_ptr(),
-            candidates,
-        )
+        held = cached and self.lock.acquire(blocking=False)
+        try:
+            cache = [t.data_ptr() for t in self.cache] if held else [None, None, None]
+            self.library.clare_fused_scores(
+                *self.head,
+                x.data_ptr(),
+                *self.fixed,
+                len(segment_ends),
+                segment_ends,
+                work.data_ptr(),
+                self.work_width,
+                out[0].data_ptr(),
+                out[1].data_ptr(),
+                candidates,
+                *cache,
+            )
+        finally:
+            if held:
+                self.lock.release()
         return out[0], out[1], list(candidates)
 
 
@@ -231,7 +243,8 @@ def prepare(
     )
     widths = [h1, hk, *(w.shape[1] for w, _ in middle)]
     keep = (*tensors, *transposed, middle_in, middle_out, middle_w, middle_b, flags)
-    return Prepared(library, (width, count, columns, h1, hk), fixed, max(widths), keep)
+    cache = (torch.empty(width), torch.empty(count * columns), torch.zeros(2, dtype=torch.int64))
+    return Prepared(library, (width, count, columns, h1, hk), fixed, max(widths), keep, cache)
 
 
 def segment_ends(counts: list[int]) -> ctypes.Array:

@@ -17,12 +17,13 @@
 
 static inline float relu_keep_nan(float v) { return v < 0.0f ? 0.0f : v; }
 
-/* out[c] = sum_d x[d] panel[d, c]: rows streamed eight at a time, so the output is read and written
-   once per eight rows of the memory-bound panel */
-static void panel_product(const float *x, const float *panel, int64_t width, int64_t n, float *out) {
-    memset(out, 0, (size_t)n * sizeof(float));
-    int64_t d = 0;
-    for (; d + 8 <= width; d += 8) {
+/* out[c] += sum_d x[d] panel[d, c] over the rows start..stop-1, start a multiple of eight: rows streamed
+   eight at a time, so the output is read and written once per eight rows of the memory-bound panel,
+   then one at a time where stop is not a multiple of eight. Splitting 0..width at a multiple of eight
+   adds the same terms in the same order as one pass over 0..width. */
+static void panel_rows(const float *x, const float *panel, int64_t start, int64_t stop, int64_t n, float *out) {
+    int64_t d = start;
+    for (; d + 8 <= stop; d += 8) {
         const float *p = panel + d * n;
         const float x0 = x[d], x1 = x[d + 1], x2 = x[d + 2], x3 = x[d + 3];
         const float x4 = x[d + 4], x5 = x[d + 5], x6 = x[d + 6], x7 = x[d + 7];
@@ -31,11 +32,52 @@ static void panel_product(const float *x, const float *panel, int64_t width, int
                       x5 * p[5 * n + c] + x6 * p[6 * n + c] + x7 * p[7 * n + c];
         }
     }
-    for (; d < width; d++) {
+    for (; d < stop; d++) {
         const float *p = panel + d * n;
         const float xd = x[d];
         for (int64_t c = 0; c < n; c++) out[c] += xd * p[c];
     }
+}
+
+/* How many leading entries x and y share bit for bit: all width, or a multiple of eight below it. */
+static int64_t shared_prefix(const float *x, const float *y, int64_t width) {
+    int64_t d = 0;
+    while (d + 8 <= width && memcmp(x + d, y + d, 8 * sizeof(float)) == 0) d += 8;
+    if (d + 8 > width && memcmp(x + d, y + d, (size_t)(width - d) * sizeof(float)) == 0) return width;
+    return d;
+}
+
+/* The panel product x @ panel (n columns). With a cache (the previous row, the product of a prefix of
+   it and that prefix's length, and whether a previous row is held), the rows the previous row shares
+   with this one are not read again: a robot's instruction stays the same over an episode, so the
+   instruction's part of an input (all of the text projection's, half of the conditioning
+   projection's) repeats while the state's changes. The result is bit for bit the uncached one. */
+static void panel_product(const float *x, const float *panel, int64_t width, int64_t n, float *out,
+                          float *cache_x, float *cache_partial, int64_t *cache_state) {
+    if (cache_x == NULL) {
+        memset(out, 0, (size_t)n * sizeof(float));
+        panel_rows(x, panel, 0, width, n, out);
+        return;
+    }
+    const int64_t held = cache_state[0];
+    const int64_t shared = cache_state[1] ? shared_prefix(x, cache_x, width) : 0;
+    int64_t start = 0;
+    if (held > 0 && held <= shared) {
+        memcpy(out, cache_partial, (size_t)n * sizeof(float));
+        start = held;
+    } else {
+        memset(out, 0, (size_t)n * sizeof(float));
+        cache_state[0] = 0;
+    }
+    if (shared > start) { /* a longer shared prefix than the one held: keep its product instead */
+        panel_rows(x, panel, start, shared, n, out);
+        memcpy(cache_partial, out, (size_t)n * sizeof(float));
+        cache_state[0] = shared;
+        start = shared;
+    }
+    panel_rows(x, panel, start, width, n, out);
+    memcpy(cache_x, x, (size_t)width * sizeof(float));
+    cache_state[1] = 1;
 }
 
 /* h = relu?(o + b) over the first linear's h1 pre-activations */
@@ -101,10 +143,11 @@ int clare_fused_scores(
     const float *gram, const float *twice_wb, const float *bias_sq,
     const float *near, const float *slope_x, const float *slope_h, float scale_root, float scale_error,
     int64_t n_segments, const int64_t *segment_ends,
-    float *work, int64_t work_width, float *error, float *bound, int64_t *candidates) {
+    float *work, int64_t work_width, float *error, float *bound, int64_t *candidates,
+    float *cache_x, float *cache_partial, int64_t *cache_state) {
     float *out = work; /* count * columns, then two buffers of work_width */
     float *buffers[2] = {work + count * columns, work + count * columns + work_width};
-    panel_product(x, panel, width, count * columns, out);
+    panel_product(x, panel, width, count * columns, out, cache_x, cache_partial, cache_state);
     float xx = 0.0f;
     for (int64_t d = 0; d < width; d++) xx += x[d] * x[d];
     const float x_norm = sqrtf(xx);
