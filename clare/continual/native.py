@@ -44,6 +44,7 @@ PORTABLE = {
 _I64, _PTR, _F32 = ctypes.c_int64, ctypes.c_void_p, ctypes.c_float
 _ARGTYPES = [_I64] * 5 + [_PTR] * 3 + [_I64] + [_PTR] * 5 + [_PTR] * 6 + [_F32] * 2 + [_I64, _PTR]
 _ARGTYPES += [_PTR, _I64, _PTR, _PTR, _PTR] + [_PTR] * 3
+LANES = 16  # discriminators per vector in the kernel's narrow steps (its LANES)
 _lock = threading.Lock()
 _loaded: dict[str, ctypes.CDLL | None] = {}
 
@@ -168,7 +169,7 @@ class Prepared:
         """Errors (J, 1), bounds (J, 1) of the row x (1, D), and each segment's candidate count; the
         same whether or not the cache is used (``cached``), bit for bit."""
         _, count, columns, _, _ = self.head
-        work = torch.empty(count * columns + 2 * self.work_width)
+        work = torch.empty(count * columns + LANES * (columns + 2 * self.work_width + 2))
         out = torch.empty(2, count, 1)
         candidates = (ctypes.c_int64 * len(segment_ends))()
         held = cached and self.lock.acquire(blocking=False)
@@ -219,21 +220,24 @@ def prepare(
             raise ValueError("the native kernel reads float32 contiguous CPU tensors")
     middle_in = (_I64 * max(1, len(middle)))(*[w.shape[2] for w, _ in middle])
     middle_out = (_I64 * max(1, len(middle)))(*[w.shape[1] for w, _ in middle])
-    transposed = [w.transpose(1, 2).contiguous() for w, _ in middle]  # (J, in, out): the kernel's layout
-    middle_w = (_PTR * max(1, len(middle)))(*[w.data_ptr() for w in transposed])
-    middle_b = (_PTR * max(1, len(middle)))(*[b.data_ptr() for _, b in middle])
+    # the narrow steps' tensors lane-minor, the middle weights transposed to (in, out) first
+    lane_minor = [_lane_minor(first_bias), _lane_minor(gram), _lane_minor(twice_wb)]
+    middle_w = [_lane_minor(w.transpose(1, 2)) for w, _ in middle]
+    middle_b = [_lane_minor(b) for _, b in middle]
+    weights = (_PTR * max(1, len(middle)))(*[w.data_ptr() for w in middle_w])
+    biases = (_PTR * max(1, len(middle)))(*[b.data_ptr() for b in middle_b])
     flags = (ctypes.c_int32 * len(relu))(*[int(r) for r in relu])
     fixed = (
         panel.data_ptr(),
-        first_bias.data_ptr(),
+        lane_minor[0].data_ptr(),
         len(middle),
         middle_in,
         middle_out,
-        middle_w,
-        middle_b,
+        weights,
+        biases,
         flags,
-        gram.data_ptr(),
-        twice_wb.data_ptr(),
+        lane_minor[1].data_ptr(),
+        lane_minor[2].data_ptr(),
         bias_sq.data_ptr(),
         near.data_ptr(),
         slope_x.data_ptr(),
@@ -242,9 +246,18 @@ def prepare(
         scale_error,
     )
     widths = [h1, hk, *(w.shape[1] for w, _ in middle)]
-    keep = (*tensors, *transposed, middle_in, middle_out, middle_w, middle_b, flags)
+    keep = (*tensors, *lane_minor, *middle_w, *middle_b, middle_in, middle_out, weights, biases, flags)
     cache = (torch.empty(width), torch.empty(count * columns), torch.zeros(2, dtype=torch.int64))
     return Prepared(library, (width, count, columns, h1, hk), fixed, max(widths), keep, cache)
+
+
+def _lane_minor(t: torch.Tensor) -> torch.Tensor:
+    """(J, ...) as (ceil(J / LANES), ..., LANES), contiguous, the last block padded with zeros: the
+    kernel's narrow steps read LANES discriminators at once."""
+    blocks = -(-t.shape[0] // LANES)
+    padded = t.new_zeros(blocks * LANES, *t.shape[1:])
+    padded[: t.shape[0]] = t
+    return padded.view(blocks, LANES, *t.shape[1:]).movedim(1, -1).contiguous()
 
 
 def segment_ends(counts: list[int]) -> ctypes.Array:

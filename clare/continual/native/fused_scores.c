@@ -80,44 +80,42 @@ static void panel_product(const float *x, const float *panel, int64_t width, int
     cache_state[1] = 1;
 }
 
+/* The narrow steps run on LANES discriminators at once, one per vector lane: their weights are laid
+   out lane-minor, (blocks, ..., LANES) (clare/continual/native.py pads the last block with zeros), so
+   every step below is whole-vector multiply-adds, with no reduction across a vector. */
+#define LANES 16
+
 /* h = relu?(o + b) over the first linear's h1 pre-activations */
 static inline void first_layer(const float *restrict o, const float *restrict b, int64_t n, int32_t relu,
                                float *restrict h) {
-    if (relu)
-        for (int64_t i = 0; i < n; i++) h[i] = relu_keep_nan(o[i] + b[i]);
-    else
-        for (int64_t i = 0; i < n; i++) h[i] = o[i] + b[i];
+    for (int64_t i = 0; i < n * LANES; i++) h[i] = relu ? relu_keep_nan(o[i] + b[i]) : o[i] + b[i];
 }
 
-/* g = relu?(b + W h), W transposed, (in, out): the inner loop runs along a row */
+/* g = relu?(b + W h), W as (in, out) per lane */
 static inline void small_product(const float *restrict w, const float *restrict b, const float *restrict h,
                                  int64_t in, int64_t out, int32_t relu, float *restrict g) {
-    for (int64_t r = 0; r < out; r++) g[r] = b[r];
-    for (int64_t i = 0; i < in; i++) {
-        const float hi = h[i];
-        for (int64_t r = 0; r < out; r++) g[r] += w[i * out + r] * hi;
-    }
+    for (int64_t r = 0; r < out * LANES; r++) g[r] = b[r];
+    for (int64_t i = 0; i < in; i++)
+        for (int64_t r = 0; r < out; r++)
+            for (int64_t l = 0; l < LANES; l++) g[r * LANES + l] += w[(i * out + r) * LANES + l] * h[i * LANES + l];
     if (relu)
-        for (int64_t r = 0; r < out; r++) g[r] = relu_keep_nan(g[r]);
+        for (int64_t r = 0; r < out * LANES; r++) g[r] = relu_keep_nan(g[r]);
 }
 
-/* h.(G h + 2 W^T b - 2 W^T x) with wtx = W^T x, and ||h||^2 in *hh; G is symmetric, so its rows are
-   its columns and the inner loop runs along a row */
-static inline float expansion(const float *restrict gram, const float *restrict twice_wb,
-                              const float *restrict wtx, const float *restrict h, int64_t k,
-                              float *restrict v, float *hh) {
-    for (int64_t r = 0; r < k; r++) v[r] = twice_wb[r] - 2.0f * wtx[r];
-    for (int64_t i = 0; i < k; i++) {
-        const float hi = h[i];
-        for (int64_t r = 0; r < k; r++) v[r] += gram[i * k + r] * hi;
-    }
-    float hv = 0.0f, sq = 0.0f;
-    for (int64_t r = 0; r < k; r++) {
-        hv += h[r] * v[r];
-        sq += h[r] * h[r];
-    }
-    *hh = sq;
-    return hv;
+/* per lane, hv = h.(G h + 2 W^T b - 2 W^T x) with wtx = W^T x, and hh = ||h||^2 */
+static inline void expansion(const float *restrict gram, const float *restrict twice_wb,
+                             const float *restrict wtx, const float *restrict h, int64_t k, float *restrict v,
+                             float *restrict hv, float *restrict hh) {
+    for (int64_t r = 0; r < k * LANES; r++) v[r] = twice_wb[r] - 2.0f * wtx[r];
+    for (int64_t i = 0; i < k; i++)
+        for (int64_t r = 0; r < k; r++)
+            for (int64_t l = 0; l < LANES; l++) v[r * LANES + l] += gram[(i * k + r) * LANES + l] * h[i * LANES + l];
+    for (int64_t l = 0; l < LANES; l++) hv[l] = hh[l] = 0.0f;
+    for (int64_t r = 0; r < k; r++)
+        for (int64_t l = 0; l < LANES; l++) {
+            hv[l] += h[r * LANES + l] * v[r * LANES + l];
+            hh[l] += h[r * LANES + l] * h[r * LANES + l];
+        }
 }
 
 /* the error from its square, and its bound (StackedDiscriminators.scores) into *bound */
@@ -135,6 +133,9 @@ static inline float error_and_bound(float square, float hh, float x_norm, float 
     return e;
 }
 
+/* first_bias, the middle weights and biases, gram and twice_wb are lane-minor (see LANES), the middle
+   weights transposed, (in, out); work holds count * columns + LANES * (columns + 2 * work_width + 2)
+   floats. */
 int clare_fused_scores(
     int64_t width, int64_t count, int64_t columns, int64_t h1, int64_t hk,
     const float *x, const float *panel, const float *first_bias,
@@ -145,28 +146,35 @@ int clare_fused_scores(
     int64_t n_segments, const int64_t *segment_ends,
     float *work, int64_t work_width, float *error, float *bound, int64_t *candidates,
     float *cache_x, float *cache_partial, int64_t *cache_state) {
-    float *out = work; /* count * columns, then two buffers of work_width */
-    float *buffers[2] = {work + count * columns, work + count * columns + work_width};
+    float *out = work;
+    float *lanes = work + count * columns;            /* a block's pre-activations, (columns, LANES) */
+    float *buffers[2] = {lanes + columns * LANES, lanes + (columns + work_width) * LANES};
+    float *hv = lanes + (columns + 2 * work_width) * LANES, *hh = hv + LANES;
     panel_product(x, panel, width, count * columns, out, cache_x, cache_partial, cache_state);
     float xx = 0.0f;
     for (int64_t d = 0; d < width; d++) xx += x[d] * x[d];
     const float x_norm = sqrtf(xx);
-    for (int64_t j = 0; j < count; j++) {
-        const float *o = out + j * columns;
-        first_layer(o, first_bias + j * h1, h1, relu[0], buffers[0]);
+    for (int64_t block = 0; block * LANES < count; block++) {
+        const int64_t j0 = block * LANES;
+        const int64_t used = count - j0 < LANES ? count - j0 : LANES;
+        for (int64_t c = 0; c < columns; c++)
+            for (int64_t l = 0; l < LANES; l++) lanes[c * LANES + l] = l < used ? out[(j0 + l) * columns + c] : 0.0f;
+        first_layer(lanes, first_bias + block * h1 * LANES, h1, relu[0], buffers[0]);
         int which = 0; /* the buffer holding the current activations */
         for (int64_t m = 0; m < n_middle; m++) {
             const int64_t in = middle_in[m], outw = middle_out[m];
-            small_product(middle_w_t[m] + j * outw * in, middle_b[m] + j * outw, buffers[which], in, outw,
-                          relu[m + 1], buffers[1 - which]);
+            small_product(middle_w_t[m] + block * in * outw * LANES, middle_b[m] + block * outw * LANES,
+                          buffers[which], in, outw, relu[m + 1], buffers[1 - which]);
             which = 1 - which;
         }
-        float hh;
-        const float hv = expansion(gram + j * hk * hk, twice_wb + j * hk, o + h1, buffers[which], hk,
-                                   buffers[1 - which], &hh);
-        const float square = bias_sq[j] - 2.0f * o[columns - 1] + hv + xx;
-        error[j] = error_and_bound(square, hh, x_norm, near[j], slope_x[j], slope_h[j], near[count + j],
-                                   slope_x[count + j], slope_h[count + j], scale_root, scale_error, bound + j);
+        expansion(gram + block * hk * hk * LANES, twice_wb + block * hk * LANES, lanes + h1 * LANES,
+                  buffers[which], hk, buffers[1 - which], hv, hh);
+        for (int64_t l = 0; l < used; l++) {
+            const int64_t j = j0 + l;
+            const float square = bias_sq[j] - 2.0f * lanes[(columns - 1) * LANES + l] + hv[l] + xx;
+            error[j] = error_and_bound(square, hh[l], x_norm, near[j], slope_x[j], slope_h[j], near[count + j],
+                                       slope_x[count + j], slope_h[count + j], scale_root, scale_error, bound + j);
+        }
     }
     int64_t start = 0;
     for (int64_t s = 0; s < n_segments; s++) {
