@@ -16,7 +16,7 @@ import torch
 from clare.continual import native
 from clare.continual.discriminators import Discriminator
 from clare.continual.stack import StackedDiscriminators
-from tests.test_stacked_routing import alone, between, trained_discriminators
+from tests.test_stacked_routing import alone, between, bias_twins, trained_discriminators
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -88,15 +88,7 @@ def test_trained_discriminators_route_as_each_alone_through_the_kernel() -> None
 def test_near_ties_at_one_row_leave_several_candidates_and_compute_alone() -> None:
     """Twins whose output biases differ by about 1e-6: the kernel counts more than one candidate, and
     the certified errors are each discriminator's own (on a row the kernel's argmin alone misses)."""
-    torch.manual_seed(3)
-    first = Discriminator(64, (16, 4, 16))
-    generator = torch.Generator().manual_seed(1)
-    twins = [first]
-    for _ in range(3):
-        twin = copy.deepcopy(first)
-        with torch.no_grad():
-            twin.linears[-1].bias.add_(torch.randn(64, generator=generator) * 1e-6)
-        twins.append(twin)
+    twins = bias_twins(64, [1e-6] * 3, seed=3)
     stack = StackedDiscriminators.adopt(twins)
     rows = torch.randn(200, 64)
     missed = 0
@@ -204,15 +196,7 @@ def test_the_build_is_cached_per_directory_and_off_with_clare_native_0(
 def test_candidate_counts_match_the_certificate_at_its_edge() -> None:
     """Twins perturbed from 1e-6 to 1e-3 put some errors just beyond the smallest error plus its bound
     but within their own bound of it: those stay candidates, as ``certify`` counts them."""
-    torch.manual_seed(11)
-    first = Discriminator(32, (16, 4, 16))
-    generator = torch.Generator().manual_seed(12)
-    twins = [first]
-    for scale in torch.logspace(-6, -3, 7):
-        twin = copy.deepcopy(first)
-        with torch.no_grad():
-            twin.linears[-1].bias.add_(torch.randn(32, generator=generator) * scale)
-        twins.append(twin)
+    twins = bias_twins(32, torch.logspace(-6, -3, 7).tolist(), seed=11)
     stack = StackedDiscriminators.adopt(twins)
     rows = torch.randn(300, 32)
     at_edge = 0

@@ -48,6 +48,21 @@ def trained_discriminators(count: int, width: int = 24, seed: int = 0) -> tuple[
     return discriminators, centres
 
 
+def bias_twins(width: int, scales: list[float], seed: int) -> list[Discriminator]:
+    """A discriminator and one copy per scale whose output bias is moved by noise of that scale: their
+    errors lie within about that much of each other."""
+    torch.manual_seed(seed)
+    first = Discriminator(width, (16, 4, 16))
+    generator = torch.Generator().manual_seed(seed + 1)
+    twins = [first]
+    for scale in scales:
+        twin = copy.deepcopy(first)
+        with torch.no_grad():
+            twin.linears[-1].bias.add_(torch.randn(width, generator=generator) * scale)
+        twins.append(twin)
+    return twins
+
+
 def between(centres: torch.Tensor, rows: int, seed: int) -> torch.Tensor:
     """Inputs on the segments between two centres, where two discriminators nearly tie."""
     generator = torch.Generator().manual_seed(seed)
@@ -79,15 +94,7 @@ def test_trained_discriminators_route_as_each_alone_also_between_their_stages() 
 def test_near_ties_fall_back_to_each_discriminator_alone() -> None:
     """Twins whose output biases differ by about 1e-6 tie within float error: the batched errors
     alone pick another twin on many rows, the certified ones never do."""
-    torch.manual_seed(3)
-    first = Discriminator(64, (16, 4, 16))
-    generator = torch.Generator().manual_seed(1)
-    twins = [first]
-    for _ in range(3):
-        twin = copy.deepcopy(first)
-        with torch.no_grad():
-            twin.linears[-1].bias.add_(torch.randn(64, generator=generator) * 1e-6)
-        twins.append(twin)
+    twins = bias_twins(64, [1e-6] * 3, seed=3)
     x = torch.randn(400, 64)
     stack = StackedDiscriminators.adopt(twins)
     # what each computes as it is now stored (its rounding depends on the layout of its weights)

@@ -55,6 +55,7 @@ def enabled() -> bool:
 
 
 def cache_dir() -> Path:
+    """Where builds are kept: ``CLARE_NATIVE_DIR``, else ``clare/native`` in the user's cache directory."""
     if os.environ.get("CLARE_NATIVE_DIR"):
         return Path(os.environ["CLARE_NATIVE_DIR"])
     base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
