@@ -319,12 +319,13 @@ class StackedDiscriminators:
             k.slope_h.contiguous(), k.scale_root, k.scale_error,
         )  # fmt: skip
 
-    def _one_row(self, x: torch.Tensor) -> torch.Tensor | None:
-        """x as the kernel's single row (1, D), where x is one row (no token axes) and the kernel is
-        there; None where torch scores it."""
+    @staticmethod
+    def _one_row(x: torch.Tensor) -> torch.Tensor | None:
+        """x as the kernel's single row (1, D), where x is one float32 CPU row (no token axes); None
+        where torch scores it."""
         if x.dim() != 2 or x.shape[0] != 1 or x.dtype != torch.float32 or x.device.type != "cpu":
             return None
-        return x.contiguous() if self._constants().kernel is not None else None
+        return x.contiguous()
 
     @torch.no_grad()
     def scores(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -336,7 +337,7 @@ class StackedDiscriminators:
         ``_constants``, which fold its per-discriminator factors together. At batch 1 the call's cost
         is the panel product (memory-bound) and a fixed cost per torch call, about 40 of them."""
         k = self._constants()
-        row = self._one_row(x)
+        row = self._one_row(x) if k.kernel is not None else None
         if row is not None and k.kernel is not None:
             error, bound, _ = k.kernel(row, native.segment_ends([len(self)]))
             return error, bound
@@ -385,8 +386,8 @@ class StackedDiscriminators:
         several layers' together), errors (n, B) on x whose argmin is the per-discriminator argmin
         (``scores``, ``certify``). At one row the native kernel also counts each segment's candidates,
         and a segment with one is certain without a further call."""
-        row = self._one_row(x)
         kernel = self._constants().kernel
+        row = self._one_row(x) if kernel is not None else None
         candidates: list[int] | None = None
         if row is not None and kernel is not None:
             errors, bounds, candidates = kernel(row, native.segment_ends(list(counts)))
