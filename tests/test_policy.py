@@ -246,6 +246,7 @@ def old_placement(policy: FlowMatchingPolicy, kind: str) -> list[str]:
         "projections": projections,
         "projections_adaln": projections + adaln,
         "default": projections + adaln,
+        "instructed_adaln": [m for m in projections if m in ("proj_text", "proj_cond")] + adaln,
         "adaln": adaln,
         "decoder": decoder,
     }

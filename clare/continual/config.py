@@ -17,6 +17,9 @@ _FEATURES = (r"proj_images\.[^.]+", "proj_text", "proj_state")
 # reads as the frames' evidence, apart from the instruction (clare.continual.routing).
 _OBSERVATION = (r"proj_images\.[^.]+", "proj_state")
 _PROJECTIONS = (*_FEATURES, "proj_cond")
+# The layers whose input carries the instruction: its own projection and the conditioning projection
+# (which reads every feature's token, as the paper's linear projection reads its VLM's fused tokens).
+_INSTRUCTED = ("proj_text", "proj_cond")
 _ADALN = (r"decoder\.blocks\.\d+\.adaln",)
 _DECODER = (r"decoder\.blocks\.\d+\.ffn\.fc[12]",)
 _ENCODER = (r"encoder\.layers\.\d+\.ffn\.fc[12]",)
@@ -34,6 +37,11 @@ PLACEMENTS: dict[str, tuple[str, ...]] = {
     "projections_adaln": (*_PROJECTIONS, *_ADALN),
     # the old name of projections_adaln, kept so models saved under it load
     "default": (*_PROJECTIONS, *_ADALN),
+    # the instructed projections and every AdaLN modulation: no layer that reads the observation alone.
+    # Such a layer cannot tell tasks of one scene apart (twins), and its choice feeds every later
+    # layer's input, so one wrong choice there routes the whole model to the twin's stage
+    # (docs/results/twins/README.md)
+    "instructed_adaln": (*_INSTRUCTED, *_ADALN),
     "adaln": _ADALN,
     # the decoder's feed-forward Linears
     "decoder": _DECODER,

@@ -9,7 +9,8 @@
 # 64-wide state one, a 4-wide text one, whose input is one instruction per stage, and a small text
 # discriminator; the default since this ablation), projections_adaln_narrow (projections and AdaLN
 # sized to 3% of the base: 8-wide AdaLN adapters with small discriminators, 32-wide projection
-# adapters). Every row names the sizes it
+# adapters), instructed_adaln_narrow (projections_adaln_narrow without the state's projection: only
+# the layers whose input carries the instruction, docs/results/twins/README.md). Every row names the sizes it
 # changes from the dataclass defaults in full, so it means the same whatever the `small` preset is.
 set -euo pipefail
 ROW=$1
@@ -23,6 +24,7 @@ case "$ROW" in
   projections) CONFIG='{"layer_kind": "projections", "adapter_widths": {"proj_cond": 128}, "discriminator_hiddens": {}}' ;;
   projections_adaln) CONFIG='{"layer_kind": "projections_adaln", "adapter_widths": {"proj_cond": 128}, "discriminator_hiddens": {}}' ;;
   projections_adaln_narrow) CONFIG='{"layer_kind": "projections_adaln", "adapter_widths": {"proj_cond": 32, "proj_state": 32, "proj_text": 4, "decoder": 8}, "discriminator_hiddens": {"proj_cond": [16, 4, 16], "proj_state": [16, 4, 16], "proj_text": [8, 2, 8], "decoder": [8, 2, 8]}}' ;;
+  instructed_adaln_narrow) CONFIG='{"layer_kind": "instructed_adaln", "adapter_widths": {"proj_cond": 32, "proj_text": 4, "decoder": 8}, "discriminator_hiddens": {"proj_cond": [16, 4, 16], "proj_text": [8, 2, 8], "decoder": [8, 2, 8]}}' ;;
   projections_narrow) CONFIG='{"layer_kind": "projections", "adapter_widths": {"proj_cond": 96, "proj_state": 64, "proj_text": 4}, "discriminator_hiddens": {"proj_text": [8, 2, 8]}}' ;;
   *) echo "unknown row $ROW" >&2; exit 2 ;;
 esac
