@@ -252,15 +252,17 @@ def _by_prefix(table: dict[str, Any], layer: str, default: Any) -> Any:
     return table[max(matches, key=len)] if matches else default
 
 
-# The default, chosen from the layer-placement ablation (docs/results/ablation_cw5/): the placement
-# with the best FWT among those that keep a stage within 3% of the small base. The per-feature
-# projections and every AdaLN modulation (the paper's hardware setup), sized to fit: 32-wide
-# projection adapters, a 4-wide text one (its input is one instruction per stage), 8-wide AdaLN ones,
-# and small discriminators; 2.8% of the base a stage, FWT 88.0 against 89.3 for the same placement
-# at five times the size. Novelty is 0.5 at a combined z of 2.5 (gamma), calibrated on CW10 frames of
-# another seed than the one it is measured on (docs/results/novelty/).
+# The default: every layer whose input carries the instruction (the text's and the conditioning
+# projection) and every AdaLN modulation, sized to keep a stage within 3% of the small base: a 32-wide
+# conditioning adapter, a 4-wide text one (its input is one instruction per stage), 8-wide AdaLN ones,
+# and small discriminators. The layer-placement ablation (docs/results/ablation_cw5/) chose the per-
+# feature projections and AdaLN (FWT 88.0 on CW5); the twins benchmark then showed the state's
+# projection routing whole episodes to a same-scene twin's stage: it reads the observation alone, so
+# its choice between twins is arbitrary, and it feeds every later layer (docs/results/twins/README.md).
+# Novelty is 0.5 at a combined z of ``novelty_z``, calibrated on CW10 frames of another seed than the
+# one it is measured on (docs/results/novelty/).
 SMALL_DEFAULT: dict[str, Any] = {
-    "layer_kind": "projections_adaln",
+    "layer_kind": "instructed_adaln",
     # what every benchmark of docs/results trains a stage with (CW10, twins): 2,000 adapter steps at
     # batch 32 and 2,000 discriminator steps, so a stage taught through the service is the one measured
     "adapter_steps": 2000,
@@ -271,10 +273,9 @@ SMALL_DEFAULT: dict[str, Any] = {
     # the seven CW10 tasks the novelty check does not teach, whose rewordings lie 0.13-0.64 from their
     # own (docs/results/novelty/calibrate_instruction_distance.py)
     "instruction_distance": 0.87,
-    "adapter_widths": {"proj_cond": 32, "proj_state": 32, "proj_text": 4, "decoder": 8},
+    "adapter_widths": {"proj_cond": 32, "proj_text": 4, "decoder": 8},
     "discriminator_hiddens": {
         "proj_cond": (16, 4, 16),
-        "proj_state": (16, 4, 16),
         "proj_text": (8, 2, 8),
         "decoder": (8, 2, 8),
     },

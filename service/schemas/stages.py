@@ -32,7 +32,7 @@ _EXAMPLE: dict[str, Any] = {
     "status": "running",
     "progress": {"phase": "adapters", "step": 400, "total": 2000, "loss": 0.31, "eta_s": 95},
     "hyperparameters": {"adapter_steps": 2000},
-    "config": {"layer_kind": "projections_adaln", "gamma": 2.5, "adapter_steps": 2000},
+    "config": {"layer_kind": "instructed_adaln", "gamma": 2.5, "adapter_steps": 2000},
     "dataset_id": 3,
     "error": None,
     "timings": {},
