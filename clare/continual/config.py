@@ -259,7 +259,8 @@ def _by_prefix(table: dict[str, Any], layer: str, default: Any) -> Any:
 # feature projections and AdaLN (FWT 88.0 on CW5); the twins benchmark then showed the state's
 # projection routing whole episodes to a same-scene twin's stage: it reads the observation alone, so
 # its choice between twins is arbitrary, and it feeds every later layer (docs/results/twins/README.md).
-# Novelty is 0.5 at a combined z of ``novelty_z``, calibrated on CW10 frames of another seed than the
+# Novelty is 0.5 at a combined z of 3 (``novelty_z``): the smallest z of the calibration grid that flags
+# at most 1% of learned tasks' frames and 2% of reworded ones, on CW10 frames of another seed than the
 # one it is measured on (docs/results/novelty/).
 SMALL_DEFAULT: dict[str, Any] = {
     "layer_kind": "instructed_adaln",
@@ -267,7 +268,7 @@ SMALL_DEFAULT: dict[str, Any] = {
     # batch 32 and 2,000 discriminator steps, so a stage taught through the service is the one measured
     "adapter_steps": 2000,
     "discriminator_steps": 2000,
-    "novelty_z": 2.5,
+    "novelty_z": 3.0,
     # an instruction 0.87 away from the frames' stage's (all-MiniLM-L6-v2's unit vectors: cosine 0.62)
     # is another task's: the largest distance that flags 90% of other tasks' instructions, chosen on
     # the seven CW10 tasks the novelty check does not teach, whose rewordings lie 0.13-0.64 from their
