@@ -40,7 +40,7 @@ PLACEMENTS: dict[str, tuple[str, ...]] = {
     # the instructed projections and every AdaLN modulation: no layer that reads the observation alone.
     # Such a layer cannot tell tasks of one scene apart (twins), and its choice feeds every later
     # layer's input, so one wrong choice there routes the whole model to the twin's stage
-    # (docs/results/twins/README.md)
+    # (docs/results/README.md, the twins section)
     "instructed_adaln": (*_INSTRUCTED, *_ADALN),
     "adaln": _ADALN,
     # the decoder's feed-forward Linears
@@ -256,9 +256,10 @@ def _by_prefix(table: dict[str, Any], layer: str, default: Any) -> Any:
 # projection) and every AdaLN modulation, sized to keep a stage within 3% of the small base: a 32-wide
 # conditioning adapter, a 4-wide text one (its input is one instruction per stage), 8-wide AdaLN ones,
 # and small discriminators. The layer-placement ablation (docs/results/ablation_cw5/) chose the per-
-# feature projections and AdaLN (FWT 88.0 on CW5); the twins benchmark then showed the state's
-# projection routing whole episodes to a same-scene twin's stage: it reads the observation alone, so
-# its choice between twins is arbitrary, and it feeds every later layer (docs/results/twins/README.md).
+# feature projections and AdaLN (FWT 88.0 on CW5; this one 86.0); the twins benchmark then showed the
+# state's projection routing whole episodes to a same-scene twin's stage: it reads the observation
+# alone, so its choice between twins is arbitrary, and it feeds every later layer (docs/results/
+# README.md, the twins section).
 # Novelty is 0.5 at a combined z of 3 (``novelty_z``): the smallest z of the calibration grid that flags
 # at most 1% of learned tasks' frames and 2% of reworded ones, on CW10 frames of another seed than the
 # one it is measured on (docs/results/novelty/).

@@ -10,7 +10,7 @@
 # discriminator; the default since this ablation), projections_adaln_narrow (projections and AdaLN
 # sized to 3% of the base: 8-wide AdaLN adapters with small discriminators, 32-wide projection
 # adapters), instructed_adaln_narrow (projections_adaln_narrow without the state's projection: only
-# the layers whose input carries the instruction, docs/results/twins/README.md). Every row names the sizes it
+# the layers whose input carries the instruction, docs/results/README.md, the twins section). Every row names the sizes it
 # changes from the dataclass defaults in full, so it means the same whatever the `small` preset is.
 set -euo pipefail
 ROW=$1

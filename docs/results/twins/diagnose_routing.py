@@ -36,7 +36,9 @@ class ChunkLog(RoutedChunks):
 
     def __call__(self, batch: dict[str, Any], seeds: Any) -> torch.Tensor:
         chunk = super().__call__(batch, seeds)
-        self.calls.append([self.routes[task][noise] for task, noise in zip(batch["task"], seeds, strict=True)])
+        self.calls.append(
+            [self.routes[task][noise] for task, noise in zip(batch["task"], seeds, strict=True)]
+        )
         return chunk
 
 
@@ -65,15 +67,21 @@ def main() -> None:
         model.layer(layer).routing.forced = int(adapter)
     provider = ChunkLog(model, dict(method.stage_of))
     with Evaluator(obs, workers=1, max_steps=run.max_steps) as evaluator:
-        result = evaluator.evaluate(provider, [args.task], n_rollouts=args.episodes, progress=False, seed=run.seed)
+        result = evaluator.evaluate(
+            provider, [args.task], n_rollouts=args.episodes, progress=False, seed=run.seed
+        )
     stage = tasks.index(args.task) + 1
     names = sorted(model.layer_names)
     own = tuple(model.layer(name).links[stage - 1] for name in names)
-    print(f"{args.task} after stage {args.stage}, forced {args.force or 'nothing'}: success "
-          f"{result[args.task].success_rate:.2f}, routing accuracy {provider.routing_accuracy:.3f}")
+    print(
+        f"{args.task} after stage {args.stage}, forced {args.force or 'nothing'}: success "
+        f"{result[args.task].success_rate:.2f}, routing accuracy {provider.routing_accuracy:.3f}"
+    )
     print("layers:", ", ".join(f"{name} (own adapter {k})" for name, k in zip(names, own, strict=True)))
     for call, routes in enumerate(provider.calls[: args.chunks]):
-        marks = [" ".join("." if a == o else str(a) for a, o in zip(route, own, strict=True)) for route in routes]
+        marks = [
+            " ".join("." if a == o else str(a) for a, o in zip(route, own, strict=True)) for route in routes
+        ]
         print(f"chunk {call}: " + " | ".join(marks))
 
 
