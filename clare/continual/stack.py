@@ -337,8 +337,7 @@ class StackedDiscriminators:
         ``_constants``, which fold its per-discriminator factors together. At batch 1 the call's cost
         is the panel product (memory-bound) and a fixed cost per torch call, about 40 of them."""
         k = self._constants()
-        row = self._one_row(x) if k.kernel is not None else None
-        if row is not None and k.kernel is not None:
+        if k.kernel is not None and (row := self._one_row(x)) is not None:
             error, bound, _ = k.kernel(row, native.segment_ends([len(self)]))
             return error, bound
         width, count, columns = self.panel.shape
@@ -387,9 +386,8 @@ class StackedDiscriminators:
         (``scores``, ``certify``). At one row the native kernel also counts each segment's candidates,
         and a segment with one is certain without a further call."""
         kernel = self._constants().kernel
-        row = self._one_row(x) if kernel is not None else None
         candidates: list[int] | None = None
-        if row is not None and kernel is not None:
+        if kernel is not None and (row := self._one_row(x)) is not None:
             errors, bounds, candidates = kernel(row, native.segment_ends(list(counts)))
         else:
             errors, bounds = self.scores(x)
