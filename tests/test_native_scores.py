@@ -46,7 +46,7 @@ def kernel_scores(stack: StackedDiscriminators, x: torch.Tensor, counts: list[in
 def assert_kernel_agrees(stack: StackedDiscriminators, rows: torch.Tensor) -> None:
     for i in range(rows.shape[0]):
         x = rows[i : i + 1]
-        errors, bounds, candidates = kernel_scores(stack, x, [len(stack)])
+        errors, bounds, candidates, _ = kernel_scores(stack, x, [len(stack)])
         reference, reference_bounds = torch_scores(stack, x)
         expected = alone(stack.members, x)
         assert errors.shape == bounds.shape == (len(stack), 1)
@@ -95,7 +95,7 @@ def test_near_ties_at_one_row_leave_several_candidates_and_compute_alone() -> No
     for i in range(rows.shape[0]):
         x = rows[i : i + 1]
         expected = alone(twins, x)
-        errors, _, candidates = kernel_scores(stack, x, [4])
+        errors, _, candidates, _ = kernel_scores(stack, x, [4])
         assert candidates[0] > 1
         missed += int(errors.argmin(0) != expected.argmin(0))
         assert torch.equal(stack.routing_errors(x), expected)
@@ -107,7 +107,7 @@ def test_segments_are_certified_each_on_its_own() -> None:
     discriminators, centres = trained_discriminators(6, seed=6)
     stack = StackedDiscriminators.adopt(discriminators)
     x = centres[1:2] + 0.05
-    errors, bounds, candidates = kernel_scores(stack, x, [2, 4])
+    errors, bounds, candidates, _ = kernel_scores(stack, x, [2, 4])
     for (start, stop), count in zip([(0, 2), (2, 6)], candidates, strict=True):
         part, part_bounds = errors[start:stop], bounds[start:stop]
         assert count == int(((part - part_bounds) <= (part + part_bounds).amin(0)).sum())
@@ -123,7 +123,7 @@ def test_a_non_finite_row_leaves_no_candidate_and_every_discriminator_computes_a
     stack = StackedDiscriminators.adopt(discriminators)
     x = torch.randn(1, 24)
     x[0, 5] = float("nan")
-    errors, _, candidates = kernel_scores(stack, x, [3])
+    errors, _, candidates, _ = kernel_scores(stack, x, [3])
     assert candidates == [0]
     assert bool(torch.isnan(errors).all())
     assert bool(torch.isnan(stack.routing_errors(x)).all())
@@ -201,7 +201,7 @@ def test_candidate_counts_match_the_certificate_at_its_edge() -> None:
     rows = torch.randn(300, 32)
     at_edge = 0
     for i in range(rows.shape[0]):
-        errors, bounds, candidates = kernel_scores(stack, rows[i : i + 1], [len(twins)])
+        errors, bounds, candidates, _ = kernel_scores(stack, rows[i : i + 1], [len(twins)])
         ceiling = (errors + bounds).amin(0)
         assert candidates == [int(((errors - bounds) <= ceiling).sum())]
         at_edge += int(((errors > ceiling) & (errors - bounds <= ceiling)).any())

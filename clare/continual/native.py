@@ -26,6 +26,7 @@ import tempfile
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import torch
 
@@ -43,8 +44,11 @@ PORTABLE = {
 }  # fmt: skip
 _I64, _PTR, _F32 = ctypes.c_int64, ctypes.c_void_p, ctypes.c_float
 _ARGTYPES = [_I64] * 5 + [_PTR] * 3 + [_I64] + [_PTR] * 5 + [_PTR] * 6 + [_F32] * 2 + [_I64, _PTR]
-_ARGTYPES += [_PTR, _I64, _PTR, _PTR, _PTR] + [_PTR] * 3
+_ARGTYPES += [_PTR, _I64, _PTR, _PTR, _PTR] + [_PTR] * 3 + [_PTR] * 4 + [_F32, _PTR]
 LANES = 16  # discriminators per vector in the kernel's narrow steps (its LANES)
+# a stack's panel from this size on is screened in float16 first (``Screen``): below it the panel is
+# read from the caches, and a second pass over the candidates would cost more than half the bytes save
+SCREEN_MIN_BYTES = 4 << 20
 _lock = threading.Lock()
 _loaded: dict[str, ctypes.CDLL | None] = {}
 
@@ -126,8 +130,14 @@ def _library() -> ctypes.CDLL | None:
         _build(compiler, target, path)
     library = ctypes.CDLL(str(path))
     library.clare_fused_scores.argtypes = _ARGTYPES
-    library.clare_fused_scores.restype = ctypes.c_int
+    library.clare_fused_scores.restype = ctypes.c_int64
+    library.clare_screen_supported.restype = ctypes.c_int
     return library
+
+
+def screen_supported(library: ctypes.CDLL) -> bool:
+    """Whether this build reads a float16 screen (built with F16C and FMA: x86-64-v3 and later)."""
+    return bool(library.clare_screen_supported())
 
 
 def kernel() -> ctypes.CDLL | None:
@@ -150,6 +160,29 @@ def kernel() -> ctypes.CDLL | None:
 
 
 @dataclass
+class Screen:
+    """A float16 copy of a stack's panel and the constants of its bound (``StackedDiscriminators.
+    _constants``): the kernel reads the copy first, at half the bytes, and scores from the float32
+    panel only the discriminators the screen leaves as candidates for their segment's argmin."""
+
+    half: torch.Tensor  # the panel as float16, contiguous
+    first: torch.Tensor  # (J,) how far e moves through the first linear's weights, per unit of ||x||
+    per_h: torch.Tensor  # (J,) the last linear's and its bias's change in e^2: ||x|| (per_h ||h|| + per_1)
+    per_1: torch.Tensor  # (J,)
+    scale: float  # the float32 bound on the screen's weights plus those changes, times this
+
+
+class Scored(NamedTuple):
+    """One row's errors (J, 1) and bounds (J, 1), each segment's candidate count, and how many
+    discriminators were scored from the float32 panel (all of them without a screen)."""
+
+    errors: torch.Tensor
+    bounds: torch.Tensor
+    candidates: list[int]
+    exact: int
+
+
+@dataclass
 class Prepared:
     """A stack's arguments to the kernel but the row's, fixed while its constants are (``_Constants``):
     the tensors are held so the addresses stay theirs. It also holds the kernel's cache of the previous
@@ -162,21 +195,28 @@ class Prepared:
     work_width: int
     keep: tuple  # the tensors whose addresses ``fixed`` holds
     cache: tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # previous row, prefix product, state
+    screen: Screen | None = None
     lock: threading.Lock = field(default_factory=threading.Lock)
 
-    def __call__(
-        self, x: torch.Tensor, segment_ends: ctypes.Array, cached: bool = True
-    ) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
-        """Errors (J, 1), bounds (J, 1) of the row x (1, D), and each segment's candidate count; the
-        same whether or not the cache is used (``cached``), bit for bit."""
+    def __call__(self, x: torch.Tensor, segment_ends: ctypes.Array, cached: bool = True) -> Scored:
+        """The scores of the row x (1, D) (``Scored``); the same whether or not the cache is used
+        (``cached``), bit for bit."""
         _, count, columns, _, _ = self.head
-        work = torch.empty(count * columns + LANES * (columns + 2 * self.work_width + 2))
+        size = count * columns + LANES * (columns + 2 * self.work_width + 2)
+        if self.screen is not None:
+            size += count * columns + count + len(segment_ends)
+        work = torch.empty(size)
         out = torch.empty(2, count, 1)
         candidates = (ctypes.c_int64 * len(segment_ends))()
+        screen: list = [None] * 4 + [0.0, None]
+        if self.screen is not None:
+            s, take = self.screen, torch.empty(count, dtype=torch.uint8)
+            screen = [s.half.data_ptr(), s.first.data_ptr(), s.per_h.data_ptr(), s.per_1.data_ptr()]
+            screen += [s.scale, take.data_ptr()]
         held = cached and self.lock.acquire(blocking=False)
         try:
             cache = [t.data_ptr() for t in self.cache] if held else [None, None, None]
-            self.library.clare_fused_scores(
+            exact = self.library.clare_fused_scores(
                 *self.head,
                 x.data_ptr(),
                 *self.fixed,
@@ -188,11 +228,12 @@ class Prepared:
                 out[1].data_ptr(),
                 candidates,
                 *cache,
+                *screen,
             )
         finally:
             if held:
                 self.lock.release()
-        return out[0], out[1], list(candidates)
+        return Scored(out[0], out[1], list(candidates), int(exact))
 
 
 def prepare(
@@ -209,13 +250,22 @@ def prepare(
     slope_h: torch.Tensor,
     scale_root: float,
     scale_error: float,
+    screen: Screen | None = None,
 ) -> Prepared:
     """The kernel's fixed arguments for one stack (shapes as ``StackedDiscriminators`` and its
-    ``_Constants`` hold them; every tensor float32, contiguous, on the CPU)."""
+    ``_Constants`` hold them; every tensor float32, contiguous, on the CPU), with a float16 screen where
+    given."""
     width, count, columns = panel.shape
     h1, hk = first_bias.shape[1], gram.shape[1]
     tensors = [panel, first_bias, gram, twice_wb, bias_sq, near, slope_x, slope_h]
     tensors += [t for pair in middle for t in pair]
+    if screen is not None:
+        if not screen_supported(library):
+            raise ValueError("this build of the native kernel has no float16 screen")
+        half = screen.half
+        if half.dtype != torch.float16 or half.shape != panel.shape or not half.is_contiguous():
+            raise ValueError("the screen is the panel as a contiguous float16 tensor")
+        tensors += [screen.first, screen.per_h, screen.per_1]
     for t in tensors:
         if t.dtype != torch.float32 or t.device.type != "cpu" or not t.is_contiguous():
             raise ValueError("the native kernel reads float32 contiguous CPU tensors")
@@ -249,7 +299,7 @@ def prepare(
     widths = [h1, hk, *(w.shape[1] for w, _ in middle)]
     keep = (*tensors, *lane_minor, *middle_w, *middle_b, middle_in, middle_out, weights, biases, flags)
     cache = (torch.empty(width), torch.empty(count * columns), torch.zeros(2, dtype=torch.int64))
-    return Prepared(library, (width, count, columns, h1, hk), fixed, max(widths), keep, cache)
+    return Prepared(library, (width, count, columns, h1, hk), fixed, max(widths), keep, cache, screen)
 
 
 def _lane_minor(t: torch.Tensor) -> torch.Tensor:

@@ -28,6 +28,7 @@ compute their own errors, so the argmin is exactly the one routing each discrimi
 
 from __future__ import annotations
 
+import ctypes
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -112,6 +113,7 @@ class _Constants:
     slope_h: torch.Tensor  # (2, 1, J)
     scale_root: float  # what the expansion's rounding in e, min(r, r^2 / e), adds to the bound
     scale_error: float  # and what the error itself adds
+    h_to_error: torch.Tensor  # (J,) float64: ||W||_2 L, how far e moves per unit the first linear's does
     kernel: native.Prepared | None = None  # one row's scoring in one native call (clare.continual.native)
 
 
@@ -257,6 +259,7 @@ class StackedDiscriminators:
             size_1 = torch.linalg.vector_norm(self.first_bias.double(), dim=1)
             g = gamma(width + 1, u)
             dx, d1 = g * torch.linalg.matrix_norm(first.abs(), ord=2), g * size_1
+            lipschitz = torch.ones_like(size_x)  # of the middle layers, h1 -> hk (relu is 1-Lipschitz)
             for w, b in self.middle:
                 w = w.double()
                 spectral = torch.linalg.matrix_norm(w, ord=2)
@@ -268,6 +271,7 @@ class StackedDiscriminators:
                     spectral * d1 + g * (magnitude * (size_1 + d1) + nb),
                 )
                 size_x, size_1 = spectral * size_x, spectral * size_1 + nb
+                lipschitz = lipschitz * spectral
             last_spectral = torch.linalg.matrix_norm(last, ord=2)
             bias_sq = bias.square().sum(1)
             bias_norm = bias_sq.sqrt()
@@ -299,6 +303,7 @@ class StackedDiscriminators:
                 slope_h=torch.stack(slope_h)[:, None].to(dtype),
                 scale_root=outer,
                 scale_error=SAFETY * g_error,
+                h_to_error=last_spectral * lipschitz,
             )
             k.kernel = self._kernel(k)
             self._cache = k
@@ -316,8 +321,35 @@ class StackedDiscriminators:
         return native.prepare(
             library, self.panel.contiguous(), self.first_bias.contiguous(), middle, self.relu, k.gram,
             k.twice_wb, k.bias_sq.contiguous(), k.near.contiguous(), k.slope_x.contiguous(),
-            k.slope_h.contiguous(), k.scale_root, k.scale_error,
+            k.slope_h.contiguous(), k.scale_root, k.scale_error, self._screen(library, k),
         )  # fmt: skip
+
+    def _screen(self, library: ctypes.CDLL, k: _Constants) -> native.Screen | None:
+        """The float16 screen (``native.Screen``) where the build has one and the panel is large enough
+        to gain from it (``native.SCREEN_MIN_BYTES``) and finite in float16; None otherwise.
+
+        Its bound: the float16 panel is the panel minus a residual R, known exactly. Then x @ panel moves
+        by x @ R, so the first linear's output by at most ||R_1||_2 ||x|| (R_1 its part of R), h by L times
+        that (L the middle layers' Lipschitz constant, relu's is 1) and e, Lipschitz in h with ||W||_2,
+        by ||W||_2 L ||R_1||_2 ||x||. Through the last linear and its bias, W^T x and x.b move e^2 by at
+        most a = 2 ||x|| (||R_W||_2 ||h|| + ||r_b||), so e by min(sqrt(a), a / e). The float32 bound on
+        the screen's own weights, whose norms lie within (1 + u16) of the panel's, and those changes
+        together are widened by 4 u16 for the rounding of h and e that the changes are read with."""
+        too_small = self.panel.numel() * self.panel.element_size() < native.SCREEN_MIN_BYTES
+        if too_small or not native.screen_supported(library):
+            return None
+        half = self.panel.to(torch.float16).contiguous()
+        if not bool(torch.isfinite(half).all()):
+            return None
+        h1, hk = self._widths
+        with torch.inference_mode(False):
+            residual = (self.panel.double() - half.double()).permute(1, 0, 2)  # (J, D, S)
+            first = k.h_to_error * torch.linalg.matrix_norm(residual[:, :, :h1], ord=2)
+            per_h = 2 * torch.linalg.matrix_norm(residual[:, :, h1 : h1 + hk], ord=2)
+            per_1 = 2 * torch.linalg.vector_norm(residual[:, :, -1], dim=1)
+        dtype = self.panel.dtype
+        scale = 1 + 4 * torch.finfo(torch.float16).eps / 2
+        return native.Screen(half, first.to(dtype), per_h.to(dtype), per_1.to(dtype), scale)
 
     @staticmethod
     def _one_row(x: torch.Tensor) -> torch.Tensor | None:
@@ -338,8 +370,8 @@ class StackedDiscriminators:
         is the panel product (memory-bound) and a fixed cost per torch call, about 40 of them."""
         k = self._constants()
         if k.kernel is not None and (row := self._one_row(x)) is not None:
-            error, bound, _ = k.kernel(row, native.segment_ends([len(self)]))
-            return error, bound
+            scored = k.kernel(row, native.segment_ends([len(self)]))
+            return scored.errors, scored.bounds
         width, count, columns = self.panel.shape
         h1, hk = self._widths
         flat = x.reshape(-1, width)
@@ -388,7 +420,7 @@ class StackedDiscriminators:
         kernel = self._constants().kernel
         candidates: list[int] | None = None
         if kernel is not None and (row := self._one_row(x)) is not None:
-            errors, bounds, candidates = kernel(row, native.segment_ends(list(counts)))
+            errors, bounds, candidates, _ = kernel(row, native.segment_ends(list(counts)))
         else:
             errors, bounds = self.scores(x)
         parts, start = [], 0

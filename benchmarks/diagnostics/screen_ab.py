@@ -1,0 +1,77 @@
+# ruff: noqa: E402
+"""The float16 screen against the float32 panel alone, paired in one process (issue 29).
+
+Every stack the kernel scores is prepared twice, with its screen (``native.Screen``) and without, and
+in rotating turns (``routing_overhead.paired_times``) on the benchmark's random states this times the
+plain base, CLARE with the screen and CLARE without it: the same model, the same routing, only the
+bytes the kernel reads differ. Also counts, per stack, how many discriminators each call scored from
+the float32 panel. Run: OMP_NUM_THREADS=1 .venv/bin/python benchmarks/diagnostics/screen_ab.py STAGES
+"""
+
+import gc
+import statistics
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import torch
+
+torch.set_num_threads(1)
+import routing_overhead as ro
+
+from clare.continual import ClareConfig, ClarePolicy, native
+from clare.continual.stack import StackedDiscriminators
+
+stages = int(sys.argv[1])
+repeats = int(sys.argv[2]) if len(sys.argv) > 2 else 150
+torch.manual_seed(0)
+base = ro.make_base("small", 0)
+plain = ro.make_base("small", 0)
+plain.load_state_dict(base.state_dict())
+model = ClarePolicy(base, ClareConfig.preset("small"))
+ro.synthesize_stages(model, stages, seed=stages)
+obs = ro.Observations(base, 1)
+model.predict_action_chunk(obs.next(), seed=0)  # builds every stack's constants and kernel
+stacks = [o for o in gc.get_objects() if isinstance(o, StackedDiscriminators) and o._cache]
+stacks = [s for s in stacks if s._cache.kernel is not None]
+pairs = []
+for stack in stacks:
+    k = stack._cache
+    screened = k.kernel
+    k.kernel = stack._kernel(k) if screened.screen is None else None
+    if screened.screen is not None:
+        saved, native.SCREEN_MIN_BYTES = native.SCREEN_MIN_BYTES, 1 << 62
+        k.kernel = stack._kernel(k)
+        native.SCREEN_MIN_BYTES = saved
+    pairs.append((k, screened, k.kernel))
+exact: dict[int, list[int]] = {}
+original = native.Prepared.__call__
+
+
+def counting(self, x, ends, cached=True):
+    scored = original(self, x, ends, cached)
+    if self.screen is not None:
+        exact.setdefault(self.head[1], []).append(scored.exact)
+    return scored
+
+
+def use(which: int):
+    def run():
+        for k, *kernels in pairs:
+            k.kernel = kernels[which]
+        return model.predict_action_chunk(obs.next(), seed=0)
+
+    return run
+
+
+native.Prepared.__call__ = counting
+runs = [lambda: plain.predict_action_chunk(obs.next(), seed=0), use(0), use(1)]
+t = ro.paired_times(runs, repeats)
+names = ["base", "clare, float16 screen", "clare, float32 panel"]
+for n, x in zip(names, t, strict=True):
+    print(f"{n}: median {x.cpu_median * 1e3:.2f} ms, fastest {x.cpu * 1e3:.2f}")
+screen, float32 = (x.cpu_median / t[0].cpu_median for x in t[1:])
+print(f"ratio of medians: screen {screen:.3f}, float32 {float32:.3f}")
+for count, values in sorted(exact.items()):
+    middle = statistics.median(values)
+    print(f"stack of {count}: scored from float32 per call, median {middle}, max {max(values)}")
