@@ -149,6 +149,14 @@ def test_the_screen_is_made_only_where_it_gains_and_float16_holds_the_panel(monk
     stack._cache = None
     assert stack._constants().kernel.screen is None, "a panel below SCREEN_MIN_BYTES is read as it is"
     monkeypatch.setattr(native, "SCREEN_MIN_BYTES", 0)
+    stack._cache = None
+    with torch.no_grad():  # each stage saw one input (an instruction): the prefix cache holds it whole
+        stack.error_mean.fill_(2.0)
+        stack.error_std.zero_()
+    assert stack._constants().kernel.screen is None
+    with torch.no_grad():
+        stack.error_std.fill_(0.5)
+    assert stack._constants().kernel.screen is not None
     with torch.no_grad():
         discriminators[0].linears[0].weight[0, 0] = 7e4  # beyond float16's largest finite value
     assert stack._constants().kernel.screen is None

@@ -325,8 +325,9 @@ class StackedDiscriminators:
         )  # fmt: skip
 
     def _screen(self, library: ctypes.CDLL, k: _Constants) -> native.Screen | None:
-        """The float16 screen (``native.Screen``) where the build has one and the panel is large enough
-        to gain from it (``native.SCREEN_MIN_BYTES``) and finite in float16; None otherwise.
+        """The float16 screen (``native.Screen``) where the build has one, the panel is large enough to
+        gain from it (``native.SCREEN_MIN_BYTES``) and finite in float16, and the layer's input varies;
+        None otherwise.
 
         Its bound: the float16 panel is the panel minus a residual R, known exactly. Then x @ panel moves
         by x @ R, so the first linear's output by at most ||R_1||_2 ||x|| (R_1 its part of R), h by L times
@@ -336,7 +337,9 @@ class StackedDiscriminators:
         the screen's own weights, whose norms lie within (1 + u16) of the panel's, and those changes
         together are widened by 4 u16 for the rounding of h and e that the changes are read with."""
         too_small = self.panel.numel() * self.panel.element_size() < native.SCREEN_MIN_BYTES
-        if too_small or not native.screen_supported(library):
+        # a layer whose input never varied within a stage (the text projection) sees one input an
+        # episode, which the kernel's prefix cache holds whole after the first call: nothing to screen
+        if too_small or self.near_constant() or not native.screen_supported(library):
             return None
         half = self.panel.to(torch.float16).contiguous()
         if not bool(torch.isfinite(half).all()):
