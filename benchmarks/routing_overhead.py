@@ -26,12 +26,14 @@ For a tighter figure on the headline row alone: ``--camera 0 --clare small --sta
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import statistics
 import subprocess
 import sys
 import time
+import warnings
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -112,6 +114,29 @@ def synthesize_stages(model: ClarePolicy, stages: int, seed: int) -> None:
                 discriminator = layer.discriminator_of(stage)
                 discriminator.error_mean.fill_(float(rng.uniform(1, 3)))
                 discriminator.error_std.fill_(float(rng.uniform(0.5, 1)))
+
+
+def synthetic_policy(stages: int, with_plain: bool = False) -> tuple[ClarePolicy, FlowMatchingPolicy | None]:
+    """The diagnostics' model: the small default over the small base, camera 0, ``stages`` synthetic
+    stages (``synthesize_stages``), the seeds fixed; with ``with_plain`` also a copy of the base without
+    CLARE, made before the stages (so the stages are those the diagnostics measured with it)."""
+    torch.manual_seed(0)
+    base = make_base("small", 0)
+    plain = None
+    if with_plain:
+        plain = make_base("small", 0)
+        plain.load_state_dict(base.state_dict())
+    model = ClarePolicy(base, ClareConfig.preset("small"))
+    synthesize_stages(model, stages, seed=stages)
+    return model, plain
+
+
+def stacks_with_kernels() -> list[StackedDiscriminators]:
+    """Every stack in this process whose native kernel is prepared (after a first act)."""
+    with warnings.catch_warnings():  # isinstance on some of torch's module objects warns
+        warnings.simplefilter("ignore", FutureWarning)
+        found = [o for o in gc.get_objects() if isinstance(o, StackedDiscriminators) and o._cache is not None]
+    return [stack for stack in found if stack._cache.kernel is not None]
 
 
 @dataclass

@@ -17,15 +17,11 @@ import torch
 torch.set_num_threads(1)
 import routing_overhead as ro
 
-from clare.continual import ClareConfig, ClarePolicy, native
+from clare.continual import native
 
 stages = int(sys.argv[1])
-torch.manual_seed(0)
-base = ro.make_base("small", 0)
-plain = ro.make_base("small", 0)
-plain.load_state_dict(base.state_dict())
-model = ClarePolicy(base, ClareConfig.preset("small"))
-ro.synthesize_stages(model, stages, seed=stages)
+model, plain = ro.synthetic_policy(stages, with_plain=True)
+base = model.base
 links = model.stage_links(stages)
 obs = ro.Observations(base, 1)
 orig = native.Prepared.__call__

@@ -8,7 +8,6 @@ bytes the kernel reads differ. Also counts, per stack, how many discriminators e
 the float32 panel. Run: OMP_NUM_THREADS=1 .venv/bin/python benchmarks/diagnostics/screen_ab.py STAGES
 """
 
-import gc
 import statistics
 import sys
 from pathlib import Path
@@ -19,21 +18,14 @@ import torch
 torch.set_num_threads(1)
 import routing_overhead as ro
 
-from clare.continual import ClareConfig, ClarePolicy, native
-from clare.continual.stack import StackedDiscriminators
+from clare.continual import native
 
 stages = int(sys.argv[1])
 repeats = int(sys.argv[2]) if len(sys.argv) > 2 else 150
-torch.manual_seed(0)
-base = ro.make_base("small", 0)
-plain = ro.make_base("small", 0)
-plain.load_state_dict(base.state_dict())
-model = ClarePolicy(base, ClareConfig.preset("small"))
-ro.synthesize_stages(model, stages, seed=stages)
-obs = ro.Observations(base, 1)
+model, plain = ro.synthetic_policy(stages, with_plain=True)
+obs = ro.Observations(model.base, 1)
 model.predict_action_chunk(obs.next(), seed=0)  # builds every stack's constants and kernel
-stacks = [o for o in gc.get_objects() if isinstance(o, StackedDiscriminators) and o._cache]
-stacks = [s for s in stacks if s._cache.kernel is not None]
+stacks = ro.stacks_with_kernels()
 pairs = []
 for stack in stacks:
     k = stack._cache

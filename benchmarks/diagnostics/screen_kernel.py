@@ -8,7 +8,6 @@ base's forward between two acts evicts them); then per stack, and hot. Milliseco
 Run: OMP_NUM_THREADS=1 .venv/bin/python benchmarks/diagnostics/screen_kernel.py STAGES [TURNS]
 """
 
-import gc
 import statistics
 import sys
 import time
@@ -20,16 +19,12 @@ import torch
 torch.set_num_threads(1)
 import routing_overhead as ro
 
-from clare.continual import ClareConfig, ClarePolicy, native
-from clare.continual.stack import StackedDiscriminators
+from clare.continual import native
 
 stages = int(sys.argv[1])
 turns = int(sys.argv[2]) if len(sys.argv) > 2 else 200
-torch.manual_seed(0)
-base = ro.make_base("small", 0)
-model = ClarePolicy(base, ClareConfig.preset("small"))
-ro.synthesize_stages(model, stages, seed=stages)
-obs = ro.Observations(base, 1)
+model, _ = ro.synthetic_policy(stages)
+obs = ro.Observations(model.base, 1)
 calls = []
 original = native.Prepared.__call__
 
@@ -45,13 +40,12 @@ for _ in range(16):
 native.Prepared.__call__ = original
 per_act = len(calls) // 16
 last = calls[-8 * per_act :]
-stacks = [o for o in gc.get_objects() if isinstance(o, StackedDiscriminators) and o._cache is not None]
+stacks = ro.stacks_with_kernels()
 without = {}
 for stack in stacks:
-    if stack._cache.kernel is not None:
-        saved, native.SCREEN_MIN_BYTES = native.SCREEN_MIN_BYTES, 1 << 62
-        without[id(stack._cache.kernel)] = stack._kernel(stack._cache)
-        native.SCREEN_MIN_BYTES = saved
+    saved, native.SCREEN_MIN_BYTES = native.SCREEN_MIN_BYTES, 1 << 62
+    without[id(stack._cache.kernel)] = stack._kernel(stack._cache)
+    native.SCREEN_MIN_BYTES = saved
 flush = torch.ones(64 << 18)  # 64 MB, twice the L3
 
 
@@ -79,7 +73,7 @@ def line(name: str, times: tuple[list[float], list[float]]) -> str:
 print(line(f"{stages} stages, all {per_act} calls of an act, flushed", timed(last, 8, True)))
 for stack in stacks:
     kernel = stack._cache.kernel
-    if kernel is None or kernel.screen is None:
+    if kernel.screen is None:
         continue
     mine = [c for c in last if c[0] is kernel]
     width, count, columns, _, _ = kernel.head

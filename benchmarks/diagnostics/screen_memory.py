@@ -5,7 +5,6 @@ screens it holds beside those of the float32 panels.
 Run: OMP_NUM_THREADS=1 .venv/bin/python benchmarks/diagnostics/screen_memory.py STAGES
 """
 
-import gc
 import sys
 from pathlib import Path
 
@@ -14,9 +13,6 @@ import torch
 
 torch.set_num_threads(1)
 import routing_overhead as ro
-
-from clare.continual import ClareConfig, ClarePolicy
-from clare.continual.stack import StackedDiscriminators
 
 
 def resident_mb() -> float:
@@ -27,16 +23,12 @@ def resident_mb() -> float:
 
 
 stages = int(sys.argv[1])
-torch.manual_seed(0)
-base = ro.make_base("small", 0)
-model = ClarePolicy(base, ClareConfig.preset("small"))
-ro.synthesize_stages(model, stages, seed=stages)
-obs = ro.Observations(base, 1)
+model, _ = ro.synthetic_policy(stages)
+obs = ro.Observations(model.base, 1)
 before = resident_mb()
 model.predict_action_chunk(obs.next(), seed=0)
 after = resident_mb()
-stacks = [o for o in gc.get_objects() if isinstance(o, StackedDiscriminators) and o._cache is not None]
-kernels = [s._cache.kernel for s in stacks if s._cache.kernel is not None]
+kernels = [stack._cache.kernel for stack in ro.stacks_with_kernels()]
 panels = sum(k.keep[0].numel() * 4 for k in kernels)
 screens = sum(k.screen.half.numel() * 2 for k in kernels if k.screen is not None)
 print(f"{stages} stages: RSS {before:.0f} MB before the first act, {after:.0f} MB after it")

@@ -10,7 +10,9 @@ there atomically, so processes starting together share one build. The target is 
 an image built without a compiler at run time ships such a build (docker/Dockerfile), which loads only
 on a CPU that has the target's instructions. Where no build fits and none can be made, ``kernel()``
 returns None with one warning in the log and scoring stays with torch, whose results agree within the
-bound ``scores`` returns; ``CLARE_NATIVE=0`` turns the kernel off.
+bound ``scores`` returns; ``CLARE_NATIVE=0`` turns the kernel off. A build with F16C and FMA also reads
+a float16 copy of a large panel first (``Screen``), and the float32 panel only for the discriminators
+that copy cannot rule out.
 """
 
 from __future__ import annotations
