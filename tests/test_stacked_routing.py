@@ -10,7 +10,14 @@ import torch
 
 from clare.continual import ClarePolicy, run_stage
 from clare.continual.discriminators import Discriminator
-from clare.continual.stack import StackedDiscriminators, _small_products, _spread, gamma, unit_roundoff
+from clare.continual.stack import (
+    StackedDiscriminators,
+    _small_products,
+    _spread,
+    gamma,
+    spectral_norm,
+    unit_roundoff,
+)
 from tests.test_continual_support import (
     held_out_batch,
     small_config,
@@ -222,3 +229,9 @@ def test_a_deep_copy_and_a_load_that_replaces_parameters_route_with_their_own_we
     }
     layer.load_state_dict(state, assign=True)
     assert_routes_as_each_alone(model, batch)
+
+
+@pytest.mark.parametrize("shape", [(5, 64, 4), (5, 4, 64), (3, 16, 16), (2, 1, 9)])
+def test_the_spectral_norm_from_the_gram_matrix_is_the_largest_singular_value(shape: tuple) -> None:
+    m = torch.randn(*shape, dtype=torch.float64, generator=torch.Generator().manual_seed(sum(shape)))
+    torch.testing.assert_close(spectral_norm(m), torch.linalg.matrix_norm(m, ord=2), rtol=1e-12, atol=0)

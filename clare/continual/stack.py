@@ -54,6 +54,14 @@ def unit_roundoff(dtype: torch.dtype, device: torch.device) -> float:
     return u
 
 
+def spectral_norm(m: torch.Tensor) -> torch.Tensor:
+    """The largest singular value of each matrix of m (J, r, c), from the largest eigenvalue of the
+    smaller Gram matrix: for this module's tall, narrow matrices a few times faster than an SVD, and in
+    float64 as accurate as any bound here needs."""
+    gram = m.transpose(1, 2) @ m if m.shape[1] >= m.shape[2] else m @ m.transpose(1, 2)
+    return torch.linalg.eigvalsh(gram)[:, -1].clamp_min(0.0).sqrt()
+
+
 def gamma(n: int, u: float) -> float:
     """The classical bound n u / (1 - n u) on the relative rounding of an n-term dot product."""
     return n * u / (1 - n * u) if n * u < 1 else math.inf
@@ -255,15 +263,15 @@ class StackedDiscriminators:
             # ||h|| <= size_x ||x|| + size_1 for the exact activations and ||delta|| <= dx ||x|| + d1
             # for the rounding of either computation: forward error analysis with norms, where
             # ||W h|| <= ||W||_2 ||h|| and || |W| |h| || <= || |W| ||_2 ||h||
-            size_x = torch.linalg.matrix_norm(first, ord=2)
+            size_x = spectral_norm(first)
             size_1 = torch.linalg.vector_norm(self.first_bias.double(), dim=1)
             g = gamma(width + 1, u)
-            dx, d1 = g * torch.linalg.matrix_norm(first.abs(), ord=2), g * size_1
+            dx, d1 = g * spectral_norm(first.abs()), g * size_1
             lipschitz = torch.ones_like(size_x)  # of the middle layers, h1 -> hk (relu is 1-Lipschitz)
             for w, b in self.middle:
                 w = w.double()
-                spectral = torch.linalg.matrix_norm(w, ord=2)
-                magnitude = torch.linalg.matrix_norm(w.abs(), ord=2)
+                spectral = spectral_norm(w)
+                magnitude = spectral_norm(w.abs())
                 nb = torch.linalg.vector_norm(b.double(), dim=1)
                 g = gamma(w.shape[2] + 1, u)
                 dx, d1 = (
@@ -272,7 +280,7 @@ class StackedDiscriminators:
                 )
                 size_x, size_1 = spectral * size_x, spectral * size_1 + nb
                 lipschitz = lipschitz * spectral
-            last_spectral = torch.linalg.matrix_norm(last, ord=2)
+            last_spectral = spectral_norm(last)
             bias_sq = bias.square().sum(1)
             bias_norm = bias_sq.sqrt()
             last_norm = torch.linalg.vector_norm(last, dim=(1, 2))  # ||W||_F
@@ -346,10 +354,11 @@ class StackedDiscriminators:
             return None
         h1, hk = self._widths
         with torch.inference_mode(False):
-            residual = (self.panel.double() - half.double()).permute(1, 0, 2)  # (J, D, S)
-            first = k.h_to_error * torch.linalg.matrix_norm(residual[:, :, :h1], ord=2)
-            per_h = 2 * torch.linalg.matrix_norm(residual[:, :, h1 : h1 + hk], ord=2)
-            per_1 = 2 * torch.linalg.vector_norm(residual[:, :, -1], dim=1)
+            # exact in float32: a weight and its float16 rounding lie within a factor of two (Sterbenz)
+            residual = (self.panel - half.float()).permute(1, 0, 2)  # (J, D, S)
+            first = k.h_to_error * spectral_norm(residual[:, :, :h1].double())
+            per_h = 2 * spectral_norm(residual[:, :, h1 : h1 + hk].double())
+            per_1 = 2 * torch.linalg.vector_norm(residual[:, :, -1].double(), dim=1)
         dtype = self.panel.dtype
         scale = 1 + 4 * torch.finfo(torch.float16).eps / 2
         return native.Screen(half, first.to(dtype), per_h.to(dtype), per_1.to(dtype), scale)
