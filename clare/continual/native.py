@@ -48,9 +48,12 @@ _I64, _PTR, _F32 = ctypes.c_int64, ctypes.c_void_p, ctypes.c_float
 _ARGTYPES = [_I64] * 5 + [_PTR] * 3 + [_I64] + [_PTR] * 5 + [_PTR] * 6 + [_F32] * 2 + [_I64, _PTR]
 _ARGTYPES += [_PTR, _I64, _PTR, _PTR, _PTR] + [_PTR] * 3 + [_PTR] * 4 + [_F32, _PTR]
 LANES = 16  # discriminators per vector in the kernel's narrow steps (its LANES)
-# a stack's panel from this size on is screened in float16 first (``Screen``): below it the panel is
-# read from the caches, and a second pass over the candidates would cost more than half the bytes save
-SCREEN_MIN_BYTES = 4 << 20
+# a stack's panel from this size on is screened in float16 first (``Screen``). Below it, on this
+# project's CPUs (32 MB of L3), the panels largely stay in the cache between acts, and the second copy
+# and the candidates' second pass cost as much as half the bytes save: with the screen from 4 MiB, 200
+# stages of the small default gave 1.076x the base against 1.050x without it (docs/results/
+# routing_overhead.md), where 500 stages, whose panels do not fit, gain 1-3% of the base
+SCREEN_MIN_BYTES = 16 << 20
 _lock = threading.Lock()
 _loaded: dict[str, ctypes.CDLL | None] = {}
 
