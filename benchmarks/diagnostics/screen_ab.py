@@ -27,15 +27,11 @@ obs = ro.Observations(model.base, 1)
 model.predict_action_chunk(obs.next(), seed=0)  # builds every stack's constants and kernel
 stacks = ro.stacks_with_kernels()
 pairs = []
-for stack in stacks:
+for stack in stacks:  # each stack's kernel as prepared, and one prepared without a screen
     k = stack._cache
-    screened = k.kernel
-    k.kernel = stack._kernel(k) if screened.screen is None else None
-    if screened.screen is not None:
-        saved, native.SCREEN_MIN_BYTES = native.SCREEN_MIN_BYTES, 1 << 62
-        k.kernel = stack._kernel(k)
-        native.SCREEN_MIN_BYTES = saved
-    pairs.append((k, screened, k.kernel))
+    saved, native.SCREEN_MIN_BYTES = native.SCREEN_MIN_BYTES, 1 << 62
+    pairs.append((k, k.kernel, stack._kernel(k)))
+    native.SCREEN_MIN_BYTES = saved
 exact: dict[int, list[int]] = {}
 original = native.Prepared.__call__
 

@@ -167,7 +167,7 @@ def kernel() -> ctypes.CDLL | None:
 @dataclass
 class Screen:
     """A float16 copy of a stack's panel and the constants of its bound (``StackedDiscriminators.
-    _constants``): the kernel reads the copy first, at half the bytes, and scores from the float32
+    _screen``): the kernel reads the copy first, at half the bytes, and scores from the float32
     panel only the discriminators the screen leaves as candidates for their segment's argmin."""
 
     half: torch.Tensor  # the panel as float16, contiguous
@@ -203,6 +203,13 @@ class Prepared:
     screen: Screen | None = None
     lock: threading.Lock = field(default_factory=threading.Lock)
 
+    def __post_init__(self) -> None:
+        """The screen's fixed arguments, read once: the act calls the kernel on every routed layer."""
+        s = self.screen
+        self.screen_args = (
+            () if s is None else (*(t.data_ptr() for t in (s.half, s.first, s.per_h, s.per_1)), s.scale)
+        )
+
     def __call__(self, x: torch.Tensor, segment_ends: ctypes.Array, cached: bool = True) -> Scored:
         """The scores of the row x (1, D) (``Scored``); the same whether or not the cache is used
         (``cached``), bit for bit."""
@@ -213,11 +220,10 @@ class Prepared:
         work = torch.empty(size)
         out = torch.empty(2, count, 1)
         candidates = (ctypes.c_int64 * len(segment_ends))()
-        screen: list = [None] * 4 + [0.0, None]
+        screen: tuple = (None, None, None, None, 0.0, None)
         if self.screen is not None:
-            s, take = self.screen, torch.empty(count, dtype=torch.uint8)
-            screen = [s.half.data_ptr(), s.first.data_ptr(), s.per_h.data_ptr(), s.per_1.data_ptr()]
-            screen += [s.scale, take.data_ptr()]
+            take = torch.empty(count, dtype=torch.uint8)  # per call: the candidates this row leaves
+            screen = (*self.screen_args, take.data_ptr())
         held = cached and self.lock.acquire(blocking=False)
         try:
             cache = [t.data_ptr() for t in self.cache] if held else [None, None, None]
