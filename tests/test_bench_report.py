@@ -135,8 +135,42 @@ def test_the_zero_shot_row_and_the_routing_split_of_paired_runs(tmp_path: Path) 
     text = write_report(paths, tmp_path / "report").read_text()
     clare = next(line for line in text.splitlines() if line.startswith("| clare |")).split("|")
     assert clare[5].strip() == "53.3"  # FWT 76.7, above the base's mean of 23.3 on the same tasks
-    assert "| 0 | 20 | 50 | 0 | 23.3 | NO (3 runs) |" in text  # seqfft's stage-0 episodes differ
+    assert "| 0 | 20 | 50 | 0 | 23.3 | NO, success rates equal (3 runs) |" in text  # seqfft's episodes differ
     assert "| clare | 5.0 | 5.0 | 0.0 |" in text
+    assert "another kind of CPU than the stage before:" not in text  # no run records a change
+
+
+def test_the_report_tells_a_change_of_cpu_from_a_change_of_the_episodes(tmp_path: Path) -> None:
+    """Paired episodes are bit-identical on one kind of CPU: where a seed's runs saw different stage-0
+    episodes, the report says whether their success rates agree and whether the runs record different
+    kinds of CPU, and it names the stages a routed run ran on another kind than the stage before."""
+    zero = {"hammer": 0.2, "push-wall": 0.5, "faucet-close": 0.0}
+    digest = {"hammer": "a1", "push-wall": "b2", "faucet-close": "c3"}
+    matrix = [[0.8, 0.7, 0.7], [None, 0.6, 0.6], [None, None, 0.9]]
+    split = {"routing_changed": 0.05, "routing_unchanged": 0.0}
+    paired = {"zero_shot": zero, "zero_shot_episode_digest": digest, "paired": True, "nbt_by_routing": split}
+    here, there = {"key": "2001d35c"}, {"key": "9f00aa11"}
+    paths = [
+        results_file(
+            tmp_path, "clare", 1, matrix, **paired, zero_shot_machine=here, machine_changed_at_stages=[2],
+        ),
+        results_file(
+            tmp_path, "er", 1, matrix, **{**paired, "zero_shot_episode_digest": {**digest, "hammer": "zz"}},
+            zero_shot_machine=there, machine_changed_at_stages=[],
+        ),
+        results_file(
+            tmp_path, "seqfft", 2, matrix, **paired, zero_shot_machine=here, machine_changed_at_stages=[],
+        ),
+        results_file(
+            tmp_path, "er", 2, matrix,
+            **{**paired, "zero_shot": {**zero, "hammer": 0.3}, "zero_shot_episode_digest": {"hammer": "y"}},
+            zero_shot_machine=here, machine_changed_at_stages=[],
+        ),
+    ]  # fmt: skip
+    text = write_report(paths, tmp_path / "report").read_text()
+    assert "| 23.3 | NO, success rates equal, 2 kinds of CPU (2 runs) |" in text  # seed 1
+    assert "| NO, success rates differ (2 runs) |" in text  # seed 2: one machine, other episodes
+    assert "Stages run on another kind of CPU than the stage before: clare seed 1 at stage 2." in text
 
 
 def test_report_writes_readable_pngs(tmp_path: Path) -> None:

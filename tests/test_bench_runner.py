@@ -226,6 +226,42 @@ def test_an_interrupted_run_resumes_to_the_numbers_of_an_uninterrupted_one(
         run_benchmark(replace(run, steps=4), log=lambda line: None, progress=False, state_dir=state)
 
 
+@pytest.mark.sim
+def test_a_run_records_the_kind_of_cpu_of_every_stage_and_where_it_changed(
+    runs: dict, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Paired episodes are bit-identical on one kind of CPU only, so a run resumed on another kind says
+    at which stage it moved."""
+    from clare.bench import runner
+    from clare.bench.machine import Machine, this_machine
+
+    run = runner.RunConfig(
+        method="seqfft", sequence=",".join(TASKS), config="tiny", steps=2, rollouts=2, seed=3, episodes=2,
+        pretrain_tasks="reach", pretrain_episodes=1, pretrain_steps=2, max_steps=24, text_encoder="hashed",
+        cache=str(runs["cache"]),
+    )  # fmt: skip
+
+    def stop_after_one(so_far: dict) -> None:
+        if len(so_far["stages"]) == 1:
+            raise Interrupted
+
+    state = tmp_path / "state"
+    with pytest.raises(Interrupted):
+        runner.run_benchmark(
+            run, log=lambda line: None, progress=False, on_stage=stop_after_one, state_dir=state
+        )
+    elsewhere = Machine("Another CPU", "AVX2", ("avx2", "fma"))
+    monkeypatch.setattr(runner, "this_machine", lambda: elsewhere)
+    resumed = runner.run_benchmark(run, log=lambda line: None, progress=False, state_dir=state)
+    here = this_machine().to_dict()
+    assert resumed["zero_shot_machine"] == here
+    assert [stage["machine"]["key"] for stage in resumed["stages"]] == [here["key"], elsewhere.key]
+    assert resumed["machine_changed_at_stages"] == [2]
+    assert resumed["environment"]["machine"]["cpu"] == "Another CPU"
+    assert runs["er"]["machine_changed_at_stages"] == [] and runs["er"]["zero_shot_machine"] == here
+    assert prefix_results(resumed, 1)["machine_changed_at_stages"] == []
+
+
 @pytest.mark.parametrize(
     ("extra", "message"),
     [

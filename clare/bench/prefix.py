@@ -56,6 +56,8 @@ def prefix_results(results: dict[str, Any], k: int) -> dict[str, Any]:
         if results.get(name):
             cut[name] = {task: results[name][task] for task in cut["tasks"]}
     cut.update({name: results[name][:k] for name in PER_STAGE if name in results})
+    if results.get("machine_changed_at_stages") is not None:
+        cut["machine_changed_at_stages"] = [m for m in results["machine_changed_at_stages"] if m <= k]
     cut["complete"] = k == stages and results.get("complete", True)
     cut["prefix_of"] = {"stages": stages, "tasks": results["tasks"]}
     cut.pop("oracle_matrix", None)

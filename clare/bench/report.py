@@ -71,6 +71,8 @@ class RunResult:
     nbt_by_routing: dict[str, float] | None = None  # CLARE: NBT from routing changes and the rest
     paired: bool = False
     replayed: list[list[bool | None]] | None = None  # cells whose episodes were the previous stage's
+    zero_shot_machine: str | None = None  # the kind of CPU that ran stage 0 (clare.bench.machine's key)
+    machine_changed_at: list[int] | None = None  # stages run on another kind of CPU than the one before
 
     @property
     def zero_shot_mean(self) -> float | None:
@@ -283,6 +285,8 @@ def parse_result(data: Any, source: str = "results") -> RunResult:
         nbt_by_routing=data.get("nbt_by_routing"),
         paired=bool(data.get("paired", False)),
         replayed=data.get("episodes_replayed") or _replayed(data.get("stages"), list(tasks)),
+        zero_shot_machine=(data.get("zero_shot_machine") or {}).get("key"),
+        machine_changed_at=data.get("machine_changed_at_stages"),
     )
 
 
@@ -504,7 +508,8 @@ def _number(value: float) -> str:
 
 def _zero_shot_table(summaries: Sequence[MethodSummary]) -> list[str]:
     """The stage-0 row (the base on every task), per seed, and whether every method's runs of one seed
-    saw the same stage-0 episodes (they must, under paired evaluation)."""
+    saw the same stage-0 episodes: they must, under paired evaluation, on one kind of CPU. Where they
+    differ, whether the success rates still agree and how many kinds of CPU the runs record."""
     runs = [run for summary in summaries for run in summary.runs if run.zero_shot]
     if not runs:
         return []
@@ -523,6 +528,12 @@ def _zero_shot_table(summaries: Sequence[MethodSummary]) -> list[str]:
         first = seeded[0]
         digests = {json.dumps(run.zero_shot_digest, sort_keys=True) for run in seeded}
         same = "yes" if len(digests) == 1 and first.zero_shot_digest else "NO"
+        if same == "NO":
+            rates = {json.dumps(run.zero_shot, sort_keys=True) for run in seeded}
+            same += ", success rates equal" if len(rates) == 1 else ", success rates differ"
+            machines = {run.zero_shot_machine for run in seeded}
+            if None not in machines and len(machines) > 1:
+                same += f", {len(machines)} kinds of CPU"
         values = " | ".join(f"{100 * first.zero_shot[task]:.0f}" for task in tasks)  # type: ignore[index]
         lines.append(
             f"| {seed} | {values} | {100 * (first.zero_shot_mean or 0):.1f} | {same} ({len(seeded)} runs) |"
@@ -540,7 +551,9 @@ def _routing_split_table(summaries: Sequence[MethodSummary]) -> list[str]:
         "## NBT by cause: stages at which a task's routing changed, and the rest, percentage points",
         "",
         "A task whose every chunk routed as at the previous stage replays that stage's episodes exactly,",
-        "so its change there is zero; all of NBT then comes from routing changes.",
+        "so its change there is zero; all of NBT then comes from routing changes. That holds on one kind",
+        "of CPU: a stage run on another kind than the stage before (a run resumed elsewhere) need not",
+        "replay exactly (clare.bench.machine).",
         "",
         "| Method | NBT | from routing changes | the rest |",
         "|---|---|---|---|",
@@ -550,6 +563,15 @@ def _routing_split_table(summaries: Sequence[MethodSummary]) -> list[str]:
             f"| {summary.method} | {_pm(*summary.se('nbt'))} | {_pm(*summary.se('nbt_routing'))} "
             f"| {_pm(*summary.se('nbt_rest'))} |"
         )
+    moved = [
+        f"{summary.method} seed {run.seed} at stage{'s' if len(run.machine_changed_at) > 1 else ''} "
+        + ", ".join(str(m) for m in run.machine_changed_at)
+        for summary in routed
+        for run in summary.runs
+        if run.machine_changed_at
+    ]
+    if moved:
+        lines += ["", f"Stages run on another kind of CPU than the stage before: {'; '.join(moved)}."]
     return lines
 
 

@@ -29,6 +29,7 @@ import torch
 from tqdm.auto import tqdm
 
 from clare.baselines import METHODS, MethodSettings, make_method, method_label
+from clare.bench.machine import this_machine
 from clare.bench.metrics import all_metrics, compute
 from clare.bench.state import RunState
 from clare.data.episodes import EpisodeDataset
@@ -349,6 +350,7 @@ class _Record:
         self.zero_shot_episodes: dict[str, str] = {}  # and the digests of its episodes
         self.zero_shot_time = 0.0
         self.zero_shot_detail: dict[str, dict[str, Any]] = {}  # its TaskResults, for methods that replay it
+        self.zero_shot_machine: dict[str, Any] | None = None  # the kind of CPU that ran it
 
     def state(self) -> dict[str, Any]:
         """What ``restore`` needs to continue this record (JSON-ready)."""
@@ -357,6 +359,7 @@ class _Record:
             "zero_shot_episodes": self.zero_shot_episodes,
             "zero_shot_time": self.zero_shot_time,
             "zero_shot_detail": self.zero_shot_detail,
+            "zero_shot_machine": self.zero_shot_machine,
             "matrix": self.matrix,
             "stages": self.stages,
             "train_time": self.train_time,
@@ -370,6 +373,7 @@ class _Record:
         self.zero_shot_episodes = dict(state["zero_shot_episodes"])
         self.zero_shot_time = float(state["zero_shot_time"])
         self.zero_shot_detail = dict(state["zero_shot_detail"])
+        self.zero_shot_machine = state.get("zero_shot_machine")  # absent from states saved before it was kept
         self.matrix = [list(row) for row in state["matrix"]]
         self.stages = list(state["stages"])
         self.train_time = list(state["train_time"])
@@ -385,6 +389,7 @@ class _Record:
             name: {"success_rate": result.success_rate, "episodes": [asdict(e) for e in result.episodes]}
             for name, result in results.items()
         }
+        self.zero_shot_machine = this_machine().to_dict()
 
     def zero_shot_results(self, tasks: list[str]) -> dict[str, TaskResult]:
         """Stage 0's results of ``tasks``, for a method that evaluates once (the base unchanged)."""
@@ -421,6 +426,7 @@ class _Record:
                 "rollouts": {k: len(v.episodes) for k, v in results.items()},
                 "mean_return": {k: v.mean_return for k, v in results.items()},
                 "episode_digest": {k: episode_digest(v) for k, v in results.items()},
+                "machine": this_machine().to_dict(),
             }
         )
 
@@ -448,6 +454,15 @@ class _Record:
                 after = self.stages[m]["routing_digest"].get(task)
                 changed[n][m] = None if before is None or after is None else before != after
         return changed
+
+    def machine_changes(self) -> list[int]:
+        """The stages run on another kind of CPU than the step before (stage 1: than stage 0), where
+        both record theirs: there a model that did not change need not replay its episodes exactly."""
+        keys = [None if self.zero_shot_machine is None else self.zero_shot_machine["key"]]
+        keys += [info["machine"]["key"] if "machine" in info else None for info in self.stages]
+        return [
+            m for m in range(1, len(keys)) if None not in (keys[m - 1], keys[m]) and keys[m - 1] != keys[m]
+        ]
 
     def summary_line(self) -> dict[str, Any]:
         k = len(self.stages)
@@ -504,6 +519,7 @@ class _Record:
             "zero_shot": dict(self.zero_shot),
             "zero_shot_episode_digest": dict(self.zero_shot_episodes),
             "zero_shot_time": self.zero_shot_time,
+            "zero_shot_machine": self.zero_shot_machine,
             "matrix": matrix,
             "rollouts_matrix": [
                 [None if m < n else self.stages[m]["rollouts"].get(task) for m in range(k)]
@@ -511,6 +527,7 @@ class _Record:
             ],
             "routing_changed": self.routing_changed(),
             "episodes_replayed": self.replayed(),
+            "machine_changed_at_stages": self.machine_changes(),
             **self._metrics(matrix),
             "routing_accuracy": correct / total if total else None,
             "routing_accuracy_per_stage": [c[0] / c[1] if c and c[1] else None for c in self.routing_counts],
@@ -532,6 +549,7 @@ class _Record:
                 "device_name": torch.cuda.get_device_name(self.run.device)
                 if self.run.device.startswith("cuda")
                 else platform.processor() or platform.machine(),
+                "machine": this_machine().to_dict(),
             },
         }
 
