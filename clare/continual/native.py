@@ -202,6 +202,7 @@ class Prepared:
     cache: tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # previous row, prefix product, state
     screen: Screen | None = None
     lock: threading.Lock = field(default_factory=threading.Lock)
+    screen_args: tuple = field(init=False, repr=False)  # the screen's pointers and scale, from screen
 
     def __post_init__(self) -> None:
         """The screen's fixed arguments, read once: the act calls the kernel on every routed layer."""
