@@ -173,6 +173,35 @@ def test_the_report_tells_a_change_of_cpu_from_a_change_of_the_episodes(tmp_path
     assert "Stages run on another kind of CPU than the stage before: clare seed 1 at stage 2." in text
 
 
+def test_per_task_tables_set_every_method_beside_the_base_just_after_learning_and_at_the_end(
+    tmp_path: Path,
+) -> None:
+    """FWT's and the final column's terms, task by task: the mean over seeds of each method's diagonal
+    and of its last column, beside the base's stage-0 row; a current-task-only method has no final."""
+    paths = clare_and_er(tmp_path)
+    zero = {"hammer": 0.2, "push-wall": 0.5, "faucet-close": 0.0}
+    for path in paths[:2]:  # the stage-0 row, recorded by both of clare's seeds
+        data = json.loads(path.read_text())
+        path.write_text(json.dumps({**data, "zero_shot": zero}))
+    reference = results_file(
+        tmp_path, "per_task_ref", 0, [[0.5, 0.5, 0.5], [None, 1.0, 1.0], [None, None, 0.3]]
+    )
+    data = json.loads(reference.read_text())
+    data.update(auc=None, nbt=None, fwt=0.6, matrix=[[0.5, None, None], [None, 1.0, None], [None, None, 0.3]])
+    reference.write_text(json.dumps(data))
+    text = write_report([*paths, reference], tmp_path / "report").read_text()
+    just = text.split("## Per task, just after learning it")[1].split("##")[0]
+    assert "| Task | zero-shot | clare | er | per_task_ref |" in just
+    # clare's diagonals (0.8, 0.6, 0.9) and (0.6, 0.4, 0.7); er's (0.9, 0.8, 0.9) and (0.9, 0.8, 0.7)
+    assert "| 2. push-wall | 50 | 50 | 80 | 100 |" in just
+    assert "| Mean | 23.3 | 66.7 | 83.3 | 60.0 |" in just  # each method's mean is its FWT
+    final = text.split("## Per task, after the last stage")[1].split("##")[0]
+    assert "| Task | zero-shot | clare | er |" in final  # the reference has no last column
+    # clare's last columns (0.8, 0.7, 0.9) and (0.6, 0.5, 0.7); er's (0.3, 0.4, 0.9) and (0.1, 0.6, 0.7)
+    assert "| 1. hammer | 20 | 70 | 20 |" in final
+    assert "| Mean | 23.3 | 70.0 | 50.0 |" in final
+
+
 def test_report_writes_readable_pngs(tmp_path: Path) -> None:
     out = tmp_path / "report"
     write_report(clare_and_er(tmp_path), out)

@@ -431,6 +431,8 @@ def markdown(summaries: Sequence[MethodSummary], plots: Sequence[str] = PLOT_NAM
         lines.append("| " + " | ".join(cells) + " |")
     lines += _binomial_table(summaries)
     lines += _zero_shot_table(summaries)
+    lines += _per_task_table(summaries, final=False)
+    lines += _per_task_table(summaries, final=True)
     lines += _routing_split_table(summaries)
     for summary in summaries:
         mean = summary.mean_matrix()
@@ -538,6 +540,41 @@ def _zero_shot_table(summaries: Sequence[MethodSummary]) -> list[str]:
         lines.append(
             f"| {seed} | {values} | {100 * (first.zero_shot_mean or 0):.1f} | {same} ({len(seeded)} runs) |"
         )
+    return lines
+
+
+def _per_task_table(summaries: Sequence[MethodSummary], final: bool) -> list[str]:
+    """Each task's success beside every method's, mean over seeds: just after its stage (the matrix
+    diagonal, whose mean is FWT) or after the last stage (``final``; methods evaluated on their current
+    task only have no such column). The zero-shot column is the base's, over the seeds that record it.
+    A method's gap in FWT or AUC is then read task by task."""
+    methods = [s for s in summaries if not (final and any(run.current_only for run in s.runs))]
+    if not methods:
+        return []
+    tasks = summaries[0].runs[0].tasks
+    first_of_seed: dict[int, RunResult] = {}
+    for summary in summaries:
+        for run in summary.runs:
+            if run.zero_shot:
+                first_of_seed.setdefault(run.seed, run)
+    zero = [np.mean([run.zero_shot[task] for run in first_of_seed.values()]) for task in tasks]  # type: ignore[index]
+    heads = (["zero-shot"] if first_of_seed else []) + [s.method for s in methods]
+    title = "after the last stage" if final else "just after learning it (the diagonal: FWT's terms)"
+    lines = [
+        "",
+        f"## Per task, {title}, mean over seeds, %",
+        "",
+        "| Task | " + " | ".join(heads) + " |",
+        "|---|" + "---|" * len(heads),
+    ]
+    columns = [summary.mean_matrix() for summary in methods]
+    for n, task in enumerate(tasks):
+        values = ([zero[n]] if first_of_seed else []) + [m[n, -1] if final else m[n, n] for m in columns]
+        lines.append(f"| {n + 1}. {task} | " + " | ".join(f"{100 * v:.0f}" for v in values) + " |")
+    means = ([float(np.mean(zero))] if first_of_seed else []) + [
+        float(np.mean(m[:, -1] if final else np.diag(m))) for m in columns
+    ]
+    lines.append("| Mean | " + " | ".join(f"{100 * v:.1f}" for v in means) + " |")
     return lines
 
 
