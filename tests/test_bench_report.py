@@ -176,8 +176,9 @@ def test_the_report_tells_a_change_of_cpu_from_a_change_of_the_episodes(tmp_path
 def test_per_task_tables_set_every_method_beside_the_base_just_after_learning_and_at_the_end(
     tmp_path: Path,
 ) -> None:
-    """FWT's and the final column's terms, task by task: the mean over seeds of each method's diagonal
-    and of its last column, beside the base's stage-0 row; a current-task-only method has no final."""
+    """FWT's and AUC's terms and the final column, task by task: the mean over seeds of each method's
+    diagonal, row means from each task's stage on and last column, beside the base's stage-0 row; a
+    current-task-only method has the diagonal alone."""
     paths = clare_and_er(tmp_path)
     zero = {"hammer": 0.2, "push-wall": 0.5, "faucet-close": 0.0}
     for path in paths[:2]:  # the stage-0 row, recorded by both of clare's seeds
@@ -195,6 +196,11 @@ def test_per_task_tables_set_every_method_beside_the_base_just_after_learning_an
     # clare's diagonals (0.8, 0.6, 0.9) and (0.6, 0.4, 0.7); er's (0.9, 0.8, 0.9) and (0.9, 0.8, 0.7)
     assert "| 2. push-wall | 50 | 50 | 80 | 100 |" in just
     assert "| Mean | 23.3 | 66.7 | 83.3 | 60.0 |" in just  # each method's mean is its FWT
+    auc = text.split("## Per task, mean from its stage on")[1].split("##")[0]
+    assert "| Task | zero-shot | clare | er |" in auc  # the reference has no row to average
+    # clare's last row averages 0.9 and 0.7; er's push-wall rows (0.8, 0.4) and (0.8, 0.6) average 0.65
+    assert "| 2. push-wall | 50 | 55 | 65 |" in auc and "| 3. faucet-close | 0 | 80 | 80 |" in auc
+    assert "| Mean | 23.3 | 68.3 |" in auc  # clare's AUC, 78.3 and 58.3 over its seeds
     final = text.split("## Per task, after the last stage")[1].split("##")[0]
     assert "| Task | zero-shot | clare | er |" in final  # the reference has no last column
     # clare's last columns (0.8, 0.7, 0.9) and (0.6, 0.5, 0.7); er's (0.3, 0.4, 0.9) and (0.1, 0.6, 0.7)

@@ -26,6 +26,7 @@ import os
 import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from enum import Enum
 from pathlib import Path
 from typing import Any
 
@@ -431,8 +432,8 @@ def markdown(summaries: Sequence[MethodSummary], plots: Sequence[str] = PLOT_NAM
         lines.append("| " + " | ".join(cells) + " |")
     lines += _binomial_table(summaries)
     lines += _zero_shot_table(summaries)
-    lines += _per_task_table(summaries, final=False)
-    lines += _per_task_table(summaries, final=True)
+    for which in PerTask:
+        lines += _per_task_table(summaries, which)
     lines += _routing_split_table(summaries)
     for summary in summaries:
         mean = summary.mean_matrix()
@@ -543,12 +544,27 @@ def _zero_shot_table(summaries: Sequence[MethodSummary]) -> list[str]:
     return lines
 
 
-def _per_task_table(summaries: Sequence[MethodSummary], final: bool) -> list[str]:
-    """Each task's success beside every method's, mean over seeds: just after its stage (the matrix
-    diagonal, whose mean is FWT) or after the last stage (``final``; methods evaluated on their current
-    task only have no such column). The zero-shot column is the base's, over the seeds that record it.
-    A method's gap in FWT or AUC is then read task by task."""
-    methods = [s for s in summaries if not (final and any(run.current_only for run in s.runs))]
+class PerTask(Enum):
+    """Which of a task's cells a per-task table shows; each table's mean over tasks is the metric named."""
+
+    LEARNED = "just after learning it (the diagonal; the mean is FWT)"
+    FROM_ITS_STAGE_ON = "mean from its stage on (the mean is AUC)"
+    FINAL = "after the last stage"
+
+    def cell(self, mean: np.ndarray, n: int) -> float:
+        if self is PerTask.LEARNED:
+            return float(mean[n, n])
+        if self is PerTask.FROM_ITS_STAGE_ON:
+            return float(np.mean(mean[n, n:]))
+        return float(mean[n, -1])
+
+
+def _per_task_table(summaries: Sequence[MethodSummary], which: PerTask) -> list[str]:
+    """Each task's success beside every method's, mean over seeds, as ``which`` reads its row of the
+    matrix; methods evaluated on their current task only appear in the ``LEARNED`` table alone. The
+    zero-shot column is the base's, over the seeds that record it. A method's gap in FWT or AUC is
+    then read task by task."""
+    methods = [s for s in summaries if which is PerTask.LEARNED or not any(r.current_only for r in s.runs)]
     if not methods:
         return []
     tasks = summaries[0].runs[0].tasks
@@ -559,22 +575,19 @@ def _per_task_table(summaries: Sequence[MethodSummary], final: bool) -> list[str
                 first_of_seed.setdefault(run.seed, run)
     zero = [np.mean([run.zero_shot[task] for run in first_of_seed.values()]) for task in tasks]  # type: ignore[index]
     heads = (["zero-shot"] if first_of_seed else []) + [s.method for s in methods]
-    title = "after the last stage" if final else "just after learning it (the diagonal: FWT's terms)"
     lines = [
         "",
-        f"## Per task, {title}, mean over seeds, %",
+        f"## Per task, {which.value}, mean over seeds, %",
         "",
         "| Task | " + " | ".join(heads) + " |",
         "|---|" + "---|" * len(heads),
     ]
-    columns = [summary.mean_matrix() for summary in methods]
+    columns = [[which.cell(summary.mean_matrix(), n) for n in range(len(tasks))] for summary in methods]
+    if first_of_seed:
+        columns.insert(0, zero)
     for n, task in enumerate(tasks):
-        values = ([zero[n]] if first_of_seed else []) + [m[n, -1] if final else m[n, n] for m in columns]
-        lines.append(f"| {n + 1}. {task} | " + " | ".join(f"{100 * v:.0f}" for v in values) + " |")
-    means = ([float(np.mean(zero))] if first_of_seed else []) + [
-        float(np.mean(m[:, -1] if final else np.diag(m))) for m in columns
-    ]
-    lines.append("| Mean | " + " | ".join(f"{100 * v:.1f}" for v in means) + " |")
+        lines.append(f"| {n + 1}. {task} | " + " | ".join(f"{100 * c[n]:.0f}" for c in columns) + " |")
+    lines.append("| Mean | " + " | ".join(f"{100 * float(np.mean(c)):.1f}" for c in columns) + " |")
     return lines
 
 
