@@ -1,6 +1,7 @@
 """Benchmark reports: results files of several methods and seeds -> a Table II-style Markdown table
-(mean ± standard error over seeds) and PNG plots of the success matrices, per-task success over
-stages, and parameters over stages.
+(mean ± standard error over seeds), per-task tables that set the methods side by side on each task's
+terms of FWT and AUC and its final score, and PNG plots of the success matrices, per-task success
+over stages, and parameters over stages.
 
 A results file is the JSON that one benchmark run writes: ``method`` (and ``label``, how reports name
 it), ``config``, ``seed``, ``tasks``, ``matrix`` (r[n][m] in [0, 1]: row = task n, column = stage m,
