@@ -510,17 +510,24 @@ def _number(value: float) -> str:
     return "NA" if math.isnan(value) else f"{100 * value:.1f}"
 
 
+def _zero_shot_by_seed(summaries: Sequence[MethodSummary]) -> dict[int, list[RunResult]]:
+    """The runs that record the stage-0 row, by seed, in report order."""
+    by_seed: dict[int, list[RunResult]] = {}
+    for summary in summaries:
+        for run in summary.runs:
+            if run.zero_shot:
+                by_seed.setdefault(run.seed, []).append(run)
+    return by_seed
+
+
 def _zero_shot_table(summaries: Sequence[MethodSummary]) -> list[str]:
     """The stage-0 row (the base on every task), per seed, and whether every method's runs of one seed
     saw the same stage-0 episodes: they must, under paired evaluation, on one kind of CPU. Where they
     differ, whether the success rates still agree and how many kinds of CPU the runs record."""
-    runs = [run for summary in summaries for run in summary.runs if run.zero_shot]
-    if not runs:
+    by_seed = _zero_shot_by_seed(summaries)
+    if not by_seed:
         return []
-    tasks = runs[0].tasks
-    by_seed: dict[int, list[RunResult]] = {}
-    for run in runs:
-        by_seed.setdefault(run.seed, []).append(run)
+    tasks = summaries[0].runs[0].tasks
     lines = [
         "",
         "## Zero-shot: the base on every task before any stage (stage 0), %",
@@ -569,12 +576,7 @@ def _per_task_table(summaries: Sequence[MethodSummary], which: PerTask) -> list[
     if not methods:
         return []
     tasks = summaries[0].runs[0].tasks
-    first_of_seed: dict[int, RunResult] = {}
-    for summary in summaries:
-        for run in summary.runs:
-            if run.zero_shot:
-                first_of_seed.setdefault(run.seed, run)
-    zero = [np.mean([run.zero_shot[task] for run in first_of_seed.values()]) for task in tasks]  # type: ignore[index]
+    first_of_seed = [seeded[0] for seeded in _zero_shot_by_seed(summaries).values()]
     heads = (["zero-shot"] if first_of_seed else []) + [s.method for s in methods]
     lines = [
         "",
@@ -583,9 +585,12 @@ def _per_task_table(summaries: Sequence[MethodSummary], which: PerTask) -> list[
         "| Task | " + " | ".join(heads) + " |",
         "|---|" + "---|" * len(heads),
     ]
-    columns = [[which.cell(summary.mean_matrix(), n) for n in range(len(tasks))] for summary in methods]
+    columns: list[list[float]] = []
     if first_of_seed:
-        columns.insert(0, zero)
+        columns.append([float(np.mean([run.zero_shot[task] for run in first_of_seed])) for task in tasks])  # type: ignore[index]
+    for summary in methods:
+        mean = summary.mean_matrix()
+        columns.append([which.cell(mean, n) for n in range(len(tasks))])
     for n, task in enumerate(tasks):
         lines.append(f"| {n + 1}. {task} | " + " | ".join(f"{100 * c[n]:.0f}" for c in columns) + " |")
     lines.append("| Mean | " + " | ".join(f"{100 * float(np.mean(c)):.1f}" for c in columns) + " |")

@@ -14,18 +14,18 @@ shift
 while true; do
   mapfile -t status < <(git status --porcelain --untracked-files=all --ignored -- "$@" | awk '{print $NF}')
   changed=()
+  named=""
   for path in "${status[@]}"; do
     case "$path" in
       */logs/*) ;;
       # A finished run (NAME.json written) deletes its NAME.state/: the deletions go with its results.
       *.state/*) [ -f "${path%%.state/*}.json" ] && [ ! -e "$path" ] && changed+=("$path") ;;
-      *.json) changed+=("$path") ;;
+      *.json) changed+=("$path") && named+="${path##*/} " ;;
     esac
   done
   if [ "${#changed[@]}" -gt 0 ]; then
     git add -f -- "${changed[@]}" 2>/dev/null \
-      && git commit -q -m "results: $(printf '%s\n' "${changed[@]}" | grep -v '\.state/' | sed 's|.*/||' \
-        | tr '\n' ' ')(stage-by-stage progress)" \
+      && git commit -q -m "results: ${named}(stage-by-stage progress)" \
         -- "${changed[@]}" 2>/dev/null \
       || echo "$(date -Is) commit deferred (index busy)" >&2
   fi
