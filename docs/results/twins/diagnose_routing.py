@@ -3,8 +3,10 @@
 Loads a run's saved state (NAME_seedS.state/stage-K, the model after stage K), rolls out ``--task``
 with paired evaluation (the run's seeds) and prints, for the first chunks of every episode, the
 adapter each layer chose where it differs from the one the task's own stage links there ('.' where
-it matches). ``--force LAYER=ADAPTER`` fixes one layer's adapter, so a counterfactual shows whether
-the other layers route correctly once that one does. Usage, from the repository root:
+it matches), then one line per episode: whether it succeeded, how many of its chunks routed every
+layer to the task's own adapters, the first chunk that did not, and the adapters taken instead.
+``--force LAYER=ADAPTER`` fixes one layer's adapter, so a counterfactual shows whether the other
+layers route correctly once that one does. Usage, from the repository root:
 
     OMP_NUM_THREADS=1 .venv/bin/python docs/results/twins/diagnose_routing.py \\
         --state docs/results/twins/clare_seed0.state --stage 7 --task faucet-open --episodes 10 \\
@@ -15,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +27,8 @@ from clare.baselines.clare_method import RoutedChunks
 from clare.baselines.registry import MethodSettings, make_method
 from clare.bench.runner import RunConfig, cached_demos
 from clare.policy import FlowMatchingPolicy
-from clare.sim.rollout import Evaluator
+from clare.sim.rollout import Evaluator, noise_seed
+from clare.sim.tasks import get_task
 
 
 class ChunkLog(RoutedChunks):
@@ -83,6 +87,18 @@ def main() -> None:
             " ".join("." if a == o else str(a) for a, o in zip(route, own, strict=True)) for route in routes
         ]
         print(f"chunk {call}: " + " | ".join(marks))
+    routes = provider.routes[get_task(args.task).instruction]  # the provider sees instructions
+    for number, episode in enumerate(result[args.task].episodes):
+        chunks = []
+        while (noise := noise_seed(run.seed, args.task, episode.seed, len(chunks))) in routes:
+            chunks.append(routes[noise])
+        off = [i for i, route in enumerate(chunks) if route != own]
+        taken = Counter(a for i in off for a, o in zip(chunks[i], own, strict=True) if a != o)
+        print(
+            f"episode {number}: {'success' if episode.success else 'failure'} after {episode.steps} steps, "
+            f"{len(chunks) - len(off)} of {len(chunks)} chunks on its own adapters"
+            + (f", first off at chunk {off[0]}, instead {dict(sorted(taken.items()))}" if off else "")
+        )
 
 
 if __name__ == "__main__":
