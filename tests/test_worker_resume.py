@@ -1,5 +1,7 @@
 """Training checkpoints: a stage interrupted mid-training and resumed from its last saved state ends
-exactly where an uninterrupted run ends; the worker keeps that state in the store for the next worker."""
+exactly where an uninterrupted run ends; the worker keeps that state in the store for the next worker,
+and a worker killed inside a save, or after publishing but before deleting its last checkpoint, leaves
+no blob behind once the next worker has run."""
 
 from __future__ import annotations
 
@@ -13,11 +15,14 @@ from clare.continual import ClareConfig, ClarePolicy, run_stage
 from clare.policy import FlowMatchingPolicy, PolicyConfig
 from service.registry.models import Stage
 from service.registry.session import session_scope
+from tests.servers import orphaned_blobs
 from tests.test_service_support import STATE_SCHEMA, TINY, Api, episodes
 from tests.test_service_support import api_fixture as api_fixture  # noqa: F401  (fixture)
 from tests.test_worker_support import check_registry_matches_checkpoints, stage_row, submit_stage, upload_task
 from worker import pipeline
+from worker.checkpoints import StoredCheckpoint
 from worker.pipeline import run_stage_job
+from worker.recovery import drop_finished_strays
 
 STEPS = 16
 
@@ -155,3 +160,78 @@ def test_the_worker_resumes_a_lost_stage_from_its_stored_checkpoint(
         assert session.get(Stage, 1).resume_artifact is None
     assert not api.store.exists(newest)
     assert check_registry_matches_checkpoints(settings, api.store, "arm") == 1
+
+
+class DiesInsideASave:
+    """The worker's store, with a SIGKILL (``WorkerDeath``) inside the second checkpoint save: just after
+    its blob is written (``after_write``), or once the row points at it, before the checkpoint it
+    replaced is deleted (``before_delete``)."""
+
+    def __init__(self, store: Any, where: str) -> None:
+        self.store = store
+        self.where = where
+        self.puts = 0
+
+    def put_bytes(self, data: bytes) -> str:
+        key = self.store.put_bytes(data)
+        self.puts += 1
+        if self.where == "after_write" and self.puts == 2:
+            raise WorkerDeath
+        return key
+
+    def delete(self, key: str) -> None:
+        if self.where == "before_delete":
+            raise WorkerDeath
+        self.store.delete(key)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.store, name)
+
+
+@pytest.mark.parametrize("where", ["after_write", "before_delete"])
+def test_a_worker_killed_inside_a_checkpoint_save_strands_no_blob(api: Api, where: str) -> None:
+    settings = api.settings.model_copy(update={"stage_checkpoint_s": 0.0})
+    api.create_policy("arm")
+    dataset = upload_task(api, "arm", "task 0", 0, settings.data_dir / "upload")
+    submit_stage(api, "arm", dataset, adapter_steps=30)
+    dying = DiesInsideASave(api.store, where)
+    with pytest.raises(WorkerDeath):
+        run_stage_job(1, settings, store=dying)
+    assert dying.puts == 2
+    with session_scope(settings.database_url) as session:
+        stage = session.get(Stage, 1)
+        assert stage.status == "running" and stage.stray_artifact is not None
+
+    assert run_stage_job(1, settings, store=api.store).finished == {1: "ready"}
+    assert stage_row(api, "arm", 1)["timings"]["resumed_after_step"] > 0
+    with session_scope(settings.database_url) as session:
+        stage = session.get(Stage, 1)
+        assert (stage.resume_artifact, stage.stray_artifact) == (None, None)
+    assert orphaned_blobs(settings, api.store) == set()
+    assert check_registry_matches_checkpoints(settings, api.store, "arm") == 1
+
+
+def test_a_worker_killed_between_publishing_and_deleting_the_last_checkpoint_strands_no_blob(
+    api: Api, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    settings = api.settings.model_copy(update={"stage_checkpoint_s": 0.0})
+    api.create_policy("arm")
+    dataset = upload_task(api, "arm", "task 0", 0, settings.data_dir / "upload")
+    submit_stage(api, "arm", dataset, adapter_steps=30)
+
+    def dies(self: StoredCheckpoint) -> None:
+        raise WorkerDeath
+
+    monkeypatch.setattr(StoredCheckpoint, "discard", dies)
+    with pytest.raises(WorkerDeath):
+        run_stage_job(1, settings, store=api.store)
+    with session_scope(settings.database_url) as session:
+        stage = session.get(Stage, 1)
+        assert (stage.status, stage.resume_artifact) == ("ready", None) and stage.stray_artifact
+    assert orphaned_blobs(settings, api.store) == {stage.stray_artifact}
+
+    assert drop_finished_strays(settings, api.store) == [1]  # what the next worker's start-up sweep runs
+    assert orphaned_blobs(settings, api.store) == set()
+    with session_scope(settings.database_url) as session:
+        assert session.get(Stage, 1).stray_artifact is None
+    assert drop_finished_strays(settings, api.store) == []

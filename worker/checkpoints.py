@@ -1,5 +1,10 @@
 """Training checkpoints of running stages, kept in the artifact store (so any machine's worker can resume
-them) and named by the stage row, which only ever points at the newest one."""
+them) and named by the stage row, which only ever points at the newest one.
+
+A save names its blob on the row as the stage's stray checkpoint before writing it, then points the
+row at it (the replaced checkpoint becoming the stray), then deletes the replaced one. So wherever a
+worker is killed inside a save, every checkpoint blob that may exist is named by the row, and the
+stage's next attempt (``drop_stray``) or its discard deletes the one it does not resume from."""
 
 from __future__ import annotations
 
@@ -14,7 +19,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from service.core.errors import registry_unreachable
 from service.registry import stages
-from service.store import ArtifactNotFound, ArtifactStore
+from service.store import ArtifactNotFound, ArtifactStore, content_key
 
 log = logging.getLogger("clare.worker.checkpoints")
 
@@ -59,16 +64,23 @@ class StoredCheckpoint:
     def save(self, state: dict[str, Any]) -> None:
         buffer = io.BytesIO()
         torch.save(state, buffer)
-        key = self.store.put_bytes(buffer.getvalue())
+        data = buffer.getvalue()
+        key = content_key(data)
         try:
+            with self.sessions() as session:
+                running = stages.intend_checkpoint(session, self.stage_id, key)
+                session.commit()
+            if not running:  # the stage left running (cancelled); nobody will resume it
+                return
+            self.store.put_bytes(data)
             with self.sessions() as session:
                 recorded = stages.keep_checkpoint(session, self.stage_id, key)
                 session.commit()
         except SQLAlchemyError as error:
             if not registry_unreachable(error):
                 raise
-            # Training goes on; the newest recorded checkpoint stays the one to resume from, and the
-            # blob no row names is not kept.
+            # Training goes on; the newest recorded checkpoint stays the one to resume from, and a blob
+            # written for this save is deleted (the row names it as stray if the registry took that).
             log.warning(
                 "stage %s: checkpoint not recorded (registry unreachable); next one later", self.stage_id
             )
@@ -76,7 +88,7 @@ class StoredCheckpoint:
                 self.store.delete(key)
             self._last = time.monotonic()
             return
-        if not recorded:  # the stage left running (cancelled); nobody will resume it
+        if not recorded:
             self.store.delete(key)
             return
         previous, self.key = self.key, key
@@ -84,11 +96,24 @@ class StoredCheckpoint:
             self.store.delete(previous)
         self._last = time.monotonic()
 
-    def discard(self) -> None:
-        """Once the stage is published, failed or cancelled: drop the blob and the row's pointer."""
+    def drop_stray(self, stray: str | None) -> None:
+        """Before a new attempt trains: delete the stray checkpoint ``stray`` (the row's) that a killed
+        attempt may have left, unless it is the one to resume from."""
+        if stray is None:
+            return
+        if stray != self.key:
+            self.store.delete(stray)
         with self.sessions() as session:
+            stages.clear_stray(session, self.stage_id, stray)
+            session.commit()
+
+    def discard(self) -> None:
+        """Once the stage is published, failed or cancelled: drop its checkpoint blobs and the row's
+        pointers to them."""
+        with self.sessions() as session:
+            resume, stray = stages.checkpoint_blobs(session, self.stage_id)
             stages.forget_checkpoint(session, self.stage_id)
             session.commit()
-        if self.key is not None:
-            self.store.delete(self.key)
-            self.key = None
+        for key in {self.key, resume, stray} - {None}:
+            self.store.delete(key)  # type: ignore[arg-type]
+        self.key = None

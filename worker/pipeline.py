@@ -205,21 +205,21 @@ def _run_one(context: PipelineContext, stage_id: int) -> StageStatus:
     if isinstance(claim, str):
         if claim:
             status = _fail(context, stage_id, claim)
-            with context.sessions() as session:
-                key = stages.resume_artifact(session, stage_id)
-            StoredCheckpoint(context.sessions, context.store, stage_id, key, 1.0).discard()
+            # discard reads the stage's checkpoint blobs from its row
+            StoredCheckpoint(context.sessions, context.store, stage_id, None, 1.0).discard()
             return status
         with context.sessions() as session:
             return stages.status_of(session, stage_id)
     stage, policy, dataset = claim
-    if stage.attempts > 1:
-        _clean_dead_scratch(context, stage.id)
-    log.info("stage %s: training policy %s stage %s", stage.id, policy.name, stage.index)
-    timings: dict[str, Any] = {"attempt": stage.attempts}
-    scratch = Path(tempfile.mkdtemp(prefix=f"stage-{stage.id}-", dir=context.settings.scratch_dir))
     checkpoint = StoredCheckpoint(
         context.sessions, context.store, stage.id, stage.resume_artifact, context.settings.stage_checkpoint_s
     )
+    if stage.attempts > 1:
+        _clean_dead_scratch(context, stage.id)
+        checkpoint.drop_stray(stage.stray_artifact)
+    log.info("stage %s: training policy %s stage %s", stage.id, policy.name, stage.index)
+    timings: dict[str, Any] = {"attempt": stage.attempts}
+    scratch = Path(tempfile.mkdtemp(prefix=f"stage-{stage.id}-", dir=context.settings.scratch_dir))
 
     def report(session: Session, progress: Progress) -> bool:
         return stages.report_progress(session, stage.id, progress)

@@ -16,12 +16,13 @@ from service.jobs.evaluations import EvaluationError
 from service.jobs.queue import EVALUATE_TASK, PRETRAIN_TASK, RUN_STAGE_TASK
 from service.registry.jobs import JobKind
 from service.registry.session import session_factory
+from service.store import make_store
 from worker.app import app
 from worker.evaluation import run_evaluation_job
 from worker.heartbeat import Heartbeat, broker_reachable
 from worker.pipeline import run_stage_job
 from worker.pretraining import run_pretraining_job
-from worker.recovery import orphaned_jobs, pending_stages
+from worker.recovery import drop_finished_strays, orphaned_jobs, pending_stages
 from worker.sweep import Sweeper, SweepThread
 
 log = logging.getLogger("clare.worker.tasks")
@@ -89,6 +90,8 @@ def recover(**_: Any) -> list[int]:
     for kind, job_id in orphaned_jobs(get_settings()):
         send_job(kind, job_id)
         log.info("start-up sweep re-sent %s job %s", kind, job_id)
+    if cleaned := drop_finished_strays(get_settings(), make_store(get_settings())):
+        log.info("start-up sweep deleted the last checkpoints of finished stages %s", cleaned)
     return stage_ids
 
 

@@ -150,6 +150,10 @@ class Stage(TimestampMixin, Base):
     artifact_key: Mapped[str | None] = mapped_column(String(64), nullable=True)
     # The newest training checkpoint (a blob in the store) a restarted worker resumes from; None once done.
     resume_artifact: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    # A checkpoint blob that may exist and is not the one to resume from: the one a save is about to
+    # write, or the one it replaced and has yet to delete. The stage's next attempt or its discard
+    # deletes it, so a worker killed inside a save strands no blob (worker.checkpoints).
+    stray_artifact: Mapped[str | None] = mapped_column(String(64), nullable=True)
     # How many times a worker began training this stage; a stage whose workers keep dying fails.
     attempts: Mapped[int] = mapped_column(Integer, default=0, server_default="0", nullable=False)
     started_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)

@@ -174,14 +174,46 @@ def report_progress(session: Session, stage_id: int, progress: Progress) -> bool
     return move(session, Stage, stage_id, (StageStatus.RUNNING,), progress=progress.to_dict())
 
 
+def intend_checkpoint(session: Session, stage_id: int, key: str) -> bool:
+    """Name the checkpoint blob ``key`` as stray before it is written, so a worker killed while writing
+    or recording it leaves a blob the stage names; False when the stage is no longer running."""
+    return move(session, Stage, stage_id, (StageStatus.RUNNING,), stray_artifact=key)
+
+
 def keep_checkpoint(session: Session, stage_id: int, key: str) -> bool:
-    """Point a running stage at its newest training checkpoint; False when it is no longer running."""
-    return move(session, Stage, stage_id, (StageStatus.RUNNING,), resume_artifact=key)
+    """Point a running stage at its newest training checkpoint; the one it replaces becomes the stray,
+    for the caller to delete next. False when the stage is no longer running."""
+    # SET's right-hand side reads the row as it was before the UPDATE (PostgreSQL and SQLite alike).
+    return move(
+        session,
+        Stage,
+        stage_id,
+        (StageStatus.RUNNING,),
+        resume_artifact=key,
+        stray_artifact=Stage.resume_artifact,
+    )
+
+
+def checkpoint_blobs(session: Session, stage_id: int) -> tuple[str | None, str | None]:
+    """The stage's checkpoint to resume from and its stray checkpoint (either may be None)."""
+    resume, stray = session.execute(
+        select(Stage.resume_artifact, Stage.stray_artifact).where(Stage.id == stage_id)
+    ).one()
+    return resume, stray
+
+
+def clear_stray(session: Session, stage_id: int, key: str) -> None:
+    """The stray checkpoint ``key`` is deleted; the row stops naming it (unless a save named another)."""
+    session.execute(
+        update(Stage).where(Stage.id == stage_id, Stage.stray_artifact == key).values(stray_artifact=None)
+    )
 
 
 def forget_checkpoint(session: Session, stage_id: int) -> None:
-    """The stage has no training checkpoint to resume from (any status)."""
-    session.execute(update(Stage).where(Stage.id == stage_id).values(resume_artifact=None))
+    """The stage has no training checkpoint to resume from and no stray one (any status)."""
+    session.execute(
+        update(Stage).where(Stage.id == stage_id).values(resume_artifact=None, stray_artifact=None)
+    )
 
 
 def publish(
@@ -205,6 +237,7 @@ def publish(
         timings=timings,
         artifact_key=artifact_key,
         resume_artifact=None,
+        stray_artifact=Stage.resume_artifact,  # the last checkpoint, for the worker's discard to delete
         finished_at=utcnow(),
         error=None,
         progress=Progress(StageStatus.READY, step=1, total=1, loss=loss, eta_s=0.0).to_dict(),
@@ -246,6 +279,17 @@ def next_pending(session: Session, policy_id: int) -> int | None:
         .order_by(Stage.index)
         .limit(1)
     ).first()
+
+
+def finished_strays(session: Session) -> list[tuple[int, str]]:
+    """(stage id, key) of every stray checkpoint a stage no longer pending names: its worker was killed
+    between publishing (or failing) the stage and deleting the stage's last checkpoint."""
+    rows = session.execute(
+        select(Stage.id, Stage.stray_artifact).where(
+            Stage.stray_artifact.is_not(None), Stage.status.not_in(PENDING)
+        )
+    )
+    return [(stage_id, key) for stage_id, key in rows.all()]
 
 
 def lowest_pending(session: Session) -> list[int]:
@@ -353,8 +397,3 @@ def published(session: Session, stage_id: int) -> tuple[StageStatus, str | None]
     """The stage's status and artifacts, read afresh."""
     status, key = session.execute(select(Stage.status, Stage.artifact_key).where(Stage.id == stage_id)).one()
     return StageStatus(status), key
-
-
-def resume_artifact(session: Session, stage_id: int) -> str | None:
-    """The training checkpoint a new attempt of the stage resumes from."""
-    return session.scalars(select(Stage.resume_artifact).where(Stage.id == stage_id)).one()

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from service.core.config import Settings
-from service.store.base import ArtifactNotFound, ArtifactStore, check_key, sha256_file
+from service.store.base import ArtifactNotFound, ArtifactStore, check_key, content_key, sha256_file
 from service.store.local import LocalStore
 from service.store.manifest import materialize, put_directory, read_manifest
 from service.store.s3 import S3Store
@@ -26,6 +26,7 @@ __all__ = [
     "LocalStore",
     "S3Store",
     "check_key",
+    "content_key",
     "make_store",
     "materialize",
     "put_directory",

@@ -31,6 +31,11 @@ def check_key(key: str) -> str:
     return key
 
 
+def content_key(data: bytes) -> str:
+    """The key every store files ``data`` under, known before it is written."""
+    return hashlib.sha256(data).hexdigest()
+
+
 def sha256_file(path: Path) -> str:
     digest = hashlib.sha256()
     with path.open("rb") as handle:

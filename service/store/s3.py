@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import hashlib
 import io
 from contextlib import AbstractContextManager
 from pathlib import Path
 from typing import Any, BinaryIO
 
-from service.store.base import ArtifactNotFound, check_key, sha256_file
+from service.store.base import ArtifactNotFound, check_key, content_key, sha256_file
 
 
 class S3Store:
@@ -26,7 +25,7 @@ class S3Store:
         return f"{self.prefix}{check_key(key)}"
 
     def put_bytes(self, data: bytes) -> str:
-        key = hashlib.sha256(data).hexdigest()
+        key = content_key(data)
         if not self.exists(key):
             self.client.put_object(Bucket=self.bucket, Key=self.object_key(key), Body=data)
         return key
