@@ -114,6 +114,6 @@ class StoredCheckpoint:
             resume, stray = stages.checkpoint_blobs(session, self.stage_id)
             stages.forget_checkpoint(session, self.stage_id)
             session.commit()
-        for key in {self.key, resume, stray} - {None}:
-            self.store.delete(key)  # type: ignore[arg-type]
+        for key in {key for key in (self.key, resume, stray) if key is not None}:
+            self.store.delete(key)
         self.key = None
